@@ -1,0 +1,74 @@
+"""Loading YAML data files into strict pydantic models, with errors that name the file and the field.
+
+Every fixture (board, object, C-arm, lab, simulator knobs) and later every plan goes through :func:`load_model`, so
+an unknown key, a wrong type or a value out of range is reported the same way everywhere.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from calibration.errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class Strict(BaseModel):
+    """Base for data-file schemas: unknown keys are errors, not silent no-ops."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def read_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping from ``path``; raise :class:`ConfigError` if it is missing or not a mapping."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(path, "<file>", "file not found") from None
+    except OSError as exc:
+        raise ConfigError(path, "<file>", f"cannot read: {exc.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark is not None else "<yaml>"
+        raise ConfigError(path, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(path, "<root>", f"expected a mapping of keys, got {type(data).__name__}")
+    return data
+
+
+def validation_error_to_config_error(path: str | Path | None, exc: ValidationError) -> ConfigError:
+    """Turn pydantic's first complaint into one line: file, dotted field, value, and what is allowed."""
+    err = exc.errors()[0]
+    field = ".".join(str(p) for p in err["loc"]) or "<root>"
+    msg = err["msg"]
+    if err["type"] == "extra_forbidden":
+        msg = "unknown key"
+    elif "input" in err and err["type"] != "missing":
+        msg = f"{msg} (got {err['input']!r})"
+    return ConfigError(path, field, msg)
+
+
+def parse_model(model: type[M], data: dict[str, Any], path: str | Path | None = None) -> M:
+    """Validate ``data`` against ``model``; a failure raises :class:`ConfigError` naming ``path`` and the field."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise validation_error_to_config_error(path, exc) from None
+
+
+def load_model(model: type[M], path: str | Path) -> M:
+    """Read the YAML file at ``path`` and validate it against ``model``."""
+    return parse_model(model, read_yaml(path), path)
+
+
+def resolve_relative(base_file: str | Path, ref: str | Path) -> Path:
+    """Resolve a path written inside a data file relative to that file's folder."""
+    ref = Path(ref)
+    return ref if ref.is_absolute() else (Path(base_file).parent / ref).resolve()

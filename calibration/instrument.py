@@ -1,0 +1,202 @@
+"""Instrument models (``fixtures/objects/*.yaml``): meshes with materials, keypoints, diameter and symmetry.
+
+The ``obj`` frame has its origin at the centre of the instrument's 3D bounding box (over all parts); meshes that are
+not centred are shifted on load and the shift is kept as ``T_obj_from_mesh``. All lengths are mm after loading,
+whatever unit the mesh files were written in.
+
+Keypoints (9, 3) follow DESIGN §8: the bounding-box centre, then the 8 corners in the order
+(xmin,ymin,zmin), (xmin,ymin,zmax), (xmin,ymax,zmin), (xmin,ymax,zmax), (xmax,ymin,zmin), ... -- x is the slowest
+index, z the fastest.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import trimesh
+from pydantic import Field, model_validator
+
+from calibration.config import Strict, load_model, resolve_relative
+from calibration.errors import ConfigError, MeshError
+
+UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
+MESH_SUFFIXES = (".ply", ".stl", ".obj")
+
+
+class PartSpec(Strict):
+    name: str
+    mesh: str
+    material: str
+    mu_per_mm: float = Field(ge=0, le=100, description="linear attenuation at the effective energy, 1/mm")
+    displaces: str | None = Field(default=None, description="part whose material this one replaces (an inclusion)")
+
+
+class SymmetrySpec(Strict):
+    kind: Literal["none", "continuous", "discrete"] = "none"
+    axis: tuple[float, float, float] | None = None
+    transforms: list[list[list[float]]] = []
+
+    @model_validator(mode="after")
+    def _check(self) -> "SymmetrySpec":
+        if self.kind == "continuous" and (self.axis is None or np.linalg.norm(self.axis) == 0):
+            raise ValueError("a continuous symmetry needs a non-zero axis: [x, y, z] in the obj frame")
+        if self.kind == "discrete" and not self.transforms:
+            raise ValueError("a discrete symmetry needs transforms: a list of 4x4 matrices in mm")
+        return self
+
+
+class OpticalSpec(Strict):
+    gray: int = Field(default=200, ge=0, le=255, description="brightness of the instrument in the optical camera")
+    opacity: float = Field(default=0.9, ge=0, le=1)
+
+
+class InstrumentSpec(Strict):
+    name: str
+    unit: Literal["mm", "cm", "m", "in"]
+    size_mm: tuple[float, float, float] | None = Field(
+        default=None, description="declared bounding-box extent; checks that the mesh unit is right")
+    threshold_diameter_mm: float | None = Field(
+        default=None, gt=0, description="the d of ADD thresholds, if it differs from the true diameter")
+    symmetry: SymmetrySpec = SymmetrySpec()
+    optical: OpticalSpec = OpticalSpec()
+    parts: list[PartSpec] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _displaces_known(self) -> "InstrumentSpec":
+        names = [p.name for p in self.parts]
+        if len(set(names)) != len(names):
+            raise ValueError(f"part names must be unique, got {names}")
+        for p in self.parts:
+            if p.displaces is not None and p.displaces not in names:
+                raise ValueError(f"part {p.name!r} displaces unknown part {p.displaces!r}; parts: {names}")
+        return self
+
+
+@dataclass(frozen=True)
+class Part:
+    """One material region: a closed, outward-oriented mesh in the ``obj`` frame (mm)."""
+
+    name: str
+    material: str
+    mu_per_mm: float
+    mesh: trimesh.Trimesh
+    displaces: str | None = None
+    #: attenuation added along a ray per mm inside this part: its own minus that of the material it replaces
+    mu_effective_per_mm: float = 0.0
+
+
+@dataclass(frozen=True)
+class InstrumentModel:
+    name: str
+    parts: tuple[Part, ...]
+    symmetry: SymmetrySpec
+    optical: OpticalSpec
+    T_obj_from_mesh: np.ndarray
+    threshold_diameter_mm: float
+    source: Path | None = None
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def bbox_mm(self) -> np.ndarray:
+        """(2, 3): min and max corner of the bounding box in ``obj`` (symmetric about 0 by construction)."""
+        lo = np.min([p.mesh.bounds[0] for p in self.parts], axis=0)
+        hi = np.max([p.mesh.bounds[1] for p in self.parts], axis=0)
+        return np.stack([lo, hi])
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(8, 3) bounding-box corners in DESIGN §8 order."""
+        lo, hi = self.bbox_mm
+        return np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                         for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+    @property
+    def keypoints(self) -> np.ndarray:
+        """(9, 3): bounding-box centre, then the 8 corners, in ``obj`` (mm)."""
+        return np.vstack([self.bbox_mm.mean(axis=0), self.corners])
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """All mesh vertices (N, 3) in ``obj`` (mm), the point set of ADD / ADD-S."""
+        return np.vstack([p.mesh.vertices for p in self.parts])
+
+    @property
+    def diameter_mm(self) -> float:
+        """Largest distance between two points of the model (BOP's definition), from its convex hull."""
+        if "diameter" not in self._cache:
+            hull = trimesh.convex.convex_hull(self.vertices).vertices
+            d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)).max()
+            self._cache["diameter"] = float(d)
+        return self._cache["diameter"]
+
+    @property
+    def is_symmetric(self) -> bool:
+        return self.symmetry.kind != "none"
+
+
+def load_mesh(path: Path, unit: str, where: str, spec_path: Path | None = None) -> trimesh.Trimesh:
+    """Load a PLY, STL or OBJ mesh, scaled to mm; refuse anything that is not closed and outward-oriented."""
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise MeshError(spec_path, where, f"{path.name}: unsupported mesh format; allowed: {', '.join(MESH_SUFFIXES)}")
+    if not path.is_file():
+        raise MeshError(spec_path, where, f"mesh file not found: {path}")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as exc:  # trimesh raises many unrelated types on corrupt files
+        raise MeshError(spec_path, where, f"{path.name}: cannot be read as a mesh ({exc})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise MeshError(spec_path, where, f"{path.name}: holds no triangles")
+    if not mesh.is_watertight:
+        raise MeshError(spec_path, where, f"{path.name}: mesh is not closed (watertight); X-ray path lengths "
+                        "through an open mesh are undefined")
+    if not mesh.is_winding_consistent:
+        raise MeshError(spec_path, where, f"{path.name}: triangle winding is inconsistent")
+    if mesh.volume < 0:
+        raise MeshError(spec_path, where, f"{path.name}: normals point inwards (negative volume); flip the winding")
+    mesh.apply_scale(UNIT_TO_MM[unit])
+    return mesh
+
+
+def _check_size(spec: InstrumentSpec, extent_mm: np.ndarray, path: Path | None) -> None:
+    if spec.size_mm is not None:
+        declared = np.asarray(spec.size_mm, dtype=np.float64)
+        ratio = float(np.median(extent_mm / declared))
+        if not np.allclose(extent_mm, declared, rtol=0.02, atol=0.05):
+            # extent = numbers * f(declared unit) and numbers * f(true unit) = declared, so ratio = f_decl / f_true.
+            hint = next((f"; the mesh looks like it is in {u}, so set unit: {u}" for u, f in UNIT_TO_MM.items()
+                         if u != spec.unit and abs(np.log(ratio * f / UNIT_TO_MM[spec.unit])) < 0.05), "")
+            raise MeshError(path, "size_mm", f"meshes measure {np.round(extent_mm, 4).tolist()} mm with unit: "
+                            f"{spec.unit}, but size_mm is {declared.tolist()}{hint}")
+    elif not (0.5 <= extent_mm.max() <= 2000):
+        raise MeshError(path, "unit", f"meshes measure {np.round(extent_mm, 4).tolist()} mm with unit: {spec.unit}, "
+                        "implausible for an instrument (0.5 mm to 2 m); check the unit or declare size_mm")
+
+
+def load_instrument(path: str | Path) -> InstrumentModel:
+    """Load an instrument YAML and its meshes; raises :class:`ConfigError` / :class:`MeshError` naming the field."""
+    path = Path(path)
+    spec = load_model(InstrumentSpec, path)
+    meshes = [load_mesh(resolve_relative(path, p.mesh), spec.unit, f"parts.{i}.mesh", path)
+              for i, p in enumerate(spec.parts)]
+    lo = np.min([m.bounds[0] for m in meshes], axis=0)
+    hi = np.max([m.bounds[1] for m in meshes], axis=0)
+    _check_size(spec, hi - lo, path)
+    centre = (lo + hi) / 2
+    T_obj_from_mesh = np.eye(4)
+    T_obj_from_mesh[:3, 3] = -centre
+    mu = {p.name: p.mu_per_mm for p in spec.parts}
+    parts = []
+    for p, m in zip(spec.parts, meshes):
+        m.apply_translation(-centre)
+        mu_eff = p.mu_per_mm - (mu[p.displaces] if p.displaces else 0.0)
+        parts.append(Part(p.name, p.material, p.mu_per_mm, m, p.displaces, mu_eff))
+    model = InstrumentModel(spec.name, tuple(parts), spec.symmetry, spec.optical, T_obj_from_mesh,
+                            threshold_diameter_mm=0.0, source=path)
+    d = spec.threshold_diameter_mm if spec.threshold_diameter_mm is not None else model.diameter_mm
+    if d > model.diameter_mm * 1.0001:
+        raise ConfigError(path, "threshold_diameter_mm", f"{d} exceeds the model's diameter {model.diameter_mm:.3f} mm")
+    object.__setattr__(model, "threshold_diameter_mm", float(d))
+    return model

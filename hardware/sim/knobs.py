@@ -1,0 +1,60 @@
+"""The simulator's noise and error knobs (``fixtures/sim/*.yaml``). Each is a named quantity; 0 turns it off."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+
+from calibration.config import Strict, load_model
+
+
+class CarmKnobs(Strict):
+    angle_error_deg: float = Field(default=0.05, ge=0)
+    encoder_noise_deg: float = Field(default=0.02, ge=0)
+
+
+class TableKnobs(Strict):
+    position_error_mm: float = Field(default=0.1, ge=0)
+    encoder_noise_mm: float = Field(default=0.05, ge=0)
+
+
+class OpticalKnobs(Strict):
+    exposure: float = Field(default=1.0, ge=0)
+    ambient: float = Field(default=0.08, ge=0, le=1)
+    vignetting: float = Field(default=0.25, ge=0, lt=1)
+    blur_sigma_px: float = Field(default=0.6, ge=0)
+    noise_sigma: float = Field(default=2.0, ge=0)
+    paper_white: float = Field(default=225, ge=0, le=255)
+    ink_black: float = Field(default=30, ge=0, le=255)
+    table_gray: float = Field(default=70, ge=0, le=255)
+
+
+class XrayKnobs(Strict):
+    photons_per_pixel: float = Field(default=20000, gt=0)
+    quantum_noise: float = Field(default=1.0, ge=0)
+    electronic_noise: float = Field(default=1.5, ge=0)
+    blur_sigma_px: float = Field(default=0.5, ge=0)
+    white_level: float = Field(default=3600, gt=0, le=4095)
+    counts_per_attenuation: float = Field(default=700, gt=0)
+    table_attenuation: float = Field(default=0.05, ge=0)
+
+
+class SimKnobs(Strict):
+    carm: CarmKnobs = CarmKnobs()
+    table: TableKnobs = TableKnobs()
+    optical: OpticalKnobs = OpticalKnobs()
+    xray: XrayKnobs = XrayKnobs()
+
+    def noiseless(self) -> "SimKnobs":
+        """The same knobs with every noise and error source set to zero (blur included)."""
+        return SimKnobs(
+            carm=CarmKnobs(angle_error_deg=0, encoder_noise_deg=0),
+            table=TableKnobs(position_error_mm=0, encoder_noise_mm=0),
+            optical=self.optical.model_copy(update={"blur_sigma_px": 0, "noise_sigma": 0, "vignetting": 0}),
+            xray=self.xray.model_copy(update={"quantum_noise": 0, "electronic_noise": 0, "blur_sigma_px": 0}),
+        )
+
+
+def load_knobs(path: str | Path) -> SimKnobs:
+    return load_model(SimKnobs, path)

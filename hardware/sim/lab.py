@@ -1,0 +1,176 @@
+"""The simulated lab: a C-arm, a table with a printed board, a detector camera, instruments, optional anatomy.
+
+:class:`SimulatedLab` turns a commanded rig state and the instruments' placements on the board into what the real
+devices would deliver -- an optical frame and an X-ray frame with its projection model and the reported state -- and
+the ground truth that no production code reads (DESIGN §5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from calibration.camera import CameraModel
+from calibration.carm import CarmModel, load_carm
+from calibration.charuco import BoardSpec, load_board
+from calibration.config import Strict, load_model, resolve_relative
+from calibration.frames import Pose, make_transform
+from calibration.instrument import InstrumentModel
+from calibration.rotations import EULER_ORDERS, euler_to_matrix
+from calibration.xray import XrayProjection
+from hardware.sim.dicom import representable
+from hardware.sim.kinematics import RigState, T_src_from_table, realise
+from hardware.sim.knobs import SimKnobs, load_knobs
+from hardware.sim.optical import OpticalRenderer
+from hardware.sim.phantom import spine_phantom
+from hardware.sim.xray import Body, render_xray
+
+
+class PoseSpec(Strict):
+    """A rigid transform in a data file: translation in mm, then extrinsic Euler angles in degrees."""
+
+    translation_mm: tuple[float, float, float]
+    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    order: str = "xyz"
+
+    def to_pose(self, to: str, frm: str) -> Pose:
+        if self.order not in EULER_ORDERS:
+            raise ValueError(f"order {self.order!r} unknown; allowed: {', '.join(EULER_ORDERS)}")
+        R = euler_to_matrix(np.radians(self.rotation_deg), self.order)
+        return Pose(make_transform(R, self.translation_mm), to, frm)
+
+
+class CameraSpec(Strict):
+    K: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+    dist: list[float] = Field(default_factory=lambda: [0.0] * 5)
+    image_size: tuple[int, int]
+
+
+class LabSpec(Strict):
+    name: str
+    carm: str
+    board: str
+    knobs: str | None = None
+    camera: CameraSpec
+    T_det_from_cam: PoseSpec
+    T_table_from_board: PoseSpec
+
+
+@dataclass(frozen=True)
+class Placement:
+    """An instrument and where it lies on the board."""
+
+    instrument: InstrumentModel
+    T_board_from_obj: Pose
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    optical: np.ndarray  # (h, w) uint8
+    xray_pixels: np.ndarray  # (rows, cols) uint16, 12 bits stored
+    xray: XrayProjection  # the projection model of this exposure (DICOM-representable)
+    commanded: RigState
+    true: RigState
+    reported: RigState
+    T_src_from_board: Pose
+    T_cam_from_board: Pose
+    T_src_from_obj: tuple[Pose, ...]  # one per placement
+
+    def truth(self) -> dict:
+        """The per-frame truth record of DESIGN §5 (``truth/<frame>.json``)."""
+        return {
+            "T_src_from_obj": [T.matrix.tolist() for T in self.T_src_from_obj],
+            "K_xray": self.xray.K.tolist(),
+            "T_src_from_board": self.T_src_from_board.matrix.tolist(),
+            "T_cam_from_board": self.T_cam_from_board.matrix.tolist(),
+            "state_true": self.true.to_dict(),
+            "state_commanded": self.commanded.to_dict(),
+            "state_reported": self.reported.to_dict(),
+        }
+
+
+def _load(model, path, field_name, base):
+    from calibration.errors import ConfigError
+
+    try:
+        return model(resolve_relative(base, path))
+    except ConfigError:
+        raise
+    except OSError as exc:
+        raise ConfigError(base, field_name, f"cannot read {path}: {exc}") from None
+
+
+class SimulatedLab:
+    """The virtual rig of one lab fixture (``fixtures/lab/*.yaml``) with its simulator knobs."""
+
+    def __init__(self, carm: CarmModel, board: BoardSpec, camera: CameraModel, T_det_from_cam: Pose,
+                 T_table_from_board: Pose, knobs: SimKnobs, name: str = "sim-lab"):
+        self.name = name
+        self.carm = carm
+        self.board = board
+        self.camera = camera
+        self.T_det_from_cam = T_det_from_cam
+        self.T_table_from_board = T_table_from_board
+        self.knobs = knobs
+        self.optical = OpticalRenderer(camera, board, knobs.optical)
+
+    @classmethod
+    def from_file(cls, path: str | Path, knobs: SimKnobs | None = None) -> "SimulatedLab":
+        """Load a lab fixture; ``knobs`` overrides the knobs file it names."""
+        path = Path(path)
+        spec = load_model(LabSpec, path)
+        carm = _load(load_carm, spec.carm, "carm", path)
+        board = _load(load_board, spec.board, "board", path)
+        if knobs is None:
+            knobs = _load(load_knobs, spec.knobs, "knobs", path) if spec.knobs else SimKnobs()
+        cam = CameraModel(np.array(spec.camera.K), np.array(spec.camera.dist), spec.camera.image_size)
+        return cls(carm, board, cam, spec.T_det_from_cam.to_pose("det", "cam"),
+                   spec.T_table_from_board.to_pose("table", "board"), knobs, spec.name)
+
+    def rig_truth(self) -> dict:
+        """``truth/rig.json`` (DESIGN §5)."""
+        return {
+            "lab": self.name,
+            "camera": self.camera.to_dict(),
+            "T_det_from_cam": self.T_det_from_cam.matrix.tolist(),
+            "T_table_from_board": self.T_table_from_board.matrix.tolist(),
+            "source_isocenter_mm": self.carm.source_isocenter_mm,
+            "carm": self.carm.name,
+            "board": self.board.name,
+        }
+
+    def frame(self, commanded: RigState, placements: list[Placement], rng: np.random.Generator,
+              phantom: Pose | None = None) -> SimFrame:
+        """Move to ``commanded``, then take one optical frame and one X-ray exposure.
+
+        ``phantom``: ``T_board_from_phantom`` to add the spine phantom to the X-ray, or None.
+        """
+        true, reported = realise(self.carm, self.knobs, commanded, rng)
+        xray = representable(self.carm.xray_projection(true.sid, true.fov))
+        T_src_from_board = T_src_from_table(self.carm, true) @ self.T_table_from_board
+        T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
+        T_cam_from_board = T_cam_from_src @ T_src_from_board
+
+        xray_bodies: list[tuple[Pose, Body]] = []
+        optical_bodies = []
+        T_src_from_obj = []
+        for pl in placements:
+            T_so = T_src_from_board @ pl.T_board_from_obj
+            T_src_from_obj.append(T_so)
+            T_co = T_cam_from_board @ pl.T_board_from_obj
+            for part in pl.instrument.parts:
+                body = Body(part.mesh.vertices, part.mesh.faces, part.mu_effective_per_mm)
+                xray_bodies.append((T_so, body))
+                if part.displaces is None:  # inclusions are hidden inside their parent
+                    optical_bodies.append((T_co, body, pl.instrument.optical.gray, pl.instrument.optical.opacity))
+        if phantom is not None:
+            T_sp = T_src_from_board @ phantom
+            xray_bodies.extend((T_sp, b) for b in spine_phantom())
+
+        optical = self.optical.render(T_cam_from_board, optical_bodies, rng)
+        pixels = render_xray(xray_bodies, xray, self.knobs.xray, rng)
+        return SimFrame(optical, pixels, xray, commanded, true, reported, T_src_from_board, T_cam_from_board,
+                        tuple(T_src_from_obj))

@@ -1,0 +1,129 @@
+"""Optical frames from the detector camera: the printed ChArUco board on the table, instruments on it.
+
+Each output pixel is traced back through the camera's exact distortion model (the cached ray map of
+:class:`calibration.camera.CameraModel`) onto the board plane and samples the printed board there, so the board
+appears exactly where the geometry says. Instruments are rasterised in the undistorted pinhole view and resampled
+through the same ray map. Then exposure, vignetting, ambient light, lens blur and sensor noise (``OpticalKnobs``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibration.camera import CameraModel
+from calibration.charuco import BoardSpec
+from calibration.frames import Pose
+from hardware.sim.knobs import OpticalKnobs
+from hardware.sim.raster import rasterise
+from hardware.sim.xray import Body
+
+#: Board texture resolution; the texture is low-passed to about the camera's sampling so that bilinear lookups
+#: do not alias the marker edges.
+BOARD_PX_PER_MM = 8.0
+
+
+@dataclass
+class OpticalRenderer:
+    camera: CameraModel
+    board: BoardSpec
+    knobs: OpticalKnobs
+    _texture: np.ndarray = field(init=False, repr=False)
+    _pinhole_map: np.ndarray = field(init=False, repr=False)
+    _vignette: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        k = self.knobs
+        printed = self.board.render(BOARD_PX_PER_MM).astype(np.float32) / 255.0
+        tex = k.ink_black + (k.paper_white - k.ink_black) * printed
+        self._texture = cv2.GaussianBlur(tex, (0, 0), 1.2).astype(np.float32)
+        rays = self.camera.ray_map()
+        K = self.camera.K
+        self._pinhole_map = np.stack([rays[..., 0] * K[0, 0] + K[0, 2], rays[..., 1] * K[1, 1] + K[1, 2]],
+                                     axis=-1).astype(np.float32)
+        w, h = self.camera.image_size
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+        r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        self._vignette = (k.exposure * (1.0 - k.vignetting * r2)).astype(np.float32)
+
+    def _board_view(self, T_cam_from_board: Pose) -> np.ndarray:
+        """Scene brightness (h, w) float32: the board where rays meet it, the table elsewhere."""
+        R, t = T_cam_from_board.R, T_cam_from_board.t
+        M = np.column_stack([R[:, 0], R[:, 1], t])  # board (X, Y, 1) -> homogeneous normalised camera coords
+        s = BOARD_PX_PER_MM
+        A = np.array([[s, 0, -0.5], [0, s, -0.5], [0, 0, 1.0]])  # board mm -> texture pixel (centres at integers)
+        H = A @ np.linalg.inv(M)
+        rays = self.camera.ray_map()
+        h, w = rays.shape[:2]
+        tex_xy = cv2.perspectiveTransform(rays.reshape(-1, 1, 2), H).reshape(h, w, 2)
+        view = cv2.remap(self._texture, tex_xy[..., 0], tex_xy[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(self.knobs.table_gray))
+        # Rays that never reach the board plane map to spurious texture points. The homogeneous w is linear in the
+        # ray, so its minimum over the image lies on the image border: check there before paying for a full mask.
+        Hi = np.linalg.inv(M)[2]
+        border = np.concatenate([rays[0], rays[-1], rays[:, 0], rays[:, -1]])
+        if (border @ Hi[:2] + Hi[2]).min() <= 0:
+            wmap = rays[..., 0] * Hi[0] + rays[..., 1] * Hi[1] + Hi[2]
+            view[wmap <= 0] = self.knobs.table_gray
+        return view
+
+    def _paint_body(self, view: np.ndarray, T_cam_from_body: Pose, body: Body, gray: float, opacity: float) -> None:
+        """Composite one closed mesh over ``view`` in place (pinhole rasterisation, resampled through distortion)."""
+        pts = T_cam_from_body @ body.vertices
+        if np.any(pts[:, 2] <= 1.0):
+            return  # touching or behind the lens: not in a camera's view
+        w, h = self.camera.image_size
+        # Rasterise on a pinhole canvas around the body's own projection (it may lie outside the frame's pinhole
+        # rectangle: barrel distortion lets the frame see beyond it).
+        uv = pts @ self.camera.K.T
+        uv = uv[:, :2] / uv[:, 2:3]
+        lo = np.floor(uv.min(axis=0)).astype(int) - 2
+        hi = np.ceil(uv.max(axis=0)).astype(int) + 2
+        shift = np.array([[1, 0, -lo[0]], [0, 1, -lo[1]], [0, 0, 1.0]])
+        size = (int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1))
+        tile = rasterise(pts, body.faces, shift @ self.camera.K, size)
+        if tile is None:
+            return
+        thickness = np.zeros((size[1], size[0]), dtype=np.float32)
+        tile.paste_into(thickness)
+        # Distorted pixels whose rays can hit the tile: bbox of its outline projected with distortion.
+        corners = np.array([[0, 0], [size[0] - 1, 0], [0, size[1] - 1], [size[0] - 1, size[1] - 1]], float) + lo
+        Kinv = np.linalg.inv(self.camera.K)
+        edge = np.concatenate([np.linspace(corners[a], corners[b], 16) for a, b in ((0, 1), (1, 3), (3, 2), (2, 0))])
+        xy = np.c_[edge, np.ones(len(edge))] @ Kinv.T
+        uvd = self.camera.project(xy)
+        x0, y0 = np.clip(np.floor(uvd.min(axis=0)).astype(int) - 2, 0, [w - 1, h - 1])
+        x1, y1 = np.clip(np.ceil(uvd.max(axis=0)).astype(int) + 2, 0, [w - 1, h - 1])
+        if x1 <= x0 or y1 <= y0:
+            return
+        m = self._pinhole_map[y0:y1 + 1, x0:x1 + 1]
+        L = cv2.remap(thickness, m[..., 0] - np.float32(lo[0]), m[..., 1] - np.float32(lo[1]), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+        # Thin edges let the board show through; a few mm of material reaches the stated opacity.
+        alpha = opacity * (1.0 - np.exp(-L / 1.5))
+        region = view[y0:y1 + 1, x0:x1 + 1]
+        region += alpha * (gray - region)
+
+    def render(self, T_cam_from_board: Pose, bodies: list[tuple[Pose, Body, float, float]],
+               rng: np.random.Generator) -> np.ndarray:
+        """One grayscale frame (height, width) uint8.
+
+        ``bodies``: (``T_cam_from_body``, body, gray level 0..255, opacity 0..1) for each instrument part.
+        """
+        k = self.knobs
+        view = self._board_view(T_cam_from_board)
+        for T_cam_from_body, body, gray, opacity in bodies:
+            self._paint_body(view, T_cam_from_body, body, gray, opacity)
+        img = view * self._vignette + 255.0 * k.ambient
+        if k.blur_sigma_px > 0:
+            img = cv2.GaussianBlur(img, (0, 0), k.blur_sigma_px)
+        if k.noise_sigma > 0:
+            cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+            noise = np.empty_like(img)
+            cv2.randn(noise, 0.0, k.noise_sigma)
+            img += noise
+        img += 0.5
+        np.clip(img, 0, 255, out=img)
+        return img.astype(np.uint8)

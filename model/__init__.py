@@ -1,0 +1,1 @@
+"""The bundled YOLOv5-6D pose network: training, evaluation, inference and export (DESIGN §9)."""
