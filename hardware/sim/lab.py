@@ -7,7 +7,7 @@ the ground truth that no production code reads (DESIGN §5).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +150,9 @@ class SimulatedLab:
         """
         true, reported = realise(self.carm, self.knobs, commanded, rng)
         xray = representable(self.carm.xray_projection(true.sid, true.fov))
+        # The exposure's geometry is what its header can hold; the states say so too, to the last bit.
+        geometry = {"sid": xray.sid_mm, "fov": xray.fov_diagonal_mm}
+        true, reported = replace(true, **geometry), replace(reported, **geometry)
         T_src_from_board = T_src_from_table(self.carm, true) @ self.T_table_from_board
         T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
         T_cam_from_board = T_cam_from_src @ T_src_from_board

@@ -75,17 +75,18 @@ def expose(tiles: list[tuple[Tile, float]], image_size: tuple[int, int], knobs: 
         y0 = max(min(t.y0 for t, _ in tiles) - pad, 0)
         x1 = min(max(t.x0 + t.data.shape[1] for t, _ in tiles) + pad, w)
         y1 = min(max(t.y0 + t.data.shape[0] for t, _ in tiles) + pad, h)
-        p = np.full((y1 - y0, x1 - x0), p_air, dtype=np.float64)
+        # float32 from here: the path lengths are exact already, and the detector resolves ~1e-4 of a count.
+        p = np.full((y1 - y0, x1 - x0), -p_air, dtype=np.float32)
         for tile, mu in tiles:
-            Tile(tile.x0 - x0, tile.y0 - y0, tile.data).paste_into(p, mu)
-        intensity = np.exp(-p).astype(np.float32)
+            Tile(tile.x0 - x0, tile.y0 - y0, tile.data).paste_into(p, -mu)
+        intensity = cv2.exp(p)
         if knobs.blur_sigma_px > 0:
             intensity = cv2.GaussianBlur(intensity, (0, 0), knobs.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
         intensity = np.maximum(intensity, 1.0 / n0)  # at least one quantum: keeps the log finite behind metal
         noise = np.empty_like(intensity)
         cv2.randn(noise, 0.0, 1.0)
-        sd = np.sqrt(qvar / intensity + evar)
-        frame[y0:y1, x0:x1] = knobs.white_level + c * np.log(intensity) + 0.5 + sd * noise
+        sd = cv2.sqrt(np.float32(qvar) / intensity + np.float32(evar))
+        frame[y0:y1, x0:x1] = np.float32(knobs.white_level + 0.5) + np.float32(c) * cv2.log(intensity) + sd * noise
     np.clip(frame, 0, MAX_STORED, out=frame)
     return frame.astype(np.uint16)
 
