@@ -16,6 +16,7 @@ import typer
 from pydicom.uid import generate_uid
 
 from calibration.errors import Xray6dError
+from calibration.frames import Pose, make_transform
 from calibration.instrument import load_instrument
 from hardware.sim.dicom import UID_PREFIX, build_xa_dataset, write_atomic
 from hardware.sim.lab import Placement, SimulatedLab
@@ -94,8 +95,6 @@ def render(
     study, series = generate_uid(prefix=UID_PREFIX), generate_uid(prefix=UID_PREFIX)
     T_board_from_phantom = None
     if phantom:
-        from calibration.frames import Pose, make_transform
-
         w, h = sim.board.size_mm
         T_board_from_phantom = Pose(make_transform(np.diag([1.0, -1.0, -1.0]), [w / 2, h / 2, 1.0]), "board", "phantom")
     with typer.progressbar(range(frames), label="rendering", file=sys.stderr) as bar:

@@ -17,6 +17,7 @@ from calibration.camera import CameraModel
 from calibration.carm import CarmModel, load_carm
 from calibration.charuco import BoardSpec, load_board
 from calibration.config import Strict, load_model, resolve_relative
+from calibration.errors import ConfigError
 from calibration.frames import Pose, make_transform
 from calibration.instrument import InstrumentModel
 from calibration.rotations import EULER_ORDERS, euler_to_matrix
@@ -93,8 +94,7 @@ class SimFrame:
 
 
 def _load(model, path, field_name, base):
-    from calibration.errors import ConfigError
-
+    """Load a file a lab fixture names; I/O trouble is reported against the lab file's field."""
     try:
         return model(resolve_relative(base, path))
     except ConfigError:

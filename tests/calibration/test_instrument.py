@@ -4,7 +4,6 @@ import sys
 
 import numpy as np
 
-from calibration.rotations import euler_to_matrix
 from tests.conftest import FIXTURES, ROOT
 
 
@@ -58,9 +57,7 @@ def test_cube_markers_break_every_cube_symmetry(cube):
     assert len(centres) >= 4
     rots = _cube_rotations()
     assert len(rots) == 24
-    for R in rots[1:] if np.allclose(rots[0], np.eye(3)) else rots:
-        if np.allclose(R, np.eye(3)):
-            continue
+    for R in (R for R in rots if not np.allclose(R, np.eye(3))):
         moved = centres @ R.T
         d = np.linalg.norm(moved[:, None] - centres[None], axis=-1).min(axis=1)
         assert d.max() > 1.0, f"rotation {R.tolist()} maps the markers onto themselves"
@@ -97,5 +94,3 @@ def test_stl_and_obj_load_like_ply(tmp_path, cube):
         cube.parts[0].mesh.export(p)
         m = load_mesh(p, "mm", "parts.0.mesh")
         assert np.allclose(m.bounds, cube.parts[0].mesh.bounds) and np.isclose(m.volume, 27000)
-    R = euler_to_matrix([0.1, 0.2, 0.3])
-    assert np.allclose(R @ R.T, np.eye(3))
