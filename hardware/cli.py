@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
-import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Optional
 
@@ -15,6 +13,7 @@ import numpy as np
 import typer
 from pydicom.uid import generate_uid
 
+from calibration.atomic import write_bytes_atomic
 from calibration.errors import Xray6dError
 from calibration.frames import Pose, make_transform
 from calibration.instrument import load_instrument
@@ -43,20 +42,6 @@ def exits_2_on_bad_input(fn):
             raise typer.Exit(2) from None
 
     return wrapper
-
-
-def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsync and rename: never a half-written file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json(obj) -> bytes:

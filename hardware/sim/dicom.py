@@ -9,14 +9,13 @@ folder, fsync, rename.
 from __future__ import annotations
 
 import datetime as _dt
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID, generate_uid
 
+from calibration.atomic import atomic_open
 from calibration.xray import (
     PRIV_ANGLES_DEG, PRIV_DETECTOR_MM, PRIV_FOV_DIAG_MM, PRIV_PRINCIPAL_POINT, PRIV_RZ_DEG, PRIV_SOURCE_ISO_MM,
     PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP, XrayProjection,
@@ -127,19 +126,9 @@ def build_xa_dataset(pixels: np.ndarray, xray: XrayProjection, reported: dict, *
 
 def write_atomic(ds: Dataset, path: str | Path) -> Path:
     """Save ``ds`` as a conformant Part 10 file at ``path``: temporary file, fsync, rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            ds.save_as(fh, enforce_file_format=True)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    with atomic_open(path) as fh:
+        ds.save_as(fh, enforce_file_format=True)
+    return Path(path)
 
 
 def representable(xray: XrayProjection) -> XrayProjection:
