@@ -20,7 +20,7 @@ from tests.conftest import FIXTURES
 
 
 def _write_frame(tmp_path, lab, f, name="f.dcm"):
-    ds = build_xa_dataset(f.xray_pixels, f.xray, f.reported.to_dict(), source_isocenter_mm=750.0,
+    ds = build_xa_dataset(f.xray_pixels, f.xray, f.reported.to_dict(), source_isocenter_mm=lab.carm.source_isocenter_mm,
                           study_uid=generate_uid(), series_uid=generate_uid(), instance_number=1)
     return write_atomic(ds, tmp_path / name)
 
