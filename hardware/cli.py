@@ -102,6 +102,75 @@ def render(
                f"{sim.carm.image_size_px[0]}x{sim.carm.image_size_px[1]}, 12-bit), truth/rig.json, truth/*.json")
 
 
+def _host_port(text: str, option: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise Xray6dError(f"{option}: {text!r} is not HOST:PORT (e.g. 127.0.0.1:11112)")
+    return host, int(port)
+
+
+@app.command()
+@exits_2_on_bad_input
+def serve(
+    port: int = typer.Option(5025, min=0, max=65535, help="TCP port of the line protocol (0: a free one, printed)."),
+    host: str = typer.Option("127.0.0.1", help="Address to bind. Loopback unless another is asked for explicitly."),
+    lab: Path = typer.Option(Path("fixtures/lab/default.yaml"), help="Lab fixture: C-arm, camera, board, knobs."),
+    dicom_dest: Optional[str] = typer.Option(None, help="HOST:PORT of the storage SCP that receives each exposure "
+                                                        "by C-STORE."),
+    called_ae: str = typer.Option("XRAY6D", help="AE title of that storage SCP."),
+    faults: Optional[Path] = typer.Option(None, help="Fault injection YAML (docs/protocol.md)."),
+    time_scale: float = typer.Option(1.0, min=0.0, help="Wall seconds per second of modelled motion (0: instant)."),
+    seed: int = typer.Option(0, help="Seed of positioning errors, encoder and image noise."),
+    noiseless: bool = typer.Option(False, help="Turn every noise and error knob to zero."),
+    pty: bool = typer.Option(False, help="Also serve on a pseudo-terminal (a serial port); its path is printed."),
+):
+    """Run the simulated C-arm, table, camera and modality as a separate process speaking the line protocol.
+
+    Prints one line per endpoint ("listening on socket://HOST:PORT", "serial on /dev/pts/N"), then serves until
+    SIGTERM or Ctrl-C, when it stops motion, sends the images still queued and exits 0. The protocol, the optical
+    frame channel (CAM:GRAB?) and the faults file are specified in docs/protocol.md.
+    """
+    import signal
+    import threading
+
+    from hardware.sim.cstore import CStoreSender
+    from hardware.sim.device import SimRig
+    from hardware.sim.faults import FaultInjector, load_faults
+    from hardware.sim.server import ProtocolServer
+
+    spec = load_faults(faults) if faults is not None else None
+    dest = _host_port(dicom_dest, "--dicom-dest") if dicom_dest else None
+    sim_lab = SimulatedLab.from_file(lab)
+    if noiseless:
+        sim_lab = SimulatedLab.from_file(lab, knobs=sim_lab.knobs.noiseless())
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    sim = SimRig(sim_lab, seed=seed, time_scale=time_scale)
+    sender = CStoreSender(*dest, called_ae=called_ae) if dest else None
+    server = ProtocolServer(sim, FaultInjector(spec), sender)
+    try:
+        bound = server.serve_tcp(host, port)
+    except OSError as exc:
+        raise Xray6dError(f"--port: cannot listen on {host}:{port}: {exc.strerror}") from None
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        typer.echo(f"warning: serving on {host}, reachable from other machines", err=True)
+    typer.echo(f"listening on socket://{bound[0]}:{bound[1]}")
+    if pty:
+        typer.echo(f"serial on {server.serve_pty()}")
+    sys.stdout.flush()
+    try:
+        while not stop.wait(0.2):
+            pass
+    finally:
+        sim.stop()
+        server.shutdown()
+    counts = {k: v for k, v in server.faults.counts.items() if v}
+    typer.echo(f"served {server.lines_received} lines, {len(sim.exposures)} exposures"
+               + (f", {sender.sent} sent by C-STORE, {sender.dropped} dropped" if sender else "")
+               + (f"; faults injected: {counts}" if counts else ""), err=True)
+
+
 def main() -> None:
     app()
 

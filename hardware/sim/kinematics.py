@@ -7,40 +7,14 @@ DICOM header, as on a real system.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
 from calibration.carm import CarmModel
 from calibration.frames import Pose
 from hardware.sim.knobs import SimKnobs
-
-
-@dataclass(frozen=True)
-class RigState:
-    """C-arm angles (deg), SID and FOV diagonal (mm), table position (mm)."""
-
-    rx: float = 0.0
-    ry: float = 0.0
-    rz: float = 0.0
-    sid: float = 1100.0
-    fov: float = 300.0
-    tx: float = 0.0
-    ty: float = 0.0
-    tz: float = 700.0
-
-    def to_dict(self) -> dict:
-        return {k: float(v) for k, v in asdict(self).items()}
-
-
-def check_in_range(model: CarmModel, state: RigState) -> None:
-    """Raise ``ValueError`` naming the axis, value and range if ``state`` is outside the C-arm model."""
-    limits = {"rx": model.axes.rx, "ry": model.axes.ry, "rz": model.axes.rz, "sid": model.sid_mm,
-              "fov": model.fov_diagonal_mm, "tx": model.table.tx, "ty": model.table.ty, "tz": model.table.tz}
-    for axis, rng in limits.items():
-        v = getattr(state, axis)
-        if not rng.contains(v):
-            raise ValueError(f"{axis}={v:g} is outside the {model.name} range [{rng.min:g}, {rng.max:g}]")
+from hardware.state import RigState, check_in_range
 
 
 def realise(model: CarmModel, knobs: SimKnobs, commanded: RigState, rng: np.random.Generator) -> tuple[RigState, RigState]:

@@ -23,7 +23,8 @@ from calibration.instrument import InstrumentModel
 from calibration.rotations import EULER_ORDERS, euler_to_matrix
 from calibration.xray import XrayProjection
 from hardware.sim.dicom import representable
-from hardware.sim.kinematics import RigState, T_src_from_table, realise
+from hardware.sim.kinematics import T_src_from_table, realise
+from hardware.state import RigState
 from hardware.sim.knobs import SimKnobs, load_knobs
 from hardware.sim.optical import OpticalRenderer
 from hardware.sim.phantom import spine_phantom
@@ -142,6 +143,50 @@ class SimulatedLab:
             "board": self.board.name,
         }
 
+    def settle(self, true: RigState) -> tuple[RigState, XrayProjection]:
+        """The projection model at a true state, rounded to what the DICOM header can hold, and the state with SID
+        and FOV rounded the same way, so that header, truth and rendering agree to the last bit."""
+        xray = representable(self.carm.xray_projection(true.sid, true.fov))
+        return replace(true, sid=xray.sid_mm, fov=xray.fov_diagonal_mm), xray
+
+    def poses(self, true: RigState, xray: XrayProjection) -> tuple[Pose, Pose]:
+        """(``T_src_from_board``, ``T_cam_from_board``) at a settled true state."""
+        T_src_from_board = T_src_from_table(self.carm, true) @ self.T_table_from_board
+        T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
+        return T_src_from_board, T_cam_from_src @ T_src_from_board
+
+    def optical_at(self, true: RigState, placements: list[Placement], rng: np.random.Generator) -> np.ndarray:
+        """The detector camera's frame, (h, w) uint8, at a settled true state."""
+        xray = representable(self.carm.xray_projection(true.sid, true.fov))
+        _, T_cam_from_board = self.poses(true, xray)
+        bodies = []
+        for pl in placements:
+            T_co = T_cam_from_board @ pl.T_board_from_obj
+            for part in pl.instrument.parts:
+                if part.displaces is None:  # inclusions are hidden inside their parent
+                    body = Body(part.mesh.vertices, part.mesh.faces, part.mu_effective_per_mm)
+                    bodies.append((T_co, body, pl.instrument.optical.gray, pl.instrument.optical.opacity))
+        return self.optical.render(T_cam_from_board, bodies, rng)
+
+    def xray_at(self, true: RigState, xray: XrayProjection, placements: list[Placement], rng: np.random.Generator,
+                phantom: Pose | None = None) -> tuple[np.ndarray, tuple[Pose, ...]]:
+        """The exposure's stored pixels, (rows, cols) uint16, and ``T_src_from_obj`` per placement.
+
+        ``phantom``: ``T_board_from_phantom`` to add the spine phantom, or None.
+        """
+        T_src_from_board, _ = self.poses(true, xray)
+        bodies: list[tuple[Pose, Body]] = []
+        T_src_from_obj = []
+        for pl in placements:
+            T_so = T_src_from_board @ pl.T_board_from_obj
+            T_src_from_obj.append(T_so)
+            bodies.extend((T_so, Body(p.mesh.vertices, p.mesh.faces, p.mu_effective_per_mm))
+                          for p in pl.instrument.parts)
+        if phantom is not None:
+            T_sp = T_src_from_board @ phantom
+            bodies.extend((T_sp, b) for b in spine_phantom())
+        return render_xray(bodies, xray, self.knobs.xray, rng), tuple(T_src_from_obj)
+
     def frame(self, commanded: RigState, placements: list[Placement], rng: np.random.Generator,
               phantom: Pose | None = None) -> SimFrame:
         """Move to ``commanded``, then take one optical frame and one X-ray exposure.
@@ -149,31 +194,10 @@ class SimulatedLab:
         ``phantom``: ``T_board_from_phantom`` to add the spine phantom to the X-ray, or None.
         """
         true, reported = realise(self.carm, self.knobs, commanded, rng)
-        xray = representable(self.carm.xray_projection(true.sid, true.fov))
-        # The exposure's geometry is what its header can hold; the states say so too, to the last bit.
-        geometry = {"sid": xray.sid_mm, "fov": xray.fov_diagonal_mm}
-        true, reported = replace(true, **geometry), replace(reported, **geometry)
-        T_src_from_board = T_src_from_table(self.carm, true) @ self.T_table_from_board
-        T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
-        T_cam_from_board = T_cam_from_src @ T_src_from_board
-
-        xray_bodies: list[tuple[Pose, Body]] = []
-        optical_bodies = []
-        T_src_from_obj = []
-        for pl in placements:
-            T_so = T_src_from_board @ pl.T_board_from_obj
-            T_src_from_obj.append(T_so)
-            T_co = T_cam_from_board @ pl.T_board_from_obj
-            for part in pl.instrument.parts:
-                body = Body(part.mesh.vertices, part.mesh.faces, part.mu_effective_per_mm)
-                xray_bodies.append((T_so, body))
-                if part.displaces is None:  # inclusions are hidden inside their parent
-                    optical_bodies.append((T_co, body, pl.instrument.optical.gray, pl.instrument.optical.opacity))
-        if phantom is not None:
-            T_sp = T_src_from_board @ phantom
-            xray_bodies.extend((T_sp, b) for b in spine_phantom())
-
-        optical = self.optical.render(T_cam_from_board, optical_bodies, rng)
-        pixels = render_xray(xray_bodies, xray, self.knobs.xray, rng)
+        true, xray = self.settle(true)
+        reported = replace(reported, sid=true.sid, fov=true.fov)
+        T_src_from_board, T_cam_from_board = self.poses(true, xray)
+        optical = self.optical_at(true, placements, rng)
+        pixels, T_src_from_obj = self.xray_at(true, xray, placements, rng, phantom)
         return SimFrame(optical, pixels, xray, commanded, true, reported, T_src_from_board, T_cam_from_board,
-                        tuple(T_src_from_obj))
+                        T_src_from_obj)

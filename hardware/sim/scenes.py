@@ -9,7 +9,7 @@ from calibration.charuco import BoardSpec
 from calibration.frames import Pose, make_transform
 from calibration.instrument import InstrumentModel
 from calibration.rotations import rotation_about
-from hardware.sim.kinematics import RigState
+from hardware.state import RigState
 
 #: The six "side up" orientations of an object resting on the board: which obj axis points up (-z of the board).
 SIDES = {"+z": (np.pi, "x"), "-z": (0.0, "x"), "+x": (np.pi / 2, "y"), "-x": (-np.pi / 2, "y"),

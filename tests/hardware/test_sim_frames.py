@@ -13,7 +13,7 @@ from calibration.frames import Pose
 from calibration.rotations import rotation_angle_between
 from calibration.xray import xray_from_dicom
 from hardware.sim.dicom import build_xa_dataset, write_atomic
-from hardware.sim.kinematics import RigState
+from hardware.state import RigState
 from hardware.sim.lab import Placement, SimulatedLab
 from hardware.sim.scenes import random_state, resting_on_board
 from tests.conftest import FIXTURES

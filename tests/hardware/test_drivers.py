@@ -1,0 +1,199 @@
+"""The SCPI drivers, the storage SCP and the rig against the protocol server on loopback, with and without faults.
+
+The server runs in this process (a thread per connection) so that the tests can read its counters; the same server
+behind ``carm-sim serve`` in a separate process is tested in test_serve.py.
+"""
+
+import contextlib
+import time
+
+import numpy as np
+import pytest
+
+from calibration.xray import xray_from_dicom
+from hardware.errors import (
+    DeviceRefused, ImageNotReceived, LinkError, MotionInProgress, MotionTimeout, OutOfRange, ReadbackMismatch,
+)
+from hardware.images import StorageSCP
+from hardware.rig import Rig
+from hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
+from hardware.sim.cstore import CStoreSender
+from hardware.sim.device import SimRig
+from hardware.sim.faults import FaultInjector, FaultSpec
+from hardware.sim.lab import SimulatedLab
+from hardware.sim.scenes import resting_on_board
+from hardware.sim.server import ProtocolServer
+from hardware.state import RigState
+from tests.conftest import FIXTURES
+
+STATES = [RigState(rx=10, ry=-5, rz=3, sid=1000, fov=250, tx=1, ty=2, tz=690),
+          RigState(rx=-30, ry=20, rz=-40, sid=1200, fov=400, tx=-20, ty=15, tz=730),
+          RigState(rx=0, ry=44, rz=10, sid=960, fov=160, tx=30, ty=-35, tz=665)]
+
+
+@contextlib.contextmanager
+def served(lab, faults: FaultSpec | None = None, time_scale=0.002, timeout_s=0.25, via="tcp", **rig_kw):
+    sim = SimRig(lab, seed=5, time_scale=time_scale)
+    scp = StorageSCP(port=0)
+    server = ProtocolServer(sim, FaultInjector(faults), CStoreSender(*scp.address))
+    if via == "tcp":
+        host, port = server.serve_tcp()
+        url = f"socket://{host}:{port}"
+    else:
+        url = server.serve_pty()
+    links = []
+
+    def link(timeout=timeout_s):
+        links.append(ScpiLink(url, timeout_s=timeout, backoff_s=0.005))
+        return links[-1]
+
+    rig_kw.setdefault("image_timeout_s", 5.0)
+    # Rendering a camera frame takes up to a few hundred ms on a loaded CI machine: its link waits longer.
+    rig = Rig(ScpiCarm(link(), lab.carm), ScpiTable(link(), lab.carm), scp, ScpiCamera(link(1.0)), settle_s=0,
+              **rig_kw)
+    try:
+        yield server, sim, scp, rig
+    finally:
+        for ln in links:
+            ln.close()
+        server.shutdown()
+        scp.close()
+
+
+def _check_frame(capture, sim, commanded: RigState, lab):
+    """The received DICOM's geometry is the commanded one (SID, FOV exactly; angles within the positioning error)."""
+    ds = capture.dataset
+    truth = next(e.truth for e in sim.exposures if e.uid == capture.uid)
+    assert float(ds.DistanceSourceToDetector) == pytest.approx(commanded.sid, abs=1e-9)
+    np.testing.assert_array_equal(xray_from_dicom(ds).K, truth["K_xray"])
+    expected_K = lab.carm.xray_projection(commanded.sid, commanded.fov).K
+    np.testing.assert_allclose(xray_from_dicom(ds).K, expected_K, rtol=1e-9)
+    assert float(ds.PositionerSecondaryAngle) == pytest.approx(commanded.rx, abs=0.3)
+    assert float(ds.PositionerPrimaryAngle) == pytest.approx(commanded.ry, abs=0.3)
+    assert capture.optical.shape == (lab.camera.image_size[1], lab.camera.image_size[0])
+
+
+def test_wire_path_move_expose_receive(lab, cube):
+    with served(lab) as (server, sim, scp, rig):
+        sim.place(cube, resting_on_board(cube, lab.board, "+z", 15.0))
+        for st in STATES:
+            reported = rig.move_to(st)
+            assert abs(reported.rx - st.rx) < 0.3 and abs(reported.tx - st.tx) < 1.0
+            cap = rig.capture()
+            _check_frame(cap, sim, st, lab)
+        assert scp.received == len(STATES) == len(sim.exposures)
+        assert rig.identities()["carm"].startswith("XRAY6D,CARM-SIM")
+
+
+def test_serial_path_over_a_pseudo_terminal(lab):
+    with served(lab, via="pty") as (server, sim, scp, rig):
+        rig.move_to(STATES[0])
+        _check_frame(rig.capture(), sim, STATES[0], lab)
+
+
+def test_out_of_range_is_refused_before_anything_is_sent(lab):
+    with served(lab) as (server, sim, scp, rig):
+        before = server.lines_received
+        with pytest.raises(OutOfRange, match="sid=1500"):
+            rig.move_to(RigState(sid=1500))
+        with pytest.raises(OutOfRange, match="tz=900"):
+            rig.table.move(tx=0, ty=0, tz=900)
+        assert server.lines_received == before
+
+
+def test_no_motion_command_while_axes_move(lab):
+    with served(lab, time_scale=0.2) as (server, sim, scp, rig):
+        rig.carm.move(rx=40, ry=0, rz=0, sid=1000, fov=300)
+        moves = server.headers_received["CARM:MOVE"]
+        with pytest.raises(MotionInProgress):
+            rig.carm.move(rx=0, ry=0, rz=0, sid=1000, fov=300)
+        assert server.headers_received["CARM:MOVE"] == moves
+        rig.stop()
+        assert not rig.carm.is_moving()
+
+
+def test_device_refusal_is_typed_and_the_error_queue_drained(lab):
+    with served(lab) as (server, sim, scp, rig):
+        link = rig.carm.link
+        with pytest.raises(DeviceRefused) as e:
+            link.call("CARM:FROB", 1)
+        assert e.value.code == -100
+        assert (-100, "Command error; unknown CARM:FROB") in link.errors_seen
+        assert link.query_text("SYST:ERR?") == '0.0,No error'
+
+
+def test_readback_outside_tolerance_is_reported(lab):
+    sloppy = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml",
+                                    knobs=lab.knobs.model_copy(update={"carm": lab.knobs.carm.model_copy(
+                                        update={"angle_error_deg": 5.0})}))
+    with served(sloppy) as (server, sim, scp, rig):
+        with pytest.raises(ReadbackMismatch, match="beyond tolerance"):
+            for st in STATES:
+                rig.move_to(st)
+
+
+def test_ctrl_c_during_motion_stops_the_axes(lab):
+    with served(lab, time_scale=0.5) as (server, sim, scp, rig):
+        def interrupted(_):
+            raise KeyboardInterrupt
+
+        rig._sleep = interrupted
+        with pytest.raises(KeyboardInterrupt):
+            rig.move_to(RigState(rx=60, sid=1000, fov=300))
+        assert not sim.moving("carm") and not sim.moving("table")
+        assert server.headers_received["CARM:STOP"] == 1 and server.headers_received["TABL:STOP"] == 1
+
+
+def test_motion_that_never_ends_times_out_and_stops(lab):
+    with served(lab, time_scale=50.0, timeout_margin=1.0, timeout_floor_s=0.1) as (server, sim, scp, rig):
+        t0 = time.monotonic()
+        with pytest.raises(MotionTimeout):
+            rig.move_to(RigState(rx=10, sid=1000, fov=300))
+        assert time.monotonic() - t0 < 5
+        assert not sim.moving("carm")
+
+
+@pytest.mark.parametrize("kind", ["disconnect", "timeout", "stall", "garbled", "error"])
+def test_each_link_fault_is_survived(lab, kind):
+    spec = FaultSpec(seed=11, stall_s=0.4, rates={kind: 0.15})
+    with served(lab, spec) as (server, sim, scp, rig):
+        for st in STATES:
+            rig.move_to(st)
+            _check_frame(rig.capture(), sim, st, lab)
+        assert server.faults.counts[kind] > 0
+        # No exposure was fired twice for one capture, whatever was lost on the way.
+        assert len(sim.exposures) == len(STATES) == scp.received
+
+
+def test_lost_exposure_replies_do_not_expose_twice(lab):
+    spec = FaultSpec(rates={"timeout": 1.0}, only=["XRAY:EXP?"])
+    with served(lab, spec) as (server, sim, scp, rig):
+        rig.move_to(STATES[0])
+        cap = rig.capture()
+        assert len(sim.exposures) == 1 and cap.uid == sim.exposures[0].uid
+        assert server.faults.counts["timeout"] == 1
+
+
+def test_a_dead_link_is_reported_not_hung(lab):
+    with served(lab) as (server, sim, scp, rig):
+        server.faults.spec = FaultSpec(rates={"disconnect": 1.0})
+        t0 = time.monotonic()
+        with pytest.raises(LinkError, match="failed after 5 attempts"):
+            rig.position()
+        assert time.monotonic() - t0 < 5
+
+
+def test_lost_and_duplicated_cstores(lab):
+    spec = FaultSpec(seed=2, rates={"cstore_lost": 0.4, "cstore_duplicate": 0.4})
+    with served(lab, spec, image_timeout_s=1.0) as (server, sim, scp, rig):
+        lost = got = 0
+        for st in STATES * 3:
+            rig.move_to(st)
+            try:
+                _check_frame(rig.capture(), sim, st, lab)
+                got += 1
+            except ImageNotReceived:
+                lost += 1
+        assert lost == server.faults.counts["cstore_lost"] > 0
+        assert got == scp.received and scp.duplicates == server.faults.counts["cstore_duplicate"] > 0
+        assert scp.unclaimed() == []
