@@ -56,11 +56,15 @@ class _Motion:
 
 @dataclass(frozen=True)
 class Exposure:
-    """One X-ray exposure: its SOP Instance UID, the DICOM dataset the modality sends, and the ground truth."""
+    """One X-ray exposure: its SOP Instance UID, the DICOM dataset the modality sends, and the ground truth.
+
+    :attr:`SimRig.exposures` keeps every exposure's truth but not its dataset (``None`` there): an overnight run of
+    thousands of 1.4 MB frames must not pile up in the simulator's memory.
+    """
 
     uid: str
     number: int
-    dataset: Dataset
+    dataset: Dataset | None
     truth: dict
 
 
@@ -83,6 +87,7 @@ class SimRig:
         self._clock = clock
         self._rng = np.random.default_rng(seed)
         self._lock = threading.RLock()
+        self._expose_lock = threading.Lock()  # one exposure at a time, numbered in order, whoever asks
         s = start or RigState(sid=lab.carm.sid_mm.min, fov=lab.carm.fov_diagonal_mm.max,
                               tz=lab.carm.table.iso_height_mm)
         check_axes(lab.carm, s.to_dict())
@@ -214,6 +219,10 @@ class SimRig:
 
     def expose(self) -> Exposure:
         """Fire one exposure at the current state; refused while any axis moves (a blurred, unlabeled frame)."""
+        with self._expose_lock:
+            return self._expose()
+
+    def _expose(self) -> Exposure:
         with self._lock:
             now = self._clock()
             if self._carm.moving(now) or self._table.moving(now):
@@ -243,5 +252,5 @@ class SimRig:
         }
         exp = Exposure(str(ds.SOPInstanceUID), number, ds, truth)
         with self._lock:
-            self.exposures.append(exp)
+            self.exposures.append(replace(exp, dataset=None))
         return exp

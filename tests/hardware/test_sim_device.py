@@ -97,3 +97,20 @@ def test_exposure_header_and_truth_agree(rig, cube, lab):
     u, v = uvw[:2] / uvw[2]
     img = exp.dataset.pixel_array
     assert img[int(v), int(u)] < np.median(img) - 200  # attenuating: dark in MONOCHROME2
+
+
+def test_in_process_backend_is_the_same_rig(lab, cube):
+    from hardware.errors import OutOfRange
+    from hardware.sim.backend import sim_rig
+
+    rig, sim = sim_rig(lab, seed=4)
+    sim.place(cube, resting_on_board(cube, lab.board, "-y", -30.0))
+    st = RigState(rx=-25, ry=35, rz=-20, sid=1180, fov=200, tx=-10, ty=25, tz=680)
+    reported = rig.move_to(st)
+    assert abs(reported.ry - 35) < 0.3 and reported.sid == 1180
+    cap = rig.capture()
+    truth = sim.exposures[-1].truth
+    assert truth["sop_instance_uid"] == cap.uid and truth["state_commanded"] == st.to_dict()
+    np.testing.assert_array_equal(xray_from_dicom(cap.dataset).K, truth["K_xray"])
+    with pytest.raises(OutOfRange, match="ry=-91"):
+        rig.move_to(RigState(ry=-91))
