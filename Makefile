@@ -26,6 +26,7 @@ demo: bootstrap
 
 bench: bootstrap
 	$(PY) bench/render.py
+	$(PY) bench/protocol.py
 
 clean:
 	rm -rf demo-output .pytest_cache

@@ -65,7 +65,7 @@ class ScpiLink:
         self._dirty = False  # a failed exchange may have left a late reply in flight: reconnect before the next
         self.open()
 
-    # -- transport ----------------------------------------------------------------------------------------------------
+    # -- transport ----
 
     def open(self) -> None:
         try:
@@ -178,7 +178,7 @@ class ScpiLink:
         self.errors_seen.extend(got)
         return got
 
-    # -- calls ----------------------------------------------------------------------------------------------------------
+    # -- calls ----
 
     def _refusal(self, r: Reply, line: bytes) -> DeviceRefused:
         code, msg = r.error

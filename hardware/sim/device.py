@@ -104,7 +104,7 @@ class SimRig:
         self.series_uid = generate_uid(prefix=UID_PREFIX)
         self.identity = f"XRAY6D,CARM-SIM,{lab.name},1"
 
-    # -- motion ---------------------------------------------------------------------------------------------------
+    # -- motion ----
 
     def _errors(self, axes: tuple[str, ...]) -> np.ndarray:
         k = self.lab.knobs
@@ -184,7 +184,7 @@ class SimRig:
             noise = self._rng.normal(0.0, 1.0, 3) * k.table.encoder_noise_mm
             return tuple(float(v) for v in np.array(true.table()) + noise)
 
-    # -- scene ------------------------------------------------------------------------------------------------------
+    # -- scene ----
 
     def place(self, instrument: str | Path | InstrumentModel, T_board_from_obj: Pose) -> None:
         """Put an instrument on the board (the operator's job in a real lab); several may lie there at once."""
@@ -208,7 +208,7 @@ class SimRig:
         else:
             self.phantom = None
 
-    # -- imaging ----------------------------------------------------------------------------------------------------
+    # -- imaging ----
 
     def grab(self) -> np.ndarray:
         """The detector camera's current frame, (h, w) uint8."""

@@ -17,7 +17,8 @@ from hardware.sim.knobs import SimKnobs
 from hardware.state import RigState, check_in_range
 
 
-def realise(model: CarmModel, knobs: SimKnobs, commanded: RigState, rng: np.random.Generator) -> tuple[RigState, RigState]:
+def realise(model: CarmModel, knobs: SimKnobs, commanded: RigState,
+            rng: np.random.Generator) -> tuple[RigState, RigState]:
     """(true, reported) states after moving to ``commanded``. SID and FOV are exact, as the modality reports them."""
     check_in_range(model, commanded)
     ca, ta = knobs.carm, knobs.table

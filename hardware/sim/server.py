@@ -86,7 +86,7 @@ class ProtocolServer:
         }
         self._arity = {"CARM:MOVE": 5, "TABL:MOVE": 3, "SIM:PLACE": 7, "SIM:PHANT": 1}
 
-    # -- the error queue ------------------------------------------------------------------------------------------------
+    # -- the error queue ----
 
     def _push_error(self, code: int, message: str) -> bytes:
         with self._lock:
@@ -114,7 +114,7 @@ class ProtocolServer:
     def _ok(_=None) -> bytes:
         return b"OK\n"
 
-    # -- commands ---------------------------------------------------------------------------------------------------------
+    # -- commands ----
 
     def _move(self, group: str, args, n: int) -> bytes:
         if any(isinstance(a, str) for a in args):
@@ -173,7 +173,7 @@ class ProtocolServer:
         self.sim.set_phantom(args[0] in (1.0, "ON"))
         return b"OK\n"
 
-    # -- one line ---------------------------------------------------------------------------------------------------------
+    # -- one line ----
 
     def execute(self, line: bytes) -> bytes:
         """The reply to one command line (errors also go to the error queue)."""
@@ -223,7 +223,7 @@ class ProtocolServer:
             return self.faults.garble(reply), 0.0
         return reply, 0.0
 
-    # -- transports -------------------------------------------------------------------------------------------------------
+    # -- transports ----
 
     def _serve_stream(self, readline: Callable[[], bytes], write: Callable[[bytes], None]) -> None:
         while not self._stop.is_set():
