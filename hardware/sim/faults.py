@@ -11,7 +11,7 @@ import threading
 from pathlib import Path
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from calibration.config import Strict, load_model
 
@@ -37,6 +37,11 @@ class FaultSpec(Strict):
     rates: FaultRates = FaultRates()
     #: Commands the link faults hit, as headers with their ``?`` (``XRAY:EXP?``); None: every command.
     only: list[str] | None = None
+
+    @field_validator("only")
+    @classmethod
+    def _upper(cls, v: list[str] | None) -> list[str] | None:
+        return None if v is None else [h.strip().upper() for h in v]
 
 
 def load_faults(path: str | Path) -> FaultSpec:

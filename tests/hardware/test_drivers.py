@@ -12,7 +12,7 @@ import pytest
 
 from calibration.xray import xray_from_dicom
 from hardware.errors import (
-    DeviceRefused, ImageNotReceived, LinkError, MotionInProgress, MotionTimeout, OutOfRange, ReadbackMismatch,
+    DeviceRefused, ExposureUncertain, ImageNotReceived, LinkError, MotionInProgress, MotionTimeout, OutOfRange, ReadbackMismatch,
 )
 from hardware.images import StorageSCP
 from hardware.rig import Rig
@@ -172,6 +172,15 @@ def test_lost_exposure_replies_do_not_expose_twice(lab):
         cap = rig.capture()
         assert len(sim.exposures) == 1 and cap.uid == sim.exposures[0].uid
         assert server.faults.counts["timeout"] == 1
+
+
+def test_an_exposure_that_cannot_be_accounted_for_is_not_repeated(lab):
+    spec = FaultSpec(rates={"disconnect": 1.0}, only=["xray:exp?", "XRAY:LAST?"])
+    with served(lab, spec) as (server, sim, scp, rig):
+        rig.move_to(STATES[0])
+        with pytest.raises(ExposureUncertain, match="not exposing again"):
+            rig.capture()
+        assert server.headers_received["XRAY:EXP?"] == 0  # every attempt was cut before it reached the device
 
 
 def test_a_dead_link_is_reported_not_hung(lab):
