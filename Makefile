@@ -20,13 +20,15 @@ test: bootstrap
 	$(PY) -m pytest -q
 
 demo: bootstrap
-	rm -rf demo-output/frames
-	$(VENV)/bin/carm-sim render --lab fixtures/lab/default.yaml --object fixtures/objects/cube.yaml \
-		--frames 4 --seed 0 --out demo-output/frames
+	rm -rf demo-output/session
+	$(VENV)/bin/acquire plan fixtures/plans/smoke.yaml
+	$(VENV)/bin/acquire run --plan fixtures/plans/smoke.yaml --out demo-output/session
+	@echo "demo-output/session: frames.jsonl (journal), xray/*.dcm (DICOM XA), optical/*.png, truth/ (simulator's ground truth)"
 
 bench: bootstrap
 	$(PY) bench/render.py
 	$(PY) bench/protocol.py
+	$(PY) bench/acquire.py
 
 clean:
 	rm -rf demo-output .pytest_cache

@@ -95,7 +95,7 @@ def render(
                                   series_uid=series, instance_number=i + 1)
             write_atomic(ds, out / "xray" / f"{frame_id}.dcm")
             truth = f.truth() | {"frame": frame_id, "object": instrument.name, "side_up": s,
-                                 "T_board_from_obj": placement.T_board_from_obj.matrix.tolist()}
+                                 "T_board_from_obj": [placement.T_board_from_obj.matrix.tolist()]}
             write_bytes_atomic(out / "truth" / f"{frame_id}.json", _json(truth))
     typer.echo(f"wrote {frames} frames of '{instrument.name}' to {out}/: optical/*.png (grayscale "
                f"{sim.camera.image_size[0]}x{sim.camera.image_size[1]}), xray/*.dcm (XA, "

@@ -104,6 +104,11 @@ class SimRig:
         self.series_uid = generate_uid(prefix=UID_PREFIX)
         self.identity = f"XRAY6D,CARM-SIM,{lab.name},1"
 
+    def reseed(self, seed) -> None:
+        """Restart the noise generator from ``seed`` (anything ``numpy.random.default_rng`` takes)."""
+        with self._lock:
+            self._rng = np.random.default_rng(seed)
+
     # -- motion ----
 
     def _errors(self, axes: tuple[str, ...]) -> np.ndarray:

@@ -12,7 +12,8 @@ import pytest
 
 from calibration.xray import xray_from_dicom
 from hardware.errors import (
-    DeviceRefused, ExposureUncertain, ImageNotReceived, LinkError, MotionInProgress, MotionTimeout, OutOfRange, ReadbackMismatch,
+    DeviceRefused, ExposureUncertain, ImageNotReceived, LinkError, MotionInProgress, MotionTimeout, OutOfRange,
+    ReadbackMismatch,
 )
 from hardware.images import StorageSCP
 from hardware.rig import Rig

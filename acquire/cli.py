@@ -1,0 +1,195 @@
+"""``acquire``: validate and run acquisition plans into session folders (DESIGN §7, §10)."""
+
+from __future__ import annotations
+
+import functools
+import signal
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from calibration.errors import Xray6dError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Validate acquisition plans and run them on the simulated or a real rig.")
+
+
+@app.callback()
+def _root() -> None:
+    """Validate acquisition plans and run them on the simulated or a real rig."""
+
+
+def _exits_2(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from hardware.errors import DeviceError, OutOfRange
+
+        try:
+            return fn(*args, **kwargs)
+        except DeviceError as exc:
+            if isinstance(exc, OutOfRange):
+                typer.echo(f"error: {exc}", err=True)
+                raise typer.Exit(2) from None
+            # A device that failed is not bad input: exit 1; a session stays resumable.
+            typer.echo(f"\ndevice error: {exc}", err=True)
+            raise typer.Exit(1) from None
+        except Xray6dError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _duration(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+@app.command()
+@_exits_2
+def plan(path: Path = typer.Argument(..., help="Plan YAML (fixtures/plans/*.yaml).")):
+    """Validate a plan and print its frame count, traversal order and estimated motion time."""
+    from acquire.order import estimate_s
+    from acquire.plan import load_plan
+
+    p = load_plan(path)
+    n = len(p.frames)
+    typer.echo(f"{path}: plan '{p.spec.name}' is valid")
+    typer.echo(f"  frames:     {n} ({len(p.spec.placements)} placement(s) of {p.instrument.name} x "
+               f"{n // len(p.spec.placements)} states)")
+    typer.echo(f"  order:      {p.spec.order} within each placement; placements in plan order")
+    est, lex = estimate_s(p.carm, p.frames), estimate_s(p.carm, p.lexicographic())
+    typer.echo(f"  estimated:  {_duration(est)} of motion and settling ({p.carm.name} axis speeds, "
+               f"settle {p.carm.settle_s:g} s per frame)")
+    typer.echo(f"  lexicographic order would take {_duration(lex)} ({lex / est:.2f}x)" if est > 0 else "")
+    first = p.frames[0]
+    typer.echo(f"  first frame: {first.id} {first.state.to_dict()}")
+
+
+class _Interrupts:
+    """First Ctrl-C: finish the current frame, then stop. Second: stop now (axes are stopped on the way out)."""
+
+    def __init__(self):
+        self.requested = False
+        self._old = signal.getsignal(signal.SIGINT)
+
+    def __enter__(self):
+        signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, *_):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        typer.echo("\nstopping after this frame (Ctrl-C again to stop now)", err=True)
+
+    def __exit__(self, *exc):
+        signal.signal(signal.SIGINT, self._old)
+
+
+def _progress_printer(stream=sys.stderr):
+    def show(p) -> None:
+        eta = "" if p.eta_s is None else f" ETA {_duration(p.eta_s)}"
+        bad = f" failed {p.failed}" if p.failed else ""
+        stream.write(f"\r  {p.done}/{p.total} frames ({100 * p.done / p.total:.0f}%) {p.rate:.1f} frames/s"
+                     f"{eta}{bad}   ")
+        stream.flush()
+
+    return show
+
+
+@app.command()
+@_exits_2
+def run(
+    plan_path: Optional[Path] = typer.Option(None, "--plan", help="Plan YAML. With --resume it may be left out."),
+    out: Optional[Path] = typer.Option(None, help="New session folder (must not exist or be empty)."),
+    resume: Optional[Path] = typer.Option(None, help="Continue this session folder where it stopped."),
+    backend: str = typer.Option("sim", help="sim: the in-process simulator; scpi: the line-protocol drivers."),
+    limit: Optional[int] = typer.Option(None, min=1, help="Stop after this many frames (the session resumes)."),
+    carm: Optional[str] = typer.Option(None, help="scpi: C-arm link, e.g. socket://127.0.0.1:5025 or /dev/ttyUSB0."),
+    table: Optional[str] = typer.Option(None, help="scpi: table link (default: the C-arm's)."),
+    camera: str = typer.Option("scpi", help="scpi: 'scpi' (frames over the C-arm link), a device index or a URL."),
+    scp_port: int = typer.Option(11112, help="scpi: port of the storage SCP this run listens on for C-STORE."),
+    scp_host: str = typer.Option("127.0.0.1", help="scpi: address the storage SCP binds."),
+    export_folder: Optional[Path] = typer.Option(None, help="scpi: read images from this folder instead of C-STORE."),
+    time_scale: float = typer.Option(0.0, min=0.0, help="sim: wall seconds per second of modelled motion."),
+    retries: int = typer.Option(2, min=0, help="Further attempts at a frame whose capture failed."),
+):
+    """Run a plan into a session folder: xray/*.dcm, optical/*.png, frames.jsonl, plan.yaml, session.json, and
+    truth/ for simulated runs.
+
+    Ctrl-C stops after the current frame; a stopped or killed run continues with --resume DIR and ends with exactly
+    the planned frames.
+    """
+    from acquire.backends import open_scpi, open_sim
+    from acquire.plan import load_plan
+    from acquire.run import run_plan
+    from acquire.session import SessionWriter
+
+    if (out is None) == (resume is None):
+        raise Xray6dError("give --out DIR for a new session or --resume DIR to continue one (not both)")
+    if backend not in ("sim", "scpi"):
+        raise Xray6dError(f"--backend: {backend!r} is not one of sim, scpi")
+    if backend == "scpi" and not carm:
+        raise Xray6dError("--carm: the scpi backend needs the C-arm link (socket://HOST:PORT or a serial port)")
+    if resume is not None and plan_path is None:
+        plan_path = resume / "plan.yaml"
+        if not plan_path.is_file():
+            raise Xray6dError(f"{resume}: not a session folder (no plan.yaml)")
+    if plan_path is None:
+        raise Xray6dError("--plan: a plan is needed for a new session")
+    p = load_plan(plan_path)
+    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise Xray6dError(f"--out: {out} exists and is not empty; choose a new folder, or continue it with "
+                          f"--resume {out}")
+    # A resumed session is checked before any device is touched; a new one is created only once the devices answer.
+    session = SessionWriter.resume(resume, p.digest) if resume is not None else None
+    try:
+        if backend == "sim":
+            be = open_sim(p, time_scale=time_scale)
+        else:
+            be = open_scpi(p, carm, table, camera, scp_host, scp_port, export_folder=export_folder,
+                           prompt=lambda msg: typer.prompt(msg, default="", show_default=False))
+    except BaseException:
+        if session is not None:
+            session.close()
+        raise
+    if session is None:
+        session = SessionWriter.create(out, p.resolved(), p.digest, len(p.frames))
+    try:
+        left = len(p.frames) - len(session.done)
+        typer.echo(f"{session.folder}: {len(session.done)} of {len(p.frames)} frames already done, {left} to go "
+                   f"({backend} backend)", err=True)
+        session.begin_run(be.info)
+        try:
+            with _Interrupts() as intr:
+                summary = run_plan(p, session, be, limit=limit, retries=retries,
+                                   should_stop=lambda: intr.requested, progress=_progress_printer())
+        except KeyboardInterrupt:
+            session.end_run({"stopped": "interrupted now"})
+            typer.echo(f"\ninterrupted; continue with: acquire run --resume {session.folder}", err=True)
+            raise typer.Exit(130) from None
+        session.end_run({"ok": summary.ok, "failed": summary.failed, "stopped": summary.stopped})
+    finally:
+        be.close()
+        session.close()
+    typer.echo("", err=True)
+    done = len(session.done)
+    typer.echo(f"{session.folder}: {summary.ok} frames ok, {summary.failed} failed this run; {done} of "
+               f"{len(p.frames)} planned frames journaled")
+    for f in summary.failures[:10]:
+        typer.echo(f"  failed {f}", err=True)
+    if summary.stopped != "complete":
+        typer.echo(f"stopped ({summary.stopped}); continue with: acquire run --resume {session.folder}")
+        if summary.stopped == "interrupted":
+            raise typer.Exit(130)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""Acquisition plans (``fixtures/plans/*.yaml``): what to image, at which rig states, in which order (DESIGN §7).
+
+A plan names a lab fixture (the rig: C-arm model, camera, board), an instrument and its placements on the board, and
+a grid. Each grid axis is either stepped (``{start, stop, step}``, stop included, or ``{values: [...]}``) or drawn
+uniformly (``{uniform: [lo, hi]}``) once per state; the stepped axes span a product grid, visited ``samples`` times.
+Every draw comes from the plan's seed in the order of the frame ids, so a frame's state depends on nothing but the
+plan — the traversal order and interrupted runs do not change it.
+
+Frame ids are ``p<placement>-<index>`` with the index in the grid's lexicographic enumeration (``p0-00042``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from calibration.carm import CarmModel
+from calibration.config import Strict, parse_model, read_yaml, resolve_relative
+from calibration.errors import ConfigError
+from calibration.frames import Pose
+from calibration.instrument import InstrumentModel, load_instrument
+from hardware.sim.lab import PoseSpec, SimulatedLab
+from hardware.sim.scenes import SIDES, resting_on_board
+from hardware.state import CARM_AXES, TABLE_AXES, RigState, axis_ranges
+
+AXES = CARM_AXES + TABLE_AXES
+ORDERS = ("nearest", "serpentine", "lexicographic")
+
+
+class AxisSpec(Strict):
+    """One grid axis: stepped (start/stop/step or values) or uniform (per state). Degrees or mm."""
+
+    start: float | None = None
+    stop: float | None = None
+    step: float | None = Field(default=None, gt=0)
+    values: list[float] | None = None
+    uniform: tuple[float, float] | None = None
+
+    @model_validator(mode="after")
+    def _one_kind(self) -> "AxisSpec":
+        kinds = [self.values is not None, self.uniform is not None,
+                 any(v is not None for v in (self.start, self.stop, self.step))]
+        if sum(kinds) != 1:
+            raise ValueError("give exactly one of {start, stop, step}, values, or uniform: [lo, hi]")
+        if kinds[2] and None in (self.start, self.stop, self.step):
+            raise ValueError("a stepped axis needs start, stop and step")
+        if kinds[2] and self.stop < self.start:
+            raise ValueError(f"stop ({self.stop}) is below start ({self.start})")
+        if self.uniform is not None and self.uniform[1] < self.uniform[0]:
+            raise ValueError(f"uniform: [lo, hi] needs lo <= hi, got {list(self.uniform)}")
+        if self.values is not None and not self.values:
+            raise ValueError("values must not be empty")
+        return self
+
+    @property
+    def stepped(self) -> bool:
+        return self.uniform is None
+
+    def grid(self) -> np.ndarray:
+        if self.values is not None:
+            return np.array(self.values, float)
+        n = int(np.floor((self.stop - self.start) / self.step + 1e-9)) + 1
+        return self.start + self.step * np.arange(n)
+
+    def bounds(self) -> tuple[float, float]:
+        if self.uniform is not None:
+            return self.uniform
+        g = self.grid()
+        return float(g.min()), float(g.max())
+
+
+class GridSpec(Strict):
+    rx: AxisSpec
+    ry: AxisSpec
+    rz: AxisSpec
+    sid: AxisSpec
+    fov: AxisSpec
+    tx: AxisSpec
+    ty: AxisSpec
+    tz: AxisSpec
+    samples: int = Field(default=1, ge=1, description="visits of every grid point, each with fresh uniform draws")
+
+
+class PlacementSpec(Strict):
+    """How the instrument lies on the board: resting on a side, or an explicit ``T_board_from_obj``."""
+
+    side_up: str | None = None
+    spin_deg: float = 0.0
+    offset_mm: tuple[float, float] = (0.0, 0.0)
+    T_board_from_obj: PoseSpec | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> "PlacementSpec":
+        if (self.side_up is None) == (self.T_board_from_obj is None):
+            raise ValueError("give side_up (one of " + ", ".join(SIDES) + ") or T_board_from_obj, not both")
+        if self.side_up is not None and self.side_up not in SIDES:
+            raise ValueError(f"side_up {self.side_up!r} unknown; allowed: {', '.join(SIDES)}")
+        return self
+
+
+class OutputSpec(Strict):
+    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs")
+
+
+class PlanSpec(Strict):
+    name: str
+    lab: str
+    object: str
+    placements: list[PlacementSpec] = Field(min_length=1)
+    grid: GridSpec
+    seed: int = 0
+    phantom: bool = False
+    order: Literal["nearest", "serpentine", "lexicographic"] = "nearest"
+    output: OutputSpec = OutputSpec()
+
+
+@dataclass(frozen=True)
+class PlannedFrame:
+    """One planned exposure: its stable id, which placement, the commanded state."""
+
+    id: str
+    placement: int
+    index: int
+    state: RigState
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A validated plan with its files loaded and its frames in traversal order."""
+
+    path: Path
+    spec: PlanSpec
+    lab_path: Path
+    object_path: Path
+    carm: CarmModel
+    instrument: InstrumentModel
+    board_poses: tuple[Pose, ...]  # T_board_from_obj per placement
+    frames: tuple[PlannedFrame, ...]  # in traversal order
+
+    @property
+    def digest(self) -> str:
+        """SHA-256 of the resolved plan: what a resumed run must match."""
+        return hashlib.sha256(json.dumps(self.resolved(), sort_keys=True).encode()).hexdigest()
+
+    def resolved(self) -> dict:
+        """The plan with defaults filled in and file references made absolute (``plan.yaml`` of a session)."""
+        d = self.spec.model_dump(mode="json")
+        d["lab"], d["object"] = str(self.lab_path), str(self.object_path)
+        return d
+
+    def lexicographic(self) -> tuple[PlannedFrame, ...]:
+        return tuple(sorted(self.frames, key=lambda f: (f.placement, f.index)))
+
+
+def _check_ranges(path: Path, spec: PlanSpec, carm: CarmModel) -> None:
+    ranges = axis_ranges(carm)
+    for axis in AXES:
+        a: AxisSpec = getattr(spec.grid, axis)
+        lo, hi = a.bounds()
+        r = ranges[axis]
+        for kind, v in (("lowest", lo), ("highest", hi)):
+            if not r.min <= v <= r.max:
+                where = "uniform" if a.uniform is not None else ("values" if a.values is not None else
+                                                                 ("start" if kind == "lowest" else "stop"))
+                raise ConfigError(path, f"grid.{axis}.{where}",
+                                  f"{kind} value {v:g} is outside the {carm.name} range [{r.min:g}, {r.max:g}]")
+
+
+def _frames(spec: PlanSpec) -> list[PlannedFrame]:
+    g = spec.grid
+    specs = {a: getattr(g, a) for a in AXES}
+    stepped = [a for a in AXES if specs[a].stepped]
+    uniform = [a for a in AXES if not specs[a].stepped]
+    points = list(itertools.product(*(specs[a].grid() for a in stepped)))
+    rng = np.random.default_rng(spec.seed)
+    frames = []
+    for p in range(len(spec.placements)):
+        n = len(points) * g.samples
+        lo = np.array([specs[a].uniform[0] for a in uniform])
+        hi = np.array([specs[a].uniform[1] for a in uniform])
+        draws = rng.uniform(lo, hi, size=(n, len(uniform))) if uniform else np.zeros((n, 0))
+        for i in range(n):
+            values = dict(zip(stepped, map(float, points[i // g.samples]), strict=True))
+            values.update(zip(uniform, map(float, draws[i]), strict=True))
+            frames.append(PlannedFrame(f"p{p}-{i:05d}", p, i, RigState(**values)))
+    return frames
+
+
+def load_plan(path: str | Path) -> Plan:
+    """Read and validate a plan; every problem raises one :class:`ConfigError` naming file, field and value."""
+    from acquire.order import order_frames  # the order needs the C-arm model; import here to keep modules small
+
+    path = Path(path)
+    spec = parse_model(PlanSpec, read_yaml(path), path)
+    lab_path = resolve_relative(path, spec.lab)
+    object_path = resolve_relative(path, spec.object)
+    for field, p in (("lab", lab_path), ("object", object_path)):
+        if not p.is_file():
+            raise ConfigError(path, field, f"file not found: {p}")
+    sim_lab = SimulatedLab.from_file(lab_path)
+    carm = sim_lab.carm
+    _check_ranges(path, spec, carm)
+    instrument = load_instrument(object_path)
+    poses = []
+    for i, pl in enumerate(spec.placements):
+        if pl.T_board_from_obj is not None:
+            try:
+                poses.append(pl.T_board_from_obj.to_pose("board", "obj"))
+            except ValueError as exc:
+                raise ConfigError(path, f"placements.{i}.T_board_from_obj", str(exc)) from None
+        else:
+            poses.append(resting_on_board(instrument, sim_lab.board, pl.side_up, pl.spin_deg, pl.offset_mm))
+    frames = _frames(spec)
+    shape = tuple(len(getattr(spec.grid, a).grid()) for a in AXES if getattr(spec.grid, a).stepped)
+    ordered = order_frames(frames, carm, spec.order, shape, spec.grid.samples)
+    return Plan(path, spec, lab_path, object_path, carm, instrument, tuple(poses), tuple(ordered))

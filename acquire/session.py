@@ -1,0 +1,188 @@
+"""The session folder on disk (DESIGN §7): writer for ``acquire run``, reader for labeling.
+
+    SESSION/
+      plan.yaml        the resolved plan (defaults filled in, file references absolute)
+      session.json     plan digest, frame count, one entry per run (backend, device identities, start, end)
+      frames.jsonl     the journal: one JSON object per line, appended after the frame's files are durable
+      xray/<id>.dcm    optical/<id>.png    truth/<id>.json, truth/rig.json (simulated runs only)
+
+Every file is written to a temporary name, fsynced and renamed, and the journal line is appended (and fsynced) only
+after that, so a frame that has a line has complete files; a run killed at any point leaves at worst files without a
+line (redone on resume, overwriting them atomically), stray temporaries (removed on resume) and a torn last line
+(cut off on resume). A lock file keeps two runs from writing one session.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+from pydicom.dataset import Dataset
+
+from calibration.atomic import atomic_open, write_bytes_atomic
+from calibration.errors import ConfigError, Xray6dError
+
+JOURNAL = "frames.jsonl"
+SUBFOLDERS = ("xray", "optical", "truth")
+
+
+class SessionError(Xray6dError):
+    """The session folder cannot be created, resumed or read as asked."""
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _json(obj) -> bytes:
+    return (json.dumps(obj, indent=1) + "\n").encode()
+
+
+def read_journal(path: Path, repair: bool = False) -> list[dict]:
+    """The journal's records in order. A torn last line (a run killed mid-append) is dropped, and with ``repair``
+    cut from the file; a malformed line anywhere else is an error naming the line."""
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    records = []
+    for i, line in enumerate(lines):
+        if not line:
+            continue
+        last = i == len(lines) - 1  # no newline after it: the append did not finish
+        try:
+            rec = json.loads(line)
+            if not isinstance(rec, dict) or "frame" not in rec or "status" not in rec:
+                raise ValueError("not a frame record")
+        except ValueError as exc:
+            if last:
+                break
+            raise SessionError(f"{path}: line {i + 1} is not a frame record ({exc})") from None
+        if last:
+            break  # complete JSON but no terminator: treat as torn too, the frame is redone
+        records.append(rec)
+    if repair:
+        good = b"".join(ln + b"\n" for ln in lines[:len(lines) - 1] if ln)
+        if good != data:
+            with open(path, "r+b") as fh:
+                fh.truncate(len(good))
+                fh.flush()
+                os.fsync(fh.fileno())
+    return records
+
+
+class SessionWriter:
+    """Write one session folder; create it with :meth:`create` or continue it with :meth:`resume`."""
+
+    def __init__(self, folder: Path, meta: dict, records: list[dict]):
+        self.folder = folder
+        self.meta = meta
+        self.done: dict[str, dict] = {r["frame"]: r for r in records}
+        self._lock = open(folder / "session.lock", "a+b")  # noqa: SIM115 - held for the writer's lifetime
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._lock.close()
+            raise SessionError(f"{folder}: another run is writing this session") from None
+        self._journal = open(folder / JOURNAL, "ab")  # noqa: SIM115
+
+    @classmethod
+    def create(cls, folder: str | Path, resolved_plan: dict, digest: str, n_frames: int) -> "SessionWriter":
+        folder = Path(folder)
+        if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+            raise SessionError(f"{folder}: output folder exists and is not empty; choose a new folder, or "
+                               f"continue it with --resume {folder}")
+        for sub in SUBFOLDERS:
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(folder / "plan.yaml", yaml.safe_dump(resolved_plan, sort_keys=False).encode())
+        meta = {"plan_name": resolved_plan.get("name"), "plan_digest": digest, "frames_planned": n_frames,
+                "created": _now(), "runs": []}
+        write_bytes_atomic(folder / "session.json", _json(meta))
+        return cls(folder, meta, [])
+
+    @classmethod
+    def resume(cls, folder: str | Path, digest: str | None = None) -> "SessionWriter":
+        """Continue a session; ``digest``: the plan's, which must be the one the session was started with."""
+        folder = Path(folder)
+        meta_path = folder / "session.json"
+        if not meta_path.is_file():
+            raise SessionError(f"{folder}: not a session folder (no session.json)")
+        meta = json.loads(meta_path.read_text())
+        if digest is not None and meta.get("plan_digest") != digest:
+            raise SessionError(f"{folder}: --plan differs from the plan this session was started with "
+                               f"({folder / 'plan.yaml'}); resume without --plan, or start a new session")
+        writer = cls(folder, meta, [])
+        writer.done = {r["frame"]: r for r in read_journal(folder / JOURNAL, repair=True)}
+        for sub in SUBFOLDERS:
+            (folder / sub).mkdir(exist_ok=True)
+            for tmp in (folder / sub).glob(".*.tmp"):
+                tmp.unlink()  # a temporary left by a killed write; its frame has no journal line
+        return writer
+
+    def begin_run(self, info: dict) -> None:
+        self.meta["runs"].append({"started": _now(), **info})
+        write_bytes_atomic(self.folder / "session.json", _json(self.meta))
+
+    def end_run(self, summary: dict) -> None:
+        self.meta["runs"][-1].update({"ended": _now(), **summary})
+        write_bytes_atomic(self.folder / "session.json", _json(self.meta))
+
+    def write_frame(self, frame_id: str, optical_png: bytes, dataset: Dataset, truth: dict | None) -> dict:
+        """Write the frame's files durably; returns their names relative to the session folder."""
+        files = {"xray": f"xray/{frame_id}.dcm", "optical": f"optical/{frame_id}.png"}
+        with atomic_open(self.folder / files["xray"]) as fh:
+            dataset.save_as(fh, enforce_file_format=True)
+        write_bytes_atomic(self.folder / files["optical"], optical_png)
+        if truth is not None:
+            files["truth"] = f"truth/{frame_id}.json"
+            write_bytes_atomic(self.folder / files["truth"], _json(truth))
+        return files
+
+    def write_rig_truth(self, truth: dict) -> None:
+        write_bytes_atomic(self.folder / "truth" / "rig.json", _json(truth))
+
+    def append(self, record: dict) -> None:
+        """Append one journal line and make it durable; the frame counts as done from here on."""
+        line = (json.dumps(record, separators=(",", ":")) + "\n").encode()
+        self._journal.write(line)
+        self._journal.flush()
+        os.fsync(self._journal.fileno())
+        self.done[record["frame"]] = record
+
+    def close(self) -> None:
+        self._journal.close()
+        self._lock.close()
+
+
+@dataclass(frozen=True)
+class SessionReader:
+    """A session as labeling reads it: the resolved plan, the run metadata, and the journal."""
+
+    folder: Path
+    plan: dict
+    meta: dict
+    frames: tuple[dict, ...]
+
+    @classmethod
+    def open(cls, folder: str | Path) -> "SessionReader":
+        folder = Path(folder)
+        for name in ("plan.yaml", "session.json"):
+            if not (folder / name).is_file():
+                raise SessionError(f"{folder}: not a session folder (no {name})")
+        try:
+            plan = yaml.safe_load((folder / "plan.yaml").read_text())
+        except yaml.YAMLError as exc:
+            raise ConfigError(folder / "plan.yaml", "<yaml>", f"not valid YAML: {exc}") from None
+        meta = json.loads((folder / "session.json").read_text())
+        return cls(folder, plan, meta, tuple(read_journal(folder / JOURNAL)))
+
+    def ok_frames(self) -> list[dict]:
+        return [r for r in self.frames if r["status"] == "ok"]
+
+    def path(self, record: dict, kind: str) -> Path:
+        return self.folder / record["files"][kind]

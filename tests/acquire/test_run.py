@@ -1,0 +1,236 @@
+"""``acquire run``: sessions equal their plan exactly, through kills, Ctrl-C, limits, faults and the real wire."""
+
+import json
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pydicom
+import pytest
+
+from acquire.backends import Backend, WireSimScene
+from acquire.plan import load_plan
+from acquire.run import RunAborted, run_plan
+from acquire.session import SessionReader, SessionWriter
+from calibration.xray import xray_from_dicom
+from hardware.images import StorageSCP
+from hardware.rig import Rig
+from hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
+from hardware.sim.cstore import CStoreSender
+from hardware.sim.device import SimRig
+from hardware.sim.faults import FaultInjector, FaultSpec
+from hardware.sim.lab import SimulatedLab
+from hardware.sim.server import ProtocolServer
+from tests.conftest import FIXTURES, ROOT
+
+SMOKE = FIXTURES / "plans" / "smoke.yaml"
+ACQUIRE = [sys.executable, "-m", "acquire.cli", "run"]
+
+
+@pytest.fixture(scope="module")
+def smoke():
+    return load_plan(SMOKE)
+
+
+def check_session(folder, plan):
+    """The session holds exactly the plan's frames, once each, with complete, readable files."""
+    s = SessionReader.open(folder)
+    ids = [r["frame"] for r in s.frames]
+    assert sorted(ids) == sorted(f.id for f in plan.frames), "journal differs from the plan"
+    assert len(ids) == len(set(ids)), "a frame is journaled twice"
+    by_id = {f.id: f for f in plan.frames}
+    for r in s.frames:
+        assert r["status"] == "ok", r
+        assert r["commanded"] == by_id[r["frame"]].state.to_dict()
+        ds = pydicom.dcmread(s.path(r, "xray"))
+        assert ds.SOPInstanceUID == r["sop_instance_uid"] and ds.pixel_array.shape == (742, 960)
+        img = cv2.imread(str(s.path(r, "optical")), cv2.IMREAD_UNCHANGED)
+        assert img is not None and img.shape == (1024, 1280)
+        truth = json.loads(s.path(r, "truth").read_text())
+        np.testing.assert_array_equal(xray_from_dicom(ds).K, truth["K_xray"])
+        assert truth["state_commanded"] == r["commanded"] and truth["sop_instance_uid"] == r["sop_instance_uid"]
+    for sub in ("xray", "optical", "truth"):
+        names = {p.stem for p in (folder / sub).iterdir()}
+        assert names - {"rig"} == set(ids), f"{sub}/ holds other files than the journal's"
+    return s
+
+
+def test_smoke_run_in_process(smoke, tmp_path):
+    r = subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(tmp_path / "s")], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = check_session(tmp_path / "s", smoke)
+    assert "8 frames ok" in r.stdout and "frames/s" in r.stderr
+    assert s.meta["runs"][0]["devices"]["carm"].startswith("XRAY6D,CARM-SIM")
+    assert json.loads((tmp_path / "s" / "truth" / "rig.json").read_text())["camera"]["image_size"] == [1280, 1024]
+    # The instrument is in the beam where the truth says: its centre projects onto dark (attenuating) pixels.
+    rec = s.frames[0]
+    truth = json.loads(s.path(rec, "truth").read_text())
+    T, K = np.array(truth["T_src_from_obj"][0]), np.array(truth["K_xray"])
+    u, v, w = K @ T[:3, 3]
+    img = pydicom.dcmread(s.path(rec, "xray")).pixel_array
+    assert img[int(v / w), int(u / w)] < np.median(img) - 200
+
+
+def test_sigkill_at_random_points_then_resume_gives_exactly_the_plan(smoke, tmp_path):
+    rng = np.random.default_rng(7)
+    straight = tmp_path / "straight"
+    subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(straight)], cwd=ROOT, check=True,
+                   capture_output=True, timeout=300)
+    folder = tmp_path / "killed"
+    journal = folder / "frames.jsonl"
+
+    def lines() -> int:
+        return journal.read_bytes().count(b"\n") if journal.exists() else 0
+
+    kills = 0
+    for trial in range(5):
+        args = ["--resume", str(folder)] if (folder / "session.json").exists() else ["--plan", str(SMOKE), "--out",
+                                                                                       str(folder)]
+        target = lines() + int(rng.integers(0, 2))
+        proc = subprocess.Popen(ACQUIRE + args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 120
+        # Kill at a random moment around a frame boundary: while files are being written or the journal appended.
+        while proc.poll() is None and lines() < target and time.monotonic() < deadline:
+            time.sleep(0.005)
+        time.sleep(rng.uniform(0.0, 0.1))
+        if proc.poll() is None:
+            proc.kill()
+            kills += 1
+        proc.wait(30)
+    assert kills >= 3 and 0 < lines() < len(smoke.frames), "the kills did not land inside the run"
+    r = subprocess.run(ACQUIRE + ["--resume", str(folder)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    s = check_session(folder, smoke)
+    assert not list(folder.rglob(".*.tmp"))
+    # Frames render from a per-frame seed: a killed-and-resumed session has the straight run's pixels.
+    ref = SessionReader.open(straight)
+    for rec in s.frames:
+        a = pydicom.dcmread(s.path(rec, "xray")).pixel_array
+        b = pydicom.dcmread(ref.path(next(x for x in ref.frames if x["frame"] == rec["frame"]), "xray")).pixel_array
+        np.testing.assert_array_equal(a, b)
+
+
+def test_ctrl_c_stops_after_the_current_frame_and_limit_stops_early(smoke, tmp_path):
+    folder = tmp_path / "s"
+    r = subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(folder), "--limit", "3"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "stopped (limit)" in r.stdout
+    assert len(SessionReader.open(folder).frames) == 3
+    proc = subprocess.Popen(ACQUIRE + ["--resume", str(folder), "--time-scale", "0.05"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(2.5)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "stopping after this frame" in err
+    n = len(SessionReader.open(folder).frames)
+    assert 3 <= n < 8
+    r = subprocess.run(ACQUIRE + ["--resume", str(folder)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    check_session(folder, smoke)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--out", "{out}"], "--out: "),
+    (["--resume", "{other}", "--plan", str(FIXTURES / "plans" / "cube_sides.yaml")], "differs from the plan"),
+    (["--backend", "vacuum", "--out", "{new}"], "--backend: 'vacuum' is not one of sim, scpi"),
+    (["--backend", "scpi", "--out", "{new}"], "--carm: the scpi backend needs"),
+])
+def test_bad_run_arguments_exit_2_and_write_nothing(tmp_path, args, words):
+    out = tmp_path / "full"
+    out.mkdir()
+    (out / "x").write_text("")
+    other = tmp_path / "other"
+    subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(other), "--limit", "1"], cwd=ROOT, check=True,
+                   capture_output=True, timeout=300)
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    args = [a.format(out=out, other=other, new=tmp_path / "new") for a in args]
+    if "--resume" not in args:
+        args = ["--plan", str(SMOKE), *args]
+    r = subprocess.run(ACQUIRE + args, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and words in r.stderr, r.stderr
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def _served(lab, spec):
+    sim = SimRig(lab, seed=5, time_scale=0.001)
+    scp = StorageSCP(port=0)
+    server = ProtocolServer(sim, FaultInjector(spec), CStoreSender(*scp.address))
+    host, port = server.serve_tcp()
+    url = f"socket://{host}:{port}"
+    links = [ScpiLink(url, timeout_s=t, backoff_s=0.005) for t in (0.3, 0.3, 2.0, 2.0)]
+    rig = Rig(ScpiCarm(links[0], lab.carm), ScpiTable(links[1], lab.carm), scp, ScpiCamera(links[2]), settle_s=0,
+              image_timeout_s=0.5)
+    return server, sim, Backend(rig, WireSimScene(links[3]))
+
+
+def test_failed_captures_are_retried_or_journaled_never_dropped(smoke, tmp_path):
+    lab = SimulatedLab.from_file(smoke.lab_path)
+    server, sim, be = _served(lab, FaultSpec(seed=3, rates={"cstore_lost": 0.6}))
+    session = SessionWriter.create(tmp_path / "s", smoke.resolved(), smoke.digest, len(smoke.frames))
+    try:
+        summary = run_plan(smoke, session, be, retries=1, max_consecutive_failures=99)
+    finally:
+        session.close()
+        be.close()
+        server.shutdown()
+    recs = SessionReader.open(tmp_path / "s").frames
+    assert sorted(r["frame"] for r in recs) == sorted(f.id for f in smoke.frames)
+    failed = [r for r in recs if r["status"] == "failed"]
+    assert failed and summary.failed == len(failed) and all("ImageNotReceived" in r["error"] for r in failed)
+    assert any(r["status"] == "ok" and r["attempts"] == 2 for r in recs)
+    assert sum(r["attempts"] for r in recs) == len(sim.exposures)  # every exposure fired is accounted for
+
+
+def test_a_dead_device_aborts_the_run_and_leaves_it_resumable(smoke, tmp_path):
+    lab = SimulatedLab.from_file(smoke.lab_path)
+    server, sim, be = _served(lab, FaultSpec(rates={"cstore_lost": 1.0}))
+    session = SessionWriter.create(tmp_path / "s", smoke.resolved(), smoke.digest, len(smoke.frames))
+    try:
+        with pytest.raises(RunAborted, match="--resume"):
+            run_plan(smoke, session, be, retries=0, max_consecutive_failures=3)
+    finally:
+        session.close()
+        be.close()
+        server.shutdown()
+    assert len(SessionReader.open(tmp_path / "s").frames) == 3
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
+    faults = tmp_path / "faults.yaml"
+    faults.write_text("seed: 9\nstall_s: 0.5\nrates: {timeout: 0.02, garbled: 0.03, error: 0.03, disconnect: 0.02, "
+                      "stall: 0.01, cstore_duplicate: 0.2}\n")
+    scp_port = _free_port()
+    serve = subprocess.Popen([sys.executable, "-m", "hardware.cli", "serve", "--port", "0", "--time-scale", "0.002",
+                              "--dicom-dest", f"127.0.0.1:{scp_port}", "--faults", str(faults)], cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = serve.stdout.readline().split()[-1]
+        r = subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(tmp_path / "s"), "--backend", "scpi",
+                                      "--carm", url, "--scp-port", str(scp_port)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+    finally:
+        serve.send_signal(signal.SIGTERM)
+        _, err = serve.communicate(timeout=30)
+    s = check_session(tmp_path / "s", smoke)
+    assert s.meta["runs"][0]["backend"] == "scpi"
+    assert "faults injected" in err
+    # What arrived by C-STORE and was written by the session is still a valid XA file.
+    if shutil.which("dciodvfy") is None:
+        pytest.fail("dciodvfy (Debian package dicom3tools) is required; .ci/run installs it")
+    out = subprocess.run(["dciodvfy", str(s.path(s.frames[0], "xray"))], capture_output=True, text=True)
+    text = out.stdout + out.stderr
+    assert "XAImage" in text and [ln for ln in text.splitlines() if "Error" in ln] == []
