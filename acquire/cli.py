@@ -120,8 +120,9 @@ def run(
     """Run a plan into a session folder: xray/*.dcm, optical/*.png, frames.jsonl, plan.yaml, session.json, and
     truth/ for simulated runs.
 
-    Ctrl-C stops after the current frame; a stopped or killed run continues with --resume DIR and ends with exactly
-    the planned frames.
+    Ctrl-C stops after the current frame; a stopped or killed run continues with --resume DIR (give the same
+    --backend options again) and ends with exactly the planned frames. A frame whose capture fails after the retries
+    is journaled as failed with its error.
     """
     from acquire.backends import open_scpi, open_sim
     from acquire.plan import load_plan
