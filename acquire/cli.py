@@ -172,6 +172,9 @@ def run(
             session.end_run({"stopped": "interrupted now"})
             typer.echo(f"\ninterrupted; continue with: acquire run --resume {session.folder}", err=True)
             raise typer.Exit(130) from None
+        except Xray6dError as exc:
+            session.end_run({"stopped": f"aborted: {exc}"})
+            raise
         session.end_run({"ok": summary.ok, "failed": summary.failed, "stopped": summary.stopped})
     finally:
         be.close()
