@@ -1,7 +1,7 @@
 """Fault injection for ``carm-sim serve --faults faults.yaml`` (the format is in docs/protocol.md).
 
 Rates are probabilities per command line (for the link faults) and per exposure (for the C-STORE faults), drawn from
-one seeded generator so that a test run is repeatable. Lines of the ``SIM:`` namespace (scene control and ground
+seeded generators (one for the link, one for C-STORE) so that a test run is repeatable. Lines of the ``SIM:`` namespace (scene control and ground
 truth, which no real device has) are never faulted.
 """
 
@@ -53,7 +53,11 @@ class FaultInjector:
 
     def __init__(self, spec: FaultSpec | None = None):
         self.spec = spec or FaultSpec()
-        self._rng = np.random.default_rng(self.spec.seed)
+        # Link faults are drawn per line, and how many lines a frame takes depends on timing (status polls); the
+        # C-STORE faults have their own generator so that their sequence depends only on the exposures.
+        link_seed, cstore_seed = np.random.SeedSequence(self.spec.seed).spawn(2)
+        self._rng = np.random.default_rng(link_seed)
+        self._cstore_rng = np.random.default_rng(cstore_seed)
         self._lock = threading.Lock()
         self.counts = {k: 0 for k in (*LINK_FAULTS, "cstore_lost", "cstore_duplicate")}
 
@@ -62,6 +66,8 @@ class FaultInjector:
         if header.startswith("SIM:") or (self.spec.only is not None and header not in self.spec.only):
             return None
         r = self.spec.rates
+        if not any(getattr(r, k) for k in LINK_FAULTS):
+            return None
         with self._lock:
             u = self._rng.random()
             acc = 0.0
@@ -76,7 +82,7 @@ class FaultInjector:
         """How many times to send this exposure's image: 0 (lost), 1, or 2 (duplicated)."""
         r = self.spec.rates
         with self._lock:
-            u = self._rng.random()
+            u = self._cstore_rng.random()
             if u < r.cstore_lost:
                 self.counts["cstore_lost"] += 1
                 return 0

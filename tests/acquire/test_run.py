@@ -124,13 +124,16 @@ def test_ctrl_c_stops_after_the_current_frame_and_limit_stops_early(smoke, tmp_p
     assert len(SessionReader.open(folder).frames) == 3
     proc = subprocess.Popen(ACQUIRE + ["--resume", str(folder), "--time-scale", "0.05"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(2.5)
+    journal = folder / "frames.jsonl"
+    deadline = time.monotonic() + 120
+    while journal.read_bytes().count(b"\n") < 4 and time.monotonic() < deadline:  # the resumed run is under way
+        time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "stopping after this frame" in err
     n = len(SessionReader.open(folder).frames)
-    assert 3 <= n < 8
+    assert 4 <= n < 8
     r = subprocess.run(ACQUIRE + ["--resume", str(folder)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     check_session(folder, smoke)
@@ -166,7 +169,7 @@ def _served(lab, spec):
     url = f"socket://{host}:{port}"
     links = [ScpiLink(url, timeout_s=t, backoff_s=0.005) for t in (0.3, 0.3, 2.0, 2.0)]
     rig = Rig(ScpiCarm(links[0], lab.carm), ScpiTable(links[1], lab.carm), scp, ScpiCamera(links[2]), settle_s=0,
-              image_timeout_s=0.5)
+              image_timeout_s=0.8)
     return server, sim, Backend(rig, WireSimScene(links[3]))
 
 

@@ -33,7 +33,7 @@ STATES = [RigState(rx=10, ry=-5, rz=3, sid=1000, fov=250, tx=1, ty=2, tz=690),
 
 
 @contextlib.contextmanager
-def served(lab, faults: FaultSpec | None = None, time_scale=0.002, timeout_s=0.25, via="tcp", **rig_kw):
+def served(lab, faults: FaultSpec | None = None, time_scale=0.002, timeout_s=0.5, via="tcp", **rig_kw):
     sim = SimRig(lab, seed=5, time_scale=time_scale)
     scp = StorageSCP(port=0)
     server = ProtocolServer(sim, FaultInjector(faults), CStoreSender(*scp.address))
@@ -156,7 +156,7 @@ def test_motion_that_never_ends_times_out_and_stops(lab):
 
 @pytest.mark.parametrize("kind", ["disconnect", "timeout", "stall", "garbled", "error"])
 def test_each_link_fault_is_survived(lab, kind):
-    spec = FaultSpec(seed=11, stall_s=0.4, rates={kind: 0.15})
+    spec = FaultSpec(seed=11, stall_s=0.8, rates={kind: 0.15})  # a stall outlasts the 0.5 s read timeout
     with served(lab, spec) as (server, sim, scp, rig):
         for st in STATES:
             rig.move_to(st)
