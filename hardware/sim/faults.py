@@ -1,8 +1,8 @@
 """Fault injection for ``carm-sim serve --faults faults.yaml`` (the format is in docs/protocol.md).
 
 Rates are probabilities per command line (for the link faults) and per exposure (for the C-STORE faults), drawn from
-seeded generators (one for the link, one for C-STORE) so that a test run is repeatable. Lines of the ``SIM:`` namespace (scene control and ground
-truth, which no real device has) are never faulted.
+seeded generators (one for the link, one for C-STORE) so that a test run is repeatable. Lines of the ``SIM:``
+namespace (scene control and ground truth, which no real device has) are never faulted.
 """
 
 from __future__ import annotations
