@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import signal
 import sys
 from pathlib import Path
@@ -11,6 +10,7 @@ from typing import Optional
 import typer
 
 from calibration.errors import Xray6dError
+from hardware.cli import exits_2_on_bad_input
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Validate acquisition plans and run them on the simulated or a real rig.")
@@ -21,34 +21,13 @@ def _root() -> None:
     """Validate acquisition plans and run them on the simulated or a real rig."""
 
 
-def _exits_2(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        from hardware.errors import DeviceError, OutOfRange
-
-        try:
-            return fn(*args, **kwargs)
-        except DeviceError as exc:
-            if isinstance(exc, OutOfRange):
-                typer.echo(f"error: {exc}", err=True)
-                raise typer.Exit(2) from None
-            # A device that failed is not bad input: exit 1; a session stays resumable.
-            typer.echo(f"\ndevice error: {exc}", err=True)
-            raise typer.Exit(1) from None
-        except Xray6dError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-
-    return wrapper
-
-
 def _duration(s: float) -> str:
     s = int(round(s))
     return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
 @app.command()
-@_exits_2
+@exits_2_on_bad_input
 def plan(path: Path = typer.Argument(..., help="Plan YAML (fixtures/plans/*.yaml).")):
     """Validate a plan and print its frame count, traversal order and estimated motion time."""
     from acquire.order import estimate_s
@@ -101,7 +80,7 @@ def _progress_printer(stream=sys.stderr):
 
 
 @app.command()
-@_exits_2
+@exits_2_on_bad_input
 def run(
     plan_path: Optional[Path] = typer.Option(None, "--plan", help="Plan YAML. With --resume it may be left out."),
     out: Optional[Path] = typer.Option(None, help="New session folder (must not exist or be empty)."),

@@ -12,9 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 
 from calibration.carm import CarmModel
-from hardware.state import CARM_AXES, TABLE_AXES, axis_ranges
+from hardware.state import AXES, axis_ranges
 
-AXES = CARM_AXES + TABLE_AXES
 
 
 def _inv_speeds(carm: CarmModel) -> np.ndarray:

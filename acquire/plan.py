@@ -28,9 +28,8 @@ from calibration.frames import Pose
 from calibration.instrument import InstrumentModel, load_instrument
 from hardware.sim.lab import PoseSpec, SimulatedLab
 from hardware.sim.scenes import SIDES, resting_on_board
-from hardware.state import CARM_AXES, TABLE_AXES, RigState, axis_ranges
+from hardware.state import AXES, RigState, axis_ranges
 
-AXES = CARM_AXES + TABLE_AXES
 ORDERS = ("nearest", "serpentine", "lexicographic")
 
 

@@ -181,8 +181,5 @@ class SessionReader:
         meta = json.loads((folder / "session.json").read_text())
         return cls(folder, plan, meta, tuple(read_journal(folder / JOURNAL)))
 
-    def ok_frames(self) -> list[dict]:
-        return [r for r in self.frames if r["status"] == "ok"]
-
     def path(self, record: dict, kind: str) -> Path:
         return self.folder / record["files"][kind]

@@ -23,7 +23,7 @@ from hardware.errors import DeviceError, ImageNotReceived
 log = logging.getLogger(__name__)
 
 
-class _Inbox:
+class Inbox:
     """Datasets by UID with a condition to wait on; remembers what was handed out, to drop late duplicates."""
 
     def __init__(self):
@@ -75,7 +75,7 @@ class StorageSCP(XrayImages):
 
     def __init__(self, host: str = "127.0.0.1", port: int = 104, ae_title: str = "XRAY6D"):
         self.ae_title = ae_title
-        self._inbox = _Inbox()
+        self._inbox = Inbox()
         ae = AE(ae_title=ae_title)
         for cx in StoragePresentationContexts:
             ae.add_supported_context(cx.abstract_syntax, ALL_TRANSFER_SYNTAXES)
@@ -131,7 +131,7 @@ class ExportFolder(XrayImages):
         if not self.folder.is_dir():
             raise DeviceError(f"{self.folder}: export folder does not exist")
         self.poll_s, self.pattern = poll_s, pattern
-        self._inbox = _Inbox()
+        self._inbox = Inbox()
         self._seen: dict[Path, tuple[int, float]] = {}
         self._lock = threading.Lock()
 

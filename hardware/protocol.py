@@ -57,9 +57,6 @@ class Command:
     query: bool
     args: tuple[float | str, ...] = ()
 
-    def encode(self) -> bytes:
-        return encode_command(self.header + ("?" if self.query else ""), *self.args)
-
 
 def format_number(v: float) -> str:
     """A float as the shortest text that reads back to the same float (``repr``), never ``nan`` or ``inf``."""

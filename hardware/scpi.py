@@ -151,7 +151,7 @@ class ScpiLink:
     def _pause(self, attempt: int) -> None:
         time.sleep(min(self.backoff_max_s, self.backoff_s * 2 ** attempt))
 
-    def _recover(self, attempt: int) -> None:
+    def recover(self, attempt: int) -> None:
         """Back off, reconnect and drain the error queue; failures here are left to the next attempt."""
         self._pause(attempt)
         try:
@@ -200,13 +200,13 @@ class ScpiLink:
                         return Reply(ok=True)
                 except (_Retryable, DeviceRefused, LinkError) as exc:
                     last = str(exc)
-                    self._recover(attempt)
+                    self.recover(attempt)
                     continue
             try:
                 r = self._exchange(line, block)
             except _Retryable as exc:
                 last = str(exc)
-                self._recover(attempt)
+                self.recover(attempt)
                 continue
             if isinstance(r, bytes):
                 return r
@@ -220,16 +220,16 @@ class ScpiLink:
                 raise self._refusal(r, line)
             if block:
                 last = f"expected a block, got {r}"
-                self._recover(attempt)
+                self.recover(attempt)
                 continue
             if header.endswith("?"):
                 if r.ok or (n is not None and len(r.values) != n):
                     last = f"reply {r} does not fit {header}"
-                    self._recover(attempt)
+                    self.recover(attempt)
                     continue
             elif not r.ok:
                 last = f"expected OK, got {r}"
-                self._recover(attempt)
+                self.recover(attempt)
                 continue
             return r
         raise LinkError(f"{self.url}: {line.decode().strip()} failed after {self.retries + 1} attempts: {last}")
@@ -253,7 +253,11 @@ class _ScpiAxes:
     """Shared by the C-arm and table drivers: ``<prefix>:MOVE``, ``POS?``, ``TARG?``, ``MOV?``, ``STOP``."""
 
     prefix = ""
-    link: ScpiLink
+
+    def __init__(self, link: ScpiLink, model: CarmModel):
+        super().__init__(model)
+        self.link = link
+        self.identity = link.query_text("*IDN?")
 
     def _move(self, target: dict[str, float]) -> None:
         values = [target[a] for a in self.axes]
@@ -270,7 +274,7 @@ class _ScpiAxes:
         return v != 0
 
     def position(self) -> dict[str, float]:
-        return dict(zip(self.axes, self.link.query_numbers(f"{self.prefix}:POS?", len(self.axes))))
+        return dict(zip(self.axes, self.link.query_numbers(f"{self.prefix}:POS?", len(self.axes)), strict=True))
 
     def stop(self) -> None:
         self.link.call(f"{self.prefix}:STOP")
@@ -283,11 +287,6 @@ class ScpiCarm(_ScpiAxes, Carm):
     """The C-arm over the line protocol. ``CARM:MOVE rx,ry,rz,sid,fov``; ``XRAY:EXP?`` answers the SOP UID."""
 
     prefix = "CARM"
-
-    def __init__(self, link: ScpiLink, model: CarmModel):
-        Carm.__init__(self, model)
-        self.link = link
-        self.identity = link.query_text("*IDN?")
 
     def expose(self) -> str:
         before = int(self.link.query_numbers("XRAY:COUN?", 1)[0])
@@ -305,7 +304,7 @@ class ScpiCarm(_ScpiAxes, Carm):
                 raise DeviceRefused(r.error[0], r.error[1], "XRAY:EXP?")
             if r is not None:
                 last = f"reply {r}"
-            self.link._recover(attempt)
+            self.link.recover(attempt)
             try:
                 count, uid = self.link.call("XRAY:LAST?", n=2).values
             except (LinkError, DeviceRefused) as exc:
@@ -324,11 +323,6 @@ class ScpiTable(_ScpiAxes, Table):
     """The table over the line protocol: ``TABL:MOVE tx,ty,tz``."""
 
     prefix = "TABL"
-
-    def __init__(self, link: ScpiLink, model: CarmModel):
-        Table.__init__(self, model)
-        self.link = link
-        self.identity = link.query_text("*IDN?")
 
 
 class ScpiCamera(Camera):

@@ -6,13 +6,14 @@ Angles in degrees, lengths in mm, speeds in deg/s and mm/s (``fixtures/carm/*.ya
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass
 
 from calibration.carm import CarmModel, Range
 from hardware.errors import OutOfRange
 
 CARM_AXES = ("rx", "ry", "rz", "sid", "fov")
 TABLE_AXES = ("tx", "ty", "tz")
+AXES = CARM_AXES + TABLE_AXES
 
 
 @dataclass(frozen=True)
@@ -31,19 +32,11 @@ class RigState:
     def to_dict(self) -> dict:
         return {k: float(v) for k, v in asdict(self).items()}
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "RigState":
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: float(v) for k, v in d.items() if k in names})
-
     def carm(self) -> tuple[float, ...]:
         return tuple(getattr(self, a) for a in CARM_AXES)
 
     def table(self) -> tuple[float, ...]:
         return tuple(getattr(self, a) for a in TABLE_AXES)
-
-    def with_axes(self, **axes: float) -> "RigState":
-        return replace(self, **{k: float(v) for k, v in axes.items()})
 
 
 def axis_ranges(model: CarmModel) -> dict[str, Range]:

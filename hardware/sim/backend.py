@@ -6,39 +6,46 @@ simulator's behaviour (motion times, positioning errors, encoder noise) from :mo
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 from pydicom.dataset import Dataset
 
 from hardware.devices import Camera, Carm, Table, XrayImages
-from hardware.errors import DeviceRefused, ImageNotReceived
+from hardware.errors import DeviceRefused
+from hardware.images import Inbox
 from hardware.rig import Rig
 from hardware.sim.device import SimRefused, SimRig
 from hardware.sim.lab import SimulatedLab
 
 
-class SimCarm(Carm):
-    def __init__(self, sim: SimRig, images: "SimImages"):
-        super().__init__(sim.lab.carm)
-        self.sim, self.images = sim, images
-        self.identity = sim.identity
+class _SimAxes:
+    """Shared by the simulated C-arm and table: ``group`` names the axes of :class:`SimRig` they drive."""
+
+    group = ""
+    sim: SimRig
 
     def _move(self, target):
         try:
-            self.sim.move_carm(**target)
+            (self.sim.move_carm if self.group == "carm" else self.sim.move_table)(**target)
         except SimRefused as exc:
             raise DeviceRefused(exc.code, str(exc), "move") from None
 
     def is_moving(self) -> bool:
-        return self.sim.moving("carm")
+        return self.sim.moving(self.group)
 
     def position(self):
-        return dict(zip(self.axes, self.sim.reported("carm")))
+        return dict(zip(self.axes, self.sim.reported(self.group), strict=True))
 
     def stop(self) -> None:
-        self.sim.stop("carm")
+        self.sim.stop(self.group)
+
+
+class SimCarm(_SimAxes, Carm):
+    group = "carm"
+
+    def __init__(self, sim: SimRig, images: "SimImages"):
+        Carm.__init__(self, sim.lab.carm)
+        self.sim, self.images = sim, images
+        self.identity = sim.identity
 
     def expose(self) -> str:
         try:
@@ -49,49 +56,26 @@ class SimCarm(Carm):
         return exp.uid
 
 
-class SimTable(Table):
+class SimTable(_SimAxes, Table):
+    group = "table"
+
     def __init__(self, sim: SimRig):
-        super().__init__(sim.lab.carm)
+        Table.__init__(self, sim.lab.carm)
         self.sim = sim
         self.identity = sim.identity.replace("CARM-SIM", "TABLE-SIM")
-
-    def _move(self, target):
-        try:
-            self.sim.move_table(**target)
-        except SimRefused as exc:
-            raise DeviceRefused(exc.code, str(exc), "move") from None
-
-    def is_moving(self) -> bool:
-        return self.sim.moving("table")
-
-    def position(self):
-        return dict(zip(self.axes, self.sim.reported("table")))
-
-    def stop(self) -> None:
-        self.sim.stop("table")
 
 
 class SimImages(XrayImages):
     """Images handed over in memory, keyed by SOP Instance UID, as a storage SCP would hold them."""
 
     def __init__(self):
-        self._images: dict[str, Dataset] = {}
-        self._cond = threading.Condition()
+        self._inbox = Inbox()
 
     def deliver(self, ds: Dataset) -> None:
-        with self._cond:
-            self._images[str(ds.SOPInstanceUID)] = ds
-            self._cond.notify_all()
+        self._inbox.put(str(ds.SOPInstanceUID), ds)
 
     def wait_for(self, uid: str, timeout_s: float) -> Dataset:
-        deadline = time.monotonic() + timeout_s
-        with self._cond:
-            while uid not in self._images:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise ImageNotReceived(f"no image with SOP Instance UID {uid} within {timeout_s:g} s")
-                self._cond.wait(left)
-            return self._images.pop(uid)
+        return self._inbox.take(uid, timeout_s, "simulator")
 
 
 class SimCamera(Camera):

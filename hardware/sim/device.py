@@ -217,10 +217,10 @@ class SimRig:
 
     def grab(self) -> np.ndarray:
         """The detector camera's current frame, (h, w) uint8."""
-        true, _ = self.lab.settle(self.true_state())
+        true, xray = self.lab.settle(self.true_state())
         with self._lock:
             placements = list(self._placements)
-        return self.lab.optical_at(true, placements, self._rng)
+        return self.lab.optical_at(true, xray, placements, self._rng)
 
     def expose(self) -> Exposure:
         """Fire one exposure at the current state; refused while any axis moves (a blurred, unlabeled frame)."""

@@ -155,9 +155,9 @@ class SimulatedLab:
         T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
         return T_src_from_board, T_cam_from_src @ T_src_from_board
 
-    def optical_at(self, true: RigState, placements: list[Placement], rng: np.random.Generator) -> np.ndarray:
-        """The detector camera's frame, (h, w) uint8, at a settled true state."""
-        xray = representable(self.carm.xray_projection(true.sid, true.fov))
+    def optical_at(self, true: RigState, xray: XrayProjection, placements: list[Placement],
+                   rng: np.random.Generator) -> np.ndarray:
+        """The detector camera's frame, (h, w) uint8, at a settled true state and its projection (:meth:`settle`)."""
         _, T_cam_from_board = self.poses(true, xray)
         bodies = []
         for pl in placements:
@@ -197,7 +197,7 @@ class SimulatedLab:
         true, xray = self.settle(true)
         reported = replace(reported, sid=true.sid, fov=true.fov)
         T_src_from_board, T_cam_from_board = self.poses(true, xray)
-        optical = self.optical_at(true, placements, rng)
+        optical = self.optical_at(true, xray, placements, rng)
         pixels, T_src_from_obj = self.xray_at(true, xray, placements, rng, phantom)
         return SimFrame(optical, pixels, xray, commanded, true, reported, T_src_from_board, T_cam_from_board,
                         T_src_from_obj)

@@ -175,12 +175,8 @@ class ProtocolServer:
 
     # -- one line ----
 
-    def execute(self, line: bytes) -> bytes:
-        """The reply to one command line (errors also go to the error queue)."""
-        try:
-            cmd = P.parse_command(line)
-        except P.ProtocolError as exc:
-            return self._push_error(exc.code, f"{_SCPI_TEXT.get(exc.code, 'Error')}; {exc}")
+    def execute(self, cmd: P.Command) -> bytes:
+        """The reply to one parsed command (errors also go to the error queue)."""
         self.headers_received[cmd.header + ("?" if cmd.query else "")] += 1
         handler = self._handlers.get((cmd.header, cmd.query))
         if handler is None:
@@ -206,15 +202,14 @@ class ProtocolServer:
             self.lines_received += 1
         try:
             cmd = P.parse_command(line)
-            header = cmd.header + ("?" if cmd.query else "")
-        except P.ProtocolError:
-            header = ""
-        fault = self.faults.link_fault(header) if header else None
+        except P.ProtocolError as exc:  # a malformed line has no header to fault
+            return self._push_error(exc.code, f"{_SCPI_TEXT.get(exc.code, 'Error')}; {exc}"), 0.0
+        fault = self.faults.link_fault(cmd.header + ("?" if cmd.query else ""))
         if fault == "disconnect":
             raise _Close()
         if fault == "error":
             return self._push_error(P.HARDWARE_ERROR, "Hardware error; transient, not carried out"), 0.0
-        reply = self.execute(line)
+        reply = self.execute(cmd)
         if fault == "timeout":
             return None, 0.0
         if fault == "stall":
