@@ -1,0 +1,173 @@
+"""Datasets in the DESIGN §8 format straight from the simulator's X-ray renderer and its truth.
+
+Until `label project` exists these stand in for labeled sessions, and afterwards they remain the oracle: their
+labels are exact, so whatever error a model trained on them shows is model error. Poses are drawn directly in the
+``src`` frame (random rotation, depth, lateral offset that keeps the object in view) with SID and FOV drawn per frame,
+so K varies frame to frame as in a C-arm run.
+
+    .venv/bin/python bench/simdata.py --object fixtures/objects/cube.yaml --frames 200 --out data/cube-sim
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from calibration.frames import Pose, make_transform  # noqa: E402
+from calibration.instrument import load_instrument  # noqa: E402
+from calibration.xray import XrayProjection  # noqa: E402
+from hardware.sim.knobs import load_knobs  # noqa: E402
+from hardware.sim.phantom import spine_phantom  # noqa: E402
+from hardware.sim.xray import Body, expose, line_integral_tiles  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+from labeling.dataset import DatasetWriter  # noqa: E402
+
+
+@dataclass(frozen=True)
+class SimGeometry:
+    """Ranges of the draw. Lengths mm; ``image_size`` (w, h) pixels; ``margin`` keeps keypoints this fraction of
+    the image inside its border."""
+
+    image_size: tuple[int, int] = (960, 742)
+    sid_mm: tuple[float, float] = (900.0, 1200.0)
+    fov_mm: tuple[float, float] = (250.0, 400.0)
+    depth_mm: tuple[float, float] = (600.0, 800.0)
+    margin: float = 0.1
+    phantom_fraction: float = 0.0
+
+
+def _bodies(instrument) -> list[Body]:
+    return [Body(p.mesh.vertices, p.mesh.faces, p.mu_effective_per_mm) for p in instrument.parts]
+
+
+def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[XrayProjection, np.ndarray]:
+    """One projection model and ``T_src_from_obj`` (4, 4) mm with all 9 keypoints inside the margin."""
+    w, h = geo.image_size
+    kp = instrument.keypoints
+    for _ in range(1000):
+        xray = XrayProjection.from_fov(rng.uniform(*geo.sid_mm), rng.uniform(*geo.fov_mm), geo.image_size)
+        z = rng.uniform(*geo.depth_mm)
+        K = xray.K
+        u, v = rng.uniform(geo.margin * w, (1 - geo.margin) * w), rng.uniform(geo.margin * h, (1 - geo.margin) * h)
+        t = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        T = make_transform(Rotation.random(random_state=rng).as_matrix(), t)
+        p = kp @ T[:3, :3].T + T[:3, 3]
+        uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        lo, hi = np.array([geo.margin * w, geo.margin * h]), np.array([(1 - geo.margin) * w, (1 - geo.margin) * h])
+        if np.all(uv >= lo) and np.all(uv <= hi):
+            return xray, T
+    raise ValueError("cannot place the object inside the image with these ranges; widen fov_mm or depth_mm")
+
+
+def render_frame(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection, knobs,
+                 rng: np.random.Generator, phantom: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Stored pixels (h, w) uint16 and the mask (h, w) uint8 (``k + 1`` on object ``k``, by path length > 0)."""
+    w, h = xray.image_size
+    bodies, mask = [], np.zeros((h, w), np.uint8)
+    for k, (c, T) in enumerate(placed):
+        pose = Pose(T, "src", "obj")
+        obj_bodies = [(pose, b) for b in _bodies(instruments[c])]
+        bodies += obj_bodies
+        for tile, _ in line_integral_tiles(obj_bodies, xray):
+            th, tw = tile.data.shape
+            region = mask[tile.y0:tile.y0 + th, tile.x0:tile.x0 + tw]
+            region[tile.data > 1e-6] = k + 1
+    if phantom is not None:
+        bodies += [(Pose(phantom, "src", "phantom"), b) for b in spine_phantom()]
+    return expose(line_integral_tiles(bodies, xray), xray.image_size, knobs.xray, rng), mask
+
+
+def _phantom_pose(geo: SimGeometry, rng: np.random.Generator) -> np.ndarray:
+    # The slab (phantom z up, its body below z = 0) is turned to face the source and put beyond the instrument,
+    # as the patient lies under the screw on the table.
+    spin = rng.uniform(0, 2 * np.pi)
+    R = np.diag([1.0, -1.0, -1.0]) @ np.array([[np.cos(spin), -np.sin(spin), 0], [np.sin(spin), np.cos(spin), 0],
+                                               [0, 0, 1]])
+    return make_transform(R, [rng.uniform(-40, 40), rng.uniform(-40, 40), geo.depth_mm[1] + 20])
+
+
+def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, geo: SimGeometry = SimGeometry(),
+                     seed: int = 0, knobs_path: str | Path = ROOT / "fixtures" / "sim" / "default.yaml",
+                     val_fraction: float = 0.3, test_frames: int = 0, progress=None) -> Path:
+    """Write a dataset of ``frames`` single-object frames (class cycles through ``objects``) to ``out``.
+
+    ``test_frames`` more frames go to a ``test`` split drawn with the phantom behind the object.
+    """
+    instruments = [load_instrument(p) for p in objects]
+    knobs = load_knobs(knobs_path)
+    rng = np.random.default_rng(seed)
+    writer = DatasetWriter(out, instruments, channels=1)
+    with writer:
+        names, test = [], []
+        for i in range(frames + test_frames):
+            c = i % len(instruments)
+            xray, T = draw_frame(instruments[c], geo, rng)
+            is_test = i >= frames
+            phantom = _phantom_pose(geo, rng) if (is_test or rng.random() < geo.phantom_fraction) else None
+            pixels, mask = render_frame(instruments, [(c, T)], xray, knobs, rng, phantom)
+            name = f"sim-{i:05d}"
+            writer.add(name, pixels, xray.K, xray.pixel_spacing_mm, [(c, T)], mask)
+            (test if is_test else names).append(name)
+            if progress:
+                progress(i + 1, frames + test_frames)
+        order = np.random.default_rng(seed + 1).permutation(len(names))
+        n_val = int(round(val_fraction * len(names)))
+        splits = {"train": sorted(names[j] for j in order[n_val:])}
+        if n_val:
+            splits["val"] = sorted(names[j] for j in order[:n_val])
+        if test:
+            splits["test"] = test
+        return writer.finish(splits)
+
+
+def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeometry(), seed: int = 0,
+                       knobs_path: str | Path = ROOT / "fixtures" / "sim" / "default.yaml") -> Path:
+    """``count`` 8-bit PNG X-ray backgrounds (the spine phantom, no instrument) for background replacement."""
+    import cv2
+
+    from labeling.dataset import xray_to_8bit
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    knobs = load_knobs(knobs_path)
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        xray = XrayProjection.from_fov(rng.uniform(*geo.sid_mm), rng.uniform(*geo.fov_mm), geo.image_size)
+        pixels, _ = render_frame([], [], xray, knobs, rng, _phantom_pose(geo, rng))
+        cv2.imwrite(str(out / f"bg-{i:04d}.png"), xray_to_8bit(pixels))
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--object", action="append", required=True, help="instrument YAML; repeat for several classes")
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--test-frames", type=int, default=0, help="extra frames with the phantom, as the test split")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--size", type=int, nargs=2, default=[960, 742], metavar=("W", "H"))
+    ap.add_argument("--fov", type=float, nargs=2, default=[250.0, 400.0], metavar=("MIN", "MAX"))
+    ap.add_argument("--depth", type=float, nargs=2, default=[600.0, 800.0], metavar=("MIN", "MAX"))
+    ap.add_argument("--phantom-fraction", type=float, default=0.0)
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    geo = SimGeometry(image_size=tuple(a.size), fov_mm=tuple(a.fov), depth_mm=tuple(a.depth),
+                      phantom_fraction=a.phantom_fraction)
+
+    def show(i, n):
+        print(f"\rrendering {i}/{n}", end="", file=sys.stderr, flush=True)
+
+    out = make_sim_dataset(a.out, a.object, a.frames, geo, a.seed, test_frames=a.test_frames, progress=show)
+    print(f"\n{out}/dataset.yaml", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,298 @@
+"""``train-pose``, ``eval-pose`` and ``predict-pose`` (DESIGN §10): argument parsing and progress only."""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from calibration.errors import Xray6dError
+
+
+def _exits_2(fn):
+    """Bad input (a :class:`Xray6dError`) is one line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Xray6dError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _app(help_text: str) -> typer.Typer:
+    return typer.Typer(add_completion=False, pretty_exceptions_enable=False, help=help_text)
+
+
+train_app = _app("Train the YOLOv5-6D pose model on a labeled dataset (DESIGN §8).")
+eval_app = _app("Evaluate a trained model: ADD(-S), 2D projection, translation and angle error.")
+predict_app = _app("Predict 6-DoF poses in DICOM X-ray frames or images with a K file; export ONNX.")
+
+
+def _bar(done: int, total: int, width: int = 24) -> str:
+    k = int(width * done / max(total, 1))
+    return "[" + "#" * k + "." * (width - k) + "]"
+
+
+@train_app.command()
+@_exits_2
+def train_pose(
+    data: Path = typer.Option(..., "--data", help="D/dataset.yaml from `label project` (or a LINEMOD .data file)."),
+    cfg: str = typer.Option("s", "--cfg", help="Variant: n, s, m, l or x (depth and width multipliers)."),
+    img: int = typer.Option(640, "--img", help="Training input size in pixels (square letterbox, multiple of 32)."),
+    epochs: int = typer.Option(100, "--epochs", min=1),
+    batch: int = typer.Option(16, "--batch", min=1, help="Global batch size (split over torchrun processes)."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP is used on cuda)."),
+    name: str = typer.Option("exp", "--name", help="Run name under runs/train-pose/ (exp, exp2, ... if taken)."),
+    project: Path = typer.Option(Path("runs/train-pose"), "--project", help="Folder of run folders."),
+    workers: int = typer.Option(2, "--workers", min=0, help="Data-loading processes."),
+    backgrounds: Optional[Path] = typer.Option(None, "--backgrounds",
+                                               help="Folder of background images for replacement through masks."),
+    no_augment: bool = typer.Option(False, "--no-augment", help="Turn the augmentation pipeline off."),
+    cache: bool = typer.Option(False, "--cache", help="Keep decoded images in memory."),
+    seed: int = typer.Option(0, "--seed"),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue a run from its last.pt (or run folder)."),
+):
+    """Train YOLOv5-6D. Writes results.csv, results.png, opts.yaml, best.pt (by ADD(-S) 0.1d on val) and last.pt.
+
+    Multi-GPU: torchrun --nproc_per_node N $(which train-pose) --device cuda ...
+    """
+    from model.train import TrainOptions, train
+
+    opts = TrainOptions(data=str(data), cfg=cfg, img=img, epochs=epochs, batch=batch, device=device, name=name,
+                        project=str(project), workers=workers, seed=seed, augment=not no_augment,
+                        backgrounds=None if backgrounds is None else str(backgrounds), cache=cache)
+    t0 = time.monotonic()
+
+    def on_batch(i):
+        typer.echo(f"\repoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
+                   f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
+                   f"lr {i['lr']:.2e}  {time.monotonic() - t0:.0f}s", nl=False, err=True)
+
+    def on_epoch(r):
+        val = "" if not np.isfinite(r["fitness"]) else (
+            f"  val ADD(-S) 0.1d {r['add_0.1d']:.1f}%  0.05d {r['add_0.05d']:.1f}%  1mm {r['add_1mm']:.1f}%  "
+            f"t {r['trans_mm_mean']:.2f} mm  R {r['rot_deg_mean']:.2f} deg")
+        typer.echo(f"  {r['imgs_per_s']:.1f} img/s{val}", err=True)
+
+    res = train(opts, on_batch, on_epoch, resume=resume)
+    typer.echo(f"{res.run_dir}: best.pt, last.pt, results.csv, results.png")
+
+
+def _print_table(summary: dict) -> None:
+    for name, s in summary.items():
+        m = s["metric"]
+        typer.echo(f"{name} ({m}, d = {s['diameter_mm']:g} mm): {s['frames']} frames, {s['detected']} detected")
+        for key, label in (("add_0.1d", "0.1d"), ("add_0.05d", "0.05d"), ("add_1mm", "1.0 mm"),
+                           ("add_0.02d", "0.02d")):
+            typer.echo(f"  {m} {label:<7} {s[key]:6.2f} %")
+        typer.echo(f"  2D proj 5 px {s['proj_5px']:6.2f} %")
+        typer.echo(f"  3D transl. err. {s['trans_mm_mean']:.2f} ± {s['trans_mm_std']:.2f} mm")
+        typer.echo(f"  3D angle err.   {s['rot_deg_mean']:.2f} ± {s['rot_deg_std']:.2f} deg")
+
+
+@eval_app.command()
+@_exits_2
+def eval_pose(
+    weights: Path = typer.Option(..., "--weights", help="best.pt or last.pt of a train-pose run."),
+    data: Path = typer.Option(..., "--data", help="D/dataset.yaml."),
+    split: str = typer.Option("val", "--split", help="val or test (or train)."),
+    batch: int = typer.Option(8, "--batch", min=1),
+    device: str = typer.Option("cpu", "--device"),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, frames.csv and plots "
+                                                           "(default runs/eval-pose/<split>, numbered if taken)."),
+):
+    """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
+    from calibration.errors import ConfigError
+    from labeling.dataset import read_dataset
+    from model.evaluate import evaluate
+    from model.infer import build_model, load_checkpoint
+    from model.train import next_run_dir
+
+    if split not in ("train", "val", "test"):
+        raise ConfigError(None, "--split", f"is {split!r}; allowed: train, val, test")
+    ckpt = load_checkpoint(weights)
+    ds = read_dataset(data)
+    frames = ds.split(split)
+    names = [o.name for o in ds.objects]
+    if names != [o["name"] for o in ckpt["objects"]]:
+        raise ConfigError(data, "names", f"are {names} but the model was trained on "
+                          f"{[o['name'] for o in ckpt['objects']]}")
+    model = build_model(ckpt).to(device)
+
+    def show(i, n):
+        typer.echo(f"\r{_bar(i, n)} {i}/{n}", nl=False, err=True)
+
+    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show)
+    typer.echo("", err=True)
+    out = out or next_run_dir(Path("runs/eval-pose"), split, False)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps({"weights": str(weights), "data": str(data), "split": split,
+                                                  "summary": summary}, indent=1, default=float) + "\n")
+    with open(out / "frames.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["frame", "class", "confidence", "detected", "add_mm", "proj_px", "trans_mm", "rot_deg"])
+        for r in rows:
+            w.writerow([r["frame"], r["class"], f"{r['confidence']:.4f}", int(r["detected"]), f"{r['add_mm']:.4f}",
+                        f"{r['proj_px']:.4f}", f"{r['trans_mm']:.4f}", f"{r['rot_deg']:.4f}"])
+    _plot_errors(rows, summary, out / "errors.png")
+    _print_table(summary)
+    typer.echo(f"{out}: metrics.json, frames.csv, errors.png")
+
+
+def _plot_errors(rows: list[dict], summary: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    for ax, (key, unit) in zip(axes, (("add_mm", "mm"), ("proj_px", "px"), ("trans_mm", "mm"), ("rot_deg", "deg"))):
+        v = np.array([r[key] for r in rows if r["detected"]])
+        ax.hist(v, bins=40)
+        ax.set_title(f"{key} [{unit}]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _k_for_image(path: Path, k_file: Optional[Path]) -> np.ndarray:
+    from calibration.errors import ConfigError
+
+    src = k_file or path.with_suffix(".json")
+    if not src.is_file():
+        raise ConfigError(path, "K", f"an image needs its intrinsics: pass --k FILE or put {src.name} beside it "
+                          "holding {\"K\": [[fx, 0, u0], [0, fy, v0], [0, 0, 1]]}")
+    import yaml
+
+    try:
+        K = np.array(yaml.safe_load(src.read_text())["K"], dtype=np.float64)
+    except Exception as exc:  # YAML/JSON syntax, missing key, ragged lists
+        raise ConfigError(src, "K", f"cannot be read as a 3x3 matrix: {exc}") from None
+    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ConfigError(src, "K", f"must be 3x3 with positive fx, fy; got {K.tolist()}")
+    return K
+
+
+def _sources(source: Path) -> list[Path]:
+    from calibration.errors import ConfigError
+
+    exts = {".dcm", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
+    if source.is_dir():
+        files = sorted(p for p in source.rglob("*") if p.suffix.lower() in exts and not p.name.startswith("."))
+        if not files:
+            raise ConfigError(source, "SOURCE", "holds no DICOM (.dcm) or image files")
+        return files
+    if not source.is_file():
+        raise ConfigError(source, "SOURCE", "not found")
+    return [source]
+
+
+def _overlay(image: np.ndarray, det, K: np.ndarray, kp3: np.ndarray) -> np.ndarray:
+    import cv2
+
+    vis = np.clip(image * 255, 0, 255).astype(np.uint8)
+    vis = cv2.cvtColor(vis, cv2.COLOR_GRAY2BGR) if vis.ndim == 2 else cv2.cvtColor(vis, cv2.COLOR_RGB2BGR)
+    edges = [(1, 2), (1, 3), (2, 4), (3, 4), (5, 6), (5, 7), (6, 8), (7, 8), (1, 5), (2, 6), (3, 7), (4, 8)]
+    for d in det:
+        pts = d.keypoints_px
+        if d.T_src_from_obj is not None:
+            p = kp3[d.class_id] @ d.T_src_from_obj[:3, :3].T + d.T_src_from_obj[:3, 3]
+            q = p @ K.T
+            pts = q[:, :2] / q[:, 2:]
+        for a, b in edges:
+            cv2.line(vis, tuple(int(round(v)) for v in pts[a]), tuple(int(round(v)) for v in pts[b]), (255, 128, 0),
+                     1, cv2.LINE_AA)
+        cv2.putText(vis, f"{d.name} {d.confidence:.2f}", tuple(int(v) for v in pts[0] + 6), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.5, (255, 128, 0), 1, cv2.LINE_AA)
+    return vis
+
+
+@predict_app.command()
+@_exits_2
+def predict_pose(
+    source: Optional[Path] = typer.Argument(None, help="DICOM file or folder (K from the header), or images with "
+                                                       "--k / a <image>.json holding K."),
+    weights: Path = typer.Option(..., "--weights", help="best.pt of a train-pose run."),
+    out: Path = typer.Option(Path("runs/predict-pose"), "--out", help="Folder for <frame>.json and overlays."),
+    k_file: Optional[Path] = typer.Option(None, "--k", help="YAML/JSON with K (3x3) for every image in SOURCE."),
+    conf: float = typer.Option(0.1, "--conf", help="Report an object only above this confidence."),
+    engine: str = typer.Option("torch", "--engine", help="torch, fast (fused Conv+BN, channels-last) or "
+                                                         "onnxruntime."),
+    export: Optional[str] = typer.Option(None, "--export", help="onnx: write OUT/model.onnx (then predict if "
+                                                               "SOURCE is given)."),
+    onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime."),
+    device: str = typer.Option("cpu", "--device"),
+):
+    """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
+    OUT/<frame>.png overlays."""
+    import cv2
+
+    from calibration.atomic import write_bytes_atomic
+    from calibration.errors import ConfigError
+    from calibration.xray import xray_from_dicom
+    from model.data import read_image
+    from model.infer import PoseEstimator, export_onnx, load_checkpoint
+
+    if export not in (None, "onnx"):
+        raise ConfigError(None, "--export", f"is {export!r}; allowed: onnx")
+    if engine not in ("torch", "fast", "onnxruntime"):
+        raise ConfigError(None, "--engine", f"is {engine!r}; allowed: torch, fast, onnxruntime")
+    ckpt = load_checkpoint(weights)
+    files = _sources(source) if source is not None else []
+    if export == "onnx":
+        onnx = export_onnx(ckpt, out / "model.onnx")
+        typer.echo(f"{onnx}: ONNX (opset 17), input 'images' (1, {ckpt['net']['channels']}, H, W)")
+    if source is None:
+        if export is None:
+            raise ConfigError(None, "SOURCE", "missing: give DICOM files or images to predict on, or --export onnx")
+        return
+    if engine == "onnxruntime" and onnx is None:
+        raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE or --export onnx")
+    est = PoseEstimator(ckpt, engine, device, onnx)
+    out.mkdir(parents=True, exist_ok=True)
+    for n, f in enumerate(files, 1):
+        if f.suffix.lower() == ".dcm":
+            import pydicom
+
+            K = xray_from_dicom(pydicom.dcmread(f, stop_before_pixels=True), f).K
+        else:
+            K = _k_for_image(f, k_file)
+        image = read_image(f, est.channels)
+        dets = est.predict(image, K, conf)
+        rec = {"source": str(f), "image_size": [image.shape[1], image.shape[0]], "K": K.tolist(),
+               "engine": engine, "timing_ms": vars(est.timing),
+               "detections": [{"class": d.class_id, "name": d.name, "confidence": d.confidence,
+                               "keypoints_px": d.keypoints_px.tolist(),
+                               "T_src_from_obj": None if d.T_src_from_obj is None else d.T_src_from_obj.tolist()}
+                              for d in dets]}
+        write_bytes_atomic(out / f"{f.stem}.json", (json.dumps(rec, indent=1) + "\n").encode())
+        ok, png = cv2.imencode(".png", _overlay(image, dets, K, est.kp3))
+        write_bytes_atomic(out / f"{f.stem}.png", png.tobytes())
+        typer.echo(f"\r{_bar(n, len(files))} {n}/{len(files)}", nl=False, err=True)
+    typer.echo("", err=True)
+    typer.echo(f"{out}: {len(files)} pose file(s) and overlay(s)")
+
+
+def _run(app):
+    def main() -> None:
+        app()
+    return main
+
+
+train_main = _run(train_app)
+eval_main = _run(eval_app)
+predict_main = _run(predict_app)
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(train_app())

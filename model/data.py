@@ -1,0 +1,228 @@
+"""Images, labels and augmentation for training and evaluation (DESIGN §9, paper § Data Augmentation).
+
+Every sample carries its intrinsics: the letterbox and every geometric augmentation are one affine map ``A`` applied
+to the image, to the keypoints and to K (``K' = A K``, :mod:`model.geometry`), so the keypoints of a transformed
+image are exactly the projection of the rigid box under the transformed K.
+
+Images are read as float32 in [0, 1]: 8-bit PNG / 255, 16-bit PNG / 65535, DICOM / (2^BitsStored - 1) (MONOCHROME1
+inverted, compressed transfer syntaxes through pydicom's decoders).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from calibration.errors import ConfigError
+from labeling.dataset import FrameLabel
+from model.geometry import letterbox_matrix, transform_points, warp
+
+# The paper's ranges: scale 30 %, translation 30 %, rotation +-180 deg, shear 2 deg.
+DEFAULT_AUG = {
+    "background": 0.5,  # probability of background replacement through the mask
+    "gain": 0.3, "bias": 0.1, "gamma": 0.3, "noise": 0.03,
+    "degrees": 180.0, "translate": 0.3, "scale": 0.3, "shear": 2.0,
+    "occlusion": 0.5,  # probability of an occluder (RGB) / an intensity-reduced region (X-ray)
+}
+
+
+def read_image(path: str | Path, channels: int) -> np.ndarray:
+    """(h, w) float32 for ``channels`` = 1, (h, w, 3) RGB float32 for 3; values in [0, 1]."""
+    path = Path(path)
+    if path.suffix.lower() == ".dcm":
+        import pydicom
+
+        try:
+            ds = pydicom.dcmread(path)
+            arr = ds.pixel_array.astype(np.float32)
+        except Exception as exc:  # pydicom raises many types for unreadable pixel data
+            raise ConfigError(path, "PixelData", f"cannot be decoded: {exc}") from None
+        bits = int(ds.get("BitsStored", 16))
+        arr /= float(2**bits - 1)
+        if str(ds.get("PhotometricInterpretation", "MONOCHROME2")) == "MONOCHROME1":
+            arr = 1.0 - arr
+    else:
+        raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise ConfigError(path, "image", "cannot be read as an image (PNG, JPEG, TIFF or DICOM)")
+        if raw.dtype == np.uint8:
+            arr = raw.astype(np.float32) / 255.0
+        elif raw.dtype == np.uint16:
+            arr = raw.astype(np.float32) / 65535.0
+        else:
+            raise ConfigError(path, "image", f"pixel type {raw.dtype}; allowed: 8- or 16-bit")
+        if arr.ndim == 3:
+            arr = cv2.cvtColor(arr[..., :3], cv2.COLOR_BGR2RGB)
+    if channels == 1 and arr.ndim == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_RGB2GRAY)
+    elif channels == 3 and arr.ndim == 2:
+        arr = np.repeat(arr[..., None], 3, axis=2)
+    return np.ascontiguousarray(arr, dtype=np.float32)
+
+
+def read_backgrounds(folder: str | Path, channels: int, limit: int = 500) -> list[np.ndarray]:
+    """Background images for replacement, from a user folder (PNG, JPEG, DICOM)."""
+    folder = Path(folder)
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".dcm", ".tif"))
+    if not files:
+        raise ConfigError(folder, "backgrounds", "holds no PNG, JPEG, TIFF or DICOM images")
+    return [read_image(p, channels) for p in files[:limit]]
+
+
+@dataclass
+class Sample:
+    """One prepared image: ``image`` (C, H, W) float32, ``K`` (3, 3) of that image, ``keypoints`` (M, 9, 2) pixels,
+    ``classes`` (M,), and the affine ``A`` (3, 3) from the source image to this one."""
+
+    image: np.ndarray
+    K: np.ndarray
+    keypoints: np.ndarray
+    classes: np.ndarray
+    A: np.ndarray
+    frame: str
+
+
+def random_affine(size: tuple[int, int], aug: dict, rng: np.random.Generator) -> np.ndarray:
+    """A (3, 3) pixel map: rotation, scale and shear about the image centre, then translation (paper's ranges)."""
+    w, h = size
+    C = np.array([[1, 0, -(w - 1) / 2], [0, 1, -(h - 1) / 2], [0, 0, 1.0]])
+    a = np.deg2rad(rng.uniform(-aug["degrees"], aug["degrees"]))
+    s = rng.uniform(1 - aug["scale"], 1 + aug["scale"])
+    R = np.array([[s * np.cos(a), -s * np.sin(a), 0], [s * np.sin(a), s * np.cos(a), 0], [0, 0, 1]])
+    sh = np.tan(np.deg2rad(rng.uniform(-aug["shear"], aug["shear"], 2)))
+    S = np.array([[1, sh[0], 0], [sh[1], 1, 0], [0, 0, 1.0]])
+    T = np.array([[1, 0, (w - 1) / 2 + rng.uniform(-aug["translate"], aug["translate"]) * w],
+                  [0, 1, (h - 1) / 2 + rng.uniform(-aug["translate"], aug["translate"]) * h], [0, 0, 1.0]])
+    return T @ S @ R @ C
+
+
+def replace_background(img: np.ndarray, mask: np.ndarray, bg: np.ndarray, xray: bool) -> np.ndarray:
+    """X-ray: the object's attenuation (air level minus image, inside the dilated mask) laid over the new
+    background, as line integrals add; RGB: the masked pixels pasted on it."""
+    h, w = img.shape[:2]
+    bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_AREA)
+    inside = mask > 0
+    if not inside.any():
+        return img
+    if xray:
+        # Detector blur spreads the object's edge beyond its silhouette: take a few pixels around it.
+        near = cv2.dilate(inside.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        air = float(np.median(img[~near])) if (~near).any() else float(img.max())
+        att = np.where(near, air - img, 0.0)
+        return np.clip(bg - att, 0, 1).astype(np.float32)
+    return np.where(inside[..., None] if img.ndim == 3 else inside, img, bg).astype(np.float32)
+
+
+def photometric(img: np.ndarray, aug: dict, rng: np.random.Generator) -> np.ndarray:
+    g = rng.uniform(1 - aug["gain"], 1 + aug["gain"])
+    b = rng.uniform(-aug["bias"], aug["bias"])
+    gamma = np.exp(rng.uniform(-aug["gamma"], aug["gamma"]))
+    out = np.clip(img, 0, 1) ** gamma * g + b
+    if aug["noise"] > 0:
+        out = out + rng.normal(0, rng.uniform(0, aug["noise"]), out.shape).astype(np.float32)
+    return np.clip(out, 0, 1).astype(np.float32)
+
+
+def occlude(img: np.ndarray, kp: np.ndarray, xray: bool, rng: np.random.Generator) -> np.ndarray:
+    """An ellipse over or near the object (keypoints (M, 9, 2)): X-ray intensity reduction pulls the region towards
+    the air level (less attenuation, as a thinner or displaced object would show), RGB fills it with a colour."""
+    if len(kp) == 0:
+        return img
+    h, w = img.shape[:2]
+    pts = kp[rng.integers(len(kp))]
+    lo, hi = pts.min(0), pts.max(0)
+    size = np.maximum(hi - lo, 4)
+    centre = lo + rng.uniform(-0.25, 1.25, 2) * size
+    axes = tuple(int(max(v, 2)) for v in rng.uniform(0.15, 0.5, 2) * size)
+    m = np.zeros((h, w), np.uint8)
+    cv2.ellipse(m, (int(centre[0]), int(centre[1])), axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+    m = m.astype(bool)
+    out = img.copy()
+    if xray:
+        air = float(np.percentile(img, 95))
+        f = rng.uniform(0.3, 0.8)
+        out[m] = air - (air - img[m]) * f
+    else:
+        out[m] = rng.uniform(0, 1, 3 if img.ndim == 3 else 1).astype(np.float32)
+    return out
+
+
+def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict | None = None,
+            rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
+            image: np.ndarray | None = None) -> Sample:
+    """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h)."""
+    img = read_image(frame.image_path, channels) if image is None else image
+    h0, w0 = img.shape[:2]
+    if (w0, h0) != tuple(frame.image_size):
+        raise ConfigError(frame.image_path, "image", f"is {w0}x{h0} but its label says {frame.image_size}")
+    kp = np.stack([o.keypoints_px for o in frame.objects]) if frame.objects else np.zeros((0, 9, 2))
+    cls = np.array([o.class_id for o in frame.objects], dtype=np.int64)
+    xray = channels == 1
+    A = np.eye(3)
+    if aug is not None:
+        rng = rng or np.random.default_rng()
+        if backgrounds and frame.mask_path is not None and rng.random() < aug["background"]:
+            mask = cv2.imread(str(frame.mask_path), cv2.IMREAD_UNCHANGED)
+            if mask is not None and mask.shape[:2] == img.shape[:2]:
+                img = replace_background(img, mask, backgrounds[rng.integers(len(backgrounds))], xray)
+        img = photometric(img, aug, rng)
+        A = random_affine((w0, h0), aug, rng)
+    L, _ = letterbox_matrix((w0, h0), size)
+    A = L @ A
+    # Pad with the air level for X-ray (a bright detector outside the object), black for RGB.
+    fill = float(np.median(img[:8])) if xray else 0.0
+    interp = cv2.INTER_AREA if A[0, 0] ** 2 + A[1, 0] ** 2 < 0.5 else cv2.INTER_LINEAR
+    out = warp(img, A, size, border=fill if xray else (0.0, 0.0, 0.0), interpolation=interp)
+    kp_out = transform_points(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
+    if aug is not None and rng.random() < aug["occlusion"]:
+        out = occlude(out, kp_out, xray, rng)
+    # A target whose centroid left the image cannot be assigned to a cell; drop it.
+    inside = np.all((kp_out[:, 0] >= 0) & (kp_out[:, 0] <= np.array(size) - 1), axis=1) if len(kp_out) else []
+    kp_out, cls = kp_out[inside], cls[inside]
+    chw = out[None] if out.ndim == 2 else out.transpose(2, 0, 1)
+    return Sample(np.ascontiguousarray(chw, np.float32), A @ frame.K, kp_out, cls, A, frame.frame)
+
+
+class PoseDataset(torch.utils.data.Dataset):
+    """Frames of one split as tensors; ``augment`` turns on the paper's pipeline (``aug`` overrides its ranges)."""
+
+    def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
+                 aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
+                 cache: bool = False):
+        self.frames = frames
+        self.channels = channels
+        self.size = (img, img)
+        self.aug = {**DEFAULT_AUG, **(aug or {})} if augment else None
+        self.backgrounds = backgrounds
+        self.seed = seed
+        self.epoch = 0
+        self._cache: dict[int, np.ndarray] | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int):
+        # One generator per (seed, epoch, index): the same draws whatever the worker count or order.
+        rng = np.random.default_rng((self.seed, self.epoch, i))
+        image = None
+        if self._cache is not None:
+            if i not in self._cache:
+                self._cache[i] = read_image(self.frames[i].image_path, self.channels)
+            image = self._cache[i]
+        s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image)
+        t = np.zeros((len(s.classes), 2 + 18), np.float32)
+        t[:, 1] = s.classes
+        t[:, 2:] = s.keypoints.reshape(-1, 18)
+        return torch.from_numpy(s.image), torch.from_numpy(t), torch.from_numpy(s.K), i
+
+
+def collate(batch):
+    """Stack images and K; concatenate targets with their image index in column 0."""
+    imgs, targets, Ks, idx = zip(*batch)
+    for j, t in enumerate(targets):
+        t[:, 0] = j
+    return torch.stack(imgs), torch.cat(targets), torch.stack(Ks), torch.tensor(idx)

@@ -1,0 +1,70 @@
+"""Evaluation of a model on a dataset split: predict, PnP with each image's own K, per-frame errors, the table.
+
+Used by training (validation each epoch) and by ``eval-pose``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from labeling.dataset import Dataset, FrameLabel
+from model.data import PoseDataset, collate
+from model.geometry import solve_pnp
+from model.infer import select
+from model.metrics import frame_errors, summarise
+from model.network import decode_all
+
+
+def object_records(ds: Dataset) -> list[dict]:
+    """The ``objects`` entry of a checkpoint: what inference needs of each class, as primitives."""
+    return [{"name": o.name, "diameter_mm": float(o.diameter_mm), "keypoints_mm": o.keypoints_mm.tolist(),
+             "symmetric": bool(o.symmetric),
+             "symmetry_axis": None if o.symmetry_axis is None else [float(v) for v in o.symmetry_axis]}
+            for o in ds.objects]
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module, ds: Dataset, frames: list[FrameLabel], img: int, batch: int = 8,
+             device: str | torch.device = "cpu", progress=None) -> tuple[list[dict], dict]:
+    """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
+
+    Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
+    """
+    model.eval()
+    det = model.module.detect if hasattr(model, "module") else model.detect
+    anchors = det.anchors.detach().cpu()
+    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img), batch_size=batch,
+                                         shuffle=False, num_workers=0, collate_fn=collate)
+    rows: list[dict] = []
+    done = 0
+    for imgs, _, Ks, idx in loader:
+        raw = model(imgs.to(device))
+        kp, conf, cls = (t.numpy() for t in decode_all([r.float().cpu() for r in raw], anchors))
+        for b, i in enumerate(idx.tolist()):
+            fr = frames[i]
+            K = Ks[b].numpy().astype(np.float64)
+            best = {c: (s, j) for c, s, j in select(kp[b], conf[b], cls[b])}
+            for o in fr.objects:
+                info = ds.objects[o.class_id]
+                s, j = best.get(o.class_id, (0.0, None))
+                T = None if j is None else solve_pnp(info.keypoints_mm, kp[b, j].astype(np.float64), K)
+                err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetric, info.symmetry_axis)
+                rows.append({"frame": fr.frame, "class": info.name, "confidence": s, **err,
+                             "T_gt": o.T_src_from_obj, "T_pred": T})
+        done += len(idx)
+        if progress:
+            progress(done, len(frames))
+    summary = {}
+    for k, info in enumerate(ds.objects):
+        mine = [r for r in rows if r["class"] == info.name]
+        if mine:
+            summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric)
+    return rows, summary
+
+
+def overall_fitness(summary: dict) -> float:
+    from model.metrics import fitness
+
+    vals = [fitness(s) for s in summary.values()]
+    return float(np.mean(vals)) if vals else 0.0

@@ -1,0 +1,179 @@
+"""From a checkpoint and an image with its K to poses: preprocess, forward, filter, PnP (DESIGN §9).
+
+Checkpoints are plain dicts of tensors and primitives, so ``torch.load(path, weights_only=True)`` reads them:
+``net`` (:class:`model.network.NetConfig` as a dict), ``model`` (EMA weights), ``img`` (training input size),
+``objects`` (per class: name, diameter_mm, keypoints_mm (9, 3), symmetric, symmetry_axis), ``epoch``,
+``best_fitness``, ``opts``, ``hyp``, and in ``last.pt`` the ``train`` state for resuming.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from calibration.errors import ConfigError
+from model.geometry import letterbox_matrix, solve_pnp, transform_points, warp
+from model.network import NetConfig, YoloPose, decode_all, fuse_conv_bn
+
+FORMAT = "xray6d-yolov5-6d/1"
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One object found in one image: ``keypoints_px`` (9, 2) in the source image, ``T_src_from_obj`` (4, 4) mm or
+    None when PnP failed."""
+
+    class_id: int
+    name: str
+    confidence: float
+    keypoints_px: np.ndarray
+    T_src_from_obj: np.ndarray | None
+
+
+@dataclass
+class Timing:
+    """Milliseconds per stage of the last call (the paper's inference table)."""
+
+    preprocess: float = 0.0
+    forward: float = 0.0
+    filter: float = 0.0
+    pnp: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(path, "weights", "file not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises pickle and zip errors of many kinds
+        raise ConfigError(path, "weights", f"not a loadable checkpoint: {exc}") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ConfigError(path, "weights", f"not an xray6d YOLOv5-6D checkpoint (format {FORMAT})")
+    return ckpt
+
+
+def build_model(ckpt: dict) -> YoloPose:
+    model = YoloPose(NetConfig.from_dict(ckpt["net"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval()
+
+
+def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
+    """Inference input (w, h): the long side scaled to ``img`` as in training, the other padded to a multiple of 32."""
+    w, h = size
+    r = img / max(w, h)
+    return (int(np.ceil(w * r / 32) * 32), int(np.ceil(h * r / 32) * 32))
+
+
+def preprocess(image: np.ndarray, img: int, square: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Letterbox a (h, w[, 3]) float32 image; returns ((C, H, W) float32, the affine A (3, 3) applied)."""
+    h, w = image.shape[:2]
+    target = (img, img) if square else rect_size((w, h), img)
+    A, _ = letterbox_matrix((w, h), target)
+    fill = float(np.median(image[:8])) if image.ndim == 2 else (0.0, 0.0, 0.0)
+    out = warp(image, A, target, border=fill)
+    chw = out[None] if out.ndim == 2 else out.transpose(2, 0, 1)
+    return np.ascontiguousarray(chw, np.float32), A
+
+
+def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float = 0.0) -> list[tuple[int, float, int]]:
+    """The highest-scoring prediction per class for one image: (class, score, index) with score above
+    ``conf_thres``; score = confidence x class probability when there are several classes."""
+    nc = cls.shape[-1]
+    out = []
+    for c in range(nc):
+        score = conf * cls[:, c] if nc > 1 else conf
+        j = int(np.argmax(score))
+        if score[j] > conf_thres:
+            out.append((c, float(score[j]), j))
+    return out
+
+
+class PoseEstimator:
+    """A trained model ready to predict. ``engine``: ``torch`` (eager), ``fast`` (Conv+BN fused, channels-last) or
+    ``onnxruntime`` (``onnx`` = path of an exported model)."""
+
+    def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
+                 threads: int | None = None):
+        self.ckpt = ckpt
+        self.img = int(ckpt["img"])
+        self.objects = ckpt["objects"]
+        self.kp3 = [np.asarray(o["keypoints_mm"], dtype=np.float64) for o in self.objects]
+        self.channels = int(ckpt["net"]["channels"])
+        self.engine = engine
+        self.device = torch.device(device)
+        self.model = build_model(ckpt).to(self.device)
+        self.anchors = self.model.detect.anchors.detach().cpu()
+        self.timing = Timing()
+        if engine == "fast":
+            fuse_conv_bn(self.model)
+            self.model = self.model.to(memory_format=torch.channels_last)
+        elif engine == "onnxruntime":
+            import onnxruntime as ort
+
+            if onnx is None:
+                raise ValueError("engine onnxruntime needs the path of an exported model (predict-pose --export)")
+            so = ort.SessionOptions()
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            if threads:
+                so.intra_op_num_threads = threads
+            self.session = ort.InferenceSession(str(onnx), so, providers=["CPUExecutionProvider"])
+        elif engine != "torch":
+            raise ValueError(f"unknown engine {engine!r}; allowed: torch, fast, onnxruntime")
+
+    def raw(self, x: np.ndarray) -> list[torch.Tensor]:
+        """Raw per-scale outputs for a (B, C, H, W) float32 batch."""
+        if self.engine == "onnxruntime":
+            outs = self.session.run(None, {"images": x})
+            return [torch.from_numpy(o) for o in outs]
+        t = torch.from_numpy(x).to(self.device)
+        if self.engine == "fast":
+            t = t.contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            return [r.float().cpu() for r in self.model(t)]
+
+    def decode(self, raw: list[torch.Tensor]):
+        kp, conf, cls = decode_all(raw, self.anchors)
+        return kp.numpy(), conf.numpy(), cls.numpy()
+
+    def predict(self, image: np.ndarray, K: np.ndarray, conf_thres: float = 0.0, square: bool = False
+                ) -> list[Detection]:
+        """Poses in one image: ``image`` (h, w) or (h, w, 3) float32 in [0, 1]; ``K`` (3, 3) of that image."""
+        t0 = time.perf_counter()
+        x, A = preprocess(image, self.img, square)
+        t1 = time.perf_counter()
+        raw = self.raw(x[None])
+        t2 = time.perf_counter()
+        kp, conf, cls = self.decode(raw)
+        chosen = select(kp[0], conf[0], cls[0], conf_thres)
+        t3 = time.perf_counter()
+        K_in = A @ np.asarray(K, dtype=np.float64)
+        A_inv = np.linalg.inv(A)
+        dets = []
+        for c, score, j in chosen:
+            T = solve_pnp(self.kp3[c], kp[0, j].astype(np.float64), K_in)
+            dets.append(Detection(c, self.objects[c]["name"], score, transform_points(A_inv, kp[0, j]), T))
+        t4 = time.perf_counter()
+        self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
+        return dets
+
+
+def export_onnx(ckpt: dict, out: str | Path, size: tuple[int, int] | None = None) -> Path:
+    """Write the network (Conv+BN fused) as ONNX with input ``images`` (1, C, H, W) and the raw per-scale outputs
+    ``p3``, ``p4``, ``p5``; height and width are dynamic. Decoding stays in Python (:func:`decode_all`)."""
+    out = Path(out)
+    model = fuse_conv_bn(build_model(ckpt))
+    w, h = size or (int(ckpt["img"]), int(ckpt["img"]))
+    x = torch.zeros(1, int(ckpt["net"]["channels"]), h, w)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    torch.onnx.export(model, (x,), str(tmp), input_names=["images"], output_names=["p3", "p4", "p5"],
+                      dynamic_axes={"images": {2: "height", 3: "width"}}, opset_version=17, dynamo=False)
+    tmp.replace(out)
+    return out

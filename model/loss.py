@@ -1,0 +1,137 @@
+"""The YOLOv5-6D training objective (DESIGN §9, paper § Training Objective) and the anchors it assigns against.
+
+Targets are (T, 2 + 18) rows ``image index, class, 9 x (x, y)`` keypoints in input pixels. Each target goes to
+every scale and anchor whose size matches the keypoints' extent within ``anchor_t`` (ratio either way), at the cell
+that holds its centroid and the two neighbours nearest to it (the decoded centroid reaches half a cell out).
+
+Per assignment:
+- keypoint loss: L1 between decoded and target keypoints in grid units of the scale;
+- confidence target: ``c = (exp(α (1 - D / d_T)) - 1) / (exp(α) - 1)`` for ``D < d_T``, else 0, with ``D`` the mean
+  L1 distance of the 9 decoded points from the target (grid units, detached) and ``d_T = β sqrt(W² + H²)`` of the
+  scale's grid. The paper writes ``exp(α(1 - D/d_T))``, which is ``e^α`` at a perfect prediction; the normalisation
+  (YOLO6D's) maps it onto [0, 1] as a BCE target must be, keeping its shape and its zero at ``D = d_T``;
+- class BCE when there is more than one class.
+The confidence BCE runs over every cell and anchor, weighted per scale.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from model.network import NUM_KP, STRIDES, decode_keypoints
+
+BALANCE = (4.0, 1.0, 0.4)  # confidence-loss weight per scale, P3..P5 (YOLOv5's)
+
+
+def dataset_anchors(extents_px: np.ndarray, seed: int = 0) -> tuple:
+    """Nine anchors (3 scales, 3, 2) in pixels from keypoint extents (N, 2) (x-range, y-range) at the training
+    input size: k-means (scipy) on the extents when there are enough distinct ones, else their quantiles; sorted
+    by area so that the smallest go to stride 8."""
+    from scipy.cluster.vq import kmeans
+
+    ext = np.asarray(extents_px, dtype=np.float64).reshape(-1, 2)
+    ext = ext[np.all(ext > 1, axis=1)]
+    if len(ext) == 0:
+        raise ValueError("no keypoint extents to compute anchors from (empty or degenerate labels)")
+    if len(np.unique(np.round(ext), axis=0)) >= 18:
+        rng = np.random.default_rng(seed)
+        centres, _ = kmeans(ext, 9, iter=30, seed=rng)
+    else:
+        centres = np.empty((0, 2))
+    if len(centres) < 9:
+        order = np.argsort(ext.prod(1))
+        q = np.linspace(0, len(ext) - 1, 9)
+        centres = ext[order][np.round(q).astype(int)]
+    centres = centres[np.argsort(centres.prod(1))]
+    return tuple(tuple(tuple(float(v) for v in a) for a in centres[3 * s:3 * s + 3]) for s in range(3))
+
+
+class PoseLoss:
+    """Callable ``loss(raw_outputs, targets) -> (total, parts (3,) = keypoint, confidence, class)``.
+
+    ``hyp``: ``kp``, ``obj``, ``cls`` weights, ``alpha``, ``beta``, ``anchor_t``.
+    """
+
+    def __init__(self, model: nn.Module, hyp: dict):
+        det = model.module.detect if hasattr(model, "module") else model.detect
+        self.anchors = det.anchors  # (3, na, 2) grid units
+        self.nc = det.nc
+        self.hyp = hyp
+        self.bce = nn.BCEWithLogitsLoss()
+
+    def confidence_target(self, dist: torch.Tensor, grid_wh: tuple[int, int]) -> torch.Tensor:
+        alpha, beta = self.hyp["alpha"], self.hyp["beta"]
+        d_t = beta * math.hypot(*grid_wh)
+        c = (torch.exp(alpha * (1 - dist / d_t)) - 1) / (math.exp(alpha) - 1)
+        return torch.where(dist < d_t, c, torch.zeros_like(c))
+
+    def assign(self, raw: list[torch.Tensor], targets: torch.Tensor):
+        """Per scale: (image, anchor, gy, gx) indices and the targets' keypoints (n, 9, 2) in grid units, classes."""
+        out = []
+        for i, r in enumerate(raw):
+            _, na, ny, nx, _ = r.shape
+            if len(targets) == 0:
+                out.append(None)
+                continue
+            kp = targets[:, 2:].view(-1, NUM_KP, 2) / STRIDES[i]
+            ext = (kp.amax(1) - kp.amin(1)).clamp(min=1e-3)  # (T, 2)
+            ratio = ext[None] / self.anchors[i][:, None]  # (na, T, 2)
+            match = torch.max(ratio, 1 / ratio).amax(2) < self.hyp["anchor_t"]  # (na, T)
+            a_idx, t_idx = match.nonzero(as_tuple=True)
+            if len(t_idx) == 0:
+                out.append(None)
+                continue
+            c = kp[t_idx, 0]  # centroids (n, 2)
+            frac = c - c.floor()
+            cands = [torch.zeros_like(c)]
+            sel = [torch.ones(len(c), dtype=torch.bool, device=c.device)]
+            # neighbour to the left/up when the centroid is in the cell's left/upper half, right/down otherwise
+            for axis, size in ((0, nx), (1, ny)):
+                off = torch.zeros_like(c)
+                left = frac[:, axis] < 0.5
+                off[:, axis] = torch.where(left, 1.0, -1.0)
+                cell = c[:, axis].floor() - off[:, axis]
+                cands.append(off)
+                sel.append((cell >= 0) & (cell < size))
+            cells, keep_a, keep_t = [], [], []
+            for off, s in zip(cands, sel):
+                g = (c - off).floor()
+                cells.append(g[s])
+                keep_a.append(a_idx[s])
+                keep_t.append(t_idx[s])
+            g = torch.cat(cells).long()
+            a_all, t_all = torch.cat(keep_a), torch.cat(keep_t)
+            gx, gy = g[:, 0].clamp(0, nx - 1), g[:, 1].clamp(0, ny - 1)
+            b = targets[t_all, 0].long()
+            out.append((b, a_all, gy, gx, kp[t_all], targets[t_all, 1].long()))
+        return out
+
+    def __call__(self, raw: list[torch.Tensor], targets: torch.Tensor):
+        dev = raw[0].device
+        lkp = torch.zeros((), device=dev)
+        lobj = torch.zeros((), device=dev)
+        lcls = torch.zeros((), device=dev)
+        for i, (r, asg) in enumerate(zip(raw, self.assign(raw, targets))):
+            _, na, ny, nx, _ = r.shape
+            tobj = torch.zeros(r.shape[:4], device=dev, dtype=r.dtype)
+            if asg is not None:
+                b, a, gy, gx, tkp, tcls = asg
+                ps = r[b, a, gy, gx]  # (n, no)
+                t = ps[:, :2 * NUM_KP].view(-1, NUM_KP, 2)
+                cell = torch.stack((gx, gy), 1).to(t.dtype)[:, None]
+                pkp = decode_keypoints(t, cell, self.anchors[i][a][:, None])
+                lkp = lkp + (pkp - tkp).abs().mean()
+                dist = (pkp.detach() - tkp).abs().sum(-1).mean(-1)
+                tobj[b, a, gy, gx] = self.confidence_target(dist, (nx, ny)).to(tobj.dtype)
+                if self.nc > 1:
+                    tc = torch.zeros_like(ps[:, 2 * NUM_KP + 1:])
+                    tc[torch.arange(len(tcls)), tcls] = 1.0
+                    lcls = lcls + self.bce(ps[:, 2 * NUM_KP + 1:], tc)
+            lobj = lobj + BALANCE[i] * self.bce(r[..., 2 * NUM_KP], tobj)
+        lkp, lobj, lcls = lkp * self.hyp["kp"], lobj * self.hyp["obj"], lcls * self.hyp["cls"]
+        bs = raw[0].shape[0]
+        return (lkp + lobj + lcls) * bs, torch.stack((lkp, lobj, lcls)).detach()

@@ -1,0 +1,88 @@
+"""Pose metrics (DESIGN §9, paper § Evaluation Criteria): ADD, ADD-S, 2D projection, translation and angle error.
+
+Poses are ``T_src_from_obj`` (4, 4) in mm; model points (N, 3) in mm in ``obj``; K (3, 3) pixels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
+
+
+def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    return pts @ T[:3, :3].T + T[:3, 3]
+
+
+def add(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
+    """Mean distance (mm) between corresponding model points under the two poses."""
+    return float(np.linalg.norm(_apply(T_gt, points) - _apply(T_pred, points), axis=1).mean())
+
+
+def add_s(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray, tree_points: np.ndarray | None = None) -> float:
+    """Mean over the ground-truth-posed points of the distance to the nearest predicted-posed point (mm): the true
+    nearest neighbour over all points (cKDTree), not over a subsample."""
+    pred = _apply(T_pred, points if tree_points is None else tree_points)
+    d, _ = cKDTree(pred).query(_apply(T_gt, points), k=1)
+    return float(d.mean())
+
+
+def proj_2d(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
+    """Mean pixel distance between the model points projected under the two poses."""
+    def proj(T):
+        p = _apply(T, points) @ np.asarray(K).T
+        return p[:, :2] / p[:, 2:3]
+    return float(np.linalg.norm(proj(T_gt) - proj(T_pred), axis=1).mean())
+
+
+def rotation_error_deg(R_gt: np.ndarray, R_pred: np.ndarray, axis: np.ndarray | None = None) -> float:
+    """Angle of ``R_gt^T R_pred`` in degrees; for an object with a continuous symmetry about ``axis`` (in ``obj``),
+    the angle between the axis under the two rotations, since the spin about it is undefined."""
+    if axis is not None:
+        a = np.asarray(axis, float) / np.linalg.norm(axis)
+        c = float(np.clip(np.dot(R_gt @ a, R_pred @ a), -1, 1))
+        return math.degrees(math.acos(c))
+    c = (np.trace(R_gt.T @ R_pred) - 1) / 2
+    return math.degrees(math.acos(float(np.clip(c, -1, 1))))
+
+
+def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray | None, symmetric: bool,
+                 axis: np.ndarray | None = None) -> dict:
+    """Per-frame errors; a missing prediction (``T_pred`` None) has infinite errors and fails every threshold."""
+    if T_pred is None:
+        inf = float("inf")
+        return {"detected": False, "add_mm": inf, "proj_px": inf, "trans_mm": inf, "rot_deg": inf}
+    dist = add_s(points, T_gt, T_pred) if symmetric else add(points, T_gt, T_pred)
+    return {"detected": True, "add_mm": dist, "proj_px": proj_2d(points, K, T_gt, T_pred),
+            "trans_mm": float(np.linalg.norm(T_gt[:3, 3] - T_pred[:3, 3])),
+            "rot_deg": rotation_error_deg(T_gt[:3, :3], T_pred[:3, :3], axis)}
+
+
+def summarise(rows: list[dict], diameter_mm: float, symmetric: bool) -> dict:
+    """The paper's X-ray results table for one object: accuracies (%) at 0.1d, 0.05d, 0.02d and 1 mm, 2D
+    projection at 5 px, translation and angle error mean and std over detected frames, and frame counts."""
+    n = len(rows)
+    d = np.array([r["add_mm"] for r in rows], dtype=float)
+    px = np.array([r["proj_px"] for r in rows], dtype=float)
+    det = [r for r in rows if r["detected"]]
+    out = {"metric": "ADD-S" if symmetric else "ADD", "diameter_mm": diameter_mm, "frames": n,
+           "detected": len(det)}
+    for key, f in THRESHOLDS:
+        out[key] = 100.0 * float(np.mean(d < f * diameter_mm)) if n else 0.0
+    out["add_1mm"] = 100.0 * float(np.mean(d < 1.0)) if n else 0.0
+    out["proj_5px"] = 100.0 * float(np.mean(px < 5.0)) if n else 0.0
+    for key in ("trans_mm", "rot_deg", "add_mm"):
+        v = np.array([r[key] for r in det], dtype=float)
+        out[f"{key}_mean"] = float(v.mean()) if len(v) else float("nan")
+        out[f"{key}_std"] = float(v.std()) if len(v) else float("nan")
+    return out
+
+
+def fitness(summary: dict) -> float:
+    """What `best.pt` is chosen by: ADD(-S) at 0.1d, ties broken by the mean distance relative to d."""
+    mean = summary.get("add_mm_mean", float("nan"))
+    tie = 0.0 if not np.isfinite(mean) else min(mean / summary["diameter_mm"], 1.0)
+    return summary["add_0.1d"] - 1e-3 * tie

@@ -1,0 +1,143 @@
+"""The DESIGN §8 dataset: writer and reader round trip against the simulator's truth; bad datasets fail loudly."""
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from calibration.errors import ConfigError
+from labeling.dataset import (LABEL_COLUMNS, DatasetWriter, format_label, frame_from_rows, parse_label_file,
+                              project_keypoints, read_dataset)
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
+from simdata import SimGeometry, make_sim_dataset  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = SimGeometry(image_size=(240, 186), fov_mm=(300, 400), depth_mm=(600, 800))
+
+
+@pytest.fixture(scope="module")
+def sim_ds(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "cube"
+    make_sim_dataset(out, [ROOT / "fixtures/objects/cube.yaml", ROOT / "fixtures/objects/screw.yaml"], 10, SMALL,
+                     seed=3, test_frames=2)
+    return out
+
+
+def test_round_trip_equals_truth(sim_ds, cube, screw):
+    ds = read_dataset(sim_ds)
+    assert [o.name for o in ds.objects] == ["cube", "screw"]
+    assert ds.objects[1].symmetric and ds.objects[1].symmetry_axis == (0.0, 0.0, 1.0)
+    assert not ds.objects[0].symmetric
+    assert sorted(len(v) for v in ds.splits.values()) == [2, 3, 7]
+    # the keypoints read back from the exported mesh are the instrument's own
+    np.testing.assert_allclose(ds.objects[0].keypoints_mm, cube.keypoints, atol=1e-4)
+    np.testing.assert_allclose(ds.objects[1].keypoints_mm, screw.keypoints, atol=1e-4)
+    bop = json.loads((sim_ds / "bop/scene/000000/scene_gt.json").read_text())
+    ids = json.loads((sim_ds / "bop/frame_ids.json").read_text())
+    for fr in ds.splits["train"] + ds.splits["val"] + ds.splits["test"]:
+        o = fr.objects[0]
+        im_id = next(k for k, v in ids.items() if v == fr.frame)
+        gt = bop[im_id][0]
+        np.testing.assert_allclose(o.T_src_from_obj[:3, 3], gt["cam_t_m2c"], atol=1e-6)
+        np.testing.assert_allclose(o.T_src_from_obj[:3, :3].ravel(), gt["cam_R_m2c"], atol=1e-8)
+        kp = project_keypoints(fr.K, o.T_src_from_obj, ds.objects[o.class_id].keypoints_mm)
+        np.testing.assert_allclose(o.keypoints_px, kp, atol=1e-3)
+        mask = cv2.imread(str(fr.mask_path), cv2.IMREAD_UNCHANGED)
+        img = cv2.imread(str(fr.image_path), cv2.IMREAD_UNCHANGED)
+        assert img.dtype == np.uint8 and img.shape == mask.shape == (186, 240)
+        # the centroid projects inside the silhouette, and the silhouette is darker than the air around it
+        cx, cy = np.round(kp[0]).astype(int)
+        assert mask[cy, cx] == 1
+        assert img[mask > 0].mean() < img[mask == 0].mean()
+    info = json.loads((sim_ds / "bop/models/models_info.json").read_text())
+    assert info["2"]["symmetries_continuous"][0]["axis"] == [0.0, 0.0, 1.0]
+    assert info["1"]["diameter"] == pytest.approx(30 * np.sqrt(3), rel=1e-6)
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(0, 4))
+def test_label_line_round_trip(seed, cls):
+    rng = np.random.default_rng(seed)
+    K = np.array([[rng.uniform(1000, 6000), 0, rng.uniform(300, 600)], [0, rng.uniform(1000, 6000),
+                 rng.uniform(200, 500)], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = [rng.uniform(-30, 30), rng.uniform(-30, 30), rng.uniform(400, 1000)]
+    kp3 = rng.uniform(-20, 20, (9, 3))
+    line = format_label(cls, K, T, kp3, (960, 742), (300.0, 230.0))
+    vals = np.array([float(v) for v in line.split()])
+    assert len(vals) == LABEL_COLUMNS
+    fr = frame_from_rows("f", Path("f.png"), vals[None], None)
+    np.testing.assert_allclose(fr.K, K, rtol=1e-9)
+    np.testing.assert_allclose(fr.objects[0].T_src_from_obj, T, atol=1e-6)
+    np.testing.assert_allclose(fr.objects[0].keypoints_px, project_keypoints(K, T, kp3), atol=1e-5)
+    assert fr.objects[0].class_id == cls
+
+
+def _label_with(tmp_path, edit):
+    K = np.array([[4000.0, 0, 480], [0, 4000.0, 371], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 700]
+    vals = format_label(0, K, T, np.random.default_rng(0).uniform(-15, 15, (9, 3)), (960, 742),
+                        (300.0, 230.0)).split()
+    vals = edit(vals)
+    p = tmp_path / "labels" / "x.txt"
+    p.parent.mkdir(exist_ok=True)
+    p.write_text(" ".join(vals) + "\n")
+    return p
+
+
+@pytest.mark.parametrize("edit, field, words", [
+    (lambda v: v[:21], "line 1", "21 numbers"),
+    (lambda v: ["3"] + v[1:], "line 1 class", "0..0"),
+    (lambda v: v[:1] + [str(float(x) * 960) for x in v[1:19]] + v[19:], "line 1 keypoints", "pixels"),
+    (lambda v: v[:32] + [str(float(x) * 1000) for x in v[32:]], "line 1 tvec", "millimetres"),
+    (lambda v: v[:27] + ["1024", "742"] + v[29:], "line 1 image_w image_h", "1024x742"),
+    (lambda v: v[:5] + ["nan"] + v[6:], "line 1", "NaN"),
+])
+def test_bad_label_lines_name_the_field(tmp_path, edit, field, words):
+    p = _label_with(tmp_path, edit)
+    with pytest.raises(ConfigError) as exc:
+        parse_label_file(p, 1, (960, 742))
+    assert exc.value.field == field and words in str(exc.value) and str(p) in str(exc.value)
+
+
+def test_bad_dataset_yaml(tmp_path, sim_ds):
+    import shutil
+
+    d = tmp_path / "ds"
+    shutil.copytree(sim_ds, d)
+    meta = yaml.safe_load((d / "dataset.yaml").read_text())
+    (d / "dataset.yaml").write_text(yaml.safe_dump({**meta, "mesh_unit": "mm"}))
+    with pytest.raises(ConfigError, match="diameter_mm"):
+        read_dataset(d)
+    (d / "dataset.yaml").write_text(yaml.safe_dump({**meta, "channels": 2}))
+    with pytest.raises(ConfigError, match="channels"):
+        read_dataset(d)
+    (d / "dataset.yaml").write_text(yaml.safe_dump(meta))
+    victim = (d / "train.txt").read_text().split()[0]
+    (d / victim.replace("images", "labels").replace(".png", ".txt")).unlink()
+    with pytest.raises(ConfigError, match="missing for image"):
+        read_dataset(d)
+
+
+def test_interrupted_export_leaves_nothing(tmp_path, cube):
+    out = tmp_path / "ds"
+    with pytest.raises(RuntimeError):
+        with DatasetWriter(out, [cube]) as w:
+            T = np.eye(4)
+            T[:3, 3] = [0, 0, 700]
+            w.add("a", np.zeros((10, 12), np.uint16), np.diag([1000.0, 1000.0, 1.0]), (0.3, 0.3), [(0, T)])
+            raise RuntimeError("killed")
+    assert not out.exists() and not (tmp_path / "ds.partial").exists()
+    with pytest.raises(ConfigError, match="exists"):
+        (tmp_path / "ds").mkdir()
+        DatasetWriter(out, [cube])

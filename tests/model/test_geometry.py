@@ -1,0 +1,107 @@
+"""Letterbox and every geometric augmentation keep keypoints equal to the projection of the rigid box under the
+transformed K; PnP recovers the pose under such a K."""
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from labeling.dataset import FrameLabel, ObjectLabel, project_keypoints
+from model.data import DEFAULT_AUG, prepare, random_affine
+from model.geometry import letterbox_matrix, solve_pnp
+
+
+def _pose(rng, z=(500, 900)):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    T[:3, 3] = [rng.uniform(-20, 20), rng.uniform(-20, 20), rng.uniform(*z)]
+    return T
+
+
+def _K(rng, w, h):
+    f = rng.uniform(2000, 5000)
+    return np.array([[f * rng.uniform(0.98, 1.02), 0, (w - 1) / 2 + rng.uniform(-20, 20)],
+                     [0, f, (h - 1) / 2 + rng.uniform(-20, 20)], [0, 0, 1.0]])
+
+
+def _frame(tmp_path, cube, rng, w=320, h=248):
+    K = _K(rng, w, h)
+    T = _pose(rng)
+    img = rng.uniform(0, 1, (h, w)).astype(np.float32)
+    path = tmp_path / "f.png"
+    cv2.imwrite(str(path), (img * 255).astype(np.uint8))
+    kp = project_keypoints(K, T, cube.keypoints)
+    return FrameLabel("f", path, (w, h), K, (1.0, 1.0), (ObjectLabel(0, T, kp),)), img
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("kind", ["letterbox", "rotate", "scale", "shear", "translate", "all"])
+def test_transformed_keypoints_are_the_projection_under_transformed_K(tmp_path, cube, seed, kind):
+    rng = np.random.default_rng(seed)
+    fr, img = _frame(tmp_path, cube, rng)
+    off = {"degrees": 0.0, "translate": 0.0, "scale": 0.0, "shear": 0.0}
+    on = {"rotate": {"degrees": 180.0}, "scale": {"scale": 0.3}, "shear": {"shear": 2.0},
+          "translate": {"translate": 0.3}, "all": {"degrees": 180.0, "scale": 0.3, "shear": 2.0, "translate": 0.3},
+          "letterbox": {}}[kind]
+    aug = None if kind == "letterbox" else {**DEFAULT_AUG, **off, **on, "background": 0.0, "occlusion": 0.0}
+    s = prepare(fr, 1, (256, 256), aug, np.random.default_rng(seed + 100), image=img)
+    T = fr.objects[0].T_src_from_obj
+    expected = project_keypoints(s.K, T, cube.keypoints)
+    if len(s.keypoints):
+        np.testing.assert_allclose(s.keypoints[0], expected, atol=1e-6)
+    np.testing.assert_allclose(s.K[2], [0, 0, 1], atol=1e-12)
+    # and PnP through the transformed K gives back the pose
+    T_hat = solve_pnp(cube.keypoints, expected, s.K)
+    np.testing.assert_allclose(T_hat[:3, 3], T[:3, 3], atol=1e-3)
+    np.testing.assert_allclose(T_hat[:3, :3], T[:3, :3], atol=1e-6)
+
+
+def test_letterbox_maps_image_edges_to_the_padded_edges():
+    A, (nw, nh) = letterbox_matrix((960, 742), (640, 640))
+    r = 640 / 960
+    assert (nw, nh) == (640, round(742 * r))
+    # the outer pixel edges (-0.5 and w - 0.5) land on the target's edges, padding split evenly
+    edge = A @ np.array([-0.5, -0.5, 1.0])
+    np.testing.assert_allclose(edge[:2], [-0.5, -0.5 + (640 - nh) / 2], atol=1e-9)
+    far = A @ np.array([959.5, 741.5, 1.0])
+    np.testing.assert_allclose(far[:2], [639.5, -0.5 + (640 - nh) / 2 + 742 * r], atol=1e-9)
+
+
+def test_warped_image_moves_with_its_keypoints(tmp_path):
+    """A bright dot drawn at a keypoint is found, after an augmentation warp, at the transformed keypoint."""
+    rng = np.random.default_rng(3)
+    img = np.zeros((200, 300), np.float32)
+    cv2.circle(img, (120, 90), 4, 1.0, -1)
+    A = random_affine((300, 200), {**DEFAULT_AUG, "translate": 0.1, "scale": 0.2}, rng)
+    out = cv2.warpAffine(img, A[:2], (300, 200))
+    ys, xs = np.nonzero(out > 0.5)
+    dot = A[:2, :2] @ [120, 90] + A[:2, 2]
+    np.testing.assert_allclose([xs.mean(), ys.mean()], dot, atol=0.6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-180, 180), st.floats(0.6, 1.4), st.floats(-3, 3), st.floats(-3, 3), st.integers(0, 2**31))
+def test_pnp_under_any_rotated_sheared_K(deg, scale, shx, shy, seed):
+    rng = np.random.default_rng(seed)
+    K = _K(rng, 960, 742)
+    a = np.deg2rad(deg)
+    A = np.array([[scale * np.cos(a), -scale * np.sin(a), 10], [scale * np.sin(a), scale * np.cos(a), -5],
+                  [0, 0, 1]]) @ np.array([[1, np.tan(np.deg2rad(shx)), 0], [np.tan(np.deg2rad(shy)), 1, 0],
+                                          [0, 0, 1]])
+    K2 = A @ K
+    pts = rng.uniform(-15, 15, (9, 3))
+    T = _pose(rng)
+    uv = project_keypoints(K2, T, pts)
+    T_hat = solve_pnp(pts, uv, K2)
+    np.testing.assert_allclose(T_hat[:3, 3], T[:3, 3], atol=1e-3)
+
+
+def test_pnp_through_a_mirrored_image():
+    rng = np.random.default_rng(5)
+    K = np.diag([-1000.0, 1000.0, 1.0]) @ _K(rng, 960, 742)
+    pts = rng.uniform(-15, 15, (9, 3))
+    T = _pose(rng)
+    T_hat = solve_pnp(pts, project_keypoints(K, T, pts), K)
+    np.testing.assert_allclose(T_hat, T, atol=1e-4)

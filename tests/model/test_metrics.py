@@ -1,0 +1,82 @@
+"""Metrics against analytic cases."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from model.metrics import add, add_s, frame_errors, proj_2d, rotation_error_deg, summarise
+
+
+def _T(R=np.eye(3), t=(0, 0, 700.0)):
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return T
+
+
+def test_add_of_a_pure_offset_is_its_length(cube):
+    pts = cube.vertices
+    assert add(pts, _T(), _T(t=(3, 4, 700))) == pytest.approx(5.0)
+    assert add_s(pts, _T(), _T(t=(3, 4, 700))) <= 5.0
+
+
+def test_add_of_a_rotation_about_the_centre_is_the_mean_chord():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3)) * 10
+    theta = np.deg2rad(10)
+    R = Rotation.from_rotvec([0, 0, theta]).as_matrix()
+    # a point at radius r about z moves 2 r sin(theta / 2)
+    r = np.linalg.norm(pts[:, :2], axis=1)
+    assert add(pts, _T(), _T(R)) == pytest.approx(np.mean(2 * r * np.sin(theta / 2)), rel=1e-9)
+    assert rotation_error_deg(np.eye(3), R) == pytest.approx(10.0)
+
+
+def test_symmetric_object_rotated_about_its_axis_has_add_s_zero():
+    # a 40-fold symmetric set of rings about z: rotating by a multiple of 9 degrees maps it onto itself
+    n = 40
+    phi = np.arange(n) * 2 * np.pi / n
+    rings = [np.c_[r * np.cos(phi), r * np.sin(phi), np.full(n, z)] for r, z in ((3.0, -15), (2.0, 0), (3.4, 15))]
+    pts = np.vstack(rings)
+    R = Rotation.from_rotvec([0, 0, 2 * np.pi / n * 7]).as_matrix()
+    T_gt, T_pred = _T(), _T(R)
+    assert add_s(pts, T_gt, T_pred) == pytest.approx(0.0, abs=1e-9)
+    assert add(pts, T_gt, T_pred) > 1.0
+    # the continuous-symmetry angle error ignores the spin about the axis, the plain one does not
+    e = frame_errors(pts, np.eye(3), T_gt, T_pred, True, (0, 0, 1))
+    assert e["rot_deg"] == pytest.approx(0.0, abs=1e-6) and e["add_mm"] == pytest.approx(0.0, abs=1e-9)
+    assert frame_errors(pts, np.eye(3), T_gt, T_pred, False)["rot_deg"] == pytest.approx(63.0)
+
+
+def test_screw_spun_about_its_axis_is_near_zero_under_add_s(screw):
+    pts = screw.vertices
+    R = Rotation.from_rotvec([0, 0, np.deg2rad(37)]).as_matrix()
+    assert add_s(pts, _T(), _T(R)) < 0.1 * add(pts, _T(), _T(R))
+
+
+def test_add_s_is_a_true_nearest_neighbour():
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(300, 3))
+    T_pred = _T(Rotation.random(random_state=rng).as_matrix(), (0.2, 0, 700))
+    gt = pts + [0, 0, 700]
+    pred = pts @ T_pred[:3, :3].T + T_pred[:3, 3]
+    brute = np.sqrt(((gt[:, None] - pred[None]) ** 2).sum(-1)).min(1).mean()
+    assert add_s(pts, _T(), T_pred) == pytest.approx(brute, rel=1e-12)
+
+
+def test_proj_2d_of_a_lateral_shift():
+    K = np.array([[1000.0, 0, 480], [0, 1000.0, 371], [0, 0, 1]])
+    pts = np.zeros((5, 3))
+    # 1 mm lateral at 500 mm depth under f = 1000 px is 2 px
+    assert proj_2d(pts, K, _T(t=(0, 0, 500)), _T(t=(1, 0, 500))) == pytest.approx(2.0)
+
+
+def test_summary_thresholds_and_misses():
+    rows = [{"detected": True, "add_mm": a, "proj_px": 1.0, "trans_mm": a, "rot_deg": 0.5} for a in (0.5, 1.2, 2.0)]
+    rows.append(frame_errors(np.zeros((1, 3)), np.eye(3), _T(), None, False))
+    s = summarise(rows, 30.0, False)
+    assert s["frames"] == 4 and s["detected"] == 3
+    assert s["add_0.1d"] == 75.0  # 3 mm: the three detected frames; the miss fails
+    assert s["add_0.05d"] == 50.0  # 1.5 mm
+    assert s["add_1mm"] == 25.0
+    assert s["add_0.02d"] == 25.0  # 0.6 mm
+    assert s["trans_mm_mean"] == pytest.approx(np.mean([0.5, 1.2, 2.0]))
