@@ -24,6 +24,7 @@ if str(ROOT) not in sys.path:
 from calibration.frames import Pose, make_transform  # noqa: E402
 from calibration.instrument import load_instrument  # noqa: E402
 from calibration.xray import XrayProjection  # noqa: E402
+from hardware.sim.dicom import build_xa_dataset, representable  # noqa: E402
 from hardware.sim.knobs import load_knobs  # noqa: E402
 from hardware.sim.phantom import spine_phantom  # noqa: E402
 from hardware.sim.xray import Body, expose, line_integral_tiles  # noqa: E402
@@ -53,7 +54,9 @@ def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[
     w, h = geo.image_size
     kp = instrument.keypoints
     for _ in range(1000):
-        xray = XrayProjection.from_fov(rng.uniform(*geo.sid_mm), rng.uniform(*geo.fov_mm), geo.image_size)
+        # Rounded as the DICOM header holds it, so that header K, label K and rendering agree to the bit.
+        xray = representable(XrayProjection.from_fov(rng.uniform(*geo.sid_mm), rng.uniform(*geo.fov_mm),
+                                                     geo.image_size))
         z = rng.uniform(*geo.depth_mm)
         K = xray.K
         u, v = rng.uniform(geo.margin * w, (1 - geo.margin) * w), rng.uniform(geo.margin * h, (1 - geo.margin) * h)
@@ -96,15 +99,19 @@ def _phantom_pose(geo: SimGeometry, rng: np.random.Generator) -> np.ndarray:
 
 def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, geo: SimGeometry = SimGeometry(),
                      seed: int = 0, knobs_path: str | Path = ROOT / "fixtures" / "sim" / "default.yaml",
-                     val_fraction: float = 0.3, test_frames: int = 0, progress=None) -> Path:
+                     val_fraction: float = 0.3, test_frames: int = 0, dicom: bool = False, progress=None) -> Path:
     """Write a dataset of ``frames`` single-object frames (class cycles through ``objects``) to ``out``.
 
-    ``test_frames`` more frames go to a ``test`` split drawn with the phantom behind the object.
+    ``test_frames`` more frames go to a ``test`` split drawn with the phantom behind the object; ``dicom`` also
+    writes each frame as DICOM XA (``dicom/``), whose header geometry gives the same K as the label.
     """
     instruments = [load_instrument(p) for p in objects]
     knobs = load_knobs(knobs_path)
     rng = np.random.default_rng(seed)
     writer = DatasetWriter(out, instruments, channels=1)
+    from pydicom.uid import generate_uid
+
+    study, series = generate_uid(), generate_uid()
     with writer:
         names, test = [], []
         for i in range(frames + test_frames):
@@ -114,7 +121,13 @@ def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, ge
             phantom = _phantom_pose(geo, rng) if (is_test or rng.random() < geo.phantom_fraction) else None
             pixels, mask = render_frame(instruments, [(c, T)], xray, knobs, rng, phantom)
             name = f"sim-{i:05d}"
-            writer.add(name, pixels, xray.K, xray.pixel_spacing_mm, [(c, T)], mask)
+            ds = None
+            if dicom:
+                reported = {"rx": 0.0, "ry": 0.0, "rz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 0.0,
+                            "fov": xray.fov_diagonal_mm}
+                ds = build_xa_dataset(pixels, xray, reported, source_isocenter_mm=float(np.mean(geo.sid_mm)) * 0.7,
+                                      study_uid=study, series_uid=series, instance_number=i + 1)
+            writer.add(name, pixels, xray.K, xray.pixel_spacing_mm, [(c, T)], mask, dicom=ds)
             (test if is_test else names).append(name)
             if progress:
                 progress(i + 1, frames + test_frames)
@@ -157,6 +170,7 @@ def main(argv=None) -> int:
     ap.add_argument("--depth", type=float, nargs=2, default=[600.0, 800.0], metavar=("MIN", "MAX"))
     ap.add_argument("--phantom-fraction", type=float, default=0.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--dicom", action="store_true", help="also write the frames as DICOM XA (dicom/)")
     a = ap.parse_args(argv)
     geo = SimGeometry(image_size=tuple(a.size), fov_mm=tuple(a.fov), depth_mm=tuple(a.depth),
                       phantom_fraction=a.phantom_fraction)
@@ -164,7 +178,8 @@ def main(argv=None) -> int:
     def show(i, n):
         print(f"\rrendering {i}/{n}", end="", file=sys.stderr, flush=True)
 
-    out = make_sim_dataset(a.out, a.object, a.frames, geo, a.seed, test_frames=a.test_frames, progress=show)
+    out = make_sim_dataset(a.out, a.object, a.frames, geo, a.seed, test_frames=a.test_frames, dicom=a.dicom,
+                           progress=show)
     print(f"\n{out}/dataset.yaml", file=sys.stderr)
     return 0
 

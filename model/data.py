@@ -188,14 +188,17 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
 
 
 class PoseDataset(torch.utils.data.Dataset):
-    """Frames of one split as tensors; ``augment`` turns on the paper's pipeline (``aug`` overrides its ranges)."""
+    """Frames of one split as tensors; ``augment`` turns on the paper's pipeline (``aug`` overrides its ranges).
+
+    Inputs are ``img`` x ``img`` (training), or ``size`` (w, h) for the rectangular inputs of evaluation.
+    """
 
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
-                 cache: bool = False):
+                 cache: bool = False, size: tuple[int, int] | None = None):
         self.frames = frames
         self.channels = channels
-        self.size = (img, img)
+        self.size = size or (img, img)
         self.aug = {**DEFAULT_AUG, **(aug or {})} if augment else None
         self.backgrounds = backgrounds
         self.seed = seed

@@ -11,7 +11,7 @@ import torch
 from labeling.dataset import Dataset, FrameLabel
 from model.data import PoseDataset, collate
 from model.geometry import solve_pnp
-from model.infer import select
+from model.infer import rect_size, select
 from model.metrics import frame_errors, summarise
 from model.network import decode_all
 
@@ -34,11 +34,9 @@ def evaluate(model: torch.nn.Module, ds: Dataset, frames: list[FrameLabel], img:
     model.eval()
     det = model.module.detect if hasattr(model, "module") else model.detect
     anchors = det.anchors.detach().cpu()
-    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img), batch_size=batch,
-                                         shuffle=False, num_workers=0, collate_fn=collate)
     rows: list[dict] = []
     done = 0
-    for imgs, _, Ks, idx in loader:
+    for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
         raw = model(imgs.to(device))
         kp, conf, cls = (t.numpy() for t in decode_all([r.float().cpu() for r in raw], anchors))
         for b, i in enumerate(idx.tolist()):
@@ -61,6 +59,18 @@ def evaluate(model: torch.nn.Module, ds: Dataset, frames: list[FrameLabel], img:
         if mine:
             summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric)
     return rows, summary
+
+
+def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):
+    """Batches of frames with one image size each, at the rectangular input size inference uses."""
+    by_size: dict[tuple[int, int], list[int]] = {}
+    for i, fr in enumerate(frames):
+        by_size.setdefault(tuple(fr.image_size), []).append(i)
+    for size, idx in by_size.items():
+        sub = PoseDataset([frames[i] for i in idx], channels, img, size=rect_size(size, img))
+        for imgs, t, Ks, j in torch.utils.data.DataLoader(sub, batch_size=batch, shuffle=False, num_workers=0,
+                                                         collate_fn=collate):
+            yield imgs, t, Ks, torch.tensor([idx[k] for k in j.tolist()])
 
 
 def overall_fitness(summary: dict) -> float:

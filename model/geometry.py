@@ -13,17 +13,18 @@ import numpy as np
 
 
 def letterbox_matrix(size: tuple[int, int], target: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
-    """Scale ``size`` (w, h) to fit ``target`` (w, h) keeping the aspect ratio, centred with padding.
+    """Scale ``size`` (w, h) to fit ``target`` (w, h) keeping the aspect ratio, padded at the right and bottom.
 
-    Returns the affine map A (3, 3) in pixels (OpenCV pixel centres at integers) and the scaled size (w, h).
+    The image is anchored at the top-left, so a square training input and the rectangular inference input
+    (:func:`model.infer.rect_size`) put every pixel at the same place relative to the grid cells. Returns the affine
+    map A (3, 3) in pixels (OpenCV pixel centres at integers) and the scaled size (w, h).
     """
     w, h = size
     tw, th = target
     r = min(tw / w, th / h)
     nw, nh = int(round(w * r)), int(round(h * r))
-    dx, dy = (tw - nw) / 2, (th - nh) / 2
-    # Pixel centres: the image's edge -0.5 maps to the new edge -0.5 + d, so x' = r (x + 0.5) - 0.5 + d.
-    A = np.array([[r, 0, r * 0.5 - 0.5 + dx], [0, r, r * 0.5 - 0.5 + dy], [0, 0, 1.0]])
+    # Pixel centres: the image's edge -0.5 maps to the new edge -0.5, so x' = r (x + 0.5) - 0.5.
+    A = np.array([[r, 0, r * 0.5 - 0.5], [0, r, r * 0.5 - 0.5], [0, 0, 1.0]])
     return A, (nw, nh)
 
 

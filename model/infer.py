@@ -9,6 +9,7 @@ Checkpoints are plain dicts of tensors and primitives, so ``torch.load(path, wei
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,10 +72,10 @@ def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
     return (int(np.ceil(w * r / 32) * 32), int(np.ceil(h * r / 32) * 32))
 
 
-def preprocess(image: np.ndarray, img: int, square: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Letterbox a (h, w[, 3]) float32 image; returns ((C, H, W) float32, the affine A (3, 3) applied)."""
+def preprocess(image: np.ndarray, img: int) -> tuple[np.ndarray, np.ndarray]:
+    """Letterbox a (h, w[, 3]) float32 image to :func:`rect_size`; returns ((C, H, W) float32, the affine A (3, 3))."""
     h, w = image.shape[:2]
-    target = (img, img) if square else rect_size((w, h), img)
+    target = rect_size((w, h), img)
     A, _ = letterbox_matrix((w, h), target)
     fill = float(np.median(image[:8])) if image.ndim == 2 else (0.0, 0.0, 0.0)
     out = warp(image, A, target, border=fill)
@@ -142,11 +143,10 @@ class PoseEstimator:
         kp, conf, cls = decode_all(raw, self.anchors)
         return kp.numpy(), conf.numpy(), cls.numpy()
 
-    def predict(self, image: np.ndarray, K: np.ndarray, conf_thres: float = 0.0, square: bool = False
-                ) -> list[Detection]:
+    def predict(self, image: np.ndarray, K: np.ndarray, conf_thres: float = 0.0) -> list[Detection]:
         """Poses in one image: ``image`` (h, w) or (h, w, 3) float32 in [0, 1]; ``K`` (3, 3) of that image."""
         t0 = time.perf_counter()
-        x, A = preprocess(image, self.img, square)
+        x, A = preprocess(image, self.img)
         t1 = time.perf_counter()
         raw = self.raw(x[None])
         t2 = time.perf_counter()
@@ -173,7 +173,11 @@ def export_onnx(ckpt: dict, out: str | Path, size: tuple[int, int] | None = None
     x = torch.zeros(1, int(ckpt["net"]["channels"]), h, w)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
-    torch.onnx.export(model, (x,), str(tmp), input_names=["images"], output_names=["p3", "p4", "p5"],
-                      dynamic_axes={"images": {2: "height", 3: "width"}}, opset_version=17, dynamo=False)
+    # The TorchScript exporter: the torch.export-based one needs onnxscript, and this graph (convolutions, pools,
+    # views) is what the older path handles best. Its deprecation warning is expected.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        torch.onnx.export(model, (x,), str(tmp), input_names=["images"], output_names=["p3", "p4", "p5"],
+                          dynamic_axes={"images": {2: "height", 3: "width"}}, opset_version=17, dynamo=False)
     tmp.replace(out)
     return out

@@ -202,12 +202,12 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
     dataset = PoseDataset(train_frames, ds.channels, opts.img, opts.augment, opts.aug, backgrounds, opts.seed,
                           cache=opts.cache)
     per_rank = max(opts.batch // world, 1)
+    shuffle = torch.Generator()
     sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank, seed=opts.seed) \
         if world > 1 else None
     loader = torch.utils.data.DataLoader(dataset, batch_size=per_rank, shuffle=sampler is None, sampler=sampler,
                                          num_workers=opts.workers, collate_fn=collate, drop_last=False,
-                                         persistent_workers=False,
-                                         generator=torch.Generator().manual_seed(opts.seed))
+                                         persistent_workers=False, generator=shuffle)
     train_model = model
     if world > 1:
         train_model = nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if amp else None)
@@ -232,6 +232,8 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
         dataset.epoch = epoch
         if sampler is not None:
             sampler.set_epoch(epoch)
+        # The order of an epoch depends on (seed, epoch) only, so a resumed run repeats an uninterrupted one.
+        shuffle.manual_seed(opts.seed * 1_000_003 + epoch)
         mloss = torch.zeros(3)
         t_epoch, seen = time.perf_counter(), 0
         for i, (imgs, targets, _, _) in enumerate(loader):

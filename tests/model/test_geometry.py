@@ -58,15 +58,16 @@ def test_transformed_keypoints_are_the_projection_under_transformed_K(tmp_path, 
     np.testing.assert_allclose(T_hat[:3, :3], T[:3, :3], atol=1e-6)
 
 
-def test_letterbox_maps_image_edges_to_the_padded_edges():
+def test_letterbox_maps_image_edges_to_the_input_edges():
     A, (nw, nh) = letterbox_matrix((960, 742), (640, 640))
     r = 640 / 960
     assert (nw, nh) == (640, round(742 * r))
-    # the outer pixel edges (-0.5 and w - 0.5) land on the target's edges, padding split evenly
-    edge = A @ np.array([-0.5, -0.5, 1.0])
-    np.testing.assert_allclose(edge[:2], [-0.5, -0.5 + (640 - nh) / 2], atol=1e-9)
-    far = A @ np.array([959.5, 741.5, 1.0])
-    np.testing.assert_allclose(far[:2], [639.5, -0.5 + (640 - nh) / 2 + 742 * r], atol=1e-9)
+    # the outer pixel edges (-0.5 and w - 0.5) land on the input's top-left edge and r * size beyond it
+    np.testing.assert_allclose((A @ [-0.5, -0.5, 1.0])[:2], [-0.5, -0.5], atol=1e-12)
+    np.testing.assert_allclose((A @ [959.5, 741.5, 1.0])[:2], [639.5, -0.5 + 742 * r], atol=1e-9)
+    # square (training) and rectangular (inference) inputs place every pixel identically
+    B, _ = letterbox_matrix((960, 742), (640, 512))
+    np.testing.assert_array_equal(A, B)
 
 
 def test_warped_image_moves_with_its_keypoints(tmp_path):

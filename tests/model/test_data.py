@@ -1,0 +1,92 @@
+"""Image reading and the photometric / compositing augmentations."""
+
+import cv2
+import numpy as np
+import pydicom
+import pytest
+
+from calibration.errors import ConfigError
+from labeling.dataset import read_dataset
+from model.data import DEFAULT_AUG, PoseDataset, occlude, photometric, read_image, replace_background
+
+
+def test_png_8_and_16_bit_and_dicom_read_to_the_same_scale(tiny_data, tmp_path):
+    ds = read_dataset(tiny_data)
+    fr = ds.split("train")[0]
+    dcm = tiny_data / "dicom" / f"{fr.frame}.dcm"
+    stored = pydicom.dcmread(dcm).pixel_array
+    from_dicom = read_image(dcm, 1)
+    np.testing.assert_allclose(from_dicom, stored / 4095.0, atol=1e-7)
+    from_png8 = read_image(fr.image_path, 1)
+    assert np.abs(from_png8 - from_dicom).max() <= 0.5 / 255 + 1e-6  # the 8-bit rendering's rounding only
+    p16 = tmp_path / "x16.png"
+    cv2.imwrite(str(p16), (from_dicom * 65535).round().astype(np.uint16))
+    np.testing.assert_allclose(read_image(p16, 1), from_dicom, atol=1e-5)
+    rgb = read_image(p16, 3)
+    assert rgb.shape == from_dicom.shape + (3,)
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"nope")
+    with pytest.raises(ConfigError, match="cannot be read"):
+        read_image(bad, 1)
+
+
+def test_xray_background_replacement_keeps_the_objects_attenuation():
+    img = np.full((60, 80), 0.8, np.float32)
+    mask = np.zeros((60, 80), np.uint8)
+    mask[20:40, 30:50] = 1
+    img[mask > 0] = 0.5  # 0.3 of attenuation over air
+    bg = np.tile(np.linspace(0.4, 0.9, 80, dtype=np.float32), (60, 1))
+    out = replace_background(img, mask, bg, xray=True)
+    np.testing.assert_allclose(out[mask > 0], bg[mask > 0] - 0.3, atol=1e-6)
+    far = np.ones_like(mask, bool)
+    far[10:50, 20:60] = False
+    np.testing.assert_allclose(out[far], bg[far], atol=1e-6)
+    rgb = replace_background(np.dstack([img] * 3), mask, np.dstack([bg] * 3), xray=False)
+    np.testing.assert_allclose(rgb[mask > 0], 0.5)
+
+
+def test_xray_occlusion_reduces_attenuation_only():
+    rng = np.random.default_rng(0)
+    img = np.full((100, 100), 0.9, np.float32)
+    img[30:70, 30:70] = 0.4
+    kp = np.array([[[50, 50]] + [[30, 30], [30, 70], [70, 30], [70, 70]] * 2], float)
+    out = occlude(img, kp, xray=True, rng=rng)
+    changed = out != img
+    assert changed.any()
+    # never darker (more attenuating) than before, never brighter than the air
+    assert np.all(out >= img - 1e-6) and out.max() <= 0.9 + 1e-6
+
+
+def test_photometric_stays_in_range_and_changes_the_image():
+    rng = np.random.default_rng(1)
+    img = rng.uniform(0, 1, (50, 50)).astype(np.float32)
+    out = photometric(img, DEFAULT_AUG, rng)
+    assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
+    assert np.abs(out - img).mean() > 1e-3
+
+
+def test_augmented_samples_are_deterministic_per_seed_and_epoch(tiny_data):
+    ds = read_dataset(tiny_data)
+    a = PoseDataset(ds.split("train"), 1, 64, augment=True, seed=5)
+    b = PoseDataset(ds.split("train"), 1, 64, augment=True, seed=5)
+    x1, t1, K1, _ = a[0]
+    x2, t2, K2, _ = b[0]
+    assert torch_equal(x1, x2) and torch_equal(t1, t2) and torch_equal(K1, K2)
+    b.epoch = 1
+    assert not torch_equal(b[0][0], x1)
+    assert 0 <= float(x1.min()) and float(x1.max()) <= 1
+
+
+def torch_equal(a, b):
+    return a.shape == b.shape and bool((a == b).all())
+
+
+def test_image_size_that_contradicts_its_label_fails(tiny_data, tmp_path):
+    import shutil
+
+    d = tmp_path / "ds"
+    shutil.copytree(tiny_data, d)
+    victim = (d / "train.txt").read_text().split()[0]
+    cv2.imwrite(str(d / victim), np.zeros((50, 50), np.uint8))
+    with pytest.raises(ConfigError, match="image_w image_h"):
+        read_dataset(d)

@@ -1,0 +1,176 @@
+"""Training end to end: overfitting a tiny simulated dataset proves loss, decode, filtering and PnP together;
+resume repeats an uninterrupted run; DDP runs on CPU with gloo; the commands behave."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from typer.testing import CliRunner
+
+from labeling.dataset import read_dataset
+from model.cli import eval_app, predict_app, train_app
+from model.infer import load_checkpoint
+from model.metrics import add
+from model.train import TrainOptions, train
+
+ROOT = Path(__file__).resolve().parents[2]
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def overfit_run(overfit_data, tmp_path_factory):
+    project = tmp_path_factory.mktemp("runs")
+    opts = TrainOptions(data=str(overfit_data / "dataset.yaml"), cfg="n", img=160, epochs=350, batch=4, workers=0,
+                        augment=False, cache=True, project=str(project), name="overfit",
+                        hyp={"lr0": 3e-3, "lrf": 0.05, "warmup_epochs": 5, "bn_freeze": 0.25})
+    return train(opts).run_dir
+
+
+def test_overfit_reaches_add_100_percent(overfit_run, overfit_data, tmp_path):
+    out = tmp_path / "eval"
+    r = runner.invoke(eval_app, ["--weights", str(overfit_run / "best.pt"), "--data", str(overfit_data),
+                                 "--split", "train", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    s = json.loads((out / "metrics.json").read_text())["summary"]["cube"]
+    assert s["frames"] == 8 and s["detected"] == 8
+    assert s["add_0.1d"] == 100.0, s
+    assert s["add_mm_mean"] < 1.5
+    assert "ADD 0.1d" in r.output and "3D transl. err." in r.output
+    rows = list(csv.DictReader(open(out / "frames.csv")))
+    assert len(rows) == 8 and all(float(x["add_mm"]) < 3.0 for x in rows)
+    assert (out / "errors.png").stat().st_size > 0
+
+
+def test_run_folder_and_weights_only_checkpoints(overfit_run):
+    for name in ("best.pt", "last.pt"):
+        ck = torch.load(overfit_run / name, map_location="cpu", weights_only=True)
+        assert ck["net"]["variant"] == "n" and ck["img"] == 160 and ck["objects"][0]["name"] == "cube"
+    assert "train" in torch.load(overfit_run / "last.pt", weights_only=True)
+    rows = list(csv.DictReader(open(overfit_run / "results.csv")))
+    assert [int(r["epoch"]) for r in rows] == list(range(350))
+    assert float(rows[-1]["loss_kp"]) < 0.2 * float(rows[0]["loss_kp"])
+    opts = yaml.safe_load((overfit_run / "opts.yaml").read_text())
+    assert opts["hyp"]["beta"] == 0.2 and len(opts["net"]["anchors"]) == 3
+    assert (overfit_run / "results.png").stat().st_size > 0
+
+
+def test_predict_dicom_folder_against_truth_and_onnx(overfit_run, overfit_data, tmp_path):
+    weights = str(overfit_run / "best.pt")
+    out = tmp_path / "pred"
+    r = runner.invoke(predict_app, [str(overfit_data / "dicom"), "--weights", weights, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    ds = read_dataset(overfit_data)
+    pts = ds.objects[0].points_mm
+    truth = {fr.frame: fr.objects[0].T_src_from_obj for fr in ds.split("train")}
+    poses = {}
+    for frame, T_gt in truth.items():
+        rec = json.loads((out / f"{frame}.json").read_text())
+        det = rec["detections"][0]
+        T = np.array(det["T_src_from_obj"])
+        poses[frame] = T
+        assert add(pts, T_gt, T) < 3.0, frame  # K came from the DICOM header
+        assert (out / f"{frame}.png").is_file()
+    out2 = tmp_path / "pred-onnx"
+    r = runner.invoke(predict_app, [str(overfit_data / "dicom"), "--weights", weights, "--out", str(out2),
+                                    "--export", "onnx", "--engine", "onnxruntime"])
+    assert r.exit_code == 0, r.output
+    assert (out2 / "model.onnx").stat().st_size > 100_000
+    for frame, T in poses.items():
+        T2 = np.array(json.loads((out2 / f"{frame}.json").read_text())["detections"][0]["T_src_from_obj"])
+        assert np.abs(T2[:3, 3] - T[:3, 3]).max() < 0.05
+
+
+def _small_opts(data, project, **kw):
+    return TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=96, epochs=4, batch=2, workers=0,
+                        project=str(project), save_period_s=0.0, **kw)
+
+
+def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
+    a = train(_small_opts(tiny_data, tmp_path, name="a")).run_dir
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_epoch_1(row):
+        if row["epoch"] == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        train(_small_opts(tiny_data, tmp_path, name="b"), on_epoch=stop_after_epoch_1)
+    b = tmp_path / "b"
+    assert load_checkpoint(b / "last.pt")["epoch"] == 1
+    train(TrainOptions(data="unused"), resume=b)
+    rows = list(csv.DictReader(open(b / "results.csv")))
+    assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
+    wa, wb = load_checkpoint(a / "last.pt")["train"]["model"], load_checkpoint(b / "last.pt")["train"]["model"]
+    for k in wa:
+        torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=1e-6, msg=k)
+
+
+def test_ddp_two_processes_gloo(tiny_data, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(sys.executable).with_name("train-pose")), "--data", str(tiny_data / "dataset.yaml"),
+           "--cfg", "n", "--img", "64", "--epochs", "2", "--batch", "4", "--workers", "0",
+           "--project", str(tmp_path), "--name", "ddp"]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    run = tmp_path / "ddp"
+    opts = yaml.safe_load((run / "opts.yaml").read_text())
+    assert opts["world_size"] == 2
+    assert len(list(csv.DictReader(open(run / "results.csv")))) == 2
+    ck = torch.load(run / "last.pt", weights_only=True)
+    assert ck["epoch"] == 1 and not any(k.startswith("module.") for k in ck["model"])
+
+
+def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path):
+    sys.path.insert(0, str(ROOT / "bench"))
+    from simdata import render_backgrounds
+
+    from tests.model.conftest import TINY_GEO
+
+    bg = render_backgrounds(tmp_path / "bg", 3, TINY_GEO)
+    r = runner.invoke(train_app, ["--data", str(tiny_data / "dataset.yaml"), "--cfg", "n", "--img", "64",
+                                  "--epochs", "1", "--batch", "2", "--workers", "0", "--backgrounds", str(bg),
+                                  "--project", str(tmp_path), "--name", "aug"])
+    assert r.exit_code == 0, r.output
+    assert "kp " in r.output and "obj " in r.output and "cls " in r.output
+    assert (tmp_path / "aug" / "best.pt").is_file()
+
+
+@pytest.mark.parametrize("app, args, words", [
+    (train_app, ["--data", "{data}", "--cfg", "q"], "--cfg"),
+    (train_app, ["--data", "{data}", "--img", "100"], "multiple of 32"),
+    (train_app, ["--data", "/nonexistent/dataset.yaml"], "not found"),
+    (eval_app, ["--weights", "{junk}", "--data", "{data}"], "not a loadable checkpoint"),
+    (eval_app, ["--weights", "{junk}", "--data", "{data}", "--split", "dev"], "allowed: train, val, test"),
+    (predict_app, ["{png}", "--weights", "{junk}"], "not a loadable checkpoint"),
+])
+def test_bad_input_exits_2_with_one_line(tiny_data, tmp_path, app, args, words):
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    png = next((tiny_data / "images").iterdir())
+    args = [a.format(data=tiny_data / "dataset.yaml", junk=junk, png=png) for a in args]
+    r = runner.invoke(app, args + ["--project", str(tmp_path)] if app is train_app else args)
+    assert r.exit_code == 2, r.output
+    assert words in r.output
+    assert not (tmp_path / "exp").exists()
+
+
+def test_predict_image_needs_its_K(overfit_run, tiny_data, tmp_path):
+    png = next((tiny_data / "images").iterdir())
+    r = runner.invoke(predict_app, [str(png), "--weights", str(overfit_run / "best.pt"), "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "--k FILE" in r.output
+    k = tmp_path / "k.yaml"
+    k.write_text("K: [[1000, 0, 48], [0, 1000, 40], [0, 0, 1]]\n")
+    r = runner.invoke(predict_app, [str(png), "--weights", str(overfit_run / "best.pt"), "--out", str(tmp_path),
+                                    "--k", str(k)])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / f"{png.stem}.json").read_text())["K"][0][0] == 1000
