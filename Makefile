@@ -24,11 +24,20 @@ demo: bootstrap
 	$(VENV)/bin/acquire plan fixtures/plans/smoke.yaml
 	$(VENV)/bin/acquire run --plan fixtures/plans/smoke.yaml --out demo-output/session
 	@echo "demo-output/session: frames.jsonl (journal), xray/*.dcm (DICOM XA), optical/*.png, truth/ (simulator's ground truth)"
+	rm -rf demo-output/model
+	$(PY) bench/simdata.py --object fixtures/objects/cube.yaml --frames 40 --size 320 248 --fov 150 250 --dicom --out demo-output/model/data
+	$(VENV)/bin/train-pose --data demo-output/model/data/dataset.yaml --cfg n --img 256 --epochs 3 --batch 8 --workers 0 --project demo-output/model/runs --name demo
+	$(VENV)/bin/eval-pose --weights demo-output/model/runs/demo/best.pt --data demo-output/model/data --split val --out demo-output/model/eval
+	$(VENV)/bin/predict-pose demo-output/model/data/dicom --weights demo-output/model/runs/demo/best.pt --out demo-output/model/predict
+	@echo "demo-output/model: data/ (DESIGN §8 dataset from the simulator's truth), runs/demo/ (checkpoints, results.csv), eval/ (metrics), predict/ (pose JSON, overlays)"
+	@echo "three epochs on 40 frames only show the pipeline: see bench/RESULTS.md for what training reaches"
 
 bench: bootstrap
 	$(PY) bench/render.py
 	$(PY) bench/protocol.py
 	$(PY) bench/acquire.py
+	$(PY) bench/infer.py
+	$(PY) bench/train.py
 
 clean:
 	rm -rf demo-output .pytest_cache

@@ -141,3 +141,36 @@ def test_interrupted_export_leaves_nothing(tmp_path, cube):
     with pytest.raises(ConfigError, match="exists"):
         (tmp_path / "ds").mkdir()
         DatasetWriter(out, [cube])
+
+
+def test_linemod_style_folder_reads_with_poses_from_its_keypoints(sim_ds, tmp_path):
+    """A YOLOv5-6D LINEMOD folder: JPEGImages/, 21-number labels, a .data file with one K and the mesh in metres."""
+    ds = read_dataset(sim_ds)
+    frames = [f for f in ds.splits["train"] if f.objects[0].class_id == 0][:3]
+    K = frames[0].K
+    root = tmp_path / "LINEMOD" / "cube"
+    (root / "JPEGImages").mkdir(parents=True)
+    (root / "labels").mkdir()
+    names = []
+    for fr in frames:
+        img = cv2.imread(str(fr.image_path))
+        cv2.imwrite(str(root / "JPEGImages" / f"{fr.frame}.png"), img)
+        o = fr.objects[0]
+        # the same pose seen through the one K of the folder
+        kp = project_keypoints(K, o.T_src_from_obj, ds.objects[0].keypoints_mm) / [240, 186]
+        ext = kp.max(0) - kp.min(0)
+        (root / "labels" / f"{fr.frame}.txt").write_text(" ".join(f"{v:.12g}" for v in [0, *kp.ravel(), *ext]))
+        names.append(f"JPEGImages/{fr.frame}.png")
+    (root / "train.txt").write_text("\n".join(names) + "\n")
+    import shutil
+
+    shutil.copy(sim_ds / "models" / "cube.ply", root / "cube.ply")
+    (root / "cube.data").write_text(f"train = train.txt\nmesh = cube.ply\ndiam = 0.03\nfx = {K[0, 0]}\n"
+                                    f"fy = {K[1, 1]}\nu0 = {K[0, 2]}\nv0 = {K[1, 2]}\nwidth = 240\nheight = 186\n")
+    lm = read_dataset(root / "cube.data")
+    assert lm.channels == 3 and lm.objects[0].diameter_mm == pytest.approx(30.0)
+    for fr, got in zip(frames, lm.split("train")):
+        np.testing.assert_allclose(got.objects[0].T_src_from_obj, fr.objects[0].T_src_from_obj, atol=1e-4)
+    (root / "cube.data").write_text("train = train.txt\nmesh = cube.ply\n")
+    with pytest.raises(ConfigError, match="diam"):
+        read_dataset(root / "cube.data")

@@ -1,0 +1,157 @@
+"""Inference latency of YOLOv5-6D "s" on CPU, batch 1, 2 threads: eager fp32 against the fast paths, measured in
+the same run, and the end-to-end DICOM-to-pose latency split as the paper's inference table.
+
+Weights: a fresh model whose BatchNorm statistics are recalibrated on random inputs, so that activations have unit
+scale (a fresh init shrinks them towards zero, and denormal floats would distort the timing). Engines are checked to
+agree on the decoded keypoints before they are timed.
+
+    .venv/bin/python bench/infer.py [--repeats 20]
+
+Prints one JSON object on its last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from calibration.instrument import load_instrument  # noqa: E402
+from model.infer import FORMAT, PoseEstimator, export_onnx, rect_size  # noqa: E402
+from model.network import NetConfig, YoloPose, count_parameters  # noqa: E402
+
+ANCHORS = (((40, 40), (60, 50), (50, 70)), ((80, 80), (110, 90), (90, 120)), ((150, 150), (200, 180), (260, 260)))
+
+
+def calibrated_checkpoint(channels: int, img: int, seed: int = 0) -> dict:
+    torch.manual_seed(seed)
+    model = YoloPose(NetConfig("s", channels, 1, ANCHORS))
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.reset_running_stats()
+            m.momentum = None  # cumulative average over the calibration passes
+    model.train()
+    h, w = rect_size((img, int(img * 0.75)), img)[::-1]
+    with torch.no_grad():
+        for _ in range(3):
+            model(torch.rand(2, channels, h, w))
+    model.eval()
+    cube = load_instrument(ROOT / "fixtures/objects/cube.yaml")
+    return {"format": FORMAT, "net": model.cfg.to_dict(), "model": model.state_dict(), "img": img,
+            "objects": [{"name": "cube", "diameter_mm": 30.0, "keypoints_mm": cube.keypoints.tolist(),
+                         "symmetric": False, "symmetry_axis": None}],
+            "epoch": 0, "best_fitness": 0.0, "opts": {}, "hyp": {}}
+
+
+def median_ms(fn, repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times)
+
+
+def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) -> dict:
+    w, h = size
+    img = max(w, h)
+    ckpt = calibrated_checkpoint(channels, img)
+    in_w, in_h = rect_size((w, h), img)
+    onnx = export_onnx(ckpt, tmp / f"s_{w}.onnx", (in_w, in_h))
+    x = np.random.default_rng(0).uniform(0, 1, (1, channels, in_h, in_w)).astype(np.float32)
+    engines = {e: PoseEstimator(ckpt, e, onnx=onnx, threads=2) for e in ("torch", "fast", "onnxruntime")}
+    ref = engines["torch"].decode(engines["torch"].raw(x))[0]
+    agree = {}
+    for name, est in engines.items():
+        kp = est.decode(est.raw(x))[0]
+        agree[name] = float(np.abs(kp - ref).max())
+    ms = {name: median_ms(lambda est=est: est.raw(x), repeats) for name, est in engines.items()}
+    fast_name = min(("fast", "onnxruntime"), key=ms.get)
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc, torch.no_grad():
+        engines["torch"].model(torch.from_numpy(x))
+    gflop = fc.get_total_flops() / 1e9  # multiply-adds count as 2
+    return {"input": [in_w, in_h, channels], "params": count_parameters(engines["torch"].model), "ms": ms,
+            "gflop": gflop,
+            "fast_engine": fast_name, "max_kp_diff_px": agree, "ckpt": ckpt, "onnx": onnx}
+
+
+def end_to_end(ckpt: dict, onnx: Path, engine: str, repeats: int, tmp: Path) -> dict:
+    """DICOM file on disk to pose: read (pydicom, K from the header), preprocess, forward, filter, PnP."""
+    import pydicom
+
+    from calibration.xray import xray_from_dicom
+    from model.data import read_image
+    from simdata import SimGeometry, make_sim_dataset
+
+    ds_dir = make_sim_dataset(tmp / f"e2e-{engine}", [ROOT / "fixtures/objects/cube.yaml"], 1, SimGeometry(), seed=0,
+                              val_fraction=0, dicom=True)
+    path = next((ds_dir / "dicom").iterdir())
+    est = PoseEstimator(ckpt, engine, onnx=onnx, threads=2)
+    parts: dict[str, list[float]] = {k: [] for k in ("read", "preprocess", "forward", "filter", "pnp", "total")}
+    for k in range(repeats + 3):
+        t0 = time.perf_counter()
+        ds = pydicom.dcmread(path)
+        K = xray_from_dicom(ds, path).K
+        image = read_image(path, 1)
+        t1 = time.perf_counter()
+        est.predict(image, K)
+        t2 = time.perf_counter()
+        if k >= 3:
+            tm = est.timing
+            parts["read"].append((t1 - t0) * 1e3)
+            parts["preprocess"].append(tm.preprocess)
+            parts["forward"].append(tm.forward)
+            parts["filter"].append(tm.filter)
+            parts["pnp"].append(tm.pnp)
+            parts["total"].append((t2 - t0) * 1e3)
+    return {k: round(statistics.median(v), 2) for k, v in parts.items()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeats", type=int, default=20)
+    a = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    torch.set_flush_denormal(True)
+    out: dict = {"machine": f"{platform.machine()} {torch.get_num_threads()} threads, torch {torch.__version__}"}
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d)
+        r640 = bench_size(3, (640, 480), a.repeats, tmp)
+        r960 = bench_size(1, (960, 742), a.repeats, tmp)
+        for key, r in (("640", r640), ("960", r960)):
+            out[f"eager_ms_{key}"] = round(r["ms"]["torch"], 2)
+            out[f"fast_ms_{key}"] = round(r["ms"][r["fast_engine"]], 2)
+            out[f"speedup_{key}"] = round(r["ms"]["torch"] / r["ms"][r["fast_engine"]], 3)
+            out[f"fast_engine_{key}"] = r["fast_engine"]
+            out[f"fused_channels_last_ms_{key}"] = round(r["ms"]["fast"], 2)
+            out[f"onnxruntime_ms_{key}"] = round(r["ms"]["onnxruntime"], 2)
+            out[f"input_{key}"] = r["input"]
+            out[f"gflop_{key}"] = round(r["gflop"], 2)
+            out[f"eager_gflops_{key}"] = round(r["gflop"] / r["ms"]["torch"] * 1e3, 1)
+            out[f"fast_gflops_{key}"] = round(r["gflop"] / r["ms"][r["fast_engine"]] * 1e3, 1)
+            out[f"max_kp_diff_px_{key}"] = {k: round(v, 5) for k, v in r["max_kp_diff_px"].items()}
+        out["params_s"] = r960["params"]
+        out["e2e_dicom_960_ms"] = end_to_end(r960["ckpt"], r960["onnx"], r960["fast_engine"], a.repeats, tmp)
+        out["e2e_dicom_960_eager_ms"] = end_to_end(r960["ckpt"], r960["onnx"], "torch", max(a.repeats // 2, 5), tmp)
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

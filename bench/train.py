@@ -1,0 +1,123 @@
+"""Training throughput on CPU, and a fixed-budget run on a simulated cube dataset reporting ADD 0.1d on its
+validation split.
+
+    .venv/bin/python bench/train.py                     # throughput only (about a minute)
+    .venv/bin/python bench/train.py --budget-min 30     # plus the fixed-budget run (variant n, reduced size)
+
+The budget run renders a cube dataset at the C-arm geometry of the paper (960x742, SID 900-1200 mm, FOV 250-400 mm,
+cube 600-800 mm from the source), measures images/s at the run's settings, sets the epoch count that fills the
+budget, trains with the paper's augmentation (backgrounds rendered by the simulator), and evaluates best.pt.
+Prints one JSON object on its last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from labeling.dataset import read_dataset  # noqa: E402
+from model.data import PoseDataset, collate  # noqa: E402
+from model.evaluate import evaluate  # noqa: E402
+from model.infer import build_model, load_checkpoint  # noqa: E402
+from model.loss import PoseLoss, dataset_anchors  # noqa: E402
+from model.network import NetConfig, YoloPose  # noqa: E402
+from model.train import HYP, TrainOptions, train  # noqa: E402
+from simdata import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
+
+
+def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6, augment: bool = True) -> float:
+    """Steady-state training images/s (data loading in the main process, as --workers 0)."""
+    ds = read_dataset(data)
+    frames = ds.split("train")
+    ext = [(o.keypoints_px.max(0) - o.keypoints_px.min(0)) * img / max(f.image_size) for f in frames
+           for o in f.objects]
+    model = YoloPose(NetConfig(variant, ds.channels, len(ds.objects), dataset_anchors(np.array(ext))))
+    loss_fn = PoseLoss(model, HYP)
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img, augment=augment), batch_size=batch,
+                                         shuffle=True, num_workers=0, collate_fn=collate, drop_last=True)
+    it = iter(loader)
+    n, t0 = 0, None
+    for step in range(steps + 2):
+        try:
+            imgs, targets, _, _ = next(it)
+        except StopIteration:
+            it = iter(loader)
+            imgs, targets, _, _ = next(it)
+        if step == 2:  # the first steps allocate and warm caches
+            t0, n = time.perf_counter(), 0
+        loss, _ = loss_fn(model(imgs), targets)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        n += len(imgs)
+    return n / (time.perf_counter() - t0)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--budget-min", type=float, default=0.0, help="minutes of the fixed-budget run; 0 skips it")
+    ap.add_argument("--frames", type=int, default=600, help="frames of the budget run's dataset (70/30 split)")
+    ap.add_argument("--img", type=int, default=384, help="input size of the budget run")
+    ap.add_argument("--batch", type=int, default=16)
+    ap.add_argument("--out", type=Path, default=None, help="keep the dataset and run here")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    torch.set_flush_denormal(True)
+    out: dict = {"threads": torch.get_num_threads(), "torch": torch.__version__}
+    with tempfile.TemporaryDirectory() as d:
+        work = a.out or Path(d)
+        work.mkdir(parents=True, exist_ok=True)
+        t = time.perf_counter()
+        frames = a.frames if a.budget_min > 0 else 24
+        data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, SimGeometry(),
+                                seed=0)
+        out["render_s_per_frame"] = round((time.perf_counter() - t) / frames, 3)
+        for variant, img, batch in (("s", 640, 8), ("n", 640, 8), ("n", a.img, a.batch)):
+            out[f"train_imgs_per_s_{variant}_{img}"] = round(images_per_s(data / "dataset.yaml", variant, img,
+                                                                          batch), 2)
+        if a.budget_min > 0:
+            ips = out[f"train_imgs_per_s_n_{a.img}"]
+            n_train = len(read_dataset(data).split("train"))
+            # Validation takes a few seconds an epoch; leave it 10 % of the budget.
+            epochs = max(int(a.budget_min * 60 * 0.9 * ips / n_train), 1)
+            bg = render_backgrounds(work / "backgrounds", 40, SimGeometry(), seed=1)
+            opts = TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
+                                workers=0, project=str(work / "runs"), name="budget", backgrounds=str(bg),
+                                cache=True)
+            t = time.perf_counter()
+            last = {}
+
+            def on_epoch(row):
+                last.update(row)
+                print(f"epoch {row['epoch'] + 1}/{epochs}  kp {row['loss_kp']:.4f}  "
+                      f"ADD 0.1d {row['add_0.1d']:.1f} %  t {row['trans_mm_mean']:.2f} mm  "
+                      f"R {row['rot_deg_mean']:.2f} deg  {time.perf_counter() - t:.0f} s", file=sys.stderr,
+                      flush=True)
+
+            res = train(opts, on_epoch=on_epoch)
+            wall = time.perf_counter() - t
+            ds = read_dataset(data)
+            model = build_model(load_checkpoint(res.run_dir / "best.pt"))
+            _, summary = evaluate(model, ds, ds.split("val"), a.img)
+            s = summary["cube"]
+            out.update({"budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,
+                        "budget_val_frames": s["frames"], "budget_img": a.img,
+                        "budget_val": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()}})
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
