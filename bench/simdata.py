@@ -161,7 +161,9 @@ def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeomet
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--object", action="append", required=True, help="instrument YAML; repeat for several classes")
+    ap.add_argument("--object", action="append", help="instrument YAML; repeat for several classes")
+    ap.add_argument("--backgrounds", type=int, default=0, metavar="N",
+                    help="write N phantom-only backgrounds (for train-pose --backgrounds) into --out instead")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--test-frames", type=int, default=0, help="extra frames with the phantom, as the test split")
     ap.add_argument("--out", required=True)
@@ -174,6 +176,11 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     geo = SimGeometry(image_size=tuple(a.size), fov_mm=tuple(a.fov), depth_mm=tuple(a.depth),
                       phantom_fraction=a.phantom_fraction)
+    if a.backgrounds:
+        print(render_backgrounds(a.out, a.backgrounds, geo, a.seed), file=sys.stderr)
+        return 0
+    if not a.object:
+        ap.error("--object is required (or --backgrounds N)")
 
     def show(i, n):
         print(f"\rrendering {i}/{n}", end="", file=sys.stderr, flush=True)

@@ -61,17 +61,22 @@ def train_pose(
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn the augmentation pipeline off."),
     cache: bool = typer.Option(False, "--cache", help="Keep decoded images in memory."),
     seed: int = typer.Option(0, "--seed"),
+    hyp: Optional[Path] = typer.Option(None, "--hyp", help="YAML of hyper-parameter overrides (lr0, lrf, kp, obj, "
+                                                           "cls, alpha, beta, anchor_t, ...; aug: {degrees, scale, "
+                                                           "...}); the resolved set goes to opts.yaml."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue a run from its last.pt (or run folder)."),
 ):
     """Train YOLOv5-6D. Writes results.csv, results.png, opts.yaml, best.pt (by ADD(-S) 0.1d on val) and last.pt.
 
     Multi-GPU: torchrun --nproc_per_node N $(which train-pose) --device cuda ...
     """
-    from model.train import TrainOptions, train
+    from model.train import TrainOptions, load_hyp, train
 
+    hyp_over, aug_over = load_hyp(hyp) if hyp is not None else ({}, {})
     opts = TrainOptions(data=str(data), cfg=cfg, img=img, epochs=epochs, batch=batch, device=device, name=name,
                         project=str(project), workers=workers, seed=seed, augment=not no_augment,
-                        backgrounds=None if backgrounds is None else str(backgrounds), cache=cache)
+                        backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
+                        hyp=hyp_over, aug=aug_over)
     t0 = time.monotonic()
 
     def on_batch(i):

@@ -13,7 +13,7 @@ import math
 import os
 import time
 from copy import deepcopy
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +93,27 @@ class ModelEMA:
                 v.copy_(msd[k])
 
 
+def load_hyp(path: str | Path) -> tuple[dict, dict]:
+    """Hyper-parameter overrides from YAML: keys of :data:`HYP`, and an optional ``aug`` mapping with keys of
+    :data:`model.data.DEFAULT_AUG`. Returns (hyp, aug) overrides; unknown keys and non-numbers are errors."""
+    from calibration.config import read_yaml
+    from model.data import DEFAULT_AUG
+
+    raw = read_yaml(path)
+    aug = raw.pop("aug", {}) or {}
+    out = []
+    for where, given, allowed in (("", raw, HYP), ("aug.", aug, DEFAULT_AUG)):
+        if not isinstance(given, dict):
+            raise ConfigError(path, where.rstrip(".") or "hyp", "must be a mapping of names to numbers")
+        for k, v in given.items():
+            if k not in allowed:
+                raise ConfigError(path, f"{where}{k}", f"unknown; allowed: {', '.join(allowed)}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConfigError(path, f"{where}{k}", f"is {v!r}; must be a non-negative number")
+        out.append({k: float(v) for k, v in given.items()})
+    return out[0], out[1]
+
+
 def next_run_dir(project: Path, name: str, exist_ok: bool) -> Path:
     d = project / name
     if exist_ok or not d.exists():
@@ -141,6 +162,10 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
             raise ConfigError(rp, "weights", "holds no training state; resume from last.pt")
         opts = TrainOptions(**ckpt["opts"])
         run_dir = rp.parent
+        _truncate_results(run_dir / "results.csv", int(ckpt["epoch"]))
+    else:
+        # Absolute, so that --resume works from any working directory.
+        opts = replace(opts, data=str(Path(opts.data).resolve()), project=str(Path(opts.project).resolve()))
     if opts.cfg not in VARIANTS:
         raise ConfigError(None, "--cfg", f"is {opts.cfg!r}; allowed: {', '.join(VARIANTS)}")
     if opts.img % 32:
@@ -312,6 +337,21 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
 
         dist.destroy_process_group()
     return TrainResult(run_dir, best, summary)
+
+
+def _truncate_results(path: Path, last_epoch: int) -> None:
+    """Drop rows of epochs after the checkpoint: last.pt is written at most once a period, results.csv every epoch."""
+    if not path.exists():
+        return
+    with open(path, newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if int(r["epoch"]) <= last_epoch]
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    write_bytes_atomic(path, buf.getvalue().encode())
 
 
 def _cpu_state(model: nn.Module) -> dict:

@@ -106,6 +106,9 @@ def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
         train(_small_opts(tiny_data, tmp_path, name="b"), on_epoch=stop_after_epoch_1)
     b = tmp_path / "b"
     assert load_checkpoint(b / "last.pt")["epoch"] == 1
+    # as if the run had gone on past its last checkpoint before it was killed: those rows are dropped on resume
+    with open(b / "results.csv", "a") as fh:
+        fh.write("2" + ",0" * 14 + "\n")
     train(TrainOptions(data="unused"), resume=b)
     rows = list(csv.DictReader(open(b / "results.csv")))
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
@@ -149,6 +152,8 @@ def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path):
     (train_app, ["--data", "{data}", "--cfg", "q"], "--cfg"),
     (train_app, ["--data", "{data}", "--img", "100"], "multiple of 32"),
     (train_app, ["--data", "/nonexistent/dataset.yaml"], "not found"),
+    (train_app, ["--data", "{data}", "--hyp", "{hyp_bad_key}"], "allowed: lr0"),
+    (train_app, ["--data", "{data}", "--hyp", "{hyp_bad_value}"], "aug.degrees"),
     (eval_app, ["--weights", "{junk}", "--data", "{data}"], "not a loadable checkpoint"),
     (eval_app, ["--weights", "{junk}", "--data", "{data}", "--split", "dev"], "allowed: train, val, test"),
     (predict_app, ["{png}", "--weights", "{junk}"], "not a loadable checkpoint"),
@@ -157,7 +162,10 @@ def test_bad_input_exits_2_with_one_line(tiny_data, tmp_path, app, args, words):
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a checkpoint")
     png = next((tiny_data / "images").iterdir())
-    args = [a.format(data=tiny_data / "dataset.yaml", junk=junk, png=png) for a in args]
+    (tmp_path / "k.yaml").write_text("lr0: 0.01\nlearning_rate: 0.1\n")
+    (tmp_path / "v.yaml").write_text("alpha: 2\naug: {degrees: fast}\n")
+    args = [a.format(data=tiny_data / "dataset.yaml", junk=junk, png=png, hyp_bad_key=tmp_path / "k.yaml",
+                     hyp_bad_value=tmp_path / "v.yaml") for a in args]
     r = runner.invoke(app, args + ["--project", str(tmp_path)] if app is train_app else args)
     assert r.exit_code == 2, r.output
     assert words in r.output
