@@ -70,19 +70,24 @@ def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[
     raise ValueError("cannot place the object inside the image with these ranges; widen fov_mm or depth_mm")
 
 
-def render_frame(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection, knobs,
-                 rng: np.random.Generator, phantom: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Stored pixels (h, w) uint16 and the mask (h, w) uint8 (``k + 1`` on object ``k``, by path length > 0)."""
+def silhouette(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection) -> np.ndarray:
+    """The true mask (h, w) uint8: ``k + 1`` where a ray passes through object ``k`` (path length > 0)."""
     w, h = xray.image_size
-    bodies, mask = [], np.zeros((h, w), np.uint8)
+    mask = np.zeros((h, w), np.uint8)
     for k, (c, T) in enumerate(placed):
         pose = Pose(T, "src", "obj")
-        obj_bodies = [(pose, b) for b in _bodies(instruments[c])]
-        bodies += obj_bodies
-        for tile, _ in line_integral_tiles(obj_bodies, xray):
+        for tile, _ in line_integral_tiles([(pose, b) for b in _bodies(instruments[c])], xray):
             th, tw = tile.data.shape
             region = mask[tile.y0:tile.y0 + th, tile.x0:tile.x0 + tw]
             region[tile.data > 1e-6] = k + 1
+    return mask
+
+
+def render_frame(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection, knobs,
+                 rng: np.random.Generator, phantom: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Stored pixels (h, w) uint16 and the mask (h, w) uint8 (:func:`silhouette`)."""
+    bodies = [(Pose(T, "src", "obj"), b) for c, T in placed for b in _bodies(instruments[c])]
+    mask = silhouette(instruments, placed, xray)
     if phantom is not None:
         bodies += [(Pose(phantom, "src", "phantom"), b) for b in spine_phantom()]
     return expose(line_integral_tiles(bodies, xray), xray.image_size, knobs.xray, rng), mask
@@ -141,6 +146,38 @@ def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, ge
         return writer.finish(splits)
 
 
+def dataset_from_session(session: str | Path, out: str | Path, val_fraction: float = 0.3, seed: int = 0,
+                         progress=None) -> Path:
+    """A dataset labeled from a simulated session's truth: the DICOM frames as acquired, ``T_src_from_obj`` and K
+    from ``truth/``. It is the oracle a `label project` dataset of the same session is measured against."""
+    import json
+
+    import pydicom
+
+    from acquire.session import SessionReader
+    from calibration.xray import xray_from_dicom
+
+    reader = SessionReader.open(session)
+    ok = [r for r in reader.frames if r["status"] == "ok"]
+    if not ok or "truth" not in ok[0]["files"]:
+        raise ValueError(f"{session}: no ok frames with truth/ (only simulated sessions have truth)")
+    instrument = load_instrument(reader.plan["object"])
+    writer = DatasetWriter(out, [instrument], channels=1)
+    with writer:
+        for n, rec in enumerate(ok, 1):
+            truth = json.loads(reader.path(rec, "truth").read_text())
+            ds = pydicom.dcmread(reader.path(rec, "xray"))
+            xray = xray_from_dicom(ds, reader.path(rec, "xray"))
+            if not np.allclose(xray.K, truth["K_xray"], rtol=1e-9, atol=1e-9):
+                raise ValueError(f"{rec['frame']}: the DICOM header's K differs from the truth K")
+            placed = [(0, np.array(T)) for T in truth["T_src_from_obj"]]
+            writer.add(rec["frame"], ds.pixel_array, xray.K, xray.pixel_spacing_mm, placed,
+                       silhouette([instrument], placed, xray), dicom=ds)
+            if progress:
+                progress(n, len(ok))
+        return writer.finish(seed=seed, val_fraction=val_fraction)
+
+
 def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeometry(), seed: int = 0,
                        knobs_path: str | Path = ROOT / "fixtures" / "sim" / "default.yaml") -> Path:
     """``count`` 8-bit PNG X-ray backgrounds (the spine phantom, no instrument) for background replacement."""
@@ -162,6 +199,7 @@ def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeomet
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--object", action="append", help="instrument YAML; repeat for several classes")
+    ap.add_argument("--session", help="label a simulated session from its truth/ instead of drawing poses")
     ap.add_argument("--backgrounds", type=int, default=0, metavar="N",
                     help="write N phantom-only backgrounds (for train-pose --backgrounds) into --out instead")
     ap.add_argument("--frames", type=int, default=200)
@@ -174,16 +212,21 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dicom", action="store_true", help="also write the frames as DICOM XA (dicom/)")
     a = ap.parse_args(argv)
+
+    def show(i, n):
+        print(f"\r{i}/{n} frames", end="", file=sys.stderr, flush=True)
+
     geo = SimGeometry(image_size=tuple(a.size), fov_mm=tuple(a.fov), depth_mm=tuple(a.depth),
                       phantom_fraction=a.phantom_fraction)
     if a.backgrounds:
         print(render_backgrounds(a.out, a.backgrounds, geo, a.seed), file=sys.stderr)
         return 0
+    if a.session:
+        out = dataset_from_session(a.session, a.out, seed=a.seed, progress=lambda i, n: show(i, n))
+        print(f"\n{out}/dataset.yaml", file=sys.stderr)
+        return 0
     if not a.object:
-        ap.error("--object is required (or --backgrounds N)")
-
-    def show(i, n):
-        print(f"\rrendering {i}/{n}", end="", file=sys.stderr, flush=True)
+        ap.error("--object is required (or --session S, or --backgrounds N)")
 
     out = make_sim_dataset(a.out, a.object, a.frames, geo, a.seed, test_frames=a.test_frames, dicom=a.dicom,
                            progress=show)

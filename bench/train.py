@@ -102,7 +102,8 @@ def main(argv=None) -> int:
             def on_epoch(row):
                 last.update(row)
                 print(f"epoch {row['epoch'] + 1}/{epochs}  kp {row['loss_kp']:.4f}  "
-                      f"ADD 0.1d {row['add_0.1d']:.1f} %  t {row['trans_mm_mean']:.2f} mm  "
+                      f"ADD 0.1d {row['add_0.1d']:.1f} %  kp {row['kp_px_mean']:.2f} px  "
+                      f"centre {row['centre_px_mean']:.2f} px  t {row['trans_mm_mean']:.2f} mm  "
                       f"R {row['rot_deg_mean']:.2f} deg  {time.perf_counter() - t:.0f} s", file=sys.stderr,
                       flush=True)
 

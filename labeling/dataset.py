@@ -282,6 +282,8 @@ def deidentify(ds):
         if kw in out:
             setattr(out, kw, "")
     out.PatientIdentityRemoved = "YES"
+    # Type 1C once identity is removed (dciodvfy checks it); LO, at most 64 characters.
+    out.DeidentificationMethod = "xray6d: patient, staff, institution fields emptied"
     return out
 
 

@@ -104,6 +104,8 @@ def _print_table(summary: dict) -> None:
         typer.echo(f"  2D proj 5 px {s['proj_5px']:6.2f} %")
         typer.echo(f"  3D transl. err. {s['trans_mm_mean']:.2f} ± {s['trans_mm_std']:.2f} mm")
         typer.echo(f"  3D angle err.   {s['rot_deg_mean']:.2f} ± {s['rot_deg_std']:.2f} deg")
+        typer.echo(f"  2D keypoint err. {s['kp_px_mean']:.2f} ± {s['kp_px_std']:.2f} px "
+                   f"(centroid {s['centre_px_mean']:.2f} px)")
 
 
 @eval_app.command()
@@ -146,10 +148,11 @@ def eval_pose(
                                                   "summary": summary}, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["frame", "class", "confidence", "detected", "add_mm", "proj_px", "trans_mm", "rot_deg"])
+        w.writerow(["frame", "class", "confidence", "detected", "add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px",
+                    "centre_px"])
         for r in rows:
-            w.writerow([r["frame"], r["class"], f"{r['confidence']:.4f}", int(r["detected"]), f"{r['add_mm']:.4f}",
-                        f"{r['proj_px']:.4f}", f"{r['trans_mm']:.4f}", f"{r['rot_deg']:.4f}"])
+            w.writerow([r["frame"], r["class"], f"{r['confidence']:.4f}", int(r["detected"])]
+                       + [f"{r[k]:.4f}" for k in ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px")])
     _plot_errors(rows, summary, out / "errors.png")
     _print_table(summary)
     typer.echo(f"{out}: metrics.json, frames.csv, errors.png")

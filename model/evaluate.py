@@ -10,7 +10,7 @@ import torch
 
 from labeling.dataset import Dataset, FrameLabel
 from model.data import PoseDataset, collate
-from model.geometry import solve_pnp
+from model.geometry import solve_pnp, transform_points
 from model.infer import rect_size, select
 from model.metrics import frame_errors, summarise
 from model.network import decode_all
@@ -48,13 +48,21 @@ def evaluate(model: torch.nn.Module, ds: Dataset, frames: list[FrameLabel], img:
                 s, j = best.get(o.class_id, (0.0, None))
                 T = None if j is None else solve_pnp(info.keypoints_mm, kp[b, j].astype(np.float64), K)
                 err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetric, info.symmetry_axis)
+                if j is not None:
+                    # keypoints back in the source image: the input is A x with A = K_input K^-1
+                    A = K @ np.linalg.inv(fr.K)
+                    src_kp = transform_points(np.linalg.inv(A), kp[b, j].astype(np.float64))
+                    d = np.linalg.norm(src_kp - o.keypoints_px, axis=1)
+                    err.update(kp_px=float(d.mean()), centre_px=float(d[0]))
+                else:
+                    err.update(kp_px=float("inf"), centre_px=float("inf"))
                 rows.append({"frame": fr.frame, "class": info.name, "confidence": s, **err,
                              "T_gt": o.T_src_from_obj, "T_pred": T})
         done += len(idx)
         if progress:
             progress(done, len(frames))
     summary = {}
-    for k, info in enumerate(ds.objects):
+    for info in ds.objects:
         mine = [r for r in rows if r["class"] == info.name]
         if mine:
             summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric)

@@ -63,7 +63,8 @@ def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np
 
 def summarise(rows: list[dict], diameter_mm: float, symmetric: bool) -> dict:
     """The paper's X-ray results table for one object: accuracies (%) at 0.1d, 0.05d, 0.02d and 1 mm, 2D
-    projection at 5 px, translation and angle error mean and std over detected frames, and frame counts."""
+    projection at 5 px, translation and angle error mean and std over detected frames, and frame counts; with the
+    keypoint error in the source image (``kp_px``: mean over the 9, ``centre_px``: the centroid) when rows have it."""
     n = len(rows)
     d = np.array([r["add_mm"] for r in rows], dtype=float)
     px = np.array([r["proj_px"] for r in rows], dtype=float)
@@ -74,8 +75,8 @@ def summarise(rows: list[dict], diameter_mm: float, symmetric: bool) -> dict:
         out[key] = 100.0 * float(np.mean(d < f * diameter_mm)) if n else 0.0
     out["add_1mm"] = 100.0 * float(np.mean(d < 1.0)) if n else 0.0
     out["proj_5px"] = 100.0 * float(np.mean(px < 5.0)) if n else 0.0
-    for key in ("trans_mm", "rot_deg", "add_mm"):
-        v = np.array([r[key] for r in det], dtype=float)
+    for key in ("trans_mm", "rot_deg", "add_mm", "kp_px", "centre_px"):
+        v = np.array([r[key] for r in det if key in r], dtype=float)
         out[f"{key}_mean"] = float(v.mean()) if len(v) else float("nan")
         out[f"{key}_std"] = float(v.std()) if len(v) else float("nan")
     return out

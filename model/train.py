@@ -144,7 +144,8 @@ def save_checkpoint(path: Path, obj: dict) -> None:
 
 
 CSV_FIELDS = ["epoch", "lr", "loss_kp", "loss_obj", "loss_cls", "imgs_per_s", "add_0.1d", "add_0.05d", "add_0.02d",
-              "add_1mm", "proj_5px", "trans_mm_mean", "rot_deg_mean", "add_mm_mean", "fitness"]
+              "add_1mm", "proj_5px", "trans_mm_mean", "rot_deg_mean", "add_mm_mean", "kp_px_mean", "centre_px_mean",
+              "fitness"]
 
 
 def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path | None = None) -> TrainResult:
@@ -377,8 +378,8 @@ def plot_results(csv_path: Path, out: Path) -> None:
         return
     ep = [int(r["epoch"]) for r in rows]
     keys = ["loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d", "add_1mm",
-            "trans_mm_mean", "rot_deg_mean"]
-    fig, axes = plt.subplots(2, 5, figsize=(16, 6))
+            "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean"]
+    fig, axes = plt.subplots(2, 6, figsize=(19, 6))
     for ax, k in zip(axes.ravel(), keys):
         ax.plot(ep, [float(r[k]) for r in rows], marker=".")
         ax.set_title(k)

@@ -174,3 +174,34 @@ def test_linemod_style_folder_reads_with_poses_from_its_keypoints(sim_ds, tmp_pa
     (root / "cube.data").write_text("train = train.txt\nmesh = cube.ply\n")
     with pytest.raises(ConfigError, match="diam"):
         read_dataset(root / "cube.data")
+
+
+def test_session_labeled_from_truth_keeps_dicom_valid_and_anonymous(tmp_path):
+    """A simulated session exported with truth labels: the oracle `label project` will be measured against."""
+    import shutil
+    import subprocess
+
+    import pydicom
+
+    from simdata import dataset_from_session
+
+    session = tmp_path / "session"
+    p = subprocess.run([str(Path(sys.executable).with_name("acquire")), "run", "--plan",
+                        str(ROOT / "fixtures/plans/smoke.yaml"), "--out", str(session)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    out = dataset_from_session(session, tmp_path / "ds")
+    ds = read_dataset(out)
+    frames = ds.splits["train"] + ds.splits["val"]
+    assert len(frames) == 8
+    for fr in frames:
+        truth = json.loads((session / "truth" / f"{fr.frame}.json").read_text())
+        np.testing.assert_allclose(fr.K, truth["K_xray"], rtol=1e-9)
+        np.testing.assert_allclose(fr.objects[0].T_src_from_obj, truth["T_src_from_obj"][0], atol=1e-6)
+    dcm = out / "dicom" / f"{frames[0].frame}.dcm"
+    d = pydicom.dcmread(dcm)
+    assert d.PatientIdentityRemoved == "YES" and str(d.PatientName) == ""
+    if shutil.which("dciodvfy") is None:
+        pytest.fail("dciodvfy (Debian package dicom3tools) is required; .ci/run installs it")
+    r = subprocess.run(["dciodvfy", str(dcm)], capture_output=True, text=True)
+    errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("Error")]
+    assert not errors, errors
