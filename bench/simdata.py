@@ -43,6 +43,8 @@ class SimGeometry:
     depth_mm: tuple[float, float] = (600.0, 800.0)
     margin: float = 0.1
     phantom_fraction: float = 0.0
+    #: None: any orientation; else rotations within this angle (deg) of a fixed one (a one-side-up protocol)
+    max_rotation_deg: float | None = None
 
 
 def _bodies(instrument) -> list[Body]:
@@ -61,7 +63,14 @@ def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[
         K = xray.K
         u, v = rng.uniform(geo.margin * w, (1 - geo.margin) * w), rng.uniform(geo.margin * h, (1 - geo.margin) * h)
         t = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
-        T = make_transform(Rotation.random(random_state=rng).as_matrix(), t)
+        if geo.max_rotation_deg is None:
+            R = Rotation.random(random_state=rng)
+        else:
+            axis = rng.normal(size=3)
+            angle = np.deg2rad(geo.max_rotation_deg) * rng.uniform() ** (1 / 3)  # uniform in the ball of rotations
+            R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle) * Rotation.from_euler("xyz", [20, 30, 10],
+                                                                                                  degrees=True)
+        T = make_transform(R.as_matrix(), t)
         p = kp @ T[:3, :3].T + T[:3, 3]
         uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
         lo, hi = np.array([geo.margin * w, geo.margin * h]), np.array([(1 - geo.margin) * w, (1 - geo.margin) * h])

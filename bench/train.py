@@ -72,6 +72,9 @@ def main(argv=None) -> int:
     ap.add_argument("--img", type=int, default=384, help="input size of the budget run")
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--out", type=Path, default=None, help="keep the dataset and run here")
+    ap.add_argument("--max-rotation", type=float, default=None, metavar="DEG",
+                    help="orientations within DEG of one pose instead of any (a one-side-up protocol)")
+    ap.add_argument("--no-augment", action="store_true", help="train without the augmentation pipeline")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -81,8 +84,8 @@ def main(argv=None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
         frames = a.frames if a.budget_min > 0 else 24
-        data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, SimGeometry(),
-                                seed=0)
+        geo = SimGeometry(max_rotation_deg=a.max_rotation)
+        data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, geo, seed=0)
         out["render_s_per_frame"] = round((time.perf_counter() - t) / frames, 3)
         for variant, img, batch in (("s", 640, 8), ("n", 640, 8), ("n", a.img, a.batch)):
             out[f"train_imgs_per_s_{variant}_{img}"] = round(images_per_s(data / "dataset.yaml", variant, img,
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
             bg = render_backgrounds(work / "backgrounds", 40, SimGeometry(), seed=1)
             opts = TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
                                 workers=0, project=str(work / "runs"), name="budget", backgrounds=str(bg),
-                                cache=True)
+                                cache=True, augment=not a.no_augment)
             t = time.perf_counter()
             last = {}
 
@@ -113,7 +116,8 @@ def main(argv=None) -> int:
             model = build_model(load_checkpoint(res.run_dir / "best.pt"))
             _, summary = evaluate(model, ds, ds.split("val"), a.img)
             s = summary["cube"]
-            out.update({"budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,
+            out.update({"budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
+                        "budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,
                         "budget_val_frames": s["frames"], "budget_img": a.img,
                         "budget_val": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()}})
     print(json.dumps(out))

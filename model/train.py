@@ -41,6 +41,10 @@ HYP = {
     # the statistics inference will use. Off by default; tiny batches (an overfit check, fine-tuning on a few
     # frames) need it, as batch statistics of 4 images differ from the running ones by pixels of keypoint error.
     "bn_freeze": 0.0,
+    # Before each validation the EMA model's BatchNorm statistics are recomputed on this many un-augmented training
+    # images ("precise BN"): running averages lag weights that Adam moves quickly, and they average augmented
+    # images, which inference never sees; on the simulated cube that gap moved the best prediction by 230 px.
+    "bn_recal_images": 256,
 }
 
 
@@ -112,6 +116,30 @@ def load_hyp(path: str | Path) -> tuple[dict, dict]:
                 raise ConfigError(path, f"{where}{k}", f"is {v!r}; must be a non-negative number")
         out.append({k: float(v) for k, v in given.items()})
     return out[0], out[1]
+
+
+@torch.no_grad()
+def recalibrate_bn(model: nn.Module, frames, channels: int, img: int, images: int, batch: int,
+                   device: torch.device) -> None:
+    """Recompute every BatchNorm's running mean and variance of ``model`` as the plain average over ``images``
+    un-augmented frames (evenly spread over ``frames``), at the training input size."""
+    bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
+    if not bns or images <= 0 or not frames:
+        return
+    idx = np.linspace(0, len(frames) - 1, min(images, len(frames))).round().astype(int)
+    data = PoseDataset([frames[i] for i in np.unique(idx)], channels, img)
+    momenta = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average
+    was_training = model.training
+    model.train()
+    for imgs, *_ in torch.utils.data.DataLoader(data, batch_size=max(batch, 2), collate_fn=collate):
+        if len(imgs) > 1:  # a batch of one has no variance
+            model(imgs.to(device))
+    for m, mom in zip(bns, momenta):
+        m.momentum = mom
+    model.train(was_training)
 
 
 def next_run_dir(project: Path, name: str, exist_ok: bool) -> Path:
@@ -249,12 +277,19 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
     csv_path = run_dir / "results.csv"
     summary: dict = {}
     last_save = time.monotonic()
+    was_frozen = False
     for epoch in range(start_epoch, opts.epochs):
         train_model.train()
-        if epoch >= opts.epochs * (1 - hyp["bn_freeze"]):
+        frozen = epoch >= opts.epochs * (1 - hyp["bn_freeze"])
+        if frozen:
+            if epoch == start_epoch or not was_frozen:
+                # Freeze at precise statistics, so that the last epochs fit the weights to what inference uses.
+                recalibrate_bn(model, train_frames, ds.channels, opts.img, int(hyp["bn_recal_images"]), per_rank,
+                               device)
             for mod in model.modules():
                 if isinstance(mod, nn.BatchNorm2d):
                     mod.eval()
+        was_frozen = frozen
         dataset.epoch = epoch
         if sampler is not None:
             sampler.set_epoch(epoch)
@@ -296,6 +331,9 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
         if rank == 0:
             fit = float("nan")
             summary = {}
+            if not frozen:  # frozen statistics are the ones the weights now fit; the EMA converges to them
+                recalibrate_bn(ema.ema, train_frames, ds.channels, opts.img, int(hyp["bn_recal_images"]),
+                               per_rank, device)
             if val_frames:
                 _, summary = evaluate(ema.ema, ds, val_frames, opts.img, per_rank, device)
                 fit = overall_fitness(summary)
