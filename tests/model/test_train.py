@@ -182,3 +182,22 @@ def test_predict_image_needs_its_K(overfit_run, tiny_data, tmp_path):
                                     "--k", str(k)])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / f"{png.stem}.json").read_text())["K"][0][0] == 1000
+
+
+def test_precise_bn_statistics_are_the_population_statistics(tiny_data):
+    from model.data import PoseDataset, collate
+    from model.network import NetConfig, YoloPose
+    from model.train import recalibrate_bn
+
+    ds = read_dataset(tiny_data)
+    frames = ds.split("train")
+    model = YoloPose(NetConfig("n", 1, 1, (((20, 20),) * 3,) * 3)).eval()
+    recalibrate_bn(model, frames, 1, 64, 100, 2, torch.device("cpu"))
+    assert not model.training
+    x, *_ = collate([PoseDataset(frames, 1, 64)[i] for i in range(len(frames))])
+    with torch.no_grad():
+        y = model.stem.conv(x)
+    torch.testing.assert_close(model.stem.bn.running_mean, y.mean((0, 2, 3)), rtol=1e-4, atol=1e-5)
+    # the average of per-batch unbiased variances, over equal batches of 2
+    v = torch.stack([y[i:i + 2].var((0, 2, 3), unbiased=True) for i in range(0, len(y) - 1, 2)]).mean(0)
+    torch.testing.assert_close(model.stem.bn.running_var, v, rtol=1e-4, atol=1e-6)
