@@ -55,6 +55,15 @@ def calibrated_checkpoint(channels: int, img: int, seed: int = 0) -> dict:
             "epoch": 0, "best_fitness": 0.0, "opts": {}, "hyp": {}}
 
 
+def cpu_isa() -> str:
+    """The vector extensions that decide fp32 convolution speed (AVX2 / AVX-512 / AMX), from /proc/cpuinfo."""
+    try:
+        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
+    except (OSError, StopIteration):
+        return "unknown"
+    return " ".join(f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "amx_tile") if f in flags)
+
+
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     for _ in range(warmup):
         fn()
@@ -129,7 +138,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
-    out: dict = {"machine": f"{platform.machine()} {torch.get_num_threads()} threads, torch {torch.__version__}"}
+    out: dict = {"machine": f"{platform.machine()} {torch.get_num_threads()} threads, torch {torch.__version__}",
+                 "cpu_isa": cpu_isa()}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         r640 = bench_size(3, (640, 480), a.repeats, tmp)

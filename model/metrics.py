@@ -83,7 +83,9 @@ def summarise(rows: list[dict], diameter_mm: float, symmetric: bool) -> dict:
 
 
 def fitness(summary: dict) -> float:
-    """What `best.pt` is chosen by: ADD(-S) at 0.1d, ties broken by the mean distance relative to d."""
+    """What `best.pt` is chosen by: ADD(-S) at 0.1d; ties (all at 0 % early in training, say) broken by the mean
+    distance relative to d, through log1p so that it never saturates and never outweighs one frame of accuracy
+    (<= 1.5e-3 for any finite mean; one frame of 10 000 is 1e-2)."""
     mean = summary.get("add_mm_mean", float("nan"))
-    tie = 0.0 if not np.isfinite(mean) else min(mean / summary["diameter_mm"], 1.0)
-    return summary["add_0.1d"] - 1e-3 * tie
+    tie = 15.0 if not np.isfinite(mean) else min(float(np.log1p(mean / summary["diameter_mm"])), 15.0)
+    return summary["add_0.1d"] - 1e-4 * tie

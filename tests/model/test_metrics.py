@@ -80,3 +80,13 @@ def test_summary_thresholds_and_misses():
     assert s["add_1mm"] == 25.0
     assert s["add_0.02d"] == 25.0  # 0.6 mm
     assert s["trans_mm_mean"] == pytest.approx(np.mean([0.5, 1.2, 2.0]))
+
+
+def test_fitness_prefers_accuracy_then_smaller_distance():
+    from model.metrics import fitness
+
+    base = {"diameter_mm": 30.0, "add_0.1d": 0.0}
+    far, near = fitness({**base, "add_mm_mean": 900.0}), fitness({**base, "add_mm_mean": 100.0})
+    assert near > far  # no saturation at distances many times d
+    one_frame = fitness({**base, "add_0.1d": 0.01, "add_mm_mean": 1e9})
+    assert one_frame > fitness({**base, "add_mm_mean": 0.0})
