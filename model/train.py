@@ -244,8 +244,9 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
     start_epoch, best = 0, -1.0
     if ckpt is not None:
         optimizer.load_state_dict(ckpt["train"]["optimizer"])
-        ema.ema.load_state_dict(ckpt["model"])
-        ema.updates = int(ckpt["train"]["ema_updates"])
+        if ema is not None:
+            ema.ema.load_state_dict(ckpt["model"])
+            ema.updates = int(ckpt["train"]["ema_updates"])
         start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
 
     amp = device.type == "cuda"
@@ -277,19 +278,18 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
     csv_path = run_dir / "results.csv"
     summary: dict = {}
     last_save = time.monotonic()
-    was_frozen = False
     for epoch in range(start_epoch, opts.epochs):
         train_model.train()
-        frozen = epoch >= opts.epochs * (1 - hyp["bn_freeze"])
+        freeze_from = math.ceil(opts.epochs * (1 - hyp["bn_freeze"]))
+        frozen = epoch >= freeze_from
         if frozen:
-            if epoch == start_epoch or not was_frozen:
+            if epoch == freeze_from:
                 # Freeze at precise statistics, so that the last epochs fit the weights to what inference uses.
                 recalibrate_bn(model, train_frames, ds.channels, opts.img, int(hyp["bn_recal_images"]), per_rank,
                                device)
             for mod in model.modules():
                 if isinstance(mod, nn.BatchNorm2d):
                     mod.eval()
-        was_frozen = frozen
         dataset.epoch = epoch
         if sampler is not None:
             sampler.set_epoch(epoch)
