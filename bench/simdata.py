@@ -29,7 +29,7 @@ from hardware.sim.knobs import load_knobs  # noqa: E402
 from hardware.sim.phantom import spine_phantom  # noqa: E402
 from hardware.sim.xray import Body, expose, line_integral_tiles  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
-from labeling.dataset import DatasetWriter  # noqa: E402
+from labeling.dataset import DatasetWriter, project_keypoints  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -71,35 +71,43 @@ def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[
             R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle) * Rotation.from_euler("xyz", [20, 30, 10],
                                                                                                   degrees=True)
         T = make_transform(R.as_matrix(), t)
-        p = kp @ T[:3, :3].T + T[:3, 3]
-        uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
+        uv = project_keypoints(K, T, kp)
         lo, hi = np.array([geo.margin * w, geo.margin * h]), np.array([(1 - geo.margin) * w, (1 - geo.margin) * h])
         if np.all(uv >= lo) and np.all(uv <= hi):
             return xray, T
     raise ValueError("cannot place the object inside the image with these ranges; widen fov_mm or depth_mm")
 
 
-def silhouette(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection) -> np.ndarray:
-    """The true mask (h, w) uint8: ``k + 1`` where a ray passes through object ``k`` (path length > 0)."""
-    w, h = xray.image_size
+def _object_tiles(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection) -> list[list]:
+    """Path-length tiles per placed object, rasterised once for both the exposure and the mask."""
+    return [line_integral_tiles([(Pose(T, "src", "obj"), b) for b in _bodies(instruments[c])], xray)
+            for c, T in placed]
+
+
+def _mask(per_object: list[list], image_size: tuple[int, int]) -> np.ndarray:
+    w, h = image_size
     mask = np.zeros((h, w), np.uint8)
-    for k, (c, T) in enumerate(placed):
-        pose = Pose(T, "src", "obj")
-        for tile, _ in line_integral_tiles([(pose, b) for b in _bodies(instruments[c])], xray):
+    for k, tiles in enumerate(per_object):
+        for tile, _ in tiles:
             th, tw = tile.data.shape
             region = mask[tile.y0:tile.y0 + th, tile.x0:tile.x0 + tw]
             region[tile.data > 1e-6] = k + 1
     return mask
 
 
+def silhouette(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection) -> np.ndarray:
+    """The true mask (h, w) uint8: ``k + 1`` where a ray passes through object ``k`` (path length > 0)."""
+    return _mask(_object_tiles(instruments, placed, xray), xray.image_size)
+
+
 def render_frame(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection, knobs,
                  rng: np.random.Generator, phantom: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Stored pixels (h, w) uint16 and the mask (h, w) uint8 (:func:`silhouette`)."""
-    bodies = [(Pose(T, "src", "obj"), b) for c, T in placed for b in _bodies(instruments[c])]
-    mask = silhouette(instruments, placed, xray)
+    per_object = _object_tiles(instruments, placed, xray)
+    tiles = [t for obj in per_object for t in obj]
     if phantom is not None:
-        bodies += [(Pose(phantom, "src", "phantom"), b) for b in spine_phantom()]
-    return expose(line_integral_tiles(bodies, xray), xray.image_size, knobs.xray, rng), mask
+        tiles += line_integral_tiles([(Pose(phantom, "src", "phantom"), b) for b in spine_phantom()], xray)
+    return expose(tiles, xray.image_size, knobs.xray, rng), _mask(per_object, xray.image_size)
 
 
 def _phantom_pose(geo: SimGeometry, rng: np.random.Generator) -> np.ndarray:

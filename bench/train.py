@@ -19,7 +19,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,9 +29,9 @@ from labeling.dataset import read_dataset  # noqa: E402
 from model.data import PoseDataset, collate  # noqa: E402
 from model.evaluate import evaluate  # noqa: E402
 from model.infer import build_model, load_checkpoint  # noqa: E402
-from model.loss import PoseLoss, dataset_anchors  # noqa: E402
+from model.loss import PoseLoss  # noqa: E402
 from model.network import NetConfig, YoloPose  # noqa: E402
-from model.train import HYP, TrainOptions, train  # noqa: E402
+from model.train import HYP, TrainOptions, anchors_for, train  # noqa: E402
 from simdata import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
 
 
@@ -40,9 +39,7 @@ def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6,
     """Steady-state training images/s (data loading in the main process, as --workers 0)."""
     ds = read_dataset(data)
     frames = ds.split("train")
-    ext = [(o.keypoints_px.max(0) - o.keypoints_px.min(0)) * img / max(f.image_size) for f in frames
-           for o in f.objects]
-    model = YoloPose(NetConfig(variant, ds.channels, len(ds.objects), dataset_anchors(np.array(ext))))
+    model = YoloPose(NetConfig(variant, ds.channels, len(ds.objects), anchors_for(frames, img)))
     loss_fn = PoseLoss(model, HYP)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img, augment=augment), batch_size=batch,

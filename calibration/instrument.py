@@ -75,6 +75,14 @@ class InstrumentSpec(Strict):
         return self
 
 
+def box_keypoints(lo, hi) -> np.ndarray:
+    """(9, 3): the centre of the box ``lo``..``hi`` (3,), then its 8 corners with x slowest and z fastest."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    corners = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    return np.vstack([(lo + hi) / 2, corners])
+
+
 @dataclass(frozen=True)
 class Part:
     """One material region: a closed, outward-oriented mesh in the ``obj`` frame (mm)."""
@@ -109,14 +117,12 @@ class InstrumentModel:
     @property
     def corners(self) -> np.ndarray:
         """(8, 3) bounding-box corners in DESIGN §8 order."""
-        lo, hi = self.bbox_mm
-        return np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
-                         for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        return self.keypoints[1:]
 
     @property
     def keypoints(self) -> np.ndarray:
         """(9, 3): bounding-box centre, then the 8 corners, in ``obj`` (mm)."""
-        return np.vstack([self.bbox_mm.mean(axis=0), self.corners])
+        return box_keypoints(*self.bbox_mm)
 
     @property
     def vertices(self) -> np.ndarray:

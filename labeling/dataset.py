@@ -29,7 +29,8 @@ import yaml
 
 from calibration.atomic import write_bytes_atomic
 from calibration.errors import ConfigError
-from calibration.instrument import InstrumentModel
+from calibration.frames import transform_points
+from calibration.instrument import InstrumentModel, box_keypoints
 
 LABEL_COLUMNS = 35
 SPLITS = ("train", "val", "test")
@@ -89,8 +90,7 @@ class Dataset:
 def project_keypoints(K: np.ndarray, T_src_from_obj: np.ndarray, keypoints_mm: np.ndarray) -> np.ndarray:
     """Pinhole projection of (N, 3) points in ``obj`` (mm) to (N, 2) pixels under ``K`` (3, 3), which may be a
     general affine intrinsic matrix (last row 0 0 1) after rotation or shear augmentation."""
-    p = keypoints_mm @ T_src_from_obj[:3, :3].T + T_src_from_obj[:3, 3]
-    q = p @ np.asarray(K, dtype=np.float64).T
+    q = transform_points(T_src_from_obj, keypoints_mm) @ np.asarray(K, dtype=np.float64).T
     return q[:, :2] / q[:, 2:3]
 
 
@@ -127,8 +127,8 @@ def _outer_mesh(instrument: InstrumentModel):
     return trimesh.util.concatenate([p.mesh for p in instrument.parts if p.displaces is None])
 
 
-def _write_ply_m(path: Path, instrument: InstrumentModel) -> None:
-    mesh = _outer_mesh(instrument).copy()
+def _write_ply_m(path: Path, mesh_mm) -> None:
+    mesh = mesh_mm.copy()
     mesh.apply_scale(0.001)
     write_bytes_atomic(path, mesh.export(file_type="ply"))
 
@@ -206,11 +206,11 @@ class DatasetWriter:
         for name, frames in splits.items():
             text = "".join(f"images/{f}.png\n" for f in frames)
             write_bytes_atomic(self.stage / f"{name}.txt", text.encode())
-        meshes = []
-        for inst in self.instruments:
-            _write_ply_m(self.stage / "models" / f"{inst.name}.ply", inst)
+        meshes, outer = [], [_outer_mesh(inst) for inst in self.instruments]
+        for inst, mesh in zip(self.instruments, outer):
+            _write_ply_m(self.stage / "models" / f"{inst.name}.ply", mesh)
             meshes.append(f"models/{inst.name}.ply")
-        self._write_bop()
+        self._write_bop(outer)
         meta = {
             "names": [i.name for i in self.instruments],
             "nc": len(self.instruments),
@@ -227,7 +227,7 @@ class DatasetWriter:
         os.replace(self.stage, self.out)
         return self.out
 
-    def _write_bop(self) -> None:
+    def _write_bop(self, outer_meshes: list) -> None:
         bop = self.stage / "bop"
         scene = bop / "scene" / "000000"
         (scene / "gray").mkdir(parents=True)
@@ -252,8 +252,7 @@ class DatasetWriter:
             elif sym.kind == "discrete":
                 entry["symmetries_discrete"] = [np.asarray(t).ravel().tolist() for t in sym.transforms]
             info[str(k + 1)] = {key: float(v) if isinstance(v, (np.floating, float)) else v for key, v in entry.items()}
-            mesh = _outer_mesh(inst)
-            write_bytes_atomic(bop / "models" / f"obj_{k + 1:06d}.ply", mesh.export(file_type="ply"))
+            write_bytes_atomic(bop / "models" / f"obj_{k + 1:06d}.ply", outer_meshes[k].export(file_type="ply"))
         write_bytes_atomic(bop / "models" / "models_info.json", json.dumps(info, indent=1).encode())
 
     def abort(self) -> None:
@@ -362,14 +361,6 @@ def _load_mesh_points(root: Path, rel: str, unit: str, where: Path) -> np.ndarra
     return np.asarray(mesh.vertices, dtype=np.float64) * scale
 
 
-def bbox_keypoints(points_mm: np.ndarray) -> np.ndarray:
-    """(9, 3) keypoints of a point set: bbox centre and 8 corners in DESIGN §8 order."""
-    lo, hi = points_mm.min(axis=0), points_mm.max(axis=0)
-    corners = np.array([[(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
-                        for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-    return np.vstack([(lo + hi) / 2, corners])
-
-
 def read_dataset(path: str | Path, check_images: bool = True) -> Dataset:
     """Read and validate a dataset: ``dataset.yaml`` of DESIGN §8, or a LINEMOD-style ``*.data`` file.
 
@@ -417,7 +408,8 @@ def read_dataset(path: str | Path, check_images: bool = True) -> Dataset:
         axis = None if axes[k] is None else tuple(float(v) for v in axes[k])
         if axis is not None and (len(axis) != 3 or not np.linalg.norm(axis) > 0):
             _fail(path, f"symmetry_axis[{k}]", f"is {axes[k]}; a non-zero [x, y, z] in the obj frame, or null")
-        objects.append(ObjectInfo(names[k], d, pts, bbox_keypoints(pts), bool(sym[k]), axis))
+        kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
+        objects.append(ObjectInfo(names[k], d, pts, kp3, bool(sym[k]), axis))
     ds = Dataset(root, tuple(objects), channels)
     for split in SPLITS:
         if split not in meta:
@@ -438,6 +430,15 @@ def read_dataset(path: str | Path, check_images: bool = True) -> Dataset:
 
 
 def image_size_of(path: Path) -> tuple[int, int]:
+    """(w, h) of an image file: from the PNG header or the DICOM attributes, without decoding pixels (a dataset
+    load checks every image's size, and training decodes each one again anyway)."""
+    if path.suffix.lower() == ".png":
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+        # signature (8), IHDR length and type (8), then width and height as big-endian uint32
+        if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        _fail(path, "image", "cannot be read as an image (not a PNG file)")
     if path.suffix.lower() == ".dcm":
         import pydicom
 
@@ -478,7 +479,7 @@ def _read_linemod(path: Path, check_images: bool) -> Dataset:
             _fail(path, key, "is missing; a LINEMOD .data file has train, valid, mesh, diam, fx, fy, u0, v0")
     root = path.parent
     pts = _load_mesh_points(root, kv["mesh"], "m", path)
-    kp3 = bbox_keypoints(pts)
+    kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
     diam = float(kv["diam"]) * 1000.0
     K = np.array([[float(kv["fx"]), 0, float(kv["u0"])], [0, float(kv["fy"]), float(kv["v0"])], [0, 0, 1]])
     ds = Dataset(root, (ObjectInfo(kv.get("name", path.stem), diam, pts, kp3, False),), 3)

@@ -151,6 +151,18 @@ def occlude(img: np.ndarray, kp: np.ndarray, xray: bool, rng: np.random.Generato
     return out
 
 
+def resample(img: np.ndarray, A: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``img`` (h, w[, 3]) under the affine map ``A`` into ``size`` (w, h), padded with the air level for X-ray
+    (a bright detector outside the object) and black for RGB. Training, evaluation and inference all use it."""
+    fill = float(np.median(img[:8])) if img.ndim == 2 else (0.0, 0.0, 0.0)
+    return warp(img, A, size, border=fill)
+
+
+def to_chw(img: np.ndarray) -> np.ndarray:
+    """(h, w) or (h, w, 3) to a contiguous (C, h, w) float32 array."""
+    return np.ascontiguousarray(img[None] if img.ndim == 2 else img.transpose(2, 0, 1), np.float32)
+
+
 def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict | None = None,
             rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
             image: np.ndarray | None = None) -> Sample:
@@ -173,18 +185,14 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
         A = random_affine((w0, h0), aug, rng)
     L, _ = letterbox_matrix((w0, h0), size)
     A = L @ A
-    # Pad with the air level for X-ray (a bright detector outside the object), black for RGB.
-    fill = float(np.median(img[:8])) if xray else 0.0
-    interp = cv2.INTER_AREA if A[0, 0] ** 2 + A[1, 0] ** 2 < 0.5 else cv2.INTER_LINEAR
-    out = warp(img, A, size, border=fill if xray else (0.0, 0.0, 0.0), interpolation=interp)
+    out = resample(img, A, size)
     kp_out = transform_points(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, kp_out, xray, rng)
     # A target whose centroid left the image cannot be assigned to a cell; drop it.
     inside = np.all((kp_out[:, 0] >= 0) & (kp_out[:, 0] <= np.array(size) - 1), axis=1) if len(kp_out) else []
     kp_out, cls = kp_out[inside], cls[inside]
-    chw = out[None] if out.ndim == 2 else out.transpose(2, 0, 1)
-    return Sample(np.ascontiguousarray(chw, np.float32), A @ frame.K, kp_out, cls, A, frame.frame)
+    return Sample(to_chw(out), A @ frame.K, kp_out, cls, A, frame.frame)
 
 
 class PoseDataset(torch.utils.data.Dataset):

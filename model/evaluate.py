@@ -12,7 +12,7 @@ from labeling.dataset import Dataset, FrameLabel
 from model.data import PoseDataset, collate
 from model.geometry import solve_pnp, transform_points
 from model.infer import rect_size, select
-from model.metrics import frame_errors, summarise
+from model.metrics import fitness, frame_errors, summarise
 from model.network import decode_all
 
 
@@ -82,7 +82,6 @@ def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):
 
 
 def overall_fitness(summary: dict) -> float:
-    from model.metrics import fitness
-
+    """Mean of :func:`model.metrics.fitness` over the classes."""
     vals = [fitness(s) for s in summary.values()]
     return float(np.mean(vals)) if vals else 0.0

@@ -17,7 +17,8 @@ import numpy as np
 import torch
 
 from calibration.errors import ConfigError
-from model.geometry import letterbox_matrix, solve_pnp, transform_points, warp
+from model.data import resample, to_chw
+from model.geometry import letterbox_matrix, solve_pnp, transform_points
 from model.network import NetConfig, YoloPose, decode_all, fuse_conv_bn
 
 FORMAT = "xray6d-yolov5-6d/1"
@@ -77,10 +78,7 @@ def preprocess(image: np.ndarray, img: int) -> tuple[np.ndarray, np.ndarray]:
     h, w = image.shape[:2]
     target = rect_size((w, h), img)
     A, _ = letterbox_matrix((w, h), target)
-    fill = float(np.median(image[:8])) if image.ndim == 2 else (0.0, 0.0, 0.0)
-    out = warp(image, A, target, border=fill)
-    chw = out[None] if out.ndim == 2 else out.transpose(2, 0, 1)
-    return np.ascontiguousarray(chw, np.float32), A
+    return to_chw(resample(image, A, target)), A
 
 
 def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float = 0.0) -> list[tuple[int, float, int]]:

@@ -10,32 +10,29 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
+from calibration.frames import transform_points
+from labeling.dataset import project_keypoints
+
 THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
-
-
-def _apply(T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    return pts @ T[:3, :3].T + T[:3, 3]
 
 
 def add(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
     """Mean distance (mm) between corresponding model points under the two poses."""
-    return float(np.linalg.norm(_apply(T_gt, points) - _apply(T_pred, points), axis=1).mean())
+    return float(np.linalg.norm(transform_points(T_gt, points) - transform_points(T_pred, points), axis=1).mean())
 
 
-def add_s(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray, tree_points: np.ndarray | None = None) -> float:
+def add_s(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
     """Mean over the ground-truth-posed points of the distance to the nearest predicted-posed point (mm): the true
     nearest neighbour over all points (cKDTree), not over a subsample."""
-    pred = _apply(T_pred, points if tree_points is None else tree_points)
-    d, _ = cKDTree(pred).query(_apply(T_gt, points), k=1)
+    pred = transform_points(T_pred, points)
+    d, _ = cKDTree(pred).query(transform_points(T_gt, points), k=1)
     return float(d.mean())
 
 
 def proj_2d(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
     """Mean pixel distance between the model points projected under the two poses."""
-    def proj(T):
-        p = _apply(T, points) @ np.asarray(K).T
-        return p[:, :2] / p[:, 2:3]
-    return float(np.linalg.norm(proj(T_gt) - proj(T_pred), axis=1).mean())
+    d = project_keypoints(K, T_gt, points) - project_keypoints(K, T_pred, points)
+    return float(np.linalg.norm(d, axis=1).mean())
 
 
 def rotation_error_deg(R_gt: np.ndarray, R_pred: np.ndarray, axis: np.ndarray | None = None) -> float:

@@ -118,6 +118,13 @@ def load_hyp(path: str | Path) -> tuple[dict, dict]:
     return out[0], out[1]
 
 
+def anchors_for(frames, img: int, seed: int = 0) -> tuple:
+    """:func:`model.loss.dataset_anchors` from the frames' keypoint extents at the training input size ``img``."""
+    ext = [(o.keypoints_px.max(0) - o.keypoints_px.min(0)) * img / max(fr.image_size)
+           for fr in frames for o in fr.objects]
+    return dataset_anchors(np.array(ext), seed)
+
+
 @torch.no_grad()
 def recalibrate_bn(model: nn.Module, frames, channels: int, img: int, images: int, batch: int,
                    device: torch.device) -> None:
@@ -219,12 +226,7 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
     torch.manual_seed(opts.seed + rank)
 
     if ckpt is None:
-        ext = []
-        for fr in train_frames:
-            r = opts.img / max(fr.image_size)
-            for o in fr.objects:
-                ext.append((o.keypoints_px.max(0) - o.keypoints_px.min(0)) * r)
-        net = NetConfig(opts.cfg, ds.channels, len(ds.objects), dataset_anchors(np.array(ext), opts.seed))
+        net = NetConfig(opts.cfg, ds.channels, len(ds.objects), anchors_for(train_frames, opts.img, opts.seed))
         run_dir = next_run_dir(Path(opts.project), opts.name, opts.exist_ok)
     else:
         net = NetConfig.from_dict(ckpt["net"])
