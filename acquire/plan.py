@@ -26,8 +26,8 @@ from calibration.config import Strict, parse_model, read_yaml, resolve_relative
 from calibration.errors import ConfigError
 from calibration.frames import Pose
 from calibration.instrument import InstrumentModel, load_instrument
-from hardware.sim.lab import PoseSpec, SimulatedLab
-from hardware.sim.scenes import SIDES, resting_on_board
+from calibration.lab import PoseSpec, load_lab
+from calibration.placement import SIDES, resting_on_board
 from hardware.state import AXES, RigState, axis_ranges
 
 ORDERS = ("nearest", "serpentine", "lexicographic")
@@ -203,19 +203,16 @@ def load_plan(path: str | Path) -> Plan:
     for field, p in (("lab", lab_path), ("object", object_path)):
         if not p.is_file():
             raise ConfigError(path, field, f"file not found: {p}")
-    sim_lab = SimulatedLab.from_file(lab_path)
-    carm = sim_lab.carm
+    lab = load_lab(lab_path)
+    carm = lab.carm
     _check_ranges(path, spec, carm)
     instrument = load_instrument(object_path)
     poses = []
-    for i, pl in enumerate(spec.placements):
+    for pl in spec.placements:
         if pl.T_board_from_obj is not None:
-            try:
-                poses.append(pl.T_board_from_obj.to_pose("board", "obj"))
-            except ValueError as exc:
-                raise ConfigError(path, f"placements.{i}.T_board_from_obj", str(exc)) from None
+            poses.append(pl.T_board_from_obj.to_pose("board", "obj"))
         else:
-            poses.append(resting_on_board(instrument, sim_lab.board, pl.side_up, pl.spin_deg, pl.offset_mm))
+            poses.append(resting_on_board(instrument, lab.board, pl.side_up, pl.spin_deg, pl.offset_mm))
     frames = _frames(spec)
     shape = tuple(len(getattr(spec.grid, a).grid()) for a in AXES if getattr(spec.grid, a).stepped)
     ordered = order_frames(frames, carm, spec.order, shape, spec.grid.samples)

@@ -20,7 +20,8 @@ from calibration.frames import Pose, make_transform
 from calibration.instrument import load_instrument
 from hardware.sim.dicom import UID_PREFIX, build_xa_dataset, write_atomic
 from hardware.sim.lab import Placement, SimulatedLab
-from hardware.sim.scenes import SIDES, random_state, resting_on_board
+from calibration.placement import SIDES, resting_on_board
+from hardware.sim.scenes import random_state
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="The simulated C-arm, table, detector camera and modality of xray6d.")

@@ -11,16 +11,14 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-from pydantic import Field
 
 from calibration.camera import CameraModel
-from calibration.carm import CarmModel, load_carm
-from calibration.charuco import BoardSpec, load_board
-from calibration.config import Strict, load_model, resolve_relative
+from calibration.carm import CarmModel
+from calibration.charuco import BoardSpec
 from calibration.errors import ConfigError
-from calibration.frames import Pose, make_transform
+from calibration.frames import Pose
 from calibration.instrument import InstrumentModel
-from calibration.rotations import EULER_ORDERS, euler_to_matrix
+from calibration.lab import load_lab
 from calibration.xray import XrayProjection
 from hardware.sim.dicom import representable
 from hardware.sim.kinematics import T_src_from_table, realise
@@ -29,36 +27,6 @@ from hardware.sim.knobs import SimKnobs, load_knobs
 from hardware.sim.optical import OpticalRenderer
 from hardware.sim.phantom import spine_phantom
 from hardware.sim.xray import Body, render_xray
-
-
-class PoseSpec(Strict):
-    """A rigid transform in a data file: translation in mm, then extrinsic Euler angles in degrees."""
-
-    translation_mm: tuple[float, float, float]
-    rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    order: str = "xyz"
-
-    def to_pose(self, to: str, frm: str) -> Pose:
-        if self.order not in EULER_ORDERS:
-            raise ValueError(f"order {self.order!r} unknown; allowed: {', '.join(EULER_ORDERS)}")
-        R = euler_to_matrix(np.radians(self.rotation_deg), self.order)
-        return Pose(make_transform(R, self.translation_mm), to, frm)
-
-
-class CameraSpec(Strict):
-    K: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
-    dist: list[float] = Field(default_factory=lambda: [0.0] * 5)
-    image_size: tuple[int, int]
-
-
-class LabSpec(Strict):
-    name: str
-    carm: str
-    board: str
-    knobs: str | None = None
-    camera: CameraSpec
-    T_det_from_cam: PoseSpec
-    T_table_from_board: PoseSpec
 
 
 @dataclass(frozen=True)
@@ -94,16 +62,6 @@ class SimFrame:
         }
 
 
-def _load(model, path, field_name, base):
-    """Load a file a lab fixture names; I/O trouble is reported against the lab file's field."""
-    try:
-        return model(resolve_relative(base, path))
-    except ConfigError:
-        raise
-    except OSError as exc:
-        raise ConfigError(base, field_name, f"cannot read {path}: {exc}") from None
-
-
 class SimulatedLab:
     """The virtual rig of one lab fixture (``fixtures/lab/*.yaml``) with its simulator knobs."""
 
@@ -121,15 +79,13 @@ class SimulatedLab:
     @classmethod
     def from_file(cls, path: str | Path, knobs: SimKnobs | None = None) -> "SimulatedLab":
         """Load a lab fixture; ``knobs`` overrides the knobs file it names."""
-        path = Path(path)
-        spec = load_model(LabSpec, path)
-        carm = _load(load_carm, spec.carm, "carm", path)
-        board = _load(load_board, spec.board, "board", path)
+        lab = load_lab(path)
         if knobs is None:
-            knobs = _load(load_knobs, spec.knobs, "knobs", path) if spec.knobs else SimKnobs()
-        cam = CameraModel(np.array(spec.camera.K), np.array(spec.camera.dist), spec.camera.image_size)
-        return cls(carm, board, cam, spec.T_det_from_cam.to_pose("det", "cam"),
-                   spec.T_table_from_board.to_pose("table", "board"), knobs, spec.name)
+            try:
+                knobs = load_knobs(lab.knobs_path) if lab.knobs_path else SimKnobs()
+            except OSError as exc:
+                raise ConfigError(path, "knobs", f"cannot read {lab.knobs_path}: {exc}") from None
+        return cls(lab.carm, lab.board, lab.camera, lab.T_det_from_cam, lab.T_table_from_board, knobs, lab.name)
 
     def rig_truth(self) -> dict:
         """``truth/rig.json`` (DESIGN §5)."""

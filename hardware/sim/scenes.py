@@ -1,36 +1,11 @@
-"""Random rig states and instrument placements for rendering simulated frames without a plan."""
+"""Random rig states for rendering simulated frames without a plan (placements: :mod:`calibration.placement`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from calibration.carm import CarmModel
-from calibration.charuco import BoardSpec
-from calibration.frames import Pose, make_transform
-from calibration.instrument import InstrumentModel
-from calibration.rotations import rotation_about
 from hardware.state import RigState
-
-#: The six "side up" orientations of an object resting on the board: which obj axis points up (-z of the board).
-SIDES = {"+z": (np.pi, "x"), "-z": (0.0, "x"), "+x": (np.pi / 2, "y"), "-x": (-np.pi / 2, "y"),
-         "+y": (-np.pi / 2, "x"), "-y": (np.pi / 2, "x")}
-
-
-def resting_on_board(instrument: InstrumentModel, board: BoardSpec, side_up: str = "+z",
-                     spin_deg: float = 0.0, offset_mm: tuple[float, float] = (0.0, 0.0)) -> Pose:
-    """``T_board_from_obj`` for the instrument lying on the board's centre with obj axis ``side_up`` pointing up.
-
-    ``spin_deg`` turns it about the vertical, ``offset_mm`` moves it along the board's x and y.
-    """
-    if side_up not in SIDES:
-        raise ValueError(f"side_up {side_up!r} unknown; allowed: {', '.join(SIDES)}")
-    angle, axis = SIDES[side_up]
-    R = rotation_about("z", np.radians(spin_deg)) @ rotation_about(axis, angle)
-    corners = instrument.corners @ R.T
-    w, h = board.size_mm
-    # Up is -z in the board frame; the lowest point of the rotated box touches the board (z = 0).
-    t = [w / 2 + offset_mm[0], h / 2 + offset_mm[1], -corners[:, 2].max()]
-    return Pose(make_transform(R, t), "board", "obj")
 
 
 def random_state(carm: CarmModel, rng: np.random.Generator, rotation_deg: float = 45.0,

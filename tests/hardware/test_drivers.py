@@ -22,7 +22,7 @@ from hardware.sim.cstore import CStoreSender
 from hardware.sim.device import SimRig
 from hardware.sim.faults import FaultInjector, FaultSpec
 from hardware.sim.lab import SimulatedLab
-from hardware.sim.scenes import resting_on_board
+from calibration.placement import resting_on_board
 from hardware.sim.server import ProtocolServer
 from hardware.state import RigState
 from tests.conftest import FIXTURES

@@ -5,7 +5,7 @@ import pytest
 
 from calibration.xray import xray_from_dicom
 from hardware.sim.device import SimRefused, SimRig
-from hardware.sim.scenes import resting_on_board
+from calibration.placement import resting_on_board
 from hardware.state import RigState, travel_time_s
 
 

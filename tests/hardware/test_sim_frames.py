@@ -15,7 +15,8 @@ from calibration.xray import xray_from_dicom
 from hardware.sim.dicom import build_xa_dataset, write_atomic
 from hardware.state import RigState
 from hardware.sim.lab import Placement, SimulatedLab
-from hardware.sim.scenes import random_state, resting_on_board
+from calibration.placement import resting_on_board
+from hardware.sim.scenes import random_state
 from tests.conftest import FIXTURES
 
 
