@@ -47,6 +47,10 @@ class Scene:
     def rig_truth(self) -> dict | None:
         return None
 
+    def cbct_truth(self) -> dict | None:
+        """The truth of the last CBCT sweep, where the backend has one."""
+        return None
+
 
 class SimScene(Scene):
     """The in-process simulator: places directly, and reseeds per frame so that a frame renders the same whether the
@@ -54,8 +58,8 @@ class SimScene(Scene):
 
     has_truth = True
 
-    def __init__(self, sim: SimRig, seed: int):
-        self.sim, self.seed = sim, seed
+    def __init__(self, sim: SimRig, seed: int, carm=None):
+        self.sim, self.seed, self.carm = sim, seed, carm
 
     def place(self, plan: Plan, placement: int) -> None:
         self.sim.clear()
@@ -70,6 +74,9 @@ class SimScene(Scene):
 
     def rig_truth(self) -> dict:
         return self.sim.lab.rig_truth()
+
+    def cbct_truth(self) -> dict | None:
+        return getattr(self.carm, "last_cbct_truth", None)
 
 
 class WireSimScene(Scene):
@@ -126,7 +133,7 @@ def open_sim(plan: Plan, seed: int | None = None, time_scale: float = 0.0) -> Ba
     lab = SimulatedLab.from_file(plan.lab_path)
     seed = plan.spec.seed if seed is None else seed
     rig, sim = sim_rig(lab, seed=seed, time_scale=time_scale)
-    return Backend(rig, SimScene(sim, seed), {"backend": "sim", "lab": str(plan.lab_path), "seed": seed,
+    return Backend(rig, SimScene(sim, seed, rig.carm), {"backend": "sim", "lab": str(plan.lab_path), "seed": seed,
                                              "time_scale": time_scale, "devices": rig.identities()})
 
 

@@ -25,9 +25,10 @@ from calibration.carm import CarmModel
 from calibration.config import Strict, parse_model, read_yaml, resolve_relative
 from calibration.errors import ConfigError
 from calibration.frames import Pose
-from calibration.instrument import InstrumentModel, load_instrument
+from calibration.instrument import InstrumentModel
 from calibration.lab import PoseSpec, load_lab
 from calibration.placement import SIDES, resting_on_board
+from calibration.targets import Dome, Target, load_scene_object
 from hardware.state import AXES, RigState, axis_ranges
 
 ORDERS = ("nearest", "serpentine", "lexicographic")
@@ -104,6 +105,17 @@ class PlacementSpec(Strict):
         return self
 
 
+class CbctSpec(Strict):
+    """A cone-beam CT sweep of a calibration dome before the frames: the C-arm at rest angles (0, 0, 0) and this SID,
+    the table here (mm). The table should stay put afterwards; ``calibrate dome`` accounts for the read-back
+    difference if it moves."""
+
+    sid: float
+    tx: float = 0.0
+    ty: float = 0.0
+    tz: float
+
+
 class OutputSpec(Strict):
     png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs")
 
@@ -117,6 +129,7 @@ class PlanSpec(Strict):
     seed: int = 0
     phantom: bool = False
     order: Literal["nearest", "serpentine", "lexicographic"] = "nearest"
+    cbct: CbctSpec | None = None
     output: OutputSpec = OutputSpec()
 
 
@@ -139,7 +152,7 @@ class Plan:
     lab_path: Path
     object_path: Path
     carm: CarmModel
-    instrument: InstrumentModel
+    instrument: InstrumentModel | Target  # what lies on the board: an instrument, or a calibration target
     board_poses: tuple[Pose, ...]  # T_board_from_obj per placement
     frames: tuple[PlannedFrame, ...]  # in traversal order
 
@@ -153,6 +166,15 @@ class Plan:
         d = self.spec.model_dump(mode="json")
         d["lab"], d["object"] = str(self.lab_path), str(self.object_path)
         return d
+
+    @property
+    def cbct_state(self) -> RigState | None:
+        """The state the CBCT sweep starts from, or None when the plan has no CBCT."""
+        c = self.spec.cbct
+        if c is None:
+            return None
+        return RigState(rx=0.0, ry=0.0, rz=0.0, sid=c.sid, fov=self.carm.fov_diagonal_mm.max, tx=c.tx, ty=c.ty,
+                        tz=c.tz)
 
     def lexicographic(self) -> tuple[PlannedFrame, ...]:
         return tuple(sorted(self.frames, key=lambda f: (f.placement, f.index)))
@@ -206,9 +228,22 @@ def load_plan(path: str | Path) -> Plan:
     lab = load_lab(lab_path)
     carm = lab.carm
     _check_ranges(path, spec, carm)
-    instrument = load_instrument(object_path)
+    instrument = load_scene_object(object_path)
+    if spec.cbct is not None:
+        c = spec.cbct
+        state = RigState(sid=c.sid, fov=carm.fov_diagonal_mm.max, tx=c.tx, ty=c.ty, tz=c.tz).to_dict()
+        ranges = axis_ranges(carm)
+        for axis in ("sid", "tx", "ty", "tz"):
+            if not ranges[axis].contains(state[axis]):
+                raise ConfigError(path, f"cbct.{axis}", f"{state[axis]:g} is outside the {carm.name} range "
+                                  f"[{ranges[axis].min:g}, {ranges[axis].max:g}]")
+        if not isinstance(instrument, Dome):
+            raise ConfigError(path, "cbct", f"a CBCT sweep is for a calibration dome; the object is {instrument.name}")
     poses = []
-    for pl in spec.placements:
+    for i, pl in enumerate(spec.placements):
+        if pl.T_board_from_obj is None and not isinstance(instrument, InstrumentModel):
+            raise ConfigError(path, f"placements.{i}.side_up", f"{instrument.name} is a calibration target; place it "
+                              "with T_board_from_obj")
         if pl.T_board_from_obj is not None:
             poses.append(pl.T_board_from_obj.to_pose("board", "obj"))
         else:

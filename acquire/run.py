@@ -65,9 +65,17 @@ def run_plan(plan: Plan, session: SessionWriter, backend: Backend, *, limit: int
         truth = scene.rig_truth()
         if truth is not None:
             session.write_rig_truth(truth)
+    placed = None
+    if plan.cbct_state is not None and not session.has_ct and not should_stop():
+        scene.place(plan, 0)
+        placed = 0
+        readback = rig.move_to(plan.cbct_state)
+        series = rig.scan_cbct()
+        record = {"commanded": plan.cbct_state.to_dict(), "readback": readback.to_dict(),
+                  "series_uid": str(series[0].SeriesInstanceUID), "slices": len(series)}
+        session.write_ct(series, record, scene.cbct_truth() if scene.has_truth else None)
     png_params = [cv2.IMWRITE_PNG_COMPRESSION, plan.spec.output.png_compression]
     t0 = time.monotonic()
-    placed = None
     in_a_row = 0
     for n, frame in enumerate(todo):
         if limit is not None and n >= limit:

@@ -5,6 +5,7 @@
       session.json     plan digest, frame count, one entry per run (backend, device identities, start, end)
       frames.jsonl     the journal: one JSON object per line, appended after the frame's files are durable
       xray/<id>.dcm    optical/<id>.png    truth/<id>.json, truth/rig.json (simulated runs only)
+      ct/NNNN.dcm, ct/cbct.json   a CBCT series (dome calibration plans), truth/cbct.json
 
 Every file is written to a temporary name, fsynced and renamed, and the journal line is appended (and fsynced) only
 after that, so a frame that has a line has complete files; a run killed at any point leaves at worst files without a
@@ -18,6 +19,7 @@ import datetime as _dt
 import fcntl
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,6 +30,8 @@ from calibration.atomic import atomic_open, write_bytes_atomic
 from calibration.errors import ConfigError, Xray6dError
 
 JOURNAL = "frames.jsonl"
+CT_FOLDER = "ct"  # the CBCT series of a dome session, with CT_RECORD
+CT_RECORD = "cbct.json"
 SUBFOLDERS = ("xray", "optical", "truth")
 
 
@@ -118,6 +122,8 @@ class SessionWriter:
                                f"({folder / 'plan.yaml'}); resume without --plan, or start a new session")
         writer = cls(folder, meta, [])
         writer.done = {r["frame"]: r for r in read_journal(folder / JOURNAL, repair=True)}
+        if (folder / (CT_FOLDER + ".partial")).exists():
+            shutil.rmtree(folder / (CT_FOLDER + ".partial"))  # a CBCT write that was killed: scanned again
         for sub in SUBFOLDERS:
             (folder / sub).mkdir(exist_ok=True)
             for tmp in (folder / sub).glob(".*.tmp"):
@@ -142,6 +148,33 @@ class SessionWriter:
             files["truth"] = f"truth/{frame_id}.json"
             write_bytes_atomic(self.folder / files["truth"], _json(truth))
         return files
+
+    @property
+    def has_ct(self) -> bool:
+        return (self.folder / CT_FOLDER / CT_RECORD).is_file()
+
+    def write_ct(self, datasets: list[Dataset], record: dict, truth: dict | None) -> None:
+        """Write a CBCT series as ``ct/0001.dcm`` ... with ``ct/cbct.json`` (state, series UID, files): built in
+        ``ct.partial/`` and renamed, so ``ct/`` is complete or absent."""
+        partial = self.folder / (CT_FOLDER + ".partial")
+        if partial.exists():
+            shutil.rmtree(partial)
+        partial.mkdir()
+        files = []
+        for k, ds in enumerate(datasets):
+            name = f"{k + 1:04d}.dcm"
+            with atomic_open(partial / name) as fh:
+                ds.save_as(fh, enforce_file_format=True)
+            files.append(name)
+        write_bytes_atomic(partial / CT_RECORD, _json(record | {"files": files}))
+        if truth is not None:
+            write_bytes_atomic(self.folder / "truth" / "cbct.json", _json(truth))
+        os.replace(partial, self.folder / CT_FOLDER)
+        dir_fd = os.open(self.folder, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
 
     def write_rig_truth(self, truth: dict) -> None:
         write_bytes_atomic(self.folder / "truth" / "rig.json", _json(truth))
@@ -180,6 +213,19 @@ class SessionReader:
             raise ConfigError(folder / "plan.yaml", "<yaml>", f"not valid YAML: {exc}") from None
         meta = json.loads((folder / "session.json").read_text())
         return cls(folder, plan, meta, tuple(read_journal(folder / JOURNAL)))
+
+    @property
+    def ct_folder(self) -> Path | None:
+        """The CBCT series folder, or None when the session has none."""
+        f = self.folder / CT_FOLDER
+        return f if (f / CT_RECORD).is_file() else None
+
+    def ct_record(self) -> dict:
+        f = self.ct_folder
+        if f is None:
+            raise SessionError(f"{self.folder}: no CBCT series ({CT_FOLDER}/{CT_RECORD}); run a plan with a cbct: "
+                               "section, e.g. fixtures/plans/calib_dome.yaml")
+        return json.loads((f / CT_RECORD).read_text())
 
     def path(self, record: dict, kind: str) -> Path:
         return self.folder / record["files"][kind]

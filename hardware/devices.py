@@ -14,7 +14,7 @@ import numpy as np
 from pydicom.dataset import Dataset
 
 from calibration.carm import CarmModel
-from hardware.errors import MotionInProgress
+from hardware.errors import DeviceRefused, MotionInProgress
 from hardware.state import CARM_AXES, TABLE_AXES, check_axes
 
 
@@ -65,6 +65,11 @@ class Carm(_Axes):
     @abstractmethod
     def expose(self) -> str:
         """Fire one exposure at the current state and return its SOP Instance UID, by which the image is matched."""
+
+    def cbct(self) -> list[str]:
+        """Run a cone-beam CT sweep from the current state; the SOP Instance UIDs of the reconstructed slices, which
+        arrive like exposures. C-arms without a 3D option refuse."""
+        raise DeviceRefused(-113, "this C-arm offers no cone-beam CT", "cbct")
 
 
 class Table(_Axes):

@@ -111,6 +111,11 @@ class Rig:
         uid = self.carm.expose()
         return Capture(optical, self.images.wait_for(uid, self.image_timeout_s), uid)
 
+    def scan_cbct(self) -> list[Dataset]:
+        """A cone-beam CT sweep at the current (resting) state: the slices as the modality delivered them."""
+        uids = self.carm.cbct()
+        return [self.images.wait_for(uid, self.image_timeout_s) for uid in uids]
+
     def stop(self) -> None:
         """Stop both devices; a failure to stop one does not keep the other moving."""
         errors = []

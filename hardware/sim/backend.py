@@ -55,6 +55,16 @@ class SimCarm(_SimAxes, Carm):
         self.images.deliver(exp.dataset)
         return exp.uid
 
+    def cbct(self) -> list[str]:
+        try:
+            series, truth = self.sim.cbct()
+        except SimRefused as exc:
+            raise DeviceRefused(exc.code, str(exc), "cbct") from None
+        self.last_cbct_truth = truth
+        for ds in series:
+            self.images.deliver(ds)
+        return [str(ds.SOPInstanceUID) for ds in series]
+
 
 class SimTable(_SimAxes, Table):
     group = "table"

@@ -22,7 +22,10 @@ from pydicom.dataset import Dataset
 from pydicom.uid import generate_uid
 
 from calibration.frames import Pose, make_transform
-from calibration.instrument import InstrumentModel, load_instrument
+from calibration.instrument import InstrumentModel
+from calibration.ct import T_ISO_FROM_PATIENT
+from calibration.targets import Dome, Target, load_scene_object
+from hardware.sim.cbct import build_ct_series, cbct_volume
 from hardware.sim.dicom import UID_PREFIX, build_xa_dataset
 from hardware.sim.lab import Placement, SimulatedLab
 from hardware.state import CARM_AXES, TABLE_AXES, RigState, axis_ranges, check_axes, travel_time_s
@@ -97,7 +100,7 @@ class SimRig:
         self._carm_target = np.array(s.carm())
         self._table_target = np.array(s.table())
         self._placements: list[Placement] = []
-        self._instruments: dict[str, InstrumentModel] = {}
+        self._instruments: dict[str, InstrumentModel | Target] = {}
         self.phantom: Pose | None = None
         self.exposures: list[Exposure] = []
         self.study_uid = generate_uid(prefix=UID_PREFIX)
@@ -191,12 +194,13 @@ class SimRig:
 
     # -- scene ----
 
-    def place(self, instrument: str | Path | InstrumentModel, T_board_from_obj: Pose) -> None:
-        """Put an instrument on the board (the operator's job in a real lab); several may lie there at once."""
-        if not isinstance(instrument, InstrumentModel):
+    def place(self, instrument: str | Path | InstrumentModel | Target, T_board_from_obj: Pose) -> None:
+        """Put an instrument or a calibration target on the board (the operator's job in a real lab); several may
+        lie there at once. A path is loaded as :func:`calibration.targets.load_scene_object` does."""
+        if isinstance(instrument, (str, Path)):
             key = str(Path(instrument).resolve())
             if key not in self._instruments:
-                self._instruments[key] = load_instrument(instrument)
+                self._instruments[key] = load_scene_object(instrument)
             instrument = self._instruments[key]
         with self._lock:
             self._placements.append(Placement(instrument, T_board_from_obj))
@@ -226,6 +230,28 @@ class SimRig:
         """Fire one exposure at the current state; refused while any axis moves (a blurred, unlabeled frame)."""
         with self._expose_lock:
             return self._expose()
+
+    def cbct(self) -> tuple[list[Dataset], dict]:
+        """A cone-beam CT of the calibration domes on the table at the current state: the slices' datasets and the
+        truth (``truth/cbct.json``). Refused while any axis moves."""
+        with self._expose_lock, self._lock:
+            now = self._clock()
+            if self._carm.moving(now) or self._table.moving(now):
+                raise SimRefused(-221, "CBCT refused while axes are moving")
+            placements = list(self._placements)
+        true = self.true_state()
+        reported = RigState(*self.reported("carm"), *self.reported("table"))
+        T_iso_from_board = self.lab.carm.T_iso_from_table(true.tx, true.ty, true.tz) @ self.lab.T_table_from_board
+        domes = [(T_iso_from_board @ pl.T_board_from_obj, pl.instrument) for pl in placements
+                 if isinstance(pl.instrument, Dome)]
+        if not domes:
+            raise SimRefused(-230, "no calibration dome on the table; the simulated CBCT images domes only")
+        hu, M = cbct_volume(domes, self.lab.knobs.cbct, self._rng)
+        series = build_ct_series(hu, M, reported.table(), study_uid=self.study_uid, when=_dt.datetime.now())
+        truth = {"series_uid": str(series[0].SeriesInstanceUID), "T_iso_from_patient": T_ISO_FROM_PATIENT.tolist(),
+                 "T_iso_from_obj": [T.matrix.tolist() for T, _ in domes], "state_true": true.to_dict(),
+                 "state_reported": reported.to_dict(), "voxel_mm": self.lab.knobs.cbct.voxel_mm}
+        return series, truth
 
     def _expose(self) -> Exposure:
         with self._lock:

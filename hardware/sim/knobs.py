@@ -40,11 +40,21 @@ class XrayKnobs(Strict):
     table_attenuation: float = Field(default=0.05, ge=0)
 
 
+class CbctKnobs(Strict):
+    """The C-arm's cone-beam CT of a calibration dome: a cubic volume centred on the isocentre."""
+
+    voxel_mm: float = Field(default=0.5, gt=0.05, le=2.0)
+    volume_mm: float = Field(default=128.0, gt=10, le=512)
+    blur_sigma_mm: float = Field(default=0.4, ge=0)
+    noise_hu: float = Field(default=20.0, ge=0)
+
+
 class SimKnobs(Strict):
     carm: CarmKnobs = CarmKnobs()
     table: TableKnobs = TableKnobs()
     optical: OpticalKnobs = OpticalKnobs()
     xray: XrayKnobs = XrayKnobs()
+    cbct: CbctKnobs = CbctKnobs()
 
     def noiseless(self) -> "SimKnobs":
         """The same knobs with every noise and error source set to zero (blur included)."""
@@ -53,6 +63,7 @@ class SimKnobs(Strict):
             table=TableKnobs(position_error_mm=0, encoder_noise_mm=0),
             optical=self.optical.model_copy(update={"blur_sigma_px": 0, "noise_sigma": 0, "vignetting": 0}),
             xray=self.xray.model_copy(update={"quantum_noise": 0, "electronic_noise": 0, "blur_sigma_px": 0}),
+            cbct=self.cbct.model_copy(update={"blur_sigma_mm": 0, "noise_hu": 0}),
         )
 
 

@@ -19,6 +19,7 @@ from calibration.errors import ConfigError
 from calibration.frames import Pose
 from calibration.instrument import InstrumentModel
 from calibration.lab import load_lab
+from calibration.targets import CirclePlate, Dome, Target
 from calibration.xray import XrayProjection
 from hardware.sim.dicom import representable
 from hardware.sim.kinematics import T_src_from_table, realise
@@ -31,10 +32,18 @@ from hardware.sim.xray import Body, render_xray
 
 @dataclass(frozen=True)
 class Placement:
-    """An instrument and where it lies on the board."""
+    """An instrument or a calibration target, and where it lies on the board."""
 
-    instrument: InstrumentModel
+    instrument: InstrumentModel | Target
     T_board_from_obj: Pose
+
+
+def dome_bodies(dome: Dome) -> list[Body]:
+    """The dome for the X-ray renderer: the foam cap, and the cylinders as inclusions replacing foam."""
+    cap, cylinders = dome.meshes()
+    s = dome.spec
+    return [Body(cap.vertices, cap.faces, s.foam_mu_per_mm)] + [
+        Body(c.vertices, c.faces, s.plastic_mu_per_mm - s.foam_mu_per_mm) for c in cylinders]
 
 
 @dataclass(frozen=True)
@@ -115,14 +124,17 @@ class SimulatedLab:
                    rng: np.random.Generator) -> np.ndarray:
         """The detector camera's frame, (h, w) uint8, at a settled true state and its projection (:meth:`settle`)."""
         _, T_cam_from_board = self.poses(true, xray)
-        bodies = []
+        bodies, targets = [], []
         for pl in placements:
             T_co = T_cam_from_board @ pl.T_board_from_obj
+            if isinstance(pl.instrument, (CirclePlate, Dome)):
+                targets.append((T_co, pl.instrument))
+                continue
             for part in pl.instrument.parts:
                 if part.displaces is None:  # inclusions are hidden inside their parent
                     body = Body(part.mesh.vertices, part.mesh.faces, part.mu_effective_per_mm)
                     bodies.append((T_co, body, pl.instrument.optical.gray, pl.instrument.optical.opacity))
-        return self.optical.render(T_cam_from_board, bodies, rng)
+        return self.optical.render(T_cam_from_board, bodies, rng, targets)
 
     def xray_at(self, true: RigState, xray: XrayProjection, placements: list[Placement], rng: np.random.Generator,
                 phantom: Pose | None = None) -> tuple[np.ndarray, tuple[Pose, ...]]:
@@ -136,6 +148,11 @@ class SimulatedLab:
         for pl in placements:
             T_so = T_src_from_board @ pl.T_board_from_obj
             T_src_from_obj.append(T_so)
+            if isinstance(pl.instrument, CirclePlate):
+                continue  # an optical target: printed paper on a stand, nothing an X-ray shows
+            if isinstance(pl.instrument, Dome):
+                bodies.extend((T_so, b) for b in dome_bodies(pl.instrument))
+                continue
             bodies.extend((T_so, Body(p.mesh.vertices, p.mesh.faces, p.mu_effective_per_mm))
                           for p in pl.instrument.parts)
         if phantom is not None:

@@ -1,4 +1,5 @@
-"""Optical frames from the detector camera: the printed ChArUco board on the table, instruments on it.
+"""Optical frames from the detector camera: the printed ChArUco board on the table, instruments and calibration
+targets (circle plate, dome) on it.
 
 Each output pixel is traced back through the camera's exact distortion model (the cached ray map of
 :class:`calibration.camera.CameraModel`) onto the board plane and samples the printed board there, so the board
@@ -16,6 +17,7 @@ import numpy as np
 from calibration.camera import CameraModel
 from calibration.charuco import BoardSpec
 from calibration.frames import Pose
+from calibration.targets import CirclePlate, Dome, Target
 from hardware.sim.knobs import OpticalKnobs
 from hardware.sim.raster import rasterise
 from hardware.sim.xray import Body
@@ -33,6 +35,7 @@ class OpticalRenderer:
     _texture: np.ndarray = field(init=False, repr=False)
     _pinhole_map: np.ndarray = field(init=False, repr=False)
     _vignette: np.ndarray = field(init=False, repr=False)
+    _targets: dict = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self):
         k = self.knobs
@@ -48,26 +51,105 @@ class OpticalRenderer:
         r2 = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
         self._vignette = (k.exposure * (1.0 - k.vignetting * r2)).astype(np.float32)
 
-    def _board_view(self, T_cam_from_board: Pose) -> np.ndarray:
-        """Scene brightness (h, w) float32: the board where rays meet it, the table elsewhere."""
-        R, t = T_cam_from_board.R, T_cam_from_board.t
-        M = np.column_stack([R[:, 0], R[:, 1], t])  # board (X, Y, 1) -> homogeneous normalised camera coords
-        s = BOARD_PX_PER_MM
-        A = np.array([[s, 0, -0.5], [0, s, -0.5], [0, 0, 1.0]])  # board mm -> texture pixel (centres at integers)
+    def _plane_lookup(self, T_cam_from_plane: Pose, A: np.ndarray, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Texture coordinates (h, w, 2) where each ray meets the plane z = 0 of ``T_cam_from_plane``, and whether
+        it meets it in front of the camera (h, w) bool. ``A`` maps plane mm (x, y, 1) to texture pixels."""
+        R, t = T_cam_from_plane.R, T_cam_from_plane.t
+        M = np.column_stack([R[:, 0], R[:, 1], t])  # plane (X, Y, 1) -> homogeneous normalised camera coords
         H = A @ np.linalg.inv(M)
-        rays = self.camera.ray_map()
         h, w = rays.shape[:2]
         tex_xy = cv2.perspectiveTransform(rays.reshape(-1, 1, 2), H).reshape(h, w, 2)
-        view = cv2.remap(self._texture, tex_xy[..., 0], tex_xy[..., 1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(self.knobs.table_gray))
-        # Rays that never reach the board plane map to spurious texture points. The homogeneous w is linear in the
-        # ray, so its minimum over the image lies on the image border: check there before paying for a full mask.
+        # Rays that never reach the plane map to spurious texture points. The homogeneous w is linear in the ray,
+        # so its minimum over the image lies on the image border: check there before paying for a full mask.
         Hi = np.linalg.inv(M)[2]
         border = np.concatenate([rays[0], rays[-1], rays[:, 0], rays[:, -1]])
         if (border @ Hi[:2] + Hi[2]).min() <= 0:
-            wmap = rays[..., 0] * Hi[0] + rays[..., 1] * Hi[1] + Hi[2]
-            view[wmap <= 0] = self.knobs.table_gray
+            front = rays[..., 0] * Hi[0] + rays[..., 1] * Hi[1] + Hi[2] > 0
+        else:
+            front = np.ones((h, w), bool)
+        return tex_xy, front
+
+    def _board_view(self, T_cam_from_board: Pose) -> np.ndarray:
+        """Scene brightness (h, w) float32: the board where rays meet it, the table elsewhere."""
+        s = BOARD_PX_PER_MM
+        A = np.array([[s, 0, -0.5], [0, s, -0.5], [0, 0, 1.0]])  # board mm -> texture pixel (centres at integers)
+        tex_xy, front = self._plane_lookup(T_cam_from_board, A, self.camera.ray_map())
+        view = cv2.remap(self._texture, tex_xy[..., 0], tex_xy[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=float(self.knobs.table_gray))
+        view[~front] = self.knobs.table_gray
         return view
+
+    def _plate_texture(self, plate: CirclePlate) -> tuple[np.ndarray, np.ndarray]:
+        """(brightness texture, A: plate mm -> texel) of a circle plate, printed like the board; cached."""
+        key = ("plate", plate.spec)
+        if key not in self._targets:
+            k, s = self.knobs, BOARD_PX_PER_MM
+            tex = k.ink_black + (k.paper_white - k.ink_black) * plate.texture(s)
+            x0, y0, _, _ = plate.extent_mm
+            A = np.array([[s, 0, -0.5 - x0 * s], [0, s, -0.5 - y0 * s], [0, 0, 1.0]])
+            self._targets[key] = (cv2.GaussianBlur(tex, (0, 0), 1.2).astype(np.float32), A)
+        return self._targets[key]
+
+    def _paint_plate(self, view: np.ndarray, T_cam_from_plate: Pose, plate: CirclePlate) -> None:
+        """Composite a circle plate over ``view`` in place; its edges are antialiased through a coverage map."""
+        tex, A = self._plate_texture(plate)
+        tex_xy, front = self._plane_lookup(T_cam_from_plate, A, self.camera.ray_map())
+        ones = np.ones_like(tex)
+        cover = cv2.remap(ones, tex_xy[..., 0], tex_xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0.0) * front
+        plate_view = cv2.remap(tex, tex_xy[..., 0], tex_xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        view += cover * (plate_view - view)
+
+    def _paint_dome(self, view: np.ndarray, T_cam_from_dome: Pose, dome: Dome) -> None:
+        """Ray-cast the dome analytically: black foam where a pixel's ray meets the cap, the white cylinder end
+        where the hit lies within a cylinder's radius of its axis. Edges get area coverage from the pixel's
+        footprint, so the ends' image centroids are unbiased."""
+        g, spec = dome.geometry, dome.spec
+        Rs = spec.sphere_radius_mm
+        T = T_cam_from_dome.matrix
+        # Pixel box of the dome: project a hull of sample points on its surface (with distortion).
+        phi = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        pol = np.linspace(0, np.arccos((Rs - spec.height_mm) / Rs), 8)
+        pts = g.centre + Rs * np.stack([np.outer(np.sin(pol), np.cos(phi)), np.outer(np.sin(pol), np.sin(phi)),
+                                        np.outer(np.cos(pol), np.ones_like(phi))], -1).reshape(-1, 3)
+        pc = pts @ T[:3, :3].T + T[:3, 3]
+        if np.any(pc[:, 2] <= 1.0):
+            return
+        uv = self.camera.project(pc)
+        w, h = self.camera.image_size
+        x0, y0 = np.clip(np.floor(uv.min(0)).astype(int) - 3, 0, [w - 1, h - 1])
+        x1, y1 = np.clip(np.ceil(uv.max(0)).astype(int) + 3, 0, [w - 1, h - 1])
+        if x1 <= x0 or y1 <= y0:
+            return
+        rays = self.camera.ray_map()[y0:y1 + 1, x0:x1 + 1].astype(np.float64)
+        d_cam = np.concatenate([rays, np.ones(rays.shape[:2] + (1,))], -1)
+        d_cam /= np.linalg.norm(d_cam, axis=-1, keepdims=True)
+        R_dc = T[:3, :3].T  # dome from cam
+        o = -R_dc @ T[:3, 3]
+        d = d_cam @ R_dc.T
+        oc = o - g.centre
+        b = d @ oc
+        c = oc @ oc - Rs ** 2
+        perp2 = np.maximum(oc @ oc - b ** 2, 0.0)  # squared distance of each ray from the sphere's centre
+        tt = -b - np.sqrt(np.maximum(b ** 2 - c, 0.0))
+        p = o + tt[..., None] * d
+        f = 0.5 * (self.camera.K[0, 0] + self.camera.K[1, 1])
+        footprint = np.maximum(tt, 1.0) / f  # mm per pixel at the hit
+        inside_z = p[..., 2] >= 0.0
+        cover = np.clip((Rs - np.sqrt(perp2)) / footprint + 0.5, 0, 1) * inside_z
+        if not cover.any():
+            return
+        q = p - g.centre
+        cos_inc = np.abs(np.einsum("...i,...i->...", d, q)) / Rs
+        fp_surf = footprint / np.maximum(cos_inc, 0.2)
+        end = np.zeros_like(cover)
+        for axis in g.axes:
+            along = q @ axis
+            rad = np.sqrt(np.maximum((q * q).sum(-1) - along ** 2, 0.0))
+            end = np.maximum(end, np.clip((g.radius_mm - rad) / fp_surf + 0.5, 0, 1) * (along > 0))
+        bright = spec.foam_gray + (spec.end_gray - spec.foam_gray) * end
+        region = view[y0:y1 + 1, x0:x1 + 1]
+        region += (cover * (bright - region)).astype(np.float32)
 
     def _paint_body(self, view: np.ndarray, T_cam_from_body: Pose, body: Body, gray: float, opacity: float) -> None:
         """Composite one closed mesh over ``view`` in place (pinhole rasterisation, resampled through distortion)."""
@@ -107,13 +189,19 @@ class OpticalRenderer:
         region += alpha * (gray - region)
 
     def render(self, T_cam_from_board: Pose, bodies: list[tuple[Pose, Body, float, float]],
-               rng: np.random.Generator) -> np.ndarray:
+               rng: np.random.Generator, targets: list[tuple[Pose, Target]] = ()) -> np.ndarray:
         """One grayscale frame (height, width) uint8.
 
-        ``bodies``: (``T_cam_from_body``, body, gray level 0..255, opacity 0..1) for each instrument part.
+        ``bodies``: (``T_cam_from_body``, body, gray level 0..255, opacity 0..1) for each instrument part;
+        ``targets``: (``T_cam_from_target``, target) for each calibration target.
         """
         k = self.knobs
         view = self._board_view(T_cam_from_board)
+        for T_cam_from_target, target in targets:
+            if isinstance(target, CirclePlate):
+                self._paint_plate(view, T_cam_from_target, target)
+            else:
+                self._paint_dome(view, T_cam_from_target, target)
         for T_cam_from_body, body, gray, opacity in bodies:
             self._paint_body(view, T_cam_from_body, body, gray, opacity)
         img = view * self._vignette + 255.0 * k.ambient

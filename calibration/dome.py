@@ -1,0 +1,329 @@
+"""The camera-to-detector transform from a CBCT and optical views of the calibration dome (``calibrate dome``).
+
+The paper's method, correspondence-free:
+
+1. segment the plastic cylinders in the CT volume (threshold half-way between foam and plastic, connected
+   components, centroid and principal axis per cylinder), orient each axis away from the point nearest all axes
+   (the sphere's centre: the outer end is the one that faces the camera), and place the outer end where the CT
+   profile along the axis crosses half-way between plastic and air -- a half-maximum edge, so the length bias of a
+   plain threshold (partial volume and blur make a thresholded cylinder ~0.5 mm long) does not enter;
+2. find the white cylinder ends in each optical view and undistort them with ``camera.yaml``;
+3. match ends to cylinders without being told the order: P3P hypotheses over triples of detections and ordered
+   triples of cylinders, each verified by how many visible cylinders project onto a detection (hypothesise and
+   verify over all correspondences, never ICP from a guess); a second, different correspondence set that explains
+   the view as well makes the view ambiguous, and it is dropped;
+4. solve ``T_det_from_cam`` jointly over all views by Levenberg-Marquardt on the reprojection error, with the dome
+   carried into each view through the C-arm's reported angles, SID and table position:
+   ``p_cam = T_cam_from_det · T_det_from_src(SID) · T_src_from_iso(rx, ry, rz) · (p_iso_at_scan + Δtable)``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import least_squares
+
+from calibration.camera import CameraModel
+from calibration.carm import CarmModel
+from calibration.ct import CtVolume
+from calibration.frames import invert_transform, make_transform, transform_points
+from calibration.intrinsics import CalibrationError
+from calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
+from calibration.targets import DomeSpec
+
+
+@dataclass(frozen=True)
+class Cylinders:
+    """Cylinders found in a CT volume: ``ends`` (N, 3) outer end centres and ``axes`` (N, 3) outward unit vectors in
+    the patient frame (mm), ``lengths_mm`` (N,) half-maximum lengths."""
+
+    ends: np.ndarray
+    axes: np.ndarray
+    lengths_mm: np.ndarray
+    centroids: np.ndarray
+
+
+def _nearest_point_to_lines(points: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for p, d in zip(points, dirs):
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ p
+    return np.linalg.lstsq(A, b, rcond=None)[0]
+
+
+def segment_cylinders(vol: CtVolume, dome: DomeSpec, min_cylinders: int = 4) -> Cylinders:
+    """The dome's cylinders in ``vol``; raises :class:`CalibrationError` when fewer than ``min_cylinders``."""
+    thr = 0.5 * (dome.foam_hu + dome.plastic_hu)
+    mask = vol.hu > thr
+    mask = ndimage.binary_opening(mask, iterations=1)
+    labels, n = ndimage.label(mask)
+    v3 = float(np.prod(vol.voxel_mm))
+    expected = np.pi * (dome.cylinder_diameter_mm / 2) ** 2 * dome.cylinder_length_mm / v3
+    sizes = ndimage.sum_labels(np.ones_like(labels), labels, np.arange(1, n + 1)) if n else np.zeros(0)
+    good = [k + 1 for k in range(n) if 0.3 * expected <= sizes[k] <= 3.0 * expected]
+    if len(good) < min_cylinders:
+        big = int(np.sum(sizes > 3.0 * expected)) if n else 0
+        raise CalibrationError(f"{vol.folder}: found {len(good)} cylinder-sized components above {thr:.0f} HU "
+                               f"(expected ~{expected:.0f} voxels each; {big} larger blobs); at least {min_cylinders} "
+                               f"are needed: is this a CT of {dome.name}?")
+    objects = ndimage.find_objects(labels)
+    cents, axes = [], []
+    for k in good:
+        # Partial-volume weights (the plastic fraction of each voxel) in a shell around the component give the
+        # centroid and axis to a fraction of a voxel; the thresholded voxels alone are ~0.05 mm off.
+        sl = tuple(slice(max(s.start - 2, 0), s.stop + 2) for s in objects[k - 1])
+        region = ndimage.binary_dilation(labels[sl] == k, iterations=2)
+        w = np.clip((vol.hu[sl] - dome.foam_hu) / (dome.plastic_hu - dome.foam_hu), 0, 1) * region
+        idx = np.argwhere(w > 0)
+        wt = w[w > 0]
+        pts = vol.index_to_patient((idx + [s.start for s in sl])[:, ::-1])
+        c = (pts * wt[:, None]).sum(0) / wt.sum()
+        C = ((pts - c) * wt[:, None]).T @ (pts - c) / wt.sum()
+        evals, evecs = np.linalg.eigh(C)
+        cents.append(c)
+        axes.append(evecs[:, -1])
+    cents, axes = np.array(cents), np.array(axes)
+    centre = _nearest_point_to_lines(cents, axes)
+    axes *= np.sign(np.einsum("ij,ij->i", cents - centre, axes))[:, None]
+    air = -1000.0
+    ends, lengths = [], []
+    Minv = np.linalg.inv(vol.T_patient_from_index)
+    L = dome.cylinder_length_mm
+    steps = np.arange(-L, L / 2 + 3.0, 0.02)
+    for c, a in zip(cents, axes):
+        # The outer end: half-way between plastic and air on the axis; the inner end: between plastic and foam.
+        line = c + np.outer(steps, a)
+        ijk = line @ Minv[:3, :3].T + Minv[:3, 3]
+        prof = ndimage.map_coordinates(vol.hu, ijk[:, ::-1].T, order=1, mode="nearest")
+        inside = np.median(prof[np.abs(steps) < L / 4])
+        out_half = 0.5 * (inside + air)
+        beyond = np.nonzero((steps > 0) & (prof < out_half))[0]
+        if len(beyond) == 0:
+            raise CalibrationError(f"{vol.folder}: a cylinder at {np.round(c, 1).tolist()} mm has no outer end "
+                                   "inside the volume")
+        k = beyond[0]
+        s_out = steps[k - 1] + (prof[k - 1] - out_half) / (prof[k - 1] - prof[k]) * (steps[k] - steps[k - 1])
+        in_half = 0.5 * (inside + dome.foam_hu)
+        before = np.nonzero((steps < 0) & (prof < in_half))[0]
+        s_in = steps[before[-1]] if len(before) else -L / 2
+        ends.append(c + s_out * a)
+        lengths.append(s_out - s_in)
+    return Cylinders(np.array(ends), axes, np.array(lengths), cents)
+
+
+@dataclass
+class ViewMatch:
+    """One optical view's correspondences: ``model`` indices into the cylinders, ``obs`` (n, 2) undistorted
+    normalised coordinates; ``status`` ``used``, ``ambiguous``, ``too_few``; ``T_cam_from_iso`` (4, 4) per view."""
+
+    name: str
+    status: str
+    detections: int
+    model: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    obs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    T_cam_from_iso: np.ndarray | None = None
+    rms_px: float | None = None
+
+
+def _visible(P_cam: np.ndarray, n_cam: np.ndarray, min_cos: float = 0.2) -> np.ndarray:
+    view = -P_cam / np.linalg.norm(P_cam, axis=1, keepdims=True)
+    return (P_cam[:, 2] > 1.0) & (np.einsum("ij,ij->i", view, n_cam) > min_cos)
+
+
+def _score(R, t, X, N, obs, tol):
+    P = X @ R.T + t
+    vis = _visible(P, N @ R.T)
+    if vis.sum() < 3:
+        return 0, None
+    uv = P[:, :2] / P[:, 2:3]
+    d = np.linalg.norm(uv[:, None, :] - obs[None], axis=2)
+    d[~vis] = np.inf
+    # mutual nearest neighbours within tol
+    m_obs = np.argmin(d, axis=1)
+    m_mod = np.argmin(d, axis=0)
+    pairs = [(i, j) for i, j in enumerate(m_obs) if np.isfinite(d[i, j]) and d[i, j] < tol and m_mod[j] == i]
+    return len(pairs), pairs
+
+
+def match_view(name: str, obs: np.ndarray, X_iso: np.ndarray, N_iso: np.ndarray, f_px: float, *,
+               tol_px: float = 3.0, min_matches: int = 5, max_triples: int = 12, max_rms_px: float = 1.0,
+               seed: int = 0) -> ViewMatch:
+    """Correspondences between detected ends ``obs`` (M, 2, normalised) and cylinder ends ``X_iso`` (N, 3) with
+    outward normals ``N_iso`` (N, 3), by P3P hypothesise-and-verify over all ordered cylinder triples."""
+    M = len(obs)
+    if M < max(min_matches, 3):
+        return ViewMatch(name, "too_few", M)
+    tol = tol_px / f_px
+    rng = np.random.default_rng(seed)
+    triples = list(itertools.combinations(range(M), 3))
+    # Spread-out detection triples first: a wide triangle constrains P3P best.
+    area = [abs(np.cross(obs[b] - obs[a], obs[c] - obs[a])) for a, b, c in triples]
+    order = np.argsort(area)[::-1]
+    order = np.r_[order[:max_triples // 2], rng.permutation(order[max_triples // 2:])[:max_triples // 2]]
+    best: list[tuple[int, tuple]] = []
+    K = np.eye(3)
+    for ti in order:
+        tri = triples[ti]
+        img = obs[list(tri)].astype(np.float64)
+        found = {}
+        for mt in itertools.permutations(range(len(X_iso)), 3):
+            n_sol, rvecs, tvecs = cv2.solveP3P(X_iso[list(mt)], img, K, None, flags=cv2.SOLVEPNP_P3P)
+            for k in range(n_sol):
+                R = cv2.Rodrigues(rvecs[k])[0]
+                score, pairs = _score(R, tvecs[k].reshape(3), X_iso, N_iso, obs, tol)
+                if score >= 3:
+                    key = tuple(sorted(pairs))
+                    found[key] = max(found.get(key, 0), score)
+        ranked = sorted(found.items(), key=lambda kv: -kv[1])
+        if ranked and ranked[0][1] >= max(min_matches, int(0.7 * M)):
+            best = ranked
+            break
+        if ranked and (not best or ranked[0][1] > best[0][1]):
+            best = ranked
+    if not best or best[0][1] < min_matches:
+        return ViewMatch(name, "too_few", M)
+    top = best[0]
+    rivals = [r for r in best[1:] if r[1] >= top[1] and set(r[0]) != set(top[0])]
+    if rivals:
+        return ViewMatch(name, "ambiguous", M)
+    pairs = np.array(top[0])
+    mi, oi = pairs[:, 0], pairs[:, 1]
+    ok, rvec, tvec = cv2.solvePnP(X_iso[mi], obs[oi], K, None, flags=cv2.SOLVEPNP_SQPNP)
+    rvec, tvec = cv2.solvePnPRefineLM(X_iso[mi], obs[oi], K, None, rvec, tvec)
+    R = cv2.Rodrigues(rvec)[0]
+    # Re-match with the refined pose: a cylinder missed by the hypothesis may now fall on its detection.
+    _, pairs = _score(R, tvec.reshape(3), X_iso, N_iso, obs, tol)
+    pairs = np.array(pairs)
+    if len(pairs) < min_matches:
+        return ViewMatch(name, "too_few", M)
+    mi, oi = pairs[:, 0], pairs[:, 1]
+    rvec, tvec = cv2.solvePnPRefineLM(X_iso[mi], obs[oi], K, None, rvec, tvec)
+    T = make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    P = transform_points(T, X_iso[mi])
+    rms = float(np.sqrt(np.mean(np.sum((P[:, :2] / P[:, 2:] - obs[oi]) ** 2, 1)))) * f_px
+    if rms > max_rms_px:
+        return ViewMatch(name, "inconsistent", M, rms_px=rms)
+    return ViewMatch(name, "used", M, mi, obs[oi], T, rms)
+
+
+@dataclass
+class DomeCalibration:
+    T_det_from_cam: np.ndarray
+    rms_px: float
+    residual_mm: float
+    std_mm: tuple[float, float, float]
+    std_deg: tuple[float, float, float]
+    views: list[ViewMatch]
+    per_view: list[dict]
+    cylinders: int
+
+
+def T_det_from_iso(carm: CarmModel, state: dict) -> np.ndarray:
+    """Where the isocentre frame is, seen from the detector, at a reported C-arm state (deg, mm)."""
+    T_iso_from_src = carm.T_iso_from_src(state["rx"], state["ry"], state["rz"]).matrix
+    T_src_from_det = make_transform(np.eye(3), [0.0, 0.0, state["sid"]])
+    return invert_transform(T_src_from_det) @ invert_transform(T_iso_from_src)
+
+
+def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
+                f_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares ``T_det_from_cam`` over all matched views. ``X_views``: each view's cylinder ends in iso (N, 3).
+    Returns (T (4, 4), residuals px, covariance (6, 6) of (rotation vector rad, translation mm))."""
+    Ds = [transform_points(Td, X[v.model]) for v, X, Td in zip(views, X_views, T_det_from_iso_views)]
+    obs = np.vstack([v.obs for v in views])
+    P_det = np.vstack(Ds)
+    # Start from the chordal mean of the per-view solutions.
+    Xs = [Td @ invert_transform(v.T_cam_from_iso) for v, Td in zip(views, T_det_from_iso_views)]
+    U, _, Vt = np.linalg.svd(sum(X[:3, :3] for X in Xs))
+    R0 = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    x0 = np.r_[matrix_to_rodrigues(R0), np.mean([X[:3, 3] for X in Xs], axis=0)]
+
+    def resid(x):
+        T = invert_transform(make_transform(rodrigues_to_matrix(x[:3]), x[3:]))
+        P = P_det @ T[:3, :3].T + T[:3, 3]
+        return ((P[:, :2] / P[:, 2:3] - obs) * f_px).ravel()
+
+    sol = least_squares(resid, x0, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    r = sol.fun
+    dof = max(len(r) - 6, 1)
+    s2 = float(r @ r) / dof
+    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * s2
+    return make_transform(rodrigues_to_matrix(sol.x[:3]), sol.x[3:]), r.reshape(-1, 2), cov
+
+
+def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table_scan: np.ndarray,
+                   view_inputs: list[tuple[str, np.ndarray, dict]], camera: CameraModel, carm: CarmModel, *,
+                   min_views: int = 3, gate_residual_mm: float = 0.3, gate_rms_px: float = 0.6,
+                   consensus_mm: float = 3.0, consensus_deg: float = 0.5) -> DomeCalibration:
+    """``view_inputs``: (name, detected ends (M, 2) distorted px, reported state dict) per optical view.
+
+    Refuses (:class:`CalibrationError`) with fewer than ``min_views`` matched views, or a joint result whose
+    ray residual exceeds ``gate_residual_mm`` (RMS) or reprojection RMS exceeds ``gate_rms_px``.
+    """
+    X_scan = transform_points(T_iso_from_patient, cyl_patient.ends)
+    N_iso = cyl_patient.axes @ T_iso_from_patient[:3, :3].T
+    f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    matches, X_views, Tds = [], [], []
+    for name, uv, state in view_inputs:
+        X_iso = X_scan + (np.array([state["tx"], state["ty"], state["tz"]]) - table_scan)
+        obs = camera.undistort_points(uv) if len(uv) else np.zeros((0, 2))
+        m = match_view(name, obs, X_iso, N_iso, f)
+        matches.append(m)
+        if m.status == "used":
+            X_views.append(X_iso)
+            Tds.append(T_det_from_iso(carm, state))
+    # Consensus: a wrong match can still fit its own view; it cannot agree with the others on T_det_from_cam.
+    Xs = [Td @ invert_transform(m.T_cam_from_iso) for m, Td in zip([m for m in matches if m.status == "used"], Tds)]
+    if Xs:
+        def agree(a, b):
+            dR = a[:3, :3] @ b[:3, :3].T
+            ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+            return np.linalg.norm(a[:3, 3] - b[:3, 3]) < consensus_mm and ang < consensus_deg
+        support = [sum(agree(a, b) for b in Xs) for a in Xs]
+        medoid = Xs[int(np.argmax(support))]
+        keep = [agree(X, medoid) for X in Xs]
+        used_idx = [i for i, m in enumerate(matches) if m.status == "used"]
+        for j, i in enumerate(used_idx):
+            if not keep[j]:
+                matches[i].status = "inconsistent"
+        X_views = [X for X, k in zip(X_views, keep) if k]
+        Tds = [T for T, k in zip(Tds, keep) if k]
+    used = [m for m in matches if m.status == "used"]
+    if len(used) < min_views:
+        summary = ", ".join(f"{m.name}: {m.status} ({m.detections} ends seen)" for m in matches[:8])
+        raise CalibrationError(f"only {len(used)} of {len(matches)} views could be matched to the "
+                               f"{len(X_scan)} cylinders ({summary}); at least {min_views} are needed")
+    T, res, cov = solve_joint(used, X_views, Tds, f)
+    rms = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
+    T_cam_from_det = invert_transform(T)
+    per_view, ray_res = [], []
+    k = 0
+    for m, X, Td in zip(used, X_views, Tds):
+        n = len(m.model)
+        P = transform_points(T_cam_from_det @ Td, X[m.model])
+        rays = np.c_[m.obs, np.ones(n)]
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        d = np.linalg.norm(P - np.einsum("ij,ij->i", P, rays)[:, None] * rays, axis=1)
+        ray_res.append(d)
+        Xv = Td @ invert_transform(m.T_cam_from_iso)
+        dR = Xv[:3, :3] @ T[:3, :3].T
+        ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        per_view.append({"view": m.name, "matched": int(n), "detections": int(m.detections),
+                         "rms_px": round(float(np.sqrt(np.mean(np.sum(res[k:k + n] ** 2, 1)))), 4),
+                         "alone_dt_mm": round(float(np.linalg.norm(Xv[:3, 3] - T[:3, 3])), 4),
+                         "alone_drot_deg": round(ang, 5)})
+        k += n
+    residual_mm = float(np.sqrt(np.mean(np.concatenate(ray_res) ** 2)))
+    if residual_mm > gate_residual_mm or rms > gate_rms_px:
+        raise CalibrationError(f"joint residual {residual_mm:.3f} mm RMS ({rms:.3f} px) exceeds the gate "
+                               f"({gate_residual_mm} mm, {gate_rms_px} px): check camera.yaml, the dome file and "
+                               "that the table did not move between the CBCT and the views")
+    sd = np.sqrt(np.diag(cov))
+    return DomeCalibration(T, rms, residual_mm, tuple(map(float, sd[3:])), tuple(map(float, np.degrees(sd[:3]))),
+                           matches, per_view, len(X_scan))

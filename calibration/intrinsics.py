@@ -1,0 +1,160 @@
+"""Camera intrinsics from views of a planar target (``calibrate camera``, DESIGN §7).
+
+Views where the target is not found, comes back flipped, or whose reprojection error is an outlier are rejected and
+listed. Circle centres carry a perspective bias (the centre of a circle's image is not the image of its centre:
+~0.05 px for a 7 mm circle at 350 mm, enough to pull the focal length ~0.03 % low), so for a circle grid the
+calibration is repeated with each observation corrected by the bias that the current estimate predicts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibration.errors import Xray6dError
+
+DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
+
+
+class CalibrationError(Xray6dError, ValueError):
+    """A calibration cannot be computed from the input, or its result fails a quality gate."""
+
+
+@dataclass
+class ViewRecord:
+    """One view's fate: ``status`` is ``used``, ``not_found``, ``flipped``, ``outlier`` or ``unreadable``."""
+
+    name: str
+    status: str
+    rms_px: float | None = None
+    points: int = 0
+
+
+@dataclass
+class CameraCalibration:
+    """``K`` (3, 3) px, ``dist`` (5,) OpenCV order, ``image_size`` (w, h), ``rms_px`` over the used views,
+    ``std`` one-sigma uncertainties of fx, fy, cx, cy, k1, k2, p1, p2, k3 (calibrateCameraExtended)."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    image_size: tuple[int, int]
+    rms_px: float
+    std: dict[str, float]
+    views: list[ViewRecord]
+    target: str
+    residuals: list[np.ndarray] = field(default_factory=list, repr=False)  # (N, 2) per used view, px
+    image_points: list[np.ndarray] = field(default_factory=list, repr=False)
+
+    @property
+    def views_used(self) -> list[str]:
+        return [v.name for v in self.views if v.status == "used"]
+
+    def to_dict(self, session: str | None = None) -> dict:
+        return {
+            "K": np.round(self.K, 6).tolist(),
+            "dist": [round(float(v), 9) for v in self.dist],
+            "image_size": list(self.image_size),
+            "rms_px": round(float(self.rms_px), 5),
+            "std": {k: float(f"{v:.4g}") for k, v in self.std.items()},
+            "target": self.target,
+            "session": session,
+            "views_used": self.views_used,
+            "per_view": [{"view": v.name, "status": v.status, "points": v.points,
+                          **({"rms_px": round(v.rms_px, 5)} if v.rms_px is not None else {})} for v in self.views],
+        }
+
+
+def circle_bias(obj_centres: np.ndarray, radius_mm: float, rvec, tvec, K, dist, samples: int = 96) -> np.ndarray:
+    """(N, 2) px: where the area centroid of each projected circle lies relative to the projection of its centre."""
+    a = np.linspace(0, 2 * np.pi, samples, endpoint=False)
+    ring = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1) * radius_mm
+    pts = (obj_centres[:, None, :] + ring[None]).reshape(-1, 3)
+    uv, _ = cv2.projectPoints(np.vstack([pts, obj_centres]), rvec, tvec, K, dist)
+    uv = uv.reshape(-1, 2)
+    rim = uv[: len(pts)].reshape(len(obj_centres), samples, 2)
+    x, y = rim[..., 0], rim[..., 1]
+    xn, yn = np.roll(x, -1, 1), np.roll(y, -1, 1)
+    cross = x * yn - xn * y
+    area = cross.sum(1) / 2
+    cx = ((x + xn) * cross).sum(1) / (6 * area)
+    cy = ((y + yn) * cross).sum(1) / (6 * area)
+    return np.stack([cx, cy], 1) - uv[len(pts):]
+
+
+def calibrate_views(names: list[str], object_points: list[np.ndarray], image_points: list[np.ndarray],
+                    image_size: tuple[int, int], *, circle_radius_mm: float | None = None, min_views: int = 8,
+                    outlier_factor: float = 3.0, outlier_floor_px: float = 0.3, target: str = "",
+                    rejected: list[ViewRecord] = ()) -> CameraCalibration:
+    """Calibrate from per-view correspondences (object (N, 3) mm, image (N, 2) px).
+
+    Views whose RMS exceeds ``outlier_factor`` x the median (and ``outlier_floor_px``) are dropped one at a time,
+    worst first, and the calibration repeated. ``circle_radius_mm``: correct the circles' perspective bias.
+    """
+    views = list(rejected)
+    keep = list(range(len(names)))
+    obs = [np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]
+    obj = [np.asarray(p, np.float64).reshape(-1, 3) for p in object_points]
+    flags = 0
+    while True:
+        if len(keep) < min_views:
+            found = len(names)
+            raise CalibrationError(f"only {len(keep)} usable views (of {found} with the target found, "
+                                   f"{len(names) + len(rejected)} in all); at least {min_views} are needed: add "
+                                   "views with the target whole in the frame, tilted and spread over the image")
+        corr = [obs[i].copy() for i in keep]
+        for it in range(3 if circle_radius_mm else 1):
+            o32 = [obj[i].astype(np.float32) for i in keep]
+            i32 = [c.astype(np.float32) for c in corr]
+            rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
+                o32, i32, tuple(image_size), None, None, flags=flags,
+                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+            if circle_radius_mm and it < 2:
+                corr = [obs[i] - circle_bias(obj[i], circle_radius_mm, rvecs[n], tvecs[n], K, dist)
+                        for n, i in enumerate(keep)]
+        per_view = np.asarray(per_view).reshape(-1)
+        med = float(np.median(per_view))
+        worst = int(np.argmax(per_view))
+        if per_view[worst] > max(outlier_factor * med, outlier_floor_px) and len(keep) > min_views:
+            views.append(ViewRecord(names[keep[worst]], "outlier", float(per_view[worst]), len(obs[keep[worst]])))
+            keep.pop(worst)
+            continue
+        break
+    residuals = []
+    for n, i in enumerate(keep):
+        proj, _ = cv2.projectPoints(obj[i], rvecs[n], tvecs[n], K, dist)
+        residuals.append(corr[n] - proj.reshape(-1, 2))
+    used = [ViewRecord(names[i], "used", float(per_view[n]), len(obs[i])) for n, i in enumerate(keep)]
+    order = {nm: k for k, nm in enumerate(names)}
+    all_views = sorted(used + views, key=lambda v: order.get(v.name, -1))
+    std_in = np.asarray(std_in).reshape(-1)
+    std = dict(zip(("fx", "fy", "cx", "cy") + DIST_NAMES, map(float, std_in[:9])))
+    return CameraCalibration(K, np.asarray(dist).reshape(-1)[:5], tuple(image_size), float(rms), std, all_views,
+                             target, residuals, [corr[n] for n in range(len(keep))])
+
+
+def plot_residuals(cal: CameraCalibration, path) -> None:
+    """Residual plot (PNG): residual vectors over the image (x 200), and each view's RMS."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [1.4, 1]})
+    w, h = cal.image_size
+    for uv, r in zip(cal.image_points, cal.residuals):
+        ax.quiver(uv[:, 0], uv[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=1 / 200, width=0.002)
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.set_aspect("equal")
+    ax.set_title(f"residuals x 200 (RMS {cal.rms_px:.3f} px, {len(cal.residuals)} views)")
+    names = [v.name for v in cal.views if v.rms_px is not None]
+    rms = [v.rms_px for v in cal.views if v.rms_px is not None]
+    colours = ["tab:blue" if v.status == "used" else "tab:red" for v in cal.views if v.rms_px is not None]
+    bx.bar(range(len(rms)), rms, color=colours)
+    bx.set_xticks(range(len(rms)), names, rotation=90, fontsize=6)
+    bx.set_ylabel("view RMS (px); red: rejected")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

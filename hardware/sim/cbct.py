@@ -1,0 +1,152 @@
+"""The C-arm's cone-beam CT of a calibration dome, exported as a DICOM CT Image series (DESIGN §5).
+
+A real C-arm reconstructs a volume from a rotational sweep. The simulator skips the projections and samples the
+dome's exact geometry instead: each voxel gets the area fraction of foam and plastic it holds (partial volume, from
+a linear ramp of the signed distance over one voxel), then the reconstruction's blur and noise (``CbctKnobs``). The
+volume is a cube centred on the isocentre in the patient frame of :mod:`calibration.ct`; only calibration domes are
+rendered (instruments are not part of the CBCT model).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+
+import numpy as np
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID, generate_uid
+from scipy import ndimage
+
+from calibration.ct import CT_SOP_CLASS, PRIV_T_ISO_FROM_PATIENT, T_ISO_FROM_PATIENT
+from calibration.frames import Pose, invert_transform
+from calibration.targets import Dome
+from calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
+from hardware.sim.dicom import UID_PREFIX, _ds
+from hardware.sim.knobs import CbctKnobs
+
+AIR_HU = -1000.0
+
+
+def _ramp(signed_distance: np.ndarray, voxel: float) -> np.ndarray:
+    return np.clip(0.5 - signed_distance / voxel, 0.0, 1.0)
+
+
+def dome_hu(dome: Dome, p_dome: np.ndarray, voxel_mm: float) -> np.ndarray:
+    """HU at points (..., 3) of the dome frame with partial volume over a voxel of ``voxel_mm``."""
+    g, s = dome.geometry, dome.spec
+    q = p_dome - g.centre
+    rq = np.linalg.norm(q, axis=-1)
+    foam = _ramp(np.maximum(rq - s.sphere_radius_mm, -p_dome[..., 2]), voxel_mm)
+    plastic = np.zeros_like(foam)
+    inner = s.sphere_radius_mm - g.length_mm
+    for axis in g.axes:
+        along = q @ axis
+        rad = np.sqrt(np.maximum(rq ** 2 - along ** 2, 0.0))
+        sd = np.maximum(np.maximum(rad - g.radius_mm, inner - along), rq - s.sphere_radius_mm)
+        plastic = np.maximum(plastic, _ramp(sd, voxel_mm))
+    return AIR_HU + (s.foam_hu - AIR_HU) * foam + (s.plastic_hu - s.foam_hu) * plastic
+
+
+def cbct_volume(domes: list[tuple[Pose, Dome]], knobs: CbctKnobs, rng: np.random.Generator
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(HU volume (slices, rows, cols) float32, ``T_patient_from_index`` (4, 4)).
+
+    ``domes``: (``T_iso_from_dome`` at the scan, dome) for each dome on the table.
+    """
+    v = knobs.voxel_mm
+    n = int(round(knobs.volume_mm / v))
+    first = -(n - 1) / 2 * v
+    M = np.diag([v, v, v, 1.0])
+    M[:3, 3] = first
+    hu = np.full((n, n, n), AIR_HU, np.float32)
+    axis = first + v * np.arange(n)
+    for T_iso_from_dome, dome in domes:
+        T_dome_from_patient = invert_transform(T_iso_from_dome.matrix) @ T_ISO_FROM_PATIENT
+        # Only the voxels of the dome's bounding box need the geometry; the rest is air.
+        R = dome.spec.sphere_radius_mm
+        box = np.array([[x, y, z] for x in (-R, R) for y in (-R, R) for z in (0, dome.spec.height_mm)])
+        T_patient_from_dome = invert_transform(T_dome_from_patient)
+        pb = box @ T_patient_from_dome[:3, :3].T + T_patient_from_dome[:3, 3]
+        lo = np.clip(np.searchsorted(axis, pb.min(0) - 2 * v) - 1, 0, n)
+        hi = np.clip(np.searchsorted(axis, pb.max(0) + 2 * v) + 1, 0, n)
+        if np.any(hi <= lo):
+            continue
+        xs, ys = axis[lo[0]:hi[0]], axis[lo[1]:hi[1]]
+        X, Y = np.meshgrid(xs, ys)  # (rows, cols): x along columns, y along rows
+        for k in range(lo[2], hi[2]):
+            p = np.stack([X, Y, np.full_like(X, axis[k])], -1)
+            p_dome = p @ T_dome_from_patient[:3, :3].T + T_dome_from_patient[:3, 3]
+            block = dome_hu(dome, p_dome, v).astype(np.float32)
+            sub = hu[k, lo[1]:hi[1], lo[0]:hi[0]]
+            np.maximum(sub, block, out=sub)
+    if knobs.blur_sigma_mm > 0:
+        hu = ndimage.gaussian_filter(hu, knobs.blur_sigma_mm / v, mode="nearest")
+    if knobs.noise_hu > 0:
+        hu += rng.normal(0.0, knobs.noise_hu, hu.shape).astype(np.float32)
+    return hu, M
+
+
+def build_ct_series(hu: np.ndarray, T_patient_from_index: np.ndarray, table_mm: tuple[float, float, float], *,
+                    study_uid: str, when: _dt.datetime | None = None, device: str = "xray6d carm-sim"
+                    ) -> list[Dataset]:
+    """One CT Image dataset per slice: int16 HU (rescale 1, 0), patient frame per :mod:`calibration.ct`, the
+    reported table position and ``T_iso_from_patient`` in the private block."""
+    when = when or _dt.datetime.now()
+    date, time = when.strftime("%Y%m%d"), when.strftime("%H%M%S.%f")
+    series_uid = generate_uid(prefix=UID_PREFIX)
+    frame_uid = generate_uid(prefix=UID_PREFIX)
+    v = T_patient_from_index[0, 0], T_patient_from_index[1, 1], T_patient_from_index[2, 2]
+    stored = np.clip(np.round(hu), -32768, 32767).astype(np.int16)
+    out = []
+    for k in range(hu.shape[0]):
+        meta = FileMetaDataset()
+        meta.MediaStorageSOPClassUID = CT_SOP_CLASS
+        meta.MediaStorageSOPInstanceUID = generate_uid(prefix=UID_PREFIX)
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
+        ds = Dataset()
+        ds.file_meta = meta
+        ds.SOPClassUID = CT_SOP_CLASS
+        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+        ds.SpecificCharacterSet = "ISO_IR 100"
+        ds.ImageType = ["DERIVED", "SECONDARY", "AXIAL"]
+        ds.StudyDate = ds.SeriesDate = ds.ContentDate = ds.AcquisitionDate = date
+        ds.StudyTime = ds.SeriesTime = ds.ContentTime = ds.AcquisitionTime = time
+        ds.Modality = "CT"
+        ds.Manufacturer = "xray6d"
+        ds.ManufacturerModelName = device
+        ds.DeviceSerialNumber = "SIM-0001"
+        ds.SoftwareVersions = "xray6d"
+        ds.ReferringPhysicianName = ""
+        ds.AccessionNumber = ""
+        ds.StudyID = "1"
+        ds.StudyInstanceUID = study_uid
+        ds.SeriesInstanceUID = series_uid
+        ds.SeriesNumber = 2
+        ds.SeriesDescription = "CBCT calibration dome"
+        ds.InstanceNumber = k + 1
+        ds.AcquisitionNumber = 1
+        ds.PatientName = "XRAY6D^PHANTOM"
+        ds.PatientID = "PHANTOM"
+        ds.PatientBirthDate = ""
+        ds.PatientSex = ""
+        ds.PatientPosition = "HFS"
+        ds.BodyPartExamined = "SPINE"
+        ds.FrameOfReferenceUID = frame_uid
+        ds.PositionReferenceIndicator = ""
+        ds.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
+        pos = T_patient_from_index[:3, :3] @ [0, 0, k] + T_patient_from_index[:3, 3]
+        ds.ImagePositionPatient = [_ds(float(x)) for x in pos]
+        ds.SliceLocation = _ds(float(pos[2]))
+        ds.PixelSpacing = [_ds(float(v[1])), _ds(float(v[0]))]  # row spacing \ column spacing
+        ds.SliceThickness = _ds(float(v[2]))
+        ds.KVP = "90"
+        ds.ConvolutionKernel = "SIM"
+        ds.set_pixel_data(np.ascontiguousarray(stored[k]), "MONOCHROME2", bits_stored=16)
+        ds.RescaleIntercept = "0"
+        ds.RescaleSlope = "1"
+        ds.RescaleType = "HU"
+        block = ds.private_block(PRIVATE_GROUP, PRIVATE_CREATOR, create=True)
+        block.add_new(PRIV_TABLE_MM, "FD", [float(t) for t in table_mm])
+        block.add_new(PRIV_T_ISO_FROM_PATIENT, "FD", [float(x) for x in T_ISO_FROM_PATIENT.reshape(-1)])
+        out.append(ds)
+    return out
