@@ -163,7 +163,11 @@ def match_view(name: str, obs: np.ndarray, X_iso: np.ndarray, N_iso: np.ndarray,
     rng = np.random.default_rng(seed)
     triples = list(itertools.combinations(range(M), 3))
     # Spread-out detection triples first: a wide triangle constrains P3P best.
-    area = [abs(np.cross(obs[b] - obs[a], obs[c] - obs[a])) for a, b, c in triples]
+    def _area(a, b, c):
+        (x1, y1), (x2, y2) = obs[b] - obs[a], obs[c] - obs[a]
+        return abs(x1 * y2 - x2 * y1)
+
+    area = [_area(*t) for t in triples]
     order = np.argsort(area)[::-1]
     order = np.r_[order[:max_triples // 2], rng.permutation(order[max_triples // 2:])[:max_triples // 2]]
     best: list[tuple[int, tuple]] = []

@@ -1,0 +1,214 @@
+"""``calibrate``: camera intrinsics and the camera-to-detector transform from calibration sessions (DESIGN §7, §10).
+
+Both commands read a session folder as ``acquire run`` writes it (plan.yaml, frames.jsonl, optical/, ct/) and write
+one YAML result; nothing is written when the input or the result fails a check (exit 2, one line).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import typer
+import yaml
+
+from calibration.atomic import write_bytes_atomic
+from calibration.errors import ConfigError, Xray6dError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).")
+
+
+@app.callback()
+def _root() -> None:
+    """Calibrate the detector camera (intrinsics) and its mounting on the detector (dome)."""
+
+
+def _one_line_errors(fn):
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except Xray6dError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def _session(folder: Path) -> tuple[dict, list[dict]]:
+    """(resolved plan, ok journal records) of a session folder."""
+    for name in ("plan.yaml", "frames.jsonl"):
+        if not (folder / name).is_file():
+            raise ConfigError(folder, name, "not a session folder (run acquire run first)")
+    plan = yaml.safe_load((folder / "plan.yaml").read_text())
+    records = []
+    for i, line in enumerate((folder / "frames.jsonl").read_text().splitlines()):
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue  # a torn last line: that frame is not done
+        if r.get("status") == "ok":
+            records.append(r)
+    if not records:
+        raise ConfigError(folder / "frames.jsonl", "<file>", "no frame with status ok")
+    return plan, records
+
+
+def _progress(done: int, total: int, t0: float, what: str) -> None:
+    rate = done / max(time.monotonic() - t0, 1e-9)
+    sys.stderr.write(f"\r  {what} {done}/{total} ({rate:.1f}/s)")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def _dump(path: Path, data: dict) -> None:
+    write_bytes_atomic(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None).encode())
+
+
+@app.command()
+@_one_line_errors
+def camera(session: Path = typer.Argument(..., help="Session folder of a plate plan (fixtures/plans/calib_camera.yaml)."),
+           out: Path = typer.Option(..., "--out", help="camera.yaml to write; the residual plot goes beside it."),
+           target: str = typer.Option("circles", help="circles: the plan's circle plate; charuco: the lab's board."),
+           min_views: int = typer.Option(8, min=3, help="Fewest usable views to accept.")):
+    """Intrinsics and distortion from the optical views of a session (cv2.calibrateCameraExtended).
+
+    Views where the target is not found, comes back flipped, or is an outlier are listed in the result, not used.
+    """
+    from calibration.detect import detect_charuco, detect_circle_grid
+    from calibration.intrinsics import ViewRecord, calibrate_views, plot_residuals
+    from calibration.lab import load_lab
+    from calibration.targets import CirclePlate, load_target
+
+    if target not in ("circles", "charuco"):
+        raise ConfigError(None, "--target", f"{target!r}; allowed: circles, charuco")
+    plan, records = _session(session)
+    if target == "circles":
+        plate = load_target(plan["object"])
+        if not isinstance(plate, CirclePlate):
+            raise ConfigError(session / "plan.yaml", "object", f"{plate.name} is not a circle plate; use a plate "
+                              "session or --target charuco")
+        detect = lambda img: detect_circle_grid(img, plate)  # noqa: E731
+        radius, label = plate.spec.diameter_mm / 2, plate.name
+    else:
+        board = load_lab(plan["lab"]).board
+        detect = lambda img: detect_charuco(img, board)  # noqa: E731
+        radius, label = None, board.name
+    names, obj, img_pts, rejected = [], [], [], []
+    size = None
+    t0 = time.monotonic()
+    for n, r in enumerate(records):
+        path = session / r["files"]["optical"]
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            rejected.append(ViewRecord(r["frame"], "unreadable"))
+            continue
+        if size is None:
+            size = (img.shape[1], img.shape[0])
+        elif size != (img.shape[1], img.shape[0]):
+            raise ConfigError(path, "<image>", f"{img.shape[1]}x{img.shape[0]} pixels, but earlier views are "
+                              f"{size[0]}x{size[1]}: one calibration is for one camera mode")
+        d = detect(img)
+        if d.status == "found":
+            names.append(r["frame"])
+            obj.append(d.object_points)
+            img_pts.append(d.image_points)
+        else:
+            rejected.append(ViewRecord(r["frame"], d.status))
+        _progress(n + 1, len(records), t0, "views")
+    cal = calibrate_views(names, obj, img_pts, size, circle_radius_mm=radius, min_views=min_views, target=label,
+                          rejected=rejected)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    plot = out.with_name(out.stem + "_residuals.png")
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".plot-", suffix=".png")
+    os.close(fd)
+    try:
+        plot_residuals(cal, tmp)
+        _dump(out, cal.to_dict(str(session)))
+        os.replace(tmp, plot)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    bad = [v for v in cal.views if v.status != "used"]
+    typer.echo(f"{out}: {len(cal.views_used)} views used, RMS {cal.rms_px:.4f} px; fx {cal.K[0, 0]:.3f} "
+               f"fy {cal.K[1, 1]:.3f} cx {cal.K[0, 2]:.3f} cy {cal.K[1, 2]:.3f} (+-{cal.std['fx']:.3f}, "
+               f"{cal.std['cx']:.3f} px)")
+    if bad:
+        typer.echo(f"  rejected: " + ", ".join(f"{v.name} ({v.status})" for v in bad))
+    typer.echo(f"  residual plot: {plot}")
+
+
+@app.command()
+@_one_line_errors
+def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan (fixtures/plans/calib_dome.yaml)."),
+         camera_file: Path = typer.Option(..., "--camera", help="camera.yaml from calibrate camera."),
+         out: Path = typer.Option(..., "--out", help="dome.yaml to write."),
+         gate_mm: float = typer.Option(0.3, help="Refuse a result whose RMS ray residual exceeds this (mm)."),
+         gate_px: float = typer.Option(0.6, help="Refuse a result whose reprojection RMS exceeds this (px).")):
+    """T_det_from_cam from the session's CBCT of the dome and its optical views, matched without being told which
+    cylinder is which, solved jointly over all views with the C-arm's reported angles, SID and table position."""
+    from calibration.ct import read_ct_series
+    from calibration.detect import detect_bright_ends
+    from calibration.dome import calibrate_dome, segment_cylinders
+    from calibration.lab import load_lab
+    from calibration.results import load_camera
+    from calibration.targets import Dome, load_target
+
+    plan, records = _session(session)
+    cam = load_camera(camera_file)
+    target = load_target(plan["object"])
+    if not isinstance(target, Dome):
+        raise ConfigError(session / "plan.yaml", "object", f"{target.name} is not a calibration dome")
+    carm = load_lab(plan["lab"]).carm
+    ct_folder = session / "ct"
+    if not (ct_folder / "cbct.json").is_file():
+        raise ConfigError(session, "ct/", "no CBCT series in this session; run a plan with a cbct: section")
+    vol = read_ct_series(ct_folder)
+    cyl = segment_cylinders(vol, target.spec)
+    table = vol.table_mm
+    if table is None:
+        rb = json.loads((ct_folder / "cbct.json").read_text())["readback"]
+        table = (rb["tx"], rb["ty"], rb["tz"])
+    views = []
+    t0 = time.monotonic()
+    for n, r in enumerate(records):
+        path = session / r["files"]["optical"]
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            continue
+        if (img.shape[1], img.shape[0]) != cam.image_size:
+            raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
+                              f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
+        views.append((r["frame"], detect_bright_ends(img), r["readback"]))
+        _progress(n + 1, len(records), t0, "views")
+    res = calibrate_dome(cyl, vol.T_iso_from_patient, np.array(table, float), views, cam, carm,
+                         gate_residual_mm=gate_mm, gate_rms_px=gate_px)
+    used = [m.name for m in res.views if m.status == "used"]
+    data = {"T_det_from_cam": np.round(res.T_det_from_cam, 9).tolist(), "residual_mm": round(res.residual_mm, 5),
+            "rms_px": round(res.rms_px, 5), "std_mm": [round(v, 5) for v in res.std_mm],
+            "std_deg": [round(v, 6) for v in res.std_deg], "cylinders": res.cylinders, "session": str(session),
+            "camera": str(camera_file), "views_used": used,
+            "per_view": res.per_view + [{"view": m.name, "status": m.status, "detections": m.detections}
+                                        for m in res.views if m.status != "used"]}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    _dump(out, data)
+    typer.echo(f"{out}: {len(used)} of {len(res.views)} views, {res.cylinders} cylinders; residual "
+               f"{res.residual_mm:.4f} mm RMS ({res.rms_px:.3f} px); 1-sigma {np.round(res.std_mm, 4).tolist()} mm, "
+               f"{np.round(res.std_deg, 5).tolist()} deg")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
