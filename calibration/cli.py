@@ -50,11 +50,14 @@ def _session(folder: Path) -> tuple[dict, list[dict]]:
             raise ConfigError(folder, name, "not a session folder (run acquire run first)")
     plan = yaml.safe_load((folder / "plan.yaml").read_text())
     records = []
-    for i, line in enumerate((folder / "frames.jsonl").read_text().splitlines()):
+    lines = (folder / "frames.jsonl").read_text().splitlines()
+    for i, line in enumerate(lines):
         try:
             r = json.loads(line)
         except ValueError:
-            continue  # a torn last line: that frame is not done
+            if i == len(lines) - 1:
+                continue  # a torn last line (a killed run): that frame is not done
+            raise ConfigError(folder / "frames.jsonl", f"line {i + 1}", "not a JSON frame record") from None
         if r.get("status") == "ok":
             records.append(r)
     if not records:
