@@ -58,8 +58,8 @@ class SimScene(Scene):
 
     has_truth = True
 
-    def __init__(self, sim: SimRig, seed: int, carm=None):
-        self.sim, self.seed, self.carm = sim, seed, carm
+    def __init__(self, sim: SimRig, seed: int):
+        self.sim, self.seed = sim, seed
 
     def place(self, plan: Plan, placement: int) -> None:
         self.sim.clear()
@@ -76,7 +76,7 @@ class SimScene(Scene):
         return self.sim.lab.rig_truth()
 
     def cbct_truth(self) -> dict | None:
-        return getattr(self.carm, "last_cbct_truth", None)
+        return self.sim.last_cbct_truth
 
 
 class WireSimScene(Scene):
@@ -133,7 +133,7 @@ def open_sim(plan: Plan, seed: int | None = None, time_scale: float = 0.0) -> Ba
     lab = SimulatedLab.from_file(plan.lab_path)
     seed = plan.spec.seed if seed is None else seed
     rig, sim = sim_rig(lab, seed=seed, time_scale=time_scale)
-    return Backend(rig, SimScene(sim, seed, rig.carm), {"backend": "sim", "lab": str(plan.lab_path), "seed": seed,
+    return Backend(rig, SimScene(sim, seed), {"backend": "sim", "lab": str(plan.lab_path), "seed": seed,
                                              "time_scale": time_scale, "devices": rig.identities()})
 
 

@@ -10,7 +10,7 @@ from typing import Optional
 import typer
 
 from calibration.errors import Xray6dError
-from hardware.cli import exits_2_on_bad_input
+from calibration.cli_errors import exits_2_on_bad_input
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Validate acquisition plans and run them on the simulated or a real rig.")

@@ -29,7 +29,8 @@ from calibration.instrument import InstrumentModel
 from calibration.lab import PoseSpec, load_lab
 from calibration.placement import SIDES, resting_on_board
 from calibration.targets import Dome, Target, load_scene_object
-from hardware.state import AXES, RigState, axis_ranges
+from hardware.errors import OutOfRange
+from hardware.state import AXES, RigState, axis_ranges, check_axes
 
 ORDERS = ("nearest", "serpentine", "lexicographic")
 
@@ -231,12 +232,11 @@ def load_plan(path: str | Path) -> Plan:
     instrument = load_scene_object(object_path)
     if spec.cbct is not None:
         c = spec.cbct
-        state = RigState(sid=c.sid, fov=carm.fov_diagonal_mm.max, tx=c.tx, ty=c.ty, tz=c.tz).to_dict()
-        ranges = axis_ranges(carm)
-        for axis in ("sid", "tx", "ty", "tz"):
-            if not ranges[axis].contains(state[axis]):
-                raise ConfigError(path, f"cbct.{axis}", f"{state[axis]:g} is outside the {carm.name} range "
-                                  f"[{ranges[axis].min:g}, {ranges[axis].max:g}]")
+        try:
+            check_axes(carm, {"sid": c.sid, "tx": c.tx, "ty": c.ty, "tz": c.tz})
+        except OutOfRange as exc:
+            raise ConfigError(path, f"cbct.{exc.axis}", f"{exc.value:g} is outside the {carm.name} range "
+                              f"[{exc.lo:g}, {exc.hi:g}]") from None
         if not isinstance(instrument, Dome):
             raise ConfigError(path, "cbct", f"a CBCT sweep is for a calibration dome; the object is {instrument.name}")
     poses = []

@@ -6,7 +6,6 @@ one YAML result; nothing is written when the input or the result fails a check (
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import sys
@@ -20,7 +19,8 @@ import typer
 import yaml
 
 from calibration.atomic import write_bytes_atomic
-from calibration.errors import ConfigError, Xray6dError
+from calibration.cli_errors import exits_2_on_bad_input
+from calibration.errors import ConfigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).")
@@ -29,18 +29,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 @app.callback()
 def _root() -> None:
     """Calibrate the detector camera (intrinsics) and its mounting on the detector (dome)."""
-
-
-def _one_line_errors(fn):
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except Xray6dError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-
-    return wrapper
 
 
 def _session(folder: Path) -> tuple[dict, list[dict]]:
@@ -78,7 +66,7 @@ def _dump(path: Path, data: dict) -> None:
 
 
 @app.command()
-@_one_line_errors
+@exits_2_on_bad_input
 def camera(session: Path = typer.Argument(..., help="Session folder of a plate plan (fixtures/plans/calib_camera.yaml)."),
            out: Path = typer.Option(..., "--out", help="camera.yaml to write; the residual plot goes beside it."),
            target: str = typer.Option("circles", help="circles: the plan's circle plate; charuco: the lab's board."),
@@ -146,12 +134,12 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
                f"fy {cal.K[1, 1]:.3f} cx {cal.K[0, 2]:.3f} cy {cal.K[1, 2]:.3f} (+-{cal.std['fx']:.3f}, "
                f"{cal.std['cx']:.3f} px)")
     if bad:
-        typer.echo(f"  rejected: " + ", ".join(f"{v.name} ({v.status})" for v in bad))
+        typer.echo("  rejected: " + ", ".join(f"{v.name} ({v.status})" for v in bad))
     typer.echo(f"  residual plot: {plot}")
 
 
 @app.command()
-@_one_line_errors
+@exits_2_on_bad_input
 def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan (fixtures/plans/calib_dome.yaml)."),
          camera_file: Path = typer.Option(..., "--camera", help="camera.yaml from calibrate camera."),
          out: Path = typer.Option(..., "--out", help="dome.yaml to write."),

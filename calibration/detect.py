@@ -59,7 +59,7 @@ def _refine_centres(gray: np.ndarray, centres: np.ndarray, dark: bool) -> np.nda
     img = gray.astype(np.float64)
     out = centres.copy()
     h, w = img.shape
-    for k, (x, y) in enumerate(centres):
+    for k in range(len(centres)):
         for _ in range(2):
             r = _blob_radius(img, out[k], dark)
             if r is None:

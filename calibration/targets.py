@@ -26,6 +26,7 @@ import trimesh
 from pydantic import Field, model_validator
 
 from calibration.config import Strict, parse_model, read_yaml
+from calibration.errors import ConfigError
 from calibration.instrument import InstrumentModel, load_instrument
 
 TARGET_KINDS = ("circle_plate", "dome")
@@ -226,16 +227,16 @@ def spherical_cap_mesh(radius: float, height: float, rings: int = 24, sectors: i
 Target = CirclePlate | Dome
 
 
-def load_target(path: str | Path) -> Target:
-    """Load a calibration target YAML; raises :class:`calibration.errors.ConfigError` naming the field."""
+def load_target(path: str | Path, data: dict | None = None) -> Target:
+    """Load a calibration target YAML (``data``: its already-read contents); raises
+    :class:`calibration.errors.ConfigError` naming the field."""
     path = Path(path)
-    data = read_yaml(path)
+    data = read_yaml(path) if data is None else data
     kind = data.get("kind")
     if kind == "circle_plate":
         return CirclePlate(parse_model(CirclePlateSpec, data, path), path)
     if kind == "dome":
         return Dome(parse_model(DomeSpec, data, path), path)
-    from calibration.errors import ConfigError
     raise ConfigError(path, "kind", f"{kind!r} is not a calibration target; allowed: {', '.join(TARGET_KINDS)}")
 
 
@@ -244,7 +245,7 @@ def load_scene_object(path: str | Path) -> InstrumentModel | Target:
     an instrument."""
     data = read_yaml(path)
     if data.get("kind") in TARGET_KINDS:
-        return load_target(path)
+        return load_target(path, data)
     return load_instrument(path)
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import json
 import sys
 from pathlib import Path
@@ -14,8 +13,8 @@ import typer
 from pydicom.uid import generate_uid
 
 from calibration.atomic import write_bytes_atomic
+from calibration.cli_errors import exits_2_on_bad_input
 from calibration.errors import Xray6dError
-from hardware.errors import DeviceError, OutOfRange
 from calibration.frames import Pose, make_transform
 from calibration.instrument import load_instrument
 from hardware.sim.dicom import UID_PREFIX, build_xa_dataset, write_atomic
@@ -30,29 +29,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 @app.callback()
 def _root() -> None:
     """The simulated C-arm, table, detector camera and modality of xray6d."""
-
-
-def exits_2_on_bad_input(fn):
-    """Report a :class:`Xray6dError` as one line on stderr and exit with code 2, as every command must.
-
-    A device that failed (:class:`DeviceError`, other than a commanded value out of range) is not bad input: exit 1.
-    """
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except DeviceError as exc:
-            if isinstance(exc, OutOfRange):
-                typer.echo(f"error: {exc}", err=True)
-                raise typer.Exit(2) from None
-            typer.echo(f"\ndevice error: {exc}", err=True)
-            raise typer.Exit(1) from None
-        except Xray6dError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-
-    return wrapper
 
 
 def _json(obj) -> bytes:

@@ -12,9 +12,13 @@ from calibration.errors import Xray6dError
 class DeviceError(Xray6dError):
     """A device, its link or its image delivery failed in a way the driver could not recover from."""
 
+    exit_code = 1  # a device that failed, not bad input
+
 
 class OutOfRange(DeviceError, ValueError):
     """A commanded axis value outside the C-arm model's range; nothing was sent."""
+
+    exit_code = 2  # a commanded value the C-arm model forbids: bad input, nothing moved
 
     def __init__(self, axis: str, value: float, lo: float, hi: float, model: str = "C-arm model"):
         self.axis, self.value, self.lo, self.hi = axis, value, lo, hi

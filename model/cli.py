@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import functools
 import json
 import sys
 import time
@@ -13,21 +12,7 @@ from typing import Optional
 import numpy as np
 import typer
 
-from calibration.errors import Xray6dError
-
-
-def _exits_2(fn):
-    """Bad input (a :class:`Xray6dError`) is one line on stderr and exit code 2."""
-
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except Xray6dError as exc:
-            typer.echo(f"error: {exc}", err=True)
-            raise typer.Exit(2) from None
-
-    return wrapper
+from calibration.cli_errors import exits_2_on_bad_input
 
 
 def _app(help_text: str) -> typer.Typer:
@@ -45,7 +30,7 @@ def _bar(done: int, total: int, width: int = 24) -> str:
 
 
 @train_app.command()
-@_exits_2
+@exits_2_on_bad_input
 def train_pose(
     data: Path = typer.Option(..., "--data", help="D/dataset.yaml from `label project` (or a LINEMOD .data file)."),
     cfg: str = typer.Option("s", "--cfg", help="Variant: n, s, m, l or x (depth and width multipliers)."),
@@ -109,7 +94,7 @@ def _print_table(summary: dict) -> None:
 
 
 @eval_app.command()
-@_exits_2
+@exits_2_on_bad_input
 def eval_pose(
     weights: Path = typer.Option(..., "--weights", help="best.pt or last.pt of a train-pose run."),
     data: Path = typer.Option(..., "--data", help="D/dataset.yaml."),
@@ -227,7 +212,7 @@ def _overlay(image: np.ndarray, det, K: np.ndarray, kp3: np.ndarray) -> np.ndarr
 
 
 @predict_app.command()
-@_exits_2
+@exits_2_on_bad_input
 def predict_pose(
     source: Optional[Path] = typer.Argument(None, help="DICOM file or folder (K from the header), or images with "
                                                        "--k / a <image>.json holding K."),

@@ -57,10 +57,9 @@ class SimCarm(_SimAxes, Carm):
 
     def cbct(self) -> list[str]:
         try:
-            series, truth = self.sim.cbct()
+            series = self.sim.cbct()
         except SimRefused as exc:
             raise DeviceRefused(exc.code, str(exc), "cbct") from None
-        self.last_cbct_truth = truth
         for ds in series:
             self.images.deliver(ds)
         return [str(ds.SOPInstanceUID) for ds in series]

@@ -12,15 +12,15 @@ from __future__ import annotations
 import datetime as _dt
 
 import numpy as np
-from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID, generate_uid
+from pydicom.dataset import Dataset
+from pydicom.uid import generate_uid
 from scipy import ndimage
 
 from calibration.ct import CT_SOP_CLASS, PRIV_T_ISO_FROM_PATIENT, T_ISO_FROM_PATIENT
 from calibration.frames import Pose, invert_transform
 from calibration.targets import Dome
 from calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
-from hardware.sim.dicom import UID_PREFIX, _ds
+from hardware.sim.dicom import UID_PREFIX, base_dataset, ds_string
 from hardware.sim.knobs import CbctKnobs
 
 AIR_HU = -1000.0
@@ -90,55 +90,28 @@ def build_ct_series(hu: np.ndarray, T_patient_from_index: np.ndarray, table_mm: 
                     ) -> list[Dataset]:
     """One CT Image dataset per slice: int16 HU (rescale 1, 0), patient frame per :mod:`calibration.ct`, the
     reported table position and ``T_iso_from_patient`` in the private block."""
-    when = when or _dt.datetime.now()
-    date, time = when.strftime("%Y%m%d"), when.strftime("%H%M%S.%f")
+    when = when or _dt.datetime.now()  # one acquisition time for the whole series
     series_uid = generate_uid(prefix=UID_PREFIX)
     frame_uid = generate_uid(prefix=UID_PREFIX)
     v = T_patient_from_index[0, 0], T_patient_from_index[1, 1], T_patient_from_index[2, 2]
     stored = np.clip(np.round(hu), -32768, 32767).astype(np.int16)
     out = []
     for k in range(hu.shape[0]):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = CT_SOP_CLASS
-        meta.MediaStorageSOPInstanceUID = generate_uid(prefix=UID_PREFIX)
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID = CT_SOP_CLASS
-        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-        ds.SpecificCharacterSet = "ISO_IR 100"
+        ds = base_dataset(CT_SOP_CLASS, "CT", study_uid=study_uid, series_uid=series_uid, series_number=2,
+                          instance_number=k + 1, when=when, device=device)
         ds.ImageType = ["DERIVED", "SECONDARY", "AXIAL"]
-        ds.StudyDate = ds.SeriesDate = ds.ContentDate = ds.AcquisitionDate = date
-        ds.StudyTime = ds.SeriesTime = ds.ContentTime = ds.AcquisitionTime = time
-        ds.Modality = "CT"
-        ds.Manufacturer = "xray6d"
-        ds.ManufacturerModelName = device
-        ds.DeviceSerialNumber = "SIM-0001"
-        ds.SoftwareVersions = "xray6d"
-        ds.ReferringPhysicianName = ""
-        ds.AccessionNumber = ""
-        ds.StudyID = "1"
-        ds.StudyInstanceUID = study_uid
-        ds.SeriesInstanceUID = series_uid
-        ds.SeriesNumber = 2
+        ds.AcquisitionDate, ds.AcquisitionTime = ds.ContentDate, ds.ContentTime
         ds.SeriesDescription = "CBCT calibration dome"
-        ds.InstanceNumber = k + 1
         ds.AcquisitionNumber = 1
-        ds.PatientName = "XRAY6D^PHANTOM"
-        ds.PatientID = "PHANTOM"
-        ds.PatientBirthDate = ""
-        ds.PatientSex = ""
         ds.PatientPosition = "HFS"
-        ds.BodyPartExamined = "SPINE"
         ds.FrameOfReferenceUID = frame_uid
         ds.PositionReferenceIndicator = ""
         ds.ImageOrientationPatient = ["1", "0", "0", "0", "1", "0"]
         pos = T_patient_from_index[:3, :3] @ [0, 0, k] + T_patient_from_index[:3, 3]
-        ds.ImagePositionPatient = [_ds(float(x)) for x in pos]
-        ds.SliceLocation = _ds(float(pos[2]))
-        ds.PixelSpacing = [_ds(float(v[1])), _ds(float(v[0]))]  # row spacing \ column spacing
-        ds.SliceThickness = _ds(float(v[2]))
+        ds.ImagePositionPatient = [ds_string(float(x)) for x in pos]
+        ds.SliceLocation = ds_string(float(pos[2]))
+        ds.PixelSpacing = [ds_string(float(v[1])), ds_string(float(v[0]))]  # row spacing \ column spacing
+        ds.SliceThickness = ds_string(float(v[2]))
         ds.KVP = "90"
         ds.ConvolutionKernel = "SIM"
         ds.set_pixel_data(np.ascontiguousarray(stored[k]), "MONOCHROME2", bits_stored=16)

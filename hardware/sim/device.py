@@ -103,6 +103,7 @@ class SimRig:
         self._instruments: dict[str, InstrumentModel | Target] = {}
         self.phantom: Pose | None = None
         self.exposures: list[Exposure] = []
+        self.last_cbct_truth: dict | None = None
         self.study_uid = generate_uid(prefix=UID_PREFIX)
         self.series_uid = generate_uid(prefix=UID_PREFIX)
         self.identity = f"XRAY6D,CARM-SIM,{lab.name},1"
@@ -231,9 +232,9 @@ class SimRig:
         with self._expose_lock:
             return self._expose()
 
-    def cbct(self) -> tuple[list[Dataset], dict]:
-        """A cone-beam CT of the calibration domes on the table at the current state: the slices' datasets and the
-        truth (``truth/cbct.json``). Refused while any axis moves."""
+    def cbct(self) -> list[Dataset]:
+        """A cone-beam CT of the calibration domes on the table at the current state: the slices' datasets; its truth
+        (``truth/cbct.json``) is kept in :attr:`last_cbct_truth`. Refused while any axis moves."""
         with self._expose_lock, self._lock:
             now = self._clock()
             if self._carm.moving(now) or self._table.moving(now):
@@ -251,7 +252,8 @@ class SimRig:
         truth = {"series_uid": str(series[0].SeriesInstanceUID), "T_iso_from_patient": T_ISO_FROM_PATIENT.tolist(),
                  "T_iso_from_obj": [T.matrix.tolist() for T, _ in domes], "state_true": true.to_dict(),
                  "state_reported": reported.to_dict(), "voxel_mm": self.lab.knobs.cbct.voxel_mm}
-        return series, truth
+        self.last_cbct_truth = truth
+        return series
 
     def _expose(self) -> Exposure:
         with self._lock:

@@ -26,13 +26,52 @@ XA_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.12.1"
 UID_PREFIX = "1.2.826.0.1.3680043.8.498."
 
 
-def _ds(value: float) -> str:
+def ds_string(value: float) -> str:
     """A DS string of at most 16 characters holding ``value`` as precisely as fits."""
     for digits in range(12, 2, -1):
         s = f"{value:.{digits}g}"
         if len(s) <= 16:
             return s
     raise ValueError(f"cannot encode {value} as DS")
+
+
+def base_dataset(sop_class: str, modality: str, *, study_uid: str, series_uid: str, series_number: int,
+                 instance_number: int, when: _dt.datetime | None = None, device: str = "xray6d carm-sim") -> Dataset:
+    """The modules every simulated object shares: file meta (Explicit VR Little Endian), SOP common, the phantom
+    patient, study, series and equipment; dates and times from ``when`` (now when None)."""
+    when = when or _dt.datetime.now()
+    date, time = when.strftime("%Y%m%d"), when.strftime("%H%M%S.%f")
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = sop_class
+    meta.MediaStorageSOPInstanceUID = generate_uid(prefix=UID_PREFIX)
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
+
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = sop_class
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.SpecificCharacterSet = "ISO_IR 100"
+    ds.StudyDate = ds.SeriesDate = ds.ContentDate = date
+    ds.StudyTime = ds.SeriesTime = ds.ContentTime = time
+    ds.Modality = modality
+    ds.Manufacturer = "xray6d"
+    ds.ManufacturerModelName = device
+    ds.DeviceSerialNumber = "SIM-0001"
+    ds.SoftwareVersions = "xray6d"
+    ds.ReferringPhysicianName = ""
+    ds.AccessionNumber = ""
+    ds.StudyID = "1"
+    ds.StudyInstanceUID = study_uid
+    ds.SeriesInstanceUID = series_uid
+    ds.SeriesNumber = int(series_number)
+    ds.InstanceNumber = int(instance_number)
+    ds.PatientName = "XRAY6D^PHANTOM"
+    ds.PatientID = "PHANTOM"
+    ds.PatientBirthDate = ""
+    ds.PatientSex = ""
+    ds.BodyPartExamined = "SPINE"
+    return ds
 
 
 def build_xa_dataset(pixels: np.ndarray, xray: XrayProjection, reported: dict, *, source_isocenter_mm: float,
@@ -51,54 +90,23 @@ def build_xa_dataset(pixels: np.ndarray, xray: XrayProjection, reported: dict, *
     rows, cols = pixels.shape
     if (cols, rows) != tuple(xray.image_size):
         raise ValueError(f"pixels are {cols}x{rows} but the projection model is {xray.image_size}")
-    when = when or _dt.datetime.now()
-    date, time = when.strftime("%Y%m%d"), when.strftime("%H%M%S.%f")
-
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = XA_SOP_CLASS
-    meta.MediaStorageSOPInstanceUID = generate_uid(prefix=UID_PREFIX)
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
-
-    ds = Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID = XA_SOP_CLASS
-    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
-    ds.SpecificCharacterSet = "ISO_IR 100"
+    ds = base_dataset(XA_SOP_CLASS, "XA", study_uid=study_uid, series_uid=series_uid, series_number=1,
+                      instance_number=instance_number, when=when, device=device)
     ds.ImageType = ["ORIGINAL", "PRIMARY", "SINGLE PLANE"]
-    ds.StudyDate = ds.SeriesDate = ds.ContentDate = date
-    ds.StudyTime = ds.SeriesTime = ds.ContentTime = time
-    ds.AcquisitionDateTime = date + time
-    ds.Modality = "XA"
-    ds.Manufacturer = "xray6d"
-    ds.ManufacturerModelName = device
-    ds.DeviceSerialNumber = "SIM-0001"
-    ds.SoftwareVersions = "xray6d"
+    ds.AcquisitionDateTime = ds.ContentDate + ds.ContentTime
     ds.InstitutionName = ""
-    ds.ReferringPhysicianName = ""
-    ds.AccessionNumber = ""
-    ds.StudyID = "1"
-    ds.StudyInstanceUID = study_uid
-    ds.SeriesInstanceUID = series_uid
-    ds.SeriesNumber = 1
-    ds.InstanceNumber = int(instance_number)
-    ds.PatientName = "XRAY6D^PHANTOM"
-    ds.PatientID = "PHANTOM"
-    ds.PatientBirthDate = ""
-    ds.PatientSex = ""
     ds.PatientOrientation = ""
-    ds.BodyPartExamined = "SPINE"
     ds.ImageLaterality = "U"
     ds.PositionerMotion = "STATIC"
     ds.TableMotion = "STATIC"
-    ds.PositionerPrimaryAngle = _ds(reported["ry"])  # LAO(+)/RAO(-): about the longitudinal (iso y) axis
-    ds.PositionerSecondaryAngle = _ds(reported["rx"])  # CRA(+)/CAU(-): about the lateral (iso x) axis
-    ds.DistanceSourceToDetector = _ds(xray.sid_mm)
-    ds.DistanceSourceToPatient = _ds(source_isocenter_mm)
-    ds.EstimatedRadiographicMagnificationFactor = _ds(xray.sid_mm / source_isocenter_mm)
-    ds.ImagerPixelSpacing = [_ds(xray.pixel_spacing_mm[0]), _ds(xray.pixel_spacing_mm[1])]
+    ds.PositionerPrimaryAngle = ds_string(reported["ry"])  # LAO(+)/RAO(-): about the longitudinal (iso y) axis
+    ds.PositionerSecondaryAngle = ds_string(reported["rx"])  # CRA(+)/CAU(-): about the lateral (iso x) axis
+    ds.DistanceSourceToDetector = ds_string(xray.sid_mm)
+    ds.DistanceSourceToPatient = ds_string(source_isocenter_mm)
+    ds.EstimatedRadiographicMagnificationFactor = ds_string(xray.sid_mm / source_isocenter_mm)
+    ds.ImagerPixelSpacing = [ds_string(xray.pixel_spacing_mm[0]), ds_string(xray.pixel_spacing_mm[1])]
     det_w, det_h = cols * xray.pixel_spacing_mm[1], rows * xray.pixel_spacing_mm[0]
-    ds.IntensifierSize = _ds(xray.fov_diagonal_mm)
+    ds.IntensifierSize = ds_string(xray.fov_diagonal_mm)
     ds.FieldOfViewShape = "RECTANGLE"
     ds.FieldOfViewDimensions = [int(round(det_h)), int(round(det_w))]  # row\column extent in mm, IS
     ds.KVP = "70"
@@ -137,5 +145,5 @@ def representable(xray: XrayProjection) -> XrayProjection:
     The simulator renders with this model, so that the K rebuilt from the written header is the K of the render,
     bit for bit.
     """
-    return XrayProjection(float(_ds(xray.sid_mm)), tuple(float(_ds(v)) for v in xray.pixel_spacing_mm),
+    return XrayProjection(float(ds_string(xray.sid_mm)), tuple(float(ds_string(v)) for v in xray.pixel_spacing_mm),
                           xray.principal_point_px, xray.image_size)

@@ -15,7 +15,6 @@ import numpy as np
 from calibration.camera import CameraModel
 from calibration.carm import CarmModel
 from calibration.charuco import BoardSpec
-from calibration.errors import ConfigError
 from calibration.frames import Pose
 from calibration.instrument import InstrumentModel
 from calibration.lab import load_lab
@@ -90,10 +89,7 @@ class SimulatedLab:
         """Load a lab fixture; ``knobs`` overrides the knobs file it names."""
         lab = load_lab(path)
         if knobs is None:
-            try:
-                knobs = load_knobs(lab.knobs_path) if lab.knobs_path else SimKnobs()
-            except OSError as exc:
-                raise ConfigError(path, "knobs", f"cannot read {lab.knobs_path}: {exc}") from None
+            knobs = load_knobs(lab.knobs_path) if lab.knobs_path else SimKnobs()
         return cls(lab.carm, lab.board, lab.camera, lab.T_det_from_cam, lab.T_table_from_board, knobs, lab.name)
 
     def rig_truth(self) -> dict:

@@ -73,7 +73,6 @@ def test_camera_calibration_meets_the_targets_at_default_noise(calibrated):
 
 def test_camera_calibration_is_tighter_without_noise(calibrated):
     focal, pp = _camera_errors(*calibrated["zero"][::2])
-    focal_n, pp_n = _camera_errors(*calibrated["default"][::2])
     assert focal < 2e-4 and pp < 0.1
     assert calibrated["zero"][0]["rms_px"] < calibrated["default"][0]["rms_px"]
 
