@@ -25,7 +25,7 @@ demo: bootstrap
 	$(VENV)/bin/acquire run --plan fixtures/plans/smoke.yaml --out demo-output/session
 	@echo "demo-output/session: frames.jsonl (journal), xray/*.dcm (DICOM XA), optical/*.png, truth/ (simulator's ground truth)"
 	rm -rf demo-output/model
-	$(PY) bench/simdata.py --object fixtures/objects/cube.yaml --frames 40 --size 320 248 --fov 150 250 --dicom --out demo-output/model/data
+	$(VENV)/bin/sim-oracle --object fixtures/objects/cube.yaml --frames 40 --size 320 248 --fov 150 250 --dicom --out demo-output/model/data
 	$(VENV)/bin/train-pose --data demo-output/model/data/dataset.yaml --cfg n --img 256 --epochs 3 --batch 8 --workers 0 --project demo-output/model/runs --name demo
 	$(VENV)/bin/eval-pose --weights demo-output/model/runs/demo/best.pt --data demo-output/model/data --split val --out demo-output/model/eval
 	$(VENV)/bin/predict-pose demo-output/model/data/dicom --weights demo-output/model/runs/demo/best.pt --out demo-output/model/predict

@@ -26,7 +26,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
 from calibration.instrument import load_instrument  # noqa: E402
 from model.infer import FORMAT, PoseEstimator, export_onnx, rect_size  # noqa: E402
@@ -106,7 +105,7 @@ def end_to_end(ckpt: dict, onnx: Path, engine: str, repeats: int, tmp: Path) -> 
 
     from calibration.xray import xray_from_dicom
     from model.data import read_image
-    from simdata import SimGeometry, make_sim_dataset
+    from hardware.sim.oracle import SimGeometry, make_sim_dataset
 
     ds_dir = make_sim_dataset(tmp / f"e2e-{engine}", [ROOT / "fixtures/objects/cube.yaml"], 1, SimGeometry(), seed=0,
                               val_fraction=0, dicom=True)

@@ -23,16 +23,15 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
 
-from labeling.dataset import read_dataset  # noqa: E402
+from labeling.reader import read_dataset  # noqa: E402
 from model.data import PoseDataset, collate  # noqa: E402
 from model.evaluate import evaluate  # noqa: E402
 from model.infer import build_model, load_checkpoint  # noqa: E402
 from model.loss import PoseLoss  # noqa: E402
 from model.network import NetConfig, YoloPose  # noqa: E402
 from model.train import HYP, TrainOptions, anchors_for, train  # noqa: E402
-from simdata import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
+from hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
 
 
 def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6, augment: bool = True) -> float:

@@ -106,7 +106,7 @@ def eval_pose(
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
     from calibration.errors import ConfigError
-    from labeling.dataset import read_dataset
+    from labeling.reader import read_dataset
     from model.evaluate import evaluate
     from model.infer import build_model, load_checkpoint
     from model.train import next_run_dir

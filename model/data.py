@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from calibration.errors import ConfigError
-from labeling.dataset import FrameLabel
+from labeling.labels import FrameLabel
 from model.geometry import letterbox_matrix, transform_points, warp
 
 # The paper's ranges: scale 30 %, translation 30 %, rotation +-180 deg, shear 2 deg.

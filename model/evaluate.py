@@ -8,7 +8,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from labeling.dataset import Dataset, FrameLabel
+from labeling.labels import FrameLabel
+from labeling.reader import LabeledDataset
 from model.data import PoseDataset, collate
 from model.geometry import solve_pnp, transform_points
 from model.infer import rect_size, select
@@ -16,7 +17,7 @@ from model.metrics import fitness, frame_errors, summarise
 from model.network import decode_all
 
 
-def object_records(ds: Dataset) -> list[dict]:
+def object_records(ds: LabeledDataset) -> list[dict]:
     """The ``objects`` entry of a checkpoint: what inference needs of each class, as primitives."""
     return [{"name": o.name, "diameter_mm": float(o.diameter_mm), "keypoints_mm": o.keypoints_mm.tolist(),
              "symmetric": bool(o.symmetric),
@@ -25,7 +26,7 @@ def object_records(ds: Dataset) -> list[dict]:
 
 
 @torch.no_grad()
-def evaluate(model: torch.nn.Module, ds: Dataset, frames: list[FrameLabel], img: int, batch: int = 8,
+def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel], img: int, batch: int = 8,
              device: str | torch.device = "cpu", progress=None) -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 

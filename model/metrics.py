@@ -11,7 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from calibration.frames import transform_points
-from labeling.dataset import project_keypoints
+from labeling.labels import project_keypoints
 
 THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
 

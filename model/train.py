@@ -23,7 +23,7 @@ from torch import nn
 
 from calibration.atomic import write_bytes_atomic
 from calibration.errors import ConfigError
-from labeling.dataset import read_dataset
+from labeling.reader import read_dataset
 from model.data import PoseDataset, collate, read_backgrounds
 from model.evaluate import evaluate, object_records, overall_fitness
 from model.infer import FORMAT, load_checkpoint

@@ -19,7 +19,7 @@ from calibration.charuco import BoardSpec
 from calibration.frames import Pose
 from calibration.targets import CirclePlate, Dome, Target
 from hardware.sim.knobs import OpticalKnobs
-from hardware.sim.raster import rasterise
+from calibration.raster import rasterise
 from hardware.sim.xray import Body
 
 #: Board texture resolution; the texture is low-passed to about the camera's sampling so that bilinear lookups

@@ -5,7 +5,7 @@ import pytest
 
 from calibration.rotations import euler_to_matrix, rotation_about
 from calibration.xray import XrayProjection
-from hardware.sim.raster import rasterise
+from calibration.raster import rasterise
 
 XRAY = XrayProjection(1100.0, (0.25, 0.25), (480.0, 371.0), (960, 742))
 

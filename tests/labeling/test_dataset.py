@@ -13,11 +13,10 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from calibration.errors import ConfigError
-from labeling.dataset import (LABEL_COLUMNS, DatasetWriter, format_label, frame_from_rows, parse_label_file,
-                              project_keypoints, read_dataset)
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "bench"))
-from simdata import SimGeometry, make_sim_dataset  # noqa: E402
+from hardware.sim.oracle import SimGeometry, make_sim_dataset
+from labeling.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file, project_keypoints
+from labeling.reader import read_dataset
+from labeling.writer import DatasetWriter
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = SimGeometry(image_size=(240, 186), fov_mm=(300, 400), depth_mm=(600, 800))
@@ -40,23 +39,24 @@ def test_round_trip_equals_truth(sim_ds, cube, screw):
     # the keypoints read back from the exported mesh are the instrument's own
     np.testing.assert_allclose(ds.objects[0].keypoints_mm, cube.keypoints, atol=1e-4)
     np.testing.assert_allclose(ds.objects[1].keypoints_mm, screw.keypoints, atol=1e-4)
-    bop = json.loads((sim_ds / "bop/scene/000000/scene_gt.json").read_text())
     ids = json.loads((sim_ds / "bop/frame_ids.json").read_text())
-    for fr in ds.splits["train"] + ds.splits["val"] + ds.splits["test"]:
-        o = fr.objects[0]
-        im_id = next(k for k, v in ids.items() if v == fr.frame)
-        gt = bop[im_id][0]
-        np.testing.assert_allclose(o.T_src_from_obj[:3, 3], gt["cam_t_m2c"], atol=1e-6)
-        np.testing.assert_allclose(o.T_src_from_obj[:3, :3].ravel(), gt["cam_R_m2c"], atol=1e-8)
-        kp = project_keypoints(fr.K, o.T_src_from_obj, ds.objects[o.class_id].keypoints_mm)
-        np.testing.assert_allclose(o.keypoints_px, kp, atol=1e-3)
-        mask = cv2.imread(str(fr.mask_path), cv2.IMREAD_UNCHANGED)
-        img = cv2.imread(str(fr.image_path), cv2.IMREAD_UNCHANGED)
-        assert img.dtype == np.uint8 and img.shape == mask.shape == (186, 240)
-        # the centroid projects inside the silhouette, and the silhouette is darker than the air around it
-        cx, cy = np.round(kp[0]).astype(int)
-        assert mask[cy, cx] == 1
-        assert img[mask > 0].mean() < img[mask == 0].mean()
+    for split, frames in ds.splits.items():
+        bop = json.loads((sim_ds / f"bop/{split}/000000/scene_gt.json").read_text())
+        for fr in frames:
+            o = fr.objects[0]
+            im_id = next(k for k, v in ids[split].items() if v == fr.frame)
+            gt = bop[im_id][0]
+            np.testing.assert_allclose(o.T_src_from_obj[:3, 3], gt["cam_t_m2c"], atol=1e-6)
+            np.testing.assert_allclose(o.T_src_from_obj[:3, :3].ravel(), gt["cam_R_m2c"], atol=1e-8)
+            kp = project_keypoints(fr.K, o.T_src_from_obj, ds.objects[o.class_id].keypoints_mm)
+            np.testing.assert_allclose(o.keypoints_px, kp, atol=1e-3)
+            mask = cv2.imread(str(fr.mask_path), cv2.IMREAD_UNCHANGED)
+            img = cv2.imread(str(fr.image_path), cv2.IMREAD_UNCHANGED)
+            assert img.dtype == np.uint8 and img.shape == mask.shape == (186, 240)
+            # the centroid projects inside the silhouette, and the silhouette is darker than the air around it
+            cx, cy = np.round(kp[0]).astype(int)
+            assert mask[cy, cx] == 1
+            assert img[mask > 0].mean() < img[mask == 0].mean()
     info = json.loads((sim_ds / "bop/models/models_info.json").read_text())
     assert info["2"]["symmetries_continuous"][0]["axis"] == [0.0, 0.0, 1.0]
     assert info["1"]["diameter"] == pytest.approx(30 * np.sqrt(3), rel=1e-6)
@@ -183,7 +183,7 @@ def test_session_labeled_from_truth_keeps_dicom_valid_and_anonymous(tmp_path):
 
     import pydicom
 
-    from simdata import dataset_from_session
+    from hardware.sim.oracle import dataset_from_session
 
     session = tmp_path / "session"
     p = subprocess.run([str(Path(sys.executable).with_name("acquire")), "run", "--plan",

@@ -1,12 +1,10 @@
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT / "bench"))
+from hardware.sim.oracle import SimGeometry, make_sim_dataset
 
-from simdata import SimGeometry, make_sim_dataset  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
 
 # Small frames with the cube near the source: about 60 px across at 160x128, strong perspective, so that PnP
 # depth is well conditioned and an overfit model can reach sub-millimetre ADD.

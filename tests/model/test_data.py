@@ -6,7 +6,7 @@ import pydicom
 import pytest
 
 from calibration.errors import ConfigError
-from labeling.dataset import read_dataset
+from labeling.reader import read_dataset
 from model.data import DEFAULT_AUG, PoseDataset, occlude, photometric, read_image, replace_background
 
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from labeling.dataset import FrameLabel, ObjectLabel, project_keypoints
+from labeling.labels import FrameLabel, ObjectLabel, project_keypoints
 from model.data import DEFAULT_AUG, prepare, random_affine
 from model.geometry import letterbox_matrix, solve_pnp
 

@@ -14,7 +14,7 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from labeling.dataset import read_dataset
+from labeling.reader import read_dataset
 from model.cli import eval_app, predict_app, train_app
 from model.infer import load_checkpoint
 from model.metrics import add
@@ -135,7 +135,7 @@ def test_ddp_two_processes_gloo(tiny_data, tmp_path):
 
 def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path):
     sys.path.insert(0, str(ROOT / "bench"))
-    from simdata import render_backgrounds
+    from hardware.sim.oracle import render_backgrounds
 
     from tests.model.conftest import TINY_GEO
 

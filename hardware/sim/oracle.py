@@ -1,11 +1,17 @@
-"""Datasets in the DESIGN §8 format straight from the simulator's X-ray renderer and its truth.
+"""The truth oracle: datasets in the DESIGN §8 format straight from the simulator's X-ray renderer and its truth.
 
-Until `label project` exists these stand in for labeled sessions, and afterwards they remain the oracle: their
-labels are exact, so whatever error a model trained on them shows is model error. Poses are drawn directly in the
-``src`` frame (random rotation, depth, lateral offset that keeps the object in view) with SID and FOV drawn per frame,
-so K varies frame to frame as in a C-arm run.
+Their labels are exact, so whatever error a model trained on them shows is model error, and a ``label project``
+dataset of a simulated session is measured against the oracle's labels of the same session. Two sources:
 
-    .venv/bin/python bench/simdata.py --object fixtures/objects/cube.yaml --frames 200 --out data/cube-sim
+* ``--session S``: a simulated session's frames as acquired, labeled from ``truth/``;
+* drawn frames: poses straight in the ``src`` frame (random rotation, depth, lateral offset that keeps the object in
+  view) with SID and FOV drawn per frame, so K varies frame to frame as in a C-arm run. The DICOM headers are the
+  simulated C-arm's (its source-isocentre distance, the rest angles; the object, not the C-arm, is turned).
+
+No production code imports this module; it is the simulator's, as ``truth/`` is.
+
+    sim-oracle --object fixtures/objects/cube.yaml --frames 200 --dicom --out data/cube-sim
+    sim-oracle --session SESSION --out data/cube-truth
 """
 
 from __future__ import annotations
@@ -16,20 +22,24 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from calibration.carm import load_carm
+from calibration.frames import Pose, make_transform
+from calibration.instrument import load_instrument
+from calibration.raster import silhouette as _silhouette
+from calibration.xray import XrayProjection
+from hardware.sim.dicom import build_xa_dataset, representable
+from hardware.sim.knobs import load_knobs
+from hardware.sim.phantom import spine_phantom
+from hardware.sim.xray import Body, expose, line_integral_tiles
+from labeling.labels import project_keypoints
+from labeling.splits import split_frames
+from labeling.writer import DatasetWriter, outer_meshes, xray_to_8bit
 
-from calibration.frames import Pose, make_transform  # noqa: E402
-from calibration.instrument import load_instrument  # noqa: E402
-from calibration.xray import XrayProjection  # noqa: E402
-from hardware.sim.dicom import build_xa_dataset, representable  # noqa: E402
-from hardware.sim.knobs import load_knobs  # noqa: E402
-from hardware.sim.phantom import spine_phantom  # noqa: E402
-from hardware.sim.xray import Body, expose, line_integral_tiles  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
-from labeling.dataset import DatasetWriter, project_keypoints  # noqa: E402
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_KNOBS = ROOT / "fixtures" / "sim" / "default.yaml"
+DEFAULT_CARM = ROOT / "fixtures" / "carm" / "generic_ceiling.yaml"
 
 
 @dataclass(frozen=True)
@@ -84,30 +94,22 @@ def _object_tiles(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayP
             for c, T in placed]
 
 
-def _mask(per_object: list[list], image_size: tuple[int, int]) -> np.ndarray:
-    w, h = image_size
-    mask = np.zeros((h, w), np.uint8)
-    for k, tiles in enumerate(per_object):
-        for tile, _ in tiles:
-            th, tw = tile.data.shape
-            region = mask[tile.y0:tile.y0 + th, tile.x0:tile.x0 + tw]
-            region[tile.data > 1e-6] = k + 1
-    return mask
-
-
 def silhouette(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection) -> np.ndarray:
     """The true mask (h, w) uint8: ``k + 1`` where a ray passes through object ``k`` (path length > 0)."""
-    return _mask(_object_tiles(instruments, placed, xray), xray.image_size)
+    w, h = xray.image_size
+    mask = np.zeros((h, w), np.uint8)
+    for k, (c, T) in enumerate(placed):
+        _silhouette(outer_meshes(instruments[c]), T, xray.K, xray.image_size, k + 1, mask)
+    return mask
 
 
 def render_frame(instruments, placed: list[tuple[int, np.ndarray]], xray: XrayProjection, knobs,
                  rng: np.random.Generator, phantom: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Stored pixels (h, w) uint16 and the mask (h, w) uint8 (:func:`silhouette`)."""
-    per_object = _object_tiles(instruments, placed, xray)
-    tiles = [t for obj in per_object for t in obj]
+    tiles = [t for obj in _object_tiles(instruments, placed, xray) for t in obj]
     if phantom is not None:
         tiles += line_integral_tiles([(Pose(phantom, "src", "phantom"), b) for b in spine_phantom()], xray)
-    return expose(tiles, xray.image_size, knobs.xray, rng), _mask(per_object, xray.image_size)
+    return expose(tiles, xray.image_size, knobs.xray, rng), silhouette(instruments, placed, xray)
 
 
 def _phantom_pose(geo: SimGeometry, rng: np.random.Generator) -> np.ndarray:
@@ -120,7 +122,7 @@ def _phantom_pose(geo: SimGeometry, rng: np.random.Generator) -> np.ndarray:
 
 
 def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, geo: SimGeometry = SimGeometry(),
-                     seed: int = 0, knobs_path: str | Path = ROOT / "fixtures" / "sim" / "default.yaml",
+                     seed: int = 0, knobs_path: str | Path = DEFAULT_KNOBS,
                      val_fraction: float = 0.3, test_frames: int = 0, dicom: bool = False, progress=None) -> Path:
     """Write a dataset of ``frames`` single-object frames (class cycles through ``objects``) to ``out``.
 
@@ -134,6 +136,7 @@ def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, ge
     from pydicom.uid import generate_uid
 
     study, series = generate_uid(), generate_uid()
+    source_iso = load_carm(DEFAULT_CARM).source_isocenter_mm
     with writer:
         names, test = [], []
         for i in range(frames + test_frames):
@@ -147,17 +150,13 @@ def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, ge
             if dicom:
                 reported = {"rx": 0.0, "ry": 0.0, "rz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 0.0,
                             "fov": xray.fov_diagonal_mm}
-                ds = build_xa_dataset(pixels, xray, reported, source_isocenter_mm=float(np.mean(geo.sid_mm)) * 0.7,
+                ds = build_xa_dataset(pixels, xray, reported, source_isocenter_mm=source_iso,
                                       study_uid=study, series_uid=series, instance_number=i + 1)
             writer.add(name, pixels, xray.K, xray.pixel_spacing_mm, [(c, T)], mask, dicom=ds)
             (test if is_test else names).append(name)
             if progress:
                 progress(i + 1, frames + test_frames)
-        order = np.random.default_rng(seed + 1).permutation(len(names))
-        n_val = int(round(val_fraction * len(names)))
-        splits = {"train": sorted(names[j] for j in order[n_val:])}
-        if n_val:
-            splits["val"] = sorted(names[j] for j in order[:n_val])
+        splits = split_frames(names, seed + 1, val_fraction)
         if test:
             splits["test"] = test
         return writer.finish(splits)
@@ -196,11 +195,9 @@ def dataset_from_session(session: str | Path, out: str | Path, val_fraction: flo
 
 
 def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeometry(), seed: int = 0,
-                       knobs_path: str | Path = ROOT / "fixtures" / "sim" / "default.yaml") -> Path:
+                       knobs_path: str | Path = DEFAULT_KNOBS) -> Path:
     """``count`` 8-bit PNG X-ray backgrounds (the spine phantom, no instrument) for background replacement."""
     import cv2
-
-    from labeling.dataset import xray_to_8bit
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -214,7 +211,7 @@ def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeomet
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="sim-oracle", description=__doc__.split("\n\n")[0])
     ap.add_argument("--object", action="append", help="instrument YAML; repeat for several classes")
     ap.add_argument("--session", help="label a simulated session from its truth/ instead of drawing poses")
     ap.add_argument("--backgrounds", type=int, default=0, metavar="N",

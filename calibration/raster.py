@@ -16,7 +16,10 @@ per surface layer. Coverage is therefore decided in exact integer arithmetic:
 * the sign comes from the snapped 2-D orientation (snapping may flip an edge-on sliver; its sign must follow).
 
 Depths are float64: terms of +-1000 mm cancel to the object's thickness of a few mm. We wrote this by hand because
-ray casting (trimesh + Embree) was 20x slower and missed hits at grazing edges; see ../shared/NOTES.md.
+ray casting (trimesh + Embree) was 20x slower and missed hits at grazing edges.
+
+The simulator renders X-ray path lengths with it, and labeling draws the true silhouette of an instrument with it,
+so a label's mask and the rendering agree pixel for pixel.
 """
 
 from __future__ import annotations
@@ -202,3 +205,26 @@ def rasterise(vertices_src, faces, K, image_size, weight: str = "depth") -> Tile
     gv = (np.arange(tile_h) + y0_img - v0) / fy
     ray_len = np.sqrt(1.0 + gu[None, :] ** 2 + gv[:, None] ** 2)
     return Tile(x0_img, y0_img, acc * ray_len)
+
+
+def silhouette(meshes, T_src_from_obj, K, image_size, value: int = 1, out: np.ndarray | None = None) -> np.ndarray:
+    """The true silhouette of closed meshes placed by ``T_src_from_obj`` (4, 4, mm): ``value`` at every pixel whose
+    centre ray passes through them (path length > 0), into ``out`` (h, w) uint8 (a new zero image if None).
+
+    ``meshes``: objects with ``vertices`` (V, 3) and ``faces`` (F, 3) in ``obj`` (mm); ``K`` (3, 3) X-ray intrinsics;
+    ``image_size`` (w, h). Threads and the screw's cannulation show, since it is the exact rasterisation of the solid
+    and not a hull.
+    """
+    w, h = (int(v) for v in image_size)
+    if out is None:
+        out = np.zeros((h, w), np.uint8)
+    T = np.asarray(T_src_from_obj, dtype=np.float64)
+    for mesh in meshes:
+        V = np.asarray(mesh.vertices, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+        tile = rasterise(V, mesh.faces, K, (w, h))
+        if tile is None:
+            continue
+        th, tw = tile.data.shape
+        region = out[tile.y0:tile.y0 + th, tile.x0:tile.x0 + tw]
+        region[tile.data > 1e-6] = value
+    return out

@@ -1,0 +1,121 @@
+"""The BOP layout of a dataset (``D/bop/``), as bop_toolkit's loaders and ``check_results_bop19.py`` read it.
+
+    bop/camera.json                  a nominal camera (the first frame's K); per-image K is in scene_camera.json
+    bop/models/obj_000001.ply        meshes in mm; models_info.json with diameter, extent and symmetries
+    bop/<split>/000000/              split = train, val or test, one scene each
+        gray/000000.png              the 8-bit X-ray (a hard link to images/F.png where possible)
+        mask/000000_000000.png       per instance, 0/255, the whole silhouette
+        mask_visib/000000_000000.png per instance, the visible part (X-rays do not occlude: the same as mask)
+        scene_camera.json  scene_gt.json (mm)  scene_gt_info.json
+    bop/test_targets_bop19.json      the instances of the test split (else of val) to evaluate
+    bop/frame_ids.json               {split: {im_id: frame id}} to trace an image back to the session
+
+Everything here is rebuilt from the dataset's own files (labels, masks, images), so it can be regenerated at any time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calibration.atomic import write_bytes_atomic
+from calibration.instrument import InstrumentModel
+from labeling.labels import LABEL_COLUMNS, frame_from_rows, parse_label_file
+
+SCENE = "000000"
+
+
+def _link(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)  # same bytes; a hard link keeps the export's size down
+    except OSError:
+        shutil.copyfile(src, dst)
+
+
+def _bbox(mask: np.ndarray) -> list[int]:
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]  # BOP's value for an instance with no pixel
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def _dumps(obj) -> bytes:
+    return json.dumps(obj, indent=1).encode()
+
+
+def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list, splits: dict[str, list[str]]) -> None:
+    """(Re)build ``root/bop`` from the frames listed in ``splits``; built beside and swapped in."""
+    root = Path(root)
+    stage = root / "bop.partial"
+    shutil.rmtree(stage, ignore_errors=True)
+    frame_ids, targets, first_K = {}, [], None
+    for split, frames in splits.items():
+        scene = stage / split / SCENE
+        for sub in ("gray", "mask", "mask_visib"):
+            (scene / sub).mkdir(parents=True)
+        cams, gts, infos = {}, {}, {}
+        frame_ids[split] = {}
+        for im_id, frame in enumerate(frames):
+            frame_ids[split][str(im_id)] = frame
+            img = root / "images" / f"{frame}.png"
+            _link(img, scene / "gray" / f"{im_id:06d}.png")
+            rows = parse_label_file(root / "labels" / f"{frame}.txt", len(instruments))
+            fl = frame_from_rows(frame, img, rows.reshape(-1, LABEL_COLUMNS), None)
+            first_K = fl.K if first_K is None else first_K
+            mpath = root / "mask" / f"{frame}.png"
+            full = cv2.imread(str(mpath), cv2.IMREAD_UNCHANGED) if mpath.is_file() else None
+            cams[str(im_id)] = {"cam_K": fl.K.ravel().tolist(), "depth_scale": 1.0}
+            gts[str(im_id)], infos[str(im_id)] = [], []
+            for gt_id, ob in enumerate(fl.objects):
+                gts[str(im_id)].append({"obj_id": ob.class_id + 1, "cam_R_m2c": ob.T_src_from_obj[:3, :3].ravel().tolist(),
+                                        "cam_t_m2c": ob.T_src_from_obj[:3, 3].tolist()})
+                inst = (full == gt_id + 1) if full is not None else np.zeros((1, 1), bool)
+                m8 = inst.astype(np.uint8) * 255
+                png = cv2.imencode(".png", m8)[1].tobytes()
+                write_bytes_atomic(scene / "mask" / f"{im_id:06d}_{gt_id:06d}.png", png)
+                write_bytes_atomic(scene / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png", png)
+                n = int(inst.sum())
+                infos[str(im_id)].append({"bbox_obj": _bbox(inst), "bbox_visib": _bbox(inst), "px_count_all": n,
+                                          "px_count_valid": n, "px_count_visib": n,
+                                          "visib_fract": 1.0 if n else 0.0})
+            if split == ("test" if "test" in splits else "val"):
+                counts: dict[int, int] = {}
+                for ob in fl.objects:
+                    counts[ob.class_id + 1] = counts.get(ob.class_id + 1, 0) + 1
+                targets += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": int(SCENE)}
+                            for o, c in sorted(counts.items())]
+        write_bytes_atomic(scene / "scene_camera.json", _dumps(cams))
+        write_bytes_atomic(scene / "scene_gt.json", _dumps(gts))
+        write_bytes_atomic(scene / "scene_gt_info.json", _dumps(infos))
+    w, h = (int(v) for v in cv2.imread(str(root / "images" / f"{next(iter(splits.values()))[0]}.png"),
+                                       cv2.IMREAD_UNCHANGED).shape[1::-1])
+    write_bytes_atomic(stage / "camera.json", _dumps({"cx": first_K[0, 2], "cy": first_K[1, 2], "fx": first_K[0, 0],
+                                                      "fy": first_K[1, 1], "width": w, "height": h,
+                                                      "depth_scale": 1.0}))
+    write_bytes_atomic(stage / "test_targets_bop19.json", _dumps(targets))
+    write_bytes_atomic(stage / "frame_ids.json", _dumps(frame_ids))
+    info = {}
+    for k, inst in enumerate(instruments):
+        lo, hi = inst.bbox_mm
+        entry = {"diameter": float(inst.diameter_mm), "min_x": float(lo[0]), "min_y": float(lo[1]),
+                 "min_z": float(lo[2]), "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]),
+                 "size_z": float(hi[2] - lo[2])}
+        sym = inst.symmetry
+        if sym.kind == "continuous":
+            entry["symmetries_continuous"] = [{"axis": [float(v) for v in sym.axis], "offset": [0.0, 0.0, 0.0]}]
+        elif sym.kind == "discrete":
+            entry["symmetries_discrete"] = [np.asarray(t, dtype=float).ravel().tolist() for t in sym.transforms]
+        info[str(k + 1)] = entry
+        write_bytes_atomic(stage / "models" / f"obj_{k + 1:06d}.ply", outer_meshes[k].export(file_type="ply"))
+    write_bytes_atomic(stage / "models" / "models_info.json", _dumps(info))
+    old = root / "bop.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if (root / "bop").exists():
+        os.replace(root / "bop", old)
+    os.replace(stage, root / "bop")
+    shutil.rmtree(old, ignore_errors=True)

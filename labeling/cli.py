@@ -1,0 +1,93 @@
+"""``label``: turn acquisition sessions into labeled datasets (DESIGN §8, §10)."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from calibration.cli_errors import exits_2_on_bad_input
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Label acquisition sessions into datasets for pose training.")
+
+
+@app.callback()
+def _root() -> None:
+    """Label acquisition sessions into datasets for pose training."""
+
+
+def _progress(t0: float):
+    def show(done: int, total: int, new: list) -> None:
+        el = time.monotonic() - t0
+        rate = len(new) / el if el > 0 and new else 0.0
+        left = total - done
+        eta = f" ETA {int(left / rate) // 60}m{int(left / rate) % 60:02d}s" if rate > 0 else ""
+        rej = sum(r["status"] != "ok" for r in new)
+        sys.stderr.write(f"\r  {done}/{total} frames ({100 * done / max(total, 1):.0f}%) {rate:.1f} frames/s"
+                         f"{eta}, {rej} left out   ")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+@app.command()
+@exits_2_on_bad_input
+def project(
+    session: Path = typer.Argument(..., help="Session folder written by `acquire run`."),
+    calib: Path = typer.Option(..., "--calib", help="Folder with camera.yaml and dome.yaml from `calibrate`."),
+    out: Path = typer.Option(..., "--out", help="Dataset folder to write (built in OUT.partial/, then renamed). "
+                             "Re-running on it labels only what is missing."),
+    test: Optional[Path] = typer.Option(None, "--test", help="A second session whose frames become the test split."),
+    board: Optional[Path] = typer.Option(None, "--board", help="Board YAML to use instead of the lab's, e.g. with "
+                                         "the square size measured on the print (absorbs the printer's scale)."),
+    seed: int = typer.Option(0, help="Seed of the train/val split."),
+    val: float = typer.Option(0.3, help="Fraction of frames in the val split (the paper's 70/30)."),
+    jobs: int = typer.Option(0, help="Worker processes (0: one per CPU core)."),
+    min_corners: int = typer.Option(20, help="Gate: ChArUco corners left after dropping those near the instrument."),
+    max_rms: float = typer.Option(0.5, help="Gate: board reprojection RMS, px."),
+    max_state_mm: float = typer.Option(20.0, help="Gate: board position vs the C-arm read-back's prediction, mm."),
+    max_state_deg: float = typer.Option(3.0, help="Gate: board rotation vs the C-arm read-back's prediction, deg."),
+    no_dicom: bool = typer.Option(False, "--no-dicom", help="Leave out the de-identified DICOM copies."),
+):
+    """Label a session: the board pose from each optical frame, the chain to the X-ray frame, keypoints, masks.
+
+    Writes OUT/: images/, dicom/ (de-identified), mask/, labels/, models/, train/val(/test).txt, dataset.yaml,
+    yolov5_6d.yaml, bop/, report.json (per-frame quality, frames left out and why, the error against truth for
+    simulated sessions) and overlays/. Frames that fail a gate are listed and left out, never labeled wrongly.
+    """
+    from labeling.board import Gates
+    from labeling.project import label_session
+
+    if not 0 <= val < 1:
+        raise typer.BadParameter("must be in [0, 1)", param_hint="--val")
+    gates = Gates(min_corners=min_corners, max_rms_px=max_rms, max_state_mm=max_state_mm,
+                  max_state_deg=max_state_deg)
+    t0 = time.monotonic()
+    res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,
+                        jobs=jobs or None, board=board, dicom=not no_dicom, progress=_progress(t0))
+    import json
+
+    rep = json.loads((res.out / "report.json").read_text())
+    c = rep["counts"]
+    typer.echo(f"{res.out}: {c['labeled']} frames labeled, {c['rejected']} left out, "
+               f"{c['acquisition_failed']} failed in acquisition ({res.new} labeled now, {res.elapsed_s:.1f} s)")
+    for r in rep["rejected"][:5]:
+        typer.echo(f"  left out {r['frame']}: {r['reason']}")
+    if "truth_error" in rep:
+        t = rep["truth_error"]
+        typer.echo(f"  against truth: ADD median {t['add_mm_median']:.4f} mm, p99 {t['add_mm_p99']:.4f} mm, "
+                   f"max {t['add_mm_max']:.4f} mm; keypoints median {t['kp_px_median']:.3f} px")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

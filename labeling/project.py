@@ -1,0 +1,345 @@
+"""``label project``: a session and its lab's two calibrations become a labeled dataset (DESIGN §2, §8).
+
+Per frame (:func:`label_frame`, run in a process pool): the board pose from the optical frame
+(:mod:`labeling.board`), then
+
+    T_src_from_obj = T_src_from_det(SID) · T_det_from_cam · T_cam_from_board · T_board_from_obj
+
+with SID, pixel spacing and principal point from that frame's DICOM, ``T_det_from_cam`` from ``dome.yaml`` and
+``T_board_from_obj`` from the session's plan; then the 9 projected keypoints, the true silhouette (the mesh
+rasterised in the X-ray frame) and the frame's files. Nothing reads ``truth/``: :mod:`labeling.report` compares
+with it afterwards, where a simulated session has it.
+
+The dataset folder is built in ``<out>.partial/`` and renamed when complete; a journal (``labeling.jsonl``) records
+every frame done or left out, so an interrupted run continues where it stopped, and a re-run over a finished
+dataset labels only frames the session gained since and rewrites nothing valid.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from acquire.session import SessionReader, read_journal
+from calibration.atomic import write_bytes_atomic
+from calibration.camera import CameraModel
+from calibration.charuco import BoardSpec, load_board
+from calibration.errors import ConfigError, DicomGeometryError, Xray6dError
+from calibration.frames import invert_transform, make_transform
+from calibration.instrument import InstrumentModel
+from calibration.raster import silhouette
+from calibration.results import load_camera, load_dome
+from calibration.xray import xray_from_dicom
+from labeling.board import BoardDetector, Gates, board_pose
+from labeling.deid import new_secret
+from labeling.labels import project_keypoints
+from labeling.splits import split_frames
+from labeling.writer import MASK_DIR, outer_meshes, write_frame, write_index
+
+JOURNAL = "labeling.jsonl"
+INPUTS = "labeling.json"
+
+
+class LabelingError(Xray6dError, ValueError):
+    """The session, the calibration or the output folder cannot be labeled as asked."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """The lab's calibration: the detector camera and its mounting ``T_det_from_cam`` (4, 4) mm."""
+
+    camera: CameraModel
+    T_det_from_cam: np.ndarray
+    files: dict[str, str]
+
+    @property
+    def digest(self) -> str:
+        h = hashlib.sha256()
+        h.update(np.asarray(self.camera.K).tobytes() + np.asarray(self.camera.dist).tobytes())
+        h.update(np.asarray(self.T_det_from_cam).tobytes())
+        return h.hexdigest()[:16]
+
+
+def load_calibration(folder: str | Path) -> Calibration:
+    """``camera.yaml`` and ``dome.yaml`` of a calibration folder, as ``calibrate`` writes them."""
+    folder = Path(folder)
+    paths = {"camera": folder / "camera.yaml", "dome": folder / "dome.yaml"}
+    for name, p in paths.items():
+        if not p.is_file():
+            raise ConfigError(folder, f"{name}.yaml", f"not found; `calibrate {name}` writes it (the folder must "
+                              "hold camera.yaml and dome.yaml)")
+    return Calibration(load_camera(paths["camera"]), load_dome(paths["dome"]),
+                       {k: str(v.resolve()) for k, v in paths.items()})
+
+
+@dataclass(frozen=True)
+class SessionGeometry:
+    """What the plan of a session says about the scene: the board, the instrument and ``T_board_from_obj`` (4, 4)
+    per placement, and the C-arm model and nominal board placement for the plausibility gate."""
+
+    folder: Path
+    board: BoardSpec
+    instrument_path: Path
+    instrument: InstrumentModel
+    T_board_from_obj: tuple[np.ndarray, ...]
+    carm: object
+    T_table_from_board: np.ndarray
+    plan_digest: str
+
+
+def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> SessionGeometry:
+    """Load what the session's resolved plan names. ``board``: a board file to use instead of the lab's (the
+    measured square size of the print, which absorbs the printer's scale error)."""
+    from acquire.plan import load_plan
+
+    plan = load_plan(reader.folder / "plan.yaml")
+    if not isinstance(plan.instrument, InstrumentModel):
+        raise LabelingError(f"{reader.folder}: the plan's object is the calibration target {plan.instrument.name}; "
+                            "label project labels instrument sessions (calibrate takes target sessions)")
+    from calibration.lab import load_lab
+
+    lab = load_lab(plan.lab_path)
+    return SessionGeometry(reader.folder, board or lab.board, plan.object_path, plan.instrument,
+                           tuple(p.matrix for p in plan.board_poses), lab.carm, lab.T_table_from_board.matrix,
+                           reader.meta.get("plan_digest", plan.digest))
+
+
+def expected_T_cam_from_board(geo: SessionGeometry, T_det_from_cam: np.ndarray, state: dict) -> np.ndarray:
+    """The board pose a read-back rig state (deg, mm) predicts through the C-arm model and the lab fixture."""
+    T_iso_from_src = geo.carm.T_iso_from_src(state["rx"], state["ry"], state["rz"]).matrix
+    T_iso_from_table = geo.carm.T_iso_from_table(state["tx"], state["ty"], state["tz"]).matrix
+    T_det_from_src = make_transform(np.eye(3), [0.0, 0.0, -state["sid"]])
+    return (invert_transform(T_det_from_cam) @ T_det_from_src @ invert_transform(T_iso_from_src)
+            @ T_iso_from_table @ geo.T_table_from_board)
+
+
+# ----------------------------------------------------------------------------------------------------- the worker
+
+@dataclass(frozen=True)
+class FrameJob:
+    """Everything a worker needs to label one session's frames (picklable)."""
+
+    geo: SessionGeometry
+    calib: Calibration
+    gates: Gates
+    root: Path
+    secret: str
+    prefix: str = ""
+    write_dicom: bool = True
+
+
+_worker_cache: dict = {}
+
+
+def _detector(job: FrameJob) -> tuple[BoardDetector, np.ndarray]:
+    key = (id(job.geo), job.calib.digest, job.geo.board.square_mm)
+    if key not in _worker_cache:
+        _worker_cache.clear()
+        import trimesh
+
+        hull = trimesh.util.concatenate(outer_meshes(job.geo.instrument)).convex_hull.vertices
+        _worker_cache[key] = (BoardDetector(job.geo.board, job.calib.camera), np.asarray(hull))
+    return _worker_cache[key]
+
+
+def label_frame(job: FrameJob, rec: dict) -> dict:
+    """Label one journal record of the session; returns the dataset journal's record for it (``status`` ``ok`` with
+    ``T_src_from_obj`` and quality figures, or ``rejected`` with the ``reason``). Writes the frame's files when ok."""
+    import pydicom
+
+    frame = job.prefix + rec["frame"]
+    out = {"frame": frame, "session_frame": rec["frame"], "session": str(job.geo.folder)}
+    detector, hull = _detector(job)
+    cam = job.calib.camera
+    opt_path = job.geo.folder / rec["files"]["optical"]
+    gray = cv2.imread(str(opt_path), cv2.IMREAD_GRAYSCALE)
+    if gray is None:
+        return out | {"status": "rejected", "reason": f"{opt_path}: cannot be read as an image"}
+    if (gray.shape[1], gray.shape[0]) != cam.image_size:
+        return out | {"status": "rejected", "reason": f"optical frame is {gray.shape[1]}x{gray.shape[0]}, the "
+                      f"calibrated camera {cam.image_size[0]}x{cam.image_size[1]}"}
+    xray_path = job.geo.folder / rec["files"]["xray"]
+    try:
+        ds = pydicom.dcmread(xray_path)
+        xray = xray_from_dicom(ds, xray_path)
+    except DicomGeometryError as exc:
+        return out | {"status": "rejected", "reason": str(exc)}
+    except Exception as exc:  # noqa: BLE001 - pydicom raises many kinds on a broken file; the frame is listed
+        return out | {"status": "rejected", "reason": f"{xray_path}: not a readable DICOM file ({exc})"}
+    T_board_from_obj = job.geo.T_board_from_obj[int(rec["placement"])]
+    state = rec.get("readback") or rec.get("commanded")
+    expected = None if state is None else expected_T_cam_from_board(job.geo, job.calib.T_det_from_cam, state)
+    bp = board_pose(gray, detector, [(hull, T_board_from_obj)], job.gates, expected)
+    out["board"] = bp.record()
+    if bp.status != "ok":
+        return out | {"status": "rejected", "reason": bp.status}
+    T_src = (xray.T_src_from_det.matrix @ job.calib.T_det_from_cam @ bp.T_cam_from_board @ T_board_from_obj)
+    kp = project_keypoints(xray.K, T_src, job.geo.instrument.keypoints)
+    w, h = xray.image_size
+    if not (0 <= kp[0, 0] <= w - 1 and 0 <= kp[0, 1] <= h - 1) or T_src[2, 3] <= 0:
+        return out | {"status": "rejected", "reason": "the instrument's centre projects outside the X-ray image"}
+    mask = silhouette(outer_meshes(job.geo.instrument), T_src, xray.K, xray.image_size, 1)
+    if not mask.any():
+        return out | {"status": "rejected", "reason": "the instrument's silhouette misses the X-ray image"}
+    pixels = ds.pixel_array
+    write_frame(job.root, frame, pixels, xray.K, xray.pixel_spacing_mm, [(0, T_src)], [job.geo.instrument], mask,
+                bits_stored=int(ds.get("BitsStored", 12)), dicom=ds if job.write_dicom else None,
+                secret=job.secret)
+    return out | {"status": "ok", "T_src_from_obj": [np.round(T_src, 12).tolist()], "K": xray.K.tolist(),
+                  "kp_px": np.round(kp, 4).tolist(), "mask_px": int(mask.sum())}
+
+
+def _worker_run(args):
+    job, rec = args
+    try:
+        return label_frame(job, rec)
+    except Xray6dError as exc:
+        return {"frame": job.prefix + rec["frame"], "session_frame": rec["frame"], "status": "rejected",
+                "reason": str(exc)}
+
+
+# --------------------------------------------------------------------------------------------------- the session
+
+@dataclass
+class LabelResult:
+    out: Path
+    records: list[dict]
+    skipped: list[dict] = field(default_factory=list)  # session frames that never reached labeling
+    new: int = 0
+    elapsed_s: float = 0.0
+
+
+def _journal_append(path: Path, rec: dict) -> None:
+    with open(path, "ab") as fh:
+        fh.write((json.dumps(rec, separators=(",", ":")) + "\n").encode())
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def _inputs(sessions: list[SessionGeometry], calib: Calibration, gates: Gates, seed: int, val: float) -> dict:
+    return {"sessions": [{"folder": str(g.folder.resolve()), "plan_digest": g.plan_digest,
+                          "board_square_mm": g.board.square_mm} for g in sessions],
+            "calibration": calib.files | {"digest": calib.digest}, "gates": gates.__dict__ | {},
+            "seed": seed, "val_fraction": val}
+
+
+def _same_inputs(a: dict, b: dict) -> bool:
+    return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
+
+
+def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *, test_session: str | Path | None = None,
+                  gates: Gates = Gates(), seed: int = 0, val_fraction: float = 0.3, jobs: int | None = None,
+                  board: str | Path | None = None, dicom: bool = True, progress=None) -> LabelResult:
+    """Label ``session`` (and ``test_session``, whose frames become the test split) into the dataset ``out``.
+
+    ``progress(done, total, new_records)`` is called as frames finish. Raises :class:`LabelingError` or
+    :class:`ConfigError` (exit 2) for input that cannot be labeled at all; frames that fail a gate are listed in the
+    result and in ``report.json``.
+    """
+    t0 = time.monotonic()
+    out = Path(out)
+    calib = load_calibration(calib_dir)
+    board_spec = load_board(board) if board is not None else None
+    readers = [SessionReader.open(session)] + ([SessionReader.open(test_session)] if test_session else [])
+    geos = [session_geometry(r, board_spec) for r in readers]
+    if len(geos) == 2 and geos[1].instrument.name != geos[0].instrument.name:
+        raise LabelingError(f"{test_session}: its plan's object is {geos[1].instrument.name}, the session's "
+                            f"{geos[0].instrument.name}; a test split must show the same instrument")
+    inputs = _inputs(geos, calib, gates, seed, val_fraction)
+    if out.exists():
+        root = out
+        if not (out / INPUTS).is_file():
+            raise LabelingError(f"{out}: exists and is not a dataset from label project; choose a new --out")
+    else:
+        root = out.with_name(out.name + ".partial")
+        root.mkdir(parents=True, exist_ok=True)
+    if (root / INPUTS).is_file():
+        prev = json.loads((root / INPUTS).read_text())
+        if not _same_inputs(prev["inputs"], inputs):
+            raise LabelingError(f"{out}: was labeled from other sessions, calibration or options "
+                                f"({root / INPUTS}); choose a new --out or remove it")
+        secret = prev["secret"]
+    else:
+        secret = new_secret()
+        write_bytes_atomic(root / INPUTS, json.dumps({"inputs": inputs, "secret": secret}, indent=1).encode())
+    for sub in ("images", "labels", MASK_DIR, "dicom"):
+        (root / sub).mkdir(exist_ok=True)
+        for tmp in (root / sub).glob(".*.tmp"):
+            tmp.unlink()  # left by a killed write; its frame has no journal line and is redone
+    done = {r["frame"]: r for r in read_journal(root / JOURNAL, repair=True)}
+
+    todo, skipped = [], []
+    for k, (reader, geo) in enumerate(zip(readers, geos)):
+        job = FrameJob(geo, calib, gates, root, secret, "test-" if k == 1 else "", dicom)
+        for rec in reader.frames:
+            fid = job.prefix + rec["frame"]
+            if rec["status"] != "ok":
+                skipped.append({"frame": fid, "reason": f"acquisition {rec['status']}: {rec.get('error', '')}".strip()})
+            elif fid not in done:
+                todo.append((job, rec))
+    if not done and not todo:
+        raise LabelingError(f"{session}: no frame with status ok in {readers[0].folder / 'frames.jsonl'}")
+    _check_first(todo, calib)
+    total, new = len(done) + len(todo), []
+    if progress:
+        progress(len(done), total, new)
+    jobs = jobs or min(os.cpu_count() or 1, 8)
+    if todo:
+        if jobs > 1 and len(todo) > 1:
+            with ProcessPoolExecutor(jobs) as pool:
+                for rec in pool.map(_worker_run, todo, chunksize=max(1, min(8, len(todo) // (4 * jobs)))):
+                    _journal_append(root / JOURNAL, rec)
+                    done[rec["frame"]] = rec
+                    new.append(rec)
+                    if progress:
+                        progress(len(done), total, new)
+        else:
+            for item in todo:
+                rec = _worker_run(item)
+                _journal_append(root / JOURNAL, rec)
+                done[rec["frame"]] = rec
+                new.append(rec)
+                if progress:
+                    progress(len(done), total, new)
+    records = [done[f] for f in sorted(done)]
+    ok = [r["frame"] for r in records if r["status"] == "ok"]
+    if not ok:
+        reasons = sorted({r.get("reason", "") for r in records})[:3]
+        raise LabelingError(f"{session}: no frame passed the gates; nothing is written ({'; '.join(reasons)})")
+    train_ids = [f for f in ok if not f.startswith("test-")] if test_session else ok
+    splits = split_frames(train_ids, seed, val_fraction)
+    if test_session:
+        test_ids = [f for f in ok if f.startswith("test-")]
+        if test_ids:
+            splits["test"] = test_ids
+    extra = {"source": {"sessions": [str(g.folder.resolve()) for g in geos]},
+             "labeling": {"calibration": calib.files, "command": "label project"}}
+    write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out)
+    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0)
+    from labeling.report import write_report
+
+    write_report(root, result, readers, geos, splits)
+    if root != out:
+        os.replace(root, out)
+    return result
+
+
+def _check_first(todo: list, calib: Calibration) -> None:
+    """A calibration of another camera is an error for the whole session, not a reason per frame."""
+    if not todo:
+        return
+    job, rec = todo[0]
+    path = job.geo.folder / rec["files"]["optical"]
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is not None and (img.shape[1], img.shape[0]) != calib.camera.image_size:
+        raise ConfigError(calib.files["camera"], "image_size", f"is {list(calib.camera.image_size)} but the "
+                          f"session's optical frames are [{img.shape[1]}, {img.shape[0]}] ({path}); this "
+                          "calibration is of another camera")

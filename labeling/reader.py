@@ -1,0 +1,190 @@
+"""Reading and validating a labeled dataset (DESIGN §8): ``dataset.yaml`` with a strict schema, its split lists,
+label files, masks and meshes. The model trains and evaluates from what :func:`read_dataset` returns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+from pydantic import Field, model_validator
+
+from calibration.config import Strict, parse_model, read_yaml
+from calibration.errors import ConfigError
+from calibration.instrument import UNIT_TO_MM, box_keypoints
+from labeling.labels import FrameLabel, frame_from_rows, parse_label_file
+
+SPLITS = ("train", "val", "test")
+
+
+class DatasetYaml(Strict):
+    """``dataset.yaml``: the classes (names, ADD diameter d in mm, symmetry, mesh), the channel count and the split
+    lists; ``source`` and ``labeling`` say where the labels came from (``label project`` fills them)."""
+
+    names: list[str] = Field(min_length=1)
+    nc: int | None = Field(default=None, ge=1)
+    channels: Literal[1, 3] = 1
+    diameter_mm: list[float]
+    symmetric: list[bool] | None = None
+    symmetry_axis: list[tuple[float, float, float] | None] | None = None
+    mesh: list[str]
+    mesh_unit: Literal["m", "mm", "cm"] = "m"
+    train: str | None = None
+    val: str | None = None
+    test: str | None = None
+    source: dict | None = None
+    labeling: dict | None = None
+
+    @model_validator(mode="after")
+    def _per_class(self) -> "DatasetYaml":
+        nc = len(self.names) if self.nc is None else self.nc
+        lens = {"names": len(self.names), "diameter_mm": len(self.diameter_mm), "mesh": len(self.mesh)}
+        if self.symmetric is not None:
+            lens["symmetric"] = len(self.symmetric)
+        if self.symmetry_axis is not None:
+            lens["symmetry_axis"] = len(self.symmetry_axis)
+        bad = {k: v for k, v in lens.items() if v != nc}
+        if bad:
+            raise ValueError(f"nc is {nc} but these lists have other lengths: {bad}")
+        if not any((self.train, self.val, self.test)):
+            raise ValueError("no split list: give at least one of train, val, test")
+        for k, a in enumerate(self.symmetry_axis or []):
+            if a is not None and not np.linalg.norm(a) > 0:
+                raise ValueError(f"symmetry_axis[{k}] is {list(a)}; a non-zero [x, y, z] in the obj frame, or null")
+        return self
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """What evaluation needs of a class: its name, ADD threshold diameter d (mm), model points (N, 3) in mm in
+    ``obj``, its 9 keypoints (9, 3) in mm, whether ADD-S applies, and the axis (3,) of a continuous symmetry."""
+
+    name: str
+    diameter_mm: float
+    points_mm: np.ndarray
+    keypoints_mm: np.ndarray
+    symmetric: bool
+    symmetry_axis: tuple[float, float, float] | None = None
+
+
+@dataclass
+class LabeledDataset:
+    """A read dataset: its folder, classes, channel count and frames per split."""
+
+    root: Path
+    objects: tuple[ObjectInfo, ...]
+    channels: int
+    splits: dict[str, list[FrameLabel]] = field(default_factory=dict)
+
+    def split(self, name: str) -> list[FrameLabel]:
+        if name not in self.splits or not self.splits[name]:
+            have = [k for k, v in self.splits.items() if v]
+            raise ConfigError(self.root / "dataset.yaml", name, f"the dataset has no {name!r} split; it has {have}")
+        return self.splits[name]
+
+
+def _fail(path: Path, fld: str, msg: str):
+    raise ConfigError(path, fld, msg)
+
+
+def load_mesh_points(root: Path, rel: str, unit: str, where: Path) -> np.ndarray:
+    """The vertices (N, 3) in mm of the mesh ``root/rel`` written in ``unit``."""
+    import trimesh
+
+    p = root / rel
+    if not p.is_file():
+        _fail(where, "mesh", f"{rel}: file not found under {root}")
+    try:
+        mesh = trimesh.load(p, force="mesh", process=False)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many kinds on a bad file
+        _fail(where, "mesh", f"{rel}: cannot be read as a mesh ({exc})")
+    return np.asarray(mesh.vertices, dtype=np.float64) * UNIT_TO_MM[unit]
+
+
+def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
+    """Read and validate a dataset: ``dataset.yaml`` of DESIGN §8, or a LINEMOD-style ``*.data`` file.
+
+    Raises :class:`ConfigError` naming the file and field for anything that does not add up: unknown keys, missing
+    files, label lines of the wrong width, keypoints outside the image, tvec in mm, images whose size differs from
+    their label.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "dataset.yaml"
+    if path.suffix == ".data":
+        from labeling.linemod import read_linemod
+
+        return read_linemod(path, check_images)
+    if not path.is_file():
+        _fail(path, "data", "dataset file not found; pass D/dataset.yaml written by `label project`")
+    meta = parse_model(DatasetYaml, read_yaml(path), path)
+    root = path.parent
+    nc = len(meta.names)
+    sym = meta.symmetric or [False] * nc
+    axes = meta.symmetry_axis or [None] * nc
+    objects = []
+    for k in range(nc):
+        pts = load_mesh_points(root, meta.mesh[k], meta.mesh_unit, path)
+        d = float(meta.diameter_mm[k])
+        ext = float(np.linalg.norm(pts.max(0) - pts.min(0)))
+        if not (0.05 * ext <= d <= 1.5 * ext):
+            _fail(path, f"diameter_mm.{k}", f"is {d} mm but the mesh spans {ext:.4g} mm; check mesh_unit "
+                  f"({meta.mesh_unit})")
+        axis = None if axes[k] is None else tuple(float(v) for v in axes[k])
+        kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
+        objects.append(ObjectInfo(meta.names[k], d, pts, kp3, bool(sym[k]), axis))
+    ds = LabeledDataset(root, tuple(objects), meta.channels)
+    for split in SPLITS:
+        rel = getattr(meta, split)
+        if rel is None:
+            continue
+        lst = root / rel
+        if not lst.is_file():
+            _fail(path, split, f"split file {lst} not found")
+        frames = []
+        for line in lst.read_text().splitlines():
+            if line.strip():
+                frames.append(_frame_for_image(root / line.strip(), nc, check_images, lst))
+        ds.splits[split] = frames
+    if not any(ds.splits.values()):
+        _fail(path, "train", "no split lists any image")
+    return ds
+
+
+def image_size_of(path: Path) -> tuple[int, int]:
+    """(w, h) of an image file: from the PNG header or the DICOM attributes, without decoding pixels (a dataset
+    load checks every image's size, and training decodes each one again anyway)."""
+    if path.suffix.lower() == ".png":
+        with open(path, "rb") as fh:
+            head = fh.read(24)
+        # signature (8), IHDR length and type (8), then width and height as big-endian uint32
+        if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        _fail(path, "image", "cannot be read as an image (not a PNG file)")
+    if path.suffix.lower() == ".dcm":
+        import pydicom
+
+        d = pydicom.dcmread(path, stop_before_pixels=True)
+        return int(d.Columns), int(d.Rows)
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        _fail(path, "image", "cannot be read as an image")
+    return img.shape[1], img.shape[0]
+
+
+def _frame_for_image(img: Path, nc: int, check_images: bool, listed_in: Path) -> FrameLabel:
+    if not img.is_file():
+        _fail(listed_in, "image", f"{img} is listed but does not exist")
+    frame = img.stem
+    label = img.parent.parent / "labels" / f"{frame}.txt"
+    if not label.is_file():
+        _fail(label, "labels", f"missing for image {img.name}")
+    size = image_size_of(img) if check_images else None
+    rows = parse_label_file(label, nc, size)
+    if len(rows) == 0:
+        _fail(label, "labels", "is empty; every listed image needs at least one object")
+    mask = img.parent.parent / "mask" / f"{frame}.png"
+    return frame_from_rows(frame, img, rows, mask if mask.is_file() else None)

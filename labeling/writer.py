@@ -1,0 +1,199 @@
+"""Writing a labeled dataset folder (DESIGN §8, ``docs/formats.md``).
+
+Per frame id ``F``: ``images/F.png`` (8-bit rendering of the X-ray), ``dicom/F.dcm`` (the de-identified source
+frame, when given), ``mask/F.png`` (0 background, ``k + 1`` where object ``k`` of the label file lies),
+``labels/F.txt`` (one line per object, :mod:`labeling.labels`). Once per dataset: ``models/<name>.ply`` (ASCII, metres,
+origin at the bbox centre), the split lists (``./images/F.png`` per line), ``dataset.yaml`` (ours),
+``yolov5_6d.yaml`` (the seed's own YOLOv5-6D code reads this one), and ``bop/`` (:mod:`labeling.bop`).
+
+Each per-frame file is written atomically by :func:`write_frame`, which any process may call; the index files are
+written by :func:`write_index` from what is on disk, so an export can be interrupted and continued.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from calibration.atomic import write_bytes_atomic
+from calibration.errors import ConfigError
+from calibration.instrument import InstrumentModel
+from labeling.bop import write_bop
+from labeling.deid import deidentify, new_secret
+from labeling.labels import format_label
+from labeling.splits import split_frames
+
+MASK_DIR = "mask"  # the seed's YOLOv5-6D code looks for masks here
+
+
+def xray_to_8bit(pixels: np.ndarray, bits_stored: int = 12) -> np.ndarray:
+    """Stored detector values (h, w) to the 8-bit PNG rendering: a linear map of the full stored range."""
+    scale = 255.0 / (2**bits_stored - 1)
+    return np.clip(np.rint(pixels.astype(np.float64) * scale), 0, 255).astype(np.uint8)
+
+
+def png_bytes(img: np.ndarray, compression: int = 1) -> bytes:
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def outer_meshes(instrument: InstrumentModel) -> list:
+    """The instrument's outer surface parts in ``obj`` (mm): its parts less the inclusions hidden inside them."""
+    return [p.mesh for p in instrument.parts if p.displaces is None]
+
+
+def _outer_mesh(instrument: InstrumentModel):
+    import trimesh
+
+    return trimesh.util.concatenate(outer_meshes(instrument))
+
+
+def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_spacing_mm: tuple[float, float],
+                objects: list[tuple[int, np.ndarray]], instruments: list[InstrumentModel],
+                mask: np.ndarray | None = None, *, bits_stored: int = 12, dicom=None,
+                secret: str | None = None) -> None:
+    """Write one frame's files under ``root`` (module docstring), each atomically; the label file last, so a frame
+    whose label exists has all its files.
+
+    ``image``: (h, w) stored X-ray values (uint16, ``bits_stored`` bits) or uint8, or (h, w, 3) uint8 for RGB;
+    ``K`` (3, 3) pixels; ``pixel_spacing_mm`` (row, col) at the detector; ``objects``: (class id,
+    ``T_src_from_obj`` (4, 4) mm) pairs; ``mask``: (h, w) uint8, 0 background and ``k + 1`` on object ``k``;
+    ``dicom``: a pydicom Dataset of the source frame, written de-identified with ``secret`` (see
+    :func:`labeling.deid.deidentify`).
+    """
+    root = Path(root)
+    h, w = image.shape[:2]
+    img8 = xray_to_8bit(image, bits_stored) if image.dtype != np.uint8 else image
+    write_bytes_atomic(root / "images" / f"{frame}.png", png_bytes(img8))
+    if mask is not None:
+        write_bytes_atomic(root / MASK_DIR / f"{frame}.png", png_bytes(mask.astype(np.uint8)))
+    if dicom is not None:
+        from pydicom.filebase import DicomBytesIO
+
+        ds = deidentify(dicom, secret or new_secret())
+        buf = DicomBytesIO()
+        ds.save_as(buf, enforce_file_format=True)
+        write_bytes_atomic(root / "dicom" / f"{frame}.dcm", buf.getvalue())
+    sensor = (w * pixel_spacing_mm[1], h * pixel_spacing_mm[0])
+    lines = [format_label(c, K, T, instruments[c].keypoints, (w, h), sensor) for c, T in objects]
+    write_bytes_atomic(root / "labels" / f"{frame}.txt", ("\n".join(lines) + "\n").encode())
+
+
+def _write_ply_ascii_m(path: Path, mesh_mm) -> None:
+    mesh = mesh_mm.copy()
+    mesh.apply_scale(0.001)
+    # The seed's mesh reader takes ASCII PLY with x y z as the first vertex properties.
+    write_bytes_atomic(path, mesh.export(file_type="ply", encoding="ascii"))
+
+
+def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str, list[str]], channels: int = 1,
+                extra: dict | None = None, final_root: Path | None = None) -> None:
+    """Write the once-per-dataset files for the frames already under ``root``: split lists, meshes,
+    ``dataset.yaml``, ``yolov5_6d.yaml`` and ``bop/``. ``extra``: more keys for ``dataset.yaml`` (its schema,
+    :class:`labeling.reader.DatasetYaml`, lists the allowed ones); ``final_root``: where the folder will be once
+    renamed into place (the seed's yaml holds that absolute path)."""
+    root = Path(root)
+    listed = [f for fs in splits.values() for f in fs]
+    missing = [f for f in listed if not (root / "labels" / f"{f}.txt").is_file()]
+    if missing:
+        raise ValueError(f"split lists name frames that were not written: {missing[:5]}")
+    if not listed:
+        raise ValueError("no frames to index")
+    for name, frames in splits.items():
+        write_bytes_atomic(root / f"{name}.txt", "".join(f"./images/{f}.png\n" for f in frames).encode())
+    meshes, outer = [], [_outer_mesh(inst) for inst in instruments]
+    for inst, mesh in zip(instruments, outer):
+        _write_ply_ascii_m(root / "models" / f"{inst.name}.ply", mesh)
+        meshes.append(f"models/{inst.name}.ply")
+    write_bop(root, instruments, outer, splits)
+    meta = {
+        "names": [i.name for i in instruments],
+        "nc": len(instruments),
+        "channels": channels,
+        "diameter_mm": [float(i.threshold_diameter_mm) for i in instruments],
+        "symmetric": [bool(i.is_symmetric) for i in instruments],
+        "symmetry_axis": [list(map(float, i.symmetry.axis)) if i.symmetry.kind == "continuous" else None
+                          for i in instruments],
+        "mesh": meshes,
+        "mesh_unit": "m",
+        **{name: f"{name}.txt" for name in splits},
+        **(extra or {}),
+    }
+    write_bytes_atomic(root / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
+    # The seed's YOLOv5-6D: split entries resolve against `path`, one mesh string, diam in metres.
+    first = next(iter(splits.values()))[0]
+    w, h = _png_size(root / "images" / f"{first}.png")
+    seed = {"path": str(Path(final_root or root).resolve()), **{name: f"{name}.txt" for name in splits},
+            "mesh": meshes[0] if len(meshes) == 1 else meshes,
+            "diam": float(instruments[0].threshold_diameter_mm) / 1000.0 if len(instruments) == 1
+            else [float(i.threshold_diameter_mm) / 1000.0 for i in instruments],
+            "names": instruments[0].name if len(instruments) == 1 else [i.name for i in instruments],
+            "nc": len(instruments), "width": w, "height": h}
+    write_bytes_atomic(root / "yolov5_6d.yaml", yaml.safe_dump(seed, sort_keys=False).encode())
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    from labeling.reader import image_size_of
+
+    return image_size_of(path)
+
+
+class DatasetWriter:
+    """Build a dataset folder frame by frame in one process; it appears at ``out`` only when :meth:`finish` succeeds.
+
+    ``instruments``: the classes, index = class id. ``channels``: 1 for X-ray, 3 for RGB. Frames are staged in
+    ``<out>.partial/`` so that an interrupted export leaves no half-written dataset behind.
+    """
+
+    def __init__(self, out: str | Path, instruments: list[InstrumentModel], channels: int = 1):
+        self.out = Path(out)
+        if self.out.exists():
+            raise ConfigError(self.out, "out", "exists already; choose a new folder or remove it")
+        self.instruments = list(instruments)
+        self.channels = channels
+        self.stage = self.out.with_name(self.out.name + ".partial")
+        shutil.rmtree(self.stage, ignore_errors=True)
+        self.stage.mkdir(parents=True)
+        self.frames: list[str] = []
+        self.secret = new_secret()
+
+    def add(self, frame: str, image: np.ndarray, K: np.ndarray, pixel_spacing_mm: tuple[float, float],
+            objects: list[tuple[int, np.ndarray]], mask: np.ndarray | None = None, *, bits_stored: int = 12,
+            dicom=None) -> None:
+        """Add one frame (arguments as :func:`write_frame`)."""
+        if frame in self.frames:
+            raise ValueError(f"frame {frame!r} added twice")
+        write_frame(self.stage, frame, image, K, pixel_spacing_mm, objects, self.instruments, mask,
+                    bits_stored=bits_stored, dicom=dicom, secret=self.secret)
+        self.frames.append(frame)
+
+    def finish(self, splits: dict[str, list[str]] | None = None, seed: int = 0, val_fraction: float = 0.3) -> Path:
+        """Write the index files (:func:`write_index`) and move the folder into place. ``splits``: frame ids per
+        split name; default :func:`labeling.splits.split_frames` (the paper's 70/30)."""
+        if not self.frames:
+            raise ValueError("no frames were added")
+        if splits is None:
+            splits = split_frames(self.frames, seed, val_fraction)
+        unknown = {f for fs in splits.values() for f in fs} - set(self.frames)
+        if unknown:
+            raise ValueError(f"split lists name frames that were not added: {sorted(unknown)[:5]}")
+        write_index(self.stage, self.instruments, splits, self.channels, final_root=self.out)
+        os.replace(self.stage, self.out)
+        return self.out
+
+    def abort(self) -> None:
+        shutil.rmtree(self.stage, ignore_errors=True)
+
+    def __enter__(self) -> "DatasetWriter":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
