@@ -22,7 +22,8 @@ class Gates:
     """What a frame must pass to be labeled. ``min_corners``: ChArUco corners left for the final PnP;
     ``max_rms_px``: their reprojection RMS; ``ransac_px``: the RANSAC inlier threshold; ``occluder_margin_px``:
     corners this close to the instrument's predicted outline are dropped (a translucent cube shifts the corners
-    seen through it by up to ~10 px); ``max_state_mm`` / ``max_state_deg``: how far the board pose may be from the
+    seen through it by up to ~10 px); ``max_sigma_mm``: the 1-sigma uncertainty of the instrument's position that
+    the board view allows (from the PnP covariance; a small, far or steep board places it worse); ``max_state_mm`` / ``max_state_deg``: how far the board pose may be from the
     one the C-arm's read-back state predicts (a wrong detection, a moved board, a wrong calibration);
     ``distance_mm``: the range of board distances from the camera that is plausible at all."""
 
@@ -32,6 +33,7 @@ class Gates:
     occluder_margin_px: float = 8.0
     max_state_mm: float = 20.0
     max_state_deg: float = 3.0
+    max_sigma_mm: float = 0.1
     distance_mm: tuple[float, float] = (100.0, 3000.0)
 
 
@@ -47,6 +49,7 @@ class BoardPose:
     rms_px: float | None = None
     state_dev_mm: float | None = None
     state_dev_deg: float | None = None
+    sigma_mm: list[float] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
 
     def record(self) -> dict:
@@ -56,6 +59,8 @@ class BoardPose:
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 6)
+        if self.sigma_mm:
+            out["sigma_mm"] = round(float(max(self.sigma_mm)), 6)
         return out
 
 
@@ -79,10 +84,13 @@ class BoardDetector:
         return np.asarray(corners, np.float64).reshape(-1, 2), np.asarray(ids).reshape(-1)
 
 
-def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float):
+def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float, floor_px: float = 0.25):
     """(T_cam_from_board, inlier index): RANSAC over AP3P minimal samples, SQPNP on the inliers, then
-    Levenberg-Marquardt. SQPNP or IPPE as RANSAC's sample solver lose planar boards now and then (6 inliers of 76
-    on a clean view, measured with OpenCV 5.1); AP3P does not, and SQPNP is exact once the inliers are known."""
+    Levenberg-Marquardt, and again without the corners whose residual exceeds 4 robust sigmas (at least
+    ``floor_px``). SQPNP or IPPE as RANSAC's sample solver lose planar boards now and then (6 inliers of 76 on a
+    clean view, measured with OpenCV 5.1); AP3P does not, and SQPNP is exact once the inliers are known. The second
+    cut removes what RANSAC's pixel threshold lets through: corners refined a pixel or two off beside the instrument
+    or in the far, foreshortened rows of a steep view."""
     ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, camera.K, camera.dist, iterationsCount=200,
                                              reprojectionError=ransac_px, confidence=0.999,
                                              flags=cv2.SOLVEPNP_AP3P)
@@ -93,12 +101,39 @@ def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float
     if not ok:
         return None, None
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], camera.K, camera.dist, rvec, tvec, crit)
+    for _ in range(3):
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], camera.K, camera.dist, rvec, tvec, crit)
+        r = np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)[0].reshape(-1, 2) - img, axis=1)
+        cut = max(floor_px, 4 * 1.4826 * float(np.median(r[inl])))
+        keep = np.flatnonzero(r < cut)
+        if len(keep) < 6 or np.array_equal(keep, inl):
+            break
+        inl = keep
     return make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()), inl
 
 
 def _rms(T: np.ndarray, obj: np.ndarray, img: np.ndarray, camera: CameraModel) -> np.ndarray:
     return np.linalg.norm(camera.project_from(T, obj) - img, axis=1)
+
+
+def _position_sigma(T: np.ndarray, obj: np.ndarray, camera: CameraModel, rms_px: float,
+                    point_board: np.ndarray) -> float:
+    """1-sigma uncertainty (mm, root of the covariance trace) of a board-frame point seen through the PnP pose
+    ``T``, from the Gauss-Newton covariance of the pose with the residual RMS as the corner noise: how well this
+    view of the board places the instrument, before any calibration error."""
+    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    _, J = cv2.projectPoints(obj, rvec, T[:3, 3], camera.K, camera.dist)
+    J = J[:, :6]  # d(u, v) / d(rvec, tvec)
+    cov = np.linalg.pinv(J.T @ J) * max(rms_px, 1e-3) ** 2 * len(obj) * 2 / max(len(obj) * 2 - 6, 1)
+    eps = 1e-6
+    base = transform_points(T, point_board[None])[0]
+    G = np.zeros((3, 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        Tk = make_transform(cv2.Rodrigues(rvec.ravel() + d[:3])[0], T[:3, 3] + d[3:])
+        G[:, k] = (transform_points(Tk, point_board[None])[0] - base) / eps
+    return float(np.sqrt(np.trace(G @ cov @ G.T)))
 
 
 def _outline(camera: CameraModel, T_cam_from_obj: np.ndarray, hull_obj: np.ndarray) -> np.ndarray | None:
@@ -158,8 +193,13 @@ def board_pose(gray: np.ndarray, detector: BoardDetector, occluders: list[tuple[
         return res
     res.rms_px = float(np.sqrt(np.mean(_rms(T, obj[keep][inl], img[keep][inl], cam) ** 2)))
     res.T_cam_from_board = T
+    res.sigma_mm = [_position_sigma(T, obj[keep][inl], cam, res.rms_px, T_bo[:3, 3]) for _, T_bo in occluders]
     if res.rms_px > gates.max_rms_px:
         res.status = f"board reprojection RMS {res.rms_px:.3f} px exceeds {gates.max_rms_px} px"
+        return res
+    if res.sigma_mm and max(res.sigma_mm) > gates.max_sigma_mm:
+        res.status = (f"this view of the board places the instrument to {max(res.sigma_mm):.3f} mm (1 sigma), "
+                      f"worse than {gates.max_sigma_mm} mm")
         return res
     dist = float(np.linalg.norm(T[:3, 3]))
     if not gates.distance_mm[0] <= dist <= gates.distance_mm[1] or T[2, 2] <= 0:

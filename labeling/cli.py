@@ -51,6 +51,8 @@ def project(
     jobs: int = typer.Option(0, help="Worker processes (0: one per CPU core)."),
     min_corners: int = typer.Option(20, help="Gate: ChArUco corners left after dropping those near the instrument."),
     max_rms: float = typer.Option(0.5, help="Gate: board reprojection RMS, px."),
+    max_sigma: float = typer.Option(0.1, help="Gate: 1-sigma uncertainty (mm) of the instrument's position that "
+                                    "the board view allows (PnP covariance)."),
     max_state_mm: float = typer.Option(20.0, help="Gate: board position vs the C-arm read-back's prediction, mm."),
     max_state_deg: float = typer.Option(3.0, help="Gate: board rotation vs the C-arm read-back's prediction, deg."),
     no_dicom: bool = typer.Option(False, "--no-dicom", help="Leave out the de-identified DICOM copies."),
@@ -66,7 +68,7 @@ def project(
 
     if not 0 <= val < 1:
         raise typer.BadParameter("must be in [0, 1)", param_hint="--val")
-    gates = Gates(min_corners=min_corners, max_rms_px=max_rms, max_state_mm=max_state_mm,
+    gates = Gates(min_corners=min_corners, max_rms_px=max_rms, max_sigma_mm=max_sigma, max_state_mm=max_state_mm,
                   max_state_deg=max_state_deg)
     t0 = time.monotonic()
     res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -254,27 +255,17 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         raise LabelingError(f"{test_session}: its plan's object is {geos[1].instrument.name}, the session's "
                             f"{geos[0].instrument.name}; a test split must show the same instrument")
     inputs = _inputs(geos, calib, gates, seed, val_fraction)
-    if out.exists():
-        root = out
-        if not (out / INPUTS).is_file():
-            raise LabelingError(f"{out}: exists and is not a dataset from label project; choose a new --out")
-    else:
-        root = out.with_name(out.name + ".partial")
-        root.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not (out / INPUTS).is_file():
+        raise LabelingError(f"{out}: exists and is not a dataset from label project; choose a new --out")
+    root = out if out.exists() else out.with_name(out.name + ".partial")
+    secret, done = new_secret(), {}
     if (root / INPUTS).is_file():
         prev = json.loads((root / INPUTS).read_text())
         if not _same_inputs(prev["inputs"], inputs):
             raise LabelingError(f"{out}: was labeled from other sessions, calibration or options "
                                 f"({root / INPUTS}); choose a new --out or remove it")
         secret = prev["secret"]
-    else:
-        secret = new_secret()
-        write_bytes_atomic(root / INPUTS, json.dumps({"inputs": inputs, "secret": secret}, indent=1).encode())
-    for sub in ("images", "labels", MASK_DIR, "dicom"):
-        (root / sub).mkdir(exist_ok=True)
-        for tmp in (root / sub).glob(".*.tmp"):
-            tmp.unlink()  # left by a killed write; its frame has no journal line and is redone
-    done = {r["frame"]: r for r in read_journal(root / JOURNAL, repair=True)}
+        done = {r["frame"]: r for r in read_journal(root / JOURNAL, repair=True)}
 
     todo, skipped = [], []
     for k, (reader, geo) in enumerate(zip(readers, geos)):
@@ -288,6 +279,16 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     if not done and not todo:
         raise LabelingError(f"{session}: no frame with status ok in {readers[0].folder / 'frames.jsonl'}")
     _check_first(todo, calib)
+
+    # Inputs are valid: from here on the folder exists and every step is journaled.
+    fresh = not root.exists()
+    root.mkdir(parents=True, exist_ok=True)
+    if not (root / INPUTS).is_file():
+        write_bytes_atomic(root / INPUTS, json.dumps({"inputs": inputs, "secret": secret}, indent=1).encode())
+    for sub in ("images", "labels", MASK_DIR, "dicom"):
+        (root / sub).mkdir(exist_ok=True)
+        for tmp in (root / sub).glob(".*.tmp"):
+            tmp.unlink()  # left by a killed write; its frame has no journal line and is redone
     total, new = len(done) + len(todo), []
     if progress:
         progress(len(done), total, new)
@@ -313,6 +314,8 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     ok = [r["frame"] for r in records if r["status"] == "ok"]
     if not ok:
         reasons = sorted({r.get("reason", "") for r in records})[:3]
+        if fresh:
+            shutil.rmtree(root, ignore_errors=True)
         raise LabelingError(f"{session}: no frame passed the gates; nothing is written ({'; '.join(reasons)})")
     train_ids = [f for f in ok if not f.startswith("test-")] if test_session else ok
     splits = split_frames(train_ids, seed, val_fraction)

@@ -1,6 +1,8 @@
+import json
 from pathlib import Path
 
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "fixtures"
@@ -25,3 +27,43 @@ def screw():
     from calibration.instrument import load_instrument
 
     return load_instrument(FIXTURES / "objects" / "screw.yaml")
+
+
+@pytest.fixture(scope="session")
+def sessions(tmp_path_factory):
+    """The calibration plans acquired at default noise and with every knob at zero: (root, {(noise, plan): session}).
+    Shared by the calibration and the labeling tests."""
+    from tests.calibration.calib_sessions import acquire, noiseless_plan
+
+    root = tmp_path_factory.mktemp("calib")
+    out = {}
+    for noise in ("default", "zero"):
+        for name in ("calib_camera", "calib_dome"):
+            plan = FIXTURES / "plans" / f"{name}.yaml" if noise == "default" else noiseless_plan(name, root / "nl")
+            out[noise, name] = acquire(plan, root / f"{noise}-{name}")
+    return root, out
+
+
+@pytest.fixture(scope="session")
+def calibrated(sessions):
+    """`calibrate camera` and `calibrate dome` on :func:`sessions`: {noise: (camera.yaml, dome.yaml, truth/rig.json)}
+    as dicts; the files are in ``root/<noise>-cal/``."""
+    from typer.testing import CliRunner
+
+    from calibration.cli import app
+
+    def _invoke(*args):
+        return CliRunner().invoke(app, [str(a) for a in args])
+
+    root, s = sessions
+    res = {}
+    for noise in ("default", "zero"):
+        cam = root / f"{noise}-cal" / "camera.yaml"
+        r = _invoke("camera", s[noise, "calib_camera"], "--out", cam)
+        assert r.exit_code == 0, r.output
+        dome = root / f"{noise}-cal" / "dome.yaml"
+        r = _invoke("dome", s[noise, "calib_dome"], "--camera", cam, "--out", dome)
+        assert r.exit_code == 0, r.output
+        res[noise] = (yaml.safe_load(cam.read_text()), yaml.safe_load(dome.read_text()),
+                      json.loads((s[noise, "calib_dome"] / "truth" / "rig.json").read_text()))
+    return res

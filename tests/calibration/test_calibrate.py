@@ -13,40 +13,13 @@ from typer.testing import CliRunner
 
 from calibration.cli import app
 from calibration.frames import invert_transform
-from tests.calibration.calib_sessions import FIXTURES, acquire, noiseless_plan
+from tests.calibration.calib_sessions import FIXTURES
 
 runner = CliRunner()
 
 
 def _invoke(*args):
     return runner.invoke(app, [str(a) for a in args])
-
-
-@pytest.fixture(scope="module")
-def sessions(tmp_path_factory):
-    root = tmp_path_factory.mktemp("calib")
-    out = {}
-    for noise in ("default", "zero"):
-        for name in ("calib_camera", "calib_dome"):
-            plan = FIXTURES / "plans" / f"{name}.yaml" if noise == "default" else noiseless_plan(name, root / "nl")
-            out[noise, name] = acquire(plan, root / f"{noise}-{name}")
-    return root, out
-
-
-@pytest.fixture(scope="module")
-def calibrated(sessions):
-    root, s = sessions
-    res = {}
-    for noise in ("default", "zero"):
-        cam = root / f"{noise}-cal" / "camera.yaml"
-        r = _invoke("camera", s[noise, "calib_camera"], "--out", cam)
-        assert r.exit_code == 0, r.output
-        dome = root / f"{noise}-cal" / "dome.yaml"
-        r = _invoke("dome", s[noise, "calib_dome"], "--camera", cam, "--out", dome)
-        assert r.exit_code == 0, r.output
-        res[noise] = (yaml.safe_load(cam.read_text()), yaml.safe_load(dome.read_text()),
-                      json.loads((s[noise, "calib_dome"] / "truth" / "rig.json").read_text()))
-    return res
 
 
 def _camera_errors(cam, truth):

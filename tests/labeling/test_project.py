@@ -1,0 +1,317 @@
+"""``label project`` against the simulator's truth: labels from the optical view of the board and the two
+calibrations (from truth, and from ``calibrate``), exports read the way YOLOv5-6D and bop_toolkit read them, resume,
+and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pydicom
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from calibration.instrument import load_instrument
+from calibration.raster import silhouette
+from labeling.cli import app
+from labeling.project import label_session
+from labeling.reader import read_dataset
+from labeling.writer import outer_meshes
+from tests.calibration.calib_sessions import FIXTURES, acquire
+
+runner = CliRunner()
+
+
+def _invoke(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def small_plan(name: str, folder: Path, **changes) -> Path:
+    """A copy of ``fixtures/plans/<name>.yaml`` with its file references made absolute and ``changes`` applied
+    (``samples`` goes into the grid)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    plan = yaml.safe_load((FIXTURES / "plans" / f"{name}.yaml").read_text())
+    for key in ("lab", "object"):
+        plan[key] = str((FIXTURES / "plans" / plan[key]).resolve())
+    if "samples" in changes:
+        plan["grid"]["samples"] = changes.pop("samples")
+    plan.update(changes)
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(plan))
+    return path
+
+
+def truth_calibration(session: Path, folder: Path) -> Path:
+    """camera.yaml and dome.yaml written from a simulated session's ``truth/rig.json``."""
+    rig = json.loads((session / "truth" / "rig.json").read_text())
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "camera.yaml").write_text(yaml.safe_dump({"K": rig["camera"]["K"], "dist": rig["camera"]["dist"],
+                                                         "image_size": rig["camera"]["image_size"], "rms_px": 0.0}))
+    (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
+                                                       "rms_px": 0.0}))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def cube_session(tmp_path_factory):
+    return acquire(FIXTURES / "plans" / "smoke.yaml", tmp_path_factory.mktemp("lab") / "cube")
+
+
+@pytest.fixture(scope="module")
+def screw_sessions(tmp_path_factory):
+    root = tmp_path_factory.mktemp("screw")
+    train = acquire(small_plan("screw_train", root / "p", samples=8), root / "train")
+    test = acquire(small_plan("screw_phantom_test", root / "p", samples=4), root / "test")
+    return train, test
+
+
+@pytest.fixture(scope="module")
+def cube_dataset(cube_session, tmp_path_factory):
+    root = tmp_path_factory.mktemp("cube-ds")
+    calib = truth_calibration(cube_session, root / "calib")
+    r = _invoke("project", cube_session, "--calib", calib, "--out", root / "ds", "--jobs", 2)
+    assert r.exit_code == 0, r.output
+    return root / "ds"
+
+
+def _truth(session: Path, frame: str) -> dict:
+    return json.loads((session / "truth" / f"{frame}.json").read_text())
+
+
+def test_cube_labels_match_truth_with_exact_calibration(cube_session, cube_dataset, cube):
+    rep = json.loads((cube_dataset / "report.json").read_text())
+    assert rep["counts"]["labeled"] == 8 and rep["counts"]["rejected"] == 0
+    t = rep["truth_error"]
+    # The ChArUco term alone (DESIGN §8 error budget): a few hundredths of a millimetre.
+    assert t["frames"] == 8 and t["add_mm_median"] < 0.03 and t["add_mm_max"] < 0.1 and t["kp_px_median"] < 0.1
+    ds = read_dataset(cube_dataset)
+    for fr in ds.splits["train"] + ds.splits["val"]:
+        truth = _truth(cube_session, fr.frame)
+        T_true = np.array(truth["T_src_from_obj"][0])
+        np.testing.assert_allclose(fr.K, truth["K_xray"], rtol=1e-9)
+        assert np.linalg.norm(fr.objects[0].T_src_from_obj[:3, 3] - T_true[:3, 3]) < 0.1
+        # the mask is the mesh's exact silhouette: equal to the truth's up to the pixels a 0.01 mm shift moves
+        mask = cv2.imread(str(fr.mask_path), cv2.IMREAD_UNCHANGED)
+        true_mask = silhouette(outer_meshes(cube), T_true, fr.K, fr.image_size)
+        inter, union = np.logical_and(mask > 0, true_mask > 0).sum(), np.logical_or(mask > 0, true_mask > 0).sum()
+        assert inter / union > 0.99
+        # every board corner the cube covers was dropped, and the rest sufficed
+    assert all(f["corners_dropped"] > 0 and f["corners_used"] >= 40 for f in rep["frames"])
+
+
+def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_path):
+    """The whole chain as a lab runs it: calibration from `calibrate`, never from truth."""
+    root, _ = sessions
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    for name in ("camera.yaml", "dome.yaml"):
+        shutil.copy(root / "default-cal" / name, calib / name)
+    res = label_session(cube_session, calib, tmp_path / "ds", jobs=1)
+    rep = json.loads((res.out / "report.json").read_text())
+    t = rep["truth_error"]
+    # Bounded by the dome calibration's ~0.2 mm / 0.03 deg today (issue 11); a regression bound, not the target.
+    assert t["frames"] == 8 and t["add_mm_median"] < 0.6 and t["add_mm_max"] < 1.0, t
+
+
+def test_screw_and_a_test_session(screw_sessions, screw, tmp_path):
+    train, test = screw_sessions
+    calib = truth_calibration(train, tmp_path / "calib")
+    res = label_session(train, calib, tmp_path / "ds", test_session=test, jobs=2)
+    rep = json.loads((res.out / "report.json").read_text())
+    assert rep["truth_error"]["add_mm_max"] < 0.1 and rep["counts"]["split_test"] == 4
+    # a frame left out is one whose board view cannot place the screw well enough, and says so
+    assert all("places the instrument" in r["reason"] for r in rep["rejected"])
+    assert all(f["sigma_mm"] <= 0.1 for f in rep["frames"] if f["verdict"] == "labeled")
+    ds = read_dataset(res.out)
+    assert ds.objects[0].symmetric and ds.objects[0].symmetry_axis == (0.0, 0.0, 1.0)
+    assert all(f.frame.startswith("test-") for f in ds.splits["test"]) and len(ds.splits["test"]) == 4
+    fr = ds.splits["test"][0]
+    T_true = np.array(_truth(test, fr.frame[len("test-"):])["T_src_from_obj"][0])
+    assert np.linalg.norm(fr.objects[0].T_src_from_obj[:3, 3] - T_true[:3, 3]) < 0.1
+
+
+def test_screw_silhouette_shows_the_cannulation(screw):
+    """Seen along its axis the screw's mask has the 1.3 mm hole: a filled mesh, not a hull of keypoints."""
+    K = np.array([[4000.0, 0, 100], [0, 4000.0, 100], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 300]
+    m = silhouette(outer_meshes(screw), T, K, (201, 201))
+    assert m[100, 100] == 0 and m[100, 100 + 12] == 1 and m[100, 100 + 60] == 0
+
+
+def test_exports_read_as_the_seed_and_bop_toolkit_read_them(cube_dataset):
+    d = cube_dataset
+    seed = yaml.safe_load((d / "yolov5_6d.yaml").read_text())
+    assert Path(seed["path"]) == d.resolve() and isinstance(seed["mesh"], str) and seed["diam"] == pytest.approx(0.03)
+    for split in ("train", "val"):
+        lines = (Path(seed["path"]) / seed[split]).read_text().split()
+        assert lines and all(ln.startswith("./images/") and ln.endswith(".png") for ln in lines)
+        for ln in lines:
+            img = Path(seed["path"]) / ln
+            # the seed's mask path: images -> mask, and "/00" rewritten, so ids must not start with 00
+            assert img.is_file() and "/00" not in ln
+            assert Path(str(img).replace("images", "mask")).is_file()
+    ply = (d / seed["mesh"]).read_bytes()
+    assert ply.startswith(b"ply\nformat ascii 1.0\n")
+    props = [ln for ln in ply.split(b"end_header")[0].split(b"\n") if ln.startswith(b"property")]
+    assert props[:3] == [b"property float x", b"property float y", b"property float z"]
+    verts = np.loadtxt(ply.split(b"end_header\n")[1].decode().splitlines()[:8])
+    assert np.abs(verts).max() == pytest.approx(0.015, abs=1e-6)  # metres
+
+    bop = d / "bop"
+    cam = json.loads((bop / "camera.json").read_text())
+    assert {"cx", "cy", "fx", "fy", "width", "height", "depth_scale"} <= set(cam)
+    info = json.loads((bop / "models" / "models_info.json").read_text())
+    assert (bop / "models" / "obj_000001.ply").is_file() and info["1"]["diameter"] > 30
+    targets = json.loads((bop / "test_targets_bop19.json").read_text())
+    assert targets and {"im_id", "inst_count", "obj_id", "scene_id"} == set(targets[0])
+    for split in ("train", "val"):
+        scene = bop / split / "000000"
+        gt = json.loads((scene / "scene_gt.json").read_text())
+        gt_info = json.loads((scene / "scene_gt_info.json").read_text())
+        cams = json.loads((scene / "scene_camera.json").read_text())
+        assert set(gt) == set(gt_info) == set(cams)
+        for im_id, insts in gt.items():
+            assert (scene / "gray" / f"{int(im_id):06d}.png").is_file()
+            assert len(cams[im_id]["cam_K"]) == 9 and insts[0]["obj_id"] == 1
+            assert np.linalg.norm(insts[0]["cam_t_m2c"]) > 300  # mm
+            for gt_id in range(len(insts)):
+                m = cv2.imread(str(scene / "mask_visib" / f"{int(im_id):06d}_{gt_id:06d}.png"), cv2.IMREAD_UNCHANGED)
+                assert set(np.unique(m)) == {0, 255}
+                inf = gt_info[im_id][gt_id]
+                assert inf["px_count_visib"] == (m > 0).sum() and inf["visib_fract"] == 1.0
+                x, y, w, h = inf["bbox_visib"]
+                ys, xs = np.nonzero(m)
+                assert (x, y, w, h) == (xs.min(), ys.min(), xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+
+
+def test_dicom_copies_are_deidentified_and_valid(cube_session, cube_dataset):
+    files = sorted((cube_dataset / "dicom").glob("*.dcm"))
+    src = pydicom.dcmread(cube_session / "xray" / files[0].name)
+    ds = [pydicom.dcmread(f) for f in files]
+    for d in ds:
+        assert d.PatientIdentityRemoved == "YES" and str(d.PatientName) == "" and str(d.PatientID) == ""
+        assert str(d.get("InstitutionName", "")) == "" and str(d.get("PatientBirthDate", "")) == ""
+        assert d.StudyInstanceUID != src.StudyInstanceUID and d.SOPInstanceUID != src.SOPInstanceUID
+        assert d.file_meta.MediaStorageSOPInstanceUID == d.SOPInstanceUID
+    assert len({d.SeriesInstanceUID for d in ds}) == 1  # frames of one series stay one series
+    assert ds[0].DistanceSourceToDetector == src.DistanceSourceToDetector
+    assert np.array_equal(ds[0].pixel_array, src.pixel_array)
+    if shutil.which("dciodvfy") is None:
+        pytest.fail("dciodvfy (Debian package dicom3tools) is required; .ci/run installs it")
+    r = subprocess.run(["dciodvfy", str(files[0])], capture_output=True, text=True)
+    assert not [ln for ln in (r.stdout + r.stderr).splitlines() if ln.startswith("Error")]
+
+
+def test_rerun_rewrites_nothing_and_an_interrupted_run_resumes(cube_session, cube_dataset, tmp_path):
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    before = {p: p.stat().st_mtime_ns for p in (cube_dataset / "labels").iterdir()}
+    r = _invoke("project", cube_session, "--calib", cube_dataset.parent / "calib", "--out", cube_dataset)
+    assert r.exit_code == 0 and "0 labeled now" in r.output, r.output
+    assert before == {p: p.stat().st_mtime_ns for p in (cube_dataset / "labels").iterdir()}
+
+    out = tmp_path / "ds"
+
+    def stop_after_3(done, total, new):
+        if len(new) == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        label_session(cube_session, calib, out, jobs=1, progress=stop_after_3)
+    assert not out.exists() and len((tmp_path / "ds.partial" / "labeling.jsonl").read_text().splitlines()) == 3
+    res = label_session(cube_session, calib, out, jobs=1)
+    assert res.new == 5 and not (tmp_path / "ds.partial").exists()
+    for f in (cube_dataset / "labels").iterdir():
+        assert (out / "labels" / f.name).read_text() == f.read_text()
+    # other inputs into the same dataset are refused
+    other = truth_calibration(cube_session, tmp_path / "other")
+    dome = yaml.safe_load((other / "dome.yaml").read_text())
+    dome["T_det_from_cam"][0][3] += 1.0
+    (other / "dome.yaml").write_text(yaml.safe_dump(dome))
+    r = _invoke("project", cube_session, "--calib", other, "--out", out)
+    assert r.exit_code == 2 and "other sessions, calibration or options" in r.output
+
+
+def test_a_board_partly_covered_labels_or_is_gated(cube_session, tmp_path):
+    session = tmp_path / "s"
+    shutil.copytree(cube_session, session)
+    for k, f in enumerate(sorted((session / "optical").glob("*.png"))):
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        if k % 2:
+            img[:, : img.shape[1] // 2] = 60  # half the board hidden: fewer corners, still enough
+        else:
+            img[:, : img.shape[1] - 200] = 60  # almost all of it: too few corners
+        cv2.imwrite(str(f), img)
+    res = label_session(session, truth_calibration(session, tmp_path / "c"), tmp_path / "ds", jobs=1)
+    rep = json.loads((res.out / "report.json").read_text())
+    assert rep["counts"]["labeled"] >= 1 and rep["counts"]["rejected"] >= 1
+    assert all("corners" in r["reason"] for r in rep["rejected"])
+    for f in rep["frames"]:
+        if f["verdict"] == "labeled":
+            assert f["truth"]["add_mm"] < 0.2
+
+
+def test_bad_input_exits_2_or_lists_the_frame(cube_session, tmp_path, sessions):
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    # a calibration folder without dome.yaml
+    (tmp_path / "half").mkdir()
+    shutil.copy(calib / "camera.yaml", tmp_path / "half")
+    r = _invoke("project", cube_session, "--calib", tmp_path / "half", "--out", tmp_path / "o1")
+    assert r.exit_code == 2 and "dome.yaml" in r.output and not (tmp_path / "o1").exists()
+    # a camera.yaml of another camera (image size)
+    cam = yaml.safe_load((calib / "camera.yaml").read_text())
+    (tmp_path / "small").mkdir()
+    shutil.copy(calib / "dome.yaml", tmp_path / "small")
+    (tmp_path / "small" / "camera.yaml").write_text(yaml.safe_dump({**cam, "image_size": [640, 512]}))
+    r = _invoke("project", cube_session, "--calib", tmp_path / "small", "--out", tmp_path / "o2")
+    assert r.exit_code == 2 and "another camera" in r.output
+    assert not (tmp_path / "o2").exists() and not (tmp_path / "o2.partial").exists()
+    # a calibration session (a target, not an instrument)
+    root, s = sessions
+    r = _invoke("project", s["default", "calib_camera"], "--calib", calib, "--out", tmp_path / "o3")
+    assert r.exit_code == 2 and "calibration target" in r.output
+    # not a session
+    r = _invoke("project", tmp_path / "half", "--calib", calib, "--out", tmp_path / "o4")
+    assert r.exit_code == 2 and "not a session folder" in r.output
+    # a failed frame, and a DICOM without geometry: listed, the rest labeled
+    bad = tmp_path / "bad"
+    shutil.copytree(cube_session, bad)
+    lines = (bad / "frames.jsonl").read_text().splitlines()
+    rec = json.loads(lines[0])
+    rec.update(status="failed", error="table did not reach position")
+    lines[0] = json.dumps(rec)
+    (bad / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    victim = json.loads(lines[1])["files"]["xray"]
+    d = pydicom.dcmread(bad / victim)
+    del d.DistanceSourceToDetector
+    d.save_as(bad / victim)
+    r = _invoke("project", bad, "--calib", calib, "--out", tmp_path / "o5")
+    assert r.exit_code == 0, r.output
+    rep = json.loads((tmp_path / "o5" / "report.json").read_text())
+    assert rep["counts"] == {**rep["counts"], "labeled": 6, "rejected": 1, "acquisition_failed": 1}
+    assert "DistanceSourceToDetector" in rep["rejected"][0]["reason"]
+    assert "table did not reach" in rep["acquisition_failed"][0]["reason"]
+    # an empty session
+    empty = tmp_path / "empty"
+    shutil.copytree(cube_session, empty)
+    (empty / "frames.jsonl").write_text("")
+    r = _invoke("project", empty, "--calib", calib, "--out", tmp_path / "o6")
+    assert r.exit_code == 2 and "no frame with status ok" in r.output and not (tmp_path / "o6.partial").exists()
+
+
+def test_test_session_of_another_object_exits_2(cube_session, screw_sessions, tmp_path):
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    r = _invoke("project", cube_session, "--calib", calib, "--out", tmp_path / "o", "--test", screw_sessions[1])
+    assert r.exit_code == 2 and "same instrument" in r.output
+
+
+def test_help_explains():
+    r = _invoke("project", "--help")
+    assert r.exit_code == 0 and "--calib" in r.output and "report.json" in r.output
+    assert subprocess.run([str(Path(sys.executable).with_name("label")), "--help"], capture_output=True).returncode == 0
