@@ -118,7 +118,7 @@ class CbctSpec(Strict):
 
 
 class OutputSpec(Strict):
-    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs")
+    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs (Sub filter, Huffman coding: calibration.png)")
 
 
 class PlanSpec(Strict):

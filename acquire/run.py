@@ -18,6 +18,7 @@ import cv2
 from acquire.backends import Backend
 from acquire.plan import Plan
 from acquire.session import SessionWriter
+from calibration.png import png_params
 from hardware.errors import DeviceError, OutOfRange
 
 
@@ -74,7 +75,7 @@ def run_plan(plan: Plan, session: SessionWriter, backend: Backend, *, limit: int
         record = {"commanded": plan.cbct_state.to_dict(), "readback": readback.to_dict(),
                   "series_uid": str(series[0].SeriesInstanceUID), "slices": len(series)}
         session.write_ct(series, record, scene.cbct_truth() if scene.has_truth else None)
-    png_params = [cv2.IMWRITE_PNG_COMPRESSION, plan.spec.output.png_compression]
+    encode = png_params("image", plan.spec.output.png_compression)
     t0 = time.monotonic()
     in_a_row = 0
     for n, frame in enumerate(todo):
@@ -94,7 +95,7 @@ def run_plan(plan: Plan, session: SessionWriter, backend: Backend, *, limit: int
             try:
                 readback = rig.move_to(frame.state)
                 cap = rig.capture()
-                ok, png = cv2.imencode(".png", cap.optical, png_params)
+                ok, png = cv2.imencode(".png", cap.optical, encode)
                 if not ok:
                     raise DeviceError(f"frame {frame.id}: optical frame could not be encoded as PNG")
                 truth = scene.truth(cap.uid) if scene.has_truth else None

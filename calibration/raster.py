@@ -67,7 +67,8 @@ def rasterise(vertices_src, faces, K, image_size, weight: str = "depth") -> Tile
         K: (3, 3) X-ray intrinsics (pixels).
         image_size: (width, height) in pixels.
         weight: ``"depth"`` for the path length in mm, ``"count"`` for the front-minus-back layer count (0 at every
-            pixel of a closed mesh; tests use it to catch coverage leaks).
+            pixel of a closed mesh; tests use it to catch coverage leaks), ``"front"`` for the number of
+            front-facing layers (> 0 exactly where the ray enters the solid: its silhouette, at half the cost).
 
     Returns:
         The tile of the image covered by the mesh's projected bounding box, or None if it misses the image.
@@ -80,8 +81,8 @@ def rasterise(vertices_src, faces, K, image_size, weight: str = "depth") -> Tile
         raise ValueError(f"expected vertices (V, 3) and faces (F, 3), got {V.shape} and {F.shape}")
     if np.any(V[:, 2] <= 1e-6):
         raise ValueError("every vertex must lie in front of the source (z > 0 in the src frame)")
-    if weight not in ("depth", "count"):
-        raise ValueError(f"unknown weight {weight!r}; allowed: depth, count")
+    if weight not in ("depth", "count", "front"):
+        raise ValueError(f"unknown weight {weight!r}; allowed: depth, count, front")
 
     uvw = V @ K.T
     u_v, v_v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
@@ -109,7 +110,9 @@ def rasterise(vertices_src, faces, K, image_size, weight: str = "depth") -> Tile
     ymin = np.maximum(_ceil_div(np.minimum(np.minimum(ay, by), cy), SNAP), lo_y)
     ymax = np.minimum(np.maximum(np.maximum(ay, by), cy) // SNAP, hi_y)
     # Drop triangles whose bbox holds no pixel centre, and snapped-degenerate ones (they cover no perturbed centre).
-    tri = np.flatnonzero((area2 != 0) & (xmax >= xmin) & (ymax >= ymin))
+    # Front-facing triangles (the ray enters the solid there) have negative snapped area; "front" needs no others.
+    facing = (area2 < 0) if weight == "front" else (area2 != 0)
+    tri = np.flatnonzero(facing & (xmax >= xmin) & (ymax >= ymin))
     if tri.size == 0:
         return Tile(lo_x + int(ref_x), lo_y + int(ref_y), np.zeros((tile_h, tile_w)))
     sign = np.sign(area2[tri]).astype(np.float64)
@@ -174,8 +177,9 @@ def rasterise(vertices_src, faces, K, image_size, weight: str = "depth") -> Tile
     pix = (py - lo_y) * tile_w + (px - lo_x)
     x0_img, y0_img = lo_x + int(ref_x), lo_y + int(ref_y)
 
-    if weight == "count":
-        acc = np.bincount(pix, weights=sign[t_idx], minlength=tile_w * tile_h)
+    if weight in ("count", "front"):
+        acc = np.bincount(pix, weights=np.abs(sign[t_idx]) if weight == "front" else sign[t_idx],
+                          minlength=tile_w * tile_h)
         return Tile(x0_img, y0_img, acc.reshape(tile_h, tile_w))
 
     # Plane of each triangle in src: n . X = h. Depth along the central ray at pixel (u, v):
@@ -221,10 +225,10 @@ def silhouette(meshes, T_src_from_obj, K, image_size, value: int = 1, out: np.nd
     T = np.asarray(T_src_from_obj, dtype=np.float64)
     for mesh in meshes:
         V = np.asarray(mesh.vertices, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
-        tile = rasterise(V, mesh.faces, K, (w, h))
+        tile = rasterise(V, mesh.faces, K, (w, h), weight="front")
         if tile is None:
             continue
         th, tw = tile.data.shape
         region = out[tile.y0:tile.y0 + th, tile.x0:tile.x0 + tw]
-        region[tile.data > 1e-6] = value
+        region[tile.data > 0.5] = value
     return out

@@ -10,7 +10,8 @@
     bop/test_targets_bop19.json      the instances of the test split (else of val) to evaluate
     bop/frame_ids.json               {split: {im_id: frame id}} to trace an image back to the session
 
-Everything here is rebuilt from the dataset's own files (labels, masks, images), so it can be regenerated at any time.
+Everything here is rebuilt from the dataset's own files (labels, masks, images) on every export, in
+``bop.partial/`` swapped in at the end; being derived, its files skip the per-file fsync of the primary ones.
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.atomic import write_bytes_atomic
 from calibration.instrument import InstrumentModel
 from labeling.labels import LABEL_COLUMNS, frame_from_rows, parse_label_file
+from calibration.png import png_bytes
 
 SCENE = "000000"
 
@@ -38,14 +39,18 @@ def _link(src: Path, dst: Path) -> None:
 
 
 def _bbox(mask: np.ndarray) -> list[int]:
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
-        return [-1, -1, -1, -1]  # BOP's value for an instance with no pixel
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    """[x, y, w, h] of the nonzero pixels of a uint8 mask; BOP's [-1, -1, -1, -1] for an instance with none."""
+    x, y, w, h = cv2.boundingRect(mask)
+    return [-1, -1, -1, -1] if w == 0 else [int(x), int(y), int(w), int(h)]
 
 
 def _dumps(obj) -> bytes:
     return json.dumps(obj, indent=1).encode()
+
+
+def _write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data)
 
 
 def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list, splits: dict[str, list[str]]) -> None:
@@ -74,13 +79,12 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
             for gt_id, ob in enumerate(fl.objects):
                 gts[str(im_id)].append({"obj_id": ob.class_id + 1, "cam_R_m2c": ob.T_src_from_obj[:3, :3].ravel().tolist(),
                                         "cam_t_m2c": ob.T_src_from_obj[:3, 3].tolist()})
-                inst = (full == gt_id + 1) if full is not None else np.zeros((1, 1), bool)
-                m8 = inst.astype(np.uint8) * 255
-                png = cv2.imencode(".png", m8)[1].tobytes()
-                write_bytes_atomic(scene / "mask" / f"{im_id:06d}_{gt_id:06d}.png", png)
-                write_bytes_atomic(scene / "mask_visib" / f"{im_id:06d}_{gt_id:06d}.png", png)
-                n = int(inst.sum())
-                infos[str(im_id)].append({"bbox_obj": _bbox(inst), "bbox_visib": _bbox(inst), "px_count_all": n,
+                m8 = (full == gt_id + 1).astype(np.uint8) * 255 if full is not None else np.zeros((1, 1), np.uint8)
+                name = f"{im_id:06d}_{gt_id:06d}.png"
+                _write(scene / "mask" / name, png_bytes(m8, "mask"))
+                _link(scene / "mask" / name, scene / "mask_visib" / name)
+                n, box = int(cv2.countNonZero(m8)), _bbox(m8)
+                infos[str(im_id)].append({"bbox_obj": box, "bbox_visib": box, "px_count_all": n,
                                           "px_count_valid": n, "px_count_visib": n,
                                           "visib_fract": 1.0 if n else 0.0})
             if split == ("test" if "test" in splits else "val"):
@@ -89,16 +93,17 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
                     counts[ob.class_id + 1] = counts.get(ob.class_id + 1, 0) + 1
                 targets += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": int(SCENE)}
                             for o, c in sorted(counts.items())]
-        write_bytes_atomic(scene / "scene_camera.json", _dumps(cams))
-        write_bytes_atomic(scene / "scene_gt.json", _dumps(gts))
-        write_bytes_atomic(scene / "scene_gt_info.json", _dumps(infos))
-    w, h = (int(v) for v in cv2.imread(str(root / "images" / f"{next(iter(splits.values()))[0]}.png"),
-                                       cv2.IMREAD_UNCHANGED).shape[1::-1])
-    write_bytes_atomic(stage / "camera.json", _dumps({"cx": first_K[0, 2], "cy": first_K[1, 2], "fx": first_K[0, 0],
+        _write(scene / "scene_camera.json", _dumps(cams))
+        _write(scene / "scene_gt.json", _dumps(gts))
+        _write(scene / "scene_gt_info.json", _dumps(infos))
+    from labeling.reader import image_size_of
+
+    w, h = image_size_of(root / "images" / f"{next(iter(splits.values()))[0]}.png")
+    _write(stage / "camera.json", _dumps({"cx": first_K[0, 2], "cy": first_K[1, 2], "fx": first_K[0, 0],
                                                       "fy": first_K[1, 1], "width": w, "height": h,
                                                       "depth_scale": 1.0}))
-    write_bytes_atomic(stage / "test_targets_bop19.json", _dumps(targets))
-    write_bytes_atomic(stage / "frame_ids.json", _dumps(frame_ids))
+    _write(stage / "test_targets_bop19.json", _dumps(targets))
+    _write(stage / "frame_ids.json", _dumps(frame_ids))
     info = {}
     for k, inst in enumerate(instruments):
         lo, hi = inst.bbox_mm
@@ -111,8 +116,8 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
         elif sym.kind == "discrete":
             entry["symmetries_discrete"] = [np.asarray(t, dtype=float).ravel().tolist() for t in sym.transforms]
         info[str(k + 1)] = entry
-        write_bytes_atomic(stage / "models" / f"obj_{k + 1:06d}.ply", outer_meshes[k].export(file_type="ply"))
-    write_bytes_atomic(stage / "models" / "models_info.json", _dumps(info))
+        _write(stage / "models" / f"obj_{k + 1:06d}.ply", outer_meshes[k].export(file_type="ply"))
+    _write(stage / "models" / "models_info.json", _dumps(info))
     old = root / "bop.old"
     shutil.rmtree(old, ignore_errors=True)
     if (root / "bop").exists():

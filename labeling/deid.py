@@ -40,10 +40,11 @@ def _uid(old: str, secret: str) -> str:
     return f"2.25.{int.from_bytes(digest, 'big')}"
 
 
-def deidentify(ds, secret: str):
+def deidentify(ds, secret: str, in_place: bool = False):
     """A de-identified copy of a pydicom Dataset (module docstring); ``secret`` keys the UID replacement, so the same
-    secret maps one UID to the same new UID across the frames of a dataset."""
-    out = copy.deepcopy(ds)
+    secret maps one UID to the same new UID across the frames of a dataset. ``in_place``: change ``ds`` itself
+    (a worker that read the file for this alone saves the copy)."""
+    out = ds if in_place else copy.deepcopy(ds)
     for kw in IDENTIFYING:
         if kw in out:
             setattr(out, kw, "" if out.data_element(kw).VR != "SQ" else [])

@@ -193,7 +193,7 @@ def label_frame(job: FrameJob, rec: dict) -> dict:
     pixels = ds.pixel_array
     write_frame(job.root, frame, pixels, xray.K, xray.pixel_spacing_mm, [(0, T_src)], [job.geo.instrument], mask,
                 bits_stored=int(ds.get("BitsStored", 12)), dicom=ds if job.write_dicom else None,
-                secret=job.secret)
+                secret=job.secret, in_place_dicom=True)
     return out | {"status": "ok", "T_src_from_obj": [np.round(T_src, 12).tolist()], "K": xray.K.tolist(),
                   "kp_px": np.round(kp, 4).tolist(), "mask_px": int(mask.sum())}
 

@@ -18,7 +18,7 @@ import numpy as np
 from calibration.atomic import write_bytes_atomic
 from labeling.board import rotation_deg
 from labeling.labels import project_keypoints
-from labeling.writer import png_bytes
+from calibration.png import png_bytes
 
 EDGES = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6), (5, 7), (6, 7)]
 WORST = 16

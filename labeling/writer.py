@@ -16,7 +16,6 @@ import os
 import shutil
 from pathlib import Path
 
-import cv2
 import numpy as np
 import yaml
 
@@ -25,23 +24,12 @@ from calibration.errors import ConfigError
 from calibration.instrument import InstrumentModel
 from labeling.bop import write_bop
 from labeling.deid import deidentify, new_secret
+from calibration.png import png_bytes
+from labeling.images import xray_to_8bit
 from labeling.labels import format_label
 from labeling.splits import split_frames
 
 MASK_DIR = "mask"  # the seed's YOLOv5-6D code looks for masks here
-
-
-def xray_to_8bit(pixels: np.ndarray, bits_stored: int = 12) -> np.ndarray:
-    """Stored detector values (h, w) to the 8-bit PNG rendering: a linear map of the full stored range."""
-    scale = 255.0 / (2**bits_stored - 1)
-    return np.clip(np.rint(pixels.astype(np.float64) * scale), 0, 255).astype(np.uint8)
-
-
-def png_bytes(img: np.ndarray, compression: int = 1) -> bytes:
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)])
-    if not ok:
-        raise ValueError("PNG encoding failed")
-    return buf.tobytes()
 
 
 def outer_meshes(instrument: InstrumentModel) -> list:
@@ -58,7 +46,7 @@ def _outer_mesh(instrument: InstrumentModel):
 def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_spacing_mm: tuple[float, float],
                 objects: list[tuple[int, np.ndarray]], instruments: list[InstrumentModel],
                 mask: np.ndarray | None = None, *, bits_stored: int = 12, dicom=None,
-                secret: str | None = None) -> None:
+                secret: str | None = None, in_place_dicom: bool = False) -> None:
     """Write one frame's files under ``root`` (module docstring), each atomically; the label file last, so a frame
     whose label exists has all its files.
 
@@ -66,18 +54,18 @@ def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_
     ``K`` (3, 3) pixels; ``pixel_spacing_mm`` (row, col) at the detector; ``objects``: (class id,
     ``T_src_from_obj`` (4, 4) mm) pairs; ``mask``: (h, w) uint8, 0 background and ``k + 1`` on object ``k``;
     ``dicom``: a pydicom Dataset of the source frame, written de-identified with ``secret`` (see
-    :func:`labeling.deid.deidentify`).
+    :func:`labeling.deid.deidentify`; ``in_place_dicom``: de-identify that Dataset itself rather than a copy).
     """
     root = Path(root)
     h, w = image.shape[:2]
     img8 = xray_to_8bit(image, bits_stored) if image.dtype != np.uint8 else image
     write_bytes_atomic(root / "images" / f"{frame}.png", png_bytes(img8))
     if mask is not None:
-        write_bytes_atomic(root / MASK_DIR / f"{frame}.png", png_bytes(mask.astype(np.uint8)))
+        write_bytes_atomic(root / MASK_DIR / f"{frame}.png", png_bytes(mask.astype(np.uint8), "mask"))
     if dicom is not None:
         from pydicom.filebase import DicomBytesIO
 
-        ds = deidentify(dicom, secret or new_secret())
+        ds = deidentify(dicom, secret or new_secret(), in_place=in_place_dicom)
         buf = DicomBytesIO()
         ds.save_as(buf, enforce_file_format=True)
         write_bytes_atomic(root / "dicom" / f"{frame}.dcm", buf.getvalue())

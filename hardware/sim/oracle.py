@@ -35,7 +35,8 @@ from hardware.sim.phantom import spine_phantom
 from hardware.sim.xray import Body, expose, line_integral_tiles
 from labeling.labels import project_keypoints
 from labeling.splits import split_frames
-from labeling.writer import DatasetWriter, outer_meshes, xray_to_8bit
+from labeling.images import xray_to_8bit
+from labeling.writer import DatasetWriter, outer_meshes
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_KNOBS = ROOT / "fixtures" / "sim" / "default.yaml"

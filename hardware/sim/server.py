@@ -18,11 +18,11 @@ import tty
 from pathlib import Path
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from calibration.errors import Xray6dError
 from calibration.frames import Pose, make_transform
+from calibration.png import png_bytes
 from calibration.rotations import euler_to_matrix
 from hardware import protocol as P
 from hardware.sim.cstore import CStoreSender
@@ -134,8 +134,7 @@ class ProtocolServer:
         return P.encode_values(len(exps), exps[-1].uid if exps else "")
 
     def _grab(self, args) -> bytes:
-        ok, png = cv2.imencode(".png", self.sim.grab())
-        return P.encode_block(png.tobytes())
+        return P.encode_block(png_bytes(self.sim.grab()))
 
     def _truth(self, args) -> bytes:
         """``SIM:TRUTH?`` the last exposure, or ``SIM:TRUTH? "<uid>"`` a given one: JSON in a block."""
