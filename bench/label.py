@@ -7,9 +7,12 @@ Acquires the calibration plans and calibrates (``calibrate camera``, ``calibrate
 with the ``cube_sides.yaml`` distribution (six sides, rx, ry, rz uniform in +-45 deg, SID, FOV and table over the
 plan's ranges; ``--frames`` in all) and a screw session with the ``screw_train.yaml`` distribution, and labels both.
 ``frames_per_s``: frames labeled per second of ``label project`` wall time (masks, DICOM copies, BOP and report
-included). ``truth_error``: the label error against ``truth/`` (DESIGN §8). ``--budget`` labels the cube session
-again with each calibration swapped for truth in turn, with the occluded-corner cut off, and a noise-free session
-with exact calibration, so that each term of the error can be read off. Prints one JSON object last.
+included). ``truth_error``: the label error against ``truth/`` (DESIGN §8). Labeling is run as a lab would: with
+the board as printed and measured (``fixtures/boards/charuco_11x9_25mm_as_printed.yaml``: the simulated print is
+0.2 % large) and the board's shape estimated from the session. ``--budget`` labels the cube session again with
+each calibration swapped for truth in turn, with the occluded-corner cut off, with the board file as designed, with
+the board taken as flat, and a noise-free session (flat board printed to scale) with exact calibration, so that each
+term of the error can be read off. Prints one JSON object last.
 """
 
 from __future__ import annotations
@@ -22,7 +25,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,9 +85,13 @@ def truth_calibration(session: Path, folder: Path, camera_from: Path | None = No
     return folder
 
 
-def label(session: Path, calib: Path, out: Path, jobs: int, gates: Gates = Gates()) -> dict:
+PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
+
+
+def label(session: Path, calib: Path, out: Path, jobs: int, gates: Gates = Gates(), board: Path | None = PRINTED,
+          board_shape: bool = True) -> dict:
     t0 = time.perf_counter()
-    res = label_session(session, calib, out, jobs=jobs, gates=gates)
+    res = label_session(session, calib, out, jobs=jobs, gates=gates, board=board, board_shape=board_shape)
     dt = time.perf_counter() - t0
     rep = json.loads((res.out / "report.json").read_text())
     reasons: dict[str, int] = {}
@@ -131,11 +137,17 @@ def main() -> None:
         for name, (c, g) in cases.items():
             budget[name] = label(cube, c, tmp / f"ds-{len(budget)}", args.jobs, g)["truth_error"]
             print(json.dumps({name: budget[name]}), flush=True)
+        c = truth_calibration(cube, tmp / "c-b")
+        for name, kw in {"board_file_as_designed (print 0.2 % large; truth calibration)": {"board": None},
+                         "board_taken_flat (bulge up to 0.5 mm; truth calibration)": {"board_shape": False}}.items():
+            budget[name] = label(cube, c, tmp / f"ds-{len(budget)}", args.jobs, **kw)["truth_error"]
+            print(json.dumps({name: budget[name]}), flush=True)
         quiet = acquire(uniform_plan("cube_sides", tmp / "nlp", args.frames, 11,
                                      lab=noiseless_plan("calib_camera", tmp / "nl").parent / "lab.yaml"),
                         tmp / "cube-quiet")
         name = "noise_free_session (truth calibration)"
-        budget[name] = label(quiet, truth_calibration(quiet, tmp / "c-q"), tmp / "ds-q", args.jobs)["truth_error"]
+        budget[name] = label(quiet, truth_calibration(quiet, tmp / "c-q"), tmp / "ds-q", args.jobs,
+                             board=None)["truth_error"]
         print(json.dumps({name: budget[name]}), flush=True)
         result["budget"] = budget
     print(json.dumps(result))

@@ -60,6 +60,12 @@ class BoardSpec(Strict):
                              f"{self.dictionary} has {size}")
         return self
 
+    def __getstate__(self):
+        # The cached OpenCV board cannot be pickled (process pools ship boards to workers); it is rebuilt on use.
+        state = super().__getstate__()
+        d = {k: v for k, v in state["__dict__"].items() if k not in ("cv_board", "corners_board")}
+        return {**state, "__dict__": d}
+
     @property
     def size_mm(self) -> tuple[float, float]:
         """(width, height) of the chessboard area in mm."""

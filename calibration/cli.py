@@ -166,9 +166,11 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
     vol = read_ct_series(ct_folder)
     cyl = segment_cylinders(vol, target.spec)
     table = vol.table_mm
+    scan = json.loads((ct_folder / "cbct.json").read_text())
     if table is None:
-        rb = json.loads((ct_folder / "cbct.json").read_text())["readback"]
+        rb = scan["readback"]
         table = (rb["tx"], rb["ty"], rb["tz"])
+    scan_goal = [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")]
     views = []
     t0 = time.monotonic()
     for n, r in enumerate(records):
@@ -179,10 +181,17 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
         if (img.shape[1], img.shape[0]) != cam.image_size:
             raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
                               f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
-        views.append((r["frame"], detect_bright_ends(img), r["readback"]))
+        state = dict(r["readback"])
+        if [r.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")] == scan_goal:
+            # The table was not commanded since the CBCT (the rig does not re-send an unchanged target), so the dome
+            # has not moved: a read-back difference here is encoder noise, and using it would shift every view.
+            state.update(zip(("tx", "ty", "tz"), table))
+        views.append((r["frame"], detect_bright_ends(img), state))
         _progress(n + 1, len(records), t0, "views")
     res = calibrate_dome(cyl, vol.T_iso_from_patient, np.array(table, float), views, cam, carm,
-                         gate_residual_mm=gate_mm, gate_rms_px=gate_px)
+                         gate_residual_mm=gate_mm, gate_rms_px=gate_px,
+                         end_radius_mm=target.spec.cylinder_diameter_mm / 2,
+                         sphere_radius_mm=target.spec.sphere_radius_mm)
     used = [m.name for m in res.views if m.status == "used"]
     data = {"T_det_from_cam": np.round(res.T_det_from_cam, 9).tolist(), "residual_mm": round(res.residual_mm, 5),
             "rms_px": round(res.rms_px, 5), "std_mm": [round(v, 5) for v in res.std_mm],

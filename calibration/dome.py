@@ -31,7 +31,7 @@ from calibration.camera import CameraModel
 from calibration.carm import CarmModel
 from calibration.ct import CtVolume
 from calibration.frames import invert_transform, make_transform, transform_points
-from calibration.intrinsics import CalibrationError
+from calibration.intrinsics import CalibrationError, disk_bias
 from calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
 from calibration.targets import DomeSpec
 
@@ -91,6 +91,14 @@ def segment_cylinders(vol: CtVolume, dome: DomeSpec, min_cylinders: int = 4) -> 
     cents, axes = np.array(cents), np.array(axes)
     centre = _nearest_point_to_lines(cents, axes)
     axes *= np.sign(np.einsum("ij,ij->i", cents - centre, axes))[:, None]
+    # The cylinders are set radially (DomeSpec): each axis passes through the sphere's centre. The direction from
+    # that common centre, ~55 mm away, to a cylinder's centroid is ten times more exact than the PCA axis of 10 mm of
+    # blurred, noisy plastic (0.02 deg against up to 0.3 deg measured at default CBCT noise), and the end is found
+    # along it. A cylinder whose PCA axis disagrees by more than 3 deg is not radial, and keeps its own axis.
+    radial = cents - centre
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    agree = np.einsum("ij,ij->i", radial, axes) > np.cos(np.radians(3.0))
+    axes[agree] = radial[agree]
     air = -1000.0
     ends, lengths = [], []
     Minv = np.linalg.inv(vol.T_patient_from_index)
@@ -129,6 +137,7 @@ class ViewMatch:
     obs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     T_cam_from_iso: np.ndarray | None = None
     rms_px: float | None = None
+    detection_index: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # rows of the input detections
 
 
 def _visible(P_cam: np.ndarray, n_cam: np.ndarray, min_cos: float = 0.2) -> np.ndarray:
@@ -213,7 +222,7 @@ def match_view(name: str, obs: np.ndarray, X_iso: np.ndarray, N_iso: np.ndarray,
     rms = float(np.sqrt(np.mean(np.sum((P[:, :2] / P[:, 2:] - obs[oi]) ** 2, 1)))) * f_px
     if rms > max_rms_px:
         return ViewMatch(name, "inconsistent", M, rms_px=rms)
-    return ViewMatch(name, "used", M, mi, obs[oi], T, rms)
+    return ViewMatch(name, "used", M, mi, obs[oi], T, rms, oi)
 
 
 @dataclass
@@ -264,8 +273,13 @@ def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_is
 def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table_scan: np.ndarray,
                    view_inputs: list[tuple[str, np.ndarray, dict]], camera: CameraModel, carm: CarmModel, *,
                    min_views: int = 3, gate_residual_mm: float = 0.3, gate_rms_px: float = 0.6,
-                   consensus_mm: float = 3.0, consensus_deg: float = 0.5) -> DomeCalibration:
+                   consensus_mm: float = 3.0, consensus_deg: float = 0.5, end_radius_mm: float | None = None,
+                   sphere_radius_mm: float | None = None) -> DomeCalibration:
     """``view_inputs``: (name, detected ends (M, 2) distorted px, reported state dict) per optical view.
+
+    ``end_radius_mm``: the cylinders' radius, to correct each detected end for the offset between the centroid of
+    its image and the image of its apex (the point the CT finds), which is ~0.1 px and would otherwise be the
+    largest error in the result; ``sphere_radius_mm``: the dome's, for the sag of the end's rim behind its apex.
 
     Refuses (:class:`CalibrationError`) with fewer than ``min_views`` matched views, or a joint result whose
     ray residual exceeds ``gate_residual_mm`` (RMS) or reprojection RMS exceeds ``gate_rms_px``.
@@ -304,6 +318,18 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
         raise CalibrationError(f"only {len(used)} of {len(matches)} views could be matched to the "
                                f"{len(X_scan)} cylinders ({summary}); at least {min_views} are needed")
     T, res, cov = solve_joint(used, X_views, Tds, f)
+    if end_radius_mm:
+        raw = {name: np.asarray(uv, np.float64) for name, uv, _ in view_inputs}
+        sag = 0.0 if not sphere_radius_mm else sphere_radius_mm - np.sqrt(sphere_radius_mm ** 2 - end_radius_mm ** 2)
+        for _ in range(2):  # the bias depends on the pose, which the corrected ends move a little
+            T_cam_from_det = invert_transform(T)
+            for m, X, Td in zip(used, X_views, Tds):
+                Tci = T_cam_from_det @ Td
+                apex, axes = X[m.model], N_iso[m.model]
+                bias = disk_bias(apex - sag * axes, axes, end_radius_mm, cv2.Rodrigues(Tci[:3, :3])[0], Tci[:3, 3],
+                                 camera.K, camera.dist, apex=apex)
+                m.obs = camera.undistort_points(raw[m.name][m.detection_index] - bias)
+            T, res, cov = solve_joint(used, X_views, Tds, f)
     rms = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))
     T_cam_from_det = invert_transform(T)
     per_view, ray_res = [], []

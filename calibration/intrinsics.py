@@ -66,14 +66,30 @@ class CameraCalibration:
         }
 
 
-def circle_bias(obj_centres: np.ndarray, radius_mm: float, rvec, tvec, K, dist, samples: int = 96) -> np.ndarray:
-    """(N, 2) px: where the area centroid of each projected circle lies relative to the projection of its centre."""
+def disk_bias(centres: np.ndarray, normals: np.ndarray | None, radius_mm: float, rvec, tvec, K, dist,
+              apex: np.ndarray | None = None, samples: int = 96) -> np.ndarray:
+    """(N, 2) px: where the area centroid of each projected disk lies relative to the projection of a reference
+    point (its centre, or ``apex`` (N, 3)) -- the perspective and distortion bias of a detected blob centre.
+
+    ``centres`` (N, 3) mm and ``normals`` (N, 3) (None: all +z, a flat target) in the frame ``rvec``, ``tvec`` map
+    into the camera (K, dist). The disks' images are 5-10 px across here, and the bias is ~0.1 px: as large as the
+    whole error budget of the dome calibration, so it cannot be left in.
+    """
+    centres = np.asarray(centres, np.float64).reshape(-1, 3)
+    n = np.tile([0.0, 0.0, 1.0], (len(centres), 1)) if normals is None else np.asarray(normals, np.float64)
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    # an orthonormal basis (u, v) of each disk's plane
+    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    u = np.cross(n, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
     a = np.linspace(0, 2 * np.pi, samples, endpoint=False)
-    ring = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1) * radius_mm
-    pts = (obj_centres[:, None, :] + ring[None]).reshape(-1, 3)
-    uv, _ = cv2.projectPoints(np.vstack([pts, obj_centres]), rvec, tvec, K, dist)
+    ring = radius_mm * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
+    pts = (centres[:, None, :] + ring).reshape(-1, 3)
+    ref = centres if apex is None else np.asarray(apex, np.float64).reshape(-1, 3)
+    uv, _ = cv2.projectPoints(np.vstack([pts, ref]), rvec, tvec, K, dist)
     uv = uv.reshape(-1, 2)
-    rim = uv[: len(pts)].reshape(len(obj_centres), samples, 2)
+    rim = uv[: len(pts)].reshape(len(centres), samples, 2)
     x, y = rim[..., 0], rim[..., 1]
     xn, yn = np.roll(x, -1, 1), np.roll(y, -1, 1)
     cross = x * yn - xn * y
@@ -111,7 +127,7 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
                 o32, i32, tuple(image_size), None, None, flags=flags,
                 criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
             if circle_radius_mm and it < 2:
-                corr = [obs[i] - circle_bias(obj[i], circle_radius_mm, rvecs[n], tvecs[n], K, dist)
+                corr = [obs[i] - disk_bias(obj[i], None, circle_radius_mm, rvecs[n], tvecs[n], K, dist)
                         for n, i in enumerate(keep)]
         per_view = np.asarray(per_view).reshape(-1)
         med = float(np.median(per_view))

@@ -64,6 +64,10 @@ class Rig:
         self.image_timeout_s = image_timeout_s
         self.poll_s = poll_s
         self._sleep = sleep
+        # The last target each group was sent and reached. A group whose target has not changed is not commanded
+        # again: re-commanding a table to where it is still re-positions it (by its repeatability, ~0.1 mm), which
+        # would move the calibration dome between its CBCT and the optical views.
+        self._at: dict[str, tuple[float, ...] | None] = {"carm": None, "table": None}
 
     def identities(self) -> dict[str, str]:
         return {"carm": self.carm.identity, "table": self.table.identity, "camera": self.camera.identity}
@@ -83,9 +87,12 @@ class Rig:
         target = state.to_dict()
         expected = travel_time_s(self.model, start.to_dict(), target) + self.model.settle_s
         deadline = time.monotonic() + expected * self.timeout_margin + self.timeout_floor_s
+        goal = {"carm": tuple(target[a] for a in CARM_AXES), "table": tuple(target[a] for a in TABLE_AXES)}
         try:
-            self.carm.move(**{a: target[a] for a in CARM_AXES})
-            self.table.move(**{a: target[a] for a in TABLE_AXES})
+            for group, dev, axes in (("carm", self.carm, CARM_AXES), ("table", self.table, TABLE_AXES)):
+                if self._at[group] != goal[group]:
+                    self._at[group] = None  # unknown until the move is confirmed below
+                    dev.move(**{a: target[a] for a in axes})
             while self.carm.is_moving() or self.table.is_moving():
                 if time.monotonic() > deadline:
                     self.stop()
@@ -101,8 +108,10 @@ class Rig:
         off = {a: getattr(reported, a) - target[a] for a in target}
         bad = {a: d for a, d in off.items() if not abs(d) <= self.tolerance.of(a)}
         if bad:
+            self._at = {"carm": None, "table": None}
             detail = ", ".join(f"{a} {target[a]:g} -> {getattr(reported, a):g}" for a in bad)
             raise ReadbackMismatch(f"read-back differs from the commanded state beyond tolerance: {detail}")
+        self._at = goal
         return reported
 
     def capture(self) -> Capture:
@@ -118,6 +127,7 @@ class Rig:
 
     def stop(self) -> None:
         """Stop both devices; a failure to stop one does not keep the other moving."""
+        self._at = {"carm": None, "table": None}
         errors = []
         for dev in (self.carm, self.table):
             try:

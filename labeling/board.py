@@ -50,7 +50,8 @@ class BoardPose:
     state_dev_mm: float | None = None
     state_dev_deg: float | None = None
     sigma_mm: list[float] = field(default_factory=list)
-    extra: dict = field(default_factory=dict)
+    detected: tuple[np.ndarray, np.ndarray] | None = None  # (ids (n,), px (n, 2)): every corner found
+    used: tuple[np.ndarray, np.ndarray] | None = None  # the corners the final pose rests on
 
     def record(self) -> dict:
         out = {"status": self.status, "corners_found": self.corners_found, "corners_dropped": self.corners_dropped,
@@ -155,21 +156,25 @@ def rotation_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
 
 
-def board_pose(gray: np.ndarray, detector: BoardDetector, occluders: list[tuple[np.ndarray, np.ndarray]],
-               gates: Gates, expected_T_cam_from_board: np.ndarray | None = None) -> BoardPose:
+def board_pose(gray: np.ndarray | None, detector: BoardDetector, occluders: list[tuple[np.ndarray, np.ndarray]],
+               gates: Gates, expected_T_cam_from_board: np.ndarray | None = None, *,
+               corners_board: np.ndarray | None = None,
+               detected: tuple[np.ndarray, np.ndarray] | None = None) -> BoardPose:
     """The board pose in one optical frame ``gray`` (h, w) uint8.
 
     ``occluders``: (hull points (M, 3) in ``obj`` mm, ``T_board_from_obj`` (4, 4)) per instrument on the board;
     ``expected_T_cam_from_board``: the pose the C-arm's read-back state predicts, for the plausibility gate (None:
-    not checked).
+    not checked); ``corners_board``: the corners' 3D points (N, 3) in ``board`` (default: the flat board; a
+    :class:`labeling.shape.BoardShape` gives them at their heights); ``detected``: corners found before (ids, px),
+    instead of detecting them in ``gray``.
     """
     cam, board = detector.camera, detector.board
-    img, ids = detector.corners(gray)
-    res = BoardPose("board_not_found", corners_found=len(ids))
+    ids, img = detected if detected is not None else detector.corners(gray)[::-1]
+    res = BoardPose("board_not_found", corners_found=len(ids), detected=(ids, img))
     if len(ids) < max(gates.min_corners, 6):
         res.status = f"board not found ({len(ids)} ChArUco corners, {gates.min_corners} needed)"
         return res
-    obj = board.corners_board[ids]
+    obj = (board.corners_board if corners_board is None else corners_board)[ids]
     T0, inl = _pnp(obj, img, cam, gates.ransac_px)
     if T0 is None:
         res.status = "no consistent board pose (PnP RANSAC failed)"
@@ -193,6 +198,7 @@ def board_pose(gray: np.ndarray, detector: BoardDetector, occluders: list[tuple[
         res.status = "no consistent board pose after dropping occluded corners"
         return res
     res.corners_used = len(inl)
+    res.used = (ids[keep][inl], img[keep][inl])
     if len(inl) < gates.min_corners:
         res.status = f"too few PnP inliers ({len(inl)}, {gates.min_corners} needed)"
         return res

@@ -21,7 +21,11 @@ def _root() -> None:
 
 
 def _progress(t0: float):
-    def show(done: int, total: int, new: list) -> None:
+    def show(done: int, total: int, new: list, phase: str = "label") -> None:
+        if phase == "shape":
+            sys.stderr.write(f"\r  board shape: {done}/{total} views   " + ("\n" if done == total else ""))
+            sys.stderr.flush()
+            return
         el = time.monotonic() - t0
         rate = len(new) / el if el > 0 and new else 0.0
         left = total - done
@@ -56,10 +60,13 @@ def project(
     max_state_mm: float = typer.Option(20.0, help="Gate: board position vs the C-arm read-back's prediction, mm."),
     max_state_deg: float = typer.Option(3.0, help="Gate: board rotation vs the C-arm read-back's prediction, deg."),
     no_dicom: bool = typer.Option(False, "--no-dicom", help="Leave out the de-identified DICOM copies."),
+    flat_board: bool = typer.Option(False, "--flat-board", help="Take the board as flat instead of estimating its "
+                                    "shape from all the session's views (a board on a flat plate)."),
 ):
     """Label a session: the board pose from each optical frame, the chain to the X-ray frame, keypoints, masks.
 
-    Writes OUT/: images/, dicom/ (de-identified), mask/, labels/, models/, train/val(/test).txt, dataset.yaml,
+    First the board's shape (a paper board is not flat) is estimated from all the session's views, then each frame
+    is labeled with it. Writes OUT/: images/, dicom/ (de-identified), mask/, labels/, models/, train/val(/test).txt, dataset.yaml,
     yolov5_6d.yaml, bop/, report.json (per-frame quality, frames left out and why, the error against truth for
     simulated sessions) and overlays/. Frames that fail a gate are listed and left out, never labeled wrongly.
     """
@@ -72,7 +79,8 @@ def project(
                   max_state_deg=max_state_deg)
     t0 = time.monotonic()
     res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,
-                        jobs=jobs or None, board=board, dicom=not no_dicom, progress=_progress(t0))
+                        jobs=jobs or None, board=board, dicom=not no_dicom, board_shape=not flat_board,
+                        progress=_progress(t0))
     import json
 
     rep = json.loads((res.out / "report.json").read_text())

@@ -23,7 +23,7 @@ import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -41,12 +41,14 @@ from calibration.results import load_camera, load_dome
 from calibration.xray import xray_from_dicom
 from labeling.board import BoardDetector, Gates, board_pose
 from labeling.deid import new_secret
+from labeling.shape import BoardShape, estimate_shape
 from labeling.labels import project_keypoints
 from labeling.splits import split_frames
 from labeling.writer import MASK_DIR, outer_meshes, write_frame, write_index
 
 JOURNAL = "labeling.jsonl"
 INPUTS = "labeling.json"
+SECRET = "labeling.secret"  # only in <out>.partial/ while building (see label_session)
 
 
 class LabelingError(Xray6dError, ValueError):
@@ -108,9 +110,20 @@ def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> S
     from calibration.lab import load_lab
 
     lab = load_lab(plan.lab_path)
-    return SessionGeometry(reader.folder, board or lab.board, plan.object_path, plan.instrument,
-                           tuple(p.matrix for p in plan.board_poses), lab.carm, lab.T_table_from_board.matrix,
-                           reader.meta.get("plan_digest", plan.digest))
+    poses = [p.matrix.copy() for p in plan.board_poses]
+    if board is not None:
+        same = ("dictionary", "squares_x", "squares_y")
+        if any(getattr(board, k) != getattr(lab.board, k) for k in same):
+            raise ConfigError(board.name, "squares_x", f"the board file describes a {board.squares_x}x{board.squares_y} "
+                              f"{board.dictionary} board, the lab's is {lab.board.squares_x}x{lab.board.squares_y} "
+                              f"{lab.board.dictionary}; --board is the lab's board as measured on the print")
+        # The plan places the instrument by the print (its centre, offsets along it): where the print is larger,
+        # so is the distance from the board's origin.
+        ratio = board.square_mm / lab.board.square_mm
+        for T in poses:
+            T[:2, 3] *= ratio
+    return SessionGeometry(reader.folder, board or lab.board, plan.object_path, plan.instrument, tuple(poses),
+                           lab.carm, lab.T_table_from_board.matrix, reader.meta.get("plan_digest", plan.digest))
 
 
 def expected_T_cam_from_board(geo: SessionGeometry, T_det_from_cam: np.ndarray, state: dict) -> np.ndarray:
@@ -135,6 +148,7 @@ class FrameJob:
     secret: str
     prefix: str = ""
     write_dicom: bool = True
+    shape: BoardShape | None = None  # the session's board shape (labeling.shape), None: flat
 
 
 _worker_cache: dict = {}
@@ -151,22 +165,50 @@ def _detector(job: FrameJob) -> tuple[BoardDetector, np.ndarray]:
     return _worker_cache[key]
 
 
-def label_frame(job: FrameJob, rec: dict) -> dict:
+def _optical(job: FrameJob, rec: dict) -> tuple[np.ndarray | None, str | None]:
+    """The frame's optical image, or (None, why not)."""
+    cam = job.calib.camera
+    opt_path = job.geo.folder / rec["files"]["optical"]
+    gray = cv2.imread(str(opt_path), cv2.IMREAD_GRAYSCALE)
+    if gray is None:
+        return None, f"{opt_path}: cannot be read as an image"
+    if (gray.shape[1], gray.shape[0]) != cam.image_size:
+        return None, (f"optical frame is {gray.shape[1]}x{gray.shape[0]}, the calibrated camera "
+                      f"{cam.image_size[0]}x{cam.image_size[1]}")
+    return gray, None
+
+
+def observe_frame(job: FrameJob, rec: dict) -> dict:
+    """The first pass over a frame: ChArUco corners and the board pose on a flat board, for the board-shape
+    estimate (:mod:`labeling.shape`). Returns ``frame``, ``detected`` (ids, px) and, where the pose passed the gates,
+    ``used`` (ids, px) and ``T``."""
+    out = {"frame": job.prefix + rec["frame"]}
+    gray, why = _optical(job, rec)
+    if gray is None:
+        return out
+    detector, hull = _detector(job)
+    T_board_from_obj = job.geo.T_board_from_obj[int(rec["placement"])]
+    bp = board_pose(gray, detector, [(hull, T_board_from_obj)], job.gates)
+    out["detected"] = bp.detected
+    if bp.status == "ok":
+        out["used"], out["T"] = bp.used, bp.T_cam_from_board
+    return out
+
+
+def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Label one journal record of the session; returns the dataset journal's record for it (``status`` ``ok`` with
-    ``T_src_from_obj`` and quality figures, or ``rejected`` with the ``reason``). Writes the frame's files when ok."""
+    ``T_src_from_obj`` and quality figures, or ``rejected`` with the ``reason``). Writes the frame's files when ok.
+    ``detected``: the frame's ChArUco corners (ids, px) from :func:`observe_frame`, so they are not found twice."""
     import pydicom
 
     frame = job.prefix + rec["frame"]
     out = {"frame": frame, "session_frame": rec["frame"], "session": str(job.geo.folder)}
     detector, hull = _detector(job)
-    cam = job.calib.camera
-    opt_path = job.geo.folder / rec["files"]["optical"]
-    gray = cv2.imread(str(opt_path), cv2.IMREAD_GRAYSCALE)
-    if gray is None:
-        return out | {"status": "rejected", "reason": f"{opt_path}: cannot be read as an image"}
-    if (gray.shape[1], gray.shape[0]) != cam.image_size:
-        return out | {"status": "rejected", "reason": f"optical frame is {gray.shape[1]}x{gray.shape[0]}, the "
-                      f"calibrated camera {cam.image_size[0]}x{cam.image_size[1]}"}
+    gray = None
+    if detected is None:
+        gray, why = _optical(job, rec)
+        if gray is None:
+            return out | {"status": "rejected", "reason": why}
     xray_path = job.geo.folder / rec["files"]["xray"]
     try:
         ds = pydicom.dcmread(xray_path)
@@ -176,9 +218,14 @@ def label_frame(job: FrameJob, rec: dict) -> dict:
     except Exception as exc:  # noqa: BLE001 - pydicom raises many kinds on a broken file; the frame is listed
         return out | {"status": "rejected", "reason": f"{xray_path}: not a readable DICOM file ({exc})"}
     T_board_from_obj = job.geo.T_board_from_obj[int(rec["placement"])]
+    corners = None
+    if job.shape is not None:
+        T_board_from_obj = job.shape.rest(T_board_from_obj)
+        corners = job.shape.corners(job.geo.board)
     state = rec.get("readback") or rec.get("commanded")
     expected = None if state is None else expected_T_cam_from_board(job.geo, job.calib.T_det_from_cam, state)
-    bp = board_pose(gray, detector, [(hull, T_board_from_obj)], job.gates, expected)
+    bp = board_pose(gray, detector, [(hull, T_board_from_obj)], job.gates, expected, corners_board=corners,
+                    detected=detected)
     out["board"] = bp.record()
     if bp.status != "ok":
         return out | {"status": "rejected", "reason": bp.status}
@@ -198,10 +245,14 @@ def label_frame(job: FrameJob, rec: dict) -> dict:
                   "kp_px": np.round(kp, 4).tolist(), "mask_px": int(mask.sum())}
 
 
+def _worker_observe(args):
+    return observe_frame(*args)
+
+
 def _worker_run(args):
-    job, rec = args
+    job, rec, detected = args
     try:
-        return label_frame(job, rec)
+        return label_frame(job, rec, detected)
     except Xray6dError as exc:
         return {"frame": job.prefix + rec["frame"], "session_frame": rec["frame"], "status": "rejected",
                 "reason": str(exc)}
@@ -216,6 +267,7 @@ class LabelResult:
     skipped: list[dict] = field(default_factory=list)  # session frames that never reached labeling
     new: int = 0
     elapsed_s: float = 0.0
+    shapes: dict = field(default_factory=dict)  # per session folder: the board shape record of labeling.json
 
 
 def _journal_append(path: Path, rec: dict) -> None:
@@ -238,10 +290,13 @@ def _same_inputs(a: dict, b: dict) -> bool:
 
 def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *, test_session: str | Path | None = None,
                   gates: Gates = Gates(), seed: int = 0, val_fraction: float = 0.3, jobs: int | None = None,
-                  board: str | Path | None = None, dicom: bool = True, progress=None) -> LabelResult:
+                  board: str | Path | None = None, dicom: bool = True, board_shape: bool = True,
+                  progress=None) -> LabelResult:
     """Label ``session`` (and ``test_session``, whose frames become the test split) into the dataset ``out``.
 
-    ``progress(done, total, new_records)`` is called as frames finish. Raises :class:`LabelingError` or
+    ``board_shape``: estimate each session's board shape from all its views first (:mod:`labeling.shape`) and
+    label with it; False treats the board as flat. ``progress(done, total, new_records, phase)`` is called as frames
+    finish (``phase``: ``shape`` for the first pass, ``label``). Raises :class:`LabelingError` or
     :class:`ConfigError` (exit 2) for input that cannot be labeled at all; frames that fail a gate are listed in the
     result and in ``report.json``.
     """
@@ -254,17 +309,19 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     if len(geos) == 2 and geos[1].instrument.name != geos[0].instrument.name:
         raise LabelingError(f"{test_session}: its plan's object is {geos[1].instrument.name}, the session's "
                             f"{geos[0].instrument.name}; a test split must show the same instrument")
-    inputs = _inputs(geos, calib, gates, seed, val_fraction)
+    inputs = _inputs(geos, calib, gates, seed, val_fraction) | {"board_shape": board_shape}
     if out.exists() and not (out / INPUTS).is_file():
         raise LabelingError(f"{out}: exists and is not a dataset from label project; choose a new --out")
     root = out if out.exists() else out.with_name(out.name + ".partial")
-    secret, done = new_secret(), {}
+    secret, done, shapes = new_secret(), {}, {}
     if (root / INPUTS).is_file():
         prev = json.loads((root / INPUTS).read_text())
         if not _same_inputs(prev["inputs"], inputs):
             raise LabelingError(f"{out}: was labeled from other sessions, calibration or options "
                                 f"({root / INPUTS}); choose a new --out or remove it")
-        secret = prev["secret"]
+        shapes = prev.get("shapes", {})
+        if (root / SECRET).is_file():
+            secret = (root / SECRET).read_text().strip()
         done = {r["frame"]: r for r in read_journal(root / JOURNAL, repair=True)}
 
     todo, skipped = [], []
@@ -275,7 +332,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
             if rec["status"] != "ok":
                 skipped.append({"frame": fid, "reason": f"acquisition {rec['status']}: {rec.get('error', '')}".strip()})
             elif fid not in done:
-                todo.append((job, rec))
+                todo.append([job, rec, None])
     if not done and not todo:
         raise LabelingError(f"{session}: no frame with status ok in {readers[0].folder / 'frames.jsonl'}")
     _check_first(todo, calib)
@@ -283,33 +340,58 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     # Inputs are valid: from here on the folder exists and every step is journaled.
     fresh = not root.exists()
     root.mkdir(parents=True, exist_ok=True)
-    if not (root / INPUTS).is_file():
-        write_bytes_atomic(root / INPUTS, json.dumps({"inputs": inputs, "secret": secret}, indent=1).encode())
     for sub in ("images", "labels", MASK_DIR, "dicom"):
         (root / sub).mkdir(exist_ok=True)
         for tmp in (root / sub).glob(".*.tmp"):
             tmp.unlink()  # left by a killed write; its frame has no journal line and is redone
-    total, new = len(done) + len(todo), []
-    if progress:
-        progress(len(done), total, new)
     jobs = jobs or min(os.cpu_count() or 1, 8)
-    if todo:
-        if jobs > 1 and len(todo) > 1:
-            with ProcessPoolExecutor(jobs) as pool:
-                for rec in pool.map(_worker_run, todo, chunksize=max(1, min(8, len(todo) // (4 * jobs)))):
-                    _journal_append(root / JOURNAL, rec)
-                    done[rec["frame"]] = rec
-                    new.append(rec)
-                    if progress:
-                        progress(len(done), total, new)
+    pool = ProcessPoolExecutor(jobs) if jobs > 1 and len(todo) > 1 else None
+
+    def run(fn, items):
+        if pool is None:
+            yield from map(fn, items)
         else:
-            for item in todo:
-                rec = _worker_run(item)
-                _journal_append(root / JOURNAL, rec)
-                done[rec["frame"]] = rec
-                new.append(rec)
-                if progress:
-                    progress(len(done), total, new)
+            yield from pool.map(fn, items, chunksize=max(1, min(8, len(items) // (4 * jobs))))
+
+    try:
+        # First pass, once per session: the board's shape from all its views, kept with the inputs.
+        for k, (reader, geo) in enumerate(zip(readers, geos)):
+            key = str(geo.folder.resolve())
+            if board_shape and key not in shapes:
+                shapes[key], detected = _estimate_shape(reader, FrameJob(geo, calib, gates, root, secret,
+                                                                         "test-" if k == 1 else "", dicom),
+                                                        run, progress)
+                for item in todo:
+                    item[2] = detected.get(item[0].prefix + item[1]["frame"], item[2])
+        # A session with too few views of its own (a short test session) takes the shape from the other session of
+        # this run: the same lab's board, which is then assumed not to have been moved in between.
+        good = [k for k, v in shapes.items() if v.get("corner_z")]
+        for k, v in shapes.items():
+            if not v.get("corner_z") and good and not v.get("from"):
+                shapes[k] = {**shapes[good[0]], "from": good[0], "why": v.get("why", "")}
+        write_bytes_atomic(root / INPUTS, json.dumps({"inputs": inputs, "shapes": shapes}, indent=1).encode())
+        if root != out:
+            write_bytes_atomic(root / SECRET, secret.encode())
+        for item in todo:
+            sh = shapes.get(str(item[0].geo.folder.resolve()))
+            if sh and sh.get("corner_z"):
+                item[0] = replace(item[0], shape=BoardShape.from_dict(sh))
+        # One job object per session, so that workers build their detector once per session.
+        jobs_by_key: dict = {}
+        todo = [(jobs_by_key.setdefault((id(j.geo), j.shape), j), r, d) for j, r, d in todo]
+
+        total, new = len(done) + len(todo), []
+        if progress:
+            progress(len(done), total, new, "label")
+        for rec in run(_worker_run, todo):
+            _journal_append(root / JOURNAL, rec)
+            done[rec["frame"]] = rec
+            new.append(rec)
+            if progress:
+                progress(len(done), total, new, "label")
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     records = [done[f] for f in sorted(done)]
     ok = [r["frame"] for r in records if r["status"] == "ok"]
     if not ok:
@@ -326,20 +408,43 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     extra = {"source": {"sessions": [str(g.folder.resolve()) for g in geos]},
              "labeling": {"calibration": calib.files, "command": "label project"}}
     write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out)
-    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0)
+    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes)
     from labeling.report import write_report
 
     write_report(root, result, readers, geos, splits)
     if root != out:
+        # The key of the UID replacement would let whoever holds the original UIDs confirm a match: it stays with
+        # an unfinished build only. Frames added to a finished dataset later get UIDs under a new key.
+        (root / SECRET).unlink(missing_ok=True)
         os.replace(root, out)
     return result
+
+
+MIN_SHAPE_VIEWS = 8
+
+
+def _estimate_shape(reader: SessionReader, job: FrameJob, run, progress) -> tuple[dict, dict]:
+    """(shape record for ``labeling.json``, {frame id: detected corners}) from a first pass over the session."""
+    recs = [r for r in reader.frames if r["status"] == "ok"]
+    views, detected = [], {}
+    for n, obs in enumerate(run(_worker_observe, [(job, r) for r in recs]), 1):
+        if obs.get("detected") is not None:
+            detected[obs["frame"]] = obs["detected"]
+        if "used" in obs:
+            views.append((obs["used"][0], obs["used"][1], obs["T"]))
+        if progress:
+            progress(n, len(recs), [], "shape")
+    if len(views) < MIN_SHAPE_VIEWS:
+        return {"corner_z": None, "views": len(views), "why": f"{len(views)} usable views of the board; the shape "
+                f"needs {MIN_SHAPE_VIEWS}, so the board is taken as flat"}, detected
+    return estimate_shape(views, job.geo.board, job.calib.camera).to_dict(), detected
 
 
 def _check_first(todo: list, calib: Calibration) -> None:
     """A calibration of another camera is an error for the whole session, not a reason per frame."""
     if not todo:
         return
-    job, rec = todo[0]
+    job, rec = todo[0][0], todo[0][1]
     path = job.geo.folder / rec["files"]["optical"]
     img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if img is not None and (img.shape[1], img.shape[0]) != calib.camera.image_size:

@@ -118,6 +118,7 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
                    **{f"split_{k}": len(v) for k, v in splits.items()}},
         "quality": {"board_rms_px_median": float(np.median(rms)) if rms else None,
                     "corners_used_median": float(np.median([r["board"]["corners_used"] for r in ok])) if ok else None},
+        "board_shape": result.shapes,
         "rejected": rejected,
         "acquisition_failed": result.skipped,
         "frames": frames,

@@ -243,7 +243,7 @@ class SimRig:
         true = self.true_state()
         reported = RigState(*self.reported("carm"), *self.reported("table"))
         T_iso_from_board = self.lab.carm.T_iso_from_table(true.tx, true.ty, true.tz) @ self.lab.T_table_from_board
-        domes = [(T_iso_from_board @ pl.T_board_from_obj, pl.instrument) for pl in placements
+        domes = [(T_iso_from_board @ self.lab.physical(pl), pl.instrument) for pl in placements
                  if isinstance(pl.instrument, Dome)]
         if not domes:
             raise SimRefused(-230, "no calibration dome on the table; the simulated CBCT images domes only")
@@ -274,7 +274,7 @@ class SimRig:
             "sop_instance_uid": str(ds.SOPInstanceUID),
             "objects": [pl.instrument.name for pl in placements],
             "T_src_from_obj": [T.matrix.tolist() for T in T_src_from_obj],
-            "T_board_from_obj": [pl.T_board_from_obj.matrix.tolist() for pl in placements],
+            "T_board_from_obj": [self.lab.physical(pl).matrix.tolist() for pl in placements],
             "K_xray": xray.K.tolist(),
             "T_src_from_board": T_src_from_board.matrix.tolist(),
             "T_cam_from_board": T_cam_from_board.matrix.tolist(),

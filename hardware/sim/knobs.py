@@ -49,21 +49,33 @@ class CbctKnobs(Strict):
     noise_hu: float = Field(default=20.0, ge=0)
 
 
+class BoardKnobs(Strict):
+    """The printed board as it lies in the lab (``hardware/sim/board.py``)."""
+
+    print_scale: float = Field(default=1.0, gt=0.9, lt=1.1, description="physical mm per nominal mm of the print")
+    flatness_mm: float = Field(default=0.0, ge=0, le=5, description="largest height of the board's bulge, mm")
+    flatness_wavelength_mm: float = Field(default=400.0, gt=10, description="length scale of the bulge")
+    flatness_seed: int = 0
+
+
 class SimKnobs(Strict):
     carm: CarmKnobs = CarmKnobs()
     table: TableKnobs = TableKnobs()
     optical: OpticalKnobs = OpticalKnobs()
     xray: XrayKnobs = XrayKnobs()
     cbct: CbctKnobs = CbctKnobs()
+    board: BoardKnobs = BoardKnobs()
 
     def noiseless(self) -> "SimKnobs":
-        """The same knobs with every noise and error source set to zero (blur included)."""
+        """The same knobs with every noise and error source set to zero (blur included; a flat board printed to
+        scale)."""
         return SimKnobs(
             carm=CarmKnobs(angle_error_deg=0, encoder_noise_deg=0),
             table=TableKnobs(position_error_mm=0, encoder_noise_mm=0),
             optical=self.optical.model_copy(update={"blur_sigma_px": 0, "noise_sigma": 0, "vignetting": 0}),
             xray=self.xray.model_copy(update={"quantum_noise": 0, "electronic_noise": 0, "blur_sigma_px": 0}),
             cbct=self.cbct.model_copy(update={"blur_sigma_mm": 0, "noise_hu": 0}),
+            board=BoardKnobs(),
         )
 
 

@@ -23,6 +23,7 @@ from calibration.xray import XrayProjection
 from hardware.sim.dicom import representable
 from hardware.sim.kinematics import T_src_from_table, realise
 from hardware.state import RigState
+from hardware.sim.board import BoardSurface
 from hardware.sim.knobs import SimKnobs, load_knobs
 from hardware.sim.optical import OpticalRenderer
 from hardware.sim.phantom import spine_phantom
@@ -82,7 +83,8 @@ class SimulatedLab:
         self.T_det_from_cam = T_det_from_cam
         self.T_table_from_board = T_table_from_board
         self.knobs = knobs
-        self.optical = OpticalRenderer(camera, board, knobs.optical)
+        self.surface = BoardSurface(board, knobs.board)
+        self.optical = OpticalRenderer(camera, board, knobs.optical, self.surface)
 
     @classmethod
     def from_file(cls, path: str | Path, knobs: SimKnobs | None = None) -> "SimulatedLab":
@@ -116,13 +118,17 @@ class SimulatedLab:
         T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
         return T_src_from_board, T_cam_from_src @ T_src_from_board
 
+    def physical(self, pl: Placement) -> Pose:
+        """Where a placement really lies on the printed, bulging board (``hardware/sim/board.py``)."""
+        return self.surface.rest(pl.T_board_from_obj)
+
     def optical_at(self, true: RigState, xray: XrayProjection, placements: list[Placement],
                    rng: np.random.Generator) -> np.ndarray:
         """The detector camera's frame, (h, w) uint8, at a settled true state and its projection (:meth:`settle`)."""
         _, T_cam_from_board = self.poses(true, xray)
         bodies, targets = [], []
         for pl in placements:
-            T_co = T_cam_from_board @ pl.T_board_from_obj
+            T_co = T_cam_from_board @ self.physical(pl)
             if isinstance(pl.instrument, (CirclePlate, Dome)):
                 targets.append((T_co, pl.instrument))
                 continue
@@ -142,7 +148,7 @@ class SimulatedLab:
         bodies: list[tuple[Pose, Body]] = []
         T_src_from_obj = []
         for pl in placements:
-            T_so = T_src_from_board @ pl.T_board_from_obj
+            T_so = T_src_from_board @ self.physical(pl)
             T_src_from_obj.append(T_so)
             if isinstance(pl.instrument, CirclePlate):
                 continue  # an optical target: printed paper on a stand, nothing an X-ray shows

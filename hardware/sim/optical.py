@@ -18,6 +18,7 @@ from calibration.camera import CameraModel
 from calibration.charuco import BoardSpec
 from calibration.frames import Pose
 from calibration.targets import CirclePlate, Dome, Target
+from hardware.sim.board import BoardSurface
 from hardware.sim.knobs import OpticalKnobs
 from calibration.raster import rasterise
 from hardware.sim.xray import Body
@@ -32,6 +33,7 @@ class OpticalRenderer:
     camera: CameraModel
     board: BoardSpec
     knobs: OpticalKnobs
+    surface: BoardSurface | None = None  # print scale and bulge of the physical board; None: flat and to scale
     _texture: np.ndarray = field(init=False, repr=False)
     _pinhole_map: np.ndarray = field(init=False, repr=False)
     _vignette: np.ndarray = field(init=False, repr=False)
@@ -69,11 +71,37 @@ class OpticalRenderer:
             front = np.ones((h, w), bool)
         return tex_xy, front
 
+    def _surface_lookup(self, T_cam_from_board: Pose, surf: BoardSurface) -> tuple[np.ndarray, np.ndarray]:
+        """Texture coordinates (h, w, 2) where each ray meets the physical board (printed at ``surf.print_scale``,
+        bulging by ``surf.height``), and whether it meets it in front of the camera. The ray is intersected with the
+        plane z = -h at the height found at the previous hit; three rounds converge to ~1e-4 mm for a bulge of
+        0.5 mm over a wavelength of 250 mm."""
+        R, t = T_cam_from_board.R, T_cam_from_board.t
+        rays = self.camera.ray_map()
+        # R^T (x, y, 1) per pixel: the ray direction in the board frame
+        a = np.stack([rays[..., 0] * R[0, k] + rays[..., 1] * R[1, k] + R[2, k] for k in range(3)], -1)
+        o = R.T @ t  # camera centre is at -o in the board frame
+        z = np.zeros(rays.shape[:2])
+        for _ in range(1 if surf.flat else 3):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                lam = (z + o[2]) / a[..., 2]
+            x, y = lam * a[..., 0] - o[0], lam * a[..., 1] - o[1]
+            z = -surf.height(x, y) if not surf.flat else z
+        s = BOARD_PX_PER_MM / surf.print_scale  # physical mm -> nominal mm of the print -> texel
+        tex_xy = np.stack([x * s - 0.5, y * s - 0.5], -1).astype(np.float32)
+        front = np.isfinite(lam) & (lam > 0)
+        tex_xy[~front] = -1e6
+        return tex_xy, front
+
     def _board_view(self, T_cam_from_board: Pose) -> np.ndarray:
         """Scene brightness (h, w) float32: the board where rays meet it, the table elsewhere."""
         s = BOARD_PX_PER_MM
         A = np.array([[s, 0, -0.5], [0, s, -0.5], [0, 0, 1.0]])  # board mm -> texture pixel (centres at integers)
-        tex_xy, front = self._plane_lookup(T_cam_from_board, A, self.camera.ray_map())
+        surf = self.surface
+        if surf is None or (surf.flat and surf.print_scale == 1.0):
+            tex_xy, front = self._plane_lookup(T_cam_from_board, A, self.camera.ray_map())
+        else:
+            tex_xy, front = self._surface_lookup(T_cam_from_board, surf)
         view = cv2.remap(self._texture, tex_xy[..., 0], tex_xy[..., 1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(self.knobs.table_gray))
         view[~front] = self.knobs.table_gray

@@ -51,12 +51,12 @@ def test_camera_calibration_is_tighter_without_noise(calibrated):
 
 
 def test_dome_calibration_against_truth(calibrated):
-    # Measured here: ~0.24 mm and ~0.03 deg at both noise levels -- a systematic error of ~0.1 px in the end
-    # detections (see the issue note); these bounds catch a regression, not the 0.05 mm / 0.01 deg target.
-    for noise in ("default", "zero"):
+    # Measured (bench/calibrate.py): 0.041 mm / 0.008 deg at default noise, 0.029 mm / 0.004 deg with every knob at
+    # zero (the floor is the CBCT's 0.5 mm voxels); the bounds leave room for other seeds.
+    for noise, (mm, deg) in {"default": (0.1, 0.02), "zero": (0.06, 0.01)}.items():
         _, dome, truth = calibrated[noise]
         dt, dr = _dome_errors(dome, truth)
-        assert dt < 0.6 and dr < 0.1, (noise, dt, dr)
+        assert dt < mm and dr < deg, (noise, dt, dr)
         assert dome["residual_mm"] < 0.3 and len(dome["views_used"]) >= 10 and dome["cylinders"] == 10
 
 
@@ -187,3 +187,33 @@ def test_ambiguous_or_too_few_correspondences_exit_2(sessions, calibrated, tmp_p
         cv2.imwrite(str(f), np.full((1024, 1280), 40, np.uint8))  # the dome's ends are not seen anywhere
     r = _invoke("dome", session, "--camera", root / "default-cal" / "camera.yaml", "--out", tmp_path / "d.yaml")
     assert r.exit_code == 2 and "could be matched" in r.output and not (tmp_path / "d.yaml").exists()
+
+
+def test_disk_bias_is_the_offset_of_the_area_centroid():
+    """A tilted disk's image centroid, found by rasterising it densely, against disk_bias."""
+    import cv2
+
+    from calibration.intrinsics import disk_bias
+
+    K = np.array([[1050.0, 0, 640], [0, 1050.0, 512], [0, 0, 1]])
+    dist = np.array([-0.12, 0.05, 0.0004, -0.0003, 0.0])
+    n = np.array([[0.3, -0.5, -0.8]])
+    n /= np.linalg.norm(n)
+    c = np.array([[60.0, -40.0, 380.0]])
+    # dense samples over the disk, projected: their mean is the area centroid up to the image's area distortion,
+    # which over a 12-px disk is second order; compare against a fine polygon of the rim instead
+    b = disk_bias(c, n, 2.0, np.zeros(3), np.zeros(3), K, dist, samples=4096)
+    b_coarse = disk_bias(c, n, 2.0, np.zeros(3), np.zeros(3), K, dist, samples=96)
+    u = np.cross(n[0], [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n[0], u)
+    r, a = np.meshgrid(np.sqrt(np.linspace(0, 1, 400)[1:]) * 2.0, np.linspace(0, 2 * np.pi, 800, endpoint=False))
+    pts = c[0] + (r * np.cos(a))[..., None] * u + (r * np.sin(a))[..., None] * v
+    uv = cv2.projectPoints(pts.reshape(-1, 3), np.zeros(3), np.zeros(3), K, dist)[0].reshape(-1, 2)
+    centre = cv2.projectPoints(c, np.zeros(3), np.zeros(3), K, dist)[0].reshape(2)
+    # Jacobian-weighted mean of the samples = the image-area centroid
+    J = np.abs(np.linalg.det(np.stack([np.gradient(uv.reshape(800, 399, 2)[..., k], axis=ax)
+                                       for k in (0, 1) for ax in (0, 1)], -1).reshape(800, 399, 2, 2))).ravel()
+    area_centroid = (uv * J[:, None]).sum(0) / J.sum()
+    assert np.linalg.norm(b[0] - (area_centroid - centre)) < 2e-3
+    assert np.linalg.norm(b[0] - b_coarse[0]) < 1e-3 and 0.01 < np.linalg.norm(b[0]) < 0.5

@@ -66,7 +66,12 @@ def test_every_written_dicom_passes_dciodvfy(tmp_path, lab, cube, screw):
 
 
 def test_charuco_detection_recovers_true_board_pose(lab):
-    """OpenCV 5's CharucoDetector on rendered frames, default noise: pose within 0.2 mm and 0.05 degrees."""
+    """OpenCV 5's CharucoDetector on rendered frames, default optical noise, a board flat and printed to scale (the
+    print's errors have their own test below): pose within 0.2 mm and 0.05 degrees."""
+    from hardware.sim.knobs import BoardKnobs
+
+    lab = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml",
+                                 knobs=lab.knobs.model_copy(update={"board": BoardKnobs()}))
     det = cv2.aruco.CharucoDetector(lab.board.cv_board)
     rng = np.random.default_rng(11)
     n_ok = 0
@@ -95,9 +100,11 @@ def test_truth_chain_is_consistent(lab, cube):
     rng = np.random.default_rng(3)
     pl = Placement(cube, resting_on_board(cube, lab.board, "+x", 30.0))
     f = lab.frame(random_state(lab.carm, rng), [pl], rng)
-    chain = f.xray.T_src_from_det @ lab.T_det_from_cam @ f.T_cam_from_board @ pl.T_board_from_obj
+    # T_board_from_obj as the object really lies: placed by the print, resting on its bulge
+    T_board_from_obj = lab.physical(pl)
+    chain = f.xray.T_src_from_det @ lab.T_det_from_cam @ f.T_cam_from_board @ T_board_from_obj
     assert np.allclose(chain.matrix, f.T_src_from_obj[0].matrix, atol=1e-9)
-    # The cube rests on the board: its lowest corner touches z = 0 and all of it lies above (negative z).
+    # As planned, the cube rests on a flat board: its lowest corner touches z = 0 and all of it lies above.
     z = (pl.T_board_from_obj @ cube.corners)[:, 2]
     assert np.isclose(z.max(), 0.0) and np.isclose(z.min(), -30.0)
 
@@ -132,3 +139,46 @@ def test_phantom_adds_anatomy_to_the_xray_only(lab, screw):
     with_spine = lab.frame(st, pl, rng_b, phantom=ph)
     assert with_spine.xray_pixels.mean() < plain.xray_pixels.mean() - 100
     assert np.array_equal(plain.optical, with_spine.optical)
+
+
+@pytest.mark.parametrize("scale, flatness", [(1.004, 0.0), (1.002, 0.5)])
+def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, scale, flatness):
+    """The board printed at ``scale`` and bulging by up to ``flatness`` mm: ChArUco corners detected in the
+    rendered frame lie where the physical corners project, not where a flat, to-scale board's would."""
+    from hardware.sim.knobs import BoardKnobs
+
+    knobs = lab.knobs.noiseless().model_copy(update={"board": BoardKnobs(print_scale=scale, flatness_mm=flatness)})
+    bent = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml", knobs=knobs)
+    rng = np.random.default_rng(5)
+    state = RigState(rx=25.0, ry=-20.0, rz=10.0, sid=1100.0, fov=300.0, tx=10.0, ty=-5.0, tz=690.0)
+    true, xray = bent.settle(state)
+    _, T_cb = bent.poses(true, xray)
+    img = bent.optical_at(true, xray, [], rng)
+    det = cv2.aruco.CharucoDetector(bent.board.cv_board)
+    corners, ids, _, _ = det.detectBoard(img)
+    ids = ids.ravel()
+    P = bent.board.corners_board[ids].copy()
+    P[:, :2] *= scale
+    P[:, 2] = -bent.surface.height(P[:, 0], P[:, 1])
+    err = np.linalg.norm(bent.camera.project_from(T_cb.matrix, P) - corners.reshape(-1, 2), axis=1)
+    flat = np.linalg.norm(bent.camera.project_from(T_cb.matrix, bent.board.corners_board[ids])
+                          - corners.reshape(-1, 2), axis=1)
+    assert len(ids) > 60 and np.median(err) < 0.05 and np.median(flat) > 5 * np.median(err)
+
+
+def test_an_object_rests_on_the_bulge(lab, cube):
+    """Lifted by the surface height under it and tilted with the surface: its bottom face lies on the surface."""
+    from calibration.frames import transform_points
+    from hardware.sim.knobs import BoardKnobs
+
+    knobs = lab.knobs.noiseless().model_copy(update={"board": BoardKnobs(flatness_mm=0.5, flatness_seed=3)})
+    bent = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml", knobs=knobs)
+    nominal = resting_on_board(cube, bent.board, "+z", 20.0, (30.0, -20.0))
+    T = bent.physical(Placement(cube, nominal)).matrix
+    bottom = transform_points(T, np.array([[0.0, 0.0, -15.0]]))[0]  # "+z" up: the obj's -z face lies on the board
+    x, y = bottom[:2]
+    assert abs(bottom[2] + bent.surface.height(x, y)) < 0.01
+    gx, gy = bent.surface.gradient(x, y)
+    n_surface = np.array([-gx, -gy, -1.0]) / np.sqrt(1 + gx * gx + gy * gy)
+    up = T[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip(up @ n_surface, -1, 1))) < 0.01 and abs(gx) + abs(gy) > 1e-3

@@ -28,6 +28,10 @@ from tests.calibration.calib_sessions import FIXTURES, acquire
 runner = CliRunner()
 
 
+# The simulated lab's board as printed (0.2 % large) and measured: what a lab passes to --board.
+PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
+
+
 def _invoke(*args):
     return runner.invoke(app, [str(a) for a in args])
 
@@ -66,7 +70,7 @@ def cube_session(tmp_path_factory):
 @pytest.fixture(scope="module")
 def screw_sessions(tmp_path_factory):
     root = tmp_path_factory.mktemp("screw")
-    train = acquire(small_plan("screw_train", root / "p", samples=8), root / "train")
+    train = acquire(small_plan("screw_train", root / "p", samples=12), root / "train")
     test = acquire(small_plan("screw_phantom_test", root / "p", samples=4), root / "test")
     return train, test
 
@@ -75,7 +79,7 @@ def screw_sessions(tmp_path_factory):
 def cube_dataset(cube_session, tmp_path_factory):
     root = tmp_path_factory.mktemp("cube-ds")
     calib = truth_calibration(cube_session, root / "calib")
-    r = _invoke("project", cube_session, "--calib", calib, "--out", root / "ds", "--jobs", 2)
+    r = _invoke("project", cube_session, "--calib", calib, "--out", root / "ds", "--jobs", 2, "--board", PRINTED)
     assert r.exit_code == 0, r.output
     return root / "ds"
 
@@ -105,6 +109,21 @@ def test_cube_labels_match_truth_with_exact_calibration(cube_session, cube_datas
     assert all(f["corners_dropped"] > 0 and f["corners_used"] >= 40 for f in rep["frames"])
 
 
+def test_the_print_scale_and_the_board_shape_are_absorbed(cube_session, tmp_path):
+    """The simulated board is printed 0.2 % large and bulges by up to 0.5 mm: with the board file as designed every
+    label is off by ~0.7 mm in depth; with the measured one, and the shape estimated from the session's views, the
+    labels are as good as the ChArUco corners allow."""
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    nominal = json.loads((label_session(cube_session, calib, tmp_path / "a", jobs=1).out / "report.json").read_text())
+    assert nominal["truth_error"]["add_mm_median"] > 0.4
+    flat = label_session(cube_session, calib, tmp_path / "b", jobs=1, board=PRINTED, board_shape=False)
+    shaped = label_session(cube_session, calib, tmp_path / "c", jobs=1, board=PRINTED)
+    e_flat = json.loads((flat.out / "report.json").read_text())["truth_error"]
+    rep = json.loads((shaped.out / "report.json").read_text())
+    assert rep["board_shape"][str(cube_session.resolve())]["views"] == 8
+    assert rep["truth_error"]["add_mm_median"] < 0.5 * e_flat["add_mm_median"], (rep["truth_error"], e_flat)
+
+
 def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_path):
     """The whole chain as a lab runs it: calibration from `calibrate`, never from truth."""
     root, _ = sessions
@@ -112,7 +131,7 @@ def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_pa
     calib.mkdir()
     for name in ("camera.yaml", "dome.yaml"):
         shutil.copy(root / "default-cal" / name, calib / name)
-    res = label_session(cube_session, calib, tmp_path / "ds", jobs=1)
+    res = label_session(cube_session, calib, tmp_path / "ds", jobs=1, board=PRINTED)
     rep = json.loads((res.out / "report.json").read_text())
     t = rep["truth_error"]
     # Bounded by the dome calibration's ~0.2 mm / 0.03 deg today (issue 11); a regression bound, not the target.
@@ -122,9 +141,11 @@ def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_pa
 def test_screw_and_a_test_session(screw_sessions, screw, tmp_path):
     train, test = screw_sessions
     calib = truth_calibration(train, tmp_path / "calib")
-    res = label_session(train, calib, tmp_path / "ds", test_session=test, jobs=2)
+    res = label_session(train, calib, tmp_path / "ds", test_session=test, jobs=2, board=PRINTED)
     rep = json.loads((res.out / "report.json").read_text())
     assert rep["truth_error"]["add_mm_max"] < 0.1 and rep["counts"]["split_test"] == 4
+    # the short test session takes the board's shape from the training session of the same lab
+    assert rep["board_shape"][str(test.resolve())]["from"] == str(train.resolve())
     # a frame left out is one whose board view cannot place the screw well enough, and says so
     assert all("places the instrument" in r["reason"] for r in rep["rejected"])
     assert all(f["sigma_mm"] <= 0.1 for f in rep["frames"] if f["verdict"] == "labeled")
@@ -201,6 +222,9 @@ def test_dicom_copies_are_deidentified_and_valid(cube_session, cube_dataset):
         assert d.StudyInstanceUID != src.StudyInstanceUID and d.SOPInstanceUID != src.SOPInstanceUID
         assert d.file_meta.MediaStorageSOPInstanceUID == d.SOPInstanceUID
     assert len({d.SeriesInstanceUID for d in ds}) == 1  # frames of one series stay one series
+    # and the key of the UID replacement does not ship with the dataset
+    assert not (cube_dataset / "labeling.secret").exists()
+    assert "secret" not in json.loads((cube_dataset / "labeling.json").read_text())
     assert ds[0].DistanceSourceToDetector == src.DistanceSourceToDetector
     assert np.array_equal(ds[0].pixel_array, src.pixel_array)
     if shutil.which("dciodvfy") is None:
@@ -212,20 +236,21 @@ def test_dicom_copies_are_deidentified_and_valid(cube_session, cube_dataset):
 def test_rerun_rewrites_nothing_and_an_interrupted_run_resumes(cube_session, cube_dataset, tmp_path):
     calib = truth_calibration(cube_session, tmp_path / "calib")
     before = {p: p.stat().st_mtime_ns for p in (cube_dataset / "labels").iterdir()}
-    r = _invoke("project", cube_session, "--calib", cube_dataset.parent / "calib", "--out", cube_dataset)
+    r = _invoke("project", cube_session, "--calib", cube_dataset.parent / "calib", "--out", cube_dataset, "--jobs", 2,
+                "--board", PRINTED)
     assert r.exit_code == 0 and "0 labeled now" in r.output, r.output
     assert before == {p: p.stat().st_mtime_ns for p in (cube_dataset / "labels").iterdir()}
 
     out = tmp_path / "ds"
 
-    def stop_after_3(done, total, new):
+    def stop_after_3(done, total, new, phase):
         if len(new) == 3:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        label_session(cube_session, calib, out, jobs=1, progress=stop_after_3)
+        label_session(cube_session, calib, out, jobs=1, progress=stop_after_3, board=PRINTED)
     assert not out.exists() and len((tmp_path / "ds.partial" / "labeling.jsonl").read_text().splitlines()) == 3
-    res = label_session(cube_session, calib, out, jobs=1)
+    res = label_session(cube_session, calib, out, jobs=1, board=PRINTED)
     assert res.new == 5 and not (tmp_path / "ds.partial").exists()
     for f in (cube_dataset / "labels").iterdir():
         assert (out / "labels" / f.name).read_text() == f.read_text()
@@ -248,10 +273,11 @@ def test_a_board_partly_covered_labels_or_is_gated(cube_session, tmp_path):
         else:
             img[:, : img.shape[1] - 200] = 60  # almost all of it: too few corners
         cv2.imwrite(str(f), img)
-    res = label_session(session, truth_calibration(session, tmp_path / "c"), tmp_path / "ds", jobs=1)
+    res = label_session(session, truth_calibration(session, tmp_path / "c"), tmp_path / "ds", jobs=1, board=PRINTED)
     rep = json.loads((res.out / "report.json").read_text())
     assert rep["counts"]["labeled"] >= 1 and rep["counts"]["rejected"] >= 1
-    assert all("corners" in r["reason"] for r in rep["rejected"])
+    # left out for too few corners, or because what is left of the board cannot place the cube well enough
+    assert all("corners" in r["reason"] or "places the instrument" in r["reason"] for r in rep["rejected"])
     for f in rep["frames"]:
         if f["verdict"] == "labeled":
             assert f["truth"]["add_mm"] < 0.2

@@ -1,0 +1,88 @@
+"""The printed board as it lies in a real lab: printed at a slightly wrong scale, and not quite flat.
+
+Printers are off by 0.1-0.5 % in scale, and a paper board on a table top bulges by up to about 0.5 mm. Both move
+labels: the scale error makes the board's pose from PnP wrong in depth by as much (0.2 % of 450 mm is 0.9 mm), and the
+bulge lifts and tilts the instrument resting on it away from where the plan puts it. ``BoardKnobs`` sets them; this
+module gives the printed pattern's scale and the surface height over the board.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calibration.charuco import BoardSpec
+from calibration.frames import Pose
+from calibration.placement import rest_on_surface
+from hardware.sim.knobs import BoardKnobs
+
+
+@dataclass
+class BoardSurface:
+    """Height ``h(x, y)`` (mm, towards the camera, i.e. along the board's -z) of the physical board over its
+    printed frame, a smooth random bulge with ``max |h| = flatness_mm`` over the board; and the print scale
+    (physical mm per nominal mm of the board file)."""
+
+    board: BoardSpec
+    knobs: BoardKnobs
+    _modes: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        rng = np.random.default_rng(self.knobs.flatness_seed)
+        lam = self.knobs.flatness_wavelength_mm
+        # A few long-wave modes: wave vectors of length ~2 pi / lambda in random directions, random phases.
+        k = rng.normal(size=(6, 2))
+        k *= (2 * np.pi / lam) / np.linalg.norm(k, axis=1, keepdims=True) * rng.uniform(0.6, 1.4, (6, 1))
+        self._modes = np.c_[k, rng.uniform(0, 2 * np.pi, 6), rng.normal(size=6)]
+        self._scale = 1.0
+        if self.knobs.flatness_mm > 0:
+            w, h = self.physical_size_mm
+            xx, yy = np.meshgrid(np.linspace(0, w, 56), np.linspace(0, h, 46))
+            self._scale = self.knobs.flatness_mm / np.abs(self._raw(xx, yy)).max()
+
+    @property
+    def print_scale(self) -> float:
+        return float(self.knobs.print_scale)
+
+    @property
+    def flat(self) -> bool:
+        return self.knobs.flatness_mm == 0
+
+    @property
+    def physical_size_mm(self) -> tuple[float, float]:
+        w, h = self.board.size_mm
+        return w * self.print_scale, h * self.print_scale
+
+    def _raw(self, x, y):
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        out = np.zeros(np.broadcast(x, y).shape)
+        for kx, ky, ph, a in self._modes:
+            out += a * np.cos(kx * x + ky * y + ph)
+        return out
+
+    def height(self, x, y) -> np.ndarray:
+        """h (mm) at board points (x, y) mm (any matching shapes); 0 for a flat board."""
+        if self.flat:
+            return np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape)
+        return self._scale * self._raw(x, y)
+
+    def gradient(self, x: float, y: float) -> tuple[float, float]:
+        if self.flat:
+            return 0.0, 0.0
+        gx = sum(-a * kx * np.sin(kx * x + ky * y + ph) for kx, ky, ph, a in self._modes) * self._scale
+        gy = sum(-a * ky * np.sin(kx * x + ky * y + ph) for kx, ky, ph, a in self._modes) * self._scale
+        return float(gx), float(gy)
+
+    def rest(self, T_board_from_obj: Pose) -> Pose:
+        """Where an object placed at ``T_board_from_obj`` (the plan's pose, in the board file's nominal mm on a flat
+        board) really lies: placed by the print, so moved with its scale, then lifted by the surface height under its
+        origin and tilted with the surface there."""
+        T = T_board_from_obj.matrix.copy()
+        T[:2, 3] *= self.print_scale
+        if self.flat:
+            return Pose(T, "board", "obj")
+        x, y = T[0, 3], T[1, 3]
+        gx, gy = self.gradient(x, y)
+        # the surface is z = -h(x, y) in the board frame
+        return Pose(rest_on_surface(T, -float(self.height(x, y)), -gx, -gy), "board", "obj")

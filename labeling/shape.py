@@ -1,0 +1,121 @@
+"""The board's shape, estimated from all views of one session: a paper board on a table top is not flat.
+
+A bulge of half a millimetre under the instrument lifts it by as much from where the plan puts it, and no single
+view can tell (a curved board still gives a good PnP fit). Across a session the board lies still while the C-arm
+views it from many angles, so each ChArUco corner's height over the board plane is triangulated from all the views
+that see it, alternating with the views' poses, and a smooth surface is fitted to the heights. Labeling then uses the
+corners at their heights for PnP and rests the instrument on the surface (``calibration.placement.rest_on_surface``).
+
+Heights are relative to the board's best-fit plane (a plane is a change of board frame that every pose absorbs),
+in the board frame: z into the board, so a bulge towards the camera is negative.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from calibration.camera import CameraModel
+from calibration.charuco import BoardSpec
+from calibration.frames import make_transform
+from calibration.placement import rest_on_surface
+
+#: Gaussian width (mm) of the local quadratic fit that interpolates corner heights: a little over a square, so that a
+#: point under the instrument (whose own corners are hidden) takes its height from the ring of corners around it.
+SMOOTH_MM = 30.0
+
+
+@dataclass(frozen=True)
+class BoardShape:
+    """``z(x, y)`` (mm, board frame) of the physical board: heights ``corner_z`` (N,) triangulated at the corners
+    ``corner_xy`` (N, 2) with information weights ``corner_w`` (N,; 0 where never seen), interpolated by a local
+    quadratic fit with Gaussian weights of width ``SMOOTH_MM``. ``views`` and ``corner_rms_mm`` say what it rests
+    on (the latter: corner heights against the interpolated surface)."""
+
+    corner_xy: tuple[tuple[float, float], ...]
+    corner_z: tuple[float, ...]
+    corner_w: tuple[float, ...]
+    views: int = 0
+    corner_rms_mm: float = 0.0
+
+    def z(self, x, y) -> np.ndarray:
+        xy, zc, w = np.asarray(self.corner_xy), np.asarray(self.corner_z), np.asarray(self.corner_w)
+        x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
+        out = np.empty(x.shape)
+        for idx in np.ndindex(x.shape):
+            d = xy - [x[idx], y[idx]]
+            g = w * np.exp(-0.5 * (d ** 2).sum(1) / SMOOTH_MM ** 2)
+            A = np.c_[np.ones(len(d)), d, d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2]
+            sw = np.sqrt(g)
+            out[idx] = np.linalg.lstsq(A * sw[:, None], zc * sw, rcond=None)[0][0]
+        return out
+
+    def slope(self, x: float, y: float, eps: float = 0.5) -> tuple[float, float]:
+        return (float(self.z(x + eps, y) - self.z(x - eps, y)) / (2 * eps),
+                float(self.z(x, y + eps) - self.z(x, y - eps)) / (2 * eps))
+
+    def corners(self, board: BoardSpec) -> np.ndarray:
+        """The board's ChArUco corners (N, 3) mm at their heights (a corner never seen: interpolated)."""
+        P = board.corners_board.copy()
+        w = np.asarray(self.corner_w)
+        P[:, 2] = np.where(w > 0, self.corner_z, 0.0)
+        if np.any(w == 0):
+            P[w == 0, 2] = self.z(P[w == 0, 0], P[w == 0, 1])
+        return P
+
+    def rest(self, T_board_from_obj: np.ndarray) -> np.ndarray:
+        x, y = T_board_from_obj[0, 3], T_board_from_obj[1, 3]
+        return rest_on_surface(T_board_from_obj, float(self.z(x, y)), *self.slope(x, y))
+
+    def to_dict(self) -> dict:
+        return {"corner_xy": [list(map(float, p)) for p in self.corner_xy], "corner_z": list(map(float, self.corner_z)),
+                "corner_w": list(map(float, self.corner_w)), "views": self.views, "corner_rms_mm": self.corner_rms_mm}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BoardShape":
+        return cls(tuple(map(tuple, d["corner_xy"])), tuple(d["corner_z"]), tuple(d["corner_w"]), d.get("views", 0),
+                   d.get("corner_rms_mm", 0.0))
+
+
+def _project(T: np.ndarray, P: np.ndarray, camera: CameraModel) -> np.ndarray:
+    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    return cv2.projectPoints(P, rvec, T[:3, 3], camera.K, camera.dist)[0].reshape(-1, 2)
+
+
+def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board: BoardSpec, camera: CameraModel,
+                   iterations: int = 6) -> BoardShape:
+    """The board's shape from views (corner ids (n,), distorted px (n, 2), first ``T_cam_from_board`` (4, 4)) of
+    one session, each already cleared of corners near the instrument."""
+    P = board.corners_board.copy()
+    N = len(P)
+    Ts = [np.asarray(T, np.float64).copy() for _, _, T in views]
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+    info = np.zeros(N)
+    for _ in range(iterations):
+        num, info = np.zeros(N), np.zeros(N)
+        for (ids, uv, _), T in zip(views, Ts):
+            X = P[ids]
+            u0 = _project(T, X, camera)
+            J = (_project(T, X + [0.0, 0.0, 0.01], camera) - u0) / 0.01  # d(uv)/dz per corner
+            r = uv - u0
+            np.add.at(num, ids, (J * r).sum(1))
+            np.add.at(info, ids, (J * J).sum(1))
+        seen = info > 0
+        P[seen, 2] += num[seen] / info[seen]
+        # Gauge: the best-fit plane of the heights is a change of board frame; take it out, refit the poses.
+        A = np.c_[np.ones(seen.sum()), P[seen, 0], P[seen, 1]]
+        w = np.sqrt(info[seen])
+        plane = np.linalg.lstsq(A * w[:, None], P[seen, 2] * w, rcond=None)[0]
+        P[:, 2] -= np.c_[np.ones(N), P[:, 0], P[:, 1]] @ plane
+        for k, ((ids, uv, _), T) in enumerate(zip(views, Ts)):
+            rvec = cv2.Rodrigues(T[:3, :3])[0]
+            rvec, tvec = cv2.solvePnPRefineLM(P[ids], uv, camera.K, camera.dist, rvec, T[:3, 3].reshape(3, 1).copy(),
+                                              crit)
+            Ts[k] = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    w = info / info.max()
+    shape = BoardShape(tuple(map(tuple, P[:, :2])), tuple(map(float, P[:, 2])), tuple(map(float, w)), len(views))
+    seen = info > 0
+    resid = P[seen, 2] - shape.z(P[seen, 0], P[seen, 1])
+    return BoardShape(shape.corner_xy, shape.corner_z, shape.corner_w, len(views), float(np.sqrt(np.mean(resid ** 2))))
