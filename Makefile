@@ -38,6 +38,8 @@ bench: bootstrap
 	$(PY) bench/acquire.py
 	$(PY) bench/infer.py
 	$(PY) bench/train.py
+	$(PY) bench/calibrate.py --budget
+	$(PY) bench/label.py --frames 300 --screw-frames 120 --budget
 
 clean:
 	rm -rf demo-output .pytest_cache

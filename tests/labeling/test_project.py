@@ -134,8 +134,8 @@ def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_pa
     res = label_session(cube_session, calib, tmp_path / "ds", jobs=1, board=PRINTED)
     rep = json.loads((res.out / "report.json").read_text())
     t = rep["truth_error"]
-    # Bounded by the dome calibration's ~0.2 mm / 0.03 deg today (issue 11); a regression bound, not the target.
-    assert t["frames"] == 8 and t["add_mm_median"] < 0.6 and t["add_mm_max"] < 1.0, t
+    # Measured on 300 frames (bench/label.py): 0.034 mm median, 0.12 mm max; 8 frames here, so looser bounds.
+    assert t["frames"] == 8 and t["add_mm_median"] < 0.1 and t["add_mm_max"] < 0.3, t
 
 
 def test_screw_and_a_test_session(screw_sessions, screw, tmp_path):
