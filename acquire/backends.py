@@ -105,6 +105,9 @@ class WireSimScene(Scene):
     def rig_truth(self) -> dict:
         return json.loads(self.link.call("SIM:RIG?", block=True))
 
+    def cbct_truth(self) -> dict:
+        return json.loads(self.link.call("SIM:CBCT?", block=True))
+
 
 class OperatorScene(Scene):
     """A real lab: ask the operator (through ``prompt``, which the CLI supplies) to place the instrument."""

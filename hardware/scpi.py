@@ -244,9 +244,22 @@ class ScpiLink:
         r = self.call(header)
         return ",".join(v if isinstance(v, str) else repr(v) for v in r.values)
 
-    def exchange_once(self, header: str, *args: float | str) -> Reply:
-        """One attempt, no retry: for commands that must not be repeated. Failures raise ``_Retryable``."""
-        return self._exchange(encode_command(header, *args))
+    def exchange_once(self, header: str, *args: float | str, block: bool = False,
+                      timeout_s: float | None = None) -> Reply | bytes:
+        """One attempt, no retry: for commands that must not be repeated. Failures raise ``_Retryable``.
+        ``timeout_s``: how long this one reply may take, where it is longer than the link's (a CBCT sweep)."""
+        if timeout_s is None:
+            return self._exchange(encode_command(header, *args), block)
+        old = self.timeout_s
+        self.timeout_s = timeout_s
+        try:
+            if self._port is not None:
+                self._port.timeout = timeout_s
+            return self._exchange(encode_command(header, *args), block)
+        finally:
+            self.timeout_s = old
+            if self._port is not None:
+                self._port.timeout = old
 
 
 class _ScpiAxes:
@@ -284,9 +297,38 @@ class _ScpiAxes:
 
 
 class ScpiCarm(_ScpiAxes, Carm):
-    """The C-arm over the line protocol. ``CARM:MOVE rx,ry,rz,sid,fov``; ``XRAY:EXP?`` answers the SOP UID."""
+    """The C-arm over the line protocol. ``CARM:MOVE rx,ry,rz,sid,fov``; ``XRAY:EXP?`` answers the SOP UID;
+    ``XRAY:CBCT?`` runs a cone-beam sweep and answers its slices' UIDs."""
 
     prefix = "CARM"
+    #: A sweep and its reconstruction take a minute or two on a real C-arm; the reply waits that long.
+    cbct_timeout_s = 600.0
+
+    def cbct(self) -> list[str]:
+        """Like an exposure, a sweep is never repeated blindly (dose): after a failed attempt the sweep counter
+        (``XRAY:CBCT:LAST?``) tells whether it ran, and then its UIDs are taken from there."""
+        import json
+
+        def last() -> dict:
+            return json.loads(self.link.call("XRAY:CBCT:LAST?", block=True))
+
+        before = last()["count"]
+        problem = ""
+        for attempt in range(self.link.retries + 1):
+            try:
+                r = self.link.exchange_once("XRAY:CBCT?", block=True, timeout_s=self.cbct_timeout_s)
+            except Exception as exc:  # noqa: BLE001 - whatever failed, find out whether the sweep ran
+                problem, r = str(exc), None
+            if isinstance(r, bytes):
+                return list(json.loads(r)["sop_uids"])
+            if r is not None and r.error is not None and r.error[0] not in TRANSIENT_CODES:
+                self.link.drain_errors()
+                raise DeviceRefused(r.error[0], r.error[1], "XRAY:CBCT?")
+            self.link.recover(attempt)
+            rec = last()
+            if rec["count"] > before:
+                return list(rec["sop_uids"])
+        raise LinkError(f"{self.link.url}: XRAY:CBCT? failed after {self.link.retries + 1} attempts: {problem}")
 
     def expose(self) -> str:
         before = int(self.link.query_numbers("XRAY:COUN?", 1)[0])

@@ -1,4 +1,5 @@
-"""The simulated modality's sending side: DICOM C-STORE of each exposure to the configured storage SCP.
+"""The simulated modality's sending side: DICOM C-STORE of each exposure (XA) and CBCT slice (CT) to the configured
+storage SCP.
 
 Images go out from a background thread, in order, over one association that is kept open between exposures (as a
 modality does during a run) and re-opened after a failure. An image that cannot be sent after the retries is dropped
@@ -13,7 +14,7 @@ import threading
 import time
 
 from pydicom.dataset import Dataset
-from pydicom.uid import ExplicitVRLittleEndian
+from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian
 from pynetdicom import AE
 
 from hardware.sim.dicom import XA_SOP_CLASS
@@ -30,6 +31,7 @@ class CStoreSender:
         self.retries, self.backoff_s = retries, backoff_s
         self._ae = AE(ae_title=calling_ae)
         self._ae.add_requested_context(XA_SOP_CLASS, ExplicitVRLittleEndian)
+        self._ae.add_requested_context(CTImageStorage, ExplicitVRLittleEndian)  # the CBCT's slices
         self._ae.acse_timeout = self._ae.dimse_timeout = self._ae.network_timeout = 10
         self._assoc = None
         self._queue: queue.Queue[Dataset | None] = queue.Queue()

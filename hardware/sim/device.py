@@ -104,6 +104,7 @@ class SimRig:
         self.phantom: Pose | None = None
         self.exposures: list[Exposure] = []
         self.last_cbct_truth: dict | None = None
+        self.cbct_sweeps: list[dict] = []  # series and slice UIDs of every sweep, for the wire's XRAY:CBCT:LAST?
         self.study_uid = generate_uid(prefix=UID_PREFIX)
         self.series_uid = generate_uid(prefix=UID_PREFIX)
         self.identity = f"XRAY6D,CARM-SIM,{lab.name},1"
@@ -253,6 +254,8 @@ class SimRig:
                  "T_iso_from_obj": [T.matrix.tolist() for T, _ in domes], "state_true": true.to_dict(),
                  "state_reported": reported.to_dict(), "voxel_mm": self.lab.knobs.cbct.voxel_mm}
         self.last_cbct_truth = truth
+        self.cbct_sweeps.append({"series_uid": truth["series_uid"],
+                                 "sop_uids": [str(ds.SOPInstanceUID) for ds in series]})
         return series
 
     def _expose(self) -> Exposure:

@@ -77,6 +77,9 @@ class ProtocolServer:
             ("XRAY:EXP", True): self._expose,
             ("XRAY:COUN", True): lambda a: P.encode_values(len(sim.exposures)),
             ("XRAY:LAST", True): self._last,
+            ("XRAY:CBCT", True): self._cbct,
+            ("XRAY:CBCT:LAST", True): self._cbct_last,
+            ("SIM:CBCT", True): self._cbct_truth,
             ("CAM:GRAB", True): self._grab,
             ("SIM:PLACE", False): self._place,
             ("SIM:CLEAR", False): lambda a: self._ok(sim.clear()),
@@ -128,6 +131,26 @@ class ProtocolServer:
             for _ in range(self.faults.cstore_copies()):
                 self.sender.send(exp.dataset)
         return P.encode_values(exp.uid)
+
+    def _cbct(self, args) -> bytes:
+        """``XRAY:CBCT?``: a CBCT sweep at the current state; its slices follow by C-STORE; block: JSON with the
+        sweep count, series and slice UIDs."""
+        series = self.sim.cbct()
+        if self.sender is not None:
+            for ds in series:
+                for _ in range(self.faults.cstore_copies()):
+                    self.sender.send(ds)
+        return self._cbct_last(())
+
+    def _cbct_last(self, args) -> bytes:
+        sweeps = self.sim.cbct_sweeps
+        last = sweeps[-1] if sweeps else {"series_uid": "", "sop_uids": []}
+        return P.encode_block(json.dumps({"count": len(sweeps), **last}).encode())
+
+    def _cbct_truth(self, args) -> bytes:
+        if self.sim.last_cbct_truth is None:
+            raise SimRefused(P.SETTINGS_CONFLICT, "Settings conflict; no CBCT sweep yet")
+        return P.encode_block(json.dumps(self.sim.last_cbct_truth).encode())
 
     def _last(self, args) -> bytes:
         exps = self.sim.exposures

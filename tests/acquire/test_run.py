@@ -237,3 +237,48 @@ def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
     out = subprocess.run(["dciodvfy", str(s.path(s.frames[0], "xray"))], capture_output=True, text=True)
     text = out.stdout + out.stderr
     assert "XAImage" in text and [ln for ln in text.splitlines() if "Error" in ln] == []
+    # label project works from the session folder alone, whichever backend wrote it
+    from labeling.project import label_session
+    from tests.labeling.test_project import PRINTED, truth_calibration
+
+    res = label_session(tmp_path / "s", truth_calibration(tmp_path / "s", tmp_path / "calib"), tmp_path / "ds",
+                        jobs=1, board=PRINTED)
+    rep = json.loads((res.out / "report.json").read_text())
+    assert rep["counts"]["labeled"] == 8 and rep["truth_error"]["add_mm_max"] < 0.2, rep["truth_error"]
+
+
+def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
+    """The dome plan on the wire: the CBCT sweep's slices arrive by C-STORE, the session holds the series, and the
+    CT reads back with the truth's tie to the C-arm."""
+    import yaml
+
+    from calibration.ct import read_ct_series
+
+    plan = yaml.safe_load((FIXTURES / "plans" / "calib_dome.yaml").read_text())
+    for key in ("lab", "object"):
+        plan[key] = str((FIXTURES / "plans" / plan[key]).resolve())
+    plan["grid"]["rx"] = {"values": [0]}
+    plan["grid"]["ry"] = {"values": [-20, 20]}
+    plan["grid"]["rz"] = {"values": [10]}
+    (tmp_path / "dome.yaml").write_text(yaml.safe_dump(plan))
+    scp_port = _free_port()
+    faults = tmp_path / "faults.yaml"
+    faults.write_text("seed: 3\nrates: {cstore_duplicate: 0.1}\n")
+    serve = subprocess.Popen([sys.executable, "-m", "hardware.cli", "serve", "--port", "0", "--time-scale", "0.002",
+                              "--dicom-dest", f"127.0.0.1:{scp_port}", "--faults", str(faults)], cwd=ROOT,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = serve.stdout.readline().split()[-1]
+        r = subprocess.run(ACQUIRE + ["--plan", str(tmp_path / "dome.yaml"), "--out", str(tmp_path / "s"),
+                                      "--backend", "scpi", "--carm", url, "--scp-port", str(scp_port)],
+                           cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+    finally:
+        serve.send_signal(signal.SIGTERM)
+        serve.communicate(timeout=30)
+    s = SessionReader.open(tmp_path / "s")
+    assert len(s.frames) == 2 and all(f["status"] == "ok" for f in s.frames)
+    vol = read_ct_series(s.ct_folder)
+    truth = json.loads((tmp_path / "s" / "truth" / "cbct.json").read_text())
+    assert vol.hu.shape == (256, 256, 256) and truth["series_uid"] == s.ct_record()["series_uid"]
+    np.testing.assert_allclose(vol.T_iso_from_patient, truth["T_iso_from_patient"], atol=1e-9)
