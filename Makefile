@@ -19,18 +19,21 @@ bootstrap: $(VENV)/.installed
 test: bootstrap
 	$(PY) -m pytest -q
 
+# The whole chain on the simulated lab: calibrate the rig, acquire the cube, label it from the optical view of the
+# board (no truth read), train, evaluate, predict; then a summary against the simulator's truth.
+DEMO := demo-output
 demo: bootstrap
-	rm -rf demo-output/session
-	$(VENV)/bin/acquire plan fixtures/plans/smoke.yaml
-	$(VENV)/bin/acquire run --plan fixtures/plans/smoke.yaml --out demo-output/session
-	@echo "demo-output/session: frames.jsonl (journal), xray/*.dcm (DICOM XA), optical/*.png, truth/ (simulator's ground truth)"
-	rm -rf demo-output/model
-	$(VENV)/bin/sim-oracle --object fixtures/objects/cube.yaml --frames 40 --size 320 248 --fov 150 250 --dicom --out demo-output/model/data
-	$(VENV)/bin/train-pose --data demo-output/model/data/dataset.yaml --cfg n --img 256 --epochs 3 --batch 8 --workers 0 --project demo-output/model/runs --name demo
-	$(VENV)/bin/eval-pose --weights demo-output/model/runs/demo/best.pt --data demo-output/model/data --split val --out demo-output/model/eval
-	$(VENV)/bin/predict-pose demo-output/model/data/dicom --weights demo-output/model/runs/demo/best.pt --out demo-output/model/predict
-	@echo "demo-output/model: data/ (DESIGN §8 dataset from the simulator's truth), runs/demo/ (checkpoints, results.csv), eval/ (metrics), predict/ (pose JSON, overlays)"
-	@echo "three epochs on 40 frames only show the pipeline: see bench/RESULTS.md for what training reaches"
+	rm -rf $(DEMO)
+	$(VENV)/bin/acquire run --plan fixtures/plans/calib_camera.yaml --out $(DEMO)/sessions/calib-camera
+	$(VENV)/bin/calibrate camera $(DEMO)/sessions/calib-camera --out $(DEMO)/calib/camera.yaml
+	$(VENV)/bin/acquire run --plan fixtures/plans/calib_dome.yaml --out $(DEMO)/sessions/calib-dome
+	$(VENV)/bin/calibrate dome $(DEMO)/sessions/calib-dome --camera $(DEMO)/calib/camera.yaml --out $(DEMO)/calib/dome.yaml
+	$(VENV)/bin/acquire run --plan fixtures/plans/demo_cube.yaml --out $(DEMO)/sessions/cube
+	$(VENV)/bin/label project $(DEMO)/sessions/cube --calib $(DEMO)/calib --out $(DEMO)/data --board fixtures/boards/charuco_11x9_25mm_as_printed.yaml
+	$(VENV)/bin/train-pose --data $(DEMO)/data/dataset.yaml --cfg n --img 256 --epochs 3 --batch 8 --workers 0 --project $(DEMO)/model/runs --name demo
+	$(VENV)/bin/eval-pose --weights $(DEMO)/model/runs/demo/best.pt --data $(DEMO)/data --split val --out $(DEMO)/model/eval
+	$(VENV)/bin/predict-pose $(DEMO)/data/dicom --weights $(DEMO)/model/runs/demo/best.pt --out $(DEMO)/model/predict
+	$(PY) bench/demo_summary.py $(DEMO)
 
 bench: bootstrap
 	$(PY) bench/render.py
