@@ -28,11 +28,21 @@ def _duration(s: float) -> str:
 
 @app.command()
 @exits_2_on_bad_input
-def plan(path: Path = typer.Argument(..., help="Plan YAML (fixtures/plans/*.yaml).")):
+def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the name of a bundled plan."),
+         list_: bool = typer.Option(False, "--list", help="List the bundled plans, labs, objects and boards.")):
     """Validate a plan and print its frame count, traversal order and estimated motion time."""
     from acquire.order import estimate_s
     from acquire.plan import load_plan
+    from calibration.resources import bundle_root, bundled, resolve
 
+    if list_:
+        typer.echo(f"bundled with xray6d ({bundle_root()}); pass a name, or a path (a local file wins):")
+        for kind in ("plans", "labs", "objects", "targets", "boards", "carms", "knobs"):
+            typer.echo(f"  {kind + ':':9s} {', '.join(bundled(kind))}")
+        return
+    if path is None:
+        raise Xray6dError("PATH: give a plan (a file or a bundled name), or --list")
+    path = resolve(path, "plans", "plan")
     p = load_plan(path)
     n = len(p.frames)
     typer.echo(f"{path}: plan '{p.spec.name}' is valid")
@@ -82,7 +92,8 @@ def _progress_printer(stream=sys.stderr):
 @app.command()
 @exits_2_on_bad_input
 def run(
-    plan_path: Optional[Path] = typer.Option(None, "--plan", help="Plan YAML. With --resume it may be left out."),
+    plan_path: Optional[Path] = typer.Option(None, "--plan", help="Plan YAML, or a bundled plan's name (acquire plan "
+                                             "--list). With --resume it may be left out."),
     out: Optional[Path] = typer.Option(None, help="New session folder (must not exist or be empty)."),
     resume: Optional[Path] = typer.Option(None, help="Continue this session folder where it stopped."),
     backend: str = typer.Option("sim", help="sim: the in-process simulator; scpi: the line-protocol drivers."),
@@ -120,7 +131,9 @@ def run(
             raise Xray6dError(f"{resume}: not a session folder (no plan.yaml)")
     if plan_path is None:
         raise Xray6dError("--plan: a plan is needed for a new session")
-    p = load_plan(plan_path)
+    from calibration.resources import resolve
+
+    p = load_plan(resolve(plan_path, "plans", "--plan"))
     if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise Xray6dError(f"--out: {out} exists and is not empty; choose a new folder, or continue it with "
                           f"--resume {out}")

@@ -38,8 +38,10 @@ def _json(obj) -> bytes:
 @app.command()
 @exits_2_on_bad_input
 def render(
-    lab: Path = typer.Option(Path("fixtures/lab/default.yaml"), help="Lab fixture: C-arm, camera, board, knobs."),
-    object: Path = typer.Option(Path("fixtures/objects/cube.yaml"), "--object", help="Instrument model YAML."),
+    lab: Path = typer.Option(Path("default.yaml"), help="Lab fixture (C-arm, camera, board, knobs): a file or a "
+                             "bundled lab's name."),
+    object: Path = typer.Option(Path("cube.yaml"), "--object", help="Instrument model YAML, or a bundled "
+                                "instrument's name (cube, screw, screw_ti)."),
     frames: int = typer.Option(4, min=1, help="Number of frames to render."),
     seed: int = typer.Option(0, help="Seed of the random states, placements and noise."),
     out: Path = typer.Option(..., help="Output folder (must be new or empty)."),
@@ -54,6 +56,9 @@ def render(
     """
     if side is not None and side not in SIDES:
         raise Xray6dError(f"--side: {side!r} is not one of {', '.join(SIDES)}")
+    from calibration.resources import resolve
+
+    lab, object = resolve(lab, "labs", "--lab"), resolve(object, "objects", "--object")
     sim = SimulatedLab.from_file(lab)
     if noiseless:
         sim = SimulatedLab.from_file(lab, knobs=sim.knobs.noiseless())
@@ -101,7 +106,8 @@ def _host_port(text: str, option: str) -> tuple[str, int]:
 def serve(
     port: int = typer.Option(5025, min=0, max=65535, help="TCP port of the line protocol (0: a free one, printed)."),
     host: str = typer.Option("127.0.0.1", help="Address to bind. Loopback unless another is asked for explicitly."),
-    lab: Path = typer.Option(Path("fixtures/lab/default.yaml"), help="Lab fixture: C-arm, camera, board, knobs."),
+    lab: Path = typer.Option(Path("default.yaml"), help="Lab fixture (C-arm, camera, board, knobs): a file or a "
+                             "bundled lab's name."),
     dicom_dest: Optional[str] = typer.Option(None, help="HOST:PORT of the storage SCP that receives each exposure "
                                                         "by C-STORE."),
     called_ae: str = typer.Option("XRAY6D", help="AE title of that storage SCP."),
@@ -127,6 +133,9 @@ def serve(
 
     spec = load_faults(faults) if faults is not None else None
     dest = _host_port(dicom_dest, "--dicom-dest") if dicom_dest else None
+    from calibration.resources import resolve
+
+    lab = resolve(lab, "labs", "--lab")
     sim_lab = SimulatedLab.from_file(lab)
     if noiseless:
         sim_lab = SimulatedLab.from_file(lab, knobs=sim_lab.knobs.noiseless())

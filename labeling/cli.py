@@ -48,8 +48,9 @@ def project(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (built in OUT.partial/, then renamed). "
                              "Re-running on it labels only what is missing."),
     test: Optional[Path] = typer.Option(None, "--test", help="A second session whose frames become the test split."),
-    board: Optional[Path] = typer.Option(None, "--board", help="Board YAML to use instead of the lab's, e.g. with "
-                                         "the square size measured on the print (absorbs the printer's scale)."),
+    board: Optional[Path] = typer.Option(None, "--board", help="Board YAML (or a bundled board's name) to use instead "
+                                         "of the lab's: the square size measured on the print, which absorbs the "
+                                         "printer's scale."),
     seed: int = typer.Option(0, help="Seed of the train/val split."),
     val: float = typer.Option(0.3, help="Fraction of frames in the val split (the paper's 70/30)."),
     jobs: int = typer.Option(0, help="Worker processes (0: one per CPU core)."),
@@ -77,6 +78,10 @@ def project(
         raise typer.BadParameter("must be in [0, 1)", param_hint="--val")
     gates = Gates(min_corners=min_corners, max_rms_px=max_rms, max_sigma_mm=max_sigma, max_state_mm=max_state_mm,
                   max_state_deg=max_state_deg)
+    if board is not None:
+        from calibration.resources import resolve
+
+        board = resolve(board, "boards", "--board")
     t0 = time.monotonic()
     res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,
                         jobs=jobs or None, board=board, dicom=not no_dicom, board_shape=not flat_board,

@@ -10,7 +10,7 @@ dataset of a simulated session is measured against the oracle's labels of the sa
 
 No production code imports this module; it is the simulator's, as ``truth/`` is.
 
-    sim-oracle --object fixtures/objects/cube.yaml --frames 200 --dicom --out data/cube-sim
+    sim-oracle --object cube --frames 200 --dicom --out data/cube-sim
     sim-oracle --session SESSION --out data/cube-truth
 """
 
@@ -28,6 +28,7 @@ from calibration.carm import load_carm
 from calibration.frames import Pose, make_transform
 from calibration.instrument import load_instrument
 from calibration.raster import silhouette as _silhouette
+from calibration.resources import bundle_root, resolve
 from calibration.xray import XrayProjection
 from hardware.sim.dicom import build_xa_dataset, representable
 from hardware.sim.knobs import load_knobs
@@ -38,9 +39,8 @@ from labeling.splits import split_frames
 from labeling.images import xray_to_8bit
 from labeling.writer import DatasetWriter, outer_meshes
 
-ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_KNOBS = ROOT / "fixtures" / "sim" / "default.yaml"
-DEFAULT_CARM = ROOT / "fixtures" / "carm" / "generic_ceiling.yaml"
+DEFAULT_KNOBS = bundle_root() / "sim" / "default.yaml"
+DEFAULT_CARM = bundle_root() / "carm" / "generic_ceiling.yaml"
 
 
 @dataclass(frozen=True)
@@ -130,7 +130,7 @@ def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, ge
     ``test_frames`` more frames go to a ``test`` split drawn with the phantom behind the object; ``dicom`` also
     writes each frame as DICOM XA (``dicom/``), whose header geometry gives the same K as the label.
     """
-    instruments = [load_instrument(p) for p in objects]
+    instruments = [load_instrument(resolve(p, "objects", "--object")) for p in objects]
     knobs = load_knobs(knobs_path)
     rng = np.random.default_rng(seed)
     writer = DatasetWriter(out, instruments, channels=1)
@@ -213,7 +213,8 @@ def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeomet
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="sim-oracle", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--object", action="append", help="instrument YAML; repeat for several classes")
+    ap.add_argument("--object", action="append", help="instrument YAML or a bundled name (cube, screw); repeat for "
+                    "several classes")
     ap.add_argument("--session", help="label a simulated session from its truth/ instead of drawing poses")
     ap.add_argument("--backgrounds", type=int, default=0, metavar="N",
                     help="write N phantom-only backgrounds (for train-pose --backgrounds) into --out instead")
