@@ -3,8 +3,9 @@
 A bulge of half a millimetre under the instrument lifts it by as much from where the plan puts it, and no single
 view can tell (a curved board still gives a good PnP fit). Across a session the board lies still while the C-arm
 views it from many angles, so each ChArUco corner's height over the board plane is triangulated from all the views
-that see it, alternating with the views' poses, and a smooth surface is fitted to the heights. Labeling then uses the
-corners at their heights for PnP and rests the instrument on the surface (``calibration.placement.rest_on_surface``).
+that see it, alternating with the views' poses, and a local quadratic interpolates between the heights (and under
+the instrument, where the corners are hidden). Labeling then uses the corners at their heights for PnP and rests the
+instrument on the surface (``calibration.placement.rest_on_surface``).
 
 Heights are relative to the board's best-fit plane (a plane is a change of board frame that every pose absorbs),
 in the board frame: z into the board, so a bulge towards the camera is negative.

@@ -17,7 +17,6 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from calibration.instrument import load_instrument
 from calibration.raster import silhouette
 from labeling.cli import app
 from labeling.project import label_session
