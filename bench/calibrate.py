@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 from typer.testing import CliRunner  # noqa: E402
 
 from calibration.cli import app  # noqa: E402
+from calibration.rotations import rotation_angle_between  # noqa: E402
 from hardware.sim.knobs import load_knobs  # noqa: E402
 from tests.calibration.calib_sessions import FIXTURES, acquire  # noqa: E402
 
@@ -82,12 +83,11 @@ def run_once(folder: Path, knobs: dict | None, seed: int = 0) -> dict:
     dome = yaml.safe_load((folder / "dome.yaml").read_text())
     K, Kt = np.array(cam["K"]), np.array(truth["camera"]["K"])
     T, Tt = np.array(dome["T_det_from_cam"]), np.array(truth["T_det_from_cam"])
-    dR = Tt[:3, :3].T @ T[:3, :3]
     return {"camera_s": round(t_cam, 2), "dome_s": round(t_dome, 2),
             "focal_rel_err": float(max(abs(K[0, 0] / Kt[0, 0] - 1), abs(K[1, 1] / Kt[1, 1] - 1))),
             "pp_err_px": float(np.hypot(*(K[:2, 2] - Kt[:2, 2]))), "rms_px": float(cam["rms_px"]),
             "dome_mm": float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])),
-            "dome_deg": float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))),
+            "dome_deg": float(np.degrees(rotation_angle_between(Tt[:3, :3], T[:3, :3]))),
             "dome_residual_mm": float(dome["residual_mm"])}
 
 

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from calibration.rotations import rotation_angle_between
+
 
 def _frames(session: Path) -> tuple[int, int]:
     lines = [json.loads(ln) for ln in (session / "frames.jsonl").read_text().splitlines() if ln.strip()]
@@ -32,11 +34,10 @@ def main(root: str = "demo-output") -> None:
     dome = yaml.safe_load((root / "calib" / "dome.yaml").read_text())
     K, Kt = np.array(cam["K"]), np.array(truth["camera"]["K"])
     T, Tt = np.array(dome["T_det_from_cam"]), np.array(truth["T_det_from_cam"])
-    dR = Tt[:3, :3].T @ T[:3, :3]
     print(f"calibrate camera: focal {100 * abs(K[0, 0] / Kt[0, 0] - 1):.4f} % off truth, principal point "
           f"{np.hypot(*(K[:2, 2] - Kt[:2, 2])):.3f} px, RMS {cam['rms_px']:.4f} px  ({root / 'calib' / 'camera.yaml'})")
     print(f"calibrate dome:   T_det_from_cam {np.linalg.norm(T[:3, 3] - Tt[:3, 3]):.3f} mm and "
-          f"{np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))):.4f} deg off truth  "
+          f"{np.degrees(rotation_angle_between(Tt[:3, :3], T[:3, :3])):.4f} deg off truth  "
           f"({root / 'calib' / 'dome.yaml'})")
     rep = json.loads((root / "data" / "report.json").read_text())
     c, t = rep["counts"], rep["truth_error"]

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import tempfile
 import time
@@ -32,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 
 from labeling.board import Gates  # noqa: E402
 from labeling.project import label_session  # noqa: E402
-from tests.calibration.calib_sessions import FIXTURES, acquire, noiseless_plan  # noqa: E402
+from tests.calibration.calib_sessions import (FIXTURES, PRINTED, acquire, noiseless_plan,  # noqa: E402
+                                              truth_calibration)
 
 
 def uniform_plan(name: str, folder: Path, frames: int, seed: int, lab: Path | None = None) -> Path:
@@ -66,26 +66,6 @@ def calibrate(folder: Path) -> Path:
         if r.exit_code != 0:
             raise RuntimeError(r.output)
     return out
-
-
-def truth_calibration(session: Path, folder: Path, camera_from: Path | None = None,
-                      dome_from: Path | None = None) -> Path:
-    """camera.yaml and dome.yaml from truth, or copied from ``camera_from`` / ``dome_from`` folders."""
-    rig = json.loads((session / "truth" / "rig.json").read_text())
-    folder.mkdir(parents=True, exist_ok=True)
-    cam = {"K": rig["camera"]["K"], "dist": rig["camera"]["dist"], "image_size": rig["camera"]["image_size"],
-           "rms_px": 0.0}
-    dome = {"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0, "rms_px": 0.0}
-    (folder / "camera.yaml").write_text(yaml.safe_dump(cam))
-    (folder / "dome.yaml").write_text(yaml.safe_dump(dome))
-    if camera_from is not None:
-        shutil.copy(camera_from / "camera.yaml", folder / "camera.yaml")
-    if dome_from is not None:
-        shutil.copy(dome_from / "dome.yaml", folder / "dome.yaml")
-    return folder
-
-
-PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
 
 
 def label(session: Path, calib: Path, out: Path, jobs: int, gates: Gates = Gates(), board: Path | None = PRINTED,

@@ -32,7 +32,7 @@ from calibration.carm import CarmModel
 from calibration.ct import CtVolume
 from calibration.frames import invert_transform, make_transform, transform_points
 from calibration.intrinsics import CalibrationError, disk_bias
-from calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
+from calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_between
 from calibration.targets import DomeSpec
 
 
@@ -300,8 +300,7 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
     Xs = [Td @ invert_transform(m.T_cam_from_iso) for m, Td in zip([m for m in matches if m.status == "used"], Tds)]
     if Xs:
         def agree(a, b):
-            dR = a[:3, :3] @ b[:3, :3].T
-            ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+            ang = np.degrees(rotation_angle_between(a[:3, :3], b[:3, :3]))
             return np.linalg.norm(a[:3, 3] - b[:3, 3]) < consensus_mm and ang < consensus_deg
         support = [sum(agree(a, b) for b in Xs) for a in Xs]
         medoid = Xs[int(np.argmax(support))]
@@ -342,8 +341,7 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
         d = np.linalg.norm(P - np.einsum("ij,ij->i", P, rays)[:, None] * rays, axis=1)
         ray_res.append(d)
         Xv = Td @ invert_transform(m.T_cam_from_iso)
-        dR = Xv[:3, :3] @ T[:3, :3].T
-        ang = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        ang = float(np.degrees(rotation_angle_between(Xv[:3, :3], T[:3, :3])))
         per_view.append({"view": m.name, "matched": int(n), "detections": int(m.detections),
                          "rms_px": round(float(np.sqrt(np.mean(np.sum(res[k:k + n] ** 2, 1)))), 4),
                          "alone_dt_mm": round(float(np.linalg.norm(Xv[:3, 3] - T[:3, 3])), 4),

@@ -16,6 +16,7 @@ Device refusals that retrying cannot fix (out of range, settings conflict, unkno
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from typing import Callable
@@ -307,7 +308,6 @@ class ScpiCarm(_ScpiAxes, Carm):
     def cbct(self) -> list[str]:
         """Like an exposure, a sweep is never repeated blindly (dose): after a failed attempt the sweep counter
         (``XRAY:CBCT:LAST?``) tells whether it ran, and then its UIDs are taken from there."""
-        import json
 
         def last() -> dict:
             return json.loads(self.link.call("XRAY:CBCT:LAST?", block=True))

@@ -15,6 +15,7 @@ import numpy as np
 from calibration.camera import CameraModel
 from calibration.charuco import BoardSpec
 from calibration.frames import invert_transform, make_transform, transform_points
+from calibration.rotations import rotation_angle_between
 
 
 @dataclass(frozen=True)
@@ -23,8 +24,9 @@ class Gates:
     ``max_rms_px``: their reprojection RMS; ``ransac_px``: the RANSAC inlier threshold; ``occluder_margin_px``:
     corners this close to the instrument's predicted outline are dropped (a translucent cube shifts the corners
     seen through it by up to ~10 px); ``max_sigma_mm``: the 1-sigma uncertainty of the instrument's position that
-    the board view allows (from the PnP covariance; a small, far or steep board places it worse); ``max_state_mm`` / ``max_state_deg``: how far the board pose may be from the
-    one the C-arm's read-back state predicts (a wrong detection, a moved board, a wrong calibration);
+    the board view allows (from the PnP covariance; a small, far or steep board places it worse);
+    ``max_state_mm`` / ``max_state_deg``: how far the board pose may be from the one the C-arm's read-back state
+    predicts (a wrong detection, a moved board, a wrong calibration);
     ``distance_mm``: the range of board distances from the camera that is plausible at all."""
 
     min_corners: int = 20
@@ -151,11 +153,6 @@ def _outline(camera: CameraModel, T_cam_from_obj: np.ndarray, hull_obj: np.ndarr
     return cv2.convexHull(uv).reshape(-1, 2)
 
 
-def rotation_deg(R: np.ndarray) -> float:
-    """The angle (deg) of a rotation matrix (3, 3)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
-
-
 def board_pose(gray: np.ndarray | None, detector: BoardDetector, occluders: list[tuple[np.ndarray, np.ndarray]],
                gates: Gates, expected_T_cam_from_board: np.ndarray | None = None, *,
                corners_board: np.ndarray | None = None,
@@ -222,7 +219,7 @@ def board_pose(gray: np.ndarray | None, detector: BoardDetector, occluders: list
         # Measured at the board's centre, where the instrument lies, not at its corner origin.
         centre = np.r_[np.array(board.size_mm) / 2, 0.0]
         res.state_dev_mm = float(np.linalg.norm(transform_points(D, centre[None])[0] - centre))
-        res.state_dev_deg = rotation_deg(D[:3, :3])
+        res.state_dev_deg = float(np.degrees(rotation_angle_between(np.eye(3), D[:3, :3])))
         if res.state_dev_mm > gates.max_state_mm or res.state_dev_deg > gates.max_state_deg:
             res.status = (f"board pose is {res.state_dev_mm:.1f} mm / {res.state_dev_deg:.2f} deg from what the "
                           f"C-arm's read-back state predicts (gate {gates.max_state_mm} mm / {gates.max_state_deg} deg)")

@@ -34,7 +34,8 @@ from calibration.atomic import write_bytes_atomic
 from calibration.camera import CameraModel
 from calibration.charuco import BoardSpec, load_board
 from calibration.errors import ConfigError, DicomGeometryError, Xray6dError
-from calibration.frames import invert_transform, make_transform
+from calibration.dome import T_det_from_iso
+from calibration.frames import invert_transform
 from calibration.instrument import InstrumentModel
 from calibration.raster import silhouette
 from calibration.results import load_camera, load_dome
@@ -128,11 +129,8 @@ def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> S
 
 def expected_T_cam_from_board(geo: SessionGeometry, T_det_from_cam: np.ndarray, state: dict) -> np.ndarray:
     """The board pose a read-back rig state (deg, mm) predicts through the C-arm model and the lab fixture."""
-    T_iso_from_src = geo.carm.T_iso_from_src(state["rx"], state["ry"], state["rz"]).matrix
     T_iso_from_table = geo.carm.T_iso_from_table(state["tx"], state["ty"], state["tz"]).matrix
-    T_det_from_src = make_transform(np.eye(3), [0.0, 0.0, -state["sid"]])
-    return (invert_transform(T_det_from_cam) @ T_det_from_src @ invert_transform(T_iso_from_src)
-            @ T_iso_from_table @ geo.T_table_from_board)
+    return invert_transform(T_det_from_cam) @ T_det_from_iso(geo.carm, state) @ T_iso_from_table @ geo.T_table_from_board
 
 
 # ----------------------------------------------------------------------------------------------------- the worker
@@ -151,17 +149,35 @@ class FrameJob:
     shape: BoardShape | None = None  # the session's board shape (labeling.shape), None: flat
 
 
+@dataclass(frozen=True)
+class _Prepared:
+    """What every frame of one job shares, built once per worker: the detector, the instrument's convex hull (M, 3)
+    in ``obj``, the board's corners (N, 3) at their estimated heights (None: flat) and ``T_board_from_obj`` (4, 4)
+    per placement as the instrument rests on that board."""
+
+    detector: BoardDetector
+    hull: np.ndarray
+    corners: np.ndarray | None
+    T_board_from_obj: tuple[np.ndarray, ...]
+
+
 _worker_cache: dict = {}
 
 
-def _detector(job: FrameJob) -> tuple[BoardDetector, np.ndarray]:
-    key = (id(job.geo), job.calib.digest, job.geo.board.square_mm)
+def _prepared(job: FrameJob) -> _Prepared:
+    # Keyed by content, not identity: each chunk of frames arrives in a worker as a fresh unpickled job.
+    key = (str(job.geo.folder), job.calib.digest, job.geo.board.square_mm, job.shape)
     if key not in _worker_cache:
         _worker_cache.clear()
         import trimesh
 
-        hull = trimesh.util.concatenate(outer_meshes(job.geo.instrument)).convex_hull.vertices
-        _worker_cache[key] = (BoardDetector(job.geo.board, job.calib.camera), np.asarray(hull))
+        hull = np.asarray(trimesh.util.concatenate(outer_meshes(job.geo.instrument)).convex_hull.vertices)
+        poses = job.geo.T_board_from_obj
+        corners = None
+        if job.shape is not None:
+            poses = tuple(job.shape.rest(T) for T in poses)
+            corners = job.shape.corners(job.geo.board)
+        _worker_cache[key] = _Prepared(BoardDetector(job.geo.board, job.calib.camera), hull, corners, poses)
     return _worker_cache[key]
 
 
@@ -186,9 +202,9 @@ def observe_frame(job: FrameJob, rec: dict) -> dict:
     gray, why = _optical(job, rec)
     if gray is None:
         return out
-    detector, hull = _detector(job)
+    prep = _prepared(job)
     T_board_from_obj = job.geo.T_board_from_obj[int(rec["placement"])]
-    bp = board_pose(gray, detector, [(hull, T_board_from_obj)], job.gates)
+    bp = board_pose(gray, prep.detector, [(prep.hull, T_board_from_obj)], job.gates)
     out["detected"] = bp.detected
     if bp.status == "ok":
         out["used"], out["T"] = bp.used, bp.T_cam_from_board
@@ -203,7 +219,7 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
 
     frame = job.prefix + rec["frame"]
     out = {"frame": frame, "session_frame": rec["frame"], "session": str(job.geo.folder)}
-    detector, hull = _detector(job)
+    prep = _prepared(job)
     gray = None
     if detected is None:
         gray, why = _optical(job, rec)
@@ -217,15 +233,11 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
         return out | {"status": "rejected", "reason": str(exc)}
     except Exception as exc:  # noqa: BLE001 - pydicom raises many kinds on a broken file; the frame is listed
         return out | {"status": "rejected", "reason": f"{xray_path}: not a readable DICOM file ({exc})"}
-    T_board_from_obj = job.geo.T_board_from_obj[int(rec["placement"])]
-    corners = None
-    if job.shape is not None:
-        T_board_from_obj = job.shape.rest(T_board_from_obj)
-        corners = job.shape.corners(job.geo.board)
+    T_board_from_obj = prep.T_board_from_obj[int(rec["placement"])]
     state = rec.get("readback") or rec.get("commanded")
     expected = None if state is None else expected_T_cam_from_board(job.geo, job.calib.T_det_from_cam, state)
-    bp = board_pose(gray, detector, [(hull, T_board_from_obj)], job.gates, expected, corners_board=corners,
-                    detected=detected)
+    bp = board_pose(gray, prep.detector, [(prep.hull, T_board_from_obj)], job.gates, expected,
+                    corners_board=prep.corners, detected=detected)
     out["board"] = bp.record()
     if bp.status != "ok":
         return out | {"status": "rejected", "reason": bp.status}
@@ -372,13 +384,14 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         write_bytes_atomic(root / INPUTS, json.dumps({"inputs": inputs, "shapes": shapes}, indent=1).encode())
         if root != out:
             write_bytes_atomic(root / SECRET, secret.encode())
+        # Each session's job, once, with its board shape: the frames of a chunk then share one pickled job.
+        with_shape: dict[int, FrameJob] = {}
         for item in todo:
-            sh = shapes.get(str(item[0].geo.folder.resolve()))
-            if sh and sh.get("corner_z"):
-                item[0] = replace(item[0], shape=BoardShape.from_dict(sh))
-        # One job object per session, so that workers build their detector once per session.
-        jobs_by_key: dict = {}
-        todo = [(jobs_by_key.setdefault((id(j.geo), j.shape), j), r, d) for j, r, d in todo]
+            job = item[0]
+            if id(job) not in with_shape:
+                sh = shapes.get(str(job.geo.folder.resolve()))
+                with_shape[id(job)] = replace(job, shape=BoardShape.from_dict(sh)) if sh and sh.get("corner_z") else job
+            item[0] = with_shape[id(job)]
 
         total, new = len(done) + len(todo), []
         if progress:

@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from calibration.atomic import write_bytes_atomic
-from labeling.board import rotation_deg
+from calibration.rotations import rotation_angle_between
 from labeling.labels import project_keypoints
 from calibration.png import png_bytes
 
@@ -33,14 +33,15 @@ def pose_errors(T_label: np.ndarray, T_true: np.ndarray, K: np.ndarray, points_m
     kp = np.linalg.norm(project_keypoints(K, T_label, keypoints_mm) - project_keypoints(K, T_true, keypoints_mm),
                         axis=1)
     return {"add_mm": float(np.linalg.norm(P1 - P2, axis=1).mean()), "kp_px": float(kp.mean()),
-            "rot_deg": rotation_deg(T_label[:3, :3] @ T_true[:3, :3].T),
+            "rot_deg": float(np.degrees(rotation_angle_between(T_true[:3, :3], T_label[:3, :3]))),
             "trans_mm": float(np.linalg.norm(T_label[:3, 3] - T_true[:3, 3]))}
 
 
-def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[str, dict]]:
-    """(summary, per-frame errors) against the sessions' ``truth/``; (None, {}) when no session has truth."""
+def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[str, dict], dict[str, np.ndarray]]:
+    """(summary, per-frame errors, per-frame true ``T_src_from_obj``) against the sessions' ``truth/``;
+    (None, {}, {}) when no session has truth."""
     by_folder = {str(r.folder): (r, g) for r, g in zip(readers, geos)}
-    per = {}
+    per, true_T = {}, {}
     for rec in records:
         if rec["status"] != "ok":
             continue
@@ -51,11 +52,12 @@ def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[
         if not tpath.is_file():
             continue
         truth = json.loads(tpath.read_text())
-        per[rec["frame"]] = pose_errors(np.array(rec["T_src_from_obj"][0]), np.array(truth["T_src_from_obj"][0]),
+        true_T[rec["frame"]] = np.array(truth["T_src_from_obj"][0])
+        per[rec["frame"]] = pose_errors(np.array(rec["T_src_from_obj"][0]), true_T[rec["frame"]],
                                         np.array(truth["K_xray"]), geo.instrument.vertices,
                                         geo.instrument.keypoints)
     if not per:
-        return None, {}
+        return None, {}, {}
     add = np.array([e["add_mm"] for e in per.values()])
     summary = {"frames": len(per), "add_mm_median": float(np.median(add)), "add_mm_p99": float(np.percentile(add, 99)),
                "add_mm_max": float(add.max()),
@@ -63,7 +65,7 @@ def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[
                "rot_deg_median": float(np.median([e["rot_deg"] for e in per.values()])),
                "trans_mm_median": float(np.median([e["trans_mm"] for e in per.values()])),
                "frames_over_1mm": int((add > 1.0).sum())}
-    return summary, per
+    return summary, per, true_T
 
 
 def overlay(root: Path, rec: dict, keypoints_mm: np.ndarray, T_true: np.ndarray | None = None) -> np.ndarray:
@@ -99,7 +101,7 @@ def contact_sheet(tiles: list[tuple[str, np.ndarray]], cols: int = 4, width: int
 
 def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]) -> dict:
     """Write ``report.json`` and ``overlays/`` under ``root``; returns the report."""
-    summary, per = truth_errors(result.records, readers, geos)
+    summary, per, true_T = truth_errors(result.records, readers, geos)
     ok = [r for r in result.records if r["status"] == "ok"]
     rejected = [{"frame": r["frame"], "reason": r.get("reason", "")} for r in result.records if r["status"] != "ok"]
     frames = []
@@ -132,12 +134,7 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
     kp3 = geos[0].instrument.keypoints
     tiles = []
     for r in worst:
-        T_true = None
-        if r["frame"] in per:
-            reader = next(rd for rd in readers if str(rd.folder) == r.get("session"))
-            T_true = np.array(json.loads((reader.folder / "truth" / f"{r['session_frame']}.json").read_text())
-                              ["T_src_from_obj"][0])
-        img = overlay(root, r, kp3, T_true)
+        img = overlay(root, r, kp3, true_T.get(r["frame"]))
         write_bytes_atomic(root / "overlays" / f"{r['frame']}.png", png_bytes(img))
         label = f"{r['frame']} " + (f"ADD {per[r['frame']]['add_mm']:.3f} mm" if r["frame"] in per
                                     else f"rms {r.get('board', {}).get('rms_px', 0):.3f} px")

@@ -27,6 +27,7 @@ from labeling.deid import deidentify, new_secret
 from calibration.png import png_bytes
 from labeling.images import xray_to_8bit
 from labeling.labels import format_label
+from labeling.reader import image_size_of
 from labeling.splits import split_frames
 
 MASK_DIR = "mask"  # the seed's YOLOv5-6D code looks for masks here
@@ -117,7 +118,7 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
     write_bytes_atomic(root / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
     # The seed's YOLOv5-6D: split entries resolve against `path`, one mesh string, diam in metres.
     first = next(iter(splits.values()))[0]
-    w, h = _png_size(root / "images" / f"{first}.png")
+    w, h = image_size_of(root / "images" / f"{first}.png")
     seed = {"path": str(Path(final_root or root).resolve()), **{name: f"{name}.txt" for name in splits},
             "mesh": meshes[0] if len(meshes) == 1 else meshes,
             "diam": float(instruments[0].threshold_diameter_mm) / 1000.0 if len(instruments) == 1
@@ -125,12 +126,6 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
             "names": instruments[0].name if len(instruments) == 1 else [i.name for i in instruments],
             "nc": len(instruments), "width": w, "height": h}
     write_bytes_atomic(root / "yolov5_6d.yaml", yaml.safe_dump(seed, sort_keys=False).encode())
-
-
-def _png_size(path: Path) -> tuple[int, int]:
-    from labeling.reader import image_size_of
-
-    return image_size_of(path)
 
 
 class DatasetWriter:

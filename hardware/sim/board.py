@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from calibration.charuco import BoardSpec
@@ -66,6 +67,16 @@ class BoardSurface:
         if self.flat:
             return np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape)
         return self._scale * self._raw(x, y)
+
+    def height_lookup(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """:meth:`height` for whole images of points (float32), interpolated in a table of 4 samples per mm: the
+        renderer asks for ~1.3 M points three times a frame, where the six cosines would cost ~0.3 s."""
+        if "_table" not in self.__dict__:
+            w, h = self.physical_size_mm
+            xs, ys = np.arange(0, w + 2, 0.25) - 1, np.arange(0, h + 2, 0.25) - 1  # 1 mm beyond each edge
+            self._table = self.height(xs[None, :], ys[:, None]).astype(np.float32)
+        return cv2.remap(self._table, np.float32(4) * (x + np.float32(1)), np.float32(4) * (y + np.float32(1)),
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def gradient(self, x: float, y: float) -> tuple[float, float]:
         if self.flat:

@@ -75,21 +75,24 @@ class OpticalRenderer:
         """Texture coordinates (h, w, 2) where each ray meets the physical board (printed at ``surf.print_scale``,
         bulging by ``surf.height``), and whether it meets it in front of the camera. The ray is intersected with the
         plane z = -h at the height found at the previous hit; three rounds converge to ~1e-4 mm for a bulge of
-        0.5 mm over a wavelength of 250 mm."""
+        0.5 mm over the default 400 mm wavelength. float32 throughout: 1e-5 mm at the board's size."""
         R, t = T_cam_from_board.R, T_cam_from_board.t
         rays = self.camera.ray_map()
-        # R^T (x, y, 1) per pixel: the ray direction in the board frame
-        a = np.stack([rays[..., 0] * R[0, k] + rays[..., 1] * R[1, k] + R[2, k] for k in range(3)], -1)
-        o = R.T @ t  # camera centre is at -o in the board frame
-        z = np.zeros(rays.shape[:2])
+        u, v = rays[..., 0], rays[..., 1]
+        # R^T (u, v, 1) per pixel: the ray direction in the board frame; the camera centre is at -o there
+        ax, ay, az = (np.float32(R[0, k]) * u + np.float32(R[1, k]) * v + np.float32(R[2, k]) for k in range(3))
+        ox, oy, oz = (np.float32(c) for c in R.T @ t)
+        with np.errstate(divide="ignore"):
+            inv_az = np.float32(1.0) / az
+        z = np.float32(0.0)
         for _ in range(1 if surf.flat else 3):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                lam = (z + o[2]) / a[..., 2]
-            x, y = lam * a[..., 0] - o[0], lam * a[..., 1] - o[1]
-            z = -surf.height(x, y) if not surf.flat else z
-        s = BOARD_PX_PER_MM / surf.print_scale  # physical mm -> nominal mm of the print -> texel
-        tex_xy = np.stack([x * s - 0.5, y * s - 0.5], -1).astype(np.float32)
+            lam = (z + oz) * inv_az
+            x, y = lam * ax - ox, lam * ay - oy
+            if not surf.flat:
+                z = -surf.height_lookup(x, y)
+        s = np.float32(BOARD_PX_PER_MM / surf.print_scale)  # physical mm -> nominal mm of the print -> texel
         front = np.isfinite(lam) & (lam > 0)
+        tex_xy = np.stack([x * s - np.float32(0.5), y * s - np.float32(0.5)], -1)
         tex_xy[~front] = -1e6
         return tex_xy, front
 

@@ -239,7 +239,7 @@ def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
     assert "XAImage" in text and [ln for ln in text.splitlines() if "Error" in ln] == []
     # label project works from the session folder alone, whichever backend wrote it
     from labeling.project import label_session
-    from tests.labeling.test_project import PRINTED, truth_calibration
+    from tests.calibration.calib_sessions import PRINTED, truth_calibration
 
     res = label_session(tmp_path / "s", truth_calibration(tmp_path / "s", tmp_path / "calib"), tmp_path / "ds",
                         jobs=1, board=PRINTED)

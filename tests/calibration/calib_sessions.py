@@ -3,6 +3,8 @@ knob at zero (a lab copy that names noiseless knobs)."""
 
 from __future__ import annotations
 
+import json
+import shutil
 from pathlib import Path
 
 import yaml
@@ -15,6 +17,8 @@ from hardware.sim.knobs import load_knobs
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT / "fixtures"
+# The simulated lab's board as printed (0.2 % large) and measured: what a lab passes to label project --board.
+PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
 
 
 def noiseless_plan(name: str, folder: Path) -> Path:
@@ -44,3 +48,21 @@ def acquire(plan_path: Path, out: Path, limit: int | None = None) -> Path:
         backend.close()
         writer.close()
     return out
+
+
+def truth_calibration(session: Path, folder: Path, camera_from: Path | None = None,
+                      dome_from: Path | None = None) -> Path:
+    """camera.yaml and dome.yaml written from a simulated session's ``truth/rig.json``, or copied from the folders
+    ``camera_from`` / ``dome_from`` (to swap one calibration for truth at a time)."""
+    rig = json.loads((session / "truth" / "rig.json").read_text())
+    folder.mkdir(parents=True, exist_ok=True)
+    cam = {"K": rig["camera"]["K"], "dist": rig["camera"]["dist"], "image_size": rig["camera"]["image_size"],
+           "rms_px": 0.0}
+    (folder / "camera.yaml").write_text(yaml.safe_dump(cam))
+    (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
+                                                       "rms_px": 0.0}))
+    if camera_from is not None:
+        shutil.copy(camera_from / "camera.yaml", folder / "camera.yaml")
+    if dome_from is not None:
+        shutil.copy(dome_from / "dome.yaml", folder / "dome.yaml")
+    return folder

@@ -12,7 +12,7 @@ import yaml
 from typer.testing import CliRunner
 
 from calibration.cli import app
-from calibration.frames import invert_transform
+from calibration.rotations import rotation_angle_between
 from tests.calibration.calib_sessions import FIXTURES
 
 runner = CliRunner()
@@ -31,9 +31,8 @@ def _camera_errors(cam, truth):
 
 def _dome_errors(dome, truth):
     T, Tt = np.array(dome["T_det_from_cam"]), np.array(truth["T_det_from_cam"])
-    dR = invert_transform(Tt)[:3, :3] @ T[:3, :3]
-    return float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])), float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2,
-                                                                                          -1, 1))))
+    return (float(np.linalg.norm(T[:3, 3] - Tt[:3, 3])),
+            float(np.degrees(rotation_angle_between(Tt[:3, :3], T[:3, :3]))))
 
 
 def test_camera_calibration_meets_the_targets_at_default_noise(calibrated):

@@ -22,13 +22,9 @@ from labeling.cli import app
 from labeling.project import label_session
 from labeling.reader import read_dataset
 from labeling.writer import outer_meshes
-from tests.calibration.calib_sessions import FIXTURES, acquire
+from tests.calibration.calib_sessions import FIXTURES, PRINTED, acquire, truth_calibration
 
 runner = CliRunner()
-
-
-# The simulated lab's board as printed (0.2 % large) and measured: what a lab passes to --board.
-PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
 
 
 def _invoke(*args):
@@ -48,17 +44,6 @@ def small_plan(name: str, folder: Path, **changes) -> Path:
     path = folder / f"{name}.yaml"
     path.write_text(yaml.safe_dump(plan))
     return path
-
-
-def truth_calibration(session: Path, folder: Path) -> Path:
-    """camera.yaml and dome.yaml written from a simulated session's ``truth/rig.json``."""
-    rig = json.loads((session / "truth" / "rig.json").read_text())
-    folder.mkdir(parents=True, exist_ok=True)
-    (folder / "camera.yaml").write_text(yaml.safe_dump({"K": rig["camera"]["K"], "dist": rig["camera"]["dist"],
-                                                         "image_size": rig["camera"]["image_size"], "rms_px": 0.0}))
-    (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
-                                                       "rms_px": 0.0}))
-    return folder
 
 
 @pytest.fixture(scope="module")
