@@ -21,7 +21,7 @@ from pydicom.multival import MultiValue
 from calibration.errors import DicomGeometryError
 from calibration.frames import Pose, make_transform
 
-# The private block that carries what legacy XA has no tag for (docs/dicom.md). Writer: hardware/sim/dicom.py.
+# The private block that carries what legacy XA has no tag for (docs/formats.md, "DICOM"). Writer: hardware/sim/dicom.py.
 PRIVATE_GROUP = 0x0071
 PRIVATE_CREATOR = "XRAY6D GEOMETRY 1"
 PRIV_PRINCIPAL_POINT = 0x01  # FD, 2 values: u0, v0 in pixels (OpenCV convention)
@@ -103,11 +103,55 @@ class XrayProjection:
         return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1)
 
 
-def _numbers(ds, keyword: str) -> list[float] | None:
-    """The values of a numeric tag as floats, or None if absent, empty or not numeric."""
-    if keyword not in ds:
+#: Plausible ranges of the geometry read from a header; a value outside is a defective export, not a C-arm.
+SID_RANGE_MM = (300.0, 2500.0)
+SPACING_RANGE_MM = (0.01, 5.0)
+
+#: The functional-group sequences of an enhanced multi-frame object, searched per frame before the top level.
+_PER_FRAME = "PerFrameFunctionalGroupsSequence"
+_SHARED = "SharedFunctionalGroupsSequence"
+
+
+def _in_groups(item, keyword: str):
+    """The element ``keyword`` inside one functional-groups item (one macro level down), or None."""
+    if keyword in item:
+        return item[keyword]
+    for elem in item:
+        if elem.VR == "SQ" and elem.value:
+            for sub in elem.value:
+                if keyword in sub:
+                    return sub[keyword]
+    return None
+
+
+def frame_element(ds, keyword: str, frame: int = 0):
+    """The element ``keyword`` as it applies to frame ``frame`` (0-based) of ``ds``.
+
+    Enhanced multi-frame objects (Enhanced XA/XRF, DX) carry geometry per frame in
+    PerFrameFunctionalGroupsSequence (5200,9230) or once in SharedFunctionalGroupsSequence (5200,9229), each macro
+    one sequence level down (ImagerPixelSpacing in FramePixelDataPropertiesSequence, DistanceSourceToDetector in
+    XRayGeometrySequence); legacy objects, single- or multi-frame, hold one value at the top level. Searched in that
+    order; None when absent everywhere.
+    """
+    per_frame = ds.get(_PER_FRAME)
+    if per_frame is not None and frame < len(per_frame):
+        found = _in_groups(per_frame[frame], keyword)
+        if found is not None:
+            return found
+    shared = ds.get(_SHARED)
+    if shared:
+        found = _in_groups(shared[0], keyword)
+        if found is not None:
+            return found
+    return ds[keyword] if keyword in ds else None
+
+
+def _numbers(ds, keyword: str, frame: int = 0) -> list[float] | None:
+    """The values of a numeric tag (for ``frame``) as floats, or None if absent, empty or not numeric."""
+    elem = frame_element(ds, keyword, frame)
+    if elem is None:
         return None
-    v = ds[keyword].value
+    v = elem.value
     if v is None or v == "":
         return None
     values = list(v) if isinstance(v, (list, tuple, MultiValue)) else [v]
@@ -115,6 +159,10 @@ def _numbers(ds, keyword: str) -> list[float] | None:
         return [float(x) for x in values]
     except (TypeError, ValueError):
         return None
+
+
+def _fmt(values) -> str:
+    return "\\".join(f"{v:g}" for v in values)
 
 
 def read_private_geometry(ds) -> dict:
@@ -150,6 +198,7 @@ def xray_from_dicom(
     ds,
     path: str | Path | None = None,
     *,
+    frame: int = 0,
     sid_mm: float | None = None,
     pixel_spacing_mm: tuple[float, float] | None = None,
     principal_point_px: tuple[float, float] | None = None,
@@ -157,9 +206,13 @@ def xray_from_dicom(
     """Build the projection model of one X-ray frame from its DICOM header.
 
     Reads DistanceSourceToDetector (0018,1110), ImagerPixelSpacing (0018,1164, row\\column), Rows and Columns, and
-    the principal point from the xray6d private block (else the image centre, the geometry DICOM XA assumes). The
-    keyword arguments supply values a defective export lacks; they are used only when the tag is missing or zero,
-    never silently invented. Raises :class:`DicomGeometryError` naming the tag and how to supply it.
+    the principal point from the xray6d private block (else the image centre, the geometry DICOM XA assumes), for
+    ``frame`` (0-based) of a multi-frame object (:func:`frame_element`). The keyword arguments supply values a
+    defective export lacks; they are used only when the tag is missing or zero, never silently invented.
+
+    Every value is range-checked (SID 300-2500 mm, spacing 0.01-5 mm, principal point within one image size of the
+    image): a NaN, an infinity or a 1e308 is a defective header, never a K. Raises :class:`DicomGeometryError`
+    naming the tag and how to supply it.
     """
     modality = str(ds.get("Modality", "?"))
     sop = ds.get("SOPClassUID", None)
@@ -167,37 +220,65 @@ def xray_from_dicom(
     rows, cols = ds.get("Rows"), ds.get("Columns")
     if not rows or not cols:
         raise DicomGeometryError(path, "Rows/Columns (0028,0010)/(0028,0011)", "missing: not an image")
+    not_projection = "" if modality in ("XA", "RF", "DX", "CR", "RG", "MG", "IO", "PX") else (
+        f" This is a {modality} file ({sop_name}), not a projection radiograph with source geometry"
+        + (": a CT slice, not a projection." if modality == "CT" else ".")
+    )
 
-    sid_values = _numbers(ds, "DistanceSourceToDetector")
+    sid_values = _numbers(ds, "DistanceSourceToDetector", frame)
     sid = sid_values[0] if sid_values else None
-    if sid is None or sid <= 0:
+    if sid is None or sid == 0:
         if sid_mm is None:
-            what = "missing" if sid is None else f"is {sid}"
-            hint = "" if modality in ("XA", "RF", "DX", "CR", "RG") else (
-                f" This is a {modality} file ({sop_name}), not a projection radiograph with source geometry."
-            )
+            what = "missing" if sid is None else f"is {sid:g}"
             raise DicomGeometryError(
                 path, "DistanceSourceToDetector (0018,1110)",
-                f"{what}; the SID is needed to build K.{hint} Supply it with sid_mm= (CLI: --sid MM).",
+                f"{what}; the SID is needed to build K.{not_projection} Supply it with sid_mm= (CLI: --sid MM).",
             )
         sid = float(sid_mm)
+        _check_range(path, "--sid", sid, SID_RANGE_MM, "mm")
+    else:
+        _check_range(path, "DistanceSourceToDetector (0018,1110)", sid, SID_RANGE_MM, "mm",
+                     " (override a wrong header with --sid MM)")
 
-    ps = _numbers(ds, "ImagerPixelSpacing")
-    if ps is None or len(ps) != 2 or min(ps) <= 0:
+    ps = _numbers(ds, "ImagerPixelSpacing", frame)
+    if ps is None or len(ps) != 2 or min(ps) == 0:
         if pixel_spacing_mm is None:
-            what = "missing" if ps is None else "is " + "\\".join(f"{v:g}" for v in ps)
+            what = "missing" if ps is None else "is " + _fmt(ps)
             note = ""
             if "PixelSpacing" in ds:
                 note = (" PixelSpacing (0028,0030) is present but is calibrated at the patient plane, not the"
                         " detector, so it is not used.")
             raise DicomGeometryError(
                 path, "ImagerPixelSpacing (0018,1164)",
-                f"{what}; the detector pixel spacing (row\\column, mm) is needed to build K.{note}"
+                f"{what}; the detector pixel spacing (row\\column, mm) is needed to build K.{note}{not_projection}"
                 " Supply it with pixel_spacing_mm=(row, col) (CLI: --pixel-spacing ROW,COL).",
             )
-        ps = list(pixel_spacing_mm)
+        ps = [float(v) for v in pixel_spacing_mm]
+        if len(ps) != 2:
+            raise DicomGeometryError(path, "--pixel-spacing", f"is {_fmt(ps)}; give two values ROW,COL in mm")
+        for v in ps:
+            _check_range(path, "--pixel-spacing", v, SPACING_RANGE_MM, "mm")
+    else:
+        for v in ps:
+            _check_range(path, "ImagerPixelSpacing (0018,1164)", v, SPACING_RANGE_MM, "mm",
+                         " (override a wrong header with --pixel-spacing ROW,COL)")
 
     if principal_point_px is None:
         priv = read_private_geometry(ds)
         principal_point_px = tuple(priv.get("principal_point_px", ((int(cols) - 1) / 2.0, (int(rows) - 1) / 2.0)))
-    return XrayProjection(float(sid), (float(ps[0]), float(ps[1])), principal_point_px, (int(cols), int(rows)))
+        tag = f"private principal point ({PRIVATE_GROUP:04X},xx{PRIV_PRINCIPAL_POINT:02X})"
+    else:
+        tag = "principal point"
+    if len(principal_point_px) != 2:
+        raise DicomGeometryError(path, tag, f"has {len(principal_point_px)} values; allowed: 2 (u0, v0)")
+    for v, size, axis in zip(principal_point_px, (int(cols), int(rows)), ("u0", "v0")):
+        _check_range(path, f"{tag} {axis}", float(v), (-float(size), 2.0 * size), "px",
+                     " (the image spans 0 to its size)")
+    return XrayProjection(float(sid), (float(ps[0]), float(ps[1])), tuple(float(v) for v in principal_point_px),
+                          (int(cols), int(rows)))
+
+
+def _check_range(path, tag: str, value: float, allowed: tuple[float, float], unit: str, hint: str = "") -> None:
+    if not (np.isfinite(value) and allowed[0] <= value <= allowed[1]):
+        raise DicomGeometryError(path, tag, f"is {value:g} {unit}; allowed: {allowed[0]:g} to {allowed[1]:g} {unit}"
+                                 f"{hint}")

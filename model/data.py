@@ -4,8 +4,8 @@ Every sample carries its intrinsics: the letterbox and every geometric augmentat
 to the image, to the keypoints and to K (``K' = A K``, :mod:`model.geometry`), so the keypoints of a transformed
 image are exactly the projection of the rigid box under the transformed K.
 
-Images are read as float32 in [0, 1]: 8-bit PNG / 255, 16-bit PNG / 65535, DICOM / (2^BitsStored - 1) (MONOCHROME1
-inverted, compressed transfer syntaxes through pydicom's decoders).
+Images are read as float32 in [0, 1]: 8-bit PNG / 255, 16-bit PNG / 65535, DICOM by its stored range
+(:mod:`calibration.dicomfile`: any transfer syntax, signed or unsigned, MONOCHROME1 inverted).
 """
 
 from __future__ import annotations
@@ -30,21 +30,17 @@ DEFAULT_AUG = {
 }
 
 
-def read_image(path: str | Path, channels: int) -> np.ndarray:
-    """(h, w) float32 for ``channels`` = 1, (h, w, 3) RGB float32 for 3; values in [0, 1]."""
+def read_image(path: str | Path, channels: int, frame: int = 0) -> np.ndarray:
+    """(h, w) float32 for ``channels`` = 1, (h, w, 3) RGB float32 for 3; values in [0, 1]. ``frame`` (0-based)
+    picks one frame of a multi-frame DICOM."""
     path = Path(path)
     if path.suffix.lower() == ".dcm":
-        import pydicom
+        from calibration.dicomfile import normalised_pixels, read_dicom
 
-        try:
-            ds = pydicom.dcmread(path)
-            arr = ds.pixel_array.astype(np.float32)
-        except Exception as exc:  # pydicom raises many types for unreadable pixel data
-            raise ConfigError(path, "PixelData", f"cannot be decoded: {exc}") from None
-        bits = int(ds.get("BitsStored", 16))
-        arr /= float(2**bits - 1)
-        if str(ds.get("PhotometricInterpretation", "MONOCHROME2")) == "MONOCHROME1":
-            arr = 1.0 - arr
+        frames = normalised_pixels(read_dicom(path), path)
+        if not 0 <= frame < len(frames):
+            raise ConfigError(path, "NumberOfFrames", f"is {len(frames)}; frame {frame + 1} asked for")
+        arr = frames[frame]
     else:
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if raw is None:

@@ -1,7 +1,7 @@
 """DICOM XA writer for simulated exposures (legacy X-Ray Angiographic Image, DESIGN §4).
 
 16 bits allocated, 12 stored, MONOCHROME2, Explicit VR Little Endian. Geometry in standard tags; what legacy XA has
-no tag for goes in the xray6d private block (layout in ``calibration.xray`` and docs/dicom.md). Files carry no
+no tag for goes in the xray6d private block (layout in ``calibration.xray`` and docs/formats.md). Files carry no
 patient identity: the patient is the phantom ``XRAY6D^PHANTOM``. Writes are atomic: a temporary file in the target
 folder, fsync, rename.
 """
