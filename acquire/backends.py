@@ -146,12 +146,20 @@ def open_scpi(plan: Plan, carm_url: str, table_url: str | None = None, camera: s
               prompt: Callable[[str], None] | None = None) -> Backend:
     """The line-protocol rig. ``camera``: ``scpi`` (frames over the C-arm link, as the simulator serves them), a
     device index, or a ``cv2.VideoCapture`` URL."""
-    carm_link = ScpiLink(carm_url, timeout_s=timeout_s)
-    table_link = ScpiLink(table_url or carm_url, timeout_s=timeout_s)
+    # One link per port, shared by the drivers on it: a second handle on one UART would interleave their bytes.
+    links: dict[str, ScpiLink] = {}
+
+    def link(url: str) -> ScpiLink:
+        if url not in links:
+            links[url] = ScpiLink(url, timeout_s=timeout_s)
+        return links[url]
+
+    carm_link = link(carm_url)
+    table_link = link(table_url or carm_url)
     images = ExportFolder(export_folder) if export_folder is not None else StorageSCP(scp_host, scp_port, ae_title)
     carm, table = ScpiCarm(carm_link, plan.carm), ScpiTable(table_link, plan.carm)
     if camera == "scpi":
-        cam = ScpiCamera(ScpiLink(carm_url, timeout_s=max(timeout_s, 5.0)))
+        cam = ScpiCamera(carm_link, timeout_s=max(timeout_s, 5.0))
     else:
         cam = VideoCaptureCamera(int(camera) if camera.isdigit() else camera, flush=4)
     rig = Rig(carm, table, images, cam, settle_s=None if not carm.identity.startswith("XRAY6D,CARM-SIM") else 0.0)
@@ -163,5 +171,8 @@ def open_scpi(plan: Plan, carm_url: str, table_url: str | None = None, camera: s
         raise ValueError("a real C-arm needs an operator prompt to place the instrument")
     where = (f"export folder {export_folder}" if export_folder is not None
              else f"C-STORE to {ae_title}@{images.address[0]}:{images.address[1]}")
+    options = {"carm": carm_url, "table": table_url, "camera": camera, "scp_host": scp_host, "scp_port": scp_port,
+               "export_folder": None if export_folder is None else str(export_folder)}
     return Backend(rig, scene, {"backend": "scpi", "carm": carm_url, "table": table_url or carm_url,
-                                "camera": camera, "images": where, "devices": rig.identities()})
+                                "camera": camera, "images": where, "options": options,
+                                "devices": rig.identities()})

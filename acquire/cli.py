@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import signal
-import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from calibration.errors import Xray6dError
-from calibration.cli_errors import exits_2_on_bad_input
+from calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Validate acquisition plans and run them on the simulated or a real rig.")
@@ -53,6 +52,11 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     typer.echo(f"  estimated:  {_duration(est)} of motion and settling ({p.carm.name} axis speeds, "
                f"settle {p.carm.settle_s:g} s per frame)")
     typer.echo(f"  lexicographic order would take {_duration(lex)} ({lex / est:.2f}x)" if est > 0 else "")
+    from acquire.plan import in_view
+    from calibration.lab import load_lab
+
+    seen = int(in_view(p.frames, p.board_poses, load_lab(p.lab_path)).sum())
+    typer.echo(f"  in view:    {seen} of {n} frames have the object's centre inside the X-ray image")
     first = p.frames[0]
     typer.echo(f"  first frame: {first.id} {first.state.to_dict()}")
 
@@ -78,13 +82,24 @@ class _Interrupts:
         signal.signal(signal.SIGINT, self._old)
 
 
-def _progress_printer(stream=sys.stderr):
+def _last_run(folder: Path) -> dict:
+    """The last run entry of a session's session.json ({} when there is none or the file is unreadable: the resume
+    itself reports that)."""
+    import json
+
+    try:
+        runs = json.loads((folder / "session.json").read_text()).get("runs") or []
+        return runs[-1] if isinstance(runs[-1], dict) else {}
+    except (OSError, ValueError, AttributeError, IndexError, UnicodeDecodeError):
+        return {}
+
+
+def _progress_printer(stream=None):
     def show(p) -> None:
         eta = "" if p.eta_s is None else f" ETA {_duration(p.eta_s)}"
         bad = f" failed {p.failed}" if p.failed else ""
-        stream.write(f"\r  {p.done}/{p.total} frames ({100 * p.done / p.total:.0f}%) {p.rate:.1f} frames/s"
-                     f"{eta}{bad}   ")
-        stream.flush()
+        progress(f"  {p.done}/{p.total} frames ({100 * p.done / p.total:.0f}%) {p.rate:.1f} frames/s"
+                 f"{eta}{bad}   ", stream)
 
     return show
 
@@ -96,16 +111,20 @@ def run(
                                              "--list). With --resume it may be left out."),
     out: Optional[Path] = typer.Option(None, help="New session folder (must not exist or be empty)."),
     resume: Optional[Path] = typer.Option(None, help="Continue this session folder where it stopped."),
-    backend: str = typer.Option("sim", help="sim: the in-process simulator; scpi: the line-protocol drivers."),
+    backend: Optional[str] = typer.Option(None, help="sim: the in-process simulator (default); scpi: the "
+                                                     "line-protocol drivers. --resume reuses the session's."),
     limit: Optional[int] = typer.Option(None, min=1, help="Stop after this many frames (the session resumes)."),
     carm: Optional[str] = typer.Option(None, help="scpi: C-arm link, e.g. socket://127.0.0.1:5025 or /dev/ttyUSB0."),
     table: Optional[str] = typer.Option(None, help="scpi: table link (default: the C-arm's)."),
     camera: str = typer.Option("scpi", help="scpi: 'scpi' (frames over the C-arm link), a device index or a URL."),
-    scp_port: int = typer.Option(11112, help="scpi: port of the storage SCP this run listens on for C-STORE."),
-    scp_host: str = typer.Option("127.0.0.1", help="scpi: address the storage SCP binds."),
+    scp_port: Optional[int] = typer.Option(None, help="scpi: port of the storage SCP this run listens on for "
+                                                      "C-STORE [default: 11112]."),
+    scp_host: Optional[str] = typer.Option(None, help="scpi: address the storage SCP binds [default: 127.0.0.1]."),
     export_folder: Optional[Path] = typer.Option(None, help="scpi: read images from this folder instead of C-STORE."),
     time_scale: float = typer.Option(0.0, min=0.0, help="sim: wall seconds per second of modelled motion."),
     retries: int = typer.Option(2, min=0, help="Further attempts at a frame whose capture failed."),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="With --resume: redo the frames journaled as "
+                                                                    "failed too."),
 ):
     """Run a plan into a session folder: xray/*.dcm, optical/*.png, frames.jsonl, plan.yaml, session.json, and
     truth/ for simulated runs.
@@ -121,6 +140,24 @@ def run(
 
     if (out is None) == (resume is None):
         raise Xray6dError("give --out DIR for a new session or --resume DIR to continue one (not both)")
+    if retry_failed and resume is None:
+        raise Xray6dError("--retry-failed: only with --resume DIR")
+    if resume is not None:
+        # The options the session was acquired with, unless given again: a resumed scpi session talks to the
+        # same devices without the user retyping the links.
+        last = _last_run(resume)
+        backend = backend or last.get("backend")
+        if backend == "scpi" and last.get("backend") == "scpi":
+            opts = last.get("options", {})
+            carm = carm or opts.get("carm")
+            table = table or opts.get("table")
+            camera = camera if camera != "scpi" else opts.get("camera", camera)
+            if export_folder is None and opts.get("export_folder"):
+                export_folder = Path(opts["export_folder"])
+            scp_port = scp_port or opts.get("scp_port")
+            scp_host = scp_host or opts.get("scp_host")
+    backend = backend or "sim"
+    scp_port, scp_host = scp_port or 11112, scp_host or "127.0.0.1"
     if backend not in ("sim", "scpi"):
         raise Xray6dError(f"--backend: {backend!r} is not one of sim, scpi")
     if backend == "scpi" and not carm:
@@ -138,7 +175,12 @@ def run(
         raise Xray6dError(f"--out: {out} exists and is not empty; choose a new folder, or continue it with "
                           f"--resume {out}")
     # A resumed session is checked before any device is touched; a new one is created only once the devices answer.
-    session = SessionWriter.resume(resume, p.digest) if resume is not None else None
+    session = (SessionWriter.resume(resume, p.digest, [f.id for f in p.frames], retry_failed)
+               if resume is not None else None)
+    if session is not None and session.redo:
+        shown = "; ".join(f"{k}: {v}" for k, v in list(session.redo.items())[:5])
+        typer.echo(f"{resume}: {len(session.redo)} journaled frame(s) redone ({shown}"
+                   + (" ..." if len(session.redo) > 5 else "") + ")", err=True)
     try:
         if backend == "sim":
             be = open_sim(p, time_scale=time_scale)
@@ -171,7 +213,7 @@ def run(
     finally:
         be.close()
         session.close()
-    typer.echo("", err=True)
+    progress_done()
     done = len(session.done)
     typer.echo(f"{session.folder}: {summary.ok} frames ok, {summary.failed} failed this run; {done} of "
                f"{len(p.frames)} planned frames journaled")
@@ -184,7 +226,7 @@ def run(
 
 
 def main() -> None:
-    app()
+    run_app(app)
 
 
 if __name__ == "__main__":

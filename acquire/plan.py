@@ -64,17 +64,25 @@ class AxisSpec(Strict):
     def stepped(self) -> bool:
         return self.uniform is None
 
+    def count(self) -> int:
+        """Grid points of a stepped axis (1 for a uniform one), computed without building the grid."""
+        if self.values is not None:
+            return len(self.values)
+        if self.uniform is not None:
+            return 1
+        return int(np.floor((self.stop - self.start) / self.step + 1e-9)) + 1
+
     def grid(self) -> np.ndarray:
         if self.values is not None:
             return np.array(self.values, float)
-        n = int(np.floor((self.stop - self.start) / self.step + 1e-9)) + 1
-        return self.start + self.step * np.arange(n)
+        return self.start + self.step * np.arange(self.count())
 
     def bounds(self) -> tuple[float, float]:
         if self.uniform is not None:
             return self.uniform
-        g = self.grid()
-        return float(g.min()), float(g.max())
+        if self.values is not None:
+            return float(min(self.values)), float(max(self.values))
+        return float(self.start), float(self.start + self.step * (self.count() - 1))
 
 
 class GridSpec(Strict):
@@ -195,6 +203,68 @@ def _check_ranges(path: Path, spec: PlanSpec, carm: CarmModel) -> None:
                                   f"{kind} value {v:g} is outside the {carm.name} range [{r.min:g}, {r.max:g}]")
 
 
+#: More frames than a lab acquires in a month at one a second; a plan above it is a typo (a step of 1e-9).
+MAX_FRAMES = 1_000_000
+
+
+def _check_size(path: Path, spec: PlanSpec) -> None:
+    counts = {a: getattr(spec.grid, a).count() for a in AXES}
+    total = float(np.prod([float(c) for c in counts.values()])) * spec.grid.samples * len(spec.placements)
+    if total > MAX_FRAMES:
+        big = max(counts, key=counts.get)
+        raise ConfigError(path, "grid", f"{total:.3g} frames ({counts[big]:.3g} points on {big}, samples "
+                          f"{spec.grid.samples}, {len(spec.placements)} placements); at most {MAX_FRAMES:,}: use a "
+                          "coarser step, fewer values or fewer samples")
+
+
+def _check_placement(path: Path, i: int, T_board_from_obj: np.ndarray, board, instrument) -> None:
+    """The instrument must lie over the board (its centre within the board's outline, grown by the instrument's
+    size) and near its surface: a placement metres away passes every schema and then images nothing."""
+    c = T_board_from_obj[:3, 3]
+    w, h = board.size_mm
+    size = float(getattr(instrument, "diameter_mm", 0.0) or 100.0)
+    if not (-size <= c[0] <= w + size and -size <= c[1] <= h + size):
+        raise ConfigError(path, f"placements.{i}", f"puts the object centre at x {c[0]:.0f}, y {c[1]:.0f} mm, "
+                          f"off the board (0..{w:.0f} x 0..{h:.0f} mm, {size:.0f} mm margin)")
+    if abs(c[2]) > 2 * size + 50.0:
+        raise ConfigError(path, f"placements.{i}", f"puts the object centre {c[2]:.0f} mm from the board plane; "
+                          f"allowed within {2 * size + 50:.0f} mm (it rests on the board)")
+
+
+def in_view(frames, poses, lab) -> np.ndarray:
+    """(N,) bool: does the instrument's centre project inside the X-ray image at each planned state (through the
+    C-arm model and the lab fixture, as the sessions are labeled)."""
+    carm = lab.carm
+    T_table_from_board = lab.T_table_from_board.matrix
+    centres = [(T_table_from_board @ p.matrix)[:3, 3] for p in poses]  # in ``table``
+    rotations: dict[tuple, np.ndarray] = {}  # stepped plans revisit few angle triples
+    out = np.zeros(len(frames), bool)
+    for k, f in enumerate(frames):
+        st = f.state
+        key = (st.rx, st.ry, st.rz)
+        if key not in rotations:
+            rotations[key] = carm.R_iso_from_src(*key)
+        R = rotations[key]
+        p_iso = centres[f.placement] + np.array([st.tx, st.ty, st.tz - carm.table.iso_height_mm])
+        # T_iso_from_src puts the focal spot at R (0, 0, -d): its inverse is R^T p + (0, 0, d).
+        x, y, z = R.T @ p_iso + np.array([0.0, 0.0, carm.source_isocenter_mm])
+        if z <= 0:
+            continue
+        K = carm.xray_projection(st.sid, st.fov).K
+        u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+        out[k] = 0 <= u < carm.image_size_px[0] and 0 <= v < carm.image_size_px[1]
+    return out
+
+
+def _check_in_view(path: Path, frames, poses, lab, instrument) -> None:
+    seen = in_view(frames, poses, lab)
+    for i in range(len(poses)):
+        mine = [k for k, f in enumerate(frames) if f.placement == i]
+        if mine and not seen[mine].any():
+            raise ConfigError(path, f"placements.{i}", f"{instrument.name} is outside the X-ray field of view in "
+                              f"all {len(mine)} of its frames: move the placement or the table (grid.tx/ty/tz)")
+
+
 def _frames(spec: PlanSpec) -> list[PlannedFrame]:
     g = spec.grid
     specs = {a: getattr(g, a) for a in AXES}
@@ -228,6 +298,7 @@ def load_plan(path: str | Path) -> Plan:
             raise ConfigError(path, field, f"file not found: {p}")
     lab = load_lab(lab_path)
     carm = lab.carm
+    _check_size(path, spec)
     _check_ranges(path, spec, carm)
     instrument = load_scene_object(object_path)
     if spec.cbct is not None:
@@ -248,7 +319,9 @@ def load_plan(path: str | Path) -> Plan:
             poses.append(pl.T_board_from_obj.to_pose("board", "obj"))
         else:
             poses.append(resting_on_board(instrument, lab.board, pl.side_up, pl.spin_deg, pl.offset_mm))
+        _check_placement(path, i, poses[-1].matrix, lab.board, instrument)
     frames = _frames(spec)
+    _check_in_view(path, frames, poses, lab, instrument)
     shape = tuple(len(getattr(spec.grid, a).grid()) for a in AXES if getattr(spec.grid, a).stepped)
     ordered = order_frames(frames, carm, spec.order, shape, spec.grid.samples)
     return Plan(path, spec, lab_path, object_path, carm, instrument, tuple(poses), tuple(ordered))

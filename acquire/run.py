@@ -101,13 +101,13 @@ def run_plan(plan: Plan, session: SessionWriter, backend: Backend, *, limit: int
                 truth = scene.truth(cap.uid) if scene.has_truth else None
                 if truth is not None:
                     truth = truth | {"frame": frame.id, "placement": frame.placement, "object": plan.instrument.name}
-                files = session.write_frame(frame.id, png.tobytes(), cap.dataset, truth)
+                files, sizes = session.write_frame(frame.id, png.tobytes(), cap.dataset, truth)
             except OutOfRange:
                 raise  # the plan was validated against the same model: this is a bug, not a device fault
             except DeviceError as exc:
                 error = f"{type(exc).__name__}: {exc}"
                 continue
-            record |= {"status": "ok", "files": files, "readback": readback.to_dict(),
+            record |= {"status": "ok", "files": files, "sizes": sizes, "readback": readback.to_dict(),
                        "sop_instance_uid": cap.uid, "attempts": attempt + 1}
             break
         else:

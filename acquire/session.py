@@ -80,6 +80,53 @@ def read_journal(path: Path, repair: bool = False) -> list[dict]:
     return records
 
 
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _read_meta(path: Path) -> dict:
+    try:
+        meta = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError):
+        raise SessionError(f"{path}: not the JSON session record acquire run writes; the session cannot be "
+                           "resumed (its frames and journal are untouched)") from None
+    if not isinstance(meta, dict) or not isinstance(meta.get("runs", []), list):
+        raise SessionError(f"{path}: not a session record (expected plan_digest, frames_planned and runs)")
+    meta.setdefault("runs", [])
+    return meta
+
+
+def _damage(folder: Path, record: dict) -> str | None:
+    """Why a frame journaled ok cannot count as done (a file missing, truncated, or another image), or None."""
+    files = record.get("files")
+    if not isinstance(files, dict) or "xray" not in files:
+        return "no files recorded"
+    sizes = record.get("sizes") or {}
+    for kind, rel in files.items():
+        p = folder / str(rel)
+        if not p.is_file():
+            return f"{rel} missing"
+        size = p.stat().st_size
+        if (kind in sizes and size != sizes[kind]) or size == 0:
+            return f"{rel} is {size} bytes, journaled {sizes.get(kind, 'non-empty')}"
+    uid = record.get("sop_instance_uid")
+    if uid is not None:
+        import pydicom
+
+        try:
+            got = pydicom.dcmread(folder / files["xray"], stop_before_pixels=True,
+                                  specific_tags=["SOPInstanceUID"]).get("SOPInstanceUID")
+        except Exception:  # noqa: BLE001 - any unreadable header is damage
+            return f"{files['xray']} unreadable"
+        if str(got) != uid:
+            return f"{files['xray']} holds another image (SOP Instance UID {got})"
+    return None
+
+
 class SessionWriter:
     """Write one session folder; create it with :meth:`create` or continue it with :meth:`resume`."""
 
@@ -87,6 +134,7 @@ class SessionWriter:
         self.folder = folder
         self.meta = meta
         self.done: dict[str, dict] = {r["frame"]: r for r in records}
+        self.redo: dict[str, str] = {}  # frames a resume found damaged (or failed, with retry), and why
         self._lock = open(folder / "session.lock", "a+b")  # noqa: SIM115 - held for the writer's lifetime
         try:
             fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -97,31 +145,69 @@ class SessionWriter:
 
     @classmethod
     def create(cls, folder: str | Path, resolved_plan: dict, digest: str, n_frames: int) -> "SessionWriter":
+        """A new session folder, built as a hidden sibling and renamed into place: a run killed while creating it
+        leaves no half-made session (only a ``.NAME.*.creating`` folder, removed by the next create)."""
         folder = Path(folder)
         if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
             raise SessionError(f"{folder}: output folder exists and is not empty; choose a new folder, or "
                                f"continue it with --resume {folder}")
-        for sub in SUBFOLDERS:
-            (folder / sub).mkdir(parents=True, exist_ok=True)
-        write_bytes_atomic(folder / "plan.yaml", yaml.safe_dump(resolved_plan, sort_keys=False).encode())
-        meta = {"plan_name": resolved_plan.get("name"), "plan_digest": digest, "frames_planned": n_frames,
-                "created": _now(), "runs": []}
-        write_bytes_atomic(folder / "session.json", _json(meta))
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        for stale in folder.parent.glob(f".{folder.name}.*.creating"):
+            shutil.rmtree(stale, ignore_errors=True)
+        tmp = folder.parent / f".{folder.name}.{os.getpid()}.creating"
+        try:
+            tmp.mkdir()
+            for sub in SUBFOLDERS:
+                (tmp / sub).mkdir()
+            write_bytes_atomic(tmp / "plan.yaml", yaml.safe_dump(resolved_plan, sort_keys=False).encode())
+            meta = {"plan_name": resolved_plan.get("name"), "plan_digest": digest, "frames_planned": n_frames,
+                    "created": _now(), "runs": []}
+            write_bytes_atomic(tmp / "session.json", _json(meta))
+            os.replace(tmp, folder)  # replaces an empty folder of that name, atomically
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        _fsync_dir(folder.parent)
         return cls(folder, meta, [])
 
     @classmethod
-    def resume(cls, folder: str | Path, digest: str | None = None) -> "SessionWriter":
-        """Continue a session; ``digest``: the plan's, which must be the one the session was started with."""
+    def resume(cls, folder: str | Path, digest: str | None = None, frame_ids=None,
+               retry_failed: bool = False) -> "SessionWriter":
+        """Continue a session; ``digest``: the plan's, which must be the one the session was started with.
+
+        The journal is verified, not trusted: a line naming a frame the plan does not have (``frame_ids``) or a
+        status other than ok/failed is an error; a frame journaled ok whose files are missing, of another size than
+        recorded, or whose DICOM carries another SOP Instance UID is redone (:attr:`redo` says which), and so are
+        frames journaled failed when ``retry_failed``. Temporaries of killed writes are removed.
+        """
         folder = Path(folder)
         meta_path = folder / "session.json"
         if not meta_path.is_file():
             raise SessionError(f"{folder}: not a session folder (no session.json)")
-        meta = json.loads(meta_path.read_text())
+        meta = _read_meta(meta_path)
         if digest is not None and meta.get("plan_digest") != digest:
             raise SessionError(f"{folder}: --plan differs from the plan this session was started with "
                                f"({folder / 'plan.yaml'}); resume without --plan, or start a new session")
+        records = read_journal(folder / JOURNAL, repair=True)
+        known = None if frame_ids is None else set(frame_ids)
+        for n, r in enumerate(records, 1):
+            if known is not None and r["frame"] not in known:
+                raise SessionError(f"{folder / JOURNAL}: record {n} names frame {str(r['frame'])[:40]!r}, which "
+                                   "the plan does not have; this journal is not this plan's")
+            if r["status"] not in ("ok", "failed"):
+                raise SessionError(f"{folder / JOURNAL}: record {n} has status {str(r['status'])[:20]!r}; allowed: "
+                                   "ok, failed")
+        for tmp in folder.glob(".*.tmp"):
+            tmp.unlink()  # session.json or plan.yaml temporaries of a killed write
         writer = cls(folder, meta, [])
-        writer.done = {r["frame"]: r for r in read_journal(folder / JOURNAL, repair=True)}
+        done = {r["frame"]: r for r in records}
+        writer.redo = {}
+        for fid, r in list(done.items()):
+            why = _damage(folder, r) if r["status"] == "ok" else ("failed" if retry_failed else None)
+            if why is not None:
+                writer.redo[fid] = why
+                del done[fid]
+        writer.done = done
         if (folder / (CT_FOLDER + ".partial")).exists():
             shutil.rmtree(folder / (CT_FOLDER + ".partial"))  # a CBCT write that was killed: scanned again
         for sub in SUBFOLDERS:
@@ -138,8 +224,10 @@ class SessionWriter:
         self.meta["runs"][-1].update({"ended": _now(), **summary})
         write_bytes_atomic(self.folder / "session.json", _json(self.meta))
 
-    def write_frame(self, frame_id: str, optical_png: bytes, dataset: Dataset, truth: dict | None) -> dict:
-        """Write the frame's files durably; returns their names relative to the session folder."""
+    def write_frame(self, frame_id: str, optical_png: bytes, dataset: Dataset, truth: dict | None
+                    ) -> tuple[dict, dict]:
+        """Write the frame's files durably; returns their names relative to the session folder and their sizes in
+        bytes (journaled, so that a resume can tell a complete file from a damaged one)."""
         files = {"xray": f"xray/{frame_id}.dcm", "optical": f"optical/{frame_id}.png"}
         with atomic_open(self.folder / files["xray"]) as fh:
             dataset.save_as(fh, enforce_file_format=True)
@@ -147,7 +235,7 @@ class SessionWriter:
         if truth is not None:
             files["truth"] = f"truth/{frame_id}.json"
             write_bytes_atomic(self.folder / files["truth"], _json(truth))
-        return files
+        return files, {k: (self.folder / v).stat().st_size for k, v in files.items()}
 
     @property
     def has_ct(self) -> bool:
@@ -170,11 +258,7 @@ class SessionWriter:
         if truth is not None:
             write_bytes_atomic(self.folder / "truth" / "cbct.json", _json(truth))
         os.replace(partial, self.folder / CT_FOLDER)
-        dir_fd = os.open(self.folder, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
+        _fsync_dir(self.folder)
 
     def write_rig_truth(self, truth: dict) -> None:
         write_bytes_atomic(self.folder / "truth" / "rig.json", _json(truth))
@@ -211,8 +295,10 @@ class SessionReader:
             plan = yaml.safe_load((folder / "plan.yaml").read_text())
         except yaml.YAMLError as exc:
             raise ConfigError(folder / "plan.yaml", "<yaml>", f"not valid YAML: {exc}") from None
-        meta = json.loads((folder / "session.json").read_text())
-        return cls(folder, plan, meta, tuple(read_journal(folder / JOURNAL)))
+        meta = _read_meta(folder / "session.json")
+        # A frame redone on resume has a later line; the last one is the frame.
+        last = {r["frame"]: r for r in read_journal(folder / JOURNAL)}
+        return cls(folder, plan, meta, tuple(last.values()))
 
     @property
     def ct_folder(self) -> Path | None:

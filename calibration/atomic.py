@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import BinaryIO, Iterator
 
@@ -18,10 +18,18 @@ def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
     """Open ``path`` for binary writing; it appears, complete and fsynced, only if the block succeeds."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    # mkstemp makes the file private (0600); give it the mode an ordinary open() would, so that sessions and
-    # datasets on a shared lab drive stay readable by the group.
-    os.fchmod(fd, 0o666 & ~_umask())
+    # Opened with mode 0666 as an ordinary open() would, the kernel applying the umask, so that sessions and
+    # datasets on a shared lab drive stay readable by the group (mkstemp's 0600 would not, and reading the umask
+    # means setting it, a race with any thread creating files).
+    for _ in range(100):
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(4)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
+            break
+        except FileExistsError:
+            continue
+    else:  # pragma: no cover - 100 collisions of 32 random bits
+        raise FileExistsError(f"{path.parent}: cannot create a temporary file for {path.name}")
     try:
         with os.fdopen(fd, "wb") as fh:
             yield fh
@@ -31,12 +39,6 @@ def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:

@@ -19,7 +19,7 @@ import typer
 import yaml
 
 from calibration.atomic import write_bytes_atomic
-from calibration.cli_errors import exits_2_on_bad_input
+from calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 from calibration.errors import ConfigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -32,22 +32,31 @@ def _root() -> None:
 
 
 def _session(folder: Path) -> tuple[dict, list[dict]]:
-    """(resolved plan, ok journal records) of a session folder."""
+    """(resolved plan, ok journal records) of a session folder: one record per frame, the last journaled (a frame
+    redone by a verifying resume has two). Parsed here rather than by ``acquire.session``, which calibration may
+    not import (docs/design.md §1)."""
     for name in ("plan.yaml", "frames.jsonl"):
         if not (folder / name).is_file():
             raise ConfigError(folder, name, "not a session folder (run acquire run first)")
-    plan = yaml.safe_load((folder / "plan.yaml").read_text())
-    records = []
-    lines = (folder / "frames.jsonl").read_text().splitlines()
+    try:
+        plan = yaml.safe_load((folder / "plan.yaml").read_text())
+        lines = (folder / "frames.jsonl").read_text().splitlines()
+    except (UnicodeDecodeError, yaml.YAMLError):
+        raise ConfigError(folder, "plan.yaml/frames.jsonl", "not a session written by acquire run") from None
+    if not isinstance(plan, dict):
+        raise ConfigError(folder / "plan.yaml", "<root>", "not a resolved plan")
+    last: dict[str, dict] = {}
     for i, line in enumerate(lines):
         try:
             r = json.loads(line)
+            if not isinstance(r, dict) or "frame" not in r:
+                raise ValueError
         except ValueError:
             if i == len(lines) - 1:
                 continue  # a torn last line (a killed run): that frame is not done
             raise ConfigError(folder / "frames.jsonl", f"line {i + 1}", "not a JSON frame record") from None
-        if r.get("status") == "ok":
-            records.append(r)
+        last[str(r["frame"])] = r
+    records = [r for r in last.values() if r.get("status") == "ok"]
     if not records:
         raise ConfigError(folder / "frames.jsonl", "<file>", "no frame with status ok")
     return plan, records
@@ -55,10 +64,9 @@ def _session(folder: Path) -> tuple[dict, list[dict]]:
 
 def _progress(done: int, total: int, t0: float, what: str) -> None:
     rate = done / max(time.monotonic() - t0, 1e-9)
-    sys.stderr.write(f"\r  {what} {done}/{total} ({rate:.1f}/s)")
+    progress(f"  {what} {done}/{total} ({rate:.1f}/s)")
     if done == total:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
+        progress_done()
 
 
 def _dump(path: Path, data: dict) -> None:
@@ -207,7 +215,7 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
 
 
 def main() -> None:
-    app()
+    run_app(app)
 
 
 if __name__ == "__main__":

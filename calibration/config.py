@@ -18,9 +18,10 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class Strict(BaseModel):
-    """Base for data-file schemas: unknown keys are errors, not silent no-ops."""
+    """Base for data-file schemas: unknown keys are errors, not silent no-ops, and NaN or infinite numbers are
+    refused (``.inf`` in a plan would otherwise reach the grid as an overflow)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 def read_yaml(path: str | Path) -> dict[str, Any]:
@@ -30,6 +31,10 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         text = path.read_text()
     except FileNotFoundError:
         raise ConfigError(path, "<file>", "file not found") from None
+    except IsADirectoryError:
+        raise ConfigError(path, "<file>", "is a folder; a YAML file was expected") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(path, "<file>", f"not UTF-8 text (byte {exc.start}): a YAML file was expected") from None
     except OSError as exc:
         raise ConfigError(path, "<file>", f"cannot read: {exc.strerror}") from None
     try:
@@ -51,7 +56,8 @@ def validation_error_to_config_error(path: str | Path | None, exc: ValidationErr
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
     elif "input" in err and err["type"] != "missing":
-        msg = f"{msg} (got {err['input']!r})"
+        got = repr(err["input"])
+        msg = f"{msg} (got {got if len(got) <= 60 else got[:50] + ' ...'})"
     return ConfigError(path, field, msg)
 
 

@@ -13,7 +13,7 @@ import typer
 from pydicom.uid import generate_uid
 
 from calibration.atomic import write_bytes_atomic
-from calibration.cli_errors import exits_2_on_bad_input
+from calibration.cli_errors import exits_2_on_bad_input, run_app
 from calibration.errors import Xray6dError
 from calibration.frames import Pose, make_transform
 from calibration.instrument import load_instrument
@@ -116,6 +116,12 @@ def serve(
     seed: int = typer.Option(0, help="Seed of positioning errors, encoder and image noise."),
     noiseless: bool = typer.Option(False, help="Turn every noise and error knob to zero."),
     pty: bool = typer.Option(False, help="Also serve on a pseudo-terminal (a serial port); its path is printed."),
+    place_root: Optional[list[Path]] = typer.Option(None, "--place-root", help="Folder whose instrument YAML files "
+                                                    "SIM:PLACE may open (repeatable); the bundled fixtures are "
+                                                    "always allowed."),
+    max_connections: int = typer.Option(32, min=1, help="Connections served at once; more are refused."),
+    idle_timeout: float = typer.Option(600.0, min=0.1, help="Seconds of silence after which a connection is "
+                                                            "closed."),
 ):
     """Run the simulated C-arm, table, camera and modality as a separate process speaking the line protocol.
 
@@ -144,7 +150,10 @@ def serve(
         signal.signal(sig, lambda *_: stop.set())
     sim = SimRig(sim_lab, seed=seed, time_scale=time_scale)
     sender = CStoreSender(*dest, called_ae=called_ae) if dest else None
-    server = ProtocolServer(sim, FaultInjector(spec), sender)
+    from calibration.resources import bundle_root
+
+    server = ProtocolServer(sim, FaultInjector(spec), sender, place_roots=[bundle_root(), *(place_root or [])],
+                            max_connections=max_connections, idle_timeout_s=idle_timeout)
     try:
         bound = server.serve_tcp(host, port)
     except OSError as exc:
@@ -168,7 +177,7 @@ def serve(
 
 
 def main() -> None:
-    app()
+    run_app(app)
 
 
 if __name__ == "__main__":

@@ -59,7 +59,10 @@ class Command:
 
 
 def format_number(v: float) -> str:
-    """A float as the shortest text that reads back to the same float (``repr``), never ``nan`` or ``inf``."""
+    """A float as the shortest text that reads back to the same float (``repr``), never ``nan`` or ``inf``; an int
+    (an error code, a count) as an integer."""
+    if isinstance(v, int) and not isinstance(v, bool):
+        return str(v)
     v = float(v)
     if not math.isfinite(v):
         raise ValueError(f"cannot send a non-finite number ({v})")

@@ -16,8 +16,11 @@ Device refusals that retrying cannot fix (out of range, settings conflict, unkno
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import logging
+import threading
 import time
 from typing import Callable
 
@@ -64,6 +67,9 @@ class ScpiLink:
         self.errors_seen: list[tuple[int, str]] = []  # drained from the device's error queue, oldest first
         self.reconnects = 0
         self._dirty = False  # a failed exchange may have left a late reply in flight: reconnect before the next
+        # Drivers that share one port (a C-arm and a table on one UART) take turns: one command and its reply,
+        # with its retries and error drain, at a time.
+        self._mutex = threading.RLock()
         self.open()
 
     # -- transport ----
@@ -166,6 +172,10 @@ class ScpiLink:
 
     def drain_errors(self, limit: int = 32) -> list[tuple[int, str]]:
         """Read ``SYST:ERR?`` until the queue is empty (best effort, one try per entry); returns what was read."""
+        with self._mutex:
+            return self._drain_errors(limit)
+
+    def _drain_errors(self, limit: int) -> list[tuple[int, str]]:
         got = []
         for _ in range(limit):
             try:
@@ -185,13 +195,37 @@ class ScpiLink:
         code, msg = r.error
         return DeviceRefused(code, msg, line.decode().strip())
 
+    @contextlib.contextmanager
+    def _reply_timeout(self, timeout_s: float | None):
+        """Hold the link, and let replies take ``timeout_s`` instead of the link's timeout (None: unchanged)."""
+        with self._mutex:
+            if timeout_s is None:
+                yield
+                return
+            old = self.timeout_s
+            self.timeout_s = timeout_s
+            if self._port is not None:
+                self._port.timeout = timeout_s
+            try:
+                yield
+            finally:
+                self.timeout_s = old
+                if self._port is not None:
+                    self._port.timeout = old
+
     def call(self, header: str, *args: float | str, n: int | None = None, block: bool = False,
-             took_effect: Callable[[], bool] | None = None) -> Reply | bytes:
+             took_effect: Callable[[], bool] | None = None, timeout_s: float | None = None) -> Reply | bytes:
         """Send a command that is safe to repeat and return its reply, retrying as the module docstring says.
 
         ``n``: the number of values a query must answer (else the reply counts as garbled). ``took_effect``: asked
-        after a failed attempt whether the command was carried out anyway (then no resend).
+        after a failed attempt whether the command was carried out anyway (then no resend). ``timeout_s``: how
+        long each reply may take, where it is longer than the link's (a camera frame).
         """
+        with self._reply_timeout(timeout_s):
+            return self._call(header, *args, n=n, block=block, took_effect=took_effect)
+
+    def _call(self, header: str, *args: float | str, n: int | None, block: bool,
+              took_effect: Callable[[], bool] | None) -> Reply | bytes:
         line = encode_command(header, *args)
         last = "no attempt"
         for attempt in range(self.retries + 1):
@@ -249,18 +283,8 @@ class ScpiLink:
                       timeout_s: float | None = None) -> Reply | bytes:
         """One attempt, no retry: for commands that must not be repeated. Failures raise ``_Retryable``.
         ``timeout_s``: how long this one reply may take, where it is longer than the link's (a CBCT sweep)."""
-        if timeout_s is None:
+        with self._reply_timeout(timeout_s):
             return self._exchange(encode_command(header, *args), block)
-        old = self.timeout_s
-        self.timeout_s = timeout_s
-        try:
-            if self._port is not None:
-                self._port.timeout = timeout_s
-            return self._exchange(encode_command(header, *args), block)
-        finally:
-            self.timeout_s = old
-            if self._port is not None:
-                self._port.timeout = old
 
 
 class _ScpiAxes:
@@ -370,13 +394,16 @@ class ScpiTable(_ScpiAxes, Table):
 class ScpiCamera(Camera):
     """A camera whose frames come over the line protocol as PNG blocks (``CAM:GRAB?``), as the simulator serves."""
 
-    def __init__(self, link: ScpiLink):
+    def __init__(self, link: ScpiLink, timeout_s: float | None = None):
+        """``timeout_s``: how long a frame may take to arrive, where it is longer than the link's timeout (a
+        rendered or encoded frame takes longer than a command's reply)."""
         self.link = link
+        self.timeout_s = timeout_s
         self.identity = link.query_text("*IDN?")
 
     def grab(self) -> np.ndarray:
         for _ in range(self.link.retries + 1):
-            data = self.link.call("CAM:GRAB?", block=True)
+            data = self.link.call("CAM:GRAB?", block=True, timeout_s=self.timeout_s)
             img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
             if img is not None:
                 return img

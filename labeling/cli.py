@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from calibration.cli_errors import exits_2_on_bad_input
+from calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Label acquisition sessions into datasets for pose training.")
@@ -23,19 +23,19 @@ def _root() -> None:
 def _progress(t0: float):
     def show(done: int, total: int, new: list, phase: str = "label") -> None:
         if phase == "shape":
-            sys.stderr.write(f"\r  board shape: {done}/{total} views   " + ("\n" if done == total else ""))
-            sys.stderr.flush()
+            progress(f"  board shape: {done}/{total} views   ")
+            if done == total:
+                progress_done()
             return
         el = time.monotonic() - t0
         rate = len(new) / el if el > 0 and new else 0.0
         left = total - done
         eta = f" ETA {int(left / rate) // 60}m{int(left / rate) % 60:02d}s" if rate > 0 else ""
         rej = sum(r["status"] != "ok" for r in new)
-        sys.stderr.write(f"\r  {done}/{total} frames ({100 * done / max(total, 1):.0f}%) {rate:.1f} frames/s"
-                         f"{eta}, {rej} left out   ")
+        progress(f"  {done}/{total} frames ({100 * done / max(total, 1):.0f}%) {rate:.1f} frames/s"
+                 f"{eta}, {rej} left out   ")
         if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+            progress_done()
 
     return show
 
@@ -101,7 +101,7 @@ def project(
 
 
 def main() -> None:
-    app()
+    run_app(app)
 
 
 if __name__ == "__main__":

@@ -97,9 +97,17 @@ def parse_label_file(path: Path, nc: int, image_size: tuple[int, int] | None = N
         if np.any(kp < -KP_MARGIN) or np.any(kp > 1 + KP_MARGIN):
             _fail(path, f"line {n} keypoints", f"must be normalised by the image size (about 0..1), got values in "
                   f"[{kp.min():.3g}, {kp.max():.3g}]; pixels instead of fractions?")
+        if np.any(vals[19:21] < 0):
+            _fail(path, f"line {n} ranges", f"the box's width and height range must be >= 0, got "
+                  f"{vals[19]:.4g}, {vals[20]:.4g}")
         fx, fy, sw, sh, u0, v0, iw, ih = vals[21:29]
         if fx <= 0 or fy <= 0 or iw <= 0 or ih <= 0:
             _fail(path, f"line {n} camera", f"fx, fy, image_w, image_h must be positive, got {fx}, {fy}, {iw}, {ih}")
+        if sw <= 0 or sh <= 0:
+            _fail(path, f"line {n} sensor", f"sensor width and height (mm) must be positive, got {sw}, {sh}")
+        if not (-iw <= u0 <= 2 * iw and -ih <= v0 <= 2 * ih):
+            _fail(path, f"line {n} u0 v0", f"principal point ({u0:.6g}, {v0:.6g}) is more than an image size "
+                  f"outside the {int(iw)}x{int(ih)} image")
         if image_size is not None and (int(iw), int(ih)) != tuple(image_size):
             _fail(path, f"line {n} image_w image_h", f"say {int(iw)}x{int(ih)} but the image is "
                   f"{image_size[0]}x{image_size[1]}")

@@ -144,13 +144,27 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
         lst = root / rel
         if not lst.is_file():
             _fail(path, split, f"split file {lst} not found")
-        frames = []
-        for line in lst.read_text().splitlines():
-            if line.strip():
-                frames.append(_frame_for_image(root / line.strip(), nc, check_images, lst))
-        ds.splits[split] = frames
+        try:
+            lines = [ln.strip() for ln in lst.read_text().splitlines() if ln.strip()]
+        except UnicodeDecodeError:
+            _fail(lst, split, "not a text file of image paths")
+        if not lines:
+            _fail(lst, split, "lists no image; remove the split from dataset.yaml or list its images")
+        seen: dict[str, int] = {}
+        for n, line in enumerate(lines, 1):
+            if line in seen:
+                _fail(lst, f"line {n}", f"lists {line[:80]} again (first on line {seen[line]})")
+            seen[line] = n
+        ds.splits[split] = [_frame_for_image(root / line, nc, check_images, lst) for line in lines]
     if not any(ds.splits.values()):
         _fail(path, "train", "no split lists any image")
+    # A frame in two splits makes validation measure memorisation.
+    names = {k: {f.image_path.resolve() for f in v} for k, v in ds.splits.items()}
+    for a, b in (("train", "val"), ("train", "test"), ("val", "test")):
+        both = names.get(a, set()) & names.get(b, set())
+        if both:
+            _fail(path, b, f"shares {len(both)} image(s) with {a} (e.g. {sorted(both)[0].name}); the splits must "
+                  "be disjoint")
     return ds
 
 
@@ -160,14 +174,22 @@ def image_size_of(path: Path) -> tuple[int, int]:
     if path.suffix.lower() == ".png":
         with open(path, "rb") as fh:
             head = fh.read(24)
+            fh.seek(max(fh.seek(0, 2) - 12, 0))
+            tail = fh.read(12)
         # signature (8), IHDR length and type (8), then width and height as big-endian uint32
-        if len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-            return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-        _fail(path, "image", "cannot be read as an image (not a PNG file)")
+        if not (len(head) == 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR"):
+            _fail(path, "image", "cannot be read as an image (not a PNG file)")
+        # A PNG ends with an empty IEND chunk; a file cut short (a copy that failed) does not, and would fail
+        # only when a training worker decodes it, mid-epoch.
+        if tail[4:8] != b"IEND":
+            _fail(path, "image", "is a truncated PNG (no IEND chunk at its end); copy or export it again")
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
     if path.suffix.lower() == ".dcm":
-        import pydicom
+        from calibration.dicomfile import read_dicom
 
-        d = pydicom.dcmread(path, stop_before_pixels=True)
+        d = read_dicom(path, pixels=False)
+        if not d.get("Rows") or not d.get("Columns"):
+            _fail(path, "Rows/Columns", "missing: not an image")
         return int(d.Columns), int(d.Rows)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:

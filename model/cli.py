@@ -12,7 +12,7 @@ from typing import Optional
 import numpy as np
 import typer
 
-from calibration.cli_errors import exits_2_on_bad_input
+from calibration.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
 
 
 def _app(help_text: str) -> typer.Typer:
@@ -65,14 +65,15 @@ def train_pose(
     t0 = time.monotonic()
 
     def on_batch(i):
-        typer.echo(f"\repoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
-                   f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
-                   f"lr {i['lr']:.2e}  {time.monotonic() - t0:.0f}s", nl=False, err=True)
+        progress(f"epoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
+                 f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
+                 f"lr {i['lr']:.2e}  {time.monotonic() - t0:.0f}s")
 
     def on_epoch(r):
         val = "" if not np.isfinite(r["fitness"]) else (
             f"  val ADD(-S) 0.1d {r['add_0.1d']:.1f}%  0.05d {r['add_0.05d']:.1f}%  1mm {r['add_1mm']:.1f}%  "
             f"t {r['trans_mm_mean']:.2f} mm  R {r['rot_deg_mean']:.2f} deg")
+        progress_done()
         typer.echo(f"  {r['imgs_per_s']:.1f} img/s{val}", err=True)
 
     res = train(opts, on_batch, on_epoch, resume=resume)
@@ -108,11 +109,12 @@ def eval_pose(
     from calibration.errors import ConfigError
     from labeling.reader import read_dataset
     from model.evaluate import evaluate
-    from model.infer import build_model, load_checkpoint
+    from model.infer import build_model, load_checkpoint, parse_device
     from model.train import next_run_dir
 
     if split not in ("train", "val", "test"):
-        raise ConfigError(None, "--split", f"is {split!r}; allowed: train, val, test")
+        raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
+    device = parse_device(device)
     ckpt = load_checkpoint(weights)
     ds = read_dataset(data)
     frames = ds.split(split)
@@ -123,10 +125,10 @@ def eval_pose(
     model = build_model(ckpt).to(device)
 
     def show(i, n):
-        typer.echo(f"\r{_bar(i, n)} {i}/{n}", nl=False, err=True)
+        progress(f"{_bar(i, n)} {i}/{n}")
 
     rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show)
-    typer.echo("", err=True)
+    progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps({"weights": str(weights), "data": str(data), "split": split,
@@ -172,8 +174,9 @@ def _k_for_image(path: Path, k_file: Optional[Path]) -> np.ndarray:
         K = np.array(yaml.safe_load(src.read_text())["K"], dtype=np.float64)
     except Exception as exc:  # YAML/JSON syntax, missing key, ragged lists
         raise ConfigError(src, "K", f"cannot be read as a 3x3 matrix: {exc}") from None
-    if K.shape != (3, 3) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ConfigError(src, "K", f"must be 3x3 with positive fx, fy; got {K.tolist()}")
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ConfigError(src, "K", "must be a finite 3x3 matrix with positive fx, fy"
+                          + (f"; got {K.tolist()}" if K.size <= 9 else f"; got shape {K.shape}"))
     return K
 
 
@@ -211,36 +214,70 @@ def _overlay(image: np.ndarray, det, K: np.ndarray, kp3: np.ndarray) -> np.ndarr
     return vis
 
 
+def _spacing(value: Optional[str]) -> Optional[tuple[float, float]]:
+    from calibration.errors import ConfigError
+
+    if value is None:
+        return None
+    parts = value.replace("\\", ",").split(",")
+    try:
+        ps = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ConfigError(None, "--pixel-spacing", f"is {value[:40]!r}; give ROW,COL in mm (one value for both)"
+                          ) from None
+    if len(ps) == 1:
+        ps = ps * 2
+    if len(ps) != 2:
+        raise ConfigError(None, "--pixel-spacing", f"has {len(ps)} values; give ROW,COL in mm")
+    return ps
+
+
 @predict_app.command()
 @exits_2_on_bad_input
 def predict_pose(
-    source: Optional[Path] = typer.Argument(None, help="DICOM file or folder (K from the header), or images with "
-                                                       "--k / a <image>.json holding K."),
+    source: Optional[Path] = typer.Argument(None, help="DICOM file or folder (K from the header; every frame of a "
+                                                       "multi-frame file), or images with --k / a <image>.json "
+                                                       "holding K."),
     weights: Path = typer.Option(..., "--weights", help="best.pt of a train-pose run."),
-    out: Path = typer.Option(Path("runs/predict-pose"), "--out", help="Folder for <frame>.json and overlays."),
+    out: Path = typer.Option(Path("runs/predict-pose"), "--out", help="Folder for <frame>.json and overlays "
+                                                                       "(subfolders of SOURCE mirrored)."),
     k_file: Optional[Path] = typer.Option(None, "--k", help="YAML/JSON with K (3x3) for every image in SOURCE."),
-    conf: float = typer.Option(0.1, "--conf", help="Report an object only above this confidence."),
+    conf: float = typer.Option(0.1, "--conf", min=0.0, max=1.0,
+                               help="Report an object only above this confidence (0 to 1)."),
     engine: str = typer.Option("torch", "--engine", help="torch, fast (fused Conv+BN, channels-last) or "
                                                          "onnxruntime."),
     export: Optional[str] = typer.Option(None, "--export", help="onnx: write OUT/model.onnx (then predict if "
                                                                "SOURCE is given)."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime."),
     device: str = typer.Option("cpu", "--device"),
+    sid: Optional[float] = typer.Option(None, "--sid", help="Source-to-detector distance in mm, for DICOM files "
+                                                            "whose DistanceSourceToDetector (0018,1110) is missing."),
+    pixel_spacing: Optional[str] = typer.Option(None, "--pixel-spacing", metavar="ROW,COL",
+                                                help="Detector pixel spacing in mm, for DICOM files whose "
+                                                     "ImagerPixelSpacing (0018,1164) is missing (a CR that has "
+                                                     "only PixelSpacing)."),
 ):
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
-    OUT/<frame>.png overlays."""
+    OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
+
+    In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end."""
     import cv2
 
     from calibration.atomic import write_bytes_atomic
-    from calibration.errors import ConfigError
-    from calibration.xray import xray_from_dicom
+    from calibration.dicomfile import xray_frames
+    from calibration.errors import ConfigError, Xray6dError
     from model.data import read_image
     from model.infer import PoseEstimator, export_onnx, load_checkpoint
 
     if export not in (None, "onnx"):
-        raise ConfigError(None, "--export", f"is {export!r}; allowed: onnx")
+        raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx")
     if engine not in ("torch", "fast", "onnxruntime"):
-        raise ConfigError(None, "--engine", f"is {engine!r}; allowed: torch, fast, onnxruntime")
+        raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: torch, fast, onnxruntime")
+    spacing = _spacing(pixel_spacing)
+    if not np.isfinite(conf):
+        raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
+    if sid is not None and not np.isfinite(sid):
+        raise ConfigError(None, "--sid", "is not a number; give the source-to-detector distance in mm")
     ckpt = load_checkpoint(weights)
     files = _sources(source) if source is not None else []
     if export == "onnx":
@@ -254,32 +291,56 @@ def predict_pose(
         raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE or --export onnx")
     est = PoseEstimator(ckpt, engine, device, onnx)
     out.mkdir(parents=True, exist_ok=True)
-    for n, f in enumerate(files, 1):
-        if f.suffix.lower() == ".dcm":
-            import pydicom
+    root = source if source.is_dir() else source.parent
+    skipped: list[str] = []
+    written = 0
 
-            K = xray_from_dicom(pydicom.dcmread(f, stop_before_pixels=True), f).K
+    def frames_of(f: Path):
+        if f.suffix.lower() == ".dcm":
+            for fr in xray_frames(f, sid_mm=sid, pixel_spacing_mm=spacing):
+                image = fr.pixels if est.channels == 1 else np.repeat(fr.pixels[..., None], 3, axis=2)
+                yield fr.name, fr.frame, fr.frames, image, fr.xray.K
         else:
             K = _k_for_image(f, k_file)
-        image = read_image(f, est.channels)
-        dets = est.predict(image, K, conf)
-        rec = {"source": str(f), "image_size": [image.shape[1], image.shape[0]], "K": K.tolist(),
-               "engine": engine, "timing_ms": vars(est.timing),
-               "detections": [{"class": d.class_id, "name": d.name, "confidence": d.confidence,
-                               "keypoints_px": d.keypoints_px.tolist(),
-                               "T_src_from_obj": None if d.T_src_from_obj is None else d.T_src_from_obj.tolist()}
-                              for d in dets]}
-        write_bytes_atomic(out / f"{f.stem}.json", (json.dumps(rec, indent=1) + "\n").encode())
-        ok, png = cv2.imencode(".png", _overlay(image, dets, K, est.kp3))
-        write_bytes_atomic(out / f"{f.stem}.png", png.tobytes())
-        typer.echo(f"\r{_bar(n, len(files))} {n}/{len(files)}", nl=False, err=True)
-    typer.echo("", err=True)
-    typer.echo(f"{out}: {len(files)} pose file(s) and overlay(s)")
+            yield f.stem, 0, 1, read_image(f, est.channels), K
+
+    for n, f in enumerate(files, 1):
+        try:
+            # A file's frames are read and checked before anything of it is written.
+            items = list(frames_of(f))
+        except Xray6dError as exc:
+            if not source.is_dir():
+                raise
+            skipped.append(f"{exc}")
+            error_line(str(exc), "skipped")
+            continue
+        rel = f.parent.relative_to(root)
+        for name, frame, frames, image, K in items:
+            dets = est.predict(image, K, conf)
+            rec = {"source": str(f), "frame": frame + 1, "frames": frames,
+                   "image_size": [image.shape[1], image.shape[0]], "K": K.tolist(),
+                   "engine": engine, "timing_ms": vars(est.timing),
+                   "detections": [{"class": d.class_id, "name": d.name, "confidence": d.confidence,
+                                   "keypoints_px": d.keypoints_px.tolist(),
+                                   "T_src_from_obj": None if d.T_src_from_obj is None or
+                                   not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist()}
+                                  for d in dets if np.isfinite(d.keypoints_px).all()]}
+            dest = out / rel
+            write_bytes_atomic(dest / f"{name}.json", (json.dumps(rec, indent=1, allow_nan=False) + "\n").encode())
+            ok, png = cv2.imencode(".png", _overlay(image, dets, K, est.kp3))
+            write_bytes_atomic(dest / f"{name}.png", png.tobytes())
+            written += 1
+        progress(f"{_bar(n, len(files))} {n}/{len(files)}")
+    progress_done()
+    typer.echo(f"{out}: {written} pose file(s) and overlay(s) from {len(files) - len(skipped)} file(s)"
+               + (f"; {len(skipped)} file(s) skipped" if skipped else ""))
+    if skipped:
+        raise typer.Exit(1)
 
 
 def _run(app):
     def main() -> None:
-        app()
+        run_app(app)
     return main
 
 
@@ -288,4 +349,4 @@ eval_main = _run(eval_app)
 predict_main = _run(predict_app)
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(train_app())
+    train_main()

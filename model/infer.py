@@ -54,16 +54,55 @@ def load_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises pickle and zip errors of many kinds
-        raise ConfigError(path, "weights", f"not a loadable checkpoint: {exc}") from None
+        # torch's own message advises turning the safe load off for a file that holds code; that advice is not
+        # passed on: a checkpoint of this toolkit holds tensors and numbers only.
+        why = ("it holds Python objects beyond tensors and numbers, which are never unpickled"
+               if "weights_only" in str(exc) or "Unsupported global" in str(exc) else type(exc).__name__)
+        raise ConfigError(path, "weights", f"not a loadable checkpoint ({why})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise ConfigError(path, "weights", f"not an xray6d YOLOv5-6D checkpoint (format {FORMAT})")
+    missing = [k for k in ("net", "model", "img", "objects") if k not in ckpt]
+    if missing:
+        raise ConfigError(path, "weights", f"checkpoint lacks {', '.join(missing)}; it is damaged or not from "
+                          "train-pose")
+    build_model(ckpt, path)  # weights that do not fit their network fail here, one line, not at first use
     return ckpt
 
 
-def build_model(ckpt: dict) -> YoloPose:
-    model = YoloPose(NetConfig.from_dict(ckpt["net"]))
-    model.load_state_dict(ckpt["model"])
+def build_model(ckpt: dict, path: str | Path | None = None) -> YoloPose:
+    """The network of a checkpoint with its weights; a checkpoint whose weights do not fit its network is a
+    :class:`ConfigError` summarising what does not fit (not torch's list of every tensor)."""
+    try:
+        model = YoloPose(NetConfig.from_dict(ckpt["net"]))
+    except Exception as exc:  # noqa: BLE001 - a damaged net section fails in many ways
+        raise ConfigError(path, "weights: net", f"does not describe a network ({type(exc).__name__})") from None
+    own = model.state_dict()
+    given = ckpt["model"] if isinstance(ckpt.get("model"), dict) else {}
+    missing = [k for k in own if k not in given]
+    unexpected = [k for k in given if k not in own]
+    shapes = [k for k in own if k in given and tuple(getattr(given[k], "shape", ())) != tuple(own[k].shape)]
+    if missing or unexpected or shapes:
+        first = (missing or unexpected or shapes)[0]
+        raise ConfigError(path, "weights: model", f"do not fit the network it names: {len(missing)} missing, "
+                          f"{len(unexpected)} unexpected, {len(shapes)} of another shape (first: {first})")
+    model.load_state_dict(given)
     return model.eval()
+
+
+def parse_device(device: str) -> torch.device:
+    """``cpu``, ``cuda`` or ``cuda:N`` as a torch device; anything else, or CUDA that is not there, is an error."""
+    import re
+
+    if device == "cpu":
+        return torch.device("cpu")
+    if not re.fullmatch(r"cuda(:\d{1,2})?", device or ""):
+        raise ConfigError(None, "--device", f"is {device[:40]!r}; allowed: cpu, cuda, cuda:N")
+    if not torch.cuda.is_available():
+        raise ConfigError(None, "--device", f"{device} was asked for but torch sees no CUDA device; use --device cpu")
+    n = int(device.split(":")[1]) if ":" in device else 0
+    if n >= torch.cuda.device_count():
+        raise ConfigError(None, "--device", f"{device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return torch.device(device)
 
 
 def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
@@ -106,7 +145,7 @@ class PoseEstimator:
         self.kp3 = [np.asarray(o["keypoints_mm"], dtype=np.float64) for o in self.objects]
         self.channels = int(ckpt["net"]["channels"])
         self.engine = engine
-        self.device = torch.device(device)
+        self.device = parse_device(str(device))
         self.model = build_model(ckpt).to(self.device)
         self.anchors = self.model.detect.anchors.detach().cpu()
         self.timing = Timing()
@@ -122,7 +161,12 @@ class PoseEstimator:
             so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
             if threads:
                 so.intra_op_num_threads = threads
-            self.session = ort.InferenceSession(str(onnx), so, providers=["CPUExecutionProvider"])
+            if not Path(onnx).is_file():
+                raise ConfigError(onnx, "--onnx", "file not found")
+            try:
+                self.session = ort.InferenceSession(str(onnx), so, providers=["CPUExecutionProvider"])
+            except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types
+                raise ConfigError(onnx, "--onnx", f"not a loadable ONNX model ({type(exc).__name__})") from None
         elif engine != "torch":
             raise ValueError(f"unknown engine {engine!r}; allowed: torch, fast, onnxruntime")
 

@@ -26,7 +26,7 @@ from calibration.errors import ConfigError
 from labeling.reader import read_dataset
 from model.data import PoseDataset, collate, read_backgrounds
 from model.evaluate import evaluate, object_records, overall_fitness
-from model.infer import FORMAT, load_checkpoint
+from model.infer import FORMAT, load_checkpoint, parse_device
 from model.loss import PoseLoss, dataset_anchors
 from model.network import VARIANTS, NetConfig, YoloPose
 
@@ -204,10 +204,14 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
         opts = replace(opts, data=str(Path(opts.data).resolve()), project=str(Path(opts.project).resolve()))
     if opts.cfg not in VARIANTS:
         raise ConfigError(None, "--cfg", f"is {opts.cfg!r}; allowed: {', '.join(VARIANTS)}")
-    if opts.img % 32:
-        raise ConfigError(None, "--img", f"is {opts.img}; must be a multiple of 32 (the largest stride)")
-    if opts.device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(None, "--device", "cuda was asked for but torch sees no CUDA device; use --device cpu")
+    if opts.img % 32 or not 32 <= opts.img <= 4096:
+        raise ConfigError(None, "--img", f"is {opts.img}; must be a multiple of 32 (the largest stride), 32 to 4096")
+    parse_device(opts.device)
+    project = Path(opts.project)
+    if project.exists() and not project.is_dir():
+        raise ConfigError(project, "--project", "is a file; give the folder that holds run folders")
+    if opts.backgrounds is not None and not Path(opts.backgrounds).is_dir():
+        raise ConfigError(opts.backgrounds, "--backgrounds", "not a folder of background images")
     hyp = {**HYP, **opts.hyp}
     ds = read_dataset(opts.data)
     train_frames = ds.split("train")

@@ -15,6 +15,7 @@ import socket
 import socketserver
 import threading
 import tty
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -32,10 +33,23 @@ from hardware.sim.faults import FaultInjector
 log = logging.getLogger(__name__)
 
 ERROR_QUEUE_DEPTH = 16
+MAX_CONNECTIONS = 32  # a rig needs three (C-arm, table, camera); the rest is a leak or an attack
+IDLE_TIMEOUT_S = 600.0  # a connection silent this long is closed (a driver reconnects on its next command)
+LISTEN_BACKLOG = 64
 
 
 class _Close(Exception):
     """Close this connection now (an injected disconnect)."""
+
+
+DEVICES = ("carm", "table")
+
+
+@dataclass
+class Connection:
+    """What the server keeps per connection: the device its last command addressed."""
+
+    device: str = "carm"
 
 
 class ProtocolServer:
@@ -47,23 +61,36 @@ class ProtocolServer:
         sender: where exposures go by C-STORE (None: nowhere; ``SIM:TRUTH?`` still describes them).
     """
 
-    def __init__(self, sim: SimRig, faults: FaultInjector | None = None, sender: CStoreSender | None = None):
+    def __init__(self, sim: SimRig, faults: FaultInjector | None = None, sender: CStoreSender | None = None, *,
+                 place_roots: list[str | Path] | None = None, max_connections: int = MAX_CONNECTIONS,
+                 idle_timeout_s: float = IDLE_TIMEOUT_S):
         self.sim = sim
+        # SIM:PLACE opens files named by the client: only instrument YAML under these folders (the bundled
+        # fixtures unless told otherwise), so that a client cannot make the server read what its user can.
+        if place_roots is None:
+            from calibration.resources import bundle_root
+
+            place_roots = [bundle_root()]
+        self.place_roots = [Path(r).resolve() for r in place_roots]
+        self.max_connections, self.idle_timeout_s = max_connections, idle_timeout_s
+        self.connections = 0
+        self.refused_connections = 0
         self.faults = faults or FaultInjector()
         self.sender = sender
-        self._errors: collections.deque[tuple[int, str]] = collections.deque()
+        # One error queue per device, as two real devices have (the C-arm with its modality and camera, and the
+        # table): a connection addresses the device of the last command it sent (TABL:... the table, anything else
+        # the C-arm), and SYST:ERR?, *CLS and *RST act on that device only.
+        self._errors: dict[str, collections.deque[tuple[int, str]]] = {d: collections.deque() for d in DEVICES}
         self._lock = threading.Lock()
         self.lines_received = 0
         self.headers_received: collections.Counter[str] = collections.Counter()
         self._tcp: socketserver.ThreadingTCPServer | None = None
         self._threads: list[threading.Thread] = []
         self._stop = threading.Event()
+        self._default = Connection()  # for respond()/execute() called without a transport (tests, benches)
         self._handlers: dict[tuple[str, bool], Callable[[tuple], bytes]] = {
             ("*IDN", True): lambda a: P.encode_values(sim.identity),
-            ("*RST", False): self._rst,
-            ("*CLS", False): self._cls,
             ("*OPC", True): lambda a: P.encode_values(0 if sim.moving("carm") or sim.moving("table") else 1),
-            ("SYST:ERR", True): self._syst_err,
             ("CARM:MOVE", False): lambda a: self._move("carm", a, 5),
             ("TABL:MOVE", False): lambda a: self._move("table", a, 3),
             ("CARM:POS", True): lambda a: P.encode_values(*sim.reported("carm")),
@@ -91,27 +118,29 @@ class ProtocolServer:
 
     # -- the error queue ----
 
-    def _push_error(self, code: int, message: str) -> bytes:
+    def _push_error(self, code: int, message: str, device: str = "carm") -> bytes:
         with self._lock:
-            if len(self._errors) >= ERROR_QUEUE_DEPTH:
-                self._errors[-1] = (P.QUEUE_OVERFLOW, "Queue overflow")
+            queue = self._errors[device]
+            if len(queue) >= ERROR_QUEUE_DEPTH:
+                queue[-1] = (P.QUEUE_OVERFLOW, "Queue overflow")
             else:
-                self._errors.append((code, message))
+                queue.append((code, message))
         return P.encode_error(code, message)
 
-    def _syst_err(self, args) -> bytes:
+    def _syst_err(self, device: str) -> bytes:
         with self._lock:
-            code, msg = self._errors.popleft() if self._errors else (P.NO_ERROR, "No error")
-        return P.encode_values(code, msg)
+            queue = self._errors[device]
+            code, msg = queue.popleft() if queue else (P.NO_ERROR, "No error")
+        return P.encode_values(int(code), msg)
 
-    def _cls(self, args) -> bytes:
+    def _cls(self, device: str) -> bytes:
         with self._lock:
-            self._errors.clear()
+            self._errors[device].clear()
         return b"OK\n"
 
-    def _rst(self, args) -> bytes:
-        self.sim.stop()
-        return self._cls(args)
+    def _rst(self, device: str) -> bytes:
+        self.sim.stop(device)
+        return self._cls(device)
 
     @staticmethod
     def _ok(_=None) -> bytes:
@@ -180,13 +209,21 @@ class ProtocolServer:
         path, *nums = args
         if not isinstance(path, str) or any(isinstance(v, str) for v in nums):
             raise SimRefused(P.DATA_TYPE_ERROR, "Data type error; SIM:PLACE \"<file>\",tx,ty,tz,rx,ry,rz")
-        if not Path(path).is_file():
-            raise SimRefused(P.FILE_NOT_FOUND, f"File name not found; {path}")
+        name = Path(path).name[:80]
+        real = Path(path).resolve()
+        if real.suffix.lower() not in (".yaml", ".yml") or not any(real.is_relative_to(r) for r in self.place_roots):
+            raise SimRefused(P.FILE_NOT_FOUND, f"File name not found; {name} is not an instrument file under the "
+                             "server's fixture folders (carm-sim serve --place-root DIR)")
+        if not real.is_file():
+            raise SimRefused(P.FILE_NOT_FOUND, f"File name not found; {name}")
         T = make_transform(euler_to_matrix(np.radians(nums[3:]), "xyz"), nums[:3])
         try:
-            self.sim.place(path, Pose(T, "board", "obj"))
+            self.sim.place(str(real), Pose(T, "board", "obj"))
         except Xray6dError as exc:
-            raise SimRefused(P.DATA_OUT_OF_RANGE, f"Data out of range; {exc}") from None
+            # The reason stays in the server's log: an error reply must not carry the file's content back.
+            log.warning("SIM:PLACE %s refused: %s", real, exc)
+            raise SimRefused(P.DATA_OUT_OF_RANGE, f"Data out of range; {name} is not a usable instrument "
+                             "(details in the server's log)") from None
         return b"OK\n"
 
     def _phantom(self, args) -> bytes:
@@ -197,41 +234,55 @@ class ProtocolServer:
 
     # -- one line ----
 
-    def execute(self, cmd: P.Command) -> bytes:
-        """The reply to one parsed command (errors also go to the error queue)."""
+    def execute(self, cmd: P.Command, conn: "Connection | None" = None) -> bytes:
+        """The reply to one parsed command (errors also go to the error queue of the device addressed)."""
+        conn = conn or self._default
         self.headers_received[cmd.header + ("?" if cmd.query else "")] += 1
+        if not cmd.header.startswith("*") and cmd.header != "SYST:ERR":
+            conn.device = "table" if cmd.header.startswith("TABL") else "carm"
+        device = conn.device
+        common = {("SYST:ERR", True): self._syst_err, ("*CLS", False): self._cls, ("*RST", False): self._rst}
+        if (cmd.header, cmd.query) in common:
+            if cmd.args:
+                return self._push_error(P.PARAMETER_NOT_ALLOWED, f"Parameter not allowed; {cmd.header} takes 0",
+                                        device)
+            return common[(cmd.header, cmd.query)](device)
         handler = self._handlers.get((cmd.header, cmd.query))
         if handler is None:
-            return self._push_error(P.COMMAND_ERROR, f"Command error; unknown {cmd.header}{'?' if cmd.query else ''}")
+            return self._push_error(P.COMMAND_ERROR, f"Command error; unknown {cmd.header}{'?' if cmd.query else ''}",
+                                    device)
         want = self._arity.get(cmd.header, 0)
         if cmd.header == "SIM:TRUTH":
             want = min(len(cmd.args), 1)  # an optional UID
         if len(cmd.args) < want:
-            return self._push_error(P.MISSING_PARAMETER, f"Missing parameter; {cmd.header} takes {want}")
+            return self._push_error(P.MISSING_PARAMETER, f"Missing parameter; {cmd.header} takes {want}", device)
         if len(cmd.args) > want:
-            return self._push_error(P.PARAMETER_NOT_ALLOWED, f"Parameter not allowed; {cmd.header} takes {want}")
+            return self._push_error(P.PARAMETER_NOT_ALLOWED, f"Parameter not allowed; {cmd.header} takes {want}",
+                                    device)
         try:
             return handler(cmd.args)
         except SimRefused as exc:
             text = str(exc)
             if ";" not in text:
                 text = f"{_SCPI_TEXT.get(exc.code, 'Error')}; {text}"
-            return self._push_error(exc.code, text)
+            return self._push_error(exc.code, text, device)
 
-    def respond(self, line: bytes) -> tuple[bytes | None, float]:
+    def respond(self, line: bytes, conn: "Connection | None" = None) -> tuple[bytes | None, float]:
         """Reply to a line with faults applied: (reply or None for no reply, delay in seconds before it)."""
+        conn = conn or self._default
         with self._lock:
             self.lines_received += 1
         try:
             cmd = P.parse_command(line)
         except P.ProtocolError as exc:  # a malformed line has no header to fault
-            return self._push_error(exc.code, f"{_SCPI_TEXT.get(exc.code, 'Error')}; {exc}"), 0.0
+            return self._push_error(exc.code, f"{_SCPI_TEXT.get(exc.code, 'Error')}; {exc}", conn.device), 0.0
         fault = self.faults.link_fault(cmd.header + ("?" if cmd.query else ""))
         if fault == "disconnect":
             raise _Close()
         if fault == "error":
-            return self._push_error(P.HARDWARE_ERROR, "Hardware error; transient, not carried out"), 0.0
-        reply = self.execute(cmd)
+            return self._push_error(P.HARDWARE_ERROR, "Hardware error; transient, not carried out",
+                                    "table" if cmd.header.startswith("TABL") else conn.device), 0.0
+        reply = self.execute(cmd, conn)
         if fault == "timeout":
             return None, 0.0
         if fault == "stall":
@@ -243,6 +294,7 @@ class ProtocolServer:
     # -- transports ----
 
     def _serve_stream(self, readline: Callable[[], bytes], write: Callable[[bytes], None]) -> None:
+        conn = Connection()
         while not self._stop.is_set():
             line = readline()
             if not line:
@@ -252,10 +304,10 @@ class ProtocolServer:
                     return  # EOF inside a line
                 while line and not line.endswith(b"\n"):  # discard the rest of the over-long line
                     line = readline()
-                write(self._push_error(P.INPUT_BUFFER_OVERRUN, "Input buffer overrun; line too long"))
+                write(self._push_error(P.INPUT_BUFFER_OVERRUN, "Input buffer overrun; line too long", conn.device))
                 continue
             try:
-                reply, delay = self.respond(line)
+                reply, delay = self.respond(line, conn)
             except _Close:
                 return
             if delay:
@@ -271,19 +323,37 @@ class ProtocolServer:
             def setup(self):
                 super().setup()
                 self.connection.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self.connection.settimeout(server.idle_timeout_s)
 
             def handle(self):
                 def write(data: bytes) -> None:
                     self.wfile.write(data)
 
+                with server._lock:
+                    full = server.connections >= server.max_connections
+                    if full:
+                        server.refused_connections += 1
+                    else:
+                        server.connections += 1
+                if full:
+                    try:
+                        write(P.encode_error(P.HARDWARE_ERROR, f"Hardware error; too many connections "
+                                             f"({server.max_connections}), try again later"))
+                    except OSError:
+                        pass
+                    return
                 try:
                     server._serve_stream(lambda: self.rfile.readline(P.MAX_LINE + 1), write)
                 except (ConnectionError, OSError):
-                    pass  # the client went away; its next connection starts afresh
+                    pass  # the client went away or was idle too long; its next connection starts afresh
+                finally:
+                    with server._lock:
+                        server.connections -= 1
 
         class TCP(socketserver.ThreadingTCPServer):
             daemon_threads = True
             allow_reuse_address = True
+            request_queue_size = LISTEN_BACKLOG
 
         self._tcp = TCP((host, port), Handler)
         t = threading.Thread(target=self._tcp.serve_forever, kwargs={"poll_interval": 0.1}, name="scpi-tcp",

@@ -282,3 +282,75 @@ def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
     truth = json.loads((tmp_path / "s" / "truth" / "cbct.json").read_text())
     assert vol.hu.shape == (256, 256, 256) and truth["series_uid"] == s.ct_record()["series_uid"]
     np.testing.assert_allclose(vol.T_iso_from_patient, truth["T_iso_from_patient"], atol=1e-9)
+
+
+def _acquire(argv, capsys):
+    from acquire.cli import app
+    from calibration.cli_errors import run_app
+
+    with pytest.raises(SystemExit) as e:
+        run_app(app, ["run", *argv])
+    out = capsys.readouterr()
+    return e.value.code, out.out + out.err
+
+
+def test_resume_verifies_files_and_redoes_what_is_damaged(smoke, tmp_path, capsys):
+    folder = tmp_path / "s"
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder)], capsys)[0] == 0
+    recs = SessionReader.open(folder).frames
+    (folder / recs[0]["files"]["optical"]).unlink()  # deleted
+    dcm = folder / recs[1]["files"]["xray"]
+    dcm.write_bytes(dcm.read_bytes()[:-100])  # truncated
+    # Another image of the same size: its SOP Instance UID differs in one digit.
+    other = folder / recs[2]["files"]["xray"]
+    uid = recs[2]["sop_instance_uid"].encode()
+    swapped = uid[:-1] + (b"1" if uid[-1:] != b"1" else b"2")
+    other.write_bytes(other.read_bytes().replace(uid, swapped))
+    (folder / ".session.json.k1ll3d.tmp").write_bytes(b"{")  # a killed write of session.json
+    code, text = _acquire(["--resume", str(folder)], capsys)
+    assert code == 0, text
+    assert "3 journaled frame(s) redone" in text and "missing" in text and "another image" in text
+    assert "5 of 8 frames already done, 3 to go" in text
+    s = check_session(folder, smoke)  # last record per frame: every frame complete and its own
+    assert not list(folder.glob(".*.tmp"))
+    assert all(r["sizes"]["xray"] == (folder / r["files"]["xray"]).stat().st_size for r in s.frames)
+
+
+@pytest.mark.parametrize("line, words", [
+    ({"frame": "p9-99999", "status": "ok"}, "the plan does not have"),
+    ({"frame": "p0-00000", "status": "great"}, "allowed: ok, failed"),
+])
+def test_resume_refuses_a_journal_that_is_not_this_plans(tmp_path, capsys, line, words):
+    folder = tmp_path / "s"
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "2"], capsys)[0] == 0
+    with open(folder / "frames.jsonl", "a") as fh:
+        fh.write(json.dumps(line) + "\n")
+    code, text = _acquire(["--resume", str(folder)], capsys)
+    assert code == 2 and words in text, text
+    assert "Traceback" not in text
+
+
+def test_retry_failed_redoes_frames_journaled_as_failed(smoke, tmp_path, capsys):
+    folder = tmp_path / "s"
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "3"], capsys)[0] == 0
+    journal = folder / "frames.jsonl"
+    lines = journal.read_text().splitlines()
+    first = json.loads(lines[0])
+    failed = {k: first[k] for k in ("frame", "placement", "commanded")} | {"status": "failed", "error": "timeout",
+                                                                            "attempts": 3}
+    journal.write_text("\n".join([json.dumps(failed)] + lines[1:]) + "\n")
+    code, text = _acquire(["--resume", str(folder)], capsys)
+    assert code == 0 and "3 of 8 frames already done" in text, text
+    assert next(r for r in SessionReader.open(folder).frames if r["frame"] == first["frame"])["status"] == "failed"
+    code, text = _acquire(["--resume", str(folder), "--retry-failed"], capsys)
+    assert code == 0 and "1 journaled frame(s) redone" in text, text
+    check_session(folder, smoke)
+
+
+def test_a_session_killed_while_being_created_leaves_nothing_half_made(tmp_path, capsys):
+    folder = tmp_path / "s"
+    stale = tmp_path / ".s.4242.creating"  # what a kill during creation leaves: a hidden sibling, not the session
+    (stale / "xray").mkdir(parents=True)
+    folder.mkdir()  # an empty folder the user made for it is fine too
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "1"], capsys)[0] == 0
+    assert not stale.exists() and (folder / "session.json").is_file()

@@ -6,6 +6,7 @@ behind ``carm-sim serve`` in a separate process is tested in test_serve.py.
 
 import contextlib
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -207,3 +208,95 @@ def test_lost_and_duplicated_cstores(lab):
         assert lost == server.faults.counts["cstore_lost"] > 0
         assert got == scp.received and scp.duplicates == server.faults.counts["cstore_duplicate"] > 0
         assert scp.unclaimed() == []
+
+
+# ------------------------------------------------------------------------ the server's limits and its per-device state
+
+@contextlib.contextmanager
+def _bare_server(lab, **kw):
+    server = ProtocolServer(SimRig(lab, seed=1, time_scale=0.002), **kw)
+    host, port = server.serve_tcp()
+    try:
+        yield server, host, port
+    finally:
+        server.shutdown()
+
+
+def _ask(sock, line: bytes) -> bytes:
+    sock.sendall(line)
+    buf = b""
+    while not buf.endswith(b"\n"):
+        chunk = sock.recv(65536)
+        if not chunk:
+            break
+        buf += chunk
+    return buf
+
+
+def test_each_device_has_its_own_error_queue_and_reset(lab):
+    import socket
+
+    with _bare_server(lab) as (server, host, port):
+        carm, table = socket.create_connection((host, port)), socket.create_connection((host, port))
+        assert _ask(table, b"TABL:MOVE 1,2\n").startswith(b"ERR -109")
+        assert _ask(carm, b"CARM:FROB\n").startswith(b"ERR -100")
+        # Codes are integers on the wire; each driver's drain reads its own device's error.
+        assert _ask(carm, b"SYST:ERR?\n") == b'-100,"Command error; unknown CARM:FROB"\n'
+        assert _ask(carm, b"SYST:ERR?\n") == b'0,"No error"\n'
+        assert _ask(table, b"SYST:ERR?\n").startswith(b"-109,")
+        # *RST on the C-arm's link stops the C-arm, not the table moving on its own link.
+        assert _ask(table, b"TABL:MOVE 40,-30,720\n") == b"OK\n"
+        assert _ask(carm, b"CARM:MOVE 20,10,0,1100,300\n") == b"OK\n"
+        assert _ask(carm, b"*RST\n") == b"OK\n"
+        assert _ask(carm, b"CARM:MOV?\n") == b"0\n" and _ask(table, b"TABL:MOV?\n") == b"1\n"
+        carm.close()
+        table.close()
+
+
+def test_sim_place_opens_only_instrument_files_under_its_roots_and_echoes_no_content(lab, tmp_path):
+    import socket
+
+    secret = tmp_path / "secret.yaml"
+    secret.write_text("token: s3cr3t-t0ken\n")
+    allowed = tmp_path / "objects"
+    allowed.mkdir()
+    (allowed / "bad.yaml").write_text("name: x\ntoken: s3cr3t-t0ken\n")
+    with _bare_server(lab, place_roots=[FIXTURES, allowed]) as (server, host, port):
+        s = socket.create_connection((host, port))
+        for path in (secret, allowed / "bad.yaml", Path("/etc/passwd"), allowed / ".." / "secret.yaml"):
+            reply = _ask(s, f'SIM:PLACE "{path}",137.5,112.5,-15,180,0,0\n'.encode())
+            assert reply.startswith(b"ERR -2"), reply
+            assert b"s3cr3t" not in reply and b"root:" not in reply
+        assert _ask(s, f'SIM:PLACE "{FIXTURES / "objects/cube.yaml"}",137.5,112.5,-15,180,0,0\n'.encode()) == b"OK\n"
+        s.close()
+
+
+def test_connection_cap_idle_timeout_and_backlog(lab):
+    import socket
+
+    with _bare_server(lab, max_connections=3, idle_timeout_s=0.5) as (server, host, port):
+        socks = [socket.create_connection((host, port)) for _ in range(3)]
+        for s in socks:
+            assert _ask(s, b"*IDN?\n").startswith(b'"XRAY6D')
+        extra = socket.create_connection((host, port))
+        assert b"too many connections" in _ask(extra, b"*IDN?\n")
+        assert extra.recv(10) == b""  # and closed
+        socks.pop().close()
+        deadline = time.monotonic() + 5
+        while server.connections >= 3 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        again = socket.create_connection((host, port))
+        assert _ask(again, b"*IDN?\n").startswith(b'"XRAY6D')
+        # A silent connection is closed after the idle timeout.
+        again.settimeout(5)
+        assert again.recv(10) == b""
+        assert server.refused_connections == 1
+        for s in socks + [again, extra]:
+            s.close()
+    with _bare_server(lab) as (server, host, port):
+        # 30 clients connecting at once all get in (a backlog of 5 stalled every sixth by a SYN retry).
+        many = [socket.create_connection((host, port), timeout=5) for _ in range(30)]
+        assert all(_ask(s, b"*IDN?\n").startswith(b'"XRAY6D') for s in many)
+        assert server._tcp.request_queue_size >= 64
+        for s in many:
+            s.close()

@@ -87,6 +87,49 @@ def test_predict_dicom_folder_against_truth_and_onnx(overfit_run, overfit_data, 
         assert np.abs(T2[:3, 3] - T[:3, 3]).max() < 0.05
 
 
+def test_predict_reads_a_vendor_folder_frame_by_frame_and_skips_what_it_cannot(overfit_run, overfit_data,
+                                                                               tmp_path):
+    """A cine run (one multi-frame file), a JPEG Lossless export, two files of one name in two subfolders and a
+    broken file: every frame gets its pose, nothing overwrites anything, the broken file is listed and skipped."""
+    import shutil
+
+    import pydicom
+
+    ds = read_dataset(overfit_data)
+    frames = ds.split("train")
+    src = tmp_path / "src"
+    (src / "room1").mkdir(parents=True)
+    (src / "room2").mkdir()
+    one = pydicom.dcmread(overfit_data / "dicom" / f"{frames[0].frame}.dcm")
+    cine = pydicom.dcmread(overfit_data / "dicom" / f"{frames[0].frame}.dcm")
+    cine.set_pixel_data(np.stack([one.pixel_array, one.pixel_array]), "MONOCHROME2", bits_stored=int(one.BitsStored))
+    cine.NumberOfFrames = 2
+    cine.save_as(src / "cine.dcm")
+    shutil.copy(overfit_data / "dicom" / f"{frames[0].frame}.dcm", src / "room1" / "a.dcm")
+    shutil.copy(overfit_data / "dicom" / f"{frames[1].frame}.dcm", src / "room2" / "a.dcm")
+    if shutil.which("dcmcjpeg"):
+        subprocess.run(["dcmcjpeg", "+e1", str(src / "room1" / "a.dcm"), str(src / "sv1.dcm")], check=True)
+    (src / "broken.dcm").write_bytes(b"")
+    out = tmp_path / "pred"
+    r = runner.invoke(predict_app, [str(src), "--weights", str(overfit_run / "best.pt"), "--out", str(out)])
+    assert r.exit_code == 1, r.output
+    assert "skipped" in r.output and "broken.dcm" in r.output and "Traceback" not in r.output
+    pts = ds.objects[0].points_mm
+
+    def pose(name):
+        rec = json.loads((out / f"{name}.json").read_text())
+        return np.array(rec["detections"][0]["T_src_from_obj"]), rec
+
+    T1, rec = pose("cine_0001")
+    T2, rec2 = pose("cine_0002")
+    assert (rec["frame"], rec2["frame"], rec["frames"]) == (1, 2, 2)
+    np.testing.assert_allclose(T1, T2)
+    for name, fr in (("room1/a", frames[0]), ("room2/a", frames[1]), ("cine_0001", frames[0])):
+        assert add(pts, fr.objects[0].T_src_from_obj, pose(name)[0]) < 3.0, name
+    if (src / "sv1.dcm").exists():
+        np.testing.assert_allclose(pose("sv1")[0], pose("room1/a")[0])  # lossless: the same pixels, the same pose
+
+
 def _small_opts(data, project, **kw):
     return TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=96, epochs=4, batch=2, workers=0,
                         project=str(project), save_period_s=0.0, **kw)
