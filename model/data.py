@@ -19,7 +19,7 @@ import torch
 
 from calibration.errors import ConfigError
 from labeling.labels import FrameLabel
-from model.geometry import letterbox_matrix, transform_points, warp
+from model.geometry import letterbox_matrix, apply_affine_2d, warp
 
 # The paper's ranges: scale 30 %, translation 30 %, rotation +-180 deg, shear 2 deg.
 DEFAULT_AUG = {
@@ -182,7 +182,7 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
     L, _ = letterbox_matrix((w0, h0), size)
     A = L @ A
     out = resample(img, A, size)
-    kp_out = transform_points(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
+    kp_out = apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, kp_out, xray, rng)
     # A target whose centroid left the image cannot be assigned to a cell; drop it.

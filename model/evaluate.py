@@ -11,7 +11,7 @@ import torch
 from labeling.labels import FrameLabel
 from labeling.reader import LabeledDataset
 from model.data import PoseDataset, collate
-from model.geometry import solve_pnp, transform_points
+from model.geometry import solve_pnp, apply_affine_2d
 from model.infer import rect_size, select
 from model.metrics import fitness, frame_errors, summarise
 from model.network import decode_all
@@ -52,7 +52,7 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
                 if j is not None:
                     # keypoints back in the source image: the input is A x with A = K_input K^-1
                     A = K @ np.linalg.inv(fr.K)
-                    src_kp = transform_points(np.linalg.inv(A), kp[b, j].astype(np.float64))
+                    src_kp = apply_affine_2d(np.linalg.inv(A), kp[b, j].astype(np.float64))
                     d = np.linalg.norm(src_kp - o.keypoints_px, axis=1)
                     err.update(kp_px=float(d.mean()), centre_px=float(d[0]))
                 else:

@@ -35,7 +35,7 @@ def warp(image: np.ndarray, A: np.ndarray, size: tuple[int, int], border: float 
                           borderValue=border)
 
 
-def transform_points(A: np.ndarray, pts: np.ndarray) -> np.ndarray:
+def apply_affine_2d(A: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(N, 2) pixels through the affine map A (3, 3)."""
     return pts @ A[:2, :2].T + A[:2, 2]
 

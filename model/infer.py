@@ -18,7 +18,7 @@ import torch
 
 from calibration.errors import ConfigError
 from model.data import resample, to_chw
-from model.geometry import letterbox_matrix, solve_pnp, transform_points
+from model.geometry import letterbox_matrix, solve_pnp, apply_affine_2d
 from model.network import NetConfig, YoloPose, decode_all, fuse_conv_bn
 
 FORMAT = "xray6d-yolov5-6d/1"
@@ -200,7 +200,7 @@ class PoseEstimator:
         dets = []
         for c, score, j in chosen:
             T = solve_pnp(self.kp3[c], kp[0, j].astype(np.float64), K_in)
-            dets.append(Detection(c, self.objects[c]["name"], score, transform_points(A_inv, kp[0, j]), T))
+            dets.append(Detection(c, self.objects[c]["name"], score, apply_affine_2d(A_inv, kp[0, j]), T))
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from calibration.frames import transform_points
+from calibration.rotations import rotation_angle_between
 from labeling.labels import project_keypoints
 
 THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
@@ -40,10 +41,10 @@ def rotation_error_deg(R_gt: np.ndarray, R_pred: np.ndarray, axis: np.ndarray | 
     the angle between the axis under the two rotations, since the spin about it is undefined."""
     if axis is not None:
         a = np.asarray(axis, float) / np.linalg.norm(axis)
-        c = float(np.clip(np.dot(R_gt @ a, R_pred @ a), -1, 1))
-        return math.degrees(math.acos(c))
-    c = (np.trace(R_gt.T @ R_pred) - 1) / 2
-    return math.degrees(math.acos(float(np.clip(c, -1, 1))))
+        u, v = R_gt @ a, R_pred @ a
+        # atan2 of the cross and dot products keeps precision at small angles, where arccos does not.
+        return math.degrees(math.atan2(float(np.linalg.norm(np.cross(u, v))), float(np.dot(u, v))))
+    return math.degrees(rotation_angle_between(R_gt, R_pred))
 
 
 def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray | None, symmetric: bool,

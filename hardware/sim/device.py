@@ -27,8 +27,9 @@ from calibration.ct import T_ISO_FROM_PATIENT
 from calibration.targets import Dome, Target, load_scene_object
 from hardware.sim.cbct import build_ct_series, cbct_volume
 from hardware.sim.dicom import UID_PREFIX, build_xa_dataset
-from hardware.sim.lab import Placement, SimulatedLab
-from hardware.state import CARM_AXES, TABLE_AXES, RigState, axis_ranges, check_axes, travel_time_s
+from hardware.sim.lab import Placement, SimulatedLab, truth_record
+from hardware.sim.kinematics import clip_to_limits, encoder_noise, positioning_error
+from hardware.state import CARM_AXES, TABLE_AXES, RigState, check_axes, travel_time_s
 
 
 class SimRefused(Exception):
@@ -116,13 +117,6 @@ class SimRig:
 
     # -- motion ----
 
-    def _errors(self, axes: tuple[str, ...]) -> np.ndarray:
-        k = self.lab.knobs
-        sig = {"rx": k.carm.angle_error_deg, "ry": k.carm.angle_error_deg, "rz": k.carm.angle_error_deg,
-               "sid": 0.0, "fov": 0.0, "tx": k.table.position_error_mm, "ty": k.table.position_error_mm,
-               "tz": k.table.position_error_mm}
-        return self._rng.normal(0.0, 1.0, len(axes)) * np.array([sig[a] for a in axes])
-
     def _start(self, group: str, target: tuple[float, ...]) -> None:
         axes = CARM_AXES if group == "carm" else TABLE_AXES
         values = dict(zip(axes, map(float, target)))
@@ -136,10 +130,8 @@ class SimRig:
             if motion.moving(now):
                 raise SimRefused(-221, f"{group} axes are moving; wait for them to stop or send STOP")
             here = motion.at(now)
-            end = np.array(target, float) + self._errors(axes)
-            # The positioning error may not carry an axis past its mechanical limit.
-            ranges = axis_ranges(self.lab.carm)
-            end = np.array([np.clip(v, ranges[a].min, ranges[a].max) for a, v in zip(axes, end)])
+            end = clip_to_limits(self.lab.carm, axes,
+                                 np.array(target, float) + positioning_error(self.lab.knobs, axes, self._rng))
             duration = travel_time_s(self.lab.carm, dict(zip(axes, here)), dict(zip(axes, end)))
             if duration > 0 or not np.array_equal(here, end):
                 duration += self.lab.carm.settle_s
@@ -185,14 +177,11 @@ class SimRig:
 
     def reported(self, group: str) -> tuple[float, ...]:
         """What the encoders read now: the true position plus encoder noise (SID and FOV exact)."""
-        k = self.lab.knobs
         true = self.true_state()
+        axes = CARM_AXES if group == "carm" else TABLE_AXES
         with self._lock:
-            if group == "carm":
-                noise = np.r_[self._rng.normal(0.0, 1.0, 3) * k.carm.encoder_noise_deg, 0.0, 0.0]
-                return tuple(float(v) for v in np.array(true.carm()) + noise)
-            noise = self._rng.normal(0.0, 1.0, 3) * k.table.encoder_noise_mm
-            return tuple(float(v) for v in np.array(true.table()) + noise)
+            noise = encoder_noise(self.lab.knobs, axes, self._rng)
+        return tuple(float(v) for v in np.array(true.carm() if group == "carm" else true.table()) + noise)
 
     # -- scene ----
 
@@ -223,7 +212,7 @@ class SimRig:
 
     def grab(self) -> np.ndarray:
         """The detector camera's current frame, (h, w) uint8."""
-        true, xray = self.lab.settle(self.true_state())
+        true, xray = self.lab.representable_state(self.true_state())
         with self._lock:
             placements = list(self._placements)
         return self.lab.optical_at(true, xray, placements, self._rng)
@@ -265,7 +254,7 @@ class SimRig:
                 raise SimRefused(-221, "exposure refused while axes are moving")
             placements = list(self._placements)
             number = len(self.exposures) + 1
-        true, xray = self.lab.settle(self.true_state())
+        true, xray = self.lab.representable_state(self.true_state())
         rep = self.reported("carm") + self.reported("table")
         reported = replace(RigState(*rep), sid=true.sid, fov=true.fov)
         pixels, T_src_from_obj = self.lab.xray_at(true, xray, placements, self._rng, self.phantom)
@@ -273,19 +262,12 @@ class SimRig:
                               study_uid=self.study_uid, series_uid=self.series_uid, instance_number=number,
                               when=_dt.datetime.now())
         T_src_from_board, T_cam_from_board = self.lab.poses(true, xray)
-        truth = {
-            "sop_instance_uid": str(ds.SOPInstanceUID),
-            "objects": [pl.instrument.name for pl in placements],
-            "T_src_from_obj": [T.matrix.tolist() for T in T_src_from_obj],
-            "T_board_from_obj": [self.lab.physical(pl).matrix.tolist() for pl in placements],
-            "K_xray": xray.K.tolist(),
-            "T_src_from_board": T_src_from_board.matrix.tolist(),
-            "T_cam_from_board": T_cam_from_board.matrix.tolist(),
-            "state_true": true.to_dict(),
-            "state_reported": reported.to_dict(),
-            "state_commanded": RigState(*self.target("carm"), *self.target("table")).to_dict(),
-            "phantom": self.phantom is not None,
-        }
+        commanded = RigState(*self.target("carm"), *self.target("table"))
+        truth = truth_record(xray, commanded, true, reported, T_src_from_board, T_cam_from_board, T_src_from_obj,
+                             sop_instance_uid=str(ds.SOPInstanceUID),
+                             objects=[pl.instrument.name for pl in placements],
+                             T_board_from_obj=[self.lab.physical(pl).matrix.tolist() for pl in placements],
+                             phantom=self.phantom is not None)
         exp = Exposure(str(ds.SOPInstanceUID), number, ds, truth)
         with self._lock:
             self.exposures.append(replace(exp, dataset=None))

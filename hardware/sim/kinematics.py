@@ -7,30 +7,53 @@ DICOM header, as on a real system.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 
 from calibration.carm import CarmModel
 from calibration.frames import Pose
 from hardware.sim.knobs import SimKnobs
-from hardware.state import RigState, check_in_range
+from hardware.state import RigState, axis_ranges, check_in_range
+
+
+def positioning_error(knobs: SimKnobs, axes: tuple[str, ...], rng: np.random.Generator) -> np.ndarray:
+    """(len(axes),) where a move to a target ends up off it: angles by ``carm.angle_error_deg``, the table by
+    ``table.position_error_mm``; SID and FOV exactly (one draw per axis, zero-scaled for those)."""
+    sig = {"rx": knobs.carm.angle_error_deg, "ry": knobs.carm.angle_error_deg, "rz": knobs.carm.angle_error_deg,
+           "sid": 0.0, "fov": 0.0, "tx": knobs.table.position_error_mm, "ty": knobs.table.position_error_mm,
+           "tz": knobs.table.position_error_mm}
+    return rng.normal(0.0, 1.0, len(axes)) * np.array([sig[a] for a in axes])
+
+
+def encoder_noise(knobs: SimKnobs, axes: tuple[str, ...], rng: np.random.Generator) -> np.ndarray:
+    """(len(axes),) what the encoders add to the true position; SID and FOV are read exactly, without a draw."""
+    sig = {"rx": knobs.carm.encoder_noise_deg, "ry": knobs.carm.encoder_noise_deg, "rz": knobs.carm.encoder_noise_deg,
+           "tx": knobs.table.encoder_noise_mm, "ty": knobs.table.encoder_noise_mm, "tz": knobs.table.encoder_noise_mm}
+    noisy = [a for a in axes if a in sig]
+    draws = dict(zip(noisy, rng.normal(0.0, 1.0, len(noisy)) * np.array([sig[a] for a in noisy])))
+    return np.array([draws.get(a, 0.0) for a in axes])
+
+
+def clip_to_limits(model: CarmModel, axes: tuple[str, ...], values) -> np.ndarray:
+    """The positioning error may not carry an axis past its mechanical limit."""
+    ranges = axis_ranges(model)
+    return np.array([np.clip(v, ranges[a].min, ranges[a].max) for a, v in zip(axes, values)], dtype=float)
 
 
 def realise(model: CarmModel, knobs: SimKnobs, commanded: RigState,
             rng: np.random.Generator) -> tuple[RigState, RigState]:
-    """(true, reported) states after moving to ``commanded``. SID and FOV are exact, as the modality reports them."""
+    """(true, reported) states after moving to ``commanded``: what :class:`hardware.sim.device.SimRig` does over a
+    move and a read-back, in one step. SID and FOV are exact, as the modality reports them."""
     check_in_range(model, commanded)
-    ca, ta = knobs.carm, knobs.table
-    e_ang = rng.normal(0.0, 1.0, 3) * ca.angle_error_deg
-    e_tab = rng.normal(0.0, 1.0, 3) * ta.position_error_mm
-    true = replace(commanded, rx=commanded.rx + e_ang[0], ry=commanded.ry + e_ang[1], rz=commanded.rz + e_ang[2],
-                   tx=commanded.tx + e_tab[0], ty=commanded.ty + e_tab[1], tz=commanded.tz + e_tab[2])
-    n_ang = rng.normal(0.0, 1.0, 3) * ca.encoder_noise_deg
-    n_tab = rng.normal(0.0, 1.0, 3) * ta.encoder_noise_mm
-    reported = replace(true, rx=true.rx + n_ang[0], ry=true.ry + n_ang[1], rz=true.rz + n_ang[2],
-                       tx=true.tx + n_tab[0], ty=true.ty + n_tab[1], tz=true.tz + n_tab[2])
-    return true, reported
+    angles, table = ("rx", "ry", "rz"), ("tx", "ty", "tz")
+    c = commanded.to_dict()
+    true = {**c}
+    for axes in (angles, table):
+        moved = np.array([c[a] for a in axes]) + positioning_error(knobs, axes, rng)
+        true.update(zip(axes, map(float, clip_to_limits(model, axes, moved))))
+    reported = {**true}
+    for axes in (angles, table):
+        reported.update(zip(axes, map(float, np.array([true[a] for a in axes]) + encoder_noise(knobs, axes, rng))))
+    return RigState(**true), RigState(**reported)
 
 
 def T_src_from_table(model: CarmModel, state: RigState) -> Pose:

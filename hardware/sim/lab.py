@@ -60,15 +60,24 @@ class SimFrame:
 
     def truth(self) -> dict:
         """The per-frame truth record of DESIGN §5 (``truth/<frame>.json``)."""
-        return {
-            "T_src_from_obj": [T.matrix.tolist() for T in self.T_src_from_obj],
-            "K_xray": self.xray.K.tolist(),
-            "T_src_from_board": self.T_src_from_board.matrix.tolist(),
-            "T_cam_from_board": self.T_cam_from_board.matrix.tolist(),
-            "state_true": self.true.to_dict(),
-            "state_commanded": self.commanded.to_dict(),
-            "state_reported": self.reported.to_dict(),
-        }
+        return truth_record(self.xray, self.commanded, self.true, self.reported, self.T_src_from_board,
+                            self.T_cam_from_board, self.T_src_from_obj)
+
+
+def truth_record(xray: XrayProjection, commanded: RigState, true: RigState, reported: RigState,
+                 T_src_from_board: Pose, T_cam_from_board: Pose, T_src_from_obj, **extra) -> dict:
+    """The one assembly of a frame's truth record (``truth/<frame>.json``, docs/formats.md): poses (4x4, mm),
+    K, the commanded, true and reported states; ``extra`` adds what the caller knows (UID, objects, phantom)."""
+    return {
+        **extra,
+        "T_src_from_obj": [T.matrix.tolist() for T in T_src_from_obj],
+        "K_xray": xray.K.tolist(),
+        "T_src_from_board": T_src_from_board.matrix.tolist(),
+        "T_cam_from_board": T_cam_from_board.matrix.tolist(),
+        "state_true": true.to_dict(),
+        "state_commanded": commanded.to_dict(),
+        "state_reported": reported.to_dict(),
+    }
 
 
 class SimulatedLab:
@@ -106,14 +115,15 @@ class SimulatedLab:
             "board": self.board.name,
         }
 
-    def settle(self, true: RigState) -> tuple[RigState, XrayProjection]:
+    def representable_state(self, true: RigState) -> tuple[RigState, XrayProjection]:
         """The projection model at a true state, rounded to what the DICOM header can hold, and the state with SID
         and FOV rounded the same way, so that header, truth and rendering agree to the last bit."""
         xray = representable(self.carm.xray_projection(true.sid, true.fov))
         return replace(true, sid=xray.sid_mm, fov=xray.fov_diagonal_mm), xray
 
     def poses(self, true: RigState, xray: XrayProjection) -> tuple[Pose, Pose]:
-        """(``T_src_from_board``, ``T_cam_from_board``) at a settled true state."""
+        """(``T_src_from_board``, ``T_cam_from_board``) at a DICOM-representable true state
+        (:meth:`representable_state`)."""
         T_src_from_board = T_src_from_table(self.carm, true) @ self.T_table_from_board
         T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
         return T_src_from_board, T_cam_from_src @ T_src_from_board
@@ -124,18 +134,19 @@ class SimulatedLab:
 
     def optical_at(self, true: RigState, xray: XrayProjection, placements: list[Placement],
                    rng: np.random.Generator) -> np.ndarray:
-        """The detector camera's frame, (h, w) uint8, at a settled true state and its projection (:meth:`settle`)."""
+        """The detector camera's frame, (h, w) uint8, at a DICOM-representable true state and its projection
+        (:meth:`representable_state`)."""
         _, T_cam_from_board = self.poses(true, xray)
         bodies, targets = [], []
         for pl in placements:
-            T_co = T_cam_from_board @ self.physical(pl)
+            T_cam_from_obj = T_cam_from_board @ self.physical(pl)
             if isinstance(pl.instrument, (CirclePlate, Dome)):
-                targets.append((T_co, pl.instrument))
+                targets.append((T_cam_from_obj, pl.instrument))
                 continue
             for part in pl.instrument.parts:
                 if part.displaces is None:  # inclusions are hidden inside their parent
                     body = Body(part.mesh.vertices, part.mesh.faces, part.mu_effective_per_mm)
-                    bodies.append((T_co, body, pl.instrument.optical.gray, pl.instrument.optical.opacity))
+                    bodies.append((T_cam_from_obj, body, pl.instrument.optical.gray, pl.instrument.optical.opacity))
         return self.optical.render(T_cam_from_board, bodies, rng, targets)
 
     def xray_at(self, true: RigState, xray: XrayProjection, placements: list[Placement], rng: np.random.Generator,
@@ -146,21 +157,21 @@ class SimulatedLab:
         """
         T_src_from_board, _ = self.poses(true, xray)
         bodies: list[tuple[Pose, Body]] = []
-        T_src_from_obj = []
+        per_placement = []
         for pl in placements:
-            T_so = T_src_from_board @ self.physical(pl)
-            T_src_from_obj.append(T_so)
+            T_src_from_obj = T_src_from_board @ self.physical(pl)
+            per_placement.append(T_src_from_obj)
             if isinstance(pl.instrument, CirclePlate):
                 continue  # an optical target: printed paper on a stand, nothing an X-ray shows
             if isinstance(pl.instrument, Dome):
-                bodies.extend((T_so, b) for b in dome_bodies(pl.instrument))
+                bodies.extend((T_src_from_obj, b) for b in dome_bodies(pl.instrument))
                 continue
-            bodies.extend((T_so, Body(p.mesh.vertices, p.mesh.faces, p.mu_effective_per_mm))
+            bodies.extend((T_src_from_obj, Body(p.mesh.vertices, p.mesh.faces, p.mu_effective_per_mm))
                           for p in pl.instrument.parts)
         if phantom is not None:
-            T_sp = T_src_from_board @ phantom
-            bodies.extend((T_sp, b) for b in spine_phantom())
-        return render_xray(bodies, xray, self.knobs.xray, rng), tuple(T_src_from_obj)
+            T_src_from_phantom = T_src_from_board @ phantom
+            bodies.extend((T_src_from_phantom, b) for b in spine_phantom())
+        return render_xray(bodies, xray, self.knobs.xray, rng), tuple(per_placement)
 
     def frame(self, commanded: RigState, placements: list[Placement], rng: np.random.Generator,
               phantom: Pose | None = None) -> SimFrame:
@@ -169,7 +180,7 @@ class SimulatedLab:
         ``phantom``: ``T_board_from_phantom`` to add the spine phantom to the X-ray, or None.
         """
         true, reported = realise(self.carm, self.knobs, commanded, rng)
-        true, xray = self.settle(true)
+        true, xray = self.representable_state(true)
         reported = replace(reported, sid=true.sid, fov=true.fov)
         T_src_from_board, T_cam_from_board = self.poses(true, xray)
         optical = self.optical_at(true, xray, placements, rng)

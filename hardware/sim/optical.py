@@ -239,9 +239,9 @@ class OpticalRenderer:
         if k.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), k.blur_sigma_px)
         if k.noise_sigma > 0:
-            cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
-            noise = np.empty_like(img)
-            cv2.randn(noise, 0.0, k.noise_sigma)
+            # The frame's own generator, not OpenCV's process-wide one (see hardware/sim/xray.py).
+            noise = rng.standard_normal(img.shape, dtype=np.float32)
+            noise *= np.float32(k.noise_sigma)
             img += noise
         img += 0.5
         np.clip(img, 0, 255, out=img)

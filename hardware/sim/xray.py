@@ -62,12 +62,14 @@ def expose(tiles: list[tuple[Tile, float]], image_size: tuple[int, int], knobs: 
     qvar = (c * knobs.quantum_noise) ** 2 / n0  # variance of stored counts per unit 1/I
     evar = knobs.electronic_noise**2
     p_air = knobs.table_attenuation
-    cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+    # Noise comes from the frame's own generator, never OpenCV's process-wide one (cv2.setRNGSeed would reseed
+    # it for every thread and every caller): a frame's pixels depend on its seed alone.
 
     # Outside the objects the line integral is the table's alone: a constant mean and noise level, drawn in one go.
-    frame = np.empty((h, w), dtype=np.float32)
+    frame = rng.standard_normal((h, w), dtype=np.float32)
     sd_air = float(np.sqrt(qvar * np.exp(p_air) + evar))
-    cv2.randn(frame, knobs.white_level - c * p_air + 0.5, sd_air)  # +0.5: truncation below rounds
+    frame *= np.float32(sd_air)
+    frame += np.float32(knobs.white_level - c * p_air + 0.5)  # +0.5: truncation below rounds
 
     if tiles:
         pad = int(np.ceil(4 * knobs.blur_sigma_px)) + 1
@@ -83,8 +85,7 @@ def expose(tiles: list[tuple[Tile, float]], image_size: tuple[int, int], knobs: 
         if knobs.blur_sigma_px > 0:
             intensity = cv2.GaussianBlur(intensity, (0, 0), knobs.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
         intensity = np.maximum(intensity, 1.0 / n0)  # at least one quantum: keeps the log finite behind metal
-        noise = np.empty_like(intensity)
-        cv2.randn(noise, 0.0, 1.0)
+        noise = rng.standard_normal(intensity.shape, dtype=np.float32)
         sd = cv2.sqrt(np.float32(qvar) / intensity + np.float32(evar))
         frame[y0:y1, x0:x1] = np.float32(knobs.white_level + 0.5) + np.float32(c) * cv2.log(intensity) + sd * noise
     np.clip(frame, 0, MAX_STORED, out=frame)

@@ -104,6 +104,22 @@ def test_truth_chain_is_consistent(lab, cube):
     T_board_from_obj = lab.physical(pl)
     chain = f.xray.T_src_from_det @ lab.T_det_from_cam @ f.T_cam_from_board @ T_board_from_obj
     assert np.allclose(chain.matrix, f.T_src_from_obj[0].matrix, atol=1e-9)
+    # The same pose built independently of the lab's own poses(): the C-arm model at the true state, the table, the
+    # fixture. (The chain above shares T_det_from_cam with how T_cam_from_board was made; this one shares nothing.)
+    t = f.true
+    T_src_from_iso = lab.carm.T_iso_from_src(t.rx, t.ry, t.rz).inverse()
+    direct = T_src_from_iso @ lab.carm.T_iso_from_table(t.tx, t.ty, t.tz) @ lab.T_table_from_board @ T_board_from_obj
+    assert np.allclose(direct.matrix, f.T_src_from_obj[0].matrix, atol=1e-9)
+    # And the rendered X-ray agrees: the cube's shadow covers where K puts its corners (their convex hull).
+    import cv2
+
+    P = f.T_src_from_obj[0].matrix @ np.c_[cube.corners, np.ones(len(cube.corners))].T
+    uv = ((f.xray.K @ P[:3]) / P[2]).T[:, :2]
+    hull = np.zeros(f.xray_pixels.shape, np.uint8)
+    cv2.fillConvexPoly(hull, cv2.convexHull(np.round(uv * 16).astype(np.int32)), 1, cv2.LINE_AA, 4)
+    shadow = cv2.medianBlur(f.xray_pixels, 5) < np.median(f.xray_pixels) - 40  # well clear of the noise
+    iou = (shadow & (hull > 0)).sum() / (shadow | (hull > 0)).sum()
+    assert iou > 0.93, iou  # 0.946 here; the hull moved by 4 px gives 0.910 (the cube's thin edges fall under -40)
     # As planned, the cube rests on a flat board: its lowest corner touches z = 0 and all of it lies above.
     z = (pl.T_board_from_obj @ cube.corners)[:, 2]
     assert np.isclose(z.max(), 0.0) and np.isclose(z.min(), -30.0)
@@ -151,7 +167,7 @@ def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, s
     bent = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml", knobs=knobs)
     rng = np.random.default_rng(5)
     state = RigState(rx=25.0, ry=-20.0, rz=10.0, sid=1100.0, fov=300.0, tx=10.0, ty=-5.0, tz=690.0)
-    true, xray = bent.settle(state)
+    true, xray = bent.representable_state(state)
     _, T_cb = bent.poses(true, xray)
     img = bent.optical_at(true, xray, [], rng)
     det = cv2.aruco.CharucoDetector(bent.board.cv_board)

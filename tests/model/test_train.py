@@ -176,19 +176,34 @@ def test_ddp_two_processes_gloo(tiny_data, tmp_path):
     assert ck["epoch"] == 1 and not any(k.startswith("module.") for k in ck["model"])
 
 
-def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path):
-    sys.path.insert(0, str(ROOT / "bench"))
+def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path, monkeypatch):
+    import model.data as data
     from hardware.sim.oracle import render_backgrounds
 
     from tests.model.conftest import TINY_GEO
 
     bg = render_backgrounds(tmp_path / "bg", 3, TINY_GEO)
+    images = data.read_backgrounds(bg, 1)
+    used = []
+    real = data.replace_background
+
+    def spy(img, mask, background, xray):
+        used.append(background)
+        out = real(img, mask, background, xray)
+        assert not np.array_equal(out, img)  # the frame's surroundings did change
+        return out
+
+    monkeypatch.setattr(data, "replace_background", spy)
+    (tmp_path / "hyp.yaml").write_text("aug: {background: 1.0}\n")  # every sample, so the count is exact
     r = runner.invoke(train_app, ["--data", str(tiny_data / "dataset.yaml"), "--cfg", "n", "--img", "64",
                                   "--epochs", "1", "--batch", "2", "--workers", "0", "--backgrounds", str(bg),
-                                  "--project", str(tmp_path), "--name", "aug"])
+                                  "--project", str(tmp_path), "--name", "aug", "--hyp", str(tmp_path / "hyp.yaml")])
     assert r.exit_code == 0, r.output
     assert "kp " in r.output and "obj " in r.output and "cls " in r.output
     assert (tmp_path / "aug" / "best.pt").is_file()
+    n_train = len(read_dataset(tiny_data).split("train"))
+    assert len(used) == n_train  # one replacement per training sample of the epoch
+    assert all(any(np.array_equal(u, b) for b in images) for u in used)  # and each from the user's folder
 
 
 @pytest.mark.parametrize("app, args, words", [
@@ -211,7 +226,8 @@ def test_bad_input_exits_2_with_one_line(tiny_data, tmp_path, app, args, words):
                      hyp_bad_value=tmp_path / "v.yaml") for a in args]
     r = runner.invoke(app, args + ["--project", str(tmp_path)] if app is train_app else args)
     assert r.exit_code == 2, r.output
-    assert words in r.output
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and words in lines[0], r.output
     assert not (tmp_path / "exp").exists()
 
 
