@@ -151,6 +151,11 @@ class SessionWriter:
         if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
             raise SessionError(f"{folder}: output folder exists and is not empty; choose a new folder, or "
                                f"continue it with --resume {folder}")
+        above = folder.parent
+        while not above.exists() and above != above.parent:
+            above = above.parent
+        if not above.is_dir():
+            raise SessionError(f"{above}: is a file, not a folder; choose another --out")
         folder.parent.mkdir(parents=True, exist_ok=True)
         for stale in folder.parent.glob(f".{folder.name}.*.creating"):
             shutil.rmtree(stale, ignore_errors=True)

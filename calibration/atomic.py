@@ -28,6 +28,8 @@ def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
             break
         except FileExistsError:
             continue
+        except OSError as exc:  # a read-only or full file system: name the file the user asked for
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
     else:  # pragma: no cover - 100 collisions of 32 random bits
         raise FileExistsError(f"{path.parent}: cannot create a temporary file for {path.name}")
     try:
@@ -36,6 +38,11 @@ def atomic_open(path: str | Path) -> Iterator[BinaryIO]:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        if exc.filename is None and exc.errno is not None:  # fsync and write errors (ENOSPC) carry no name
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise

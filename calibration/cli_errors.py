@@ -73,6 +73,7 @@ def os_error_message(exc: OSError) -> str:
     hint = {errno.ENOSPC: "free space or choose another --out; nothing half-written was kept",
             errno.EROFS: "the file system is read-only; choose another --out",
             errno.ENOTDIR: "a part of this path is a file, not a folder",
+            errno.EEXIST: "a file of this name is in the way: it is not a folder",
             errno.EACCES: "permission denied; choose another --out or fix the folder's permissions",
             errno.EISDIR: "this is a folder; a file was expected"}.get(exc.errno)
     return f"{where}: {what}" + (f" ({hint})" if hint else "")

@@ -402,5 +402,26 @@ def test_a_full_disk_is_one_line_and_leaves_no_temporary(env, cli, capsys, monke
     errors = [ln for ln in err.splitlines() if ln.startswith(("error:", "device error:"))]
     assert code in (1, 2), (cli, code, err[-2000:])
     assert len(errors) == 1 and "No space left on device" in errors[0], (cli, err[-2000:])
+    assert str(env.root) in errors[0] and ".tmp" not in errors[0]  # names the file being written
     assert "Traceback" not in err
     assert _no_tmp_left(env.root)
+
+
+@pytest.mark.parametrize("cli", ["acquire", "carm-sim", "predict-pose", "train-pose"])
+def test_a_read_only_out_is_one_line_naming_the_file(env, cli, capsys, monkeypatch):
+    import os
+
+    argv = FULL[cli](env)
+    real_open = os.open
+
+    def read_only(path, flags, mode=0o777, *a, **kw):
+        if flags & os.O_CREAT:
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real_open(path, flags, mode, *a, **kw)
+
+    monkeypatch.setattr("calibration.atomic.os.open", read_only)
+    code, out, err = _invoke(_apps()[cli], argv, capsys)
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert code == 2 and len(errors) == 1, (cli, err[-2000:])
+    assert "Read-only file system" in errors[0] and "choose another --out" in errors[0]
+    assert ".tmp" not in errors[0]  # the file the user asked for, not the temporary

@@ -20,6 +20,7 @@ from calibration.frames import Pose
 from calibration.targets import CirclePlate, Dome, Target
 from hardware.sim.board import BoardSurface
 from hardware.sim.knobs import OpticalKnobs
+from hardware.sim.noise import gaussian
 from calibration.raster import rasterise
 from hardware.sim.xray import Body
 
@@ -239,10 +240,7 @@ class OpticalRenderer:
         if k.blur_sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), k.blur_sigma_px)
         if k.noise_sigma > 0:
-            # The frame's own generator, not OpenCV's process-wide one (see hardware/sim/xray.py).
-            noise = rng.standard_normal(img.shape, dtype=np.float32)
-            noise *= np.float32(k.noise_sigma)
-            img += noise
+            img += gaussian(rng, img.shape, k.noise_sigma)  # the frame's own generator (hardware/sim/noise.py)
         img += 0.5
         np.clip(img, 0, 255, out=img)
         return img.astype(np.uint8)

@@ -17,6 +17,7 @@ import numpy as np
 from calibration.frames import Pose
 from calibration.xray import XrayProjection
 from hardware.sim.knobs import XrayKnobs
+from hardware.sim.noise import gaussian
 from calibration.raster import Tile, rasterise
 
 MAX_STORED = 4095  # 12 bits stored
@@ -62,13 +63,10 @@ def expose(tiles: list[tuple[Tile, float]], image_size: tuple[int, int], knobs: 
     qvar = (c * knobs.quantum_noise) ** 2 / n0  # variance of stored counts per unit 1/I
     evar = knobs.electronic_noise**2
     p_air = knobs.table_attenuation
-    # Noise comes from the frame's own generator, never OpenCV's process-wide one (cv2.setRNGSeed would reseed
-    # it for every thread and every caller): a frame's pixels depend on its seed alone.
-
+    # Noise comes from the frame's own generator (hardware/sim/noise.py): a frame's pixels depend on its seed alone.
     # Outside the objects the line integral is the table's alone: a constant mean and noise level, drawn in one go.
-    frame = rng.standard_normal((h, w), dtype=np.float32)
     sd_air = float(np.sqrt(qvar * np.exp(p_air) + evar))
-    frame *= np.float32(sd_air)
+    frame = gaussian(rng, (h, w), sd_air)
     frame += np.float32(knobs.white_level - c * p_air + 0.5)  # +0.5: truncation below rounds
 
     if tiles:
@@ -85,7 +83,7 @@ def expose(tiles: list[tuple[Tile, float]], image_size: tuple[int, int], knobs: 
         if knobs.blur_sigma_px > 0:
             intensity = cv2.GaussianBlur(intensity, (0, 0), knobs.blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
         intensity = np.maximum(intensity, 1.0 / n0)  # at least one quantum: keeps the log finite behind metal
-        noise = rng.standard_normal(intensity.shape, dtype=np.float32)
+        noise = gaussian(rng, intensity.shape)
         sd = cv2.sqrt(np.float32(qvar) / intensity + np.float32(evar))
         frame[y0:y1, x0:x1] = np.float32(knobs.white_level + 0.5) + np.float32(c) * cv2.log(intensity) + sd * noise
     np.clip(frame, 0, MAX_STORED, out=frame)

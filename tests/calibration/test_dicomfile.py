@@ -230,3 +230,54 @@ def test_a_ct_slice_is_called_one(tmp_path):
     ds.PixelSpacing = ["0.5", "0.5"]
     with pytest.raises(DicomGeometryError, match="a CT slice, not a projection"):
         xray_from_dicom(ds, tmp_path / "ct.dcm")
+
+
+# ---------------------------------------------------------------------------- files other systems wrote (pydicom's)
+
+def _shipped(name):
+    from pathlib import Path
+
+    import pydicom.data
+
+    p = Path(pydicom.data.__file__).parent / "test_files" / name  # bundled with pydicom, never downloaded
+    if not p.is_file():
+        pytest.skip(f"{name} not shipped with this pydicom")
+    return p
+
+
+@pytest.mark.parametrize("copy", ["MR_small_RLE.dcm", "MR_small_jp2klossless.dcm", "MR_small_jpeg_ls_lossless.dcm",
+                                  "MR_small_implicit.dcm", "MR_small_bigendian.dcm", "MR_small_expb.dcm"])
+def test_one_vendor_image_in_six_syntaxes_reads_to_one_network_input(copy):
+    """A signed 16-bit MR slice as other toolkits encoded it (RLE, J2K and JPEG-LS lossless, implicit, big
+    endian): every copy gives exactly the pixels of the Explicit VR Little Endian original."""
+    ref = normalised_pixels(read_dicom(_shipped("MR_small.dcm")))
+    got = normalised_pixels(read_dicom(_shipped(copy)))
+    assert got.shape == ref.shape == (1, 64, 64)
+    assert np.array_equal(got, ref)
+
+
+@pytest.mark.parametrize("name", ["JPEGLSNearLossless_16.dcm", "JPGExtended.dcm", "JPEG2000.dcm",
+                                  "SC_rgb_rle_2frame.dcm", "SC_rgb_jpeg_dcmtk.dcm", "MR_small_padded.dcm",
+                                  "liver_1frame.dcm", "SC_ybr_full_422_uncompressed.dcm"])
+def test_vendor_files_decode_to_unit_range_frames(name):
+    ds = read_dicom(_shipped(name))
+    px = normalised_pixels(ds)
+    assert px.dtype == np.float32 and px.ndim == 3 and px.shape[0] == int(ds.get("NumberOfFrames", 1) or 1)
+    assert 0.0 <= px.min() and px.max() <= 1.0 and px.std() > 0
+
+
+@pytest.mark.parametrize("name, words", [
+    ("no_meta.dcm", "not a DICOM file"),  # a fragment, no image
+    ("ExplVR_LitEndNoMeta.dcm", "holds no image"),  # an RT plan without preamble: read, but no pixels
+    ("JPEG-lossy.dcm", r"cannot be decoded \(JPEG Extended"),  # a known non-conformant 12-bit JPEG stream
+    ("MR_truncated.dcm", "PixelData"),
+])
+def test_vendor_files_that_are_no_image_give_one_line_naming_why(name, words):
+    with pytest.raises(DicomReadError, match=words) as e:
+        normalised_pixels(read_dicom(_shipped(name)), _shipped(name))
+    assert "\n" not in str(e.value)
+
+
+def test_a_vendor_ct_slice_is_refused_as_no_projection():
+    with pytest.raises(DicomGeometryError, match="CT slice, not a projection"):
+        list(xray_frames(_shipped("CT_small.dcm")))
