@@ -43,6 +43,7 @@ bench: bootstrap
 	$(PY) bench/train.py
 	$(PY) bench/calibrate.py --budget
 	$(PY) bench/label.py --frames 300 --screw-frames 120 --budget
+	$(PY) bench/kill_resume.py --kills 50
 
 clean:
 	rm -rf demo-output .pytest_cache
