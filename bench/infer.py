@@ -55,12 +55,12 @@ def calibrated_checkpoint(channels: int, img: int, seed: int = 0) -> dict:
 
 
 def cpu_isa() -> str:
-    """The vector extensions that decide fp32 convolution speed (AVX2 / AVX-512 / AMX), from /proc/cpuinfo."""
-    try:
-        flags = next(line for line in open("/proc/cpuinfo") if line.startswith("flags")).split()
-    except (OSError, StopIteration):
-        return "unknown"
-    return " ".join(f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "amx_tile") if f in flags)
+    """The vector extensions that decide convolution speed (AVX2 / AVX-512 / bf16 / AMX), from /proc/cpuinfo."""
+    from model.precision import cpu_flags
+
+    flags = cpu_flags()
+    return " ".join(f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
+                    if f in flags) or "unknown"
 
 
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -81,14 +81,14 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
     in_w, in_h = rect_size((w, h), img)
     onnx = export_onnx(ckpt, tmp / f"s_{w}.onnx", (in_w, in_h))
     x = np.random.default_rng(0).uniform(0, 1, (1, channels, in_h, in_w)).astype(np.float32)
-    engines = {e: PoseEstimator(ckpt, e, onnx=onnx, threads=2) for e in ("torch", "fast", "onnxruntime")}
+    engines = {e: PoseEstimator(ckpt, e, onnx=onnx, threads=2) for e in ("torch", "fast", "bf16", "onnxruntime")}
     ref = engines["torch"].decode(engines["torch"].raw(x))[0]
     agree = {}
     for name, est in engines.items():
         kp = est.decode(est.raw(x))[0]
         agree[name] = float(np.abs(kp - ref).max())
     ms = {name: median_ms(lambda est=est: est.raw(x), repeats) for name, est in engines.items()}
-    fast_name = min(("fast", "onnxruntime"), key=ms.get)
+    fast_name = min(("fast", "bf16", "onnxruntime"), key=ms.get)
     from torch.utils.flop_counter import FlopCounterMode
 
     with FlopCounterMode(display=False) as fc, torch.no_grad():
@@ -100,11 +100,9 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
 
 
 def end_to_end(ckpt: dict, onnx: Path, engine: str, repeats: int, tmp: Path) -> dict:
-    """DICOM file on disk to pose: read (pydicom, K from the header), preprocess, forward, filter, PnP."""
-    import pydicom
-
-    from calibration.xray import xray_from_dicom
-    from model.data import read_image
+    """DICOM file on disk to pose as predict-pose reads it (calibration.dicomfile: header, K, pixels in one read),
+    then preprocess, forward, filter, PnP."""
+    from calibration.dicomfile import xray_frames
     from hardware.sim.oracle import SimGeometry, make_sim_dataset
 
     ds_dir = make_sim_dataset(tmp / f"e2e-{engine}", [ROOT / "fixtures/objects/cube.yaml"], 1, SimGeometry(), seed=0,
@@ -114,9 +112,8 @@ def end_to_end(ckpt: dict, onnx: Path, engine: str, repeats: int, tmp: Path) -> 
     parts: dict[str, list[float]] = {k: [] for k in ("read", "preprocess", "forward", "filter", "pnp", "total")}
     for k in range(repeats + 3):
         t0 = time.perf_counter()
-        ds = pydicom.dcmread(path)
-        K = xray_from_dicom(ds, path).K
-        image = read_image(path, 1)
+        (frame,) = xray_frames(path)
+        K, image = frame.xray.K, frame.pixels
         t1 = time.perf_counter()
         est.predict(image, K)
         t2 = time.perf_counter()
@@ -150,6 +147,7 @@ def main(argv=None) -> int:
             out[f"fast_engine_{key}"] = r["fast_engine"]
             out[f"fused_channels_last_ms_{key}"] = round(r["ms"]["fast"], 2)
             out[f"onnxruntime_ms_{key}"] = round(r["ms"]["onnxruntime"], 2)
+            out[f"bf16_ms_{key}"] = round(r["ms"]["bf16"], 2)
             out[f"input_{key}"] = r["input"]
             out[f"gflop_{key}"] = round(r["gflop"], 2)
             out[f"eager_gflops_{key}"] = round(r["gflop"] / r["ms"]["torch"] * 1e3, 1)
@@ -158,6 +156,10 @@ def main(argv=None) -> int:
         out["params_s"] = r960["params"]
         out["e2e_dicom_960_ms"] = end_to_end(r960["ckpt"], r960["onnx"], r960["fast_engine"], a.repeats, tmp)
         out["e2e_dicom_960_eager_ms"] = end_to_end(r960["ckpt"], r960["onnx"], "torch", max(a.repeats // 2, 5), tmp)
+        out["e2e_fps_960"] = round(1e3 / out["e2e_dicom_960_ms"]["total"], 2)
+        from model.precision import native_bf16
+
+        out["native_bf16"] = native_bf16()
     print(json.dumps(out))
     return 0
 

@@ -34,14 +34,16 @@ from model.train import HYP, TrainOptions, anchors_for, train  # noqa: E402
 from hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
 
 
-def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6, augment: bool = True) -> float:
+def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6, augment: bool = True,
+                 crop: int = 0) -> float:
     """Steady-state training images/s (data loading in the main process, as --workers 0)."""
     ds = read_dataset(data)
     frames = ds.split("train")
     model = YoloPose(NetConfig(variant, ds.channels, len(ds.objects), anchors_for(frames, img)))
     loss_fn = PoseLoss(model, HYP)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
-    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img, augment=augment), batch_size=batch,
+    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img, augment=augment, crop=crop),
+                                         batch_size=batch,
                                          shuffle=True, num_workers=0, collate_fn=collate, drop_last=True)
     it = iter(loader)
     n, t0 = 0, None
@@ -71,6 +73,10 @@ def main(argv=None) -> int:
     ap.add_argument("--max-rotation", type=float, default=None, metavar="DEG",
                     help="orientations within DEG of one pose instead of any (a one-side-up protocol)")
     ap.add_argument("--no-augment", action="store_true", help="train without the augmentation pipeline")
+    ap.add_argument("--crop", type=int, default=0, help="train on CROP x CROP windows around the cube at the scale "
+                                                         "of --img (model.data.prepare); 0: whole frames")
+    ap.add_argument("--bn-recal", type=int, default=None, help="images of the precise-BN pass before each "
+                                                                "validation (HYP bn_recal_images)")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -83,23 +89,36 @@ def main(argv=None) -> int:
         geo = SimGeometry(max_rotation_deg=a.max_rotation)
         data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, geo, seed=0)
         out["render_s_per_frame"] = round((time.perf_counter() - t) / frames, 3)
-        for variant, img, batch in (("s", 640, 8), ("n", 640, 8), ("n", a.img, a.batch)):
+        for variant, img, batch in (("s", 640, 8), ("n", 640, 8)):
             out[f"train_imgs_per_s_{variant}_{img}"] = round(images_per_s(data / "dataset.yaml", variant, img,
                                                                           batch), 2)
+        key = f"train_imgs_per_s_n_{a.img}" + (f"_crop{a.crop}" if a.crop else "")
+        out[key] = round(images_per_s(data / "dataset.yaml", "n", a.img, a.batch, crop=a.crop), 2)
         if a.budget_min > 0:
-            ips = out[f"train_imgs_per_s_n_{a.img}"]
-            n_train = len(read_dataset(data).split("train"))
-            # Validation takes a few seconds an epoch; leave it 10 % of the budget.
-            epochs = max(int(a.budget_min * 60 * 0.9 * ips / n_train), 1)
+            ips = out[key]
+            ds0 = read_dataset(data)
+            n_train = len(ds0.split("train"))
+            # Validation runs on whole frames at --img every epoch: time one pass (an untrained net costs the same)
+            # and give each epoch its training and its validation (plus the precise-BN pass, about as long).
+            probe = YoloPose(NetConfig("n", ds0.channels, 1, anchors_for(ds0.split("train"), a.img))).eval()
+            tv = time.perf_counter()
+            evaluate(probe, ds0, ds0.split("val"), a.img, bop=False)
+            val_s = (time.perf_counter() - tv) * 1.5
+            epoch_s = n_train / ips + val_s
+            epochs = max(int(a.budget_min * 60 / epoch_s), 1)
+            out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
             bg = render_backgrounds(work / "backgrounds", 40, SimGeometry(), seed=1)
+            hyp = {} if a.bn_recal is None else {"bn_recal_images": a.bn_recal}
             opts = TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
                                 workers=0, project=str(work / "runs"), name="budget", backgrounds=str(bg),
-                                cache=True, augment=not a.no_augment)
+                                cache=True, augment=not a.no_augment, crop=a.crop, hyp=hyp)
             t = time.perf_counter()
             last = {}
+            curve = []  # the learning curve: [epoch, wall s, val ADD 0.1d %]
 
             def on_epoch(row):
                 last.update(row)
+                curve.append([row["epoch"] + 1, round(time.perf_counter() - t), round(row["add_0.1d"], 2)])
                 print(f"epoch {row['epoch'] + 1}/{epochs}  kp {row['loss_kp']:.4f}  "
                       f"ADD 0.1d {row['add_0.1d']:.1f} %  kp {row['kp_px_mean']:.2f} px  "
                       f"centre {row['centre_px_mean']:.2f} px  t {row['trans_mm_mean']:.2f} mm  "
@@ -112,7 +131,12 @@ def main(argv=None) -> int:
             model = build_model(load_checkpoint(res.run_dir / "best.pt"))
             _, summary = evaluate(model, ds, ds.split("val"), a.img)
             s = summary["cube"]
-            out.update({"budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
+            out.update({"val_add_01d": round(s["add_0.1d"], 2), "val_add_1mm": round(s["add_1mm"], 2),
+                        "minutes": round(wall / 60, 1), "imgs_per_s": ips,
+                        "settings": {"variant": "n", "img": a.img, "crop": a.crop, "batch": a.batch,
+                                     "frames": a.frames, "epochs": epochs, "augment": not a.no_augment},
+                        "budget_crop": a.crop, "curve_epoch_s_add01d": curve,
+                        "budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
                         "budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,
                         "budget_val_frames": s["frames"], "budget_img": a.img,
                         "budget_val": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()}})

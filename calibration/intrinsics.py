@@ -152,12 +152,10 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
 
 def plot_residuals(cal: CameraCalibration, path) -> None:
     """Residual plot (PNG): residual vectors over the image (x 200), and each view's RMS."""
-    import matplotlib
+    from matplotlib.figure import Figure  # not pyplot: the caller's backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 5), gridspec_kw={"width_ratios": [1.4, 1]})
+    fig = Figure(figsize=(13, 5))
+    ax, bx = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1]})
     w, h = cal.image_size
     for uv, r in zip(cal.image_points, cal.residuals):
         ax.quiver(uv[:, 0], uv[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=1 / 200, width=0.002)
@@ -173,4 +171,3 @@ def plot_residuals(cal: CameraCalibration, path) -> None:
     bx.set_ylabel("view RMS (px); red: rejected")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)

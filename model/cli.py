@@ -45,6 +45,12 @@ def train_pose(
                                                help="Folder of background images for replacement through masks."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn the augmentation pipeline off."),
     cache: bool = typer.Option(False, "--cache", help="Keep decoded images in memory."),
+    precision: str = typer.Option("auto", "--precision", help="CPU arithmetic: auto (bf16 where the CPU has AMX or "
+                                                              "AVX512-BF16, else fp32), fp32 or bf16. CUDA uses "
+                                                              "fp16 AMP."),
+    crop: int = typer.Option(0, "--crop", min=0, help="Train on CROP x CROP windows around the objects at the scale "
+                                                       "of --img (e.g. --img 960 --crop 384: native resolution at "
+                                                       "the cost of 384x384); 0: whole frames."),
     seed: int = typer.Option(0, "--seed"),
     hyp: Optional[Path] = typer.Option(None, "--hyp", help="YAML of hyper-parameter overrides (lr0, lrf, kp, obj, "
                                                            "cls, alpha, beta, anchor_t, ...; aug: {degrees, scale, "
@@ -61,10 +67,19 @@ def train_pose(
     opts = TrainOptions(data=str(data), cfg=cfg, img=img, epochs=epochs, batch=batch, device=device, name=name,
                         project=str(project), workers=workers, seed=seed, augment=not no_augment,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
-                        hyp=hyp_over, aug=aug_over)
+                        hyp=hyp_over, aug=aug_over, crop=crop, precision=precision)
     t0 = time.monotonic()
 
+    from model.infer import parse_device
+    from model.precision import cpu_isa, resolve
+
+    said = []
+
     def on_batch(i):
+        if not said:  # once the run has started: bad options fail first, with their one line
+            said.append(True)
+            mode = resolve(precision, parse_device(device))
+            typer.echo(f"arithmetic: {mode} ({'CUDA' if mode == 'amp' else 'CPU ' + cpu_isa()})", err=True)
         progress(f"epoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
                  f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
                  f"lr {i['lr']:.2e}  {time.monotonic() - t0:.0f}s")
@@ -92,6 +107,9 @@ def _print_table(summary: dict) -> None:
         typer.echo(f"  3D angle err.   {s['rot_deg_mean']:.2f} ± {s['rot_deg_std']:.2f} deg")
         typer.echo(f"  2D keypoint err. {s['kp_px_mean']:.2f} ± {s['kp_px_std']:.2f} px "
                    f"(centroid {s['centre_px_mean']:.2f} px)")
+        if "ar_mssd" in s:
+            typer.echo(f"  BOP AR_MSSD {s['ar_mssd']:6.2f} %  AR_MSPD {s['ar_mspd']:6.2f} %  (symmetry-aware, "
+                       f"BOP thresholds)")
 
 
 @eval_app.command()
@@ -135,30 +153,28 @@ def eval_pose(
                                                   "summary": summary}, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["frame", "class", "confidence", "detected", "add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px",
-                    "centre_px"])
+        cols = ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px", "mssd_mm", "mspd_px640")
+        w.writerow(["frame", "class", "confidence", "detected", *cols])
         for r in rows:
             w.writerow([r["frame"], r["class"], f"{r['confidence']:.4f}", int(r["detected"])]
-                       + [f"{r[k]:.4f}" for k in ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px")])
+                       + [f"{r[k]:.4f}" for k in cols])
     _plot_errors(rows, summary, out / "errors.png")
     _print_table(summary)
     typer.echo(f"{out}: metrics.json, frames.csv, errors.png")
 
 
 def _plot_errors(rows: list[dict], summary: dict, path: Path) -> None:
-    import matplotlib
+    # A Figure of its own (no pyplot): it renders with Agg without switching anyone's backend.
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.5))
+    fig = Figure(figsize=(16, 3.5))
+    axes = fig.subplots(1, 4)
     for ax, (key, unit) in zip(axes, (("add_mm", "mm"), ("proj_px", "px"), ("trans_mm", "mm"), ("rot_deg", "deg"))):
         v = np.array([r[key] for r in rows if r["detected"]])
         ax.hist(v, bins=40)
         ax.set_title(f"{key} [{unit}]")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
-    plt.close(fig)
 
 
 def _k_for_image(path: Path, k_file: Optional[Path]) -> np.ndarray:
@@ -244,8 +260,9 @@ def predict_pose(
     k_file: Optional[Path] = typer.Option(None, "--k", help="YAML/JSON with K (3x3) for every image in SOURCE."),
     conf: float = typer.Option(0.1, "--conf", min=0.0, max=1.0,
                                help="Report an object only above this confidence (0 to 1)."),
-    engine: str = typer.Option("torch", "--engine", help="torch, fast (fused Conv+BN, channels-last) or "
-                                                         "onnxruntime."),
+    engine: str = typer.Option("auto", "--engine", help="auto (bf16 on CPUs with AMX or AVX512-BF16, else fast), "
+                                                        "torch (eager fp32), fast (fused Conv+BN, channels-last), "
+                                                        "bf16 or onnxruntime. The one that ran is in each JSON."),
     export: Optional[str] = typer.Option(None, "--export", help="onnx: write OUT/model.onnx (then predict if "
                                                                "SOURCE is given)."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime."),
@@ -271,8 +288,10 @@ def predict_pose(
 
     if export not in (None, "onnx"):
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx")
-    if engine not in ("torch", "fast", "onnxruntime"):
-        raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: torch, fast, onnxruntime")
+    from model.infer import ENGINES
+
+    if engine not in ENGINES:
+        raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     spacing = _spacing(pixel_spacing)
     if not np.isfinite(conf):
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
@@ -319,7 +338,7 @@ def predict_pose(
             dets = est.predict(image, K, conf)
             rec = {"source": str(f), "frame": frame + 1, "frames": frames,
                    "image_size": [image.shape[1], image.shape[0]], "K": K.tolist(),
-                   "engine": engine, "timing_ms": vars(est.timing),
+                   "engine": est.engine, "timing_ms": vars(est.timing),
                    "detections": [{"class": d.class_id, "name": d.name, "confidence": d.confidence,
                                    "keypoints_px": d.keypoints_px.tolist(),
                                    "T_src_from_obj": None if d.T_src_from_obj is None or

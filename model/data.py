@@ -159,10 +159,29 @@ def to_chw(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img[None] if img.ndim == 2 else img.transpose(2, 0, 1), np.float32)
 
 
+def crop_matrix(kp: np.ndarray, crop: int, rng: np.random.Generator) -> np.ndarray:
+    """A translation (3, 3) that puts a ``crop`` x ``crop`` window around one of the objects (keypoints (M, 9, 2) in
+    the scaled frame), anywhere that keeps the object's box inside; whole pixels, so nothing is resampled by it."""
+    if len(kp) == 0:
+        return np.eye(3)
+    pts = kp[rng.integers(len(kp))]
+    centre = pts[0]
+    half = (pts.max(0) - pts.min(0)) / 2
+    jitter = np.maximum(crop / 2 - half - 8, 0)
+    x0 = np.round(centre - crop / 2 + rng.uniform(-jitter, jitter))
+    return np.array([[1, 0, -x0[0]], [0, 1, -x0[1]], [0, 0, 1.0]])
+
+
 def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict | None = None,
             rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
-            image: np.ndarray | None = None) -> Sample:
-    """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h)."""
+            image: np.ndarray | None = None, crop_from: int | None = None) -> Sample:
+    """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h).
+
+    ``crop_from``: instead of the whole frame, a ``size`` window around an object of the frame letterboxed to
+    ``crop_from`` (its long side): the pixel scale inference uses at input size ``crop_from``, on a fraction of the
+    pixels. The window is a translation, so K stays exact (``K' = A K``) and the fully convolutional network sees
+    at inference, on the whole frame, objects at the scale it learnt.
+    """
     img = read_image(frame.image_path, channels) if image is None else image
     h0, w0 = img.shape[:2]
     if (w0, h0) != tuple(frame.image_size):
@@ -179,8 +198,14 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
                 img = replace_background(img, mask, backgrounds[rng.integers(len(backgrounds))], xray)
         img = photometric(img, aug, rng)
         A = random_affine((w0, h0), aug, rng)
-    L, _ = letterbox_matrix((w0, h0), size)
-    A = L @ A
+    if crop_from is None:
+        L, _ = letterbox_matrix((w0, h0), size)
+        A = L @ A
+    else:
+        L, _ = letterbox_matrix((w0, h0), (crop_from, crop_from))
+        A = L @ A
+        A = crop_matrix(apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2), size[0],
+                        rng or np.random.default_rng()) @ A
     out = resample(img, A, size)
     kp_out = apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:
@@ -194,15 +219,18 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
 class PoseDataset(torch.utils.data.Dataset):
     """Frames of one split as tensors; ``augment`` turns on the paper's pipeline (``aug`` overrides its ranges).
 
-    Inputs are ``img`` x ``img`` (training), or ``size`` (w, h) for the rectangular inputs of evaluation.
+    Inputs are ``img`` x ``img`` (training), or ``size`` (w, h) for the rectangular inputs of evaluation; with
+    ``crop`` > 0, ``crop`` x ``crop`` windows around the objects at the scale of input size ``img``
+    (:func:`prepare`).
     """
 
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
-                 cache: bool = False, size: tuple[int, int] | None = None):
+                 cache: bool = False, size: tuple[int, int] | None = None, crop: int = 0):
         self.frames = frames
         self.channels = channels
-        self.size = size or (img, img)
+        self.crop_from = img if crop else None
+        self.size = (crop, crop) if crop else (size or (img, img))
         self.aug = {**DEFAULT_AUG, **(aug or {})} if augment else None
         self.backgrounds = backgrounds
         self.seed = seed
@@ -220,7 +248,8 @@ class PoseDataset(torch.utils.data.Dataset):
             if i not in self._cache:
                 self._cache[i] = read_image(self.frames[i].image_path, self.channels)
             image = self._cache[i]
-        s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image)
+        s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image,
+                    self.crop_from)
         t = np.zeros((len(s.classes), 2 + 18), np.float32)
         t[:, 1] = s.classes
         t[:, 2:] = s.keypoints.reshape(-1, 18)

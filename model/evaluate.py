@@ -1,6 +1,7 @@
 """Evaluation of a model on a dataset split: predict, PnP with each image's own K, per-frame errors, the table.
 
-Used by training (validation each epoch) and by ``eval-pose``.
+Used by training (validation each epoch) and by ``eval-pose``. From the network's outputs on, it runs the same code
+as ``predict-pose`` (:func:`model.infer.detections`): what is measured is what users run.
 """
 
 from __future__ import annotations
@@ -11,9 +12,8 @@ import torch
 from labeling.labels import FrameLabel
 from labeling.reader import LabeledDataset
 from model.data import PoseDataset, collate
-from model.geometry import solve_pnp, apply_affine_2d
-from model.infer import rect_size, select
-from model.metrics import fitness, frame_errors, summarise
+from model.infer import detections, rect_size
+from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
 from model.network import decode_all
 
 
@@ -27,8 +27,11 @@ def object_records(ds: LabeledDataset) -> list[dict]:
 
 @torch.no_grad()
 def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel], img: int, batch: int = 8,
-             device: str | torch.device = "cpu", progress=None) -> tuple[list[dict], dict]:
+             device: str | torch.device = "cpu", progress=None, bop: bool = True) -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
+
+    ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
+    per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame).
 
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
     """
@@ -36,6 +39,10 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
     det = model.module.detect if hasattr(model, "module") else model.detect
     anchors = det.anchors.detach().cpu()
     rows: list[dict] = []
+    kp3 = [o.keypoints_mm for o in ds.objects]
+    names = [o.name for o in ds.objects]
+    syms = [symmetries(o.symmetric, o.symmetry_axis) for o in ds.objects]
+    hulls = [extreme_points(o.points_mm) for o in ds.objects]
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
         raw = model(imgs.to(device))
@@ -43,22 +50,22 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
         for b, i in enumerate(idx.tolist()):
             fr = frames[i]
             K = Ks[b].numpy().astype(np.float64)
-            best = {c: (s, j) for c, s, j in select(kp[b], conf[b], cls[b])}
+            # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
+            found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), kp3,
+                                                       names)}
             for o in fr.objects:
                 info = ds.objects[o.class_id]
-                s, j = best.get(o.class_id, (0.0, None))
-                T = None if j is None else solve_pnp(info.keypoints_mm, kp[b, j].astype(np.float64), K)
-                err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetric, info.symmetry_axis)
-                if j is not None:
-                    # keypoints back in the source image: the input is A x with A = K_input K^-1
-                    A = K @ np.linalg.inv(fr.K)
-                    src_kp = apply_affine_2d(np.linalg.inv(A), kp[b, j].astype(np.float64))
-                    d = np.linalg.norm(src_kp - o.keypoints_px, axis=1)
-                    err.update(kp_px=float(d.mean()), centre_px=float(d[0]))
+                d = found.get(o.class_id)
+                T = None if d is None else d.T_src_from_obj
+                err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetric, info.symmetry_axis,
+                                   fr.image_size[0] if bop else None, syms[o.class_id], hulls[o.class_id])
+                if d is not None:
+                    dist = np.linalg.norm(d.keypoints_px - o.keypoints_px, axis=1)
+                    err.update(kp_px=float(dist.mean()), centre_px=float(dist[0]))
                 else:
                     err.update(kp_px=float("inf"), centre_px=float("inf"))
-                rows.append({"frame": fr.frame, "class": info.name, "confidence": s, **err,
-                             "T_gt": o.T_src_from_obj, "T_pred": T})
+                rows.append({"frame": fr.frame, "class": info.name, "confidence": 0.0 if d is None else d.confidence,
+                             **err, "T_gt": o.T_src_from_obj, "T_pred": T})
         done += len(idx)
         if progress:
             progress(done, len(frames))
@@ -66,7 +73,7 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
     for info in ds.objects:
         mine = [r for r in rows if r["class"] == info.name]
         if mine:
-            summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric)
+            summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric, bop_diameter(info.points_mm))
     return rows, summary
 
 

@@ -133,9 +133,31 @@ def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float 
     return out
 
 
+def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
+               kp3: list[np.ndarray], names: list[str], conf_thres: float = 0.0) -> list[Detection]:
+    """The one post-processing path from decoded network outputs to poses, for ``predict-pose`` and ``eval-pose``
+    alike: the best prediction per class above ``conf_thres`` (:func:`select`), PnP of its keypoints with the input's
+    K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
+
+    ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
+    """
+    A_inv = np.linalg.inv(A)
+    out = []
+    for c, score, j in select(kp, conf, cls, conf_thres):
+        pts = kp[j].astype(np.float64)
+        T = solve_pnp(kp3[c], pts, K_input)
+        out.append(Detection(c, names[c], score, apply_affine_2d(A_inv, pts), T))
+    return out
+
+
+ENGINES = ("auto", "torch", "fast", "bf16", "onnxruntime")
+
+
 class PoseEstimator:
-    """A trained model ready to predict. ``engine``: ``torch`` (eager), ``fast`` (Conv+BN fused, channels-last) or
-    ``onnxruntime`` (``onnx`` = path of an exported model)."""
+    """A trained model ready to predict. ``engine``: ``torch`` (eager fp32), ``fast`` (Conv+BN fused, channels-last,
+    fp32), ``bf16`` (``fast`` under bf16 autocast: for CPUs with AMX or AVX512-BF16), ``onnxruntime`` (``onnx`` =
+    path of an exported model), or ``auto``: ``bf16`` where the CPU multiplies bf16 natively, else ``fast``.
+    :attr:`engine` says which one runs. Decoding, selection and PnP are fp32 whatever the engine."""
 
     def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
                  threads: int | None = None):
@@ -144,12 +166,16 @@ class PoseEstimator:
         self.objects = ckpt["objects"]
         self.kp3 = [np.asarray(o["keypoints_mm"], dtype=np.float64) for o in self.objects]
         self.channels = int(ckpt["net"]["channels"])
-        self.engine = engine
         self.device = parse_device(str(device))
+        if engine == "auto":
+            from model.precision import native_bf16
+
+            engine = "bf16" if self.device.type == "cpu" and native_bf16() else "fast"
+        self.engine = engine
         self.model = build_model(ckpt).to(self.device)
         self.anchors = self.model.detect.anchors.detach().cpu()
         self.timing = Timing()
-        if engine == "fast":
+        if engine in ("fast", "bf16"):
             fuse_conv_bn(self.model)
             self.model = self.model.to(memory_format=torch.channels_last)
         elif engine == "onnxruntime":
@@ -168,7 +194,7 @@ class PoseEstimator:
             except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types
                 raise ConfigError(onnx, "--onnx", f"not a loadable ONNX model ({type(exc).__name__})") from None
         elif engine != "torch":
-            raise ValueError(f"unknown engine {engine!r}; allowed: torch, fast, onnxruntime")
+            raise ValueError(f"unknown engine {engine!r}; allowed: {', '.join(ENGINES)}")
 
     def raw(self, x: np.ndarray) -> list[torch.Tensor]:
         """Raw per-scale outputs for a (B, C, H, W) float32 batch."""
@@ -176,9 +202,9 @@ class PoseEstimator:
             outs = self.session.run(None, {"images": x})
             return [torch.from_numpy(o) for o in outs]
         t = torch.from_numpy(x).to(self.device)
-        if self.engine == "fast":
+        if self.engine in ("fast", "bf16"):
             t = t.contiguous(memory_format=torch.channels_last)
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.engine == "bf16"):
             return [r.float().cpu() for r in self.model(t)]
 
     def decode(self, raw: list[torch.Tensor]):
@@ -193,14 +219,9 @@ class PoseEstimator:
         raw = self.raw(x[None])
         t2 = time.perf_counter()
         kp, conf, cls = self.decode(raw)
-        chosen = select(kp[0], conf[0], cls[0], conf_thres)
         t3 = time.perf_counter()
-        K_in = A @ np.asarray(K, dtype=np.float64)
-        A_inv = np.linalg.inv(A)
-        dets = []
-        for c, score, j in chosen:
-            T = solve_pnp(self.kp3[c], kp[0, j].astype(np.float64), K_in)
-            dets.append(Detection(c, self.objects[c]["name"], score, apply_affine_2d(A_inv, kp[0, j]), T))
+        dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.kp3,
+                          [o["name"] for o in self.objects], conf_thres)
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

@@ -47,22 +47,85 @@ def rotation_error_deg(R_gt: np.ndarray, R_pred: np.ndarray, axis: np.ndarray | 
     return math.degrees(rotation_angle_between(R_gt, R_pred))
 
 
+def symmetries(symmetric: bool, axis: np.ndarray | None, step_deg: float = 1.0) -> np.ndarray:
+    """(S, 3, 3) rotations in ``obj`` that map the object onto itself, as BOP's models_info lists them: the identity,
+    and for a continuous symmetry about ``axis`` (through the obj origin) its rotations every ``step_deg``."""
+    if not symmetric or axis is None:
+        return np.eye(3)[None]
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    angles = np.radians(np.arange(0.0, 360.0, step_deg))
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.stack([np.eye(3) + np.sin(t) * Kx + (1 - np.cos(t)) * Kx @ Kx for t in angles])
+
+
+def mssd_mspd(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray,
+              syms: np.ndarray) -> tuple[float, float]:
+    """BOP's Maximum Symmetry-aware Surface Distance (mm) and Maximum Symmetry-aware Projection Distance (px):
+    the largest vertex displacement, minimised over the object's symmetries ``syms`` (S, 3, 3)."""
+    pred = transform_points(T_pred, points)
+    uv_pred = pred @ K.T
+    uv_pred = uv_pred[:, :2] / uv_pred[:, 2:]
+    best_s, best_p = np.inf, np.inf
+    for S in syms:
+        gt = points @ (T_gt[:3, :3] @ S).T + T_gt[:3, 3]
+        best_s = min(best_s, float(np.linalg.norm(pred - gt, axis=1).max()))
+        uv = gt @ K.T
+        best_p = min(best_p, float(np.linalg.norm(uv_pred - uv[:, :2] / uv[:, 2:], axis=1).max()))
+    return best_s, best_p
+
+
+def bop_diameter(points: np.ndarray) -> float:
+    """The object's diameter as BOP's models_info has it: the largest distance between two of its vertices (mm)."""
+    from scipy.spatial.distance import pdist
+
+    return float(pdist(extreme_points(points)).max())
+
+
+#: BOP's thresholds: MSSD at 0.05..0.5 of the object diameter, MSPD at 5..50 px for a 640 px wide image.
+BOP_MSSD_FRACTIONS = np.arange(0.05, 0.501, 0.05)
+BOP_MSPD_PX = np.arange(5.0, 50.1, 5.0)
+
+
+def extreme_points(points: np.ndarray) -> np.ndarray:
+    """The vertices of the points' convex hull. A vertex displacement ``|(R1 - R2) x + t1 - t2|`` is convex in x, so
+    its maximum over the mesh (MSSD) is attained on them; for MSPD's projected displacement it is the standard
+    approximation (exact up to the perspective's curvature across the object)."""
+    from scipy.spatial import ConvexHull
+
+    return points[ConvexHull(points).vertices] if len(points) > 4 else points
+
+
 def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray | None, symmetric: bool,
-                 axis: np.ndarray | None = None) -> dict:
-    """Per-frame errors; a missing prediction (``T_pred`` None) has infinite errors and fails every threshold."""
+                 axis: np.ndarray | None = None, image_width: int | None = None,
+                 syms: np.ndarray | None = None, extreme: np.ndarray | None = None) -> dict:
+    """Per-frame errors; a missing prediction (``T_pred`` None) has infinite errors and fails every threshold.
+
+    With ``image_width``, also BOP's ``mssd_mm`` and ``mspd_px640`` (MSPD scaled to a 640 px wide image, as BOP
+    normalises its thresholds), over ``syms`` (default :func:`symmetries` of the object) and the hull vertices
+    ``extreme`` (default :func:`extreme_points`)."""
     if T_pred is None:
         inf = float("inf")
-        return {"detected": False, "add_mm": inf, "proj_px": inf, "trans_mm": inf, "rot_deg": inf}
+        out = {"detected": False, "add_mm": inf, "proj_px": inf, "trans_mm": inf, "rot_deg": inf}
+        if image_width is not None:
+            out.update(mssd_mm=inf, mspd_px640=inf)
+        return out
     dist = add_s(points, T_gt, T_pred) if symmetric else add(points, T_gt, T_pred)
-    return {"detected": True, "add_mm": dist, "proj_px": proj_2d(points, K, T_gt, T_pred),
-            "trans_mm": float(np.linalg.norm(T_gt[:3, 3] - T_pred[:3, 3])),
-            "rot_deg": rotation_error_deg(T_gt[:3, :3], T_pred[:3, :3], axis)}
+    out = {"detected": True, "add_mm": dist, "proj_px": proj_2d(points, K, T_gt, T_pred),
+           "trans_mm": float(np.linalg.norm(T_gt[:3, 3] - T_pred[:3, 3])),
+           "rot_deg": rotation_error_deg(T_gt[:3, :3], T_pred[:3, :3], axis)}
+    if image_width is not None:
+        syms = symmetries(symmetric, axis) if syms is None else syms
+        s, p = mssd_mspd(extreme_points(points) if extreme is None else extreme, K, T_gt, T_pred, syms)
+        out.update(mssd_mm=s, mspd_px640=p * 640.0 / image_width)
+    return out
 
 
-def summarise(rows: list[dict], diameter_mm: float, symmetric: bool) -> dict:
+def summarise(rows: list[dict], diameter_mm: float, symmetric: bool, bop_diameter_mm: float | None = None) -> dict:
     """The paper's X-ray results table for one object: accuracies (%) at 0.1d, 0.05d, 0.02d and 1 mm, 2D
     projection at 5 px, translation and angle error mean and std over detected frames, and frame counts; with the
-    keypoint error in the source image (``kp_px``: mean over the 9, ``centre_px``: the centroid) when rows have it."""
+    keypoint error in the source image (``kp_px``: mean over the 9, ``centre_px``: the centroid) when rows have it.
+    Rows with BOP's errors add ``ar_mssd`` and ``ar_mspd`` (%), recall averaged over BOP's thresholds, MSSD's
+    relative to ``bop_diameter_mm`` (the largest vertex distance, as models_info has it)."""
     n = len(rows)
     d = np.array([r["add_mm"] for r in rows], dtype=float)
     px = np.array([r["proj_px"] for r in rows], dtype=float)
@@ -73,7 +136,13 @@ def summarise(rows: list[dict], diameter_mm: float, symmetric: bool) -> dict:
         out[key] = 100.0 * float(np.mean(d < f * diameter_mm)) if n else 0.0
     out["add_1mm"] = 100.0 * float(np.mean(d < 1.0)) if n else 0.0
     out["proj_5px"] = 100.0 * float(np.mean(px < 5.0)) if n else 0.0
-    for key in ("trans_mm", "rot_deg", "add_mm", "kp_px", "centre_px"):
+    if n and all("mssd_mm" in r for r in rows):
+        e = np.array([r["mssd_mm"] for r in rows], dtype=float)
+        p = np.array([r["mspd_px640"] for r in rows], dtype=float)
+        dia = bop_diameter_mm or diameter_mm
+        out["ar_mssd"] = 100.0 * float(np.mean([np.mean(e < f * dia) for f in BOP_MSSD_FRACTIONS]))
+        out["ar_mspd"] = 100.0 * float(np.mean([np.mean(p < t) for t in BOP_MSPD_PX]))
+    for key in ("trans_mm", "rot_deg", "add_mm", "kp_px", "centre_px", "mssd_mm", "mspd_px640"):
         v = np.array([r[key] for r in det if key in r], dtype=float)
         out[f"{key}_mean"] = float(v.mean()) if len(v) else float("nan")
         out[f"{key}_std"] = float(v.std()) if len(v) else float("nan")

@@ -129,11 +129,17 @@ class Detect(nn.Module):
             conv.bias = nn.Parameter(b.view(-1))
 
     def forward(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
-        """Raw outputs per scale, each (B, na, ny, nx, no)."""
+        """Raw outputs per scale, each (B, na, ny, nx, no).
+
+        Always in fp32, under bf16 or fp16 autocast too: the keypoints are regressed to a fraction of a pixel in
+        coordinates of hundreds, beyond a 16-bit float's 8 or 11 mantissa bits; the 1x1 head is ~1 % of the work.
+        """
         out = []
         for i, x in enumerate(feats):
             b, _, ny, nx = x.shape
-            out.append(self.m[i](x).view(b, self.na, self.no, ny, nx).permute(0, 1, 3, 4, 2).contiguous())
+            with torch.autocast(x.device.type, enabled=False):
+                y = self.m[i](x.float())
+            out.append(y.view(b, self.na, self.no, ny, nx).permute(0, 1, 3, 4, 2).contiguous())
         return out
 
 

@@ -27,6 +27,7 @@ from labeling.reader import read_dataset
 from model.data import PoseDataset, collate, read_backgrounds
 from model.evaluate import evaluate, object_records, overall_fitness
 from model.infer import FORMAT, load_checkpoint, parse_device
+from model.precision import autocast, cpu_isa, resolve as resolve_precision
 from model.loss import PoseLoss, dataset_anchors
 from model.network import VARIANTS, NetConfig, YoloPose
 
@@ -67,6 +68,10 @@ class TrainOptions:
     save_period_s: float = 60.0  # last.pt and results.png at most this often (and after the last epoch)
     hyp: dict = field(default_factory=dict)
     aug: dict = field(default_factory=dict)
+    precision: str = "auto"  # auto, fp32 or bf16 (model/precision.py)
+    # > 0: train on crop x crop windows around the objects at the pixel scale of input size ``img`` (the frame's
+    # long side letterboxed to img), instead of the whole frame at img x img. Inference runs on whole frames at img.
+    crop: int = 0
 
 
 @dataclass
@@ -206,6 +211,8 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
         raise ConfigError(None, "--cfg", f"is {opts.cfg!r}; allowed: {', '.join(VARIANTS)}")
     if opts.img % 32 or not 32 <= opts.img <= 4096:
         raise ConfigError(None, "--img", f"is {opts.img}; must be a multiple of 32 (the largest stride), 32 to 4096")
+    if opts.crop and (opts.crop % 32 or not 64 <= opts.crop <= opts.img):
+        raise ConfigError(None, "--crop", f"is {opts.crop}; a multiple of 32 from 64 to --img ({opts.img})")
     parse_device(opts.device)
     project = Path(opts.project)
     if project.exists() and not project.is_dir():
@@ -255,13 +262,17 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
             ema.updates = int(ckpt["train"]["ema_updates"])
         start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
 
-    amp = device.type == "cuda"
+    mode = resolve_precision(opts.precision, device)
+    amp = mode == "amp"
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    if mode == "bf16":
+        # oneDNN's bf16 convolutions want channels-last; the weights stay fp32 (autocast casts per op).
+        model = model.to(memory_format=torch.channels_last)
     if ckpt is not None and amp and ckpt["train"].get("scaler"):
         scaler.load_state_dict(ckpt["train"]["scaler"])
     backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
     dataset = PoseDataset(train_frames, ds.channels, opts.img, opts.augment, opts.aug, backgrounds, opts.seed,
-                          cache=opts.cache)
+                          cache=opts.cache, crop=opts.crop)
     per_rank = max(opts.batch // world, 1)
     shuffle = torch.Generator()
     sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank, seed=opts.seed) \
@@ -279,7 +290,8 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
     if rank == 0:
         run_dir.mkdir(parents=True, exist_ok=True)
         resolved = {"opts": asdict(opts), "hyp": hyp, "net": net.to_dict(), "dataset": str(Path(opts.data).resolve()),
-                    "world_size": world, "objects": [o.name for o in ds.objects]}
+                    "world_size": world, "objects": [o.name for o in ds.objects],
+                    "arithmetic": {"mode": mode, "cpu_isa": cpu_isa()}}
         write_bytes_atomic(run_dir / "opts.yaml", yaml.safe_dump(resolved, sort_keys=False).encode())
     csv_path = run_dir / "results.csv"
     summary: dict = {}
@@ -314,9 +326,11 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
                 else:
                     g["lr"] = hyp["lr0"] * lf
             imgs, targets = imgs.to(device, non_blocking=True), targets.to(device)
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=amp):
+            if mode == "bf16":
+                imgs = imgs.contiguous(memory_format=torch.channels_last)
+            with autocast(mode):
                 raw = train_model(imgs)
-            loss, parts = criterion([r.float() for r in raw], targets)
+            loss, parts = criterion([r.float() for r in raw], targets)  # the loss in fp32
             if world > 1:
                 loss = loss * world  # DDP averages gradients over ranks; YOLOv5 scales back to the global batch
             optimizer.zero_grad(set_to_none=True)
@@ -341,7 +355,7 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
                 recalibrate_bn(ema.ema, train_frames, ds.channels, opts.img, int(hyp["bn_recal_images"]),
                                per_rank, device)
             if val_frames:
-                _, summary = evaluate(ema.ema, ds, val_frames, opts.img, per_rank, device)
+                _, summary = evaluate(ema.ema, ds, val_frames, opts.img, per_rank, device, bop=False)
                 fit = overall_fitness(summary)
             s0 = next(iter(summary.values()), {})
             row = {"epoch": epoch, "lr": optimizer.param_groups[1]["lr"], "loss_kp": float(mloss[0]),
@@ -411,10 +425,8 @@ def _plain(summary: dict) -> dict:
 
 def plot_results(csv_path: Path, out: Path) -> None:
     """Losses and validation metrics per epoch as one PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    # A Figure of its own, not pyplot: no backend is switched in the caller's process (a notebook keeps its own).
+    from matplotlib.figure import Figure
 
     with open(csv_path) as fh:
         rows = list(csv.DictReader(fh))
@@ -423,7 +435,8 @@ def plot_results(csv_path: Path, out: Path) -> None:
     ep = [int(r["epoch"]) for r in rows]
     keys = ["loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d", "add_1mm",
             "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean"]
-    fig, axes = plt.subplots(2, 6, figsize=(19, 6))
+    fig = Figure(figsize=(19, 6))
+    axes = fig.subplots(2, 6)
     for ax, k in zip(axes.ravel(), keys):
         ax.plot(ep, [float(r[k]) for r in rows], marker=".")
         ax.set_title(k)
@@ -431,5 +444,4 @@ def plot_results(csv_path: Path, out: Path) -> None:
     fig.tight_layout()
     tmp = out.with_name(f".{out.name}.tmp.png")
     fig.savefig(tmp, dpi=80)
-    plt.close(fig)
     tmp.replace(out)

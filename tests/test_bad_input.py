@@ -297,7 +297,7 @@ CASES = {
     "predict --device cuda without CUDA": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
                                                                       "--device", "cuda"], "no CUDA"),
     "predict --engine bogus": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights), "--engine",
-                                                          "tensorrt"], "allowed: torch"),
+                                                          "tensorrt"], "allowed: auto, torch"),
     "predict --conf nan": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights), "--conf", "nan"],
                            "--conf"),
     "predict --pixel-spacing abc": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
@@ -330,7 +330,7 @@ CASES = {
                                 "allowed: onnx"),
     "an input a megabyte long is not echoed": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
                                                                           "--engine", "x" * 1_000_000],
-                                               "allowed: torch"),
+                                               "allowed: auto, torch"),
 }
 
 

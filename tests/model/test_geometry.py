@@ -26,9 +26,9 @@ def _K(rng, w, h):
                      [0, f, (h - 1) / 2 + rng.uniform(-20, 20)], [0, 0, 1.0]])
 
 
-def _frame(tmp_path, cube, rng, w=320, h=248):
+def _frame(tmp_path, cube, rng, w=320, h=248, z=(500, 900)):
     K = _K(rng, w, h)
-    T = _pose(rng)
+    T = _pose(rng, z)
     img = rng.uniform(0, 1, (h, w)).astype(np.float32)
     path = tmp_path / "f.png"
     cv2.imwrite(str(path), (img * 255).astype(np.uint8))
@@ -106,3 +106,30 @@ def test_pnp_through_a_mirrored_image():
     T = _pose(rng)
     T_hat = solve_pnp(pts, project_keypoints(K, T, pts), K)
     np.testing.assert_allclose(T_hat, T, atol=1e-4)
+
+
+@pytest.mark.parametrize("seed", range(6))
+@pytest.mark.parametrize("augment", [False, True])
+def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, cube, seed, augment):
+    """A training crop is a translation of the frame letterboxed to the inference size: keypoints are the
+    projection under the crop's K, the object's box lies inside the window, and the pixel scale is the one a
+    whole-frame inference input at that size has."""
+    from model.infer import preprocess
+
+    rng = np.random.default_rng(seed)
+    fr, img = _frame(tmp_path, cube, rng, w=640, h=496, z=(2000, 3000))  # the cube 50-130 px across
+    aug = None if not augment else {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0, "translate": 0.0,
+                                    "scale": 0.1}
+    s = prepare(fr, 1, (128, 128), aug, np.random.default_rng(seed + 7), image=img, crop_from=640)
+    T = fr.objects[0].T_src_from_obj
+    assert s.image.shape == (1, 128, 128)
+    np.testing.assert_allclose(s.keypoints[0], project_keypoints(s.K, T, cube.keypoints), atol=1e-6)
+    assert s.keypoints[0].min() >= 0 and s.keypoints[0].max() <= 127
+    if not augment:
+        # Same focal length in pixels as the whole frame's inference input at 640: one scale for train and test.
+        _, A = preprocess(img, 640)
+        np.testing.assert_allclose(s.K[0, 0], (A @ fr.K)[0, 0], rtol=1e-12)
+        # and the window is that input shifted by whole pixels (nothing resampled twice)
+        shift = s.A @ np.linalg.inv(A)
+        np.testing.assert_allclose(shift[:2, :2], np.eye(2), atol=1e-12)
+        np.testing.assert_allclose(shift[:2, 2], np.round(shift[:2, 2]), atol=1e-9)

@@ -90,3 +90,52 @@ def test_fitness_prefers_accuracy_then_smaller_distance():
     assert near > far  # no saturation at distances many times d
     one_frame = fitness({**base, "add_0.1d": 0.01, "add_mm_mean": 1e9})
     assert one_frame > fitness({**base, "add_mm_mean": 0.0})
+
+
+def test_library_plots_leave_the_callers_matplotlib_backend_alone(tmp_path):
+    import csv
+
+    import matplotlib
+
+    from model.train import plot_results
+
+    matplotlib.use("svg")  # a notebook's or a GUI's choice
+    p = tmp_path / "results.csv"
+    with open(p, "w", newline="") as fh:
+        keys = ["epoch", "loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d", "add_1mm",
+                "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean"]
+        w = csv.DictWriter(fh, keys)
+        w.writeheader()
+        w.writerow({k: 1 for k in keys})
+    plot_results(p, tmp_path / "results.png")
+    assert (tmp_path / "results.png").read_bytes()[:4] == b"\x89PNG"
+    assert matplotlib.get_backend().lower() == "svg"
+
+
+def test_bop_mssd_and_mspd_against_hand_computed_cases(cube, screw):
+    from model.metrics import extreme_points, frame_errors, mssd_mspd, symmetries
+
+    K = np.array([[5000.0, 0, 480], [0, 5000.0, 370], [0, 0, 1]])
+    T = np.eye(4)
+    T[2, 3] = 700.0
+    # A pure offset: every vertex moves by it, so MSSD is its length; MSPD is its image, f * 0.5 / z at the centre
+    # and a little more for the nearest vertex.
+    T2 = T.copy()
+    T2[0, 3] += 0.5
+    pts = cube.parts[0].mesh.vertices
+    s, p = mssd_mspd(extreme_points(pts), K, T, T2, symmetries(False, None))
+    assert np.isclose(s, 0.5)
+    z_near = 700.0 + pts[:, 2].min()
+    assert 5000 * 0.5 / 700.0 < p <= 5000 * 0.5 / z_near + 1e-9
+    # A spin about the screw's own axis is no error under its symmetry, and a large one without it.
+    spin = np.eye(4)
+    spin[:3, :3] = symmetries(True, screw.symmetry.axis, 37.0)[1]
+    pts = np.vstack([q.mesh.vertices for q in screw.parts])
+    e_sym = frame_errors(pts, K, T, T @ spin, True, screw.symmetry.axis, 960)
+    e_none = frame_errors(pts, K, T, T @ spin, False, None, 960)
+    assert e_sym["mssd_mm"] < 0.05 and e_none["mssd_mm"] > 1.0
+    # The MSSD over the hull equals the MSSD over every vertex (the displacement is convex in the vertex).
+    R = np.eye(4)
+    R[:3, :3] = symmetries(True, [1.0, 0.3, 0.2], 3.0)[1]
+    full = max(np.linalg.norm(pts @ (T @ R)[:3, :3].T + (T @ R)[:3, 3] - (pts + T[:3, 3]), axis=1))
+    assert np.isclose(mssd_mspd(extreme_points(pts), K, T, T @ R, symmetries(False, None))[0], full)

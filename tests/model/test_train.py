@@ -131,8 +131,8 @@ def test_predict_reads_a_vendor_folder_frame_by_frame_and_skips_what_it_cannot(o
 
 
 def _small_opts(data, project, **kw):
-    return TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=96, epochs=4, batch=2, workers=0,
-                        project=str(project), save_period_s=0.0, **kw)
+    return TrainOptions(**{"data": str(data / "dataset.yaml"), "cfg": "n", "img": 96, "epochs": 4, "batch": 2,
+                           "workers": 0, "project": str(project), "save_period_s": 0.0, **kw})
 
 
 def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
@@ -260,3 +260,36 @@ def test_precise_bn_statistics_are_the_population_statistics(tiny_data):
     # the average of per-batch unbiased variances, over equal batches of 2
     v = torch.stack([y[i:i + 2].var((0, 2, 3), unbiased=True) for i in range(0, len(y) - 1, 2)]).mean(0)
     torch.testing.assert_close(model.stem.bn.running_var, v, rtol=1e-4, atol=1e-6)
+
+
+def test_bf16_engine_matches_fp32_on_a_trained_model(overfit_run, overfit_data):
+    """The bf16 engine against eager fp32 on a trained model: keypoints within 0.3 px (issue 13's bar; 0.09 px
+    median here with the fp32 head). ADD is bounded loosely: this model sees a 30 mm cube 54 px across at 224 mm,
+    where 0.1 px of keypoint moves the depth by ~0.4 mm (0.15 mm median measured), so the issue's 0.05 mm is a
+    figure for full-resolution frames, not for this 160x128 check. (Emulated bf16 on CPUs without it: slower, the
+    same numbers.)"""
+    from model.data import read_image
+    from model.infer import PoseEstimator
+
+    ckpt = load_checkpoint(overfit_run / "best.pt")
+    ref, fast = PoseEstimator(ckpt, "torch"), PoseEstimator(ckpt, "bf16")
+    assert fast.engine == "bf16" and PoseEstimator(ckpt, "auto").engine in ("bf16", "fast")
+    ds = read_dataset(overfit_data)
+    pts = ds.objects[0].points_mm
+    d_add, d_kp = [], []
+    for fr in ds.split("train"):
+        image = read_image(fr.image_path, 1)
+        a, b = ref.predict(image, fr.K)[0], fast.predict(image, fr.K)[0]
+        d_add.append(add(pts, a.T_src_from_obj, b.T_src_from_obj))
+        d_kp.append(np.abs(a.keypoints_px - b.keypoints_px).max())
+    assert np.median(d_kp) < 0.3 and np.median(d_add) < 0.5, (d_add, d_kp)
+
+
+def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny_data, tmp_path):
+    res = train(_small_opts(tiny_data, tmp_path, name="bf16", precision="bf16", epochs=2))
+    ck = torch.load(res.run_dir / "last.pt", weights_only=True)
+    assert all(v.dtype == torch.float32 for v in ck["train"]["model"].values() if v.is_floating_point())
+    rows = list(csv.DictReader(open(res.run_dir / "results.csv")))
+    assert len(rows) == 2 and all(np.isfinite(float(r["loss_kp"])) for r in rows)
+    opts = yaml.safe_load((res.run_dir / "opts.yaml").read_text())
+    assert opts["arithmetic"]["mode"] == "bf16" and opts["opts"]["precision"] == "bf16"
