@@ -354,3 +354,17 @@ def test_a_session_killed_while_being_created_leaves_nothing_half_made(tmp_path,
     folder.mkdir()  # an empty folder the user made for it is fine too
     assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "1"], capsys)[0] == 0
     assert not stale.exists() and (folder / "session.json").is_file()
+
+
+def test_resume_of_an_scpi_session_reuses_its_recorded_links(tmp_path, capsys):
+    folder = tmp_path / "s"
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "1"], capsys)[0] == 0
+    meta = json.loads((folder / "session.json").read_text())
+    # As an scpi run records it; port 9 (discard) is closed on loopback, so the resume fails on the link it read.
+    meta["runs"][-1] = {"backend": "scpi", "options": {"carm": "socket://127.0.0.1:9", "table": None,
+                                                       "camera": "scpi", "scp_host": "127.0.0.1", "scp_port": 0,
+                                                       "export_folder": None}}
+    (folder / "session.json").write_text(json.dumps(meta))
+    code, text = _acquire(["--resume", str(folder)], capsys)
+    assert code in (1, 2) and "socket://127.0.0.1:9" in text, text
+    assert "Traceback" not in text
