@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 from labeling.reader import read_dataset  # noqa: E402
 from model.data import PoseDataset, collate  # noqa: E402
 from model.evaluate import evaluate  # noqa: E402
-from model.infer import build_model, load_checkpoint  # noqa: E402
+from model.checkpoint import build_model, load_checkpoint  # noqa: E402
 from model.loss import PoseLoss  # noqa: E402
 from model.network import NetConfig, YoloPose  # noqa: E402
 from model.train import HYP, TrainOptions, anchors_for, train  # noqa: E402

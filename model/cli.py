@@ -127,7 +127,8 @@ def eval_pose(
     from calibration.errors import ConfigError
     from labeling.reader import read_dataset
     from model.evaluate import evaluate
-    from model.infer import build_model, load_checkpoint, parse_device
+    from model.checkpoint import build_model, load_checkpoint
+    from model.infer import parse_device
     from model.train import next_run_dir
 
     if split not in ("train", "val", "test"):
@@ -284,7 +285,8 @@ def predict_pose(
     from calibration.dicomfile import xray_frames
     from calibration.errors import ConfigError, Xray6dError
     from model.data import read_image
-    from model.infer import PoseEstimator, export_onnx, load_checkpoint
+    from model.checkpoint import load_checkpoint
+    from model.infer import PoseEstimator, export_onnx
 
     if export not in (None, "onnx"):
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx")

@@ -1,9 +1,6 @@
 """From a checkpoint and an image with its K to poses: preprocess, forward, filter, PnP (DESIGN §9).
 
-Checkpoints are plain dicts of tensors and primitives, so ``torch.load(path, weights_only=True)`` reads them:
-``net`` (:class:`model.network.NetConfig` as a dict), ``model`` (EMA weights), ``img`` (training input size),
-``objects`` (per class: name, diameter_mm, keypoints_mm (9, 3), symmetric, symmetry_axis), ``epoch``,
-``best_fitness``, ``opts``, ``hyp``, and in ``last.pt`` the ``train`` state for resuming.
+The checkpoint format is :mod:`model.checkpoint`.
 """
 
 from __future__ import annotations
@@ -19,10 +16,8 @@ import torch
 from calibration.errors import ConfigError
 from model.data import resample, to_chw
 from model.geometry import letterbox_matrix, solve_pnp, apply_affine_2d
-from model.network import NetConfig, YoloPose, decode_all, fuse_conv_bn
-
-FORMAT = "xray6d-yolov5-6d/1"
-
+from model.checkpoint import build_model
+from model.network import decode_all, fuse_conv_bn
 
 @dataclass(frozen=True)
 class Detection:
@@ -45,48 +40,6 @@ class Timing:
     filter: float = 0.0
     pnp: float = 0.0
     extra: dict = field(default_factory=dict)
-
-
-def load_checkpoint(path: str | Path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(path, "weights", "file not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises pickle and zip errors of many kinds
-        # torch's own message advises turning the safe load off for a file that holds code; that advice is not
-        # passed on: a checkpoint of this toolkit holds tensors and numbers only.
-        why = ("it holds Python objects beyond tensors and numbers, which are never unpickled"
-               if "weights_only" in str(exc) or "Unsupported global" in str(exc) else type(exc).__name__)
-        raise ConfigError(path, "weights", f"not a loadable checkpoint ({why})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ConfigError(path, "weights", f"not an xray6d YOLOv5-6D checkpoint (format {FORMAT})")
-    missing = [k for k in ("net", "model", "img", "objects") if k not in ckpt]
-    if missing:
-        raise ConfigError(path, "weights", f"checkpoint lacks {', '.join(missing)}; it is damaged or not from "
-                          "train-pose")
-    build_model(ckpt, path)  # weights that do not fit their network fail here, one line, not at first use
-    return ckpt
-
-
-def build_model(ckpt: dict, path: str | Path | None = None) -> YoloPose:
-    """The network of a checkpoint with its weights; a checkpoint whose weights do not fit its network is a
-    :class:`ConfigError` summarising what does not fit (not torch's list of every tensor)."""
-    try:
-        model = YoloPose(NetConfig.from_dict(ckpt["net"]))
-    except Exception as exc:  # noqa: BLE001 - a damaged net section fails in many ways
-        raise ConfigError(path, "weights: net", f"does not describe a network ({type(exc).__name__})") from None
-    own = model.state_dict()
-    given = ckpt["model"] if isinstance(ckpt.get("model"), dict) else {}
-    missing = [k for k in own if k not in given]
-    unexpected = [k for k in given if k not in own]
-    shapes = [k for k in own if k in given and tuple(getattr(given[k], "shape", ())) != tuple(own[k].shape)]
-    if missing or unexpected or shapes:
-        first = (missing or unexpected or shapes)[0]
-        raise ConfigError(path, "weights: model", f"do not fit the network it names: {len(missing)} missing, "
-                          f"{len(unexpected)} unexpected, {len(shapes)} of another shape (first: {first})")
-    model.load_state_dict(given)
-    return model.eval()
 
 
 def parse_device(device: str) -> torch.device:

@@ -26,7 +26,8 @@ from calibration.errors import ConfigError
 from labeling.reader import read_dataset
 from model.data import PoseDataset, collate, read_backgrounds
 from model.evaluate import evaluate, object_records, overall_fitness
-from model.infer import FORMAT, load_checkpoint, parse_device
+from model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from model.infer import parse_device
 from model.precision import autocast, cpu_isa, resolve as resolve_precision
 from model.loss import PoseLoss, dataset_anchors
 from model.network import VARIANTS, NetConfig, YoloPose
@@ -173,14 +174,6 @@ def _dist():
 def lr_factor(epoch_float: float, epochs: int, lrf: float) -> float:
     """Cosine from 1 to ``lrf`` over the run."""
     return ((1 - math.cos(epoch_float * math.pi / epochs)) / 2) * (lrf - 1) + 1
-
-
-def save_checkpoint(path: Path, obj: dict) -> None:
-    import io
-
-    buf = io.BytesIO()
-    torch.save(obj, buf)
-    write_bytes_atomic(path, buf.getvalue())
 
 
 CSV_FIELDS = ["epoch", "lr", "loss_kp", "loss_obj", "loss_cls", "imgs_per_s", "add_0.1d", "add_0.05d", "add_0.02d",

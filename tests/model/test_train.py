@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from labeling.reader import read_dataset
 from model.cli import eval_app, predict_app, train_app
-from model.infer import load_checkpoint
+from model.checkpoint import load_checkpoint
 from model.metrics import add
 from model.train import TrainOptions, train
 
