@@ -159,9 +159,19 @@ def to_chw(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img[None] if img.ndim == 2 else img.transpose(2, 0, 1), np.float32)
 
 
-def crop_matrix(kp: np.ndarray, crop: int, rng: np.random.Generator) -> np.ndarray:
+#: Fraction of training crops placed anywhere in the frame rather than around an object: the network must also see
+#: what a whole frame holds besides the object (empty detector, table, letterbox padding) to reject it there.
+CROP_ANYWHERE = 0.3
+
+
+def crop_matrix(kp: np.ndarray, crop: int, rng: np.random.Generator,
+                frame_size: tuple[int, int] | None = None) -> np.ndarray:
     """A translation (3, 3) that puts a ``crop`` x ``crop`` window around one of the objects (keypoints (M, 9, 2) in
-    the scaled frame), anywhere that keeps the object's box inside; whole pixels, so nothing is resampled by it."""
+    the scaled frame), anywhere that keeps the object's box inside, or with probability :data:`CROP_ANYWHERE`
+    anywhere over the frame of ``frame_size`` (w, h); whole pixels, so nothing is resampled by it."""
+    if frame_size is not None and (len(kp) == 0 or rng.random() < CROP_ANYWHERE):
+        x0 = np.round(rng.uniform(0, np.maximum(np.array(frame_size, float) - crop, 0)))
+        return np.array([[1, 0, -x0[0]], [0, 1, -x0[1]], [0, 0, 1.0]])
     if len(kp) == 0:
         return np.eye(3)
     pts = kp[rng.integers(len(kp))]
@@ -204,8 +214,12 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
     else:
         L, _ = letterbox_matrix((w0, h0), (crop_from, crop_from))
         A = L @ A
+        # The frame as inference feeds it: the long side at crop_from, padded to multiples of 32.
+        from model.infer import rect_size
+
         A = crop_matrix(apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2), size[0],
-                        rng or np.random.default_rng()) @ A
+                        rng or np.random.default_rng(), rect_size((w0, h0), crop_from) if aug is not None else None
+                        ) @ A
     out = resample(img, A, size)
     kp_out = apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:

@@ -110,12 +110,15 @@ def test_pnp_through_a_mirrored_image():
 
 @pytest.mark.parametrize("seed", range(6))
 @pytest.mark.parametrize("augment", [False, True])
-def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, cube, seed, augment):
+def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, cube, seed, augment, monkeypatch):
     """A training crop is a translation of the frame letterboxed to the inference size: keypoints are the
     projection under the crop's K, the object's box lies inside the window, and the pixel scale is the one a
     whole-frame inference input at that size has."""
+    import model.data
+
     from model.infer import preprocess
 
+    monkeypatch.setattr(model.data, "CROP_ANYWHERE", 0.0)  # object-centred windows only (the others: below)
     rng = np.random.default_rng(seed)
     fr, img = _frame(tmp_path, cube, rng, w=640, h=496, z=(2000, 3000))  # the cube 50-130 px across
     aug = None if not augment else {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0, "translate": 0.0,
@@ -133,3 +136,25 @@ def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, 
         shift = s.A @ np.linalg.inv(A)
         np.testing.assert_allclose(shift[:2, :2], np.eye(2), atol=1e-12)
         np.testing.assert_allclose(shift[:2, 2], np.round(shift[:2, 2]), atol=1e-9)
+
+
+def test_some_training_crops_fall_anywhere_in_the_frame(tmp_path, cube):
+    """About CROP_ANYWHERE of the windows are placed over the whole frame (the background the network must learn to
+    reject); K stays exact in every one, and an object that left the window is no target."""
+    from model.data import CROP_ANYWHERE
+
+    rng = np.random.default_rng(0)
+    fr, img = _frame(tmp_path, cube, rng, w=640, h=496, z=(2000, 3000))
+    aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0, "translate": 0.0, "scale": 0.0, "degrees": 0.0,
+           "shear": 0.0}
+    T = fr.objects[0].T_src_from_obj
+    away = 0
+    for k in range(200):
+        s = prepare(fr, 1, (128, 128), aug, np.random.default_rng(k), image=img, crop_from=640)
+        kp = project_keypoints(s.K, T, cube.keypoints)
+        if len(s.keypoints):
+            np.testing.assert_allclose(s.keypoints[0], kp, atol=1e-6)
+        else:
+            away += 1
+            assert not (0 <= kp[0, 0] <= 127 and 0 <= kp[0, 1] <= 127)  # its centroid is outside the window
+    assert 0.5 * CROP_ANYWHERE * 200 < away < 1.2 * CROP_ANYWHERE * 200
