@@ -52,11 +52,7 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     typer.echo(f"  estimated:  {_duration(est)} of motion and settling ({p.carm.name} axis speeds, "
                f"settle {p.carm.settle_s:g} s per frame)")
     typer.echo(f"  lexicographic order would take {_duration(lex)} ({lex / est:.2f}x)" if est > 0 else "")
-    from acquire.plan import in_view
-    from calibration.lab import load_lab
-
-    seen = int(in_view(p.frames, p.board_poses, load_lab(p.lab_path)).sum())
-    typer.echo(f"  in view:    {seen} of {n} frames have the object's centre inside the X-ray image")
+    typer.echo(f"  in view:    {p.frames_in_view} of {n} frames have the object's centre inside the X-ray image")
     first = p.frames[0]
     typer.echo(f"  first frame: {first.id} {first.state.to_dict()}")
 

@@ -164,6 +164,7 @@ class Plan:
     instrument: InstrumentModel | Target  # what lies on the board: an instrument, or a calibration target
     board_poses: tuple[Pose, ...]  # T_board_from_obj per placement
     frames: tuple[PlannedFrame, ...]  # in traversal order
+    frames_in_view: int = 0  # frames whose object centre projects inside the X-ray image (:func:`in_view`)
 
     @property
     def digest(self) -> str:
@@ -256,13 +257,15 @@ def in_view(frames, poses, lab) -> np.ndarray:
     return out
 
 
-def _check_in_view(path: Path, frames, poses, lab, instrument) -> None:
+def _check_in_view(path: Path, frames, poses, lab, instrument) -> int:
+    """Refuse a placement that no frame sees; returns how many frames see their object."""
     seen = in_view(frames, poses, lab)
     for i in range(len(poses)):
         mine = [k for k, f in enumerate(frames) if f.placement == i]
         if mine and not seen[mine].any():
             raise ConfigError(path, f"placements.{i}", f"{instrument.name} is outside the X-ray field of view in "
                               f"all {len(mine)} of its frames: move the placement or the table (grid.tx/ty/tz)")
+    return int(seen.sum())
 
 
 def _frames(spec: PlanSpec) -> list[PlannedFrame]:
@@ -321,7 +324,7 @@ def load_plan(path: str | Path) -> Plan:
             poses.append(resting_on_board(instrument, lab.board, pl.side_up, pl.spin_deg, pl.offset_mm))
         _check_placement(path, i, poses[-1].matrix, lab.board, instrument)
     frames = _frames(spec)
-    _check_in_view(path, frames, poses, lab, instrument)
+    seen = _check_in_view(path, frames, poses, lab, instrument)
     shape = tuple(len(getattr(spec.grid, a).grid()) for a in AXES if getattr(spec.grid, a).stepped)
     ordered = order_frames(frames, carm, spec.order, shape, spec.grid.samples)
-    return Plan(path, spec, lab_path, object_path, carm, instrument, tuple(poses), tuple(ordered))
+    return Plan(path, spec, lab_path, object_path, carm, instrument, tuple(poses), tuple(ordered), seen)

@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT))
 
 from calibration.instrument import load_instrument  # noqa: E402
 from model.checkpoint import FORMAT  # noqa: E402
-from model.infer import PoseEstimator, export_onnx, rect_size  # noqa: E402
+from model.geometry import rect_size  # noqa: E402
+from model.infer import PoseEstimator, export_onnx  # noqa: E402
 from model.network import NetConfig, YoloPose, count_parameters  # noqa: E402
 
 ANCHORS = (((40, 40), (60, 50), (50, 70)), ((80, 80), (110, 90), (90, 120)), ((150, 150), (200, 180), (260, 260)))

@@ -54,28 +54,6 @@ class CameraSpec(Strict):
     dist: list[float] = Field(default_factory=lambda: [0.0] * 5)
     image_size: tuple[int, int]
 
-    @field_validator("K")
-    @classmethod
-    def _intrinsics(cls, v):
-        K = np.array(v)
-        if not (K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1 and K[1, 0] == K[2, 0] == K[2, 1] == 0):
-            raise ValueError("K must be [[fx, s, u0], [0, fy, v0], [0, 0, 1]] with fx, fy > 0")
-        return v
-
-    @field_validator("dist")
-    @classmethod
-    def _opencv_dist(cls, v):
-        if len(v) not in (4, 5, 8, 12, 14):
-            raise ValueError(f"{len(v)} distortion coefficients; OpenCV takes 4, 5, 8, 12 or 14")
-        return v
-
-    @field_validator("image_size")
-    @classmethod
-    def _size(cls, v):
-        if not all(16 <= x <= 20000 for x in v):
-            raise ValueError(f"image_size {list(v)}: width and height must be 16 to 20000 pixels")
-        return v
-
     def to_model(self) -> CameraModel:
         return CameraModel(np.array(self.K), np.array(self.dist), self.image_size)
 

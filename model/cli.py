@@ -70,15 +70,14 @@ def train_pose(
                         hyp=hyp_over, aug=aug_over, crop=crop, precision=precision)
     t0 = time.monotonic()
 
-    from model.infer import parse_device
-    from model.precision import cpu_isa, resolve
+    from model.precision import cpu_isa
 
     said = []
 
     def on_batch(i):
-        if not said:  # once the run has started: bad options fail first, with their one line
+        if not said:  # the arithmetic the run resolved, said once it has started (bad options fail before)
             said.append(True)
-            mode = resolve(precision, parse_device(device))
+            mode = i["arithmetic"]
             typer.echo(f"arithmetic: {mode} ({'CUDA' if mode == 'amp' else 'CPU ' + cpu_isa()})", err=True)
         progress(f"epoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
                  f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
@@ -286,12 +285,10 @@ def predict_pose(
     from calibration.errors import ConfigError, Xray6dError
     from model.data import read_image
     from model.checkpoint import load_checkpoint
-    from model.infer import PoseEstimator, export_onnx
+    from model.infer import ENGINES, PoseEstimator, export_onnx
 
     if export not in (None, "onnx"):
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx")
-    from model.infer import ENGINES
-
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     spacing = _spacing(pixel_spacing)

@@ -19,7 +19,7 @@ import torch
 
 from calibration.errors import ConfigError
 from labeling.labels import FrameLabel
-from model.geometry import letterbox_matrix, apply_affine_2d, warp
+from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, warp
 
 # The paper's ranges: scale 30 %, translation 30 %, rotation +-180 deg, shear 2 deg.
 DEFAULT_AUG = {
@@ -215,8 +215,6 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
         L, _ = letterbox_matrix((w0, h0), (crop_from, crop_from))
         A = L @ A
         # The frame as inference feeds it: the long side at crop_from, padded to multiples of 32.
-        from model.infer import rect_size
-
         A = crop_matrix(apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2), size[0],
                         rng or np.random.default_rng(), rect_size((w0, h0), crop_from) if aug is not None else None
                         ) @ A

@@ -12,7 +12,8 @@ import torch
 from labeling.labels import FrameLabel
 from labeling.reader import LabeledDataset
 from model.data import PoseDataset, collate
-from model.infer import detections, rect_size
+from model.geometry import rect_size
+from model.infer import detections
 from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
 from model.network import decode_all
 
@@ -70,10 +71,10 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
         if progress:
             progress(done, len(frames))
     summary = {}
-    for info in ds.objects:
+    for info, hull in zip(ds.objects, hulls):
         mine = [r for r in rows if r["class"] == info.name]
         if mine:
-            summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric, bop_diameter(info.points_mm))
+            summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric, bop_diameter(hull))
     return rows, summary
 
 

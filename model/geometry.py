@@ -12,6 +12,13 @@ import cv2
 import numpy as np
 
 
+def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
+    """Inference input (w, h): the long side scaled to ``img`` as in training, the other padded to a multiple of 32."""
+    w, h = size
+    r = img / max(w, h)
+    return (int(np.ceil(w * r / 32) * 32), int(np.ceil(h * r / 32) * 32))
+
+
 def letterbox_matrix(size: tuple[int, int], target: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int]]:
     """Scale ``size`` (w, h) to fit ``target`` (w, h) keeping the aspect ratio, padded at the right and bottom.
 

@@ -15,7 +15,7 @@ import torch
 
 from calibration.errors import ConfigError
 from model.data import resample, to_chw
-from model.geometry import letterbox_matrix, solve_pnp, apply_affine_2d
+from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from model.checkpoint import build_model
 from model.network import decode_all, fuse_conv_bn
 
@@ -56,13 +56,6 @@ def parse_device(device: str) -> torch.device:
     if n >= torch.cuda.device_count():
         raise ConfigError(None, "--device", f"{device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return torch.device(device)
-
-
-def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
-    """Inference input (w, h): the long side scaled to ``img`` as in training, the other padded to a multiple of 32."""
-    w, h = size
-    r = img / max(w, h)
-    return (int(np.ceil(w * r / 32) * 32), int(np.ceil(h * r / 32) * 32))
 
 
 def preprocess(image: np.ndarray, img: int) -> tuple[np.ndarray, np.ndarray]:

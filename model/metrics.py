@@ -11,7 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from calibration.frames import transform_points
-from calibration.rotations import rotation_angle_between
+from calibration.rotations import axis_angle_to_matrix, rotation_angle_between
 from labeling.labels import project_keypoints
 
 THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
@@ -52,10 +52,7 @@ def symmetries(symmetric: bool, axis: np.ndarray | None, step_deg: float = 1.0) 
     and for a continuous symmetry about ``axis`` (through the obj origin) its rotations every ``step_deg``."""
     if not symmetric or axis is None:
         return np.eye(3)[None]
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    angles = np.radians(np.arange(0.0, 360.0, step_deg))
-    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.stack([np.eye(3) + np.sin(t) * Kx + (1 - np.cos(t)) * Kx @ Kx for t in angles])
+    return np.stack([axis_angle_to_matrix(axis, t) for t in np.radians(np.arange(0.0, 360.0, step_deg))])
 
 
 def mssd_mspd(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray,
@@ -75,10 +72,11 @@ def mssd_mspd(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.nd
 
 
 def bop_diameter(points: np.ndarray) -> float:
-    """The object's diameter as BOP's models_info has it: the largest distance between two of its vertices (mm)."""
+    """The object's diameter as BOP's models_info has it: the largest distance between two of its vertices (mm);
+    the hull's vertices (:func:`extreme_points`) are enough."""
     from scipy.spatial.distance import pdist
 
-    return float(pdist(extreme_points(points)).max())
+    return float(pdist(points).max())
 
 
 #: BOP's thresholds: MSSD at 0.05..0.5 of the object diameter, MSPD at 5..50 px for a 640 px wide image.

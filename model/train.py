@@ -339,7 +339,8 @@ def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path |
             if on_batch and rank == 0:
                 on_batch({"epoch": epoch, "epochs": opts.epochs, "batch": i + 1, "batches": nb,
                           "loss_kp": float(mloss[0]), "loss_obj": float(mloss[1]), "loss_cls": float(mloss[2]),
-                          "lr": optimizer.param_groups[1]["lr"], "imgs": int(len(imgs)) * world})
+                          "lr": optimizer.param_groups[1]["lr"], "imgs": int(len(imgs)) * world,
+                          "arithmetic": mode})
         imgs_per_s = seen * world / max(time.perf_counter() - t_epoch, 1e-9)
         if rank == 0:
             fit = float("nan")

@@ -181,11 +181,11 @@ CASES = {
     "plan side_up unknown": ("acquire", lambda e: ["plan", str(e.plan(placements=[{"side_up": "up"}]))],
                              "allowed"),
     "lab camera K zero": ("acquire", lambda e: ["plan", str(e.plan(lab=e.lab(
-        lambda s: s["camera"].update(K=[[0, 0, 640], [0, 0, 512], [0, 0, 1]]))))], "fx, fy > 0"),
+        lambda s: s["camera"].update(K=[[0, 0, 640], [0, 0, 512], [0, 0, 1]]))))], "positive fx, fy"),
     "lab camera K NaN": ("acquire", lambda e: ["plan", str(e.plan(lab=e.lab(
         lambda s: s["camera"].update(K=[[float("nan"), 0, 640], [0, 1000, 512], [0, 0, 1]]))))], "finite"),
     "lab 20 distortion coefficients": ("acquire", lambda e: ["plan", str(e.plan(lab=e.lab(
-        lambda s: s["camera"].update(dist=[0.0] * 20))))], "20 distortion coefficients"),
+        lambda s: s["camera"].update(dist=[0.0] * 20))))], "coefficients, got 20"),
     "lab negative image size": ("acquire", lambda e: ["plan", str(e.plan(lab=e.lab(
         lambda s: s["camera"].update(image_size=[-1280, 1024]))))], "image_size"),
     "lab Euler order qqq": ("acquire", lambda e: ["plan", str(e.plan(lab=e.lab(

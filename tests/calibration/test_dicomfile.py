@@ -222,16 +222,6 @@ def test_overrides_fill_only_what_the_header_lacks_and_are_range_checked(tmp_pat
         xray_from_dicom(ds, src, sid_mm=1e6, pixel_spacing_mm=(0.2, 0.2))
 
 
-def test_a_ct_slice_is_called_one(tmp_path):
-    ds = Dataset()
-    ds.Modality = "CT"
-    ds.SOPClassUID = "1.2.840.10008.5.1.4.1.1.2"
-    ds.Rows, ds.Columns = 64, 64
-    ds.PixelSpacing = ["0.5", "0.5"]
-    with pytest.raises(DicomGeometryError, match="a CT slice, not a projection"):
-        xray_from_dicom(ds, tmp_path / "ct.dcm")
-
-
 # ---------------------------------------------------------------------------- files other systems wrote (pydicom's)
 
 def _shipped(name):

@@ -114,7 +114,7 @@ def test_non_projection_file_is_explained(tmp_path):
     ds.SOPClassUID = "1.2.840.10008.5.1.4.1.1.2"
     ds.Rows, ds.Columns = 512, 512
     ds.PixelSpacing = ["0.5", "0.5"]
-    with pytest.raises(DicomGeometryError, match="CT file.*CT Image Storage.*not a projection"):
+    with pytest.raises(DicomGeometryError, match="CT file.*CT Image Storage.*a CT slice, not a projection"):
         xray_from_dicom(ds, tmp_path / "ct.dcm")
 
 
