@@ -30,7 +30,8 @@ from model.evaluate import evaluate  # noqa: E402
 from model.checkpoint import build_model, load_checkpoint  # noqa: E402
 from model.loss import PoseLoss  # noqa: E402
 from model.network import NetConfig, YoloPose  # noqa: E402
-from model.train import HYP, TrainOptions, anchors_for, train  # noqa: E402
+from model.config import HYP, TrainConfig  # noqa: E402
+from model.train import anchors_for, train  # noqa: E402  # noqa: E402
 from hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
 
 
@@ -72,6 +73,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=None, help="keep the dataset and run here")
     ap.add_argument("--max-rotation", type=float, default=None, metavar="DEG",
                     help="orientations within DEG of one pose instead of any (a one-side-up protocol)")
+    ap.add_argument("--sid", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="SID range of the dataset, mm (default SimGeometry's 900-1200; cube_sides.yaml: 950 1230)")
+    ap.add_argument("--fov", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="detector field of view range, mm (default 250-400; cube_sides.yaml: 156 484)")
     ap.add_argument("--no-augment", action="store_true", help="train without the augmentation pipeline")
     ap.add_argument("--crop", type=int, default=0, help="train on CROP x CROP windows around the cube at the scale "
                                                          "of --img (model.data.prepare); 0: whole frames")
@@ -86,7 +91,8 @@ def main(argv=None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         t = time.perf_counter()
         frames = a.frames if a.budget_min > 0 else 24
-        geo = SimGeometry(max_rotation_deg=a.max_rotation)
+        ranges = {k: tuple(v) for k, v in (("sid_mm", a.sid), ("fov_mm", a.fov)) if v is not None}
+        geo = SimGeometry(max_rotation_deg=a.max_rotation, **ranges)
         data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, geo, seed=0)
         out["render_s_per_frame"] = round((time.perf_counter() - t) / frames, 3)
         for variant, img, batch in (("s", 640, 8), ("n", 640, 8)):
@@ -109,9 +115,9 @@ def main(argv=None) -> int:
             out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
             bg = render_backgrounds(work / "backgrounds", 40, SimGeometry(), seed=1)
             hyp = {} if a.bn_recal is None else {"bn_recal_images": a.bn_recal}
-            opts = TrainOptions(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
-                                workers=0, project=str(work / "runs"), name="budget", backgrounds=str(bg),
-                                cache=True, augment=not a.no_augment, crop=a.crop, hyp=hyp)
+            opts = TrainConfig(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
+                               workers=0, project=str(work / "runs"), name="budget", backgrounds=str(bg),
+                               cache=True, augment=not a.no_augment, crop=a.crop, hyp=hyp)
             t = time.perf_counter()
             last = {}
             curve = []  # the learning curve: [epoch, wall s, val ADD 0.1d %]
@@ -134,7 +140,8 @@ def main(argv=None) -> int:
             out.update({"val_add_01d": round(s["add_0.1d"], 2), "val_add_1mm": round(s["add_1mm"], 2),
                         "minutes": round(wall / 60, 1), "imgs_per_s": ips,
                         "settings": {"variant": "n", "img": a.img, "crop": a.crop, "batch": a.batch,
-                                     "frames": a.frames, "epochs": epochs, "augment": not a.no_augment},
+                                     "frames": a.frames, "epochs": epochs, "augment": not a.no_augment,
+                                     "sid_mm": list(geo.sid_mm), "fov_mm": list(geo.fov_mm)},
                         "budget_crop": a.crop, "curve_epoch_s_add01d": curve,
                         "budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
                         "budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,

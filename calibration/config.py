@@ -52,7 +52,7 @@ def validation_error_to_config_error(path: str | Path | None, exc: ValidationErr
     """Turn pydantic's first complaint into one line: file, dotted field, value, and what is allowed."""
     err = exc.errors()[0]
     field = ".".join(str(p) for p in err["loc"]) or "<root>"
-    msg = err["msg"]
+    msg = err["msg"].removeprefix("Value error, ")  # pydantic's prefix for a validator's own message
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
     elif "input" in err and err["type"] != "missing":

@@ -29,45 +29,72 @@ def _bar(done: int, total: int, width: int = 24) -> str:
     return "[" + "#" * k + "." * (width - k) + "]"
 
 
+def _h(key: str, extra: str = "") -> str:
+    """An option's help from the config schema (model/config.py): its meaning and its default, in one place."""
+    from model.config import TrainConfig
+
+    f = TrainConfig.model_fields[key]
+    default = f.get_default(call_default_factory=True)
+    return f"{f.description}{extra} (default: {default})."
+
+
 @train_app.command()
 @exits_2_on_bad_input
 def train_pose(
-    data: Path = typer.Option(..., "--data", help="D/dataset.yaml from `label project` (or a LINEMOD .data file)."),
-    cfg: str = typer.Option("s", "--cfg", help="Variant: n, s, m, l or x (depth and width multipliers)."),
-    img: int = typer.Option(640, "--img", help="Training input size in pixels (square letterbox, multiple of 32)."),
-    epochs: int = typer.Option(100, "--epochs", min=1),
-    batch: int = typer.Option(16, "--batch", min=1, help="Global batch size (split over torchrun processes)."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda (AMP is used on cuda)."),
-    name: str = typer.Option("exp", "--name", help="Run name under runs/train-pose/ (exp, exp2, ... if taken)."),
-    project: Path = typer.Option(Path("runs/train-pose"), "--project", help="Folder of run folders."),
-    workers: int = typer.Option(2, "--workers", min=0, help="Data-loading processes."),
-    backgrounds: Optional[Path] = typer.Option(None, "--backgrounds",
-                                               help="Folder of background images for replacement through masks."),
+    data: Optional[Path] = typer.Option(None, "--data", help="D/dataset.yaml from `label project` (or a LINEMOD "
+                                                             ".data file); required unless --config gives it."),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML with any subset of the options and "
+                                                                 "hyper-parameters (--write-config writes them "
+                                                                 "all); options given here win over it."),
+    write_config: Optional[Path] = typer.Option(None, "--write-config", help="Write every option with its "
+                                                                             "default and meaning to this YAML "
+                                                                             "file, to copy and edit, and exit."),
+    cfg: Optional[str] = typer.Option(None, "--cfg", help=_h("cfg", " (n, s, m, l, x)")),
+    img: Optional[int] = typer.Option(None, "--img", help=_h("img", "; training letterboxes are square")),
+    epochs: Optional[int] = typer.Option(None, "--epochs", help=_h("epochs")),
+    batch: Optional[int] = typer.Option(None, "--batch", help=_h("batch")),
+    device: Optional[str] = typer.Option(None, "--device", help=_h("device", " (AMP is used on cuda)")),
+    name: Optional[str] = typer.Option(None, "--name", help=_h("name")),
+    project: Optional[Path] = typer.Option(None, "--project", help=_h("project")),
+    workers: Optional[int] = typer.Option(None, "--workers", help=_h("workers")),
+    backgrounds: Optional[Path] = typer.Option(None, "--backgrounds", help=_h("backgrounds", " through masks")),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn the augmentation pipeline off."),
     cache: bool = typer.Option(False, "--cache", help="Keep decoded images in memory."),
-    precision: str = typer.Option("auto", "--precision", help="CPU arithmetic: auto (bf16 where the CPU has AMX or "
-                                                              "AVX512-BF16, else fp32), fp32 or bf16. CUDA uses "
-                                                              "fp16 AMP."),
-    crop: int = typer.Option(0, "--crop", min=0, help="Train on CROP x CROP windows around the objects at the scale "
-                                                       "of --img (e.g. --img 960 --crop 384: native resolution at "
-                                                       "the cost of 384x384); 0: whole frames."),
-    seed: int = typer.Option(0, "--seed"),
-    hyp: Optional[Path] = typer.Option(None, "--hyp", help="YAML of hyper-parameter overrides (lr0, lrf, kp, obj, "
-                                                           "cls, alpha, beta, anchor_t, ...; aug: {degrees, scale, "
-                                                           "...}); the resolved set goes to opts.yaml."),
+    precision: Optional[str] = typer.Option(None, "--precision", help=_h("precision", "; fp32 or bf16 force one; "
+                                                                                      "CUDA uses fp16 AMP")),
+    crop: Optional[int] = typer.Option(None, "--crop", help=_h("crop", " (e.g. --img 960 --crop 384: native "
+                                                                       "resolution at the cost of 384x384)")),
+    seed: Optional[int] = typer.Option(None, "--seed", help=_h("seed")),
+    hyp: Optional[Path] = typer.Option(None, "--hyp", help="YAML of hyper-parameter overrides (the hyp: section "
+                                                           "of --write-config's file: lr0, lrf, kp, obj, cls, "
+                                                           "alpha, beta, ...; aug: {degrees, scale, ...}); wins "
+                                                           "over --config."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue a run from its last.pt (or run folder)."),
 ):
     """Train YOLOv5-6D. Writes results.csv, results.png, opts.yaml, best.pt (by ADD(-S) 0.1d on val) and last.pt.
 
-    Multi-GPU: torchrun --nproc_per_node N $(which train-pose) --device cuda ...
+    Every option and hyper-parameter has a default (--write-config FILE writes them all, with what they mean);
+    --config FILE takes any subset back, and options given here win over it.
+    Several processes or GPUs: torchrun --nproc_per_node N $(which train-pose) --device cuda ...
     """
-    from model.train import TrainOptions, load_hyp, train
+    from model.config import build_config, defaults_yaml
+    from model.train import train
 
-    hyp_over, aug_over = load_hyp(hyp) if hyp is not None else ({}, {})
-    opts = TrainOptions(data=str(data), cfg=cfg, img=img, epochs=epochs, batch=batch, device=device, name=name,
-                        project=str(project), workers=workers, seed=seed, augment=not no_augment,
-                        backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
-                        hyp=hyp_over, aug=aug_over, crop=crop, precision=precision)
+    if write_config is not None:
+        from calibration.atomic import write_bytes_atomic
+
+        write_bytes_atomic(write_config, defaults_yaml().encode())
+        typer.echo(f"{write_config}: every train-pose option with its default; edit it and pass --config")
+        return
+    opts = build_config(config, hyp, data=None if data is None else str(data), cfg=cfg, img=img, epochs=epochs,
+                        batch=batch, device=device, name=name, project=None if project is None else str(project),
+                        workers=workers, seed=seed, augment=False if no_augment else None,
+                        backgrounds=None if backgrounds is None else str(backgrounds), cache=True if cache else None,
+                        crop=crop, precision=precision)
+    if opts.data is None and resume is None:
+        from calibration.errors import ConfigError
+
+        raise ConfigError(config, "--data", "is missing: give D/dataset.yaml (or data: in the --config file)")
     t0 = time.monotonic()
 
     from model.precision import cpu_isa

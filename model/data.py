@@ -18,16 +18,12 @@ import numpy as np
 import torch
 
 from calibration.errors import ConfigError
+from model.config import DEFAULT_AUG
 from labeling.labels import FrameLabel
 from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, warp
 
 # The paper's ranges: scale 30 %, translation 30 %, rotation +-180 deg, shear 2 deg.
-DEFAULT_AUG = {
-    "background": 0.5,  # probability of background replacement through the mask
-    "gain": 0.3, "bias": 0.1, "gamma": 0.3, "noise": 0.03,
-    "degrees": 180.0, "translate": 0.3, "scale": 0.3, "shear": 2.0,
-    "occlusion": 0.5,  # probability of an occluder (RGB) / an intensity-reduced region (X-ray)
-}
+# The augmentation's defaults and ranges live in model/config.py (Augment), with their meaning.
 
 
 def read_image(path: str | Path, channels: int, frame: int = 0) -> np.ndarray:

@@ -23,7 +23,7 @@ def letterbox_matrix(size: tuple[int, int], target: tuple[int, int]) -> tuple[np
     """Scale ``size`` (w, h) to fit ``target`` (w, h) keeping the aspect ratio, padded at the right and bottom.
 
     The image is anchored at the top-left, so a square training input and the rectangular inference input
-    (:func:`model.infer.rect_size`) put every pixel at the same place relative to the grid cells. Returns the affine
+    (:func:`rect_size`) put every pixel at the same place relative to the grid cells. Returns the affine
     map A (3, 3) in pixels (OpenCV pixel centres at integers) and the scaled size (w, h).
     """
     w, h = size

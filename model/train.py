@@ -13,7 +13,7 @@ import math
 import os
 import time
 from copy import deepcopy
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,56 +24,14 @@ from torch import nn
 from calibration.atomic import write_bytes_atomic
 from calibration.errors import ConfigError
 from labeling.reader import read_dataset
+from model.config import TrainConfig
 from model.data import PoseDataset, collate, read_backgrounds
 from model.evaluate import evaluate, object_records, overall_fitness
 from model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from model.infer import parse_device
 from model.precision import autocast, cpu_isa, resolve as resolve_precision
 from model.loss import PoseLoss, dataset_anchors
-from model.network import VARIANTS, NetConfig, YoloPose
-
-HYP = {
-    "lr0": 1e-3, "lrf": 0.01, "momentum": 0.937, "weight_decay": 5e-4,
-    "warmup_epochs": 3.0, "warmup_bias_lr": 0.1,
-    "kp": 1.0, "obj": 1.0, "cls": 0.5,
-    "alpha": 2.0, "beta": 0.2,  # confidence sharpness; d_T = beta * grid diagonal (the paper's 0.2)
-    "anchor_t": 4.0,
-    "ema_decay": 0.9999, "ema_tau": 2000.0,
-    # Fraction of the last epochs trained with BatchNorm statistics frozen (eval-mode BN), so that the weights fit
-    # the statistics inference will use. Off by default; tiny batches (an overfit check, fine-tuning on a few
-    # frames) need it, as batch statistics of 4 images differ from the running ones by pixels of keypoint error.
-    "bn_freeze": 0.0,
-    # Before each validation the EMA model's BatchNorm statistics are recomputed on this many un-augmented training
-    # images ("precise BN"): running averages lag weights that Adam moves quickly, and they average augmented
-    # images, which inference never sees; on the simulated cube that gap moved the best prediction by 230 px.
-    "bn_recal_images": 256,
-}
-
-
-@dataclass
-class TrainOptions:
-    data: str
-    cfg: str = "s"
-    img: int = 640
-    epochs: int = 100
-    batch: int = 16
-    device: str = "cpu"
-    name: str = "exp"
-    project: str = "runs/train-pose"
-    workers: int = 2
-    seed: int = 0
-    augment: bool = True
-    backgrounds: str | None = None
-    cache: bool = False
-    exist_ok: bool = False
-    save_period_s: float = 60.0  # last.pt and results.png at most this often (and after the last epoch)
-    hyp: dict = field(default_factory=dict)
-    aug: dict = field(default_factory=dict)
-    precision: str = "auto"  # auto, fp32 or bf16 (model/precision.py)
-    # > 0: train on crop x crop windows around the objects at the pixel scale of input size ``img`` (the frame's
-    # long side letterboxed to img), instead of the whole frame at img x img. Inference runs on whole frames at img.
-    crop: int = 0
-
+from model.network import NetConfig, YoloPose
 
 @dataclass
 class TrainResult:
@@ -101,27 +59,6 @@ class ModelEMA:
                 v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
             else:
                 v.copy_(msd[k])
-
-
-def load_hyp(path: str | Path) -> tuple[dict, dict]:
-    """Hyper-parameter overrides from YAML: keys of :data:`HYP`, and an optional ``aug`` mapping with keys of
-    :data:`model.data.DEFAULT_AUG`. Returns (hyp, aug) overrides; unknown keys and non-numbers are errors."""
-    from calibration.config import read_yaml
-    from model.data import DEFAULT_AUG
-
-    raw = read_yaml(path)
-    aug = raw.pop("aug", {}) or {}
-    out = []
-    for where, given, allowed in (("", raw, HYP), ("aug.", aug, DEFAULT_AUG)):
-        if not isinstance(given, dict):
-            raise ConfigError(path, where.rstrip(".") or "hyp", "must be a mapping of names to numbers")
-        for k, v in given.items():
-            if k not in allowed:
-                raise ConfigError(path, f"{where}{k}", f"unknown; allowed: {', '.join(allowed)}")
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ConfigError(path, f"{where}{k}", f"is {v!r}; must be a non-negative number")
-        out.append({k: float(v) for k, v in given.items()})
-    return out[0], out[1]
 
 
 def anchors_for(frames, img: int, seed: int = 0) -> tuple:
@@ -181,215 +118,273 @@ CSV_FIELDS = ["epoch", "lr", "loss_kp", "loss_obj", "loss_cls", "imgs_per_s", "a
               "fitness"]
 
 
-def train(opts: TrainOptions, on_batch=None, on_epoch=None, resume: str | Path | None = None) -> TrainResult:
-    """Train; ``on_batch(info)`` and ``on_epoch(row)`` receive progress dicts (the CLI draws them).
+class Trainer:
+    """One training run, cut by lifecycle as Ultralytics' engine is: :meth:`setup` (options, distribution,
+    data, model, optimiser, resume state, run folder), :meth:`train_epoch`, :meth:`validate`, :meth:`save`;
+    :meth:`run` drives them epoch by epoch.
 
-    ``resume``: a ``last.pt`` (or its run folder) to continue; its options win over ``opts``.
+    ``on_batch(info)`` and ``on_epoch(row)`` receive progress dicts on rank 0 (the CLI draws them). ``resume``: a
+    ``last.pt`` (or its run folder) to continue; its configuration wins over ``opts``.
     """
-    rank, world, local_rank = _dist()
-    ckpt = None
-    if resume is not None:
-        rp = Path(resume)
-        rp = rp / "last.pt" if rp.is_dir() else rp
-        ckpt = load_checkpoint(rp)
-        if "train" not in ckpt:
-            raise ConfigError(rp, "weights", "holds no training state; resume from last.pt")
-        opts = TrainOptions(**ckpt["opts"])
-        run_dir = rp.parent
-        _truncate_results(run_dir / "results.csv", int(ckpt["epoch"]))
-    else:
-        # Absolute, so that --resume works from any working directory.
-        opts = replace(opts, data=str(Path(opts.data).resolve()), project=str(Path(opts.project).resolve()))
-    if opts.cfg not in VARIANTS:
-        raise ConfigError(None, "--cfg", f"is {opts.cfg!r}; allowed: {', '.join(VARIANTS)}")
-    if opts.img % 32 or not 32 <= opts.img <= 4096:
-        raise ConfigError(None, "--img", f"is {opts.img}; must be a multiple of 32 (the largest stride), 32 to 4096")
-    if opts.crop and (opts.crop % 32 or not 64 <= opts.crop <= opts.img):
-        raise ConfigError(None, "--crop", f"is {opts.crop}; a multiple of 32 from 64 to --img ({opts.img})")
-    parse_device(opts.device)
-    project = Path(opts.project)
-    if project.exists() and not project.is_dir():
-        raise ConfigError(project, "--project", "is a file; give the folder that holds run folders")
-    if opts.backgrounds is not None and not Path(opts.backgrounds).is_dir():
-        raise ConfigError(opts.backgrounds, "--backgrounds", "not a folder of background images")
-    hyp = {**HYP, **opts.hyp}
-    ds = read_dataset(opts.data)
-    train_frames = ds.split("train")
-    val_frames = ds.splits.get("val") or []
-    if world > 1:
-        import torch.distributed as dist
 
-        backend = "nccl" if opts.device.startswith("cuda") else "gloo"
-        if not dist.is_initialized():
-            dist.init_process_group(backend)
-        device = torch.device(f"cuda:{local_rank}" if opts.device.startswith("cuda") else "cpu")
-        if device.type == "cuda":
-            torch.cuda.set_device(device)
-    else:
-        device = torch.device(opts.device)
-    torch.manual_seed(opts.seed + rank)
+    def __init__(self, opts: TrainConfig, on_batch=None, on_epoch=None, resume: str | Path | None = None):
+        self.on_batch, self.on_epoch = on_batch, on_epoch
+        self.setup(opts, resume)
 
-    if ckpt is None:
-        net = NetConfig(opts.cfg, ds.channels, len(ds.objects), anchors_for(train_frames, opts.img, opts.seed))
-        run_dir = next_run_dir(Path(opts.project), opts.name, opts.exist_ok)
-    else:
-        net = NetConfig.from_dict(ckpt["net"])
-    model = YoloPose(net).to(device)
-    if ckpt is not None:
-        model.load_state_dict(ckpt["train"]["model"])
+    # -- setup --------------------------------------------------------------------------------------------------
+    def setup(self, opts: TrainConfig, resume: str | Path | None) -> None:
+        self.rank, self.world, local_rank = _dist()
+        ckpt = None
+        if resume is not None:
+            rp = Path(resume)
+            rp = rp / "last.pt" if rp.is_dir() else rp
+            ckpt = load_checkpoint(rp)
+            if "train" not in ckpt:
+                raise ConfigError(rp, "weights", "holds no training state; resume from last.pt")
+            opts = TrainConfig.model_validate(ckpt["opts"])
+            self.run_dir = rp.parent
+            _truncate_results(self.run_dir / "results.csv", int(ckpt["epoch"]))
+        else:
+            if opts.data is None:
+                raise ConfigError(None, "--data", "is missing: give D/dataset.yaml (or data: in --config)")
+            # Absolute, so that --resume works from any working directory.
+            opts = opts.model_copy(update={"data": str(Path(opts.data).resolve()),
+                                           "project": str(Path(opts.project).resolve())})
+        if opts.crop and not 64 <= opts.crop <= opts.img:
+            raise ConfigError(None, "--crop", f"is {opts.crop}; a multiple of 32 from 64 to --img ({opts.img})")
+        parse_device(opts.device)
+        project = Path(opts.project)
+        if project.exists() and not project.is_dir():
+            raise ConfigError(project, "--project", "is a file; give the folder that holds run folders")
+        if opts.backgrounds is not None and not Path(opts.backgrounds).is_dir():
+            raise ConfigError(opts.backgrounds, "--backgrounds", "not a folder of background images")
+        self.opts = opts
+        self.hyp = opts.hyp.model_dump(exclude={"aug"})
+        self.ds = ds = read_dataset(opts.data)
+        self.train_frames = ds.split("train")
+        self.val_frames = ds.splits.get("val") or []
+        if self.world > 1:
+            import torch.distributed as dist
 
-    # Decay on convolution weights only, not on BatchNorm or biases (YOLOv5's grouping).
-    decay, no_decay = [], []
-    for mod in model.modules():
-        for pname, p in mod.named_parameters(recurse=False):
-            (decay if pname == "weight" and not isinstance(mod, nn.BatchNorm2d) else no_decay).append(p)
-    optimizer = torch.optim.Adam([{"params": no_decay, "weight_decay": 0.0},
-                                  {"params": decay, "weight_decay": hyp["weight_decay"]}],
-                                 lr=hyp["lr0"], betas=(hyp["momentum"], 0.999))
-    ema = ModelEMA(model, hyp["ema_decay"], hyp["ema_tau"]) if rank == 0 else None
-    start_epoch, best = 0, -1.0
-    if ckpt is not None:
-        optimizer.load_state_dict(ckpt["train"]["optimizer"])
-        if ema is not None:
-            ema.ema.load_state_dict(ckpt["model"])
-            ema.updates = int(ckpt["train"]["ema_updates"])
-        start_epoch, best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if opts.device.startswith("cuda") else "gloo")
+            self.device = torch.device(f"cuda:{local_rank}" if opts.device.startswith("cuda") else "cpu")
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)
+        else:
+            self.device = torch.device(opts.device)
+        torch.manual_seed(opts.seed + self.rank)
 
-    mode = resolve_precision(opts.precision, device)
-    amp = mode == "amp"
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    if mode == "bf16":
-        # oneDNN's bf16 convolutions want channels-last; the weights stay fp32 (autocast casts per op).
-        model = model.to(memory_format=torch.channels_last)
-    if ckpt is not None and amp and ckpt["train"].get("scaler"):
-        scaler.load_state_dict(ckpt["train"]["scaler"])
-    backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
-    dataset = PoseDataset(train_frames, ds.channels, opts.img, opts.augment, opts.aug, backgrounds, opts.seed,
-                          cache=opts.cache, crop=opts.crop)
-    per_rank = max(opts.batch // world, 1)
-    shuffle = torch.Generator()
-    sampler = torch.utils.data.distributed.DistributedSampler(dataset, world, rank, seed=opts.seed) \
-        if world > 1 else None
-    loader = torch.utils.data.DataLoader(dataset, batch_size=per_rank, shuffle=sampler is None, sampler=sampler,
-                                         num_workers=opts.workers, collate_fn=collate, drop_last=False,
-                                         persistent_workers=False, generator=shuffle)
-    train_model = model
-    if world > 1:
-        train_model = nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if amp else None)
-    criterion = PoseLoss(model, hyp)
-    nb = len(loader)
-    n_warm = min(max(round(hyp["warmup_epochs"] * nb), 1), max(opts.epochs * nb // 2, 1))
+        if ckpt is None:
+            self.net = NetConfig(opts.cfg, ds.channels, len(ds.objects),
+                                 anchors_for(self.train_frames, opts.img, opts.seed))
+            self.run_dir = next_run_dir(project, opts.name, opts.exist_ok)
+        else:
+            self.net = NetConfig.from_dict(ckpt["net"])
+        model = YoloPose(self.net).to(self.device)
+        if ckpt is not None:
+            model.load_state_dict(ckpt["train"]["model"])
+        self._setup_optimiser(model, ckpt)
+        self._setup_data()
+        self.train_model = self.model
+        if self.world > 1:
+            self.train_model = nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[local_rank] if self.amp else None)
+        self.criterion = PoseLoss(self.model, self.hyp)
+        nb = len(self.loader)
+        self.n_warm = min(max(round(self.hyp["warmup_epochs"] * nb), 1), max(opts.epochs * nb // 2, 1))
+        self.csv_path = self.run_dir / "results.csv"
+        if self.rank == 0:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            resolved = {"opts": opts.model_dump(), "hyp": self.hyp, "net": self.net.to_dict(),
+                        "dataset": str(Path(opts.data).resolve()), "world_size": self.world,
+                        "objects": [o.name for o in ds.objects],
+                        "arithmetic": {"mode": self.mode, "cpu_isa": cpu_isa()}}
+            write_bytes_atomic(self.run_dir / "opts.yaml", yaml.safe_dump(resolved, sort_keys=False).encode())
 
-    if rank == 0:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        resolved = {"opts": asdict(opts), "hyp": hyp, "net": net.to_dict(), "dataset": str(Path(opts.data).resolve()),
-                    "world_size": world, "objects": [o.name for o in ds.objects],
-                    "arithmetic": {"mode": mode, "cpu_isa": cpu_isa()}}
-        write_bytes_atomic(run_dir / "opts.yaml", yaml.safe_dump(resolved, sort_keys=False).encode())
-    csv_path = run_dir / "results.csv"
-    summary: dict = {}
-    last_save = time.monotonic()
-    for epoch in range(start_epoch, opts.epochs):
-        train_model.train()
-        freeze_from = math.ceil(opts.epochs * (1 - hyp["bn_freeze"]))
-        frozen = epoch >= freeze_from
-        if frozen:
-            if epoch == freeze_from:
+    def _setup_optimiser(self, model: nn.Module, ckpt: dict | None) -> None:
+        hyp = self.hyp
+        # Decay on convolution weights only, not on BatchNorm or biases (YOLOv5's grouping).
+        decay, no_decay = [], []
+        for mod in model.modules():
+            for pname, p in mod.named_parameters(recurse=False):
+                (decay if pname == "weight" and not isinstance(mod, nn.BatchNorm2d) else no_decay).append(p)
+        self.optimizer = torch.optim.Adam([{"params": no_decay, "weight_decay": 0.0},
+                                           {"params": decay, "weight_decay": hyp["weight_decay"]}],
+                                          lr=hyp["lr0"], betas=(hyp["momentum"], 0.999))
+        self.ema = ModelEMA(model, hyp["ema_decay"], hyp["ema_tau"]) if self.rank == 0 else None
+        self.start_epoch, self.best = 0, -1.0
+        if ckpt is not None:
+            self.optimizer.load_state_dict(ckpt["train"]["optimizer"])
+            if self.ema is not None:
+                self.ema.ema.load_state_dict(ckpt["model"])
+                self.ema.updates = int(ckpt["train"]["ema_updates"])
+            self.start_epoch, self.best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
+        self.mode = resolve_precision(self.opts.precision, self.device)
+        self.amp = self.mode == "amp"
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp)
+        if self.mode == "bf16":
+            # oneDNN's bf16 convolutions want channels-last; the weights stay fp32 (autocast casts per op).
+            model = model.to(memory_format=torch.channels_last)
+        if ckpt is not None and self.amp and ckpt["train"].get("scaler"):
+            self.scaler.load_state_dict(ckpt["train"]["scaler"])
+        self.model = model
+
+    def _setup_data(self) -> None:
+        opts, ds = self.opts, self.ds
+        backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
+        self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment,
+                                   opts.hyp.aug.model_dump(), backgrounds, opts.seed, cache=opts.cache,
+                                   crop=opts.crop)
+        self.per_rank = max(opts.batch // self.world, 1)
+        self.shuffle = torch.Generator()
+        self.sampler = torch.utils.data.distributed.DistributedSampler(
+            self.dataset, self.world, self.rank, seed=opts.seed) if self.world > 1 else None
+        self.loader = torch.utils.data.DataLoader(
+            self.dataset, batch_size=self.per_rank, shuffle=self.sampler is None, sampler=self.sampler,
+            num_workers=opts.workers, collate_fn=collate, drop_last=False, persistent_workers=False,
+            generator=self.shuffle)
+
+    # -- one epoch ----------------------------------------------------------------------------------------------
+    def frozen(self, epoch: int) -> bool:
+        """Whether ``epoch`` trains with BatchNorm frozen (``hyp.bn_freeze``)."""
+        return epoch >= math.ceil(self.opts.epochs * (1 - self.hyp["bn_freeze"]))
+
+    def train_epoch(self, epoch: int) -> tuple[torch.Tensor, float]:
+        """One pass over the training split; returns the mean (kp, obj, cls) losses and images/s (all ranks)."""
+        opts, hyp, model = self.opts, self.hyp, self.model
+        self.train_model.train()
+        if self.frozen(epoch):
+            if not self.frozen(epoch - 1):
                 # Freeze at precise statistics, so that the last epochs fit the weights to what inference uses.
-                recalibrate_bn(model, train_frames, ds.channels, opts.img, int(hyp["bn_recal_images"]), per_rank,
-                               device)
+                recalibrate_bn(model, self.train_frames, self.ds.channels, opts.img, int(hyp["bn_recal_images"]),
+                               self.per_rank, self.device)
             for mod in model.modules():
                 if isinstance(mod, nn.BatchNorm2d):
                     mod.eval()
-        dataset.epoch = epoch
-        if sampler is not None:
-            sampler.set_epoch(epoch)
+        self.dataset.epoch = epoch
+        if self.sampler is not None:
+            self.sampler.set_epoch(epoch)
         # The order of an epoch depends on (seed, epoch) only, so a resumed run repeats an uninterrupted one.
-        shuffle.manual_seed(opts.seed * 1_000_003 + epoch)
+        self.shuffle.manual_seed(opts.seed * 1_000_003 + epoch)
+        nb = len(self.loader)
         mloss = torch.zeros(3)
         t_epoch, seen = time.perf_counter(), 0
-        for i, (imgs, targets, _, _) in enumerate(loader):
-            it = i + nb * epoch
-            lf = lr_factor(epoch + i / nb, opts.epochs, hyp["lrf"])
-            for j, g in enumerate(optimizer.param_groups):
-                if it < n_warm:
-                    # Biases start high and fall, weights rise from zero (YOLOv5's warm-up).
-                    start = hyp["warmup_bias_lr"] if j == 0 else 0.0
-                    g["lr"] = float(np.interp(it, [0, n_warm], [start * hyp["lr0"], hyp["lr0"] * lf]))
-                else:
-                    g["lr"] = hyp["lr0"] * lf
-            imgs, targets = imgs.to(device, non_blocking=True), targets.to(device)
-            if mode == "bf16":
+        for i, (imgs, targets, _, _) in enumerate(self.loader):
+            self._set_lr(i + nb * epoch, epoch + i / nb)
+            imgs, targets = imgs.to(self.device, non_blocking=True), targets.to(self.device)
+            if self.mode == "bf16":
                 imgs = imgs.contiguous(memory_format=torch.channels_last)
-            with autocast(mode):
-                raw = train_model(imgs)
-            loss, parts = criterion([r.float() for r in raw], targets)  # the loss in fp32
-            if world > 1:
-                loss = loss * world  # DDP averages gradients over ranks; YOLOv5 scales back to the global batch
-            optimizer.zero_grad(set_to_none=True)
-            scaler.scale(loss).backward()
-            scaler.unscale_(optimizer)
+            with autocast(self.mode):
+                raw = self.train_model(imgs)
+            loss, parts = self.criterion([r.float() for r in raw], targets)  # the loss in fp32
+            if self.world > 1:
+                loss = loss * self.world  # DDP averages gradients over ranks; YOLOv5 scales back to the global batch
+            self.optimizer.zero_grad(set_to_none=True)
+            self.scaler.scale(loss).backward()
+            self.scaler.unscale_(self.optimizer)
             nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            scaler.step(optimizer)
-            scaler.update()
-            if ema is not None:
-                ema.update(model)
+            self.scaler.step(self.optimizer)
+            self.scaler.update()
+            if self.ema is not None:
+                self.ema.update(model)
             mloss = (mloss * i + parts.cpu()) / (i + 1)
             seen += len(imgs)
-            if on_batch and rank == 0:
-                on_batch({"epoch": epoch, "epochs": opts.epochs, "batch": i + 1, "batches": nb,
-                          "loss_kp": float(mloss[0]), "loss_obj": float(mloss[1]), "loss_cls": float(mloss[2]),
-                          "lr": optimizer.param_groups[1]["lr"], "imgs": int(len(imgs)) * world,
-                          "arithmetic": mode})
-        imgs_per_s = seen * world / max(time.perf_counter() - t_epoch, 1e-9)
-        if rank == 0:
-            fit = float("nan")
-            summary = {}
-            if not frozen:  # frozen statistics are the ones the weights now fit; the EMA converges to them
-                recalibrate_bn(ema.ema, train_frames, ds.channels, opts.img, int(hyp["bn_recal_images"]),
-                               per_rank, device)
-            if val_frames:
-                _, summary = evaluate(ema.ema, ds, val_frames, opts.img, per_rank, device, bop=False)
-                fit = overall_fitness(summary)
-            s0 = next(iter(summary.values()), {})
-            row = {"epoch": epoch, "lr": optimizer.param_groups[1]["lr"], "loss_kp": float(mloss[0]),
-                   "loss_obj": float(mloss[1]), "loss_cls": float(mloss[2]), "imgs_per_s": imgs_per_s,
-                   **{k: s0.get(k, float("nan")) for k in CSV_FIELDS[6:-1]}, "fitness": fit}
-            new = not csv_path.exists()
-            with open(csv_path, "a", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
-                if new:
-                    w.writeheader()
-                w.writerow(row)
-                fh.flush()
-                os.fsync(fh.fileno())
-            improved = not val_frames or (np.isfinite(fit) and fit > best)
-            if improved:
-                best = fit if np.isfinite(fit) else best
-            state = {"format": FORMAT, "net": net.to_dict(), "model": _cpu_state(ema.ema), "img": opts.img,
-                     "objects": object_records(ds), "epoch": epoch, "best_fitness": best, "opts": asdict(opts),
-                     "hyp": hyp, "summary": _plain(summary)}
-            final = epoch == opts.epochs - 1
-            # Epochs of a few batches would spend most of their time writing; a resume loses at most the period.
-            if final or time.monotonic() - last_save >= opts.save_period_s:
-                save_checkpoint(run_dir / "last.pt", {**state, "train": {
-                    "model": _cpu_state(model), "optimizer": optimizer.state_dict(), "ema_updates": ema.updates,
-                    "scaler": scaler.state_dict() if amp else {}}})
-                plot_results(csv_path, run_dir / "results.png")
-                last_save = time.monotonic()
-            if improved and (val_frames or final):
-                save_checkpoint(run_dir / "best.pt", state)
-            if on_epoch:
-                on_epoch(row)
-        if world > 1:
+            if self.on_batch and self.rank == 0:
+                self.on_batch({"epoch": epoch, "epochs": opts.epochs, "batch": i + 1, "batches": nb,
+                               "loss_kp": float(mloss[0]), "loss_obj": float(mloss[1]),
+                               "loss_cls": float(mloss[2]), "lr": self.optimizer.param_groups[1]["lr"],
+                               "imgs": int(len(imgs)) * self.world, "arithmetic": self.mode})
+        return mloss, seen * self.world / max(time.perf_counter() - t_epoch, 1e-9)
+
+    def _set_lr(self, it: int, epoch_float: float) -> None:
+        hyp = self.hyp
+        lf = lr_factor(epoch_float, self.opts.epochs, hyp["lrf"])
+        for j, g in enumerate(self.optimizer.param_groups):
+            if it < self.n_warm:
+                # Biases start high and fall, weights rise from zero (YOLOv5's warm-up).
+                start = hyp["warmup_bias_lr"] if j == 0 else 0.0
+                g["lr"] = float(np.interp(it, [0, self.n_warm], [start * hyp["lr0"], hyp["lr0"] * lf]))
+            else:
+                g["lr"] = hyp["lr0"] * lf
+
+    # -- validation and saving (rank 0) -------------------------------------------------------------------------
+    def validate(self, epoch: int) -> tuple[dict, float]:
+        """The EMA model on the val split, as ``predict-pose`` runs it; returns (summary, fitness or NaN)."""
+        if not self.frozen(epoch):  # frozen statistics are the ones the weights now fit; the EMA converges to them
+            recalibrate_bn(self.ema.ema, self.train_frames, self.ds.channels, self.opts.img,
+                           int(self.hyp["bn_recal_images"]), self.per_rank, self.device)
+        if not self.val_frames:
+            return {}, float("nan")
+        _, summary = evaluate(self.ema.ema, self.ds, self.val_frames, self.opts.img, self.per_rank, self.device,
+                              bop=False)
+        return summary, overall_fitness(summary)
+
+    def log(self, epoch: int, mloss: torch.Tensor, imgs_per_s: float, summary: dict, fit: float) -> dict:
+        """Append the epoch's row to results.csv (fsynced: a killed run keeps every finished epoch)."""
+        s0 = next(iter(summary.values()), {})
+        row = {"epoch": epoch, "lr": self.optimizer.param_groups[1]["lr"], "loss_kp": float(mloss[0]),
+               "loss_obj": float(mloss[1]), "loss_cls": float(mloss[2]), "imgs_per_s": imgs_per_s,
+               **{k: s0.get(k, float("nan")) for k in CSV_FIELDS[6:-1]}, "fitness": fit}
+        new = not self.csv_path.exists()
+        with open(self.csv_path, "a", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
+            if new:
+                w.writeheader()
+            w.writerow(row)
+            fh.flush()
+            os.fsync(fh.fileno())
+        return row
+
+    def save(self, epoch: int, summary: dict, fit: float) -> None:
+        """best.pt when the fitness improved; last.pt (with the training state) once a period and at the end."""
+        improved = not self.val_frames or (np.isfinite(fit) and fit > self.best)
+        if improved:
+            self.best = fit if np.isfinite(fit) else self.best
+        state = {"format": FORMAT, "net": self.net.to_dict(), "model": _cpu_state(self.ema.ema),
+                 "img": self.opts.img, "objects": object_records(self.ds), "epoch": epoch,
+                 "best_fitness": self.best, "opts": self.opts.model_dump(), "hyp": self.hyp,
+                 "summary": _plain(summary)}
+        final = epoch == self.opts.epochs - 1
+        # Epochs of a few batches would spend most of their time writing; a resume loses at most the period.
+        if final or time.monotonic() - self.last_save >= self.opts.save_period_s:
+            save_checkpoint(self.run_dir / "last.pt", {**state, "train": {
+                "model": _cpu_state(self.model), "optimizer": self.optimizer.state_dict(),
+                "ema_updates": self.ema.updates, "scaler": self.scaler.state_dict() if self.amp else {}}})
+            plot_results(self.csv_path, self.run_dir / "results.png")
+            self.last_save = time.monotonic()
+        if improved and (self.val_frames or final):
+            save_checkpoint(self.run_dir / "best.pt", state)
+
+    # -- the loop -----------------------------------------------------------------------------------------------
+    def run(self) -> TrainResult:
+        summary: dict = {}
+        self.last_save = time.monotonic()
+        for epoch in range(self.start_epoch, self.opts.epochs):
+            mloss, imgs_per_s = self.train_epoch(epoch)
+            if self.rank == 0:
+                summary, fit = self.validate(epoch)
+                row = self.log(epoch, mloss, imgs_per_s, summary, fit)
+                self.save(epoch, summary, fit)
+                if self.on_epoch:
+                    self.on_epoch(row)
+            if self.world > 1:
+                import torch.distributed as dist
+
+                dist.barrier()
+        if self.world > 1:
             import torch.distributed as dist
 
-            dist.barrier()
-    if world > 1:
-        import torch.distributed as dist
+            dist.destroy_process_group()
+        return TrainResult(self.run_dir, self.best, summary)
 
-        dist.destroy_process_group()
-    return TrainResult(run_dir, best, summary)
+
+def train(opts: TrainConfig, on_batch=None, on_epoch=None, resume: str | Path | None = None) -> TrainResult:
+    """Train one run (:class:`Trainer`); ``on_batch(info)`` and ``on_epoch(row)`` receive progress dicts.
+
+    ``resume``: a ``last.pt`` (or its run folder) to continue; its configuration wins over ``opts``.
+    """
+    return Trainer(opts, on_batch, on_epoch, resume).run()
 
 
 def _truncate_results(path: Path, last_epoch: int) -> None:

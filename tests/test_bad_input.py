@@ -104,7 +104,8 @@ class Env:
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
     from hardware.sim.oracle import SimGeometry, make_sim_dataset
-    from model.train import TrainOptions, train
+    from model.config import TrainConfig
+    from model.train import train
     from tests.calibration.calib_sessions import acquire, truth_calibration
 
     root = tmp_path_factory.mktemp("bad")
@@ -112,8 +113,8 @@ def env(tmp_path_factory):
     e.data = make_sim_dataset(root / "data", [FIX / "objects/cube.yaml"], 6,
                               SimGeometry(image_size=(96, 80), sid_mm=(950, 1050), fov_mm=(480, 520),
                                           depth_mm=(220, 260), margin=0.05), seed=2, val_fraction=0.34, dicom=True)
-    e.weights = train(TrainOptions(data=str(e.data / "dataset.yaml"), cfg="n", img=64, epochs=1, batch=2, workers=0,
-                                   augment=False, project=str(root / "runs"), name="w")).run_dir / "best.pt"
+    e.weights = train(TrainConfig(data=str(e.data / "dataset.yaml"), cfg="n", img=64, epochs=1, batch=2, workers=0,
+                                  augment=False, project=str(root / "runs"), name="w")).run_dir / "best.pt"
     e.session = acquire(FIX / "plans/smoke.yaml", root / "smoke")
     e.calib = truth_calibration(e.session, root / "calib")
     e.plate = acquire(FIX / "plans/calib_camera.yaml", root / "plate", limit=12)
@@ -255,6 +256,12 @@ CASES = {
                                                        str(e.file(b"lr0: \xff"))], "not UTF-8"),
     "train --hyp unknown key": ("train-pose", lambda e: ["--data", str(e.data / "dataset.yaml"), "--hyp",
                                                          str(e.file("learning_rate: 0.1\n"))], "allowed: lr0"),
+    "train --config unknown key": ("train-pose", lambda e: ["--data", str(e.data / "dataset.yaml"), "--config",
+                                                            str(e.file("hyp: {aug: {blur: 1}}\n"))],
+                                   "hyp.aug.blur: unknown key; allowed: background"),
+    "train --config NaN": ("train-pose", lambda e: ["--config", str(e.file(f"data: {e.data / 'dataset.yaml'}\n"
+                                                                             "hyp: {lr0: .nan}\n"))], "hyp.lr0"),
+    "train --config no data": ("train-pose", lambda e: ["--config", str(e.file("epochs: 3\n"))], "--data"),
     "dataset.yaml not UTF-8": ("train-pose", lambda e: ["--data", str(e.dataset(edit_files=lambda d: (
         d / "dataset.yaml").write_bytes(b"names: [\xff]\n")))], "not UTF-8"),
     "dataset.yaml unknown key": ("train-pose", lambda e: ["--data", str(e.dataset(

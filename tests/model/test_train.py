@@ -18,7 +18,8 @@ from labeling.reader import read_dataset
 from model.cli import eval_app, predict_app, train_app
 from model.checkpoint import load_checkpoint
 from model.metrics import add
-from model.train import TrainOptions, train
+from model.config import TrainConfig
+from model.train import train
 
 ROOT = Path(__file__).resolve().parents[2]
 runner = CliRunner()
@@ -27,9 +28,9 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def overfit_run(overfit_data, tmp_path_factory):
     project = tmp_path_factory.mktemp("runs")
-    opts = TrainOptions(data=str(overfit_data / "dataset.yaml"), cfg="n", img=160, epochs=350, batch=4, workers=0,
-                        augment=False, cache=True, project=str(project), name="overfit",
-                        hyp={"lr0": 3e-3, "lrf": 0.05, "warmup_epochs": 5, "bn_freeze": 0.25})
+    opts = TrainConfig(data=str(overfit_data / "dataset.yaml"), cfg="n", img=160, epochs=350, batch=4, workers=0,
+                       augment=False, cache=True, project=str(project), name="overfit",
+                       hyp={"lr0": 3e-3, "lrf": 0.05, "warmup_epochs": 5, "bn_freeze": 0.25})
     return train(opts).run_dir
 
 
@@ -131,8 +132,8 @@ def test_predict_reads_a_vendor_folder_frame_by_frame_and_skips_what_it_cannot(o
 
 
 def _small_opts(data, project, **kw):
-    return TrainOptions(**{"data": str(data / "dataset.yaml"), "cfg": "n", "img": 96, "epochs": 4, "batch": 2,
-                           "workers": 0, "project": str(project), "save_period_s": 0.0, **kw})
+    return TrainConfig(**{"data": str(data / "dataset.yaml"), "cfg": "n", "img": 96, "epochs": 4, "batch": 2,
+                          "workers": 0, "project": str(project), "save_period_s": 0.0, **kw})
 
 
 def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
@@ -152,7 +153,7 @@ def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
     # as if the run had gone on past its last checkpoint before it was killed: those rows are dropped on resume
     with open(b / "results.csv", "a") as fh:
         fh.write("2" + ",0" * 14 + "\n")
-    train(TrainOptions(data="unused"), resume=b)
+    train(TrainConfig(data="unused"), resume=b)
     rows = list(csv.DictReader(open(b / "results.csv")))
     assert [int(r["epoch"]) for r in rows] == [0, 1, 2, 3]
     wa, wb = load_checkpoint(a / "last.pt")["train"]["model"], load_checkpoint(b / "last.pt")["train"]["model"]
