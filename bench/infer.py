@@ -84,13 +84,21 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
     onnx = export_onnx(ckpt, tmp / f"s_{w}.onnx", (in_w, in_h))
     x = np.random.default_rng(0).uniform(0, 1, (1, channels, in_h, in_w)).astype(np.float32)
     engines = {e: PoseEstimator(ckpt, e, onnx=onnx, threads=2) for e in ("torch", "fast", "bf16", "onnxruntime")}
+    # int8: onnxruntime on the static-QDQ export (model/quantize.py), calibrated here on noise of the frame's size:
+    # its speed does not depend on the ranges; its accuracy is tested on a trained model
+    # (tests/model/test_train.py::test_int8_engine_against_fp32_on_a_trained_model).
+    from model.quantize import export_onnx_int8
+
+    noise = np.random.default_rng(1).uniform(0, 1, (4, h, w) if channels == 1 else (4, h, w, 3)).astype(np.float32)
+    onnx_int8 = export_onnx_int8(ckpt, tmp / f"s_{w}_int8.onnx", list(noise))
+    engines["int8"] = PoseEstimator(ckpt, "onnxruntime", onnx=onnx_int8, threads=2)
     ref = engines["torch"].decode(engines["torch"].raw(x))[0]
     agree = {}
     for name, est in engines.items():
         kp = est.decode(est.raw(x))[0]
         agree[name] = float(np.abs(kp - ref).max())
     ms = {name: median_ms(lambda est=est: est.raw(x), repeats) for name, est in engines.items()}
-    fast_name = min(("fast", "bf16", "onnxruntime"), key=ms.get)
+    fast_name = min(("fast", "bf16", "onnxruntime", "int8"), key=ms.get)
     from torch.utils.flop_counter import FlopCounterMode
 
     with FlopCounterMode(display=False) as fc, torch.no_grad():
@@ -98,10 +106,11 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
     gflop = fc.get_total_flops() / 1e9  # multiply-adds count as 2
     return {"input": [in_w, in_h, channels], "params": count_parameters(engines["torch"].model), "ms": ms,
             "gflop": gflop,
-            "fast_engine": fast_name, "max_kp_diff_px": agree, "ckpt": ckpt, "onnx": onnx}
+            "fast_engine": fast_name, "max_kp_diff_px": agree, "ckpt": ckpt,
+            "onnx": {"onnxruntime": onnx, "int8": onnx_int8}}
 
 
-def end_to_end(ckpt: dict, onnx: Path, engine: str, repeats: int, tmp: Path) -> dict:
+def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path) -> dict:
     """DICOM file on disk to pose as predict-pose reads it (calibration.dicomfile: header, K, pixels in one read),
     then preprocess, forward, filter, PnP."""
     from calibration.dicomfile import xray_frames
@@ -110,7 +119,7 @@ def end_to_end(ckpt: dict, onnx: Path, engine: str, repeats: int, tmp: Path) -> 
     ds_dir = make_sim_dataset(tmp / f"e2e-{engine}", [ROOT / "fixtures/objects/cube.yaml"], 1, SimGeometry(), seed=0,
                               val_fraction=0, dicom=True)
     path = next((ds_dir / "dicom").iterdir())
-    est = PoseEstimator(ckpt, engine, onnx=onnx, threads=2)
+    est = PoseEstimator(ckpt, "onnxruntime" if engine == "int8" else engine, onnx=onnx.get(engine), threads=2)
     parts: dict[str, list[float]] = {k: [] for k in ("read", "preprocess", "forward", "filter", "pnp", "total")}
     for k in range(repeats + 3):
         t0 = time.perf_counter()
@@ -150,6 +159,7 @@ def main(argv=None) -> int:
             out[f"fused_channels_last_ms_{key}"] = round(r["ms"]["fast"], 2)
             out[f"onnxruntime_ms_{key}"] = round(r["ms"]["onnxruntime"], 2)
             out[f"bf16_ms_{key}"] = round(r["ms"]["bf16"], 2)
+            out[f"int8_ms_{key}"] = round(r["ms"]["int8"], 2)
             out[f"input_{key}"] = r["input"]
             out[f"gflop_{key}"] = round(r["gflop"], 2)
             out[f"eager_gflops_{key}"] = round(r["gflop"] / r["ms"]["torch"] * 1e3, 1)
@@ -157,6 +167,7 @@ def main(argv=None) -> int:
             out[f"max_kp_diff_px_{key}"] = {k: round(v, 5) for k, v in r["max_kp_diff_px"].items()}
         out["params_s"] = r960["params"]
         out["e2e_dicom_960_ms"] = end_to_end(r960["ckpt"], r960["onnx"], r960["fast_engine"], a.repeats, tmp)
+        out["e2e_engine_960"] = r960["fast_engine"]
         out["e2e_dicom_960_eager_ms"] = end_to_end(r960["ckpt"], r960["onnx"], "torch", max(a.repeats // 2, 5), tmp)
         out["e2e_fps_960"] = round(1e3 / out["e2e_dicom_960_ms"]["total"], 2)
         from model.precision import native_bf16

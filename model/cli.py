@@ -290,8 +290,10 @@ def predict_pose(
     engine: str = typer.Option("auto", "--engine", help="auto (bf16 on CPUs with AMX or AVX512-BF16, else fast), "
                                                         "torch (eager fp32), fast (fused Conv+BN, channels-last), "
                                                         "bf16 or onnxruntime. The one that ran is in each JSON."),
-    export: Optional[str] = typer.Option(None, "--export", help="onnx: write OUT/model.onnx (then predict if "
-                                                               "SOURCE is given)."),
+    export: Optional[str] = typer.Option(None, "--export", help="onnx: write OUT/model.onnx; onnx-int8: write "
+                                                               "OUT/model_int8.onnx, quantised and calibrated on "
+                                                               "SOURCE's frames (one frame size; up to 32 of "
+                                                               "them). Then predicts if SOURCE is given."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime."),
     device: str = typer.Option("cpu", "--device"),
     sid: Optional[float] = typer.Option(None, "--sid", help="Source-to-detector distance in mm, for DICOM files "
@@ -314,8 +316,8 @@ def predict_pose(
     from model.checkpoint import load_checkpoint
     from model.infer import ENGINES, PoseEstimator, export_onnx
 
-    if export not in (None, "onnx"):
-        raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx")
+    if export not in (None, "onnx", "onnx-int8"):
+        raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx, onnx-int8")
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     spacing = _spacing(pixel_spacing)
@@ -325,9 +327,39 @@ def predict_pose(
         raise ConfigError(None, "--sid", "is not a number; give the source-to-detector distance in mm")
     ckpt = load_checkpoint(weights)
     files = _sources(source) if source is not None else []
+    channels = int(ckpt["net"]["channels"])
+
+    def frames_of(f: Path):
+        if f.suffix.lower() == ".dcm":
+            for fr in xray_frames(f, sid_mm=sid, pixel_spacing_mm=spacing):
+                image = fr.pixels if channels == 1 else np.repeat(fr.pixels[..., None], 3, axis=2)
+                yield fr.name, fr.frame, fr.frames, image, fr.xray.K
+        else:
+            K = _k_for_image(f, k_file)
+            yield f.stem, 0, 1, read_image(f, channels), K
+
     if export == "onnx":
         onnx = export_onnx(ckpt, out / "model.onnx")
-        typer.echo(f"{onnx}: ONNX (opset 17), input 'images' (1, {ckpt['net']['channels']}, H, W)")
+        typer.echo(f"{onnx}: ONNX (opset 17), input 'images' (1, {channels}, H, W)")
+    elif export == "onnx-int8":
+        from model.quantize import MAX_CALIBRATION_FRAMES, export_onnx_int8
+
+        if not files:
+            raise ConfigError(None, "SOURCE", "--export onnx-int8 calibrates on frames: give DICOM files or images")
+        step = max(len(files) // MAX_CALIBRATION_FRAMES, 1)
+        calib: list[np.ndarray] = []
+        for f in files[::step]:
+            try:
+                calib += [item[3] for item in frames_of(f)]
+            except Xray6dError:  # listed and skipped by the loop below, as every unreadable file is
+                continue
+            if len(calib) >= MAX_CALIBRATION_FRAMES:
+                break
+        onnx = export_onnx_int8(ckpt, out / "model_int8.onnx", calib[:MAX_CALIBRATION_FRAMES])
+        if engine == "auto":
+            engine = "onnxruntime"
+        typer.echo(f"{onnx}: ONNX int8 (QDQ, head in fp32), calibrated on {min(len(calib), MAX_CALIBRATION_FRAMES)} "
+                   f"frame(s)", err=True)
     if source is None:
         if export is None:
             raise ConfigError(None, "SOURCE", "missing: give DICOM files or images to predict on, or --export onnx")
@@ -339,15 +371,6 @@ def predict_pose(
     root = source if source.is_dir() else source.parent
     skipped: list[str] = []
     written = 0
-
-    def frames_of(f: Path):
-        if f.suffix.lower() == ".dcm":
-            for fr in xray_frames(f, sid_mm=sid, pixel_spacing_mm=spacing):
-                image = fr.pixels if est.channels == 1 else np.repeat(fr.pixels[..., None], 3, axis=2)
-                yield fr.name, fr.frame, fr.frames, image, fr.xray.K
-        else:
-            K = _k_for_image(f, k_file)
-            yield f.stem, 0, 1, read_image(f, est.channels), K
 
     for n, f in enumerate(files, 1):
         try:

@@ -139,12 +139,20 @@ class PoseEstimator:
                 self.session = ort.InferenceSession(str(onnx), so, providers=["CPUExecutionProvider"])
             except Exception as exc:  # noqa: BLE001 - onnxruntime raises its own exception types
                 raise ConfigError(onnx, "--onnx", f"not a loadable ONNX model ({type(exc).__name__})") from None
+            self.onnx = Path(onnx)
+            # An int8 export is calibrated at one input size and takes only that one (model/quantize.py).
+            hw = self.session.get_inputs()[0].shape[2:]
+            self.fixed_hw = tuple(hw) if all(isinstance(v, int) for v in hw) else None
         elif engine != "torch":
             raise ValueError(f"unknown engine {engine!r}; allowed: {', '.join(ENGINES)}")
 
     def raw(self, x: np.ndarray) -> list[torch.Tensor]:
         """Raw per-scale outputs for a (B, C, H, W) float32 batch."""
         if self.engine == "onnxruntime":
+            if self.fixed_hw is not None and tuple(x.shape[2:]) != self.fixed_hw:
+                h, w = self.fixed_hw
+                raise ConfigError(self.onnx, "--onnx", f"takes {w}x{h} inputs only (a fixed-size export, as int8 "
+                                                       f"is); this frame letterboxes to {x.shape[3]}x{x.shape[2]}")
             outs = self.session.run(None, {"images": x})
             return [torch.from_numpy(o) for o in outs]
         t = torch.from_numpy(x).to(self.device)
@@ -173,9 +181,10 @@ class PoseEstimator:
         return dets
 
 
-def export_onnx(ckpt: dict, out: str | Path, size: tuple[int, int] | None = None) -> Path:
+def export_onnx(ckpt: dict, out: str | Path, size: tuple[int, int] | None = None, dynamic: bool = True) -> Path:
     """Write the network (Conv+BN fused) as ONNX with input ``images`` (1, C, H, W) and the raw per-scale outputs
-    ``p3``, ``p4``, ``p5``; height and width are dynamic. Decoding stays in Python (:func:`decode_all`)."""
+    ``p3``, ``p4``, ``p5``; height and width are dynamic unless ``dynamic`` is False (then ``size`` (w, h), as
+    quantisation wants). Decoding stays in Python (:func:`decode_all`)."""
     out = Path(out)
     model = fuse_conv_bn(build_model(ckpt))
     w, h = size or (int(ckpt["img"]), int(ckpt["img"]))
@@ -187,6 +196,7 @@ def export_onnx(ckpt: dict, out: str | Path, size: tuple[int, int] | None = None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.onnx.export(model, (x,), str(tmp), input_names=["images"], output_names=["p3", "p4", "p5"],
-                          dynamic_axes={"images": {2: "height", 3: "width"}}, opset_version=17, dynamo=False)
+                          dynamic_axes={"images": {2: "height", 3: "width"}} if dynamic else None,
+                          opset_version=17, dynamo=False)
     tmp.replace(out)
     return out

@@ -333,6 +333,8 @@ CASES = {
                                "not found"),
     "predict weights missing": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.root / "no.pt")],
                                 "not found"),
+    "predict --export onnx-int8 without frames": ("predict-pose", lambda e: [
+        "--weights", str(e.weights), "--export", "onnx-int8", "--out", str(e.tmp("q8"))], "calibrates on frames"),
     "predict --export tflite": ("predict-pose", lambda e: ["--weights", str(e.weights), "--export", "tflite"],
                                 "allowed: onnx"),
     "an input a megabyte long is not echoed": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),

@@ -14,6 +14,7 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
+from calibration.errors import ConfigError
 from labeling.reader import read_dataset
 from model.cli import eval_app, predict_app, train_app
 from model.checkpoint import load_checkpoint
@@ -284,6 +285,32 @@ def test_bf16_engine_matches_fp32_on_a_trained_model(overfit_run, overfit_data):
         d_add.append(add(pts, a.T_src_from_obj, b.T_src_from_obj))
         d_kp.append(np.abs(a.keypoints_px - b.keypoints_px).max())
     assert np.median(d_kp) < 0.3 and np.median(d_add) < 0.5, (d_add, d_kp)
+
+
+def test_int8_engine_against_fp32_on_a_trained_model(overfit_run, overfit_data, tmp_path):
+    """The int8 onnxruntime engine (``predict-pose --export onnx-int8``, head in fp32) against eager fp32 on a
+    trained model, frame by frame; a frame of another size than it was calibrated at is refused.
+
+    Measured here: keypoints 0.86 px median (2.2 px max) from fp32, four times issue 13's 0.3 px bar, which is why
+    ``--engine auto`` never chooses int8; with full 8-bit weights on a CPU without VNNI it was 127 px (saturation)."""
+    from model.data import read_image
+    from model.infer import PoseEstimator
+
+    ckpt = load_checkpoint(overfit_run / "best.pt")
+    ds = read_dataset(overfit_data)
+    frames = ds.split("train")
+    from model.quantize import export_onnx_int8
+
+    q = export_onnx_int8(ckpt, tmp_path / "int8.onnx", [read_image(fr.image_path, 1) for fr in frames])
+    ref, fast = PoseEstimator(ckpt, "torch"), PoseEstimator(ckpt, "onnxruntime", onnx=q)
+    d_kp = []
+    for fr in frames:
+        image = read_image(fr.image_path, 1)
+        a, b = ref.predict(image, fr.K)[0], fast.predict(image, fr.K)[0]
+        d_kp.append(np.abs(a.keypoints_px - b.keypoints_px).max())
+    assert np.median(d_kp) < 1.5 and np.max(d_kp) < 4.0, d_kp
+    with pytest.raises(ConfigError, match="fixed-size"):
+        fast.predict(np.zeros((image.shape[0] + 64, image.shape[1]), np.float32), fr.K)
 
 
 def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny_data, tmp_path):
