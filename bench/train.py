@@ -31,7 +31,7 @@ from model.checkpoint import build_model, load_checkpoint  # noqa: E402
 from model.loss import PoseLoss  # noqa: E402
 from model.network import NetConfig, YoloPose  # noqa: E402
 from model.config import HYP, TrainConfig  # noqa: E402
-from model.train import anchors_for, train  # noqa: E402  # noqa: E402
+from model.train import anchors_for, train  # noqa: E402
 from hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
 
 

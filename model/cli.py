@@ -90,10 +90,6 @@ def train_pose(
                         workers=workers, seed=seed, augment=False if no_augment else None,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=True if cache else None,
                         crop=crop, precision=precision)
-    if opts.data is None and resume is None:
-        from calibration.errors import ConfigError
-
-        raise ConfigError(config, "--data", "is missing: give D/dataset.yaml (or data: in the --config file)")
     t0 = time.monotonic()
 
     from model.precision import cpu_isa

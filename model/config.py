@@ -12,12 +12,13 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import yaml
-from pydantic import Field, field_validator
+from pydantic import Field, ValidationError, field_validator
 
-from calibration.config import Strict, read_yaml
+from calibration.config import Strict, read_yaml, validation_error_to_config_error
 from calibration.errors import ConfigError
 
-VARIANTS = ("n", "s", "m", "l", "x")
+VARIANTS = ("n", "s", "m", "l", "x")  # model.network.VARIANTS holds their depth and width multipliers
+PRECISIONS = ("auto", "fp32", "bf16")  # model.precision.resolve maps them to the arithmetic that runs
 
 
 class Augment(Strict):
@@ -67,7 +68,7 @@ class TrainConfig(Strict):
     """Everything one ``train-pose`` run is made of. Paths are as given (relative to where the command runs)."""
 
     data: Optional[str] = Field(None, description="D/dataset.yaml from `label project` (or a LINEMOD .data file)")
-    cfg: Literal["n", "s", "m", "l", "x"] = Field("s", description="variant: depth and width multipliers")
+    cfg: Literal[VARIANTS] = Field("s", description="variant: depth and width multipliers")
     img: int = Field(640, ge=32, le=4096, description="input size, pixels, a multiple of 32")
     epochs: int = Field(100, ge=1, description="epochs")
     batch: int = Field(16, ge=1, description="global batch size (split over torchrun processes)")
@@ -79,7 +80,7 @@ class TrainConfig(Strict):
     augment: bool = Field(True, description="the augmentation pipeline (hyp.aug)")
     backgrounds: Optional[str] = Field(None, description="folder of background images for replacement")
     cache: bool = Field(False, description="keep decoded images in memory")
-    precision: Literal["auto", "fp32", "bf16"] = Field("auto", description="CPU arithmetic: auto is bf16 where the "
+    precision: Literal[PRECISIONS] = Field("auto", description="CPU arithmetic: auto is bf16 where the "
                                                                            "CPU has AMX or AVX512-BF16")
     crop: int = Field(0, ge=0, description="train on crop x crop windows at the scale of img; 0: whole frames")
     save_period_s: float = Field(60.0, ge=0, description="last.pt and results.png at most this often")
@@ -120,10 +121,6 @@ def _allowed(model: type[Strict], loc: tuple) -> list[str]:
 def _validate(model: type[Strict], data: dict, path: str | Path | None, flag: bool = False) -> Strict:
     """``model`` from ``data``, or one :class:`ConfigError` naming the file (or, for ``flag``, the option) and the
     key; an unknown key lists the allowed ones."""
-    from pydantic import ValidationError
-
-    from calibration.config import validation_error_to_config_error
-
     try:
         return model.model_validate(data)
     except ValidationError as exc:

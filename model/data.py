@@ -18,12 +18,9 @@ import numpy as np
 import torch
 
 from calibration.errors import ConfigError
-from model.config import DEFAULT_AUG
 from labeling.labels import FrameLabel
+from model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
 from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, warp
-
-# The paper's ranges: scale 30 %, translation 30 %, rotation +-180 deg, shear 2 deg.
-# The augmentation's defaults and ranges live in model/config.py (Augment), with their meaning.
 
 
 def read_image(path: str | Path, channels: int, frame: int = 0) -> np.ndarray:
@@ -204,12 +201,9 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
                 img = replace_background(img, mask, backgrounds[rng.integers(len(backgrounds))], xray)
         img = photometric(img, aug, rng)
         A = random_affine((w0, h0), aug, rng)
-    if crop_from is None:
-        L, _ = letterbox_matrix((w0, h0), size)
-        A = L @ A
-    else:
-        L, _ = letterbox_matrix((w0, h0), (crop_from, crop_from))
-        A = L @ A
+    L, _ = letterbox_matrix((w0, h0), size if crop_from is None else (crop_from, crop_from))
+    A = L @ A
+    if crop_from is not None:
         # The frame as inference feeds it: the long side at crop_from, padded to multiples of 32.
         A = crop_matrix(apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2), size[0],
                         rng or np.random.default_rng(), rect_size((w0, h0), crop_from) if aug is not None else None

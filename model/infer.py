@@ -19,6 +19,7 @@ from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_p
 from model.checkpoint import build_model
 from model.network import decode_all, fuse_conv_bn
 
+
 @dataclass(frozen=True)
 class Detection:
     """One object found in one image: ``keypoints_px`` (9, 2) in the source image, ``T_src_from_obj`` (4, 4) mm or

@@ -14,8 +14,7 @@ from pathlib import Path
 import torch
 
 from calibration.errors import ConfigError
-
-PRECISIONS = ("auto", "fp32", "bf16")
+from model.config import PRECISIONS
 
 
 @functools.lru_cache(maxsize=1)

@@ -341,19 +341,23 @@ class Trainer:
         improved = not self.val_frames or (np.isfinite(fit) and fit > self.best)
         if improved:
             self.best = fit if np.isfinite(fit) else self.best
+        final = epoch == self.opts.epochs - 1
+        # Epochs of a few batches would spend most of their time writing; a resume loses at most the period.
+        due = final or time.monotonic() - self.last_save >= self.opts.save_period_s
+        write_best = improved and (bool(self.val_frames) or final)
+        if not (due or write_best):
+            return
         state = {"format": FORMAT, "net": self.net.to_dict(), "model": _cpu_state(self.ema.ema),
                  "img": self.opts.img, "objects": object_records(self.ds), "epoch": epoch,
                  "best_fitness": self.best, "opts": self.opts.model_dump(), "hyp": self.hyp,
                  "summary": _plain(summary)}
-        final = epoch == self.opts.epochs - 1
-        # Epochs of a few batches would spend most of their time writing; a resume loses at most the period.
-        if final or time.monotonic() - self.last_save >= self.opts.save_period_s:
+        if due:
             save_checkpoint(self.run_dir / "last.pt", {**state, "train": {
                 "model": _cpu_state(self.model), "optimizer": self.optimizer.state_dict(),
                 "ema_updates": self.ema.updates, "scaler": self.scaler.state_dict() if self.amp else {}}})
             plot_results(self.csv_path, self.run_dir / "results.png")
             self.last_save = time.monotonic()
-        if improved and (self.val_frames or final):
+        if write_best:
             save_checkpoint(self.run_dir / "best.pt", state)
 
     # -- the loop -----------------------------------------------------------------------------------------------
