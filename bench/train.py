@@ -1,19 +1,23 @@
-"""Training throughput on CPU, and a fixed-budget run on a simulated cube dataset reporting ADD 0.1d on its
-validation split.
+"""Training throughput on CPU, and a fixed-budget run on a simulated dataset reporting ADD(-S) 0.1d on its
+validation split (and test split, where there is one).
 
     .venv/bin/python bench/train.py                     # throughput only (about a minute)
     .venv/bin/python bench/train.py --budget-min 30     # plus the fixed-budget run (variant n, reduced size)
+    .venv/bin/python bench/train.py --budget-min 60 --plan screw_train.yaml --test-plan screw_phantom_test.yaml \
+        --frames 600 --test-frames 200 --backgrounds 0  # the screw protocol: phantom test split never seen
 
 The budget run renders a cube dataset at the C-arm geometry of the paper (960x742, SID 900-1200 mm, FOV 250-400 mm,
-cube 600-800 mm from the source), measures images/s at the run's settings, sets the epoch count that fills the
-budget, trains with the paper's augmentation (backgrounds rendered by the simulator), and evaluates best.pt.
-Prints one JSON object on its last line.
+cube 600-800 mm from the source), or, with ``--plan``, acquires the plan's distribution in the simulator (its
+``samples`` set to ``--frames``) and labels it from the truth, with ``--test-plan`` as the test split. It measures
+images/s at the run's settings, sets the epoch count that fills the budget, trains with the paper's augmentation
+(backgrounds rendered by the simulator), and evaluates best.pt. Prints one JSON object on its last line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import tempfile
 import time
@@ -32,7 +36,41 @@ from model.loss import PoseLoss  # noqa: E402
 from model.network import NetConfig, YoloPose  # noqa: E402
 from model.config import HYP, TrainConfig  # noqa: E402
 from model.train import anchors_for, train  # noqa: E402
-from hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
+from hardware.sim.oracle import SimGeometry, dataset_from_session, make_sim_dataset, render_backgrounds  # noqa: E402
+from calibration.config import read_yaml  # noqa: E402
+from calibration.resources import resolve  # noqa: E402
+
+
+def plan_variant(plan: str, out: Path, samples: int, sid=None, fov=None, seed: int | None = None) -> Path:
+    """A copy of ``plan`` (a file or a bundled name) with ``samples`` poses drawn from the same grid, optionally
+    other SID and FOV ranges (mm) and seed; its lab and object paths made absolute. The poses of a random grid
+    are a sample of its distribution, so fewer samples keep the distribution (a --limit would keep the first frames
+    of the nearest-neighbour path instead)."""
+    import yaml
+
+    src = resolve(plan, "plans", "--plan")
+    doc = read_yaml(src)
+    for key in ("lab", "object"):
+        if key in doc and not Path(doc[key]).is_absolute():
+            doc[key] = str((src.parent / doc[key]).resolve())
+    doc["grid"]["samples"] = samples
+    for key, rng in (("sid", sid), ("fov", fov)):
+        if rng is not None:
+            doc["grid"][key] = {"uniform": [float(rng[0]), float(rng[1])]}
+    if seed is not None:
+        doc["seed"] = seed
+    out.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return out
+
+
+def acquire_sim(plan: Path, session: Path) -> Path:
+    """Run ``plan`` on the simulated lab into ``session`` (the acquire command, as a user runs it)."""
+    acquire = Path(sys.executable).with_name("acquire")
+    p = subprocess.run([str(acquire), "run", "--plan", str(plan), "--out", str(session)], capture_output=True,
+                       text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"acquire run --plan {plan} failed:\n{p.stderr[-2000:]}")
+    return session
 
 
 def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6, augment: bool = True,
@@ -82,6 +120,16 @@ def main(argv=None) -> int:
                                                          "of --img (model.data.prepare); 0: whole frames")
     ap.add_argument("--bn-recal", type=int, default=None, help="images of the precise-BN pass before each "
                                                                 "validation (HYP bn_recal_images)")
+    ap.add_argument("--plan", default=None, help="acquire this plan's distribution in the simulator instead of the "
+                                                 "cube oracle (--frames samples; --sid/--fov override its ranges)")
+    ap.add_argument("--test-plan", default=None, help="with --plan: a plan whose frames become the test split")
+    ap.add_argument("--test-frames", type=int, default=200, help="samples of --test-plan")
+    ap.add_argument("--test-sid", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="SID range of --test-plan, mm (out-of-geometry protocol)")
+    ap.add_argument("--test-fov", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                    help="FOV range of --test-plan, mm")
+    ap.add_argument("--backgrounds", type=int, default=40, help="phantom backgrounds rendered for background "
+                    "replacement; 0: none (keeps a phantom test split unseen)")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -93,7 +141,19 @@ def main(argv=None) -> int:
         frames = a.frames if a.budget_min > 0 else 24
         ranges = {k: tuple(v) for k, v in (("sid_mm", a.sid), ("fov_mm", a.fov)) if v is not None}
         geo = SimGeometry(max_rotation_deg=a.max_rotation, **ranges)
-        data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, geo, seed=0)
+        if a.plan:
+            train_s = acquire_sim(plan_variant(a.plan, work / "plan-train.yaml", frames, a.sid, a.fov),
+                                  work / "session-train")
+            test_s = None
+            if a.test_plan:
+                same = resolve(a.test_plan, "plans", "--test-plan") == resolve(a.plan, "plans", "--plan")
+                test_plan = plan_variant(a.test_plan, work / "plan-test.yaml", a.test_frames, a.test_sid,
+                                         a.test_fov, seed=(read_yaml(resolve(a.plan, "plans", "--plan"))["seed"]
+                                                           + 1000) if same else None)
+                test_s = acquire_sim(test_plan, work / "session-test")
+            data = dataset_from_session(train_s, work / "plan-sim", test_session=test_s)
+        else:
+            data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, geo, seed=0)
         out["render_s_per_frame"] = round((time.perf_counter() - t) / frames, 3)
         for variant, img, batch in (("s", 640, 8), ("n", 640, 8)):
             out[f"train_imgs_per_s_{variant}_{img}"] = round(images_per_s(data / "dataset.yaml", variant, img,
@@ -113,10 +173,11 @@ def main(argv=None) -> int:
             epoch_s = n_train / ips + val_s
             epochs = max(int(a.budget_min * 60 / epoch_s), 1)
             out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
-            bg = render_backgrounds(work / "backgrounds", 40, SimGeometry(), seed=1)
+            bg = render_backgrounds(work / "backgrounds", a.backgrounds, SimGeometry(), seed=1) \
+                if a.backgrounds else None
             hyp = {} if a.bn_recal is None else {"bn_recal_images": a.bn_recal}
             opts = TrainConfig(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
-                               workers=0, project=str(work / "runs"), name="budget", backgrounds=str(bg),
+                               workers=0, project=str(work / "runs"), name="budget", backgrounds=bg and str(bg),
                                cache=True, augment=not a.no_augment, crop=a.crop, hyp=hyp)
             t = time.perf_counter()
             last = {}
@@ -135,13 +196,23 @@ def main(argv=None) -> int:
             wall = time.perf_counter() - t
             ds = read_dataset(data)
             model = build_model(load_checkpoint(res.run_dir / "best.pt"))
+            name = ds.objects[0].name
             _, summary = evaluate(model, ds, ds.split("val"), a.img)
-            s = summary["cube"]
-            out.update({"val_add_01d": round(s["add_0.1d"], 2), "val_add_1mm": round(s["add_1mm"], 2),
+            s = summary[name]
+            if ds.splits.get("test"):
+                _, tsum = evaluate(model, ds, ds.split("test"), a.img)
+                t_ = tsum[name]
+                out.update({"test_add_01d": round(t_["add_0.1d"], 2), "test_add_1mm": round(t_["add_1mm"], 2),
+                            "budget_test": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in t_.items()}})
+            out.update({"object": name, "metric": s["metric"], "plan": a.plan, "test_plan": a.test_plan,
+                        "val_add_01d": round(s["add_0.1d"], 2), "val_add_1mm": round(s["add_1mm"], 2),
                         "minutes": round(wall / 60, 1), "imgs_per_s": ips,
                         "settings": {"variant": "n", "img": a.img, "crop": a.crop, "batch": a.batch,
                                      "frames": a.frames, "epochs": epochs, "augment": not a.no_augment,
-                                     "sid_mm": list(geo.sid_mm), "fov_mm": list(geo.fov_mm)},
+                                     "sid_mm": a.sid or (None if a.plan else list(geo.sid_mm)),
+                                     "fov_mm": a.fov or (None if a.plan else list(geo.fov_mm)),
+                                     "test_sid_mm": a.test_sid, "test_fov_mm": a.test_fov,
+                                     "backgrounds": a.backgrounds},
                         "budget_crop": a.crop, "curve_epoch_s_add01d": curve,
                         "budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
                         "budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,

@@ -164,9 +164,13 @@ def make_sim_dataset(out: str | Path, objects: list[str | Path], frames: int, ge
 
 
 def dataset_from_session(session: str | Path, out: str | Path, val_fraction: float = 0.3, seed: int = 0,
-                         progress=None) -> Path:
+                         progress=None, test_session: str | Path | None = None) -> Path:
     """A dataset labeled from a simulated session's truth: the DICOM frames as acquired, ``T_src_from_obj`` and K
-    from ``truth/``. It is the oracle a `label project` dataset of the same session is measured against."""
+    from ``truth/``. It is the oracle a `label project` dataset of the same session is measured against.
+
+    ``test_session``: a second simulated session (of the same instrument) whose frames, named ``test-<frame>`` as
+    ``label project --test`` names them, become the test split; ``session``'s frames are split into train and val.
+    """
     import json
 
     import pydicom
@@ -174,25 +178,40 @@ def dataset_from_session(session: str | Path, out: str | Path, val_fraction: flo
     from acquire.session import SessionReader
     from calibration.xray import xray_from_dicom
 
-    reader = SessionReader.open(session)
-    ok = [r for r in reader.frames if r["status"] == "ok"]
-    if not ok or "truth" not in ok[0]["files"]:
-        raise ValueError(f"{session}: no ok frames with truth/ (only simulated sessions have truth)")
-    instrument = load_instrument(reader.plan["object"])
+    readers = [SessionReader.open(session)] + ([SessionReader.open(test_session)] if test_session else [])
+    oks = []
+    for folder, reader in zip((session, test_session), readers):
+        ok = [r for r in reader.frames if r["status"] == "ok"]
+        if not ok or "truth" not in ok[0]["files"]:
+            raise ValueError(f"{folder}: no ok frames with truth/ (only simulated sessions have truth)")
+        oks.append(ok)
+    instrument = load_instrument(readers[0].plan["object"])
+    if test_session and load_instrument(readers[1].plan["object"]).name != instrument.name:
+        raise ValueError(f"{test_session}: its plan's object is not {instrument.name}, the session's; a test split "
+                         "must show the same instrument")
     writer = DatasetWriter(out, [instrument], channels=1)
+    names: list[list[str]] = [[], []]
+    total, n = sum(len(ok) for ok in oks), 0
     with writer:
-        for n, rec in enumerate(ok, 1):
-            truth = json.loads(reader.path(rec, "truth").read_text())
-            ds = pydicom.dcmread(reader.path(rec, "xray"))
-            xray = xray_from_dicom(ds, reader.path(rec, "xray"))
-            if not np.allclose(xray.K, truth["K_xray"], rtol=1e-9, atol=1e-9):
-                raise ValueError(f"{rec['frame']}: the DICOM header's K differs from the truth K")
-            placed = [(0, np.array(T)) for T in truth["T_src_from_obj"]]
-            writer.add(rec["frame"], ds.pixel_array, xray.K, xray.pixel_spacing_mm, placed,
-                       silhouette([instrument], placed, xray), dicom=ds)
-            if progress:
-                progress(n, len(ok))
-        return writer.finish(seed=seed, val_fraction=val_fraction)
+        for k, (reader, ok) in enumerate(zip(readers, oks)):
+            for rec in ok:
+                truth = json.loads(reader.path(rec, "truth").read_text())
+                ds = pydicom.dcmread(reader.path(rec, "xray"))
+                xray = xray_from_dicom(ds, reader.path(rec, "xray"))
+                if not np.allclose(xray.K, truth["K_xray"], rtol=1e-9, atol=1e-9):
+                    raise ValueError(f"{rec['frame']}: the DICOM header's K differs from the truth K")
+                placed = [(0, np.array(T)) for T in truth["T_src_from_obj"]]
+                name = ("test-" if k else "") + rec["frame"]
+                writer.add(name, ds.pixel_array, xray.K, xray.pixel_spacing_mm, placed,
+                           silhouette([instrument], placed, xray), dicom=ds)
+                names[k].append(name)
+                n += 1
+                if progress:
+                    progress(n, total)
+        splits = split_frames(names[0], seed, val_fraction)
+        if names[1]:
+            splits["test"] = names[1]
+        return writer.finish(splits)
 
 
 def render_backgrounds(out: str | Path, count: int, geo: SimGeometry = SimGeometry(), seed: int = 0,
@@ -216,6 +235,8 @@ def main(argv=None) -> int:
     ap.add_argument("--object", action="append", help="instrument YAML or a bundled name (cube, screw); repeat for "
                     "several classes")
     ap.add_argument("--session", help="label a simulated session from its truth/ instead of drawing poses")
+    ap.add_argument("--test-session", help="with --session: a second simulated session whose frames become the test "
+                    "split (as label project --test)")
     ap.add_argument("--backgrounds", type=int, default=0, metavar="N",
                     help="write N phantom-only backgrounds (for train-pose --backgrounds) into --out instead")
     ap.add_argument("--frames", type=int, default=200)
@@ -238,7 +259,8 @@ def main(argv=None) -> int:
         print(render_backgrounds(a.out, a.backgrounds, geo, a.seed), file=sys.stderr)
         return 0
     if a.session:
-        out = dataset_from_session(a.session, a.out, seed=a.seed, progress=lambda i, n: show(i, n))
+        out = dataset_from_session(a.session, a.out, seed=a.seed, progress=lambda i, n: show(i, n),
+                                   test_session=a.test_session)
         print(f"\n{out}/dataset.yaml", file=sys.stderr)
         return 0
     if not a.object:

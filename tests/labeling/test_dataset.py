@@ -189,10 +189,15 @@ def test_session_labeled_from_truth_keeps_dicom_valid_and_anonymous(tmp_path):
     p = subprocess.run([str(Path(sys.executable).with_name("acquire")), "run", "--plan",
                         str(ROOT / "fixtures/plans/smoke.yaml"), "--out", str(session)], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr
-    out = dataset_from_session(session, tmp_path / "ds")
+    # The same session again as the test split, as `label project --test` names a second session's frames.
+    out = dataset_from_session(session, tmp_path / "ds", test_session=session)
     ds = read_dataset(out)
     frames = ds.splits["train"] + ds.splits["val"]
     assert len(frames) == 8
+    assert sorted(f.frame for f in ds.splits["test"]) == sorted(f"test-{f.frame}" for f in frames)
+    for fr in ds.splits["test"]:
+        truth = json.loads((session / "truth" / f"{fr.frame[5:]}.json").read_text())
+        np.testing.assert_allclose(fr.objects[0].T_src_from_obj, truth["T_src_from_obj"][0], atol=1e-6)
     for fr in frames:
         truth = json.loads((session / "truth" / f"{fr.frame}.json").read_text())
         np.testing.assert_allclose(fr.K, truth["K_xray"], rtol=1e-9)
