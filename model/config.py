@@ -83,6 +83,9 @@ class TrainConfig(Strict):
     precision: Literal[PRECISIONS] = Field("auto", description="CPU arithmetic: auto is bf16 where the "
                                                                            "CPU has AMX or AVX512-BF16")
     crop: int = Field(0, ge=0, description="train on crop x crop windows at the scale of img; 0: whole frames")
+    symmetric_targets: Literal["canonical", "as-labeled"] = Field(
+        "canonical", description="keypoint targets of a class with a continuous symmetry: at the pose the view "
+                                 "determines (model.geometry.canonical_pose), or at the labeled one")
     save_period_s: float = Field(60.0, ge=0, description="last.pt and results.png at most this often")
     exist_ok: bool = Field(False, description="reuse the run folder of this name instead of numbering")
     hyp: Hyper = Field(default_factory=Hyper, description="hyper-parameters")

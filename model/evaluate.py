@@ -12,7 +12,7 @@ import torch
 from labeling.labels import FrameLabel
 from labeling.reader import LabeledDataset
 from model.data import PoseDataset, collate
-from model.geometry import rect_size
+from model.geometry import canonical_frames, rect_size
 from model.infer import detections
 from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
 from model.network import decode_all
@@ -54,14 +54,17 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
             # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
             found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), kp3,
                                                        names)}
-            for o in fr.objects:
+            # Keypoint errors of a class with a continuous symmetry are against the keypoints of the pose the view
+            # determines, which is what the network learns (model.geometry.canonical_pose); ADD-S is the same.
+            canon = canonical_frames([fr], ds.objects)[0].objects
+            for o, oc in zip(fr.objects, canon):
                 info = ds.objects[o.class_id]
                 d = found.get(o.class_id)
                 T = None if d is None else d.T_src_from_obj
                 err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetric, info.symmetry_axis,
                                    fr.image_size[0] if bop else None, syms[o.class_id], hulls[o.class_id])
                 if d is not None:
-                    dist = np.linalg.norm(d.keypoints_px - o.keypoints_px, axis=1)
+                    dist = np.linalg.norm(d.keypoints_px - oc.keypoints_px, axis=1)
                     err.update(kp_px=float(dist.mean()), centre_px=float(dist[0]))
                 else:
                     err.update(kp_px=float("inf"), centre_px=float("inf"))

@@ -1,4 +1,5 @@
-"""Image-space geometry the model needs: affine maps of images with their intrinsics, and PnP under any such K.
+"""Image-space geometry the model needs: affine maps of images with their intrinsics, PnP under any such K, and
+the one pose a view determines of an object with a continuous symmetry.
 
 An affine image map ``A`` (3, 3, last row 0 0 1) sends pixel ``x`` to ``A x``; the projection of a 3-D point then
 becomes ``A K X``, so the image's intrinsics become ``K' = A K`` exactly. After a rotation or shear ``K'`` is no
@@ -74,3 +75,59 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, K: np.ndarray) -> np
     if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
         return None
     return T
+
+
+def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:
+    """The pose (4, 4, mm) that an image determines among ``T R(axis, θ)``, the equivalent poses of an object with a
+    continuous symmetry about ``axis`` (3,) through the ``obj`` origin.
+
+    No image tells those poses apart, so keypoints labeled at the true θ are not a function of the image: an L1
+    loss then pulls every corner of the box's cross-section to the axis (measured on the screw: 2 to 6 px of spread
+    against 14 to 23), and PnP explains the collapsed square by an object 40 % further away. The canonical θ is
+    chosen from the view itself: the reference direction ``e1`` (the ``obj`` axis most nearly perpendicular to
+    ``axis``, made perpendicular) turned to point as far as it can along the ray from the source to the ``obj``
+    origin. It is unique except when the symmetry axis lies along that ray, and the same for every member of a
+    family, so ADD-S, which all of them share, is unchanged.
+    """
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(T_src_from_obj, dtype=np.float64)
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    e = np.eye(3)[int(np.argmin(np.abs(a)))]
+    e1 = e - (e @ a) * a
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    R, t = T[:3, :3], T[:3, 3]
+    d = t / np.linalg.norm(t)
+    theta = np.arctan2(d @ (R @ e2), d @ (R @ e1))
+    out = T.copy()
+    out[:3, :3] = R @ Rotation.from_rotvec(a * theta).as_matrix()
+    return out
+
+
+def canonical_frames(frames: list, objects) -> list:
+    """``frames`` (:class:`labeling.labels.FrameLabel`) with each object of a class that has a continuous symmetry
+    axis relabeled at its :func:`canonical_pose`: ``T_src_from_obj`` and the 9 keypoints projected with the frame's
+    K. ``objects``: the dataset's classes (``symmetric``, ``symmetry_axis``, ``keypoints_mm``). Other objects, and
+    frames without such objects, are returned as they are."""
+    from dataclasses import replace
+
+    from labeling.labels import project_keypoints
+
+    axes = [o.symmetry_axis if o.symmetric else None for o in objects]
+    if all(a is None for a in axes):
+        return list(frames)
+    out = []
+    for fr in frames:
+        objs = []
+        for o in fr.objects:
+            axis = axes[o.class_id]
+            if axis is None:
+                objs.append(o)
+                continue
+            T = canonical_pose(o.T_src_from_obj, axis)
+            objs.append(replace(o, T_src_from_obj=T,
+                                keypoints_px=project_keypoints(fr.K, T, objects[o.class_id].keypoints_mm)))
+        out.append(replace(fr, objects=tuple(objs)))
+    return out

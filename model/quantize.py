@@ -35,9 +35,14 @@ def head_convolutions(model_path: str | Path) -> list[str]:
     return names
 
 
-def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray]) -> Path:
+def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray],
+                     max_frames: int = MAX_CALIBRATION_FRAMES, fp32_nodes: list[str] | None = None,
+                     **overrides) -> Path:
     """Write ``out``: the network quantised to int8, calibrated on ``images`` (each (h, w) or (h, w, 3) float32
-    in [0, 1], all of one size; at most :data:`MAX_CALIBRATION_FRAMES` are used, evenly spread)."""
+    in [0, 1], all of one size; at most ``max_frames`` are used, evenly spread).
+
+    For experiments (``bench/quant.py``): ``fp32_nodes`` are more Conv node names to keep in fp32 besides the
+    head's, and ``overrides`` replace keyword arguments of onnxruntime's ``quantize_static``."""
     import onnx
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
@@ -53,7 +58,7 @@ def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray]) -> P
         raise ConfigError(None, "SOURCE", f"int8 export calibrates one input size; frames of {len(sizes)} sizes "
                                           f"given ({', '.join(f'{w}x{h}' for h, w in sorted(sizes))})")
     img = int(ckpt["img"])
-    pick = np.unique(np.linspace(0, len(images) - 1, min(len(images), MAX_CALIBRATION_FRAMES)).round().astype(int))
+    pick = np.unique(np.linspace(0, len(images) - 1, min(len(images), max_frames)).round().astype(int))
     batches = [preprocess(images[i], img)[0][None] for i in pick]
     h, w = batches[0].shape[2:]
     with tempfile.TemporaryDirectory() as d:
@@ -74,9 +79,14 @@ def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray]) -> P
         # (vpmaddubsw), which saturates at full 8-bit range; measured on an AVX2 CPU, full range gave outputs off
         # by more than the signal (127 px of keypoint), 7 bits 1.2 px. Activation ranges from percentiles rather
         # than the extremes: 0.86 px (tests/model/test_train.py::test_int8_engine_against_fp32_on_a_trained_model).
-        quantize_static(str(pre), str(q), Frames(), quant_format=QuantFormat.QDQ,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                        reduce_range=True, calibrate_method=CalibrationMethod.Percentile,
-                        nodes_to_exclude=head_convolutions(pre))
+        known = {n.name for n in onnx.load(str(pre)).graph.node}
+        unknown = sorted(set(fp32_nodes or []) - known)
+        if unknown:
+            raise ValueError(f"fp32_nodes: no such nodes in the graph: {unknown[:5]}")
+        kw = dict(quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                  per_channel=True, reduce_range=True, calibrate_method=CalibrationMethod.Percentile,
+                  nodes_to_exclude=head_convolutions(pre) + list(fp32_nodes or []))
+        kw.update(overrides)
+        quantize_static(str(pre), str(q), Frames(), **kw)
         onnx.checker.check_model(str(q))
         return write_bytes_atomic(out, q.read_bytes())

@@ -26,6 +26,7 @@ from calibration.errors import ConfigError
 from labeling.reader import read_dataset
 from model.config import TrainConfig
 from model.data import PoseDataset, collate, read_backgrounds
+from model.geometry import canonical_frames
 from model.evaluate import evaluate, object_records, overall_fitness
 from model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from model.infer import parse_device
@@ -162,6 +163,8 @@ class Trainer:
         self.hyp = opts.hyp.model_dump(exclude={"aug"})
         self.ds = ds = read_dataset(opts.data)
         self.train_frames = ds.split("train")
+        if opts.symmetric_targets == "canonical":
+            self.train_frames = canonical_frames(self.train_frames, ds.objects)
         self.val_frames = ds.splits.get("val") or []
         if self.world > 1:
             import torch.distributed as dist

@@ -158,3 +158,55 @@ def test_some_training_crops_fall_anywhere_in_the_frame(tmp_path, cube):
             away += 1
             assert not (0 <= kp[0, 0] <= 127 and 0 <= kp[0, 1] <= 127)  # its centroid is outside the window
     assert 0.5 * CROP_ANYWHERE * 200 < away < 1.2 * CROP_ANYWHERE * 200
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31), st.floats(-np.pi, np.pi), st.sampled_from([(0, 0, 1), (1, 0, 0), (0.3, -0.5, 0.8)]))
+def test_canonical_pose_is_one_per_symmetric_family_and_points_along_the_ray(seed, theta, axis):
+    """Every member T R(axis, θ) of a family gives the same canonical pose; it is a member itself (it differs from T
+    by a rotation about the axis only), and its reference direction is the family's most nearly along the ray."""
+    from model.geometry import canonical_pose
+
+    rng = np.random.default_rng(seed)
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    T = _pose(rng, (600, 800))
+    spun = T.copy()
+    spun[:3, :3] = T[:3, :3] @ Rotation.from_rotvec(a * theta).as_matrix()
+    c1, c2 = canonical_pose(T, axis), canonical_pose(spun, axis)
+    np.testing.assert_allclose(c1, c2, atol=1e-9)
+    np.testing.assert_allclose(c1[:3, 3], T[:3, 3])
+    rel = Rotation.from_matrix(T[:3, :3].T @ c1[:3, :3]).as_rotvec()
+    assert np.linalg.norm(np.cross(rel, a)) < 1e-9  # a rotation about the axis
+    np.testing.assert_allclose(canonical_pose(c1, axis), c1, atol=1e-9)
+    e = np.eye(3)[int(np.argmin(np.abs(a)))]
+    e1 = (e - (e @ a) * a) / np.linalg.norm(e - (e @ a) * a)
+    d = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    best = d @ (c1[:3, :3] @ e1)
+    for phi in np.linspace(-np.pi, np.pi, 73):
+        R = T[:3, :3] @ Rotation.from_rotvec(a * phi).as_matrix()
+        assert d @ (R @ e1) <= best + 1e-9
+
+
+def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
+    """A symmetric class's keypoints become those of the canonical pose, projected with the frame's K, and keep
+    ADD-S; an asymmetric class's label is left as it is."""
+    from labeling.reader import ObjectInfo
+    from model.geometry import canonical_frames, canonical_pose
+    from model.metrics import add_s
+
+    rng = np.random.default_rng(3)
+    kp3 = np.vstack([[0, 0, 0], [[x, y, z] for x in (-3.4, 3.4) for y in (-3.4, 3.4) for z in (-17, 17)]])
+    ring = np.array([[3.4 * np.cos(a), 3.4 * np.sin(a), z] for a in np.linspace(0, 2 * np.pi, 360, endpoint=False)
+                     for z in (-17, 0, 17)])
+    objects = (ObjectInfo("screw", 34.3, ring, kp3, True, (0.0, 0.0, 1.0)),
+               ObjectInfo("cube", 30.0, kp3, kp3, False, None))
+    K = np.array([[1800.0, 0, 480], [0, 1800.0, 371], [0, 0, 1]])
+    T0, T1 = _pose(rng, (600, 800)), _pose(rng, (600, 800))
+    fr = FrameLabel("f", tmp_path / "f.png", (960, 742), K, (300.0, 232.0),
+                    (ObjectLabel(0, T0, project_keypoints(K, T0, kp3)), ObjectLabel(1, T1, project_keypoints(K, T1, kp3))))
+    out = canonical_frames([fr], objects)[0]
+    Tc = canonical_pose(T0, (0, 0, 1))
+    np.testing.assert_allclose(out.objects[0].T_src_from_obj, Tc)
+    np.testing.assert_allclose(out.objects[0].keypoints_px, project_keypoints(K, Tc, kp3))
+    assert add_s(ring, T0, out.objects[0].T_src_from_obj) < 0.05  # the ring's points are 0.06 mm apart
+    assert out.objects[1] is fr.objects[1]

@@ -292,7 +292,9 @@ def test_int8_engine_against_fp32_on_a_trained_model(overfit_run, overfit_data, 
     trained model, frame by frame; a frame of another size than it was calibrated at is refused.
 
     Measured here: keypoints 0.86 px median (2.2 px max) from fp32, four times issue 13's 0.3 px bar, which is why
-    ``--engine auto`` never chooses int8; with full 8-bit weights on a CPU without VNNI it was 127 px (saturation)."""
+    ``--engine auto`` never chooses int8; with full 8-bit weights on a CPU without VNNI it was 127 px (saturation).
+    At a real input scale the difference is larger (about 7 source px at img 384, ``bench/quant.py``); this check
+    runs at 160x128 to stay small."""
     from model.data import read_image
     from model.infer import PoseEstimator
 
@@ -321,3 +323,25 @@ def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny
     assert len(rows) == 2 and all(np.isfinite(float(r["loss_kp"])) for r in rows)
     opts = yaml.safe_load((res.run_dir / "opts.yaml").read_text())
     assert opts["arithmetic"]["mode"] == "bf16" and opts["opts"]["precision"] == "bf16"
+
+
+def test_a_symmetric_class_trains_on_the_keypoints_its_view_determines(tmp_path):
+    """The screw's training targets are those of its canonical pose (model.geometry.canonical_pose), unless the
+    config asks for the labels as they are; the canonical keypoints differ from the labeled ones."""
+    from hardware.sim.oracle import make_sim_dataset
+    from model.geometry import canonical_frames
+    from model.train import Trainer
+
+    from .conftest import ROOT, TINY_GEO
+
+    data = make_sim_dataset(tmp_path / "screw", [ROOT / "fixtures/objects/screw.yaml"], 4, TINY_GEO, seed=5)
+    ds = read_dataset(data)
+    labeled = ds.split("train")
+    canon = canonical_frames(labeled, ds.objects)
+    moved = [np.abs(a.objects[0].keypoints_px - b.objects[0].keypoints_px).max() for a, b in zip(labeled, canon)]
+    assert min(moved) > 0.5, moved
+    for mode, want in (("canonical", canon), ("as-labeled", labeled)):
+        t = Trainer(_small_opts(data, tmp_path / mode, epochs=1, symmetric_targets=mode))
+        got = [fr.objects[0].keypoints_px for fr in t.train_frames]
+        np.testing.assert_allclose(got, [fr.objects[0].keypoints_px for fr in want], atol=1e-9)
+        assert t.dataset.frames is t.train_frames

@@ -1,0 +1,120 @@
+"""The int8 engine's accuracy against eager fp32 on a trained model, for each quantisation variant.
+
+    .venv/bin/python bench/quant.py --ckpt runs/train-pose/cube-n/best.pt --data data/cube-sim/dataset.yaml
+
+Calibrates on the training split (as ``predict-pose --export onnx-int8`` does on the frames it is given) and
+compares on the validation split, frame by frame:
+- ``kp_px``: the largest keypoint difference of the reported detection (source-image pixels), as users see it;
+- ``same_cell_px``: the same, with both engines read at fp32's best cell, so that only the regression's rounding
+  counts and not a change of the chosen cell;
+- ``switched``: frames whose best cell differs between the engines;
+- ``add_mm``: ADD between the two engines' poses (mm).
+
+Medians and maxima, one JSON line per variant. Issue 13's bar is 0.3 px and 0.05 mm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from labeling.reader import read_dataset  # noqa: E402
+from model.checkpoint import load_checkpoint  # noqa: E402
+from model.data import read_image  # noqa: E402
+from model.infer import PoseEstimator, detections, preprocess  # noqa: E402
+from model.metrics import add  # noqa: E402
+from model.quantize import MAX_CALIBRATION_FRAMES, export_onnx_int8  # noqa: E402
+
+
+def _conv_names(path: Path) -> list[str]:
+    import onnx
+
+    return [n.name for n in onnx.load(str(path)).graph.node if n.op_type == "Conv"]
+
+
+def variants(names: list[str]) -> dict[str, dict]:
+    """Keyword arguments of :func:`export_onnx_int8` per variant; ``names`` are the fused graph's Conv nodes in
+    order (the last three are the head's, always fp32)."""
+    from onnxruntime.quantization import CalibrationMethod, QuantType
+
+    return {
+        "shipped": {},
+        "calib8": {"max_frames": 8},
+        "calib128": {"max_frames": 128},
+        "minmax": {"calibrate_method": CalibrationMethod.MinMax},
+        "percentile99.9999": {"extra_options": {"CalibPercentile": 99.9999}},
+        "first_conv_fp32": {"fp32_nodes": names[:1]},
+        "last3_fp32": {"fp32_nodes": names[-6:-3]},
+        "last9_fp32": {"fp32_nodes": names[-12:-3]},
+        "symmetric_s8_act": {"activation_type": QuantType.QInt8, "extra_options": {"ActivationSymmetric": True}},
+        "u8_weights_full": {"weight_type": QuantType.QUInt8, "reduce_range": False},
+        "s8_weights_full": {"reduce_range": False},
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--ckpt", type=Path, required=True, help="a trained checkpoint (best.pt or last.pt)")
+    ap.add_argument("--data", type=Path, required=True, help="its dataset.yaml: train calibrates, val compares")
+    ap.add_argument("--frames", type=int, default=40, help="validation frames compared")
+    ap.add_argument("--variant", action="append", default=None,
+                    help="variants to run (repeat); default all: " + ", ".join(variants([""] * 12)))
+    a = ap.parse_args(argv)
+    torch.set_num_threads(2)
+    ck = load_checkpoint(a.ckpt)
+    ds = read_dataset(a.data)
+    calib = [read_image(f.image_path, ds.channels) for f in ds.split("train")[:128]]
+    frames = ds.split("val")[:a.frames]
+    images = [read_image(f.image_path, ds.channels) for f in frames]
+    pts = [np.asarray(o.points_mm) for o in ds.objects]
+    ref = PoseEstimator(ck, "torch")
+    names = [o["name"] for o in ck["objects"]]
+    with tempfile.TemporaryDirectory() as d:
+        from model.infer import export_onnx
+
+        convs = _conv_names(export_onnx(ck, Path(d) / "fp32.onnx"))
+        table = variants(convs)
+        for name in a.variant or list(table):
+            if name not in table:
+                ap.error(f"--variant {name!r}: allowed: {', '.join(table)}")
+            kw = dict(table[name])
+            kw.setdefault("max_frames", MAX_CALIBRATION_FRAMES)
+            t = time.perf_counter()
+            q = export_onnx_int8(ck, Path(d) / f"{name}.onnx", calib, **kw)
+            export_s = time.perf_counter() - t
+            fast = PoseEstimator(ck, "onnxruntime", onnx=q)
+            kp, same, adds, switched = [], [], [], 0
+            for fr, im in zip(frames, images):
+                x, A = preprocess(im, ref.img)
+                ka, ca, cla = ref.decode(ref.raw(x[None]))
+                kb, cb, clb = fast.decode(fast.raw(x[None]))
+                K_in = A @ fr.K
+                da = detections(ka[0], ca[0], cla[0], K_in, A, ref.kp3, names)[0]
+                db = detections(kb[0], cb[0], clb[0], K_in, A, ref.kp3, names)[0]
+                ja, jb = int(np.argmax(ca[0])), int(np.argmax(cb[0]))
+                switched += ja != jb
+                kp.append(float(np.abs(da.keypoints_px - db.keypoints_px).max()))
+                same.append(float(np.abs(ka[0, ja] - kb[0, ja]).max() / A[0, 0]))
+                if da.T_src_from_obj is not None and db.T_src_from_obj is not None:
+                    adds.append(add(pts[da.class_id], da.T_src_from_obj, db.T_src_from_obj))
+            row = {"variant": name, "frames": len(frames), "kp_px_median": round(float(np.median(kp)), 3),
+                   "kp_px_max": round(float(np.max(kp)), 3), "same_cell_px_median": round(float(np.median(same)), 3),
+                   "same_cell_px_max": round(float(np.max(same)), 3), "switched": switched,
+                   "add_mm_median": round(float(np.median(adds)), 3) if adds else None,
+                   "export_s": round(export_s, 1)}
+            print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
