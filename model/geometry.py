@@ -83,11 +83,11 @@ def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:
 
     No image tells those poses apart, so keypoints labeled at the true θ are not a function of the image: an L1
     loss then pulls every corner of the box's cross-section to the axis (measured on the screw: 2 to 6 px of spread
-    against 14 to 23), and PnP explains the collapsed square by an object 40 % further away. The canonical θ is
-    chosen from the view itself: the reference direction ``e1`` (the ``obj`` axis most nearly perpendicular to
-    ``axis``, made perpendicular) turned to point as far as it can along the ray from the source to the ``obj``
-    origin. It is unique except when the symmetry axis lies along that ray, and the same for every member of a
-    family, so ADD-S, which all of them share, is unchanged.
+    against 14 to 23), and PnP explains the collapsed square by an object 45 to 110 % further away (six validation
+    frames). The canonical θ is chosen from the view itself: the reference direction ``e1`` (the ``obj`` axis most
+    nearly perpendicular to ``axis``, made perpendicular) turned to point as far as it can along the ray from the
+    source to the ``obj`` origin. It is unique except when the symmetry axis lies along that ray, and the same for
+    every member of a family, so ADD-S, which all of them share, is unchanged.
     """
     from scipy.spatial.transform import Rotation
 

@@ -203,7 +203,8 @@ def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
     K = np.array([[1800.0, 0, 480], [0, 1800.0, 371], [0, 0, 1]])
     T0, T1 = _pose(rng, (600, 800)), _pose(rng, (600, 800))
     fr = FrameLabel("f", tmp_path / "f.png", (960, 742), K, (300.0, 232.0),
-                    (ObjectLabel(0, T0, project_keypoints(K, T0, kp3)), ObjectLabel(1, T1, project_keypoints(K, T1, kp3))))
+                    (ObjectLabel(0, T0, project_keypoints(K, T0, kp3)),
+                     ObjectLabel(1, T1, project_keypoints(K, T1, kp3))))
     out = canonical_frames([fr], objects)[0]
     Tc = canonical_pose(T0, (0, 0, 1))
     np.testing.assert_allclose(out.objects[0].T_src_from_obj, Tc)
