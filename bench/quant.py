@@ -31,9 +31,9 @@ sys.path.insert(0, str(ROOT))
 from labeling.reader import read_dataset  # noqa: E402
 from model.checkpoint import load_checkpoint  # noqa: E402
 from model.data import read_image  # noqa: E402
-from model.infer import PoseEstimator, detections, preprocess  # noqa: E402
+from model.infer import PoseEstimator, detections, export_onnx, preprocess  # noqa: E402
 from model.metrics import add  # noqa: E402
-from model.quantize import MAX_CALIBRATION_FRAMES, export_onnx_int8  # noqa: E402
+from model.quantize import export_onnx_int8  # noqa: E402
 
 
 def _conv_names(path: Path) -> list[str]:
@@ -80,17 +80,13 @@ def main(argv=None) -> int:
     ref = PoseEstimator(ck, "torch")
     names = [o["name"] for o in ck["objects"]]
     with tempfile.TemporaryDirectory() as d:
-        from model.infer import export_onnx
-
         convs = _conv_names(export_onnx(ck, Path(d) / "fp32.onnx"))
         table = variants(convs)
         for name in a.variant or list(table):
             if name not in table:
                 ap.error(f"--variant {name!r}: allowed: {', '.join(table)}")
-            kw = dict(table[name])
-            kw.setdefault("max_frames", MAX_CALIBRATION_FRAMES)
             t = time.perf_counter()
-            q = export_onnx_int8(ck, Path(d) / f"{name}.onnx", calib, **kw)
+            q = export_onnx_int8(ck, Path(d) / f"{name}.onnx", calib, **table[name])
             export_s = time.perf_counter() - t
             fast = PoseEstimator(ck, "onnxruntime", onnx=q)
             kp, same, adds, switched = [], [], [], 0
