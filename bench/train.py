@@ -45,7 +45,8 @@ def plan_variant(plan: str, out: Path, samples: int, sid=None, fov=None, seed: i
     """A copy of ``plan`` (a file or a bundled name) with ``samples`` poses drawn from the same grid, optionally
     other SID and FOV ranges (mm) and seed; its lab and object paths made absolute. The poses of a random grid
     are a sample of its distribution, so fewer samples keep the distribution (a --limit would keep the first frames
-    of the nearest-neighbour path instead)."""
+    of the nearest-neighbour path instead). A stepped axis becomes uniform over its span, since a product grid
+    visited ``samples`` times would hold ``samples`` times its size; ``samples`` is shared among the placements."""
     import yaml
 
     src = resolve(plan, "plans", "--plan")
@@ -53,7 +54,10 @@ def plan_variant(plan: str, out: Path, samples: int, sid=None, fov=None, seed: i
     for key in ("lab", "object"):
         if key in doc and not Path(doc[key]).is_absolute():
             doc[key] = str((src.parent / doc[key]).resolve())
-    doc["grid"]["samples"] = samples
+    for key, axis in doc["grid"].items():
+        if isinstance(axis, dict) and "step" in axis:
+            doc["grid"][key] = {"uniform": [float(axis["start"]), float(axis["stop"])]}
+    doc["grid"]["samples"] = max(1, -(-samples // max(1, len(doc.get("placements") or [None]))))
     for key, rng in (("sid", sid), ("fov", fov)):
         if rng is not None:
             doc["grid"][key] = {"uniform": [float(rng[0]), float(rng[1])]}

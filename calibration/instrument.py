@@ -63,12 +63,19 @@ class InstrumentSpec(Strict):
     symmetry: SymmetrySpec = SymmetrySpec()
     optical: OpticalSpec = OpticalSpec()
     parts: list[PartSpec] = Field(min_length=1)
+    fiducials: str | None = Field(
+        default=None, description="the part whose separate pieces (small dense balls) alone break a symmetry of "
+        "the rest of the instrument; their centres are read in the X-ray to tell the symmetric poses apart")
 
     @model_validator(mode="after")
     def _displaces_known(self) -> "InstrumentSpec":
         names = [p.name for p in self.parts]
         if len(set(names)) != len(names):
             raise ValueError(f"part names must be unique, got {names}")
+        if self.fiducials is not None and self.fiducials not in names:
+            raise ValueError(f"fiducials names unknown part {self.fiducials!r}; parts: {names}")
+        if self.fiducials is not None and len(names) < 2:
+            raise ValueError("fiducials needs another part besides them: the body whose symmetry they break")
         for p in self.parts:
             if p.displaces is not None and p.displaces not in names:
                 raise ValueError(f"part {p.name!r} displaces unknown part {p.displaces!r}; parts: {names}")
@@ -105,6 +112,7 @@ class InstrumentModel:
     T_obj_from_mesh: np.ndarray
     threshold_diameter_mm: float
     source: Path | None = None
+    fiducials: str | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -141,6 +149,58 @@ class InstrumentModel:
     @property
     def is_symmetric(self) -> bool:
         return self.symmetry.kind != "none"
+
+    @property
+    def fiducials_mm(self) -> np.ndarray | None:
+        """(M, 3) centres in ``obj`` (mm) of the separate pieces of the ``fiducials`` part, or None without one."""
+        if self.fiducials is None:
+            return None
+        return np.array([p.bounds.mean(axis=0) for p in self._fiducial_pieces()], dtype=np.float64)
+
+    @property
+    def fiducial_diameter_mm(self) -> float | None:
+        """Mean extent (mm) of the fiducial pieces: the size of the dark blobs to look for."""
+        if self.fiducials is None:
+            return None
+        return float(np.mean([np.ptp(p.bounds, axis=0).mean() for p in self._fiducial_pieces()]))
+
+    def _fiducial_pieces(self) -> list:
+        if "pieces" not in self._cache:
+            mesh = next(p.mesh for p in self.parts if p.name == self.fiducials)
+            self._cache["pieces"] = mesh.split(only_watertight=False)
+        return self._cache["pieces"]
+
+    @property
+    def body_symmetries(self) -> np.ndarray | None:
+        """(S, 3, 3): the rotations in ``obj`` that map the instrument without its fiducials onto itself, the
+        identity first; None without fiducials. Searched among the 24 rotations that permute the box's axes, the
+        only ones a box-centred ``obj`` frame can have besides a continuous axis."""
+        if self.fiducials is None:
+            return None
+        if "body_symmetries" not in self._cache:
+            from scipy.spatial import cKDTree
+
+            body = np.vstack([p.mesh.vertices for p in self.parts if p.name != self.fiducials])
+            tree = cKDTree(body)
+            tol = 1e-4 * self.diameter_mm
+            found = [R for R in axis_rotations() if tree.query(body @ R.T)[0].max() <= tol]
+            self._cache["body_symmetries"] = np.stack(found)
+        return self._cache["body_symmetries"]
+
+
+def axis_rotations() -> np.ndarray:
+    """(24, 3, 3): the proper rotations that map each coordinate axis onto a coordinate axis (signed permutation
+    matrices of determinant +1), the identity first."""
+    from itertools import permutations, product
+
+    out = []
+    for perm in permutations(range(3)):
+        for signs in product((1.0, -1.0), repeat=3):
+            R = np.zeros((3, 3))
+            R[np.arange(3), perm] = signs
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    return np.stack(out)
 
 
 def load_mesh(path: Path, unit: str, where: str, spec_path: Path | None = None) -> trimesh.Trimesh:
@@ -200,7 +260,7 @@ def load_instrument(path: str | Path) -> InstrumentModel:
         mu_eff = p.mu_per_mm - (mu[p.displaces] if p.displaces else 0.0)
         parts.append(Part(p.name, p.material, p.mu_per_mm, m, p.displaces, mu_eff))
     model = InstrumentModel(spec.name, tuple(parts), spec.symmetry, spec.optical, T_obj_from_mesh,
-                            threshold_diameter_mm=0.0, source=path)
+                            threshold_diameter_mm=0.0, source=path, fiducials=spec.fiducials)
     d = spec.threshold_diameter_mm if spec.threshold_diameter_mm is not None else model.diameter_mm
     if d > model.diameter_mm * 1.0001:
         raise ConfigError(path, "threshold_diameter_mm", f"{d} exceeds the model's diameter {model.diameter_mm:.3f} mm")

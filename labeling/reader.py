@@ -20,6 +20,15 @@ from labeling.labels import FrameLabel, frame_from_rows, parse_label_file
 SPLITS = ("train", "val", "test")
 
 
+class FiducialsYaml(Strict):
+    """One class's fiducials: the centres (mm, ``obj``) and size of the small dense pieces that alone break the
+    ``body_symmetries`` (proper rotations, 9 numbers row-major, in ``obj``) of the rest of the object."""
+
+    centres_mm: list[tuple[float, float, float]] = Field(min_length=1)
+    diameter_mm: float = Field(gt=0)
+    body_symmetries: list[tuple[float, float, float, float, float, float, float, float, float]] = Field(min_length=1)
+
+
 class DatasetYaml(Strict):
     """``dataset.yaml``: the classes (names, ADD diameter d in mm, symmetry, mesh), the channel count and the split
     lists; ``source`` and ``labeling`` say where the labels came from (``label project`` fills them)."""
@@ -32,6 +41,7 @@ class DatasetYaml(Strict):
     symmetry_axis: list[tuple[float, float, float] | None] | None = None
     mesh: list[str]
     mesh_unit: Literal["m", "mm", "cm"] = "m"
+    fiducials: list[FiducialsYaml | None] | None = None
     train: str | None = None
     val: str | None = None
     test: str | None = None
@@ -46,6 +56,8 @@ class DatasetYaml(Strict):
             lens["symmetric"] = len(self.symmetric)
         if self.symmetry_axis is not None:
             lens["symmetry_axis"] = len(self.symmetry_axis)
+        if self.fiducials is not None:
+            lens["fiducials"] = len(self.fiducials)
         bad = {k: v for k, v in lens.items() if v != nc}
         if bad:
             raise ValueError(f"nc is {nc} but these lists have other lengths: {bad}")
@@ -54,13 +66,21 @@ class DatasetYaml(Strict):
         for k, a in enumerate(self.symmetry_axis or []):
             if a is not None and not np.linalg.norm(a) > 0:
                 raise ValueError(f"symmetry_axis[{k}] is {list(a)}; a non-zero [x, y, z] in the obj frame, or null")
+        for k, f in enumerate(self.fiducials or []):
+            for j, r in enumerate(f.body_symmetries if f is not None else []):
+                R = np.asarray(r, dtype=np.float64).reshape(3, 3)
+                if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0):
+                    raise ValueError(f"fiducials[{k}].body_symmetries[{j}] is not a rotation: 9 numbers, row-major, "
+                                     "of a proper orthonormal 3x3 matrix")
         return self
 
 
 @dataclass(frozen=True)
 class ObjectInfo:
     """What evaluation needs of a class: its name, ADD threshold diameter d (mm), model points (N, 3) in mm in
-    ``obj``, its 9 keypoints (9, 3) in mm, whether ADD-S applies, and the axis (3,) of a continuous symmetry."""
+    ``obj``, its 9 keypoints (9, 3) in mm, whether ADD-S applies, and the axis (3,) of a continuous symmetry.
+    ``fiducials_mm`` (M, 3): centres of the pieces, ``fiducial_diameter_mm`` across, that alone break the
+    ``body_symmetries`` (S, 3, 3) of the rest; all None for an object without fiducials."""
 
     name: str
     diameter_mm: float
@@ -68,6 +88,9 @@ class ObjectInfo:
     keypoints_mm: np.ndarray
     symmetric: bool
     symmetry_axis: tuple[float, float, float] | None = None
+    fiducials_mm: np.ndarray | None = None
+    body_symmetries: np.ndarray | None = None
+    fiducial_diameter_mm: float | None = None
 
 
 @dataclass
@@ -125,6 +148,7 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
     nc = len(meta.names)
     sym = meta.symmetric or [False] * nc
     axes = meta.symmetry_axis or [None] * nc
+    fids = meta.fiducials or [None] * nc
     objects = []
     for k in range(nc):
         pts = load_mesh_points(root, meta.mesh[k], meta.mesh_unit, path)
@@ -135,7 +159,10 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
                   f"({meta.mesh_unit})")
         axis = None if axes[k] is None else tuple(float(v) for v in axes[k])
         kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
-        objects.append(ObjectInfo(meta.names[k], d, pts, kp3, bool(sym[k]), axis))
+        f = fids[k]
+        fid = None if f is None else (np.asarray(f.centres_mm, dtype=np.float64),
+                                      np.asarray(f.body_symmetries, dtype=np.float64).reshape(-1, 3, 3), f.diameter_mm)
+        objects.append(ObjectInfo(meta.names[k], d, pts, kp3, bool(sym[k]), axis, *(fid or ())))
     ds = LabeledDataset(root, tuple(objects), meta.channels)
     for split in SPLITS:
         rel = getattr(meta, split)

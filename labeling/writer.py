@@ -112,6 +112,7 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
                           for i in instruments],
         "mesh": meshes,
         "mesh_unit": "m",
+        **_fiducial_meta(instruments),
         **{name: f"{name}.txt" for name in splits},
         **(extra or {}),
     }
@@ -126,6 +127,19 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
             "names": instruments[0].name if len(instruments) == 1 else [i.name for i in instruments],
             "nc": len(instruments), "width": w, "height": h}
     write_bytes_atomic(root / "yolov5_6d.yaml", yaml.safe_dump(seed, sort_keys=False).encode())
+
+
+def _fiducial_meta(instruments) -> dict:
+    """dataset.yaml's ``fiducials``, only when some class has them: per class null or the pieces' ``centres_mm``,
+    their ``diameter_mm`` and the ``body_symmetries`` they alone break (rotations row-major, 9 numbers each), which
+    inference needs to tell those poses apart."""
+    if all(i.fiducials is None for i in instruments):
+        return {}
+    return {"fiducials": [None if i.fiducials is None else
+                          {"centres_mm": np.round(i.fiducials_mm, 6).tolist(),
+                           "diameter_mm": round(float(i.fiducial_diameter_mm), 6),
+                           "body_symmetries": np.round(i.body_symmetries.reshape(-1, 9), 9).tolist()}
+                          for i in instruments]}
 
 
 class DatasetWriter:

@@ -84,8 +84,9 @@ class TrainConfig(Strict):
                                                                            "CPU has AMX or AVX512-BF16")
     crop: int = Field(0, ge=0, description="train on crop x crop windows at the scale of img; 0: whole frames")
     symmetric_targets: Literal["canonical", "as-labeled"] = Field(
-        "canonical", description="keypoint targets of a class with a continuous symmetry: at the pose the view "
-                                 "determines (model.geometry.canonical_pose), or at the labeled one")
+        "canonical", description="keypoint targets of a class with a continuous symmetry, or with fiducials that "
+                                 "alone break its body's symmetries: at the pose the view determines "
+                                 "(model.geometry.canonical_pose, canonical_pose_discrete), or at the labeled one")
     save_period_s: float = Field(60.0, ge=0, description="last.pt and results.png at most this often")
     exist_ok: bool = Field(False, description="reuse the run folder of this name instead of numbering")
     hyp: Hyper = Field(default_factory=Hyper, description="hyper-parameters")

@@ -1,5 +1,6 @@
 """Image-space geometry the model needs: affine maps of images with their intrinsics, PnP under any such K, and
-the one pose a view determines of an object with a continuous symmetry.
+the one pose a view determines of an object with a continuous symmetry, or among the discrete symmetries of a body
+whose fiducials are too small for the network to read.
 
 An affine image map ``A`` (3, 3, last row 0 0 1) sends pixel ``x`` to ``A x``; the projection of a 3-D point then
 becomes ``A K X``, so the image's intrinsics become ``K' = A K`` exactly. After a rotation or shear ``K'`` is no
@@ -106,27 +107,70 @@ def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:
     return out
 
 
+def image_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation Q (3, 3) about the optical axis in ``M = U Q`` (RQ decomposition, ``U`` upper triangular with a
+    positive diagonal) of an image's intrinsics ``M = A K``: what an in-plane rotation of the image did to the
+    camera. The image under ``M`` is the image under ``U`` of the scene turned by Q."""
+    import scipy.linalg
+
+    U, Q = scipy.linalg.rq(np.asarray(M, dtype=np.float64))
+    D = np.diag(np.sign(np.diag(U)))
+    return D @ Q
+
+
+def canonical_pose_discrete(T_src_from_obj: np.ndarray, syms: np.ndarray, Q: np.ndarray | None = None
+                            ) -> np.ndarray:
+    """The pose (4, 4, mm) that an image of the body determines among ``T S`` for ``S`` in ``syms`` (S, 3, 3), the
+    rotations of an object's body that only its fiducials tell apart.
+
+    The network cannot read a cube's 2 mm balls at the input sizes a CPU trains in an hour; labels at the true pose
+    then ask for 24 different corner orders from one silhouette, and an L1 loss sends each corner to the median of
+    its 24 places (measured: 87 px off even modulo the symmetries). The canonical member is the one whose axes lie
+    nearest (largest ``trace``) to the view's frame: z along the ray from the source to the ``obj`` origin, x the
+    image's u axis made perpendicular to it. ``Q``: :func:`image_rotation` of an augmented image, whose u axis is
+    turned; without it, the frame's own. Every member of a family gives the same choice, so the fiducials, read
+    at inference (``model.fiducials``), recover the true pose from it.
+    """
+    T = np.asarray(T_src_from_obj, dtype=np.float64)
+    Q = np.eye(3) if Q is None else np.asarray(Q, dtype=np.float64)
+    t = Q @ T[:3, 3]
+    z = t / np.linalg.norm(t)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    V = np.stack([x, np.cross(z, x), z], axis=1)
+    R = Q @ T[:3, :3]
+    score = np.trace(V.T @ R @ np.asarray(syms), axis1=1, axis2=2)
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ syms[int(np.argmax(score))]
+    return out
+
+
 def canonical_frames(frames: list, objects) -> list:
     """``frames`` (:class:`labeling.labels.FrameLabel`) with each object of a class that has a continuous symmetry
-    axis relabeled at its :func:`canonical_pose`: ``T_src_from_obj`` and the 9 keypoints projected with the frame's
-    K. ``objects``: the dataset's classes (``symmetric``, ``symmetry_axis``, ``keypoints_mm``). Other objects, and
-    frames without such objects, are returned as they are."""
+    axis relabeled at its :func:`canonical_pose`, and each of a class with ``body_symmetries`` at its
+    :func:`canonical_pose_discrete`: ``T_src_from_obj`` and the 9 keypoints projected with the frame's K.
+    ``objects``: the dataset's classes (``symmetric``, ``symmetry_axis``, ``body_symmetries``, ``keypoints_mm``).
+    Other objects, and frames without such objects, are returned as they are."""
     from dataclasses import replace
 
     from labeling.labels import project_keypoints
 
     axes = [o.symmetry_axis if o.symmetric else None for o in objects]
-    if all(a is None for a in axes):
+    bodies = [getattr(o, "body_symmetries", None) for o in objects]
+    if all(a is None for a in axes) and all(b is None for b in bodies):
         return list(frames)
     out = []
     for fr in frames:
         objs = []
         for o in fr.objects:
-            axis = axes[o.class_id]
-            if axis is None:
+            axis, body = axes[o.class_id], bodies[o.class_id]
+            if axis is not None:
+                T = canonical_pose(o.T_src_from_obj, axis)
+            elif body is not None:
+                T = canonical_pose_discrete(o.T_src_from_obj, body)
+            else:
                 objs.append(o)
                 continue
-            T = canonical_pose(o.T_src_from_obj, axis)
             objs.append(replace(o, T_src_from_obj=T,
                                 keypoints_px=project_keypoints(fr.K, T, objects[o.class_id].keypoints_mm)))
         out.append(replace(fr, objects=tuple(objs)))

@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from tests.conftest import FIXTURES, ROOT
 
@@ -94,3 +95,14 @@ def test_stl_and_obj_load_like_ply(tmp_path, cube):
         cube.parts[0].mesh.export(p)
         m = load_mesh(p, "mm", "parts.0.mesh")
         assert np.allclose(m.bounds, cube.parts[0].mesh.bounds) and np.isclose(m.volume, 27000)
+
+
+def test_fiducials_must_name_a_part_beside_the_body(tmp_path):
+    from calibration.errors import ConfigError
+    from calibration.instrument import load_instrument
+
+    src = (FIXTURES / "objects" / "cube.yaml").read_text().replace("meshes/", str(FIXTURES / "objects/meshes") + "/")
+    bad = tmp_path / "cube.yaml"
+    bad.write_text(src.replace("fiducials: markers", "fiducials: balls"))
+    with pytest.raises(ConfigError, match="fiducials names unknown part 'balls'; parts: \\['body', 'markers'\\]"):
+        load_instrument(bad)

@@ -211,3 +211,69 @@ def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
     np.testing.assert_allclose(out.objects[0].keypoints_px, project_keypoints(K, Tc, kp3))
     assert add_s(ring, T0, out.objects[0].T_src_from_obj) < 0.05  # the ring's points are 0.06 mm apart
     assert out.objects[1] is fr.objects[1]
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.integers(0, 2**31), st.integers(0, 23), st.floats(-np.pi, np.pi))
+def test_canonical_cube_pose_is_one_per_family_and_turns_with_the_image(seed, member, turn):
+    """Every member T S of a cube's 24-fold family gives the same canonical pose, itself a member and the one whose
+    axes lie nearest the view's frame; an image turned in-plane by Q picks what a camera seeing the scene turned by
+    Q picks (so the target is a function of the augmented image, not of the frame it came from)."""
+    from calibration.instrument import axis_rotations
+    from model.geometry import canonical_pose_discrete, image_rotation
+
+    G = axis_rotations()
+    rng = np.random.default_rng(seed)
+    T = _pose(rng, (600, 800))
+    other = T.copy()
+    other[:3, :3] = T[:3, :3] @ G[member]
+    c = canonical_pose_discrete(T, G)
+    np.testing.assert_allclose(canonical_pose_discrete(other, G), c, atol=1e-12)
+    rel = T[:3, :3].T @ c[:3, :3]
+    assert np.min(np.abs(G - rel).reshape(24, -1).max(axis=1)) < 1e-9  # a member of the family
+    z = T[:3, 3] / np.linalg.norm(T[:3, 3])
+    x = np.array([1.0, 0, 0]) - z[0] * z
+    V = np.stack([x / np.linalg.norm(x), np.cross(z, x / np.linalg.norm(x)), z], axis=1)
+    assert all(np.trace(V.T @ T[:3, :3] @ S) <= np.trace(V.T @ c[:3, :3]) + 1e-9 for S in G)
+
+    A = np.array([[np.cos(turn), -np.sin(turn), 40.0], [np.sin(turn), np.cos(turn), -25.0], [0, 0, 1]])
+    K = _K(rng, 960, 742)
+    Q = image_rotation(A @ K)
+    # The turn itself, up to what K's 2 % pixel aspect shears.
+    assert abs((np.arctan2(Q[1, 0], Q[0, 0]) - turn + np.pi) % (2 * np.pi) - np.pi) < 0.03
+    QT = T.copy()
+    QT[:3] = Q @ T[:3]
+    turned = canonical_pose_discrete(QT, G)
+    np.testing.assert_allclose(Q @ canonical_pose_discrete(T, G, Q)[:3], turned[:3], atol=1e-9)
+
+
+def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_path, cube):
+    """Labels at T and at T S (a rotation only the markers tell apart) give the same training targets under the same
+    augmentation draw, and they are the canonical pose's keypoints under the augmented K."""
+    from dataclasses import replace
+
+    from model.geometry import canonical_pose_discrete, image_rotation
+
+    G = cube.body_symmetries
+    assert len(G) == 24
+    rng = np.random.default_rng(5)
+    fr, img = _frame(tmp_path, cube, rng)
+    T = fr.objects[0].T_src_from_obj
+    T2 = T.copy()
+    T2[:3, :3] = T[:3, :3] @ G[7]
+    fr2 = replace(fr, objects=(replace(fr.objects[0], T_src_from_obj=T2,
+                                       keypoints_px=project_keypoints(fr.K, T2, cube.keypoints)),))
+    bodies = [(G, cube.keypoints)]
+    aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0}
+    differs = 0
+    for k in range(20):
+        s1 = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img, bodies=bodies)
+        s2 = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, bodies=bodies)
+        plain = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img)
+        if not len(s1.keypoints):
+            continue
+        np.testing.assert_allclose(s1.keypoints, s2.keypoints, atol=1e-9)
+        Tc = canonical_pose_discrete(T, G, image_rotation(s1.K))
+        np.testing.assert_allclose(s1.keypoints[0], project_keypoints(s1.K, Tc, cube.keypoints), atol=1e-6)
+        differs += not np.allclose(s1.keypoints, plain.keypoints)
+    assert differs > 0  # the labeled corner order is not already the canonical one for every draw
