@@ -6,7 +6,9 @@ code in a file is ever run:
 - ``format``: :data:`FORMAT`;
 - ``net``: :class:`model.network.NetConfig` as a dict; ``model``: the EMA weights;
 - ``img``: the input size inference scales the long side to;
-- ``objects``: per class ``name``, ``diameter_mm``, ``keypoints_mm`` (9, 3), ``symmetric``, ``symmetry_axis``;
+- ``objects``: per class ``name``, ``diameter_mm``, ``keypoints_mm`` (9, 3), ``symmetric``, ``symmetry_axis``,
+  ``fiducials``: None or ``centres_mm`` (M, 3), ``diameter_mm``, ``body_symmetries`` (S, 3, 3) (absent in older
+  checkpoints);
 - ``epoch``, ``best_fitness``, ``opts``, ``hyp``, ``summary`` (the validation table);
 - in ``last.pt`` also ``train``: raw weights, optimiser, EMA update count, AMP scaler, for ``--resume``.
 """

@@ -133,6 +133,27 @@ def _print_table(summary: dict) -> None:
                        f"BOP thresholds)")
 
 
+FIDUCIALS_HELP = ("How a class with fiducials (the cube's steel balls) reads them in the source image: refine (the "
+                  "pose among those its body cannot tell apart, re-solved on the balls' centres), choose (that pose, "
+                  "as the network's keypoints place it) or off (the network's pose alone).")
+
+
+def _fiducial_record(reading) -> dict:
+    """A detection's ``fiducials`` entry in predict-pose's JSON: what reading them found (empty without)."""
+    if reading is None:
+        return {}
+    return {"fiducials": {"member": reading.member, "matched": reading.matched, "refined": reading.refined,
+                          "residual_px": reading.residual_px if np.isfinite(reading.residual_px) else None}}
+
+
+def _check_fiducials(mode: str) -> None:
+    from calibration.errors import ConfigError
+    from model.infer import FIDUCIAL_MODES
+
+    if mode not in FIDUCIAL_MODES:
+        raise ConfigError(None, "--fiducials", f"is {mode[:40]!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
+
+
 @eval_app.command()
 @exits_2_on_bad_input
 def eval_pose(
@@ -143,6 +164,7 @@ def eval_pose(
     device: str = typer.Option("cpu", "--device"),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, frames.csv and plots "
                                                            "(default runs/eval-pose/<split>, numbered if taken)."),
+    fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
     from calibration.errors import ConfigError
@@ -154,6 +176,7 @@ def eval_pose(
 
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
+    _check_fiducials(fiducials)
     device = parse_device(device)
     ckpt = load_checkpoint(weights)
     ds = read_dataset(data)
@@ -167,12 +190,12 @@ def eval_pose(
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
 
-    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show)
+    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show, fiducials=fiducials)
     progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps({"weights": str(weights), "data": str(data), "split": split,
-                                                  "summary": summary}, indent=1, default=float) + "\n")
+                                                  "fiducials": fiducials, "summary": summary}, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         cols = ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px", "mssd_mm", "mspd_px640")
@@ -297,6 +320,7 @@ def predict_pose(
                                                 help="Detector pixel spacing in mm, for DICOM files whose "
                                                      "ImagerPixelSpacing (0018,1164) is missing (a CR that has "
                                                      "only PixelSpacing)."),
+    fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
 ):
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
@@ -315,6 +339,7 @@ def predict_pose(
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx, onnx-int8")
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
+    _check_fiducials(fiducials)
     spacing = _spacing(pixel_spacing)
     if not np.isfinite(conf):
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
@@ -361,7 +386,7 @@ def predict_pose(
         return
     if engine == "onnxruntime" and onnx is None:
         raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE or --export onnx")
-    est = PoseEstimator(ckpt, engine, device, onnx)
+    est = PoseEstimator(ckpt, engine, device, onnx, fiducials=fiducials)
     out.mkdir(parents=True, exist_ok=True)
     root = source if source.is_dir() else source.parent
     skipped: list[str] = []
@@ -386,7 +411,8 @@ def predict_pose(
                    "detections": [{"class": d.class_id, "name": d.name, "confidence": d.confidence,
                                    "keypoints_px": d.keypoints_px.tolist(),
                                    "T_src_from_obj": None if d.T_src_from_obj is None or
-                                   not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist()}
+                                   not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist(),
+                                   **_fiducial_record(d.fiducials)}
                                   for d in dets if np.isfinite(d.keypoints_px).all()]}
             dest = out / rel
             write_bytes_atomic(dest / f"{name}.json", (json.dumps(rec, indent=1, allow_nan=False) + "\n").encode())

@@ -11,7 +11,8 @@ import torch
 
 from labeling.labels import FrameLabel
 from labeling.reader import LabeledDataset
-from model.data import PoseDataset, collate
+from model.data import PoseDataset, collate, read_image
+from model.fiducials import Fiducials
 from model.geometry import canonical_frames, rect_size
 from model.infer import detections
 from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
@@ -22,17 +23,22 @@ def object_records(ds: LabeledDataset) -> list[dict]:
     """The ``objects`` entry of a checkpoint: what inference needs of each class, as primitives."""
     return [{"name": o.name, "diameter_mm": float(o.diameter_mm), "keypoints_mm": o.keypoints_mm.tolist(),
              "symmetric": bool(o.symmetric),
-             "symmetry_axis": None if o.symmetry_axis is None else [float(v) for v in o.symmetry_axis]}
+             "symmetry_axis": None if o.symmetry_axis is None else [float(v) for v in o.symmetry_axis],
+             "fiducials": None if o.fiducials_mm is None else
+             {"centres_mm": o.fiducials_mm.tolist(), "diameter_mm": float(o.fiducial_diameter_mm),
+              "body_symmetries": o.body_symmetries.tolist()}}
             for o in ds.objects]
 
 
 @torch.no_grad()
 def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel], img: int, batch: int = 8,
-             device: str | torch.device = "cpu", progress=None, bop: bool = True) -> tuple[list[dict], dict]:
+             device: str | torch.device = "cpu", progress=None, bop: bool = True, fiducials: str = "refine"
+             ) -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
-    per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame).
+    per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials``: how
+    classes with fiducials read them in the source image (:func:`model.infer.detections`), as predict-pose does.
 
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
     """
@@ -44,6 +50,9 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
     names = [o.name for o in ds.objects]
     syms = [symmetries(o.symmetric, o.symmetry_axis) for o in ds.objects]
     hulls = [extreme_points(o.points_mm) for o in ds.objects]
+    fids = [None if o.fiducials_mm is None else Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
+            for o in ds.objects]
+    read = fiducials != "off" and ds.channels == 1 and any(f is not None for f in fids)
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
         raw = model(imgs.to(device))
@@ -52,8 +61,9 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
             fr = frames[i]
             K = Ks[b].numpy().astype(np.float64)
             # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
+            image = read_image(fr.image_path, ds.channels) if read else None
             found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), kp3,
-                                                       names)}
+                                                       names, 0.0, image, fids, fiducials)}
             # Keypoint errors of a class with a continuous symmetry are against the keypoints of the pose the view
             # determines, which is what the network learns (model.geometry.canonical_pose); ADD-S is the same.
             canon = canonical_frames([fr], ds.objects)[0].objects

@@ -15,6 +15,7 @@ import torch
 
 from calibration.errors import ConfigError
 from model.data import resample, to_chw
+from model.fiducials import Fiducials, resolve
 from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from model.checkpoint import build_model
 from model.network import decode_all, fuse_conv_bn
@@ -30,6 +31,8 @@ class Detection:
     confidence: float
     keypoints_px: np.ndarray
     T_src_from_obj: np.ndarray | None
+    #: for a class with fiducials: what reading them in the source image found (:class:`model.fiducials.Reading`)
+    fiducials: object | None = None
 
 
 @dataclass
@@ -39,7 +42,7 @@ class Timing:
     preprocess: float = 0.0
     forward: float = 0.0
     filter: float = 0.0
-    pnp: float = 0.0
+    pnp: float = 0.0  # with reading the fiducials, where the class has them
     extra: dict = field(default_factory=dict)
 
 
@@ -80,20 +83,34 @@ def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float 
     return out
 
 
+FIDUCIAL_MODES = ("refine", "choose", "off")
+
+
 def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
-               kp3: list[np.ndarray], names: list[str], conf_thres: float = 0.0) -> list[Detection]:
+               kp3: list[np.ndarray], names: list[str], conf_thres: float = 0.0, image: np.ndarray | None = None,
+               fiducials: list | None = None, mode: str = "refine") -> list[Detection]:
     """The one post-processing path from decoded network outputs to poses, for ``predict-pose`` and ``eval-pose``
     alike: the best prediction per class above ``conf_thres`` (:func:`select`), PnP of its keypoints with the input's
     K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
+    ``fiducials``: per class None or :class:`model.fiducials.Fiducials`; with the source ``image`` (h, w) they are
+    read there (:func:`model.fiducials.resolve`): ``mode`` ``choose`` picks the pose among those the body cannot
+    tell apart, ``refine`` also re-solves it on the fiducials' centres, ``off`` keeps the network's pose.
     """
+    if mode not in FIDUCIAL_MODES:
+        raise ValueError(f"fiducials mode {mode!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
     A_inv = np.linalg.inv(A)
     out = []
     for c, score, j in select(kp, conf, cls, conf_thres):
         pts = kp[j].astype(np.float64)
         T = solve_pnp(kp3[c], pts, K_input)
-        out.append(Detection(c, names[c], score, apply_affine_2d(A_inv, pts), T))
+        fid = None if fiducials is None else fiducials[c]
+        reading = None
+        if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
+            reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine")
+            T = reading.T_src_from_obj
+        out.append(Detection(c, names[c], score, apply_affine_2d(A_inv, pts), T, reading))
     return out
 
 
@@ -107,11 +124,15 @@ class PoseEstimator:
     :attr:`engine` says which one runs. Decoding, selection and PnP are fp32 whatever the engine."""
 
     def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
-                 threads: int | None = None):
+                 threads: int | None = None, fiducials: str = "refine"):
         self.ckpt = ckpt
         self.img = int(ckpt["img"])
         self.objects = ckpt["objects"]
         self.kp3 = [np.asarray(o["keypoints_mm"], dtype=np.float64) for o in self.objects]
+        if fiducials not in FIDUCIAL_MODES:
+            raise ConfigError(None, "--fiducials", f"is {fiducials[:40]!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
+        self.fiducial_mode = fiducials
+        self.fiducials = [Fiducials.from_record(o.get("fiducials")) for o in self.objects]
         self.channels = int(ckpt["net"]["channels"])
         self.device = parse_device(str(device))
         if engine == "auto":
@@ -176,7 +197,7 @@ class PoseEstimator:
         kp, conf, cls = self.decode(raw)
         t3 = time.perf_counter()
         dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.kp3,
-                          [o["name"] for o in self.objects], conf_thres)
+                          [o["name"] for o in self.objects], conf_thres, image, self.fiducials, self.fiducial_mode)
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

@@ -1,0 +1,250 @@
+"""Reading an instrument's fiducials in the X-ray: which of the poses its body alone cannot tell apart is the true
+one, and the pose refined on the fiducials' centres.
+
+The calibration cube's PMMA body has the 24 rotations of a cube; only its five 2 mm steel balls break them. At
+the input sizes a CPU trains in an hour the network cannot read the balls (4 px at a 384 letterbox of a 960x742
+frame), so it learns the pose its view determines among the 24 (:func:`model.geometry.canonical_pose_discrete`).
+In the source image the balls are 8 to 25 px wide and the darkest things there, so they are found directly:
+
+1. dark blobs of the balls' projected size in the object's region (a difference of Gaussians at that scale);
+2. each of the 24 candidate poses projects the ball centres; the candidate whose projections lie nearest the blobs
+   is the pose;
+3. with ``refine``, PnP on the matched blob centres (sub-pixel, where the network's keypoints are pixels off),
+   started from that candidate.
+
+Images are (h, w) float32 in [0, 1] with attenuation dark, as :func:`model.data.read_image` gives them; ``K`` (3, 3)
+is the source image's, poses are ``T_src_from_obj`` (4, 4) in mm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Fiducials:
+    """One class's fiducials: ``centres_mm`` (M, 3) in ``obj``, ``diameter_mm`` of each piece, and the
+    ``body_symmetries`` (S, 3, 3) that only they tell apart (identity first)."""
+
+    centres_mm: np.ndarray
+    diameter_mm: float
+    body_symmetries: np.ndarray
+
+    @classmethod
+    def from_record(cls, rec: dict | None) -> "Fiducials | None":
+        """From a checkpoint's ``objects[k]["fiducials"]`` (lists), or None."""
+        if not rec:
+            return None
+        return cls(np.asarray(rec["centres_mm"], dtype=np.float64).reshape(-1, 3), float(rec["diameter_mm"]),
+                   np.asarray(rec["body_symmetries"], dtype=np.float64).reshape(-1, 3, 3))
+
+
+@dataclass(frozen=True)
+class Reading:
+    """What :func:`resolve` found: the pose, the candidate it chose (index into ``body_symmetries``), the mean
+    distance (px) from the chosen candidate's projected centres to their blobs, how many centres were matched and
+    whether the pose was refined on them."""
+
+    T_src_from_obj: np.ndarray
+    member: int
+    residual_px: float
+    matched: int
+    refined: bool
+
+
+def _project(K: np.ndarray, T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    cam = pts @ T[:3, :3].T + T[:3, 3]
+    uv = cam @ K.T
+    return uv[:, :2] / uv[:, 2:3]
+
+
+def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: float, expected: int = 0
+               ) -> np.ndarray:
+    """Centres (N, 2) in source pixels of blobs about ``diameter_px`` across, darker than their surroundings, in the
+    window ``box`` (x0, y0, x1, y1) of ``image``; strongest first.
+
+    A difference of Gaussians at the blob's scale marks candidates; a peak counts when it stands 6 robust standard
+    deviations above the window's response, which the image's own noise sets, and, with ``expected`` pieces of one
+    material and size, at least a third of the ``expected``-th strongest response (edges and noise answer far
+    less than a steel ball). Each centre is the darkness-weighted centroid of the peak's disk (sub-pixel).
+    """
+    x0, y0, x1, y1 = box
+    win = image[y0:y1, x0:x1].astype(np.float32)
+    if win.size == 0 or min(win.shape[:2]) < 4:
+        return np.zeros((0, 2))
+    s = max(diameter_px / (2 * np.sqrt(2)), 0.7)  # a disk of radius r answers a LoG of sigma r / sqrt(2) most
+    response = cv2.GaussianBlur(win, (0, 0), 2.5 * s) - cv2.GaussianBlur(win, (0, 0), s)
+    k = max(3, int(round(diameter_px)) | 1)
+    peaks = (response == cv2.dilate(response, np.ones((k, k), np.uint8))) & (response > 0)
+    med = np.median(response)
+    mad = np.median(np.abs(response - med)) * 1.4826 + 1e-9
+    ys, xs = np.nonzero(peaks & (response > med + 6 * mad))
+    order = np.argsort(-response[ys, xs])
+    if expected and len(order):
+        ranked = response[ys[order], xs[order]]
+        order = order[ranked >= ranked[min(expected, len(ranked)) - 1] / 3]
+    r = max(diameter_px / 2, 1.0)
+    rr = int(np.ceil(r * 1.5))
+    h, w = win.shape[:2]
+    out = []
+    for y, x in zip(ys[order], xs[order]):
+        ya, yb, xa, xb = max(0, y - rr), min(h, y + rr + 1), max(0, x - rr), min(w, x + rr + 1)
+        patch = win[ya:yb, xa:xb]
+        gy, gx = np.mgrid[ya:yb, xa:xb]
+        inside = (gx - x) ** 2 + (gy - y) ** 2 <= (1.2 * r) ** 2
+        if inside.all():
+            continue
+        # The body around a ball thickens towards the object's middle; a constant background would pull the
+        # centroid inwards by ~0.1 px, which PnP turns into ~1 mm of depth. A plane fitted on the ring does not.
+        # A neighbouring ball in the ring would tilt the plane away from it; its pixels are dropped as outliers.
+        G = np.column_stack([np.ones(int((~inside).sum())), gx[~inside] - x, gy[~inside] - y])
+        v = patch[~inside]
+        keep = np.ones(len(v), bool)
+        for _ in range(3):
+            coef = np.linalg.lstsq(G[keep], v[keep], rcond=None)[0]
+            res = v - G @ coef
+            sd = 1.4826 * np.median(np.abs(res[keep])) + 1e-6
+            keep = res > -3 * sd
+            if keep.sum() < 3:
+                keep[:] = True
+                break
+        bg = coef[0] + coef[1] * (gx - x) + coef[2] * (gy - y)
+        wts = np.clip(bg - patch, 0, None) * inside
+        if wts.sum() <= 0:
+            continue
+        out.append([(wts * gx).sum() / wts.sum() + x0, (wts * gy).sum() / wts.sum() + y0])
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+
+
+def _match(proj: np.ndarray, blobs: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each projected centre (M, 2) to its nearest blob: (index (M,), distance (M,), usable (M,) bool). A centre is
+    usable within ``gate`` and when no other centre claims its blob: one blob for two centres is two balls
+    overlapping in projection, and its centroid is neither's."""
+    dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
+    near = dist.argmin(axis=1)
+    d = dist[np.arange(len(near)), near]
+    ok = d < gate
+    ok &= np.bincount(near[ok], minlength=len(blobs))[near] == 1
+    return near, d, ok
+
+
+def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float = 30.0,
+           scale: tuple[float, float] = (0.6, 1.6)) -> np.ndarray:
+    """``proj`` (M, 2) moved by the image similarity (translation, turn within ``max_turn_deg``, scale within
+    ``scale``) that brings the most centres within ``tol`` of a blob, ties to the smaller mean distance.
+
+    The network's pose is often tens of pixels off and its depth tens of percent, more than the balls' spacing lets
+    nearest-neighbour matching absorb; a similarity covers both. Hypotheses are every pair of centres sent onto
+    every pair of blobs. With one blob only, the translation onto it (:func:`_shift`).
+    """
+    M, N = len(proj), len(blobs)
+    if N < 2 or M < 2:
+        return _shift(proj, blobs, tol)
+    p = proj[:, 0] + 1j * proj[:, 1]
+    b = blobs[:, 0] + 1j * blobs[:, 1]
+    i, j = np.triu_indices(M, 1)
+    a, c = np.nonzero(~np.eye(N, dtype=bool))
+    z = (b[c][None, :] - b[a][None, :]) / (p[j] - p[i])[:, None]  # (pairs of centres, pairs of blobs)
+    keep = (np.abs(z) >= scale[0]) & (np.abs(z) <= scale[1]) & (np.abs(np.angle(z)) <= np.deg2rad(max_turn_deg))
+    pi, bi = np.nonzero(keep)
+    if not len(pi):
+        return proj
+    zz = z[pi, bi]
+    moved = b[a][bi][:, None] + zz[:, None] * (p[None, :] - p[i][pi][:, None])  # (H, M)
+    d = np.abs(moved[:, :, None] - b[None, None, :]).min(axis=2)
+    inl = d < tol
+    n = inl.sum(axis=1)
+    score = n - np.where(inl, d, 0).sum(axis=1) / (tol * (n + 1))
+    m = moved[int(np.argmax(score))]
+    return np.column_stack([m.real, m.imag])
+
+
+def _shift(proj: np.ndarray, blobs: np.ndarray, tol: float) -> np.ndarray:
+    """``proj`` (M, 2) moved by the translation, among those sending a centre onto a blob, that brings the most
+    centres within ``tol`` of a blob, ties to the smaller mean distance: how a candidate is judged when too few
+    balls are in view to fit it, keeping the network's scale and turn."""
+    offs = (blobs[None, :, :] - proj[:, None, :]).reshape(-1, 2)
+    d = np.linalg.norm(proj[None, :, None, :] + offs[:, None, None, :] - blobs[None, None], axis=-1).min(axis=2)
+    inl = d < tol
+    score = inl.sum(axis=1) - np.where(inl, d, 0).sum(axis=1) / (tol * (inl.sum(axis=1) + 1))
+    return proj + offs[int(np.argmax(score))]
+
+
+def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray) -> np.ndarray | None:
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    done, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec.copy(), T[:3, 3].reshape(3, 1).copy(),
+                                    useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    if not done or not tvec[2, 0] > 0:
+        return None
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(rvec)[0]
+    out[:3, 3] = tvec.ravel()
+    return out
+
+
+def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, refine: bool = True,
+            iterations: int = 3) -> Reading:
+    """The pose among ``T S`` (``S`` in ``fid.body_symmetries``) whose fiducial centres fit dark blobs of their
+    size in ``image`` best and, with ``refine``, that pose re-solved by PnP on the matched blob centres.
+
+    ``T`` is any member of the family (what the network predicts: :func:`canonical_pose_discrete`'s member),
+    tens of pixels and percent of depth off. Each candidate's projected centres are first aligned to the blobs by
+    an image similarity (:func:`_align`), then fitted (match the nearest, PnP from the candidate, match again,
+    ``iterations`` times): only the true one brings every centre onto a blob, because no rotation of the body maps
+    the centres onto themselves. The winner has the most centres matched within 1.5 px of a blob, less half a point
+    for each centre that lands in the image on no blob, then the smallest mean distance. A candidate with fewer than
+    4 centres matched is judged where it lies, shifted only; with no blob found ``T`` comes back unchanged
+    (``matched`` 0).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    T = np.asarray(T, dtype=np.float64)
+    if not T[2, 3] > 0:
+        return Reading(T, 0, float("inf"), 0, False)
+    cands = []
+    for S in fid.body_symmetries:
+        c = T.copy()
+        c[:3, :3] = T[:3, :3] @ S
+        cands.append(c)
+    d_px = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / float(T[2, 3])
+    proj = np.stack([_project(K, c, fid.centres_mm) for c in cands])  # (S, M, 2)
+    h, w = image.shape[:2]
+    spread = float(np.ptp(proj[0], axis=0).max())
+    lo = np.floor(proj.reshape(-1, 2).min(axis=0) - 3 * d_px - 0.5 * spread).astype(int)
+    hi = np.ceil(proj.reshape(-1, 2).max(axis=0) + 3 * d_px + 0.5 * spread).astype(int)
+    blobs = dark_blobs(image, (max(0, lo[0]), max(0, lo[1]), min(w, hi[0]), min(h, hi[1])), d_px,
+                       len(fid.centres_mm))
+    if not len(blobs):
+        return Reading(T, 0, float("inf"), 0, False)
+    blobs = blobs[:4 * len(fid.centres_mm)]
+    gate = 0.75 * d_px
+    best = None
+    for k, c in enumerate(cands):
+        pose, p, fitted = c, _align(proj[k], blobs, gate), False
+        for _ in range(iterations):
+            near, d, ok = _match(p, blobs, gate)
+            if ok.sum() < 4:
+                break
+            nxt = _fit(K, pose, fid.centres_mm[ok], blobs[near[ok]])
+            if nxt is None:
+                break
+            pose, p, fitted = nxt, _project(K, nxt, fid.centres_mm), True
+        # A fitted candidate must bring its centres within 1.5 px. One with too few blobs in view to fit (an
+        # object cut by the frame's edge) is judged on its projection shifted, not scaled or turned, within the
+        # gate: two balls fit any similarity exactly, so the network's scale and turn are all there is to go on.
+        if not fitted:
+            p = _shift(proj[k], blobs, gate)
+        near, d, ok = _match(p, blobs, gate)
+        close = ok & (d < 1.5) if fitted else ok
+        # A centre that falls in the image with no blob there counts against the candidate; one outside the image
+        # (an object cut by the frame's edge) says nothing.
+        seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
+        score = (int(close.sum()) - 0.5 * int((seen & ~close).sum()), -float(d[ok].mean()) if ok.any() else -np.inf)
+        if best is None or score > best[0]:
+            best = (score, k, pose, fitted, int(ok.sum()), float(d[ok].mean()) if ok.any() else float("inf"))
+    _, k, pose, fitted, matched, residual = best
+    if not refine or not fitted:
+        return Reading(cands[k], k, residual, matched, False)
+    return Reading(pose, k, residual, matched, True)

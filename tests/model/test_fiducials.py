@@ -1,0 +1,122 @@
+"""Reading the cube's steel balls in simulated X-rays: the true pose among the 24 its body cannot tell apart, and
+the pose refined on the balls, against the simulator's truth."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from calibration.errors import ConfigError
+from hardware.sim.oracle import SimGeometry, make_sim_dataset
+from labeling.reader import read_dataset
+from model.data import read_image
+from model.fiducials import Fiducials, resolve
+from model.geometry import canonical_pose_discrete
+from model.infer import detections
+from model.metrics import add
+
+ROOT = Path(__file__).resolve().parents[2]
+CUBE_MARKERS_MM = [(-9.0, -9.0, -9.0), (9.0, -9.0, 4.0), (-4.0, 8.0, 9.0), (6.0, 5.0, -7.0), (0.0, -2.0, 1.0)]
+
+
+@pytest.fixture(scope="module")
+def cube_frames(tmp_path_factory):
+    """Eight full-size frames (960x742) of the cube at the default geometry, fully in view."""
+    out = tmp_path_factory.mktemp("fid") / "cube"
+    make_sim_dataset(out, [ROOT / "fixtures/objects/cube.yaml"], 8, SimGeometry(), seed=11, val_fraction=0.5)
+    return read_dataset(out)
+
+
+def _angle_deg(Ra, Rb):
+    return float(np.degrees(Rotation.from_matrix(Ra.T @ Rb).magnitude()))
+
+
+def _perturbed(T, rng, deg, mm):
+    out = T.copy()
+    out[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(deg) / np.sqrt(3)).as_matrix() @ T[:3, :3]
+    out[:3, 3] += rng.normal(size=3) * mm / np.sqrt(3)
+    return out
+
+
+def test_the_dataset_carries_the_cubes_fiducials_and_its_24_body_symmetries(cube, screw, cube_frames):
+    o = cube_frames.objects[0]
+    np.testing.assert_allclose(o.fiducials_mm, CUBE_MARKERS_MM, atol=1e-6)
+    assert o.fiducial_diameter_mm == pytest.approx(2.0, rel=0.02)
+    assert len(o.body_symmetries) == 24 and np.allclose(o.body_symmetries[0], np.eye(3))
+    # Each is a symmetry of the body and none but the identity maps the balls onto themselves.
+    body = next(p.mesh.vertices for p in cube.parts if p.name == "body")
+    for S in o.body_symmetries:
+        moved = np.round(body @ S.T, 6)
+        assert {tuple(v) for v in moved} == {tuple(v) for v in np.round(body, 6)}
+    balls = np.asarray(CUBE_MARKERS_MM)
+    fixed = [np.allclose(np.sort(balls @ S.T, axis=0), np.sort(balls, axis=0)) for S in o.body_symmetries]
+    assert fixed == [True] + [False] * 23
+    assert screw.fiducials_mm is None and screw.body_symmetries is None
+
+
+@pytest.mark.parametrize("deg,mm", [(0.0, 0.0), (3.0, 2.0), (6.0, 4.0)])
+def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames, deg, mm):
+    """From the canonical member, pixels off as the network's poses are, the balls give back the labeled pose:
+    ``choose`` within the perturbation, ``refine`` within 0.5 mm ADD (0.1d is 3 mm)."""
+    o = cube_frames.objects[0]
+    fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
+    rng = np.random.default_rng(int(deg * 10 + mm))
+    frames = cube_frames.split("train") + cube_frames.split("val")
+    adds = []
+    for fr in frames:
+        image = read_image(fr.image_path, 1)
+        T = fr.objects[0].T_src_from_obj
+        start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, deg, mm)
+        chosen = resolve(image, fr.K, start, fid, refine=False)
+        assert _angle_deg(chosen.T_src_from_obj[:3, :3], T[:3, :3]) < deg + 5, fr.frame
+        refined = resolve(image, fr.K, start, fid, refine=True)
+        assert refined.refined and refined.matched >= 4, fr.frame
+        adds.append(add(o.points_mm, T, refined.T_src_from_obj))
+    assert max(adds) < 0.5, adds
+    assert np.median(adds) < 0.3, adds
+
+
+def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
+    o = cube_frames.objects[0]
+    fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
+    fr = cube_frames.split("val")[0]
+    T = canonical_pose_discrete(fr.objects[0].T_src_from_obj, o.body_symmetries)
+    blank = np.full((742, 960), 0.8, np.float32)
+    r = resolve(blank, fr.K, T, fid)
+    assert r.matched == 0 and not r.refined
+    np.testing.assert_array_equal(r.T_src_from_obj, T)
+
+
+def test_detections_read_the_balls_as_predict_pose_and_eval_pose_do(cube_frames):
+    """The shared post-processing path: keypoints of the canonical member in a letterboxed input come out as the
+    labeled pose with ``refine``, as the canonical member with ``off``."""
+    from model.geometry import letterbox_matrix, rect_size
+    from labeling.labels import project_keypoints
+
+    o = cube_frames.objects[0]
+    fids = [Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)]
+    fr = cube_frames.split("val")[1]
+    T = fr.objects[0].T_src_from_obj
+    Tc = canonical_pose_discrete(T, o.body_symmetries)
+    A, _ = letterbox_matrix(fr.image_size, rect_size(fr.image_size, 384))
+    K_in = A @ fr.K
+    kp = project_keypoints(K_in, Tc, o.keypoints_mm)[None]
+    conf, cls = np.array([0.9]), np.ones((1, 1))
+    image = read_image(fr.image_path, 1)
+    off = detections(kp, conf, cls, K_in, A, [o.keypoints_mm], ["cube"], 0.0, image, fids, "off")[0]
+    assert off.fiducials is None and add(o.points_mm, Tc, off.T_src_from_obj) < 0.01
+    ref = detections(kp, conf, cls, K_in, A, [o.keypoints_mm], ["cube"], 0.0, image, fids, "refine")[0]
+    assert ref.fiducials.refined and add(o.points_mm, T, ref.T_src_from_obj) < 0.5
+    with pytest.raises(ValueError, match="allowed: refine, choose, off"):
+        detections(kp, conf, cls, K_in, A, [o.keypoints_mm], ["cube"], 0.0, image, fids, "guess")
+
+
+def test_a_body_symmetry_that_is_not_a_rotation_is_refused_by_name(cube_frames, tmp_path):
+    meta = yaml.safe_load((cube_frames.root / "dataset.yaml").read_text())
+    meta["fiducials"][0]["body_symmetries"][1] = [1, 0, 0, 0, 1, 0, 0, 0, -1]  # a mirror
+    bad = cube_frames.root / "bad.yaml"
+    bad.write_text(yaml.safe_dump(meta))
+    with pytest.raises(ConfigError, match=r"fiducials\[0\]\.body_symmetries\[1\] is not a rotation"):
+        read_dataset(bad)
