@@ -68,8 +68,8 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
 
     A difference of Gaussians at the blob's scale marks candidates; a peak counts when it stands 6 robust standard
     deviations above the window's response, which the image's own noise sets, and, with ``expected`` pieces of one
-    material and size, at least a third of the ``expected``-th strongest response (edges and noise answer far
-    less than a steel ball). Each centre is the darkness-weighted centroid of the peak's disk (sub-pixel).
+    material and size, at least half the median of the ``expected`` strongest responses (pieces of one size and
+    material answer alike, edges and noise far less). Each centre is the darkness-weighted centroid of the peak's disk (sub-pixel).
     """
     x0, y0, x1, y1 = box
     win = image[y0:y1, x0:x1].astype(np.float32)
@@ -85,7 +85,7 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
     order = np.argsort(-response[ys, xs])
     if expected and len(order):
         ranked = response[ys[order], xs[order]]
-        order = order[ranked >= ranked[min(expected, len(ranked)) - 1] / 3]
+        order = order[ranked >= np.median(ranked[:expected]) / 2]
     r = max(diameter_px / 2, 1.0)
     rr = int(np.ceil(r * 1.5))
     h, w = win.shape[:2]
@@ -162,6 +162,22 @@ def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float 
     return np.column_stack([m.real, m.imag])
 
 
+def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """3-D points (n, 3) and blob centres (n, 2) to fit: each centre alone on its blob within ``gate``, and for a
+    blob two or more centres claim (balls overlapping in projection), the mean of those centres. Attenuation adds
+    along a ray, so the darkness-weighted centroid of two equal balls that overlap lies midway between them."""
+    dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
+    near = dist.argmin(axis=1)
+    within = dist[np.arange(len(near)), near] < gate
+    obj, img = [], []
+    for b in np.unique(near[within]):
+        mine = within & (near == b)
+        obj.append(centres[mine].mean(axis=0))
+        img.append(blobs[b])
+    return np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
+
+
 def _shift(proj: np.ndarray, blobs: np.ndarray, tol: float) -> np.ndarray:
     """``proj`` (M, 2) moved by the translation, among those sending a centre onto a blob, that brings the most
     centres within ``tol`` of a blob, ties to the smaller mean distance: how a candidate is judged when too few
@@ -173,7 +189,14 @@ def _shift(proj: np.ndarray, blobs: np.ndarray, tol: float) -> np.ndarray:
     return proj + offs[int(np.argmax(score))]
 
 
-def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray) -> np.ndarray | None:
+#: how far a fit may move from the network's pose: relative depth, and degrees of rotation
+TRUST_DEPTH, TRUST_DEG = 0.4, 35.0
+
+
+def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: np.ndarray) -> np.ndarray | None:
+    """PnP of ``obj`` (n, 3) onto ``img`` (n, 2) from ``T``; None when it fails or leaves the trust region around
+    ``start`` (the candidate as the network placed it): four points on four wrong blobs can often be fitted
+    exactly by a pose far away in depth or turned, which no candidate near the network's answer is."""
     rvec, _ = cv2.Rodrigues(T[:3, :3])
     done, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec.copy(), T[:3, 3].reshape(3, 1).copy(),
                                     useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
@@ -182,6 +205,9 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray) -> np.n
     out = np.eye(4)
     out[:3, :3] = cv2.Rodrigues(rvec)[0]
     out[:3, 3] = tvec.ravel()
+    turn = np.degrees(np.arccos(np.clip((np.trace(start[:3, :3].T @ out[:3, :3]) - 1) / 2, -1, 1)))
+    if abs(out[2, 3] / start[2, 3] - 1) > TRUST_DEPTH or turn > TRUST_DEG:
+        return None
     return out
 
 
@@ -222,12 +248,14 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     gate = 0.75 * d_px
     best = None
     for k, c in enumerate(cands):
-        pose, p, fitted = c, _align(proj[k], blobs, gate), False
-        for _ in range(iterations):
-            near, d, ok = _match(p, blobs, gate)
-            if ok.sum() < 4:
+        # The network's error also turns the pattern out of the image plane, which no similarity undoes: the first
+        # match is loose, the later ones, from a fitted pose, tight.
+        pose, p, fitted = c, _align(proj[k], blobs, 2 * gate), False
+        for it in range(iterations):
+            obj, img = _pairs(p, blobs, 2 * gate if it == 0 else gate, fid.centres_mm)
+            if len(obj) < 4:
                 break
-            nxt = _fit(K, pose, fid.centres_mm[ok], blobs[near[ok]])
+            nxt = _fit(K, pose, obj, img, c)
             if nxt is None:
                 break
             pose, p, fitted = nxt, _project(K, nxt, fid.centres_mm), True
@@ -237,7 +265,9 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         if not fitted:
             p = _shift(proj[k], blobs, gate)
         near, d, ok = _match(p, blobs, gate)
-        close = ok & (d < 1.5) if fitted else ok
+        # A centre explains its blob within 1.5 px once fitted, within the gate before; two centres on one blob
+        # (balls overlapping in projection) both explain it, though neither can be fitted on it.
+        close = d < (1.5 if fitted else gate)
         # A centre that falls in the image with no blob there counts against the candidate; one outside the image
         # (an object cut by the frame's edge) says nothing.
         seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
