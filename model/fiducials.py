@@ -162,17 +162,21 @@ def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float 
     return np.column_stack([m.real, m.imag])
 
 
-def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray
+def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray, diameter_px: float
            ) -> tuple[np.ndarray, np.ndarray]:
     """3-D points (n, 3) and blob centres (n, 2) to fit: each centre alone on its blob within ``gate``, and for a
-    blob two or more centres claim (balls overlapping in projection), the mean of those centres. Attenuation adds
-    along a ray, so the darkness-weighted centroid of two equal balls that overlap lies midway between them."""
+    blob that centres projected within a ball's ``diameter_px`` of each other claim (balls overlapping in
+    projection), the mean of those centres: attenuation adds along a ray, so the darkness-weighted centroid of two
+    equal balls that overlap lies midway between them. A blob claimed by centres further apart is ambiguous and
+    left out."""
     dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
     near = dist.argmin(axis=1)
     within = dist[np.arange(len(near)), near] < gate
     obj, img = [], []
     for b in np.unique(near[within]):
         mine = within & (near == b)
+        if mine.sum() > 1 and np.ptp(proj[mine], axis=0).max() > diameter_px:
+            continue
         obj.append(centres[mine].mean(axis=0))
         img.append(blobs[b])
     return np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
@@ -250,15 +254,19 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     for k, c in enumerate(cands):
         # The network's error also turns the pattern out of the image plane, which no similarity undoes: the first
         # match is loose, the later ones, from a fitted pose, tight.
+        # Three pairs fit exactly and may bring the rest within the next, tight match; a pose counts as fitted
+        # only on four or more.
         pose, p, fitted = c, _align(proj[k], blobs, 2 * gate), False
         for it in range(iterations):
-            obj, img = _pairs(p, blobs, 2 * gate if it == 0 else gate, fid.centres_mm)
-            if len(obj) < 4:
+            obj, img = _pairs(p, blobs, 2 * gate if it == 0 else gate, fid.centres_mm, d_px)
+            if len(obj) < 3:
                 break
             nxt = _fit(K, pose, obj, img, c)
             if nxt is None:
                 break
-            pose, p, fitted = nxt, _project(K, nxt, fid.centres_mm), True
+            pose, p, fitted = nxt, _project(K, nxt, fid.centres_mm), len(obj) >= 4
+        if not fitted:
+            pose = c
         # A fitted candidate must bring its centres within 1.5 px. One with too few blobs in view to fit (an
         # object cut by the frame's edge) is judged on its projection shifted, not scaled or turned, within the
         # gate: two balls fit any similarity exactly, so the network's scale and turn are all there is to go on.
