@@ -31,7 +31,7 @@ from model.fiducials import Fiducials, resolve  # noqa: E402
 from model.geometry import canonical_pose_discrete  # noqa: E402
 from model.metrics import add  # noqa: E402
 
-LEVELS = ((0.0, 0.0, 0.0), (3.0, 2.0, 0.0), (6.0, 5.0, 0.1), (10.0, 10.0, 0.2), (15.0, 10.0, 0.3))
+LEVELS = ((0.0, 0.0, 0.0), (3.0, 2.0, 0.0), (6.0, 5.0, 0.1), (10.0, 10.0, 0.2), (15.0, 10.0, 0.3), (40.0, 5.0, 0.15))
 
 
 def main() -> None:

@@ -282,7 +282,60 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         score = (int(close.sum()) - 0.5 * int((seen & ~close).sum()), -float(d[ok].mean()) if ok.any() else -np.inf)
         if best is None or score > best[0]:
             best = (score, k, pose, fitted, int(ok.sum()), float(d[ok].mean()) if ok.any() else float("inf"))
-    _, k, pose, fitted, matched, residual = best
+    score, k, pose, fitted, matched, residual = best
+    if not (fitted and score[0] >= 4):
+        found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
+        if found is not None and found[0] > score:
+            score, pose, matched, residual = found
+            k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
+            fitted = True
     if not refine or not fitted:
         return Reading(cands[k], k, residual, matched, False)
     return Reading(pose, k, residual, matched, True)
+
+
+def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray, d_px: float, gate: float,
+            top: int = 6) -> tuple | None:
+    """The pose from the balls alone, when no candidate near the network's rotation fits: every assignment of 4
+    of the centres to every 4 of the ``top`` strongest blobs, solved by P3P and kept within the network's depth
+    (:data:`TRUST_DEPTH`) and a cube's width of its position. The network's translation is good long before its
+    rotation is (measured: 2.5 mm and 8 % median, against 39 deg even modulo the body's symmetries, at half of a
+    60-minute budget). Returns (score, pose, matched, residual px) as :func:`resolve` ranks them, or None."""
+    from itertools import combinations, permutations
+
+    b = blobs[:top]
+    if len(b) < 4 or len(centres) < 4:
+        return None
+    origin = _project(K, T, np.zeros((1, 3)))[0]
+    reach = float(np.ptp(_project(K, T, centres), axis=0).max()) + 2 * d_px
+    best = None
+    for sub in combinations(range(len(b)), 4):
+        img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
+        for perm in permutations(range(len(centres)), 4):
+            obj = np.ascontiguousarray(centres[list(perm)], dtype=np.float64)
+            ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_AP3P)
+            if not ok or not tvec[2, 0] > 0 or abs(tvec[2, 0] / T[2, 3] - 1) > TRUST_DEPTH:
+                continue
+            pose = np.eye(4)
+            pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+            pose[:3, 3] = tvec.ravel()
+            if np.linalg.norm(_project(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
+                continue
+            p = _project(K, pose, centres)
+            d = np.linalg.norm(p[:, None, :] - blobs[None], axis=-1).min(axis=1)
+            close = int((d < 1.5).sum())
+            if close < 4:
+                continue
+            score = (close, -float(d[d < 1.5].mean()))
+            if best is None or score > best[0]:
+                best = (score, pose)
+    if best is None:
+        return None
+    pose = best[1]
+    obj, img = _pairs(_project(K, pose, centres), blobs, gate, centres, d_px)
+    fitted = _fit(K, pose, obj, img, pose) if len(obj) >= 4 else None
+    pose = pose if fitted is None else fitted
+    near, d, ok = _match(_project(K, pose, centres), blobs, gate)
+    close = d < 1.5
+    return ((int(close.sum()), -float(d[ok].mean()) if ok.any() else -np.inf), pose, int(ok.sum()),
+            float(d[ok].mean()) if ok.any() else float("inf"))
