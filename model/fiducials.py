@@ -9,8 +9,8 @@ In the source image the balls are 8 to 25 px wide and the darkest things there, 
 1. dark blobs of the balls' projected size in the object's region (a difference of Gaussians at that scale);
 2. each of the 24 candidate poses projects the ball centres; the candidate whose projections lie nearest the blobs
    is the pose;
-3. with ``refine``, PnP on the matched blob centres (sub-pixel, where the network's keypoints are pixels off),
-   started from that candidate.
+3. where none fits, the pose solved from the balls alone by P3P, held near the network's position and depth;
+4. with ``refine``, PnP on the matched blob centres (sub-pixel, where the network's keypoints are pixels off).
 
 Images are (h, w) float32 in [0, 1] with attenuation dark, as :func:`model.data.read_image` gives them; ``K`` (3, 3)
 is the source image's, poses are ``T_src_from_obj`` (4, 4) in mm.
@@ -119,18 +119,6 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
     return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
-def _match(proj: np.ndarray, blobs: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Each projected centre (M, 2) to its nearest blob: (index (M,), distance (M,), usable (M,) bool). A centre is
-    usable within ``gate`` and when no other centre claims its blob: one blob for two centres is two balls
-    overlapping in projection, and its centroid is neither's."""
-    dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
-    near = dist.argmin(axis=1)
-    d = dist[np.arange(len(near)), near]
-    ok = d < gate
-    ok &= np.bincount(near[ok], minlength=len(blobs))[near] == 1
-    return near, d, ok
-
-
 def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float = 30.0,
            scale: tuple[float, float] = (0.6, 1.6)) -> np.ndarray:
     """``proj`` (M, 2) moved by the image similarity (translation, turn within ``max_turn_deg``, scale within
@@ -182,6 +170,19 @@ def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray
     return np.asarray(obj, dtype=np.float64).reshape(-1, 3), np.asarray(img, dtype=np.float64).reshape(-1, 2)
 
 
+def _explained(proj: np.ndarray, blobs: np.ndarray, d_px: float, tol: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Per centre (M,), whether a blob explains it within ``tol`` px, and the distance: its own nearest blob, or,
+    for centres overlapping in projection (within ``d_px``) on one blob, their midpoint's distance to it."""
+    dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
+    near = dist.argmin(axis=1)
+    d = dist[np.arange(len(near)), near].copy()
+    for b in np.unique(near):
+        mine = near == b
+        if mine.sum() > 1 and np.ptp(proj[mine], axis=0).max() <= d_px:
+            d[mine] = np.linalg.norm(proj[mine].mean(axis=0) - blobs[b])
+    return d < tol, d
+
+
 def _shift(proj: np.ndarray, blobs: np.ndarray, tol: float) -> np.ndarray:
     """``proj`` (M, 2) moved by the translation, among those sending a centre onto a blob, that brings the most
     centres within ``tol`` of a blob, ties to the smaller mean distance: how a candidate is judged when too few
@@ -195,6 +196,10 @@ def _shift(proj: np.ndarray, blobs: np.ndarray, tol: float) -> np.ndarray:
 
 #: how far a fit may move from the network's pose: relative depth, and degrees of rotation
 TRUST_DEPTH, TRUST_DEG = 0.4, 35.0
+#: how far in relative depth a pose solved from the balls alone may lie from the network's: it must bring four
+#: balls within 1.5 px of blobs, which wrong assignments almost never do, and the network's depth is at times
+#: 40 % off while its image position is not
+SEARCH_DEPTH = 0.6
 
 
 def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: np.ndarray) -> np.ndarray | None:
@@ -226,8 +231,9 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     ``iterations`` times): only the true one brings every centre onto a blob, because no rotation of the body maps
     the centres onto themselves. The winner has the most centres matched within 1.5 px of a blob, less half a point
     for each centre that lands in the image on no blob, then the smallest mean distance. A candidate with fewer than
-    4 centres matched is judged where it lies, shifted only; with no blob found ``T`` comes back unchanged
-    (``matched`` 0).
+    4 centres matched is judged where it lies, shifted only. Unless the winner fits 4 or more balls to under
+    0.5 px, the pose is also solved from the balls alone (:func:`_search`) and the better of the two kept. With no
+    blob found ``T`` comes back unchanged (``matched`` 0).
     """
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(T, dtype=np.float64)
@@ -250,6 +256,16 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         return Reading(T, 0, float("inf"), 0, False)
     blobs = blobs[:4 * len(fid.centres_mm)]
     gate = 0.75 * d_px
+
+    def judge(p: np.ndarray, fitted: bool) -> tuple[tuple[float, float], int, float]:
+        # A centre is explained by a blob within 1.5 px once fitted, within the gate before (two centres
+        # overlapping in projection by the blob at their midpoint). One that falls in the image with no blob
+        # there counts against the pose; one outside the image (an object cut by the frame's edge) says nothing.
+        close, d = _explained(p, blobs, d_px, 1.5 if fitted else gate)
+        seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
+        residual = float(d[close].mean()) if close.any() else float("inf")
+        return (int(close.sum()) - 0.5 * int((seen & ~close).sum()), -residual), int(close.sum()), residual
+
     best = None
     for k, c in enumerate(cands):
         # The network's error also turns the pattern out of the image plane, which no similarity undoes: the first
@@ -272,70 +288,62 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         # gate: two balls fit any similarity exactly, so the network's scale and turn are all there is to go on.
         if not fitted:
             p = _shift(proj[k], blobs, gate)
-        near, d, ok = _match(p, blobs, gate)
-        # A centre explains its blob within 1.5 px once fitted, within the gate before; two centres on one blob
-        # (balls overlapping in projection) both explain it, though neither can be fitted on it.
-        close = d < (1.5 if fitted else gate)
-        # A centre that falls in the image with no blob there counts against the candidate; one outside the image
-        # (an object cut by the frame's edge) says nothing.
-        seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
-        score = (int(close.sum()) - 0.5 * int((seen & ~close).sum()), -float(d[ok].mean()) if ok.any() else -np.inf)
+        score, matched, residual = judge(p, fitted)
         if best is None or score > best[0]:
-            best = (score, k, pose, fitted, int(ok.sum()), float(d[ok].mean()) if ok.any() else float("inf"))
+            best = (score, k, pose, fitted, matched, residual)
     score, k, pose, fitted, matched, residual = best
-    if not (fitted and score[0] >= 4):
+    # Under near-orthographic viewing a pose mirrored in depth fits the balls to about a pixel; the true one fits
+    # them to the blobs' own precision (0.05 px median), so anything looser is checked against the search.
+    if not (fitted and score[0] >= 4 and residual < 0.5):
         found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
-        if found is not None and found[0] > score:
-            score, pose, matched, residual = found
-            k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
-            fitted = True
+        if found is not None:
+            judged = judge(_project(K, found, fid.centres_mm), True)
+            if judged[0] > score:
+                (score, matched, residual), pose, fitted = judged, found, True
+                k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
     if not refine or not fitted:
         return Reading(cands[k], k, residual, matched, False)
     return Reading(pose, k, residual, matched, True)
 
 
 def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray, d_px: float, gate: float,
-            top: int = 6) -> tuple | None:
-    """The pose from the balls alone, when no candidate near the network's rotation fits: every assignment of 4
-    of the centres to every 4 of the ``top`` strongest blobs, solved by P3P and kept within the network's depth
-    (:data:`TRUST_DEPTH`) and a cube's width of its position. The network's translation is good long before its
-    rotation is (measured: 2.5 mm and 8 % median, against 39 deg even modulo the body's symmetries, at half of a
-    60-minute budget). Returns (score, pose, matched, residual px) as :func:`resolve` ranks them, or None."""
+            top: int = 7) -> np.ndarray | None:
+    """The pose from the balls alone, when no candidate near the network's rotation fits them to a fraction of a
+    pixel: every 3 of the centres on every 3 of the ``top`` strongest blobs, solved by P3P, kept within the
+    network's depth (:data:`SEARCH_DEPTH`) and a cube's width of its position, and judged on all the balls (two
+    that overlap in projection by their shared blob). The network's translation is good long before its rotation
+    is (measured: 2.5 mm and 8 % median, against 39 deg even modulo the body's symmetries, at half of a 60-minute
+    budget). Returns the pose that explains 4 or more balls best, re-fitted on them, or None."""
     from itertools import combinations, permutations
 
     b = blobs[:top]
-    if len(b) < 4 or len(centres) < 4:
+    if len(b) < 3 or len(centres) < 4:
         return None
     origin = _project(K, T, np.zeros((1, 3)))[0]
     reach = float(np.ptp(_project(K, T, centres), axis=0).max()) + 2 * d_px
     best = None
-    for sub in combinations(range(len(b)), 4):
+    for sub in combinations(range(len(b)), 3):
         img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
-        for perm in permutations(range(len(centres)), 4):
+        for perm in permutations(range(len(centres)), 3):
             obj = np.ascontiguousarray(centres[list(perm)], dtype=np.float64)
-            ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_AP3P)
-            if not ok or not tvec[2, 0] > 0 or abs(tvec[2, 0] / T[2, 3] - 1) > TRUST_DEPTH:
-                continue
-            pose = np.eye(4)
-            pose[:3, :3] = cv2.Rodrigues(rvec)[0]
-            pose[:3, 3] = tvec.ravel()
-            if np.linalg.norm(_project(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
-                continue
-            p = _project(K, pose, centres)
-            d = np.linalg.norm(p[:, None, :] - blobs[None], axis=-1).min(axis=1)
-            close = int((d < 1.5).sum())
-            if close < 4:
-                continue
-            score = (close, -float(d[d < 1.5].mean()))
-            if best is None or score > best[0]:
-                best = (score, pose)
+            n, rvecs, tvecs = cv2.solveP3P(obj, img, K, None, flags=cv2.SOLVEPNP_P3P)
+            for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
+                if not tvec[2, 0] > 0 or abs(tvec[2, 0] / T[2, 3] - 1) > SEARCH_DEPTH:
+                    continue
+                pose = np.eye(4)
+                pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+                pose[:3, 3] = tvec.ravel()
+                if np.linalg.norm(_project(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
+                    continue
+                close, d = _explained(_project(K, pose, centres), blobs, d_px)
+                if close.sum() < 4:
+                    continue
+                score = (int(close.sum()), -float(d[close].mean()))
+                if best is None or score > best[0]:
+                    best = (score, pose)
     if best is None:
         return None
     pose = best[1]
     obj, img = _pairs(_project(K, pose, centres), blobs, gate, centres, d_px)
-    fitted = _fit(K, pose, obj, img, pose) if len(obj) >= 4 else None
-    pose = pose if fitted is None else fitted
-    near, d, ok = _match(_project(K, pose, centres), blobs, gate)
-    close = d < 1.5
-    return ((int(close.sum()), -float(d[ok].mean()) if ok.any() else -np.inf), pose, int(ok.sum()),
-            float(d[ok].mean()) if ok.any() else float("inf"))
+    fitted = _fit(K, pose, obj, img, pose) if len(obj) >= 4 else None  # held near the solved pose
+    return pose if fitted is None else fitted
