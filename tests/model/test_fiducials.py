@@ -56,10 +56,11 @@ def test_the_dataset_carries_the_cubes_fiducials_and_its_24_body_symmetries(cube
     assert screw.fiducials_mm is None and screw.body_symmetries is None
 
 
-@pytest.mark.parametrize("deg,mm", [(0.0, 0.0), (3.0, 2.0), (6.0, 4.0)])
+@pytest.mark.parametrize("deg,mm", [(0.0, 0.0), (3.0, 2.0), (6.0, 4.0), (40.0, 4.0)])
 def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames, deg, mm):
-    """From the canonical member, pixels off as the network's poses are, the balls give back the labeled pose:
-    ``choose`` within the perturbation, ``refine`` within 0.5 mm ADD (0.1d is 3 mm)."""
+    """From the canonical member, as far off as the network's poses are, the balls give back the labeled pose:
+    ``choose`` within the perturbation, ``refine`` within 0.5 mm ADD (0.1d is 3 mm). 40 deg off, no candidate is
+    near enough to fit, and the pose comes from the balls alone."""
     o = cube_frames.objects[0]
     fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
     rng = np.random.default_rng(int(deg * 10 + mm))
@@ -70,7 +71,8 @@ def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames,
         T = fr.objects[0].T_src_from_obj
         start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, deg, mm)
         chosen = resolve(image, fr.K, start, fid, refine=False)
-        assert _angle_deg(chosen.T_src_from_obj[:3, :3], T[:3, :3]) < deg + 5, fr.frame
+        if deg < 10:
+            assert _angle_deg(chosen.T_src_from_obj[:3, :3], T[:3, :3]) < deg + 5, fr.frame
         refined = resolve(image, fr.K, start, fid, refine=True)
         assert refined.refined and refined.matched >= 4, fr.frame
         adds.append(add(o.points_mm, T, refined.T_src_from_obj))
