@@ -203,6 +203,11 @@ def main(argv=None) -> int:
             name = ds.objects[0].name
             _, summary = evaluate(model, ds, ds.split("val"), a.img)
             s = summary[name]
+            if ds.objects[0].fiducials_mm is not None:
+                # What the network alone gives, beside what predict-pose reports after reading the fiducials.
+                _, net = evaluate(model, ds, ds.split("val"), a.img, bop=False, fiducials="off")
+                out.update({"fiducials": "refine", "val_add_01d_network": round(net[name]["add_0.1d"], 2),
+                            "val_kp_px_network": round(net[name]["kp_px_mean"], 2)})
             if ds.splits.get("test"):
                 _, tsum = evaluate(model, ds, ds.split("test"), a.img)
                 t_ = tsum[name]

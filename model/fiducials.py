@@ -200,6 +200,9 @@ TRUST_DEPTH, TRUST_DEG = 0.4, 35.0
 #: balls within 1.5 px of blobs, which wrong assignments almost never do, and the network's depth is at times
 #: 40 % off while its image position is not
 SEARCH_DEPTH = 0.6
+#: a pose that brings every ball this close (px) to a blob ends the search: the blobs' centres are found to
+#: 0.05 px median, and no other pose of the body fits all of them within a pixel
+DECISIVE_PX = 0.25
 
 
 def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: np.ndarray) -> np.ndarray | None:
@@ -291,6 +294,8 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         score, matched, residual = judge(p, fitted)
         if best is None or score > best[0]:
             best = (score, k, pose, fitted, matched, residual)
+        if fitted and matched == len(fid.centres_mm) and residual < DECISIVE_PX:
+            break
     score, k, pose, fitted, matched, residual = best
     # Under near-orthographic viewing a pose mirrored in depth fits the balls to about a pixel; the true one fits
     # them to the blobs' own precision (0.05 px median), so anything looser is checked against the search.
@@ -307,7 +312,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
 
 
 def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray, d_px: float, gate: float,
-            top: int = 7) -> np.ndarray | None:
+            top: int = 6) -> np.ndarray | None:
     """The pose from the balls alone, when no candidate near the network's rotation fits them to a fraction of a
     pixel: every 3 of the centres on every 3 of the ``top`` strongest blobs, solved by P3P, kept within the
     network's depth (:data:`SEARCH_DEPTH`) and a cube's width of its position, and judged on all the balls (two
@@ -341,6 +346,10 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
                 score = (int(close.sum()), -float(d[close].mean()))
                 if best is None or score > best[0]:
                     best = (score, pose)
+            if best is not None and best[0][0] == len(centres) and -best[0][1] < DECISIVE_PX:
+                break
+        if best is not None and best[0][0] == len(centres) and -best[0][1] < DECISIVE_PX:
+            break
     if best is None:
         return None
     pose = best[1]
