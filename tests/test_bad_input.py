@@ -268,6 +268,9 @@ CASES = {
         lambda y: y.update(classes=3)))], "unknown key"),
     "dataset.yaml diameter abc": ("train-pose", lambda e: ["--data", str(e.dataset(
         lambda y: y.update(diameter_mm=["abc"])))], "diameter_mm"),
+    "dataset.yaml fiducials a mirror": ("train-pose", lambda e: ["--data", str(e.dataset(
+        lambda y: y["fiducials"][0]["body_symmetries"].__setitem__(1, [1, 0, 0, 0, 1, 0, 0, 0, -1])))],
+        "body_symmetries[1] is not a rotation"),
     "split file empty": ("train-pose", lambda e: ["--data", str(e.dataset(edit_files=lambda d: (
         d / "val.txt").write_text("")))], "lists no image"),
     "split lists an image twice": ("train-pose", lambda e: ["--data", str(e.dataset(edit_files=lambda d: (
@@ -294,6 +297,8 @@ CASES = {
                                                  "dev"], "allowed: train, val, test"),
     "eval --device tpu9": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--device",
                                                    "tpu9"], "allowed: cpu, cuda"),
+    "eval --fiducials guess": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data),
+                                                       "--fiducials", "guess"], "allowed: refine, choose, off"),
     "eval --batch 0": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--batch", "0"],
                        "--batch"),
     # -- predict-pose
@@ -305,6 +310,8 @@ CASES = {
                                                                       "--device", "cuda"], "no CUDA"),
     "predict --engine bogus": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights), "--engine",
                                                           "tensorrt"], "allowed: auto, torch"),
+    "predict --fiducials guess": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
+                                                             "--fiducials", "guess"], "allowed: refine, choose, off"),
     "predict --conf nan": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights), "--conf", "nan"],
                            "--conf"),
     "predict --pixel-spacing abc": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
