@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import tempfile
@@ -34,6 +35,16 @@ from model.metrics import add  # noqa: E402
 LEVELS = ((0.0, 0.0, 0.0), (3.0, 2.0, 0.0), (6.0, 5.0, 0.1), (10.0, 10.0, 0.2), (15.0, 10.0, 0.3), (40.0, 5.0, 0.15))
 
 
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", help="a dataset.yaml of a class with fiducials (its val split); default: draw frames")
@@ -54,7 +65,7 @@ def main() -> None:
             raise SystemExit(f"{a.data}: class {o.name!r} has no fiducials")
         fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
         images = [read_image(fr.image_path, 1) for fr in frames]
-        out = {"machine": platform.processor() or platform.machine(), "frames": len(frames),
+        out = {"machine": _cpu_name(), "threads": os.cpu_count(), "frames": len(frames),
                "threshold_mm": 0.1 * o.diameter_mm, "levels": []}
         rng = np.random.default_rng(a.seed)
         for deg, mm, zs in LEVELS:
