@@ -194,8 +194,8 @@ def eval_pose(
     progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "metrics.json").write_text(json.dumps({"weights": str(weights), "data": str(data), "split": split,
-                                                  "fiducials": fiducials, "summary": summary}, indent=1, default=float) + "\n")
+    meta = {"weights": str(weights), "data": str(data), "split": split, "fiducials": fiducials, "summary": summary}
+    (out / "metrics.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
         cols = ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px", "mssd_mm", "mspd_px640")

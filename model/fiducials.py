@@ -69,7 +69,8 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
     A difference of Gaussians at the blob's scale marks candidates; a peak counts when it stands 6 robust standard
     deviations above the window's response, which the image's own noise sets, and, with ``expected`` pieces of one
     material and size, at least half the median of the ``expected`` strongest responses (pieces of one size and
-    material answer alike, edges and noise far less). Each centre is the darkness-weighted centroid of the peak's disk (sub-pixel).
+    material answer alike, edges and noise far less). Each centre is the darkness-weighted centroid of the peak's
+    disk (sub-pixel), over a background plane fitted on the ring around it.
     """
     x0, y0, x1, y1 = box
     win = image[y0:y1, x0:x1].astype(np.float32)

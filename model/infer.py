@@ -15,7 +15,7 @@ import torch
 
 from calibration.errors import ConfigError
 from model.data import resample, to_chw
-from model.fiducials import Fiducials, resolve
+from model.fiducials import Fiducials, Reading, resolve
 from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from model.checkpoint import build_model
 from model.network import decode_all, fuse_conv_bn
@@ -32,7 +32,7 @@ class Detection:
     keypoints_px: np.ndarray
     T_src_from_obj: np.ndarray | None
     #: for a class with fiducials: what reading them in the source image found (:class:`model.fiducials.Reading`)
-    fiducials: object | None = None
+    fiducials: Reading | None = None
 
 
 @dataclass
