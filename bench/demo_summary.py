@@ -48,8 +48,9 @@ def main(root: str = "demo-output") -> None:
           f"{root / 'data' / 'yolov5_6d.yaml'}; BOP: {root / 'data' / 'bop'}")
     summary = json.loads((root / "model" / "eval" / "metrics.json").read_text())["summary"]
     for name, m in summary.items():
-        print(f"eval-pose (val):  {name}: {m['frames']} frames, {m['metric']} 0.1d {100 * m['add_0.1d']:.1f} %, "
-              f"1 mm {100 * m['add_1mm']:.1f} %, 2D 5 px {100 * m['proj_5px']:.1f} %, mean ADD {m['add_mm_mean']:.1f} mm")
+        # eval-pose's summary holds percentages already.
+        print(f"eval-pose (val):  {name}: {m['frames']} frames, {m['metric']} 0.1d {m['add_0.1d']:.1f} %, "
+              f"1 mm {m['add_1mm']:.1f} %, 2D 5 px {m['proj_5px']:.1f} %, mean ADD {m['add_mm_mean']:.1f} mm")
     print(f"                  {root / 'model' / 'eval'} (metrics.json, frames.csv, errors.png); predictions and "
           f"overlays: {root / 'model' / 'predict'}")
     print("A few epochs on 48 frames only show the pipeline; bench/RESULTS.md says what training reaches.")
