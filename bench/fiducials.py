@@ -61,9 +61,9 @@ def main() -> None:
                                                geo, seed=a.seed, val_fraction=0.0))
             frames = ds.split("train")
         o = ds.objects[0]
-        if o.fiducials_mm is None:
+        fid = Fiducials.of(o)
+        if fid is None:
             raise SystemExit(f"{a.data}: class {o.name!r} has no fiducials")
-        fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
         images = [read_image(fr.image_path, 1) for fr in frames]
         out = {"machine": _cpu_name(), "threads": os.cpu_count(), "frames": len(frames),
                "threshold_mm": 0.1 * o.diameter_mm, "levels": []}

@@ -24,9 +24,7 @@ def object_records(ds: LabeledDataset) -> list[dict]:
     return [{"name": o.name, "diameter_mm": float(o.diameter_mm), "keypoints_mm": o.keypoints_mm.tolist(),
              "symmetric": bool(o.symmetric),
              "symmetry_axis": None if o.symmetry_axis is None else [float(v) for v in o.symmetry_axis],
-             "fiducials": None if o.fiducials_mm is None else
-             {"centres_mm": o.fiducials_mm.tolist(), "diameter_mm": float(o.fiducial_diameter_mm),
-              "body_symmetries": o.body_symmetries.tolist()}}
+             "fiducials": f.record() if (f := Fiducials.of(o)) is not None else None}
             for o in ds.objects]
 
 
@@ -50,8 +48,7 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
     names = [o.name for o in ds.objects]
     syms = [symmetries(o.symmetric, o.symmetry_axis) for o in ds.objects]
     hulls = [extreme_points(o.points_mm) for o in ds.objects]
-    fids = [None if o.fiducials_mm is None else Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
-            for o in ds.objects]
+    fids = [Fiducials.of(o) for o in ds.objects]
     read = fiducials != "off" and ds.channels == 1 and any(f is not None for f in fids)
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):

@@ -19,9 +19,13 @@ is the source image's, poses are ``T_src_from_obj`` (4, 4) in mm.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations, permutations
 
 import cv2
 import numpy as np
+
+from calibration.rotations import rotation_angle_between
+from labeling.labels import project_keypoints
 
 
 @dataclass(frozen=True)
@@ -34,8 +38,20 @@ class Fiducials:
     body_symmetries: np.ndarray
 
     @classmethod
+    def of(cls, info) -> "Fiducials | None":
+        """From a dataset class (:class:`labeling.reader.ObjectInfo`), or None when it has no fiducials."""
+        if info.fiducials_mm is None:
+            return None
+        return cls(info.fiducials_mm, info.fiducial_diameter_mm, info.body_symmetries)
+
+    def record(self) -> dict:
+        """As a checkpoint's ``objects[k]["fiducials"]`` holds it (lists)."""
+        return {"centres_mm": self.centres_mm.tolist(), "diameter_mm": float(self.diameter_mm),
+                "body_symmetries": self.body_symmetries.tolist()}
+
+    @classmethod
     def from_record(cls, rec: dict | None) -> "Fiducials | None":
-        """From a checkpoint's ``objects[k]["fiducials"]`` (lists), or None."""
+        """From a checkpoint's ``objects[k]["fiducials"]`` (:meth:`record`), or None."""
         if not rec:
             return None
         return cls(np.asarray(rec["centres_mm"], dtype=np.float64).reshape(-1, 3), float(rec["diameter_mm"]),
@@ -53,12 +69,6 @@ class Reading:
     residual_px: float
     matched: int
     refined: bool
-
-
-def _project(K: np.ndarray, T: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    cam = pts @ T[:3, :3].T + T[:3, 3]
-    uv = cam @ K.T
-    return uv[:, :2] / uv[:, 2:3]
 
 
 def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: float, expected: int = 0
@@ -151,20 +161,31 @@ def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float 
     return np.column_stack([m.real, m.imag])
 
 
-def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray, diameter_px: float
-           ) -> tuple[np.ndarray, np.ndarray]:
-    """3-D points (n, 3) and blob centres (n, 2) to fit: each centre alone on its blob within ``gate``, and for a
-    blob that centres projected within a ball's ``diameter_px`` of each other claim (balls overlapping in
-    projection), the mean of those centres: attenuation adds along a ray, so the darkness-weighted centroid of two
-    equal balls that overlap lies midway between them. A blob claimed by centres further apart is ambiguous and
-    left out."""
+def _overlap(points: np.ndarray, d_px: float) -> bool:
+    """Whether projected centres (n, 2) claiming one blob are balls that overlap in projection (n > 1, spread
+    within the ball's ``d_px``): attenuation adds along a ray, so the darkness-weighted centroid of two equal balls
+    that overlap lies midway between them, and the blob stands for their midpoint."""
+    return len(points) > 1 and float(np.ptp(points, axis=0).max()) <= d_px
+
+
+def _nearest(proj: np.ndarray, blobs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each projected centre (M, 2) to its nearest blob: the blob's index (M,) and the distance (M,)."""
     dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
     near = dist.argmin(axis=1)
-    within = dist[np.arange(len(near)), near] < gate
+    return near, dist[np.arange(len(near)), near]
+
+
+def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray, d_px: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """3-D points (n, 3) and blob centres (n, 2) to fit: each centre alone on its blob within ``gate``, and for
+    centres that :func:`_overlap` on one blob, their mean. A blob claimed by centres further apart is ambiguous and
+    left out."""
+    near, d = _nearest(proj, blobs)
+    within = d < gate
     obj, img = [], []
     for b in np.unique(near[within]):
         mine = within & (near == b)
-        if mine.sum() > 1 and np.ptp(proj[mine], axis=0).max() > diameter_px:
+        if mine.sum() > 1 and not _overlap(proj[mine], d_px):
             continue
         obj.append(centres[mine].mean(axis=0))
         img.append(blobs[b])
@@ -172,14 +193,12 @@ def _pairs(proj: np.ndarray, blobs: np.ndarray, gate: float, centres: np.ndarray
 
 
 def _explained(proj: np.ndarray, blobs: np.ndarray, d_px: float, tol: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
-    """Per centre (M,), whether a blob explains it within ``tol`` px, and the distance: its own nearest blob, or,
-    for centres overlapping in projection (within ``d_px``) on one blob, their midpoint's distance to it."""
-    dist = np.linalg.norm(proj[:, None, :] - blobs[None], axis=-1)
-    near = dist.argmin(axis=1)
-    d = dist[np.arange(len(near)), near].copy()
+    """Per centre (M,), whether a blob explains it within ``tol`` px, and the distance: to its own nearest blob,
+    or, for centres that :func:`_overlap` on one blob, from their midpoint."""
+    near, d = _nearest(proj, blobs)
     for b in np.unique(near):
         mine = near == b
-        if mine.sum() > 1 and np.ptp(proj[mine], axis=0).max() <= d_px:
+        if _overlap(proj[mine], d_px):
             d[mine] = np.linalg.norm(proj[mine].mean(axis=0) - blobs[b])
     return d < tol, d
 
@@ -218,7 +237,7 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: 
     out = np.eye(4)
     out[:3, :3] = cv2.Rodrigues(rvec)[0]
     out[:3, 3] = tvec.ravel()
-    turn = np.degrees(np.arccos(np.clip((np.trace(start[:3, :3].T @ out[:3, :3]) - 1) / 2, -1, 1)))
+    turn = np.degrees(rotation_angle_between(start[:3, :3], out[:3, :3]))
     if abs(out[2, 3] / start[2, 3] - 1) > TRUST_DEPTH or turn > TRUST_DEG:
         return None
     return out
@@ -249,7 +268,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         c[:3, :3] = T[:3, :3] @ S
         cands.append(c)
     d_px = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / float(T[2, 3])
-    proj = np.stack([_project(K, c, fid.centres_mm) for c in cands])  # (S, M, 2)
+    proj = np.stack([project_keypoints(K, c, fid.centres_mm) for c in cands])  # (S, M, 2)
     h, w = image.shape[:2]
     spread = float(np.ptp(proj[0], axis=0).max())
     lo = np.floor(proj.reshape(-1, 2).min(axis=0) - 3 * d_px - 0.5 * spread).astype(int)
@@ -273,9 +292,8 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     best = None
     for k, c in enumerate(cands):
         # The network's error also turns the pattern out of the image plane, which no similarity undoes: the first
-        # match is loose, the later ones, from a fitted pose, tight.
-        # Three pairs fit exactly and may bring the rest within the next, tight match; a pose counts as fitted
-        # only on four or more.
+        # match is loose, the later ones, from a fitted pose, tight. Three pairs fit exactly and may bring the rest
+        # within the next, tight match; a pose counts as fitted only on four or more.
         pose, p, fitted = c, _align(proj[k], blobs, 2 * gate), False
         for it in range(iterations):
             obj, img = _pairs(p, blobs, 2 * gate if it == 0 else gate, fid.centres_mm, d_px)
@@ -284,14 +302,12 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
             nxt = _fit(K, pose, obj, img, c)
             if nxt is None:
                 break
-            pose, p, fitted = nxt, _project(K, nxt, fid.centres_mm), len(obj) >= 4
-        if not fitted:
-            pose = c
+            pose, p, fitted = nxt, project_keypoints(K, nxt, fid.centres_mm), len(obj) >= 4
         # A fitted candidate must bring its centres within 1.5 px. One with too few blobs in view to fit (an
         # object cut by the frame's edge) is judged on its projection shifted, not scaled or turned, within the
         # gate: two balls fit any similarity exactly, so the network's scale and turn are all there is to go on.
         if not fitted:
-            p = _shift(proj[k], blobs, gate)
+            pose, p = c, _shift(proj[k], blobs, gate)
         score, matched, residual = judge(p, fitted)
         if best is None or score > best[0]:
             best = (score, k, pose, fitted, matched, residual)
@@ -303,7 +319,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     if not (fitted and score[0] >= 4 and residual < 0.5):
         found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
         if found is not None:
-            judged = judge(_project(K, found, fid.centres_mm), True)
+            judged = judge(project_keypoints(K, found, fid.centres_mm), True)
             if judged[0] > score:
                 (score, matched, residual), pose, fitted = judged, found, True
                 k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
@@ -320,13 +336,11 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     that overlap in projection by their shared blob). The network's translation is good long before its rotation
     is (measured: 2.5 mm and 8 % median, against 39 deg even modulo the body's symmetries, at half of a 60-minute
     budget). Returns the pose that explains 4 or more balls best, re-fitted on them, or None."""
-    from itertools import combinations, permutations
-
     b = blobs[:top]
     if len(b) < 3 or len(centres) < 4:
         return None
-    origin = _project(K, T, np.zeros((1, 3)))[0]
-    reach = float(np.ptp(_project(K, T, centres), axis=0).max()) + 2 * d_px
+    origin = project_keypoints(K, T, np.zeros((1, 3)))[0]
+    reach = float(np.ptp(project_keypoints(K, T, centres), axis=0).max()) + 2 * d_px
     best = None
     for sub in combinations(range(len(b)), 3):
         img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
@@ -339,9 +353,9 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
                 pose = np.eye(4)
                 pose[:3, :3] = cv2.Rodrigues(rvec)[0]
                 pose[:3, 3] = tvec.ravel()
-                if np.linalg.norm(_project(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
+                if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
                     continue
-                close, d = _explained(_project(K, pose, centres), blobs, d_px)
+                close, d = _explained(project_keypoints(K, pose, centres), blobs, d_px)
                 if close.sum() < 4:
                     continue
                 score = (int(close.sum()), -float(d[close].mean()))
@@ -354,6 +368,6 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     if best is None:
         return None
     pose = best[1]
-    obj, img = _pairs(_project(K, pose, centres), blobs, gate, centres, d_px)
+    obj, img = _pairs(project_keypoints(K, pose, centres), blobs, gate, centres, d_px)
     fitted = _fit(K, pose, obj, img, pose) if len(obj) >= 4 else None  # held near the solved pose
     return pose if fitted is None else fitted

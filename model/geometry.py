@@ -156,7 +156,7 @@ def canonical_frames(frames: list, objects) -> list:
     from labeling.labels import project_keypoints
 
     axes = [o.symmetry_axis if o.symmetric else None for o in objects]
-    bodies = [getattr(o, "body_symmetries", None) for o in objects]
+    bodies = [o.body_symmetries for o in objects]
     if all(a is None for a in axes) and all(b is None for b in bodies):
         return list(frames)
     out = []

@@ -62,7 +62,7 @@ def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames,
     ``choose`` within the perturbation, ``refine`` within 0.5 mm ADD (0.1d is 3 mm). 40 deg off, no candidate is
     near enough to fit, and the pose comes from the balls alone."""
     o = cube_frames.objects[0]
-    fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
+    fid = Fiducials.of(o)
     rng = np.random.default_rng(int(deg * 10 + mm))
     frames = cube_frames.split("train") + cube_frames.split("val")
     adds = []
@@ -82,7 +82,7 @@ def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames,
 
 def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
     o = cube_frames.objects[0]
-    fid = Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)
+    fid = Fiducials.of(o)
     fr = cube_frames.split("val")[0]
     T = canonical_pose_discrete(fr.objects[0].T_src_from_obj, o.body_symmetries)
     blank = np.full((742, 960), 0.8, np.float32)
@@ -98,7 +98,7 @@ def test_detections_read_the_balls_as_predict_pose_and_eval_pose_do(cube_frames)
     from labeling.labels import project_keypoints
 
     o = cube_frames.objects[0]
-    fids = [Fiducials(o.fiducials_mm, o.fiducial_diameter_mm, o.body_symmetries)]
+    fids = [Fiducials.of(o)]
     fr = cube_frames.split("val")[1]
     T = fr.objects[0].T_src_from_obj
     Tc = canonical_pose_discrete(T, o.body_symmetries)
