@@ -35,6 +35,10 @@ class Augment(Strict):
     shear: float = Field(2.0, ge=0, le=45, description="shear drawn from +- shear, degrees")
     occlusion: float = Field(0.5, ge=0, le=1, description="probability of an occluder (RGB) or an "
                                                           "intensity-reduced region (X-ray)")
+    # Off by default, as in the paper (whose clutter came from background replacement): a user whose instruments
+    # will be seen inside patients or phantoms turns it on (docs/training.md).
+    clutter: float = Field(0.0, ge=0, le=1, description="probability of synthetic anatomy laid over an X-ray "
+                                                         "(model.data.clutter); no effect on RGB")
 
 
 class Hyper(Strict):

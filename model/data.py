@@ -107,6 +107,62 @@ def replace_background(img: np.ndarray, mask: np.ndarray, bg: np.ndarray, xray: 
     return np.where(inside[..., None] if img.ndim == 3 else inside, img, bg).astype(np.float32)
 
 
+def _profile(shape: tuple[int, int], centre, axes, angle: float, kind: str) -> np.ndarray:
+    """Path length through one solid, normalised to 1 at its thickest, over a (h, w) grid: ``ellipsoid`` (a disc's
+    sqrt(1 - r^2)), ``shell`` (a hollow one, thick at its rim, as cortical bone is) or ``rod`` (a cylinder seen from
+    the side, ends cut square). ``axes`` (a, b) half-lengths in pixels, ``angle`` radians."""
+    h, w = shape
+    a, b = max(axes[0], 1.0), max(axes[1], 1.0)
+    r = int(np.ceil(max(a, b))) + 1
+    x0, x1 = max(int(centre[0]) - r, 0), min(int(centre[0]) + r + 1, w)
+    y0, y1 = max(int(centre[1]) - r, 0), min(int(centre[1]) + r + 1, h)
+    out = np.zeros(shape, np.float32)
+    if x0 >= x1 or y0 >= y1:
+        return out
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32)
+    dx, dy = xx - centre[0], yy - centre[1]
+    c, s = np.cos(angle), np.sin(angle)
+    u, v = (c * dx + s * dy) / a, (-s * dx + c * dy) / b
+    if kind == "rod":
+        p = np.sqrt(np.maximum(1 - v**2, 0)) * (np.abs(u) <= 1)
+    else:
+        p = np.sqrt(np.maximum(1 - u**2 - v**2, 0))
+        if kind == "shell":
+            p = p - 0.8 * np.sqrt(np.maximum(1 - (u / 0.85) ** 2 - (v / 0.85) ** 2, 0))
+    out[y0:y1, x0:x1] = p
+    return out
+
+
+def clutter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """An X-ray (h, w) seen through synthetic anatomy: a slab of uneven thickness and a few discs, shells and rods
+    of bone-like contrast, their attenuation subtracted from the stored values, as line integrals add in a log
+    image. None of it is a model of the phantom a test may hold: the network learns that what lies behind an
+    instrument is not the instrument, from clutter it can never have memorised.
+
+    Amplitudes are fractions of the full scale: a 70 mm soft-tissue slab at 60 keV is about 0.25 of it."""
+    h, w = img.shape
+    # Drawn at half resolution and scaled up: bone edges are soft in a real detector, and it is 4x cheaper.
+    hh, hw = (h + 1) // 2, (w + 1) // 2
+    grid = rng.normal(0, 1, (4, 5)).astype(np.float32)
+    slab = np.full((hh, hw), rng.uniform(0, 0.3), np.float32)
+    if rng.random() < 0.3:  # the body's outline crosses the field: air beyond a straight edge
+        n = rng.normal(0, 1, 2)
+        yy, xx = np.mgrid[0:hh, 0:hw]
+        slab *= (n[0] * (xx - rng.uniform(0, hw)) + n[1] * (yy - rng.uniform(0, hh))) > 0
+    att = slab + rng.uniform(0, 0.08) * cv2.resize(grid, (hw, hh), interpolation=cv2.INTER_CUBIC)
+    side = min(hh, hw)
+    for _ in range(rng.integers(1, 9)):
+        kind = ("ellipsoid", "shell", "rod")[rng.integers(3)]
+        if kind == "rod":
+            axes = (rng.uniform(0.1, 0.6) * side, rng.uniform(0.01, 0.08) * side)
+        else:
+            axes = tuple(rng.uniform(0.04, 0.3, 2) * side)
+        centre = rng.uniform(0, 1, 2) * (hw, hh)
+        att = att + rng.uniform(0.02, 0.25) * _profile((hh, hw), centre, axes, rng.uniform(0, np.pi), kind)
+    att = cv2.resize(att.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.clip(img - att, 0, 1).astype(np.float32)
+
+
 def photometric(img: np.ndarray, aug: dict, rng: np.random.Generator) -> np.ndarray:
     g = rng.uniform(1 - aug["gain"], 1 + aug["gain"])
     b = rng.uniform(-aug["bias"], aug["bias"])
@@ -205,6 +261,8 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
             mask = cv2.imread(str(frame.mask_path), cv2.IMREAD_UNCHANGED)
             if mask is not None and mask.shape[:2] == img.shape[:2]:
                 img = replace_background(img, mask, backgrounds[rng.integers(len(backgrounds))], xray)
+        if xray and aug["clutter"] > 0 and rng.random() < aug["clutter"]:
+            img = clutter(img, rng)
         img = photometric(img, aug, rng)
         A = random_affine((w0, h0), aug, rng)
     L, _ = letterbox_matrix((w0, h0), size if crop_from is None else (crop_from, crop_from))

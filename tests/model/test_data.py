@@ -7,7 +7,7 @@ import pytest
 
 from calibration.errors import ConfigError
 from labeling.reader import read_dataset
-from model.data import DEFAULT_AUG, PoseDataset, occlude, photometric, read_image, replace_background
+from model.data import DEFAULT_AUG, PoseDataset, clutter, occlude, photometric, read_image, replace_background
 
 
 def test_png_8_and_16_bit_and_dicom_read_to_the_same_scale(tiny_data, tmp_path):
@@ -55,6 +55,32 @@ def test_xray_occlusion_reduces_attenuation_only():
     assert changed.any()
     # never darker (more attenuating) than before, never brighter than the air
     assert np.all(out >= img - 1e-6) and out.max() <= 0.9 + 1e-6
+
+
+def test_clutter_adds_attenuation_whatever_the_image_holds():
+    """Line integrals add: the clutter subtracts the same field from any image (where nothing clips at 0), only
+    darkens, and reaches beyond the object into the whole frame."""
+    air = np.full((742, 960), 0.87, np.float32)
+    screw = air.copy()
+    screw[300:320, 400:560] = 0.45
+    a, b = clutter(air, np.random.default_rng(4)), clutter(screw, np.random.default_rng(4))
+    assert a.dtype == np.float32 and a.shape == air.shape
+    field = air - a
+    assert field.min() >= -1e-6 and field.max() > 0.01
+    unclipped = b > 0
+    np.testing.assert_allclose((screw - b)[unclipped], field[unclipped], atol=1e-6)
+    assert np.mean(field > 1e-3) > 0.3  # clutter everywhere, not only near the object
+    assert not np.allclose(clutter(air, np.random.default_rng(5)), a)
+
+
+def test_no_clutter_leaves_the_augmentation_draws_alone(tiny_data):
+    """clutter 0 (the default) draws nothing: runs from before it existed augment exactly as they did."""
+    ds = read_dataset(tiny_data)
+    plain = PoseDataset(ds.split("train"), 1, 64, augment=True, seed=5)
+    off = PoseDataset(ds.split("train"), 1, 64, augment=True, seed=5, aug={"clutter": 0.0})
+    on = PoseDataset(ds.split("train"), 1, 64, augment=True, seed=5, aug={"clutter": 1.0})
+    assert torch_equal(plain[0][0], off[0][0])
+    assert not torch_equal(plain[0][0], on[0][0])
 
 
 def test_photometric_stays_in_range_and_changes_the_image():
