@@ -10,7 +10,7 @@ import numpy as np
 from calibration.errors import ConfigError
 from calibration.instrument import box_keypoints
 from labeling.labels import FrameLabel, ObjectLabel
-from labeling.reader import LabeledDataset, ObjectInfo, image_size_of, load_mesh_points
+from labeling.reader import LabeledDataset, ObjectInfo, image_size_of, load_mesh
 
 
 def read_linemod(path: Path, check_images: bool = True) -> LabeledDataset:
@@ -27,11 +27,11 @@ def read_linemod(path: Path, check_images: bool = True) -> LabeledDataset:
             raise ConfigError(path, key, "is missing; a LINEMOD .data file has train, valid, mesh, diam, fx, fy, "
                               "u0, v0")
     root = path.parent
-    pts = load_mesh_points(root, kv["mesh"], "m", path)
+    pts, faces = load_mesh(root, kv["mesh"], "m", path)
     kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
     diam = float(kv["diam"]) * 1000.0
     K = np.array([[float(kv["fx"]), 0, float(kv["u0"])], [0, float(kv["fy"]), float(kv["v0"])], [0, 0, 1]])
-    ds = LabeledDataset(root, (ObjectInfo(kv.get("name", path.stem), diam, pts, kp3, False),), 3)
+    ds = LabeledDataset(root, (ObjectInfo(kv.get("name", path.stem), diam, pts, kp3, False, faces=faces),), 3)
     for split, key in (("train", "train"), ("val", "valid"), ("test", "test")):
         if key not in kv:
             continue

@@ -80,7 +80,8 @@ class ObjectInfo:
     """What evaluation needs of a class: its name, ADD threshold diameter d (mm), model points (N, 3) in mm in
     ``obj``, its 9 keypoints (9, 3) in mm, whether ADD-S applies, and the axis (3,) of a continuous symmetry.
     ``fiducials_mm`` (M, 3): centres of the pieces, ``fiducial_diameter_mm`` across, that alone break the
-    ``body_symmetries`` (S, 3, 3) of the rest; all None for an object without fiducials."""
+    ``body_symmetries`` (S, 3, 3) of the rest; all None for an object without fiducials. ``faces`` (F, 3): the
+    mesh's triangles over ``points_mm`` (its vertices), which registration to an X-ray renders."""
 
     name: str
     diameter_mm: float
@@ -91,6 +92,7 @@ class ObjectInfo:
     fiducials_mm: np.ndarray | None = None
     body_symmetries: np.ndarray | None = None
     fiducial_diameter_mm: float | None = None
+    faces: np.ndarray | None = None
 
 
 @dataclass
@@ -113,8 +115,8 @@ def _fail(path: Path, fld: str, msg: str):
     raise ConfigError(path, fld, msg)
 
 
-def load_mesh_points(root: Path, rel: str, unit: str, where: Path) -> np.ndarray:
-    """The vertices (N, 3) in mm of the mesh ``root/rel`` written in ``unit``."""
+def load_mesh(root: Path, rel: str, unit: str, where: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices (N, 3) in mm and the faces (F, 3) of the mesh ``root/rel`` written in ``unit``."""
     import trimesh
 
     p = root / rel
@@ -124,7 +126,7 @@ def load_mesh_points(root: Path, rel: str, unit: str, where: Path) -> np.ndarray
         mesh = trimesh.load(p, force="mesh", process=False)
     except Exception as exc:  # noqa: BLE001 - trimesh raises many kinds on a bad file
         _fail(where, "mesh", f"{rel}: cannot be read as a mesh ({exc})")
-    return np.asarray(mesh.vertices, dtype=np.float64) * UNIT_TO_MM[unit]
+    return np.asarray(mesh.vertices, dtype=np.float64) * UNIT_TO_MM[unit], np.asarray(mesh.faces, dtype=np.int64)
 
 
 def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
@@ -151,7 +153,7 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
     fids = meta.fiducials or [None] * nc
     objects = []
     for k in range(nc):
-        pts = load_mesh_points(root, meta.mesh[k], meta.mesh_unit, path)
+        pts, faces = load_mesh(root, meta.mesh[k], meta.mesh_unit, path)
         d = float(meta.diameter_mm[k])
         ext = float(np.linalg.norm(pts.max(0) - pts.min(0)))
         if not (0.05 * ext <= d <= 1.5 * ext):
@@ -162,7 +164,8 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
         f = fids[k]
         fid = None if f is None else (np.asarray(f.centres_mm, dtype=np.float64),
                                       np.asarray(f.body_symmetries, dtype=np.float64).reshape(-1, 3, 3), f.diameter_mm)
-        objects.append(ObjectInfo(meta.names[k], d, pts, kp3, bool(sym[k]), axis, *(fid or ())))
+        objects.append(ObjectInfo(meta.names[k], d, pts, kp3, bool(sym[k]), axis, *(fid or (None, None, None)),
+                                  faces=faces))
     ds = LabeledDataset(root, tuple(objects), meta.channels)
     for split in SPLITS:
         rel = getattr(meta, split)

@@ -138,6 +138,27 @@ FIDUCIALS_HELP = ("How a class with fiducials (the cube's steel balls) reads the
                   "as the network's keypoints place it) or off (the network's pose alone).")
 
 
+REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) by registering its mesh to the X-ray "
+                 "at full resolution, where its depth shows (1 to 3 s a frame on 2 cores); the pose is kept only "
+                 "where the fit explains the pixels better. off: the network's pose.")
+
+
+def _registration_record(reg) -> dict:
+    """A detection's ``registration`` entry in predict-pose's JSON (empty where none ran)."""
+    if reg is None:
+        return {}
+    return {"registration": {"accepted": reg.accepted, "residual_before": reg.residual_before,
+                             "residual": reg.residual, "moved_deg": reg.moved_deg, "moved_mm": reg.moved_mm}}
+
+
+def _check_register(mode: str) -> None:
+    from calibration.errors import ConfigError
+    from model.infer import REGISTER_MODES
+
+    if mode not in REGISTER_MODES:
+        raise ConfigError(None, "--register", f"is {mode[:40]!r}; allowed: {', '.join(REGISTER_MODES)}")
+
+
 def _fiducial_record(reading) -> dict:
     """A detection's ``fiducials`` entry in predict-pose's JSON: what reading them found (empty without)."""
     if reading is None:
@@ -165,6 +186,7 @@ def eval_pose(
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, frames.csv and plots "
                                                            "(default runs/eval-pose/<split>, numbered if taken)."),
     fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
+    register: str = typer.Option("on", "--register", help=REGISTER_HELP),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
     from calibration.errors import ConfigError
@@ -177,6 +199,7 @@ def eval_pose(
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
     _check_fiducials(fiducials)
+    _check_register(register)
     device = parse_device(device)
     ckpt = load_checkpoint(weights)
     ds = read_dataset(data)
@@ -190,11 +213,13 @@ def eval_pose(
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
 
-    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show, fiducials=fiducials)
+    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show, fiducials=fiducials,
+                             registration=register)
     progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"weights": str(weights), "data": str(data), "split": split, "fiducials": fiducials, "summary": summary}
+    meta = {"weights": str(weights), "data": str(data), "split": split, "fiducials": fiducials,
+            "register": register, "summary": summary}
     (out / "metrics.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
@@ -321,6 +346,7 @@ def predict_pose(
                                                      "ImagerPixelSpacing (0018,1164) is missing (a CR that has "
                                                      "only PixelSpacing)."),
     fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
+    register: str = typer.Option("on", "--register", help=REGISTER_HELP),
 ):
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
@@ -340,6 +366,7 @@ def predict_pose(
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     _check_fiducials(fiducials)
+    _check_register(register)
     spacing = _spacing(pixel_spacing)
     if not np.isfinite(conf):
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
@@ -386,7 +413,7 @@ def predict_pose(
         return
     if engine == "onnxruntime" and onnx is None:
         raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE or --export onnx")
-    est = PoseEstimator(ckpt, engine, device, onnx, fiducials=fiducials)
+    est = PoseEstimator(ckpt, engine, device, onnx, fiducials=fiducials, registration=register)
     out.mkdir(parents=True, exist_ok=True)
     root = source if source.is_dir() else source.parent
     skipped: list[str] = []
@@ -412,7 +439,7 @@ def predict_pose(
                                    "keypoints_px": d.keypoints_px.tolist(),
                                    "T_src_from_obj": None if d.T_src_from_obj is None or
                                    not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist(),
-                                   **_fiducial_record(d.fiducials)}
+                                   **_fiducial_record(d.fiducials), **_registration_record(d.registration)}
                                   for d in dets if np.isfinite(d.keypoints_px).all()]}
             dest = out / rel
             write_bytes_atomic(dest / f"{name}.json", (json.dumps(rec, indent=1, allow_nan=False) + "\n").encode())

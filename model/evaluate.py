@@ -17,6 +17,7 @@ from model.geometry import canonical_frames, rect_size
 from model.infer import detections
 from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
 from model.network import decode_all
+from model.register import Mesh
 
 
 def object_records(ds: LabeledDataset) -> list[dict]:
@@ -24,19 +25,22 @@ def object_records(ds: LabeledDataset) -> list[dict]:
     return [{"name": o.name, "diameter_mm": float(o.diameter_mm), "keypoints_mm": o.keypoints_mm.tolist(),
              "symmetric": bool(o.symmetric),
              "symmetry_axis": None if o.symmetry_axis is None else [float(v) for v in o.symmetry_axis],
-             "fiducials": f.record() if (f := Fiducials.of(o)) is not None else None}
+             "fiducials": f.record() if (f := Fiducials.of(o)) is not None else None,
+             "mesh": m.record() if (m := Mesh.of(o)) is not None else None}
             for o in ds.objects]
 
 
 @torch.no_grad()
 def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel], img: int, batch: int = 8,
-             device: str | torch.device = "cpu", progress=None, bop: bool = True, fiducials: str = "refine"
-             ) -> tuple[list[dict], dict]:
+             device: str | torch.device = "cpu", progress=None, bop: bool = True, fiducials: str = "refine",
+             registration: str = "off") -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
     per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials``: how
-    classes with fiducials read them in the source image (:func:`model.infer.detections`), as predict-pose does.
+    classes with fiducials read them in the source image (:func:`model.infer.detections`), as predict-pose does;
+    ``registration`` ``on``: the other classes' poses are registered to it (1 to 3 s a frame on 2 cores, so
+    training's per-epoch validation leaves it off).
 
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
     """
@@ -49,7 +53,9 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
     syms = [symmetries(o.symmetric, o.symmetry_axis) for o in ds.objects]
     hulls = [extreme_points(o.points_mm) for o in ds.objects]
     fids = [Fiducials.of(o) for o in ds.objects]
-    read = fiducials != "off" and ds.channels == 1 and any(f is not None for f in fids)
+    meshes = [Mesh.of(o) for o in ds.objects] if registration == "on" else None
+    read = ds.channels == 1 and ((fiducials != "off" and any(f is not None for f in fids))
+                                 or (meshes is not None and any(m is not None for m in meshes)))
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
         raw = model(imgs.to(device))
@@ -60,7 +66,7 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
             # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
             image = read_image(fr.image_path, ds.channels) if read else None
             found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), kp3,
-                                                       names, 0.0, image, fids, fiducials)}
+                                                       names, 0.0, image, fids, fiducials, meshes, registration)}
             # Keypoint errors of a class with a continuous symmetry are against the keypoints of the pose the view
             # determines, which is what the network learns (model.geometry.canonical_pose); ADD-S is the same.
             canon = canonical_frames([fr], ds.objects)[0].objects

@@ -19,6 +19,7 @@ from model.fiducials import Fiducials, Reading, resolve
 from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from model.checkpoint import build_model
 from model.network import decode_all, fuse_conv_bn
+from model.register import Mesh, Registration, register
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,8 @@ class Detection:
     T_src_from_obj: np.ndarray | None
     #: for a class with fiducials: what reading them in the source image found (:class:`model.fiducials.Reading`)
     fiducials: Reading | None = None
+    #: for a class registered to the source image: what the fit found (:class:`model.register.Registration`)
+    registration: Registration | None = None
 
 
 @dataclass
@@ -42,7 +45,7 @@ class Timing:
     preprocess: float = 0.0
     forward: float = 0.0
     filter: float = 0.0
-    pnp: float = 0.0  # with reading the fiducials, where the class has them
+    pnp: float = 0.0  # with reading the fiducials or registering the mesh, where the class has them
     extra: dict = field(default_factory=dict)
 
 
@@ -84,11 +87,13 @@ def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float 
 
 
 FIDUCIAL_MODES = ("refine", "choose", "off")
+REGISTER_MODES = ("on", "off")
 
 
 def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
                kp3: list[np.ndarray], names: list[str], conf_thres: float = 0.0, image: np.ndarray | None = None,
-               fiducials: list | None = None, mode: str = "refine") -> list[Detection]:
+               fiducials: list | None = None, mode: str = "refine", meshes: list | None = None,
+               registration: str = "off") -> list[Detection]:
     """The one post-processing path from decoded network outputs to poses, for ``predict-pose`` and ``eval-pose``
     alike: the best prediction per class above ``conf_thres`` (:func:`select`), PnP of its keypoints with the input's
     K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
@@ -97,9 +102,14 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     ``fiducials``: per class None or :class:`model.fiducials.Fiducials`; with the source ``image`` (h, w) they are
     read there (:func:`model.fiducials.resolve`): ``mode`` ``choose`` picks the pose among those the body cannot
     tell apart, ``refine`` also re-solves it on the fiducials' centres, ``off`` keeps the network's pose.
+    ``meshes``: per class None or :class:`model.register.Mesh`; with ``registration`` ``on`` the pose of a class
+    that has one and no fiducials is refined by registering it to the source image (:func:`model.register.
+    register`), and kept where the fit is accepted.
     """
     if mode not in FIDUCIAL_MODES:
         raise ValueError(f"fiducials mode {mode!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
+    if registration not in REGISTER_MODES:
+        raise ValueError(f"registration {registration!r}; allowed: {', '.join(REGISTER_MODES)}")
     A_inv = np.linalg.inv(A)
     out = []
     for c, score, j in select(kp, conf, cls, conf_thres):
@@ -110,7 +120,14 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
         if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
             reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine")
             T = reading.T_src_from_obj
-        out.append(Detection(c, names[c], score, apply_affine_2d(A_inv, pts), T, reading))
+        mesh = None if meshes is None else meshes[c]
+        reg = None
+        if (registration == "on" and mesh is not None and fid is None and image is not None and image.ndim == 2
+                and T is not None):
+            reg = register(image, A_inv @ K_input, T, mesh)
+            if reg.accepted:
+                T = reg.T_src_from_obj
+        out.append(Detection(c, names[c], score, apply_affine_2d(A_inv, pts), T, reading, reg))
     return out
 
 
@@ -124,7 +141,7 @@ class PoseEstimator:
     :attr:`engine` says which one runs. Decoding, selection and PnP are fp32 whatever the engine."""
 
     def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
-                 threads: int | None = None, fiducials: str = "refine"):
+                 threads: int | None = None, fiducials: str = "refine", registration: str = "on"):
         self.ckpt = ckpt
         self.img = int(ckpt["img"])
         self.objects = ckpt["objects"]
@@ -133,6 +150,11 @@ class PoseEstimator:
             raise ConfigError(None, "--fiducials", f"is {fiducials[:40]!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
         self.fiducial_mode = fiducials
         self.fiducials = [Fiducials.from_record(o.get("fiducials")) for o in self.objects]
+        if registration not in REGISTER_MODES:
+            raise ConfigError(None, "--register", f"is {registration[:40]!r}; allowed: {', '.join(REGISTER_MODES)}")
+        self.registration = registration
+        # Checkpoints from before registration carry no mesh: their classes keep the network's pose.
+        self.meshes = [Mesh.from_record(o.get("mesh")) for o in self.objects]
         self.channels = int(ckpt["net"]["channels"])
         self.device = parse_device(str(device))
         if engine == "auto":
@@ -197,7 +219,8 @@ class PoseEstimator:
         kp, conf, cls = self.decode(raw)
         t3 = time.perf_counter()
         dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.kp3,
-                          [o["name"] for o in self.objects], conf_thres, image, self.fiducials, self.fiducial_mode)
+                          [o["name"] for o in self.objects], conf_thres, image, self.fiducials, self.fiducial_mode,
+                          self.meshes, self.registration)
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

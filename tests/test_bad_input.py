@@ -299,6 +299,8 @@ CASES = {
                                                    "tpu9"], "allowed: cpu, cuda"),
     "eval --fiducials guess": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data),
                                                        "--fiducials", "guess"], "allowed: refine, choose, off"),
+    "eval --register maybe": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data),
+                                                      "--register", "maybe"], "allowed: on, off"),
     "eval --batch 0": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--batch", "0"],
                        "--batch"),
     # -- predict-pose
@@ -312,6 +314,8 @@ CASES = {
                                                           "tensorrt"], "allowed: auto, torch"),
     "predict --fiducials guess": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
                                                              "--fiducials", "guess"], "allowed: refine, choose, off"),
+    "predict --register maybe": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),
+                                                            "--register", "maybe"], "allowed: on, off"),
     "predict --conf nan": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights), "--conf", "nan"],
                            "--conf"),
     "predict --pixel-spacing abc": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights),

@@ -1,0 +1,309 @@
+"""Refining a pose by registering the instrument's mesh to the X-ray it was seen in (intensity-based 2D/3D
+registration).
+
+The network finds an instrument and its image-plane pose from a letterbox a few times smaller than the frame, but
+its depth is a small change of scale there: for the 34 mm screw, 0.1d is 0.5 % of its distance from the source, a
+fraction of an input pixel. In the source image the same 0.5 % is a pixel along the screw's length and its thread
+pitch. So the pose is refined where that is visible: the mesh is projected under the candidate pose with the
+DESIGN's X-ray model (exact path lengths, :func:`calibration.raster.rasterise`), turned into an image, and the
+six pose parameters are fitted to the frame's pixels around the object by robust least squares.
+
+The image model, per pixel of the region (``I`` in [0, 1] as :func:`model.data.read_image` gives it, attenuation
+dark):
+
+    m = B(x, y) - a * (-ln G_sigma * exp(-k L))        clipped below at 0 (a saturated detector)
+
+``L`` (mm) is the path length through the mesh, ``k`` (1/mm) its attenuation, ``G_sigma`` the detector's blur, ``a``
+the stored values per unit of attenuation and ``B`` a quadratic background (the table, soft tissue). ``a`` and ``B``
+enter linearly and are solved for at every evaluation; ``sigma`` is fitted with the pose, since the apparent width
+of a dark object in a log image depends on it. ``k`` stays at a metal's 1/mm: ``a k`` is what the unsaturated
+pixels fix, and fitting ``k`` apart from it let the fit trade it against blur and depth over clutter (on the
+phantom frames, 0.97 mm median ADD-S with it free against 0.79 mm held). Nothing of the detector needs to be
+known.
+
+Two searches come before the least squares, along the directions it cannot find alone: the depth (a scale of the
+projection, 13 steps over +-30 %), and, for an object with a continuous symmetry, its turn about the axis (every
+30 deg), which the network cannot know and a screw's thread shows (the thread advances a pitch per turn).
+
+Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from calibration.raster import rasterise
+from model.metrics import rotation_error_deg
+
+#: Saturated pixels (the detector's floor) carry no shape inside them; they are fitted as "at most the floor".
+FLOOR = 1.0 / 255
+#: The coarse-to-fine schedule: per stage the extra blur (px) on image and model, which widens the basin of the
+#: first; whether the blur is fitted too (its effect is in the last pixel of an edge, which the extra blur
+#: hides); and the iterations allowed.
+STAGES = ((2.0, False, 12), (0.0, True, 15))
+#: Bounds of the parameters (:class:`_Problem`): the pose is free, sigma within 1/4..4 x sigma0.
+LOWER = np.array([-np.inf] * 6 + [-5 * np.log(4)])
+UPPER = -LOWER
+#: Finite-difference step of the Jacobian, parameter units (:class:`_Problem`).
+STEP = 0.3
+#: Acceptance: the object's shadow at least SIGNAL x the residual; a turn under TRUST_DEG and a depth change
+#: under TRUST_DEPTH (log ratio) from the starting pose.
+SIGNAL = 10.0
+TRUST_DEG = 30.0
+TRUST_DEPTH = 0.4
+#: Turns about a continuous symmetry axis tried before the last stage, radians.
+AXIS_TURNS = np.radians(np.arange(0, 360, 30))
+#: Relative scale changes tried before the first stage, around the network's depth.
+SCALE_SEARCH = np.exp(np.linspace(-0.3, 0.3, 13))
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A closed instrument mesh: ``vertices`` (V, 3) mm and ``faces`` (F, 3) in ``obj``, and the ``axis`` (3,) of
+    its continuous symmetry or None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    axis: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, info) -> "Mesh | None":
+        """From a dataset class (:class:`labeling.reader.ObjectInfo`); None without faces or when the mesh is not
+        closed, since path lengths through an open surface mean nothing."""
+        if info.faces is None or len(info.faces) == 0:
+            return None
+        import trimesh
+
+        if not trimesh.Trimesh(info.points_mm, info.faces, process=False).is_watertight:
+            return None
+        return cls(np.asarray(info.points_mm, np.float64), np.asarray(info.faces, np.int64),
+                   None if info.symmetry_axis is None else np.asarray(info.symmetry_axis, np.float64))
+
+    def record(self) -> dict:
+        """As a checkpoint's ``objects[k]["mesh"]`` holds it: tensors, which a weights-only load reads."""
+        import torch
+
+        return {"vertices_mm": torch.as_tensor(self.vertices, dtype=torch.float32),
+                "faces": torch.as_tensor(self.faces, dtype=torch.int32),
+                "axis": None if self.axis is None else [float(v) for v in self.axis]}
+
+    @classmethod
+    def from_record(cls, rec: dict | None) -> "Mesh | None":
+        """From a checkpoint's ``objects[k]["mesh"]`` (:meth:`record`), or None."""
+        if not rec:
+            return None
+        axis = rec.get("axis")
+        return cls(np.asarray(rec["vertices_mm"], np.float64).reshape(-1, 3),
+                   np.asarray(rec["faces"], np.int64).reshape(-1, 3), None if axis is None else np.asarray(axis, float))
+
+
+@dataclass(frozen=True)
+class Registration:
+    """What registering found: the refined ``T_src_from_obj`` (4, 4) and whether it is ``accepted`` (else the
+    starting pose stands), the robust RMS residual of the fit before and after and the ``signal`` (the model's
+    darkest shadow), all fractions of full scale; the fitted blur ``sigma`` (px), the change from the starting pose (``moved_deg``, ``moved_mm``) and the model evaluations it took."""
+
+    T_src_from_obj: np.ndarray
+    accepted: bool
+    residual_before: float
+    residual: float
+    signal: float
+    sigma_px: float
+    moved_deg: float
+    moved_mm: float
+    evaluations: int
+
+
+def _rodrigues(w: np.ndarray) -> np.ndarray:
+    R, _ = cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))
+    return R
+
+
+class _Problem:
+    """The region of one frame, the pose parameterisation around a starting pose, and the image model.
+
+    Parameters ``x`` (7,), scaled so that a unit moves the projection by about a pixel: the centre's image shift
+    (du, dv) px, its depth as ``exp(ds / size_px)``, a rotation vector about the centre in ``src`` times the
+    object's radius in px, then ``5 ln(sigma / sigma0)``.
+    """
+
+    def __init__(self, image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float, sigma0: float):
+        self.K = np.asarray(K, np.float64)
+        self.T0 = np.asarray(T0, np.float64)
+        self.mesh = mesh
+        self.k0, self.sigma0 = k0, sigma0
+        self.centre_obj = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
+        c = self.T0[:3, :3] @ self.centre_obj + self.T0[:3, 3]
+        uvw = self.K @ c
+        self.uv0, self.z0 = uvw[:2] / uvw[2], c[2]
+        V = mesh.vertices @ self.T0[:3, :3].T + self.T0[:3, 3]
+        p = V @ self.K.T
+        p = p[:, :2] / p[:, 2:]
+        lo, hi = p.min(0), p.max(0)
+        self.size_px = float(np.linalg.norm(hi - lo))
+        radius_mm = float(np.linalg.norm(mesh.vertices - self.centre_obj, axis=1).max())
+        self.radius_px = max(radius_mm * self.K[0, 0] / self.z0, 1.0)
+        h, w = image.shape
+        pad = 0.25 * (hi - lo) + 12
+        x0, y0 = np.maximum(np.floor(lo - pad), 0).astype(int)
+        x1, y1 = np.minimum(np.ceil(hi + pad), [w - 1, h - 1]).astype(int)
+        self.x0, self.y0 = int(x0), int(y0)
+        self.shape = (int(y1 - y0 + 1), int(x1 - x0 + 1))
+        self.image = np.ascontiguousarray(image[y0:y1 + 1, x0:x1 + 1], np.float64)
+        self.K_roi = self.K.copy()
+        self.K_roi[0, 2] -= x0
+        self.K_roi[1, 2] -= y0
+        hh, ww = self.shape
+        yy, xx = np.mgrid[0:hh, 0:ww]
+        xs, ys = (xx.ravel() - ww / 2) / ww, (yy.ravel() - hh / 2) / hh
+        self.basis = np.stack([np.ones_like(xs), xs, ys, xs * xs, xs * ys, ys * ys], 1)
+        self.free = self.image.ravel() > FLOOR
+        self.image_free = self.image.ravel()[self.free]
+        self.extra = 0.0
+        self.data = self.image
+        self.evaluations = 0
+        self.fixed = np.zeros(2)
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (x, residual) of the last evaluation
+
+    def rebase(self, T: np.ndarray) -> None:
+        """Parameters from now on relative to ``T`` (4, 4); the region stays."""
+        self.T0 = np.asarray(T, np.float64)
+        c = self.T0[:3, :3] @ self.centre_obj + self.T0[:3, 3]
+        uvw = self.K @ c
+        self.uv0, self.z0 = uvw[:2] / uvw[2], c[2]
+
+    def pose(self, x: np.ndarray) -> np.ndarray:
+        du, dv, ds = x[:3]
+        R = _rodrigues(x[3:6] / self.radius_px) @ self.T0[:3, :3]
+        z = self.z0 * np.exp(ds / self.size_px)
+        c = z * np.linalg.solve(self.K, np.array([self.uv0[0] + du, self.uv0[1] + dv, 1.0]))
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = c - R @ self.centre_obj
+        return T
+
+    def set_stage(self, extra: float) -> None:
+        """This stage's extra blur of image and model."""
+        self.extra = extra
+        self.data = cv2.GaussianBlur(self.image, (0, 0), extra) if extra > 0 else self.image
+
+    def attenuation(self, x: np.ndarray) -> np.ndarray:
+        """-ln of the blurred transmission (h, w) under parameters ``x``."""
+        T = self.pose(x)
+        V = self.mesh.vertices @ T[:3, :3].T + T[:3, 3]
+        L = np.zeros(self.shape)
+        self.evaluations += 1
+        if np.all(V[:, 2] > 1):
+            tile = rasterise(V, self.mesh.faces, self.K_roi, (self.shape[1], self.shape[0]))
+            if tile is not None:
+                tile.paste_into(L)
+        sigma = self.sigma0 * np.exp(x[6] / 5)
+        k = self.k0
+        trans = cv2.GaussianBlur(np.exp(-k * L), (0, 0), sigma)
+        return -np.log(np.maximum(trans, 1e-12))
+
+    def model(self, x: np.ndarray) -> np.ndarray:
+        """The image model (h*w,) with ``a`` and the background solved for, at this stage's extra blur."""
+        P = self.attenuation(x).ravel()
+        # The linear fit needs unsaturated pixels, where m is not clipped; normal equations (7 unknowns) are 10x
+        # faster than an SVD of the region and well conditioned with the basis centred and scaled.
+        A = np.concatenate([-P[:, None], self.basis], 1)
+        Af = A[self.free]
+        coef = np.linalg.solve(Af.T @ Af + 1e-9 * np.eye(A.shape[1]), Af.T @ self.image_free)
+        self.contrast, self.peak = float(coef[0]), float(P.max())
+        m = np.maximum(A @ coef, 0.0).reshape(self.shape)
+        if self.extra > 0:
+            m = cv2.GaussianBlur(m, (0, 0), self.extra)
+        return m.ravel()
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        r = self.model(x) - self.data.ravel()
+        self._last = (x.copy(), r)
+        return r
+
+    def full(self, v: np.ndarray) -> np.ndarray:
+        """All 7 parameters from the fitted ones, the rest held at :attr:`fixed`."""
+        return np.concatenate([v, self.fixed])
+
+    def jacobian(self, x: np.ndarray, n: int = 7) -> np.ndarray:
+        """(h*w, n): forward differences in the first ``n`` parameters, with a fixed step of :data:`STEP`
+        parameter units (about a third of a pixel)."""
+        last = self._last
+        r0 = last[1] if last is not None and np.array_equal(last[0], x) else self.residual(x)
+        J = np.empty((r0.size, n))
+        for i in range(n):
+            xi = x.copy()
+            xi[i] += STEP
+            J[:, i] = (self.model(xi) - self.data.ravel() - r0) / STEP
+        return J
+
+
+def _turn(axis: np.ndarray, angle: float, centre: np.ndarray) -> np.ndarray:
+    """(4, 4) in ``obj``: a turn by ``angle`` radians about ``axis`` (3,) through ``centre`` (3,)."""
+    M = np.eye(4)
+    M[:3, :3] = _rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle)
+    M[:3, 3] = centre - M[:3, :3] @ centre
+    return M
+
+
+def _rms(r: np.ndarray, f_scale: float) -> float:
+    """The RMS of residuals under the soft-L1 loss (what least_squares minimises), in the residuals' units."""
+    z = (r / f_scale) ** 2
+    return float(f_scale * np.sqrt(np.mean(2 * (np.sqrt(1 + z) - 1))))
+
+
+def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float = 1.0, sigma0: float = 0.7,
+             f_scale: float = 0.02) -> Registration:
+    """Refine ``T0`` (4, 4) by registering ``mesh`` to ``image`` (h, w) float32 with intrinsics ``K`` (3, 3).
+
+    ``k0`` (1/mm) is the attenuation and ``sigma0`` (px) starts the blur; ``f_scale`` is the residual (fraction of full
+    scale) beyond which a pixel counts less, as clutter behind the instrument does. Raises ValueError for an image that is not (h, w).
+    """
+    if image.ndim != 2:
+        raise ValueError(f"registration needs a grey X-ray (h, w); got shape {image.shape}")
+    axis = mesh.axis
+    prob = _Problem(image, K, T0, mesh, k0, sigma0)
+    x = np.zeros(7)
+    before = _rms(prob.residual(x), f_scale)
+    prob.set_stage(STAGES[0][0])
+    # Depth first: a change of scale is the one direction the network leaves far off, and the least-squares
+    # basin along it is narrow (a long thin object's ends must overlap).
+    costs = []
+    for s in SCALE_SEARCH:
+        xs = x.copy()
+        xs[2] = np.log(s) * prob.size_px
+        costs.append(_rms(prob.residual(xs), f_scale))
+    x[2] = np.log(SCALE_SEARCH[int(np.argmin(costs))]) * prob.size_px
+    for i, (extra, free, nfev) in enumerate(STAGES):
+        prob.set_stage(extra)
+        if i == len(STAGES) - 1 and axis is not None:
+            # The turn about a symmetry axis that the network cannot know shows only in detail the coarse stages
+            # blur away (a screw's thread advances a pitch per turn): try a full turn before the last stage.
+            prob.rebase(prob.pose(x))
+            x[:6] = 0
+            base = prob.T0
+            costs = []
+            for a in AXIS_TURNS:
+                prob.rebase(base @ _turn(axis, a, prob.centre_obj))
+                costs.append(_rms(prob.residual(x), f_scale))
+            prob.rebase(base @ _turn(axis, AXIS_TURNS[int(np.argmin(costs))], prob.centre_obj))
+        n = 7 if free else 6
+        prob.fixed = x[n:].copy()
+        fit = least_squares(lambda v: prob.residual(prob.full(v)), x[:n],
+                            jac=lambda v: prob.jacobian(prob.full(v), len(v)), method="trf", loss="soft_l1",
+                            f_scale=f_scale, max_nfev=nfev, bounds=(LOWER[:n], UPPER[:n]))
+        x = prob.full(fit.x)
+    after = _rms(prob.residual(x), f_scale)
+    T = prob.pose(x)
+    moved_deg = rotation_error_deg(T0[:3, :3], T[:3, :3], axis)  # the spin about a symmetry axis is free
+    depth = abs(np.log(T[2, 3] / T0[2, 3])) if T0[2, 3] > 0 else np.inf
+    # Kept only if it explains the pixels better, by an object that is there (its shadow well above the residual),
+    # near where the network saw it: elsewhere the fit has followed clutter or noise.
+    signal = prob.contrast * prob.peak
+    accepted = bool(after < before and signal > SIGNAL * after and moved_deg < TRUST_DEG and depth < TRUST_DEPTH)
+    return Registration(T, accepted, before, after, signal, prob.sigma0 * np.exp(x[6] / 5), moved_deg, float(np.linalg.norm(T[:3, 3] - T0[:3, 3])),
+                        prob.evaluations)

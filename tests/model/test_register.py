@@ -1,0 +1,124 @@
+"""Registering the screw's mesh to simulated X-rays: poses as far off as the network's come back to the truth, a
+fit that does not explain the pixels is refused, and the mesh travels in the checkpoint."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from hardware.sim.oracle import SimGeometry, make_sim_dataset
+from labeling.labels import project_keypoints
+from labeling.reader import read_dataset
+from model.data import read_image
+from model.evaluate import object_records
+from model.infer import detections
+from model.metrics import add_s
+from model.register import Mesh, register
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope="module")
+def screw_frames(tmp_path_factory):
+    """Full-size frames (960x742) of the screw over air, and two with the spine phantom behind it (test split)."""
+    out = tmp_path_factory.mktemp("reg") / "screw"
+    make_sim_dataset(out, [ROOT / "fixtures/objects/screw.yaml"], 4, SimGeometry(), seed=5, val_fraction=0.5,
+                     test_frames=2)
+    return read_dataset(out)
+
+
+def _start(T, rng, deg, px_mm, depth):
+    """``T`` turned by ``deg`` (rms over the axes) and by any angle about the screw's axis, shifted by ``px_mm``
+    sideways and scaled in depth by ``depth`` nearer or further: a pose as far off as the network's."""
+    out = T.copy()
+    spin = Rotation.from_rotvec([0, 0, rng.uniform(0, 2 * np.pi)]).as_matrix()
+    tilt = Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(deg) / np.sqrt(3)).as_matrix()
+    out[:3, :3] = tilt @ T[:3, :3] @ spin
+    out[:3, 3] = T[:3, 3] * np.exp(depth * rng.choice([-1, 1])) + np.r_[rng.normal(size=2) * px_mm, 0]
+    return out
+
+
+def test_the_mesh_of_a_class_is_closed_and_travels_in_the_checkpoint(screw_frames):
+    info = screw_frames.objects[0]
+    mesh = Mesh.of(info)
+    assert mesh is not None and len(mesh.faces) == len(info.faces)
+    np.testing.assert_allclose(mesh.axis, [0, 0, 1])
+    back = Mesh.from_record(object_records(screw_frames)[0]["mesh"])
+    np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-4)  # float32 in the checkpoint: 0.1 um
+    np.testing.assert_array_equal(back.faces, mesh.faces)
+    # Half of the surface gone: path lengths through it mean nothing, so there is nothing to register.
+    open_half = type(info)(info.name, info.diameter_mm, info.points_mm, info.keypoints_mm, True,
+                           info.symmetry_axis, faces=info.faces[: len(info.faces) // 2])
+    assert Mesh.of(open_half) is None
+
+
+def test_poses_as_far_off_as_the_networks_come_back_to_the_truth(screw_frames):
+    info = screw_frames.objects[0]
+    mesh = Mesh.of(info)
+    rng = np.random.default_rng(3)
+    errors = []
+    for fr in screw_frames.split("train") + screw_frames.split("val"):
+        T = fr.objects[0].T_src_from_obj
+        T0 = _start(T, rng, 4.0, 1.0, 0.08)
+        reg = register(read_image(fr.image_path, 1), fr.K, T0, mesh)
+        before, after = add_s(info.points_mm, T, T0), add_s(info.points_mm, T, reg.T_src_from_obj)
+        assert before > 5.0, "the start must be off by more than the 0.1d threshold (3.4 mm)"
+        assert reg.accepted and after < 1.0, (fr.frame, before, after)  # 0.1d is 3.4 mm
+        assert reg.residual < 0.5 * reg.residual_before
+        assert 0.3 < reg.sigma_px < 0.8  # the simulator's detector blurs by 0.5 px
+        errors.append(after)
+    assert np.median(errors) < 0.5
+
+
+def test_an_image_without_the_screw_keeps_the_networks_pose(screw_frames):
+    info = screw_frames.objects[0]
+    fr = screw_frames.split("val")[0]
+    image = read_image(fr.image_path, 1)
+    air = np.full_like(image, np.median(image)) + np.random.default_rng(0).normal(0, 0.004, image.shape)
+    T0 = _start(fr.objects[0].T_src_from_obj, np.random.default_rng(1), 3.0, 1.0, 0.05)
+    reg = register(air.astype(np.float32), fr.K, T0, Mesh.of(info))
+    assert not reg.accepted
+    # Through the one post-processing path: keypoints at the start pose, PnP, no registration accepted.
+    kp = project_keypoints(fr.K, T0, info.keypoints_mm)[None]
+    dets = detections(kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info.keypoints_mm], ["screw"],
+                      image=air.astype(np.float32), meshes=[Mesh.of(info)], registration="on")
+    assert dets[0].registration is not None and not dets[0].registration.accepted
+    assert np.abs(dets[0].T_src_from_obj[:3, 3] - T0[:3, 3]).max() < 0.5
+
+
+def test_detections_register_only_when_asked(screw_frames):
+    info = screw_frames.objects[0]
+    fr = screw_frames.split("train")[0]
+    T = fr.objects[0].T_src_from_obj
+    T0 = _start(T, np.random.default_rng(7), 3.0, 1.0, 0.06)
+    kp = project_keypoints(fr.K, T0, info.keypoints_mm)[None]
+    image = read_image(fr.image_path, 1)
+    args = (kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info.keypoints_mm], ["screw"])
+    off = detections(*args, image=image, meshes=[Mesh.of(info)], registration="off")[0]
+    on = detections(*args, image=image, meshes=[Mesh.of(info)], registration="on")[0]
+    assert off.registration is None and add_s(info.points_mm, T, off.T_src_from_obj) > 5.0
+    assert on.registration.accepted and add_s(info.points_mm, T, on.T_src_from_obj) < 1.0
+    with pytest.raises(ValueError, match="allowed: on, off"):
+        detections(*args, image=image, meshes=[Mesh.of(info)], registration="guess")
+
+
+def test_over_the_phantom_an_accepted_fit_is_never_worse_than_its_start(screw_frames):
+    """The spine behind the screw is not in the image model; where the fit follows it, it must be refused."""
+    info = screw_frames.objects[0]
+    mesh = Mesh.of(info)
+    rng = np.random.default_rng(11)
+    for fr in screw_frames.split("test"):
+        T = fr.objects[0].T_src_from_obj
+        T0 = _start(T, rng, 4.0, 1.0, 0.08)
+        reg = register(read_image(fr.image_path, 1), fr.K, T0, mesh)
+        if reg.accepted:
+            assert add_s(info.points_mm, T, reg.T_src_from_obj) < add_s(info.points_mm, T, T0)
+
+
+def test_a_colour_image_is_refused(screw_frames):
+    info = screw_frames.objects[0]
+    fr = screw_frames.split("val")[0]
+    with pytest.raises(ValueError, match="grey X-ray"):
+        register(np.zeros((742, 960, 3), np.float32), fr.K, fr.objects[0].T_src_from_obj, Mesh.of(info))
+
