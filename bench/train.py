@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from labeling.reader import read_dataset  # noqa: E402
 from model.data import PoseDataset, collate  # noqa: E402
+from model.register import Mesh  # noqa: E402
 from model.evaluate import evaluate  # noqa: E402
 from model.checkpoint import build_model, load_checkpoint  # noqa: E402
 from model.loss import PoseLoss  # noqa: E402
@@ -134,6 +135,10 @@ def main(argv=None) -> int:
                     help="FOV range of --test-plan, mm")
     ap.add_argument("--backgrounds", type=int, default=40, help="phantom backgrounds rendered for background "
                     "replacement; 0: none (keeps a phantom test split unseen)")
+    ap.add_argument("--clutter", type=float, default=0.0, help="probability of synthetic anatomy over a training "
+                    "X-ray (hyp aug.clutter, model.data.clutter): clutter that is not the phantom test's")
+    ap.add_argument("--epochs", type=int, default=None, help="epochs of the budget run instead of the probe's "
+                    "count, e.g. the count an idle machine's probe gave when this one is shared")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -175,11 +180,13 @@ def main(argv=None) -> int:
             evaluate(probe, ds0, ds0.split("val"), a.img, bop=False)
             val_s = (time.perf_counter() - tv) * 1.5
             epoch_s = n_train / ips + val_s
-            epochs = max(int(a.budget_min * 60 / epoch_s), 1)
+            epochs = a.epochs or max(int(a.budget_min * 60 / epoch_s), 1)
             out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
             bg = render_backgrounds(work / "backgrounds", a.backgrounds, SimGeometry(), seed=1) \
                 if a.backgrounds else None
             hyp = {} if a.bn_recal is None else {"bn_recal_images": a.bn_recal}
+            if a.clutter:
+                hyp["aug"] = {"clutter": a.clutter}
             opts = TrainConfig(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
                                workers=0, project=str(work / "runs"), name="budget", backgrounds=bg and str(bg),
                                cache=True, augment=not a.no_augment, crop=a.crop, hyp=hyp)
@@ -201,18 +208,23 @@ def main(argv=None) -> int:
             ds = read_dataset(data)
             model = build_model(load_checkpoint(res.run_dir / "best.pt"))
             name = ds.objects[0].name
-            _, summary = evaluate(model, ds, ds.split("val"), a.img)
+            # What predict-pose reports (fiducials read, meshes registered), and the network alone beside it.
+            _, summary = evaluate(model, ds, ds.split("val"), a.img, registration="on")
             s = summary[name]
-            if ds.objects[0].fiducials_mm is not None:
-                # What the network alone gives, beside what predict-pose reports after reading the fiducials.
+            refined = ds.objects[0].fiducials_mm is not None or Mesh.of(ds.objects[0]) is not None
+            if refined:
                 _, net = evaluate(model, ds, ds.split("val"), a.img, bop=False, fiducials="off")
-                out.update({"fiducials": "refine", "val_add_01d_network": round(net[name]["add_0.1d"], 2),
+                out.update({"refined_by": "fiducials" if ds.objects[0].fiducials_mm is not None else "registration",
+                            "val_add_01d_network": round(net[name]["add_0.1d"], 2),
                             "val_kp_px_network": round(net[name]["kp_px_mean"], 2)})
             if ds.splits.get("test"):
-                _, tsum = evaluate(model, ds, ds.split("test"), a.img)
+                _, tsum = evaluate(model, ds, ds.split("test"), a.img, registration="on")
                 t_ = tsum[name]
                 out.update({"test_add_01d": round(t_["add_0.1d"], 2), "test_add_1mm": round(t_["add_1mm"], 2),
                             "budget_test": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in t_.items()}})
+                if refined:
+                    _, tnet = evaluate(model, ds, ds.split("test"), a.img, bop=False, fiducials="off")
+                    out["test_add_01d_network"] = round(tnet[name]["add_0.1d"], 2)
             out.update({"object": name, "metric": s["metric"], "plan": a.plan, "test_plan": a.test_plan,
                         "val_add_01d": round(s["add_0.1d"], 2), "val_add_1mm": round(s["add_1mm"], 2),
                         "minutes": round(wall / 60, 1), "imgs_per_s": ips,
@@ -221,7 +233,7 @@ def main(argv=None) -> int:
                                      "sid_mm": a.sid or (None if a.plan else list(geo.sid_mm)),
                                      "fov_mm": a.fov or (None if a.plan else list(geo.fov_mm)),
                                      "test_sid_mm": a.test_sid, "test_fov_mm": a.test_fov,
-                                     "backgrounds": a.backgrounds},
+                                     "backgrounds": a.backgrounds, "clutter": a.clutter},
                         "budget_crop": a.crop, "curve_epoch_s_add01d": curve,
                         "budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
                         "budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,
