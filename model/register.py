@@ -22,7 +22,7 @@ phantom frames, 0.97 mm median ADD-S with it free against 0.79 mm held). Nothing
 known.
 
 Two searches come before the least squares, along the directions it cannot find alone: the depth (a scale of the
-projection, 13 steps over +-30 %), and, for an object with a continuous symmetry, its turn about the axis (every
+projection, in 5 % steps from a fifth to 1.5 times the network's depth), and, for an object with a continuous symmetry, its turn about the axis (every
 30 deg), which the network cannot know and a screw's thread shows (the thread advances a pitch per turn).
 
 Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
@@ -50,15 +50,17 @@ LOWER = np.array([-np.inf] * 6 + [-5 * np.log(4)])
 UPPER = -LOWER
 #: Finite-difference step of the Jacobian, parameter units (:class:`_Problem`).
 STEP = 0.3
-#: Acceptance: the object's shadow at least SIGNAL x the residual; a turn under TRUST_DEG and a depth change
-#: under TRUST_DEPTH (log ratio) from the starting pose.
+#: Acceptance: the object's shadow at least SIGNAL x the residual, and a turn under TRUST_DEG from the starting
+#: pose (the network's rotation is good where its depth is not); the depth may move over the whole search.
 SIGNAL = 10.0
 TRUST_DEG = 30.0
-TRUST_DEPTH = 0.4
 #: Turns about a continuous symmetry axis tried before the last stage, radians.
 AXIS_TURNS = np.radians(np.arange(0, 360, 30))
-#: Relative scale changes tried before the first stage, around the network's depth.
-SCALE_SEARCH = np.exp(np.linspace(-0.3, 0.3, 13))
+#: The wide depth search first (log of the depth's ratio to the network's, 5 % steps from 1/5 to 1.5 times it)
+#: under this much extra blur (px), then relative scale changes tried before the first stage.
+DEPTH_SEARCH = np.linspace(-1.6, 0.4, 41)
+WIDE_BLUR = 3.0
+SCALE_SEARCH = np.exp(np.linspace(-0.06, 0.06, 5))
 
 
 @dataclass(frozen=True)
@@ -131,7 +133,8 @@ class _Problem:
     object's radius in px, then ``5 ln(sigma / sigma0)``.
     """
 
-    def __init__(self, image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float, sigma0: float):
+    def __init__(self, image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float, sigma0: float,
+                 grow: float = 1.0):
         self.K = np.asarray(K, np.float64)
         self.T0 = np.asarray(T0, np.float64)
         self.mesh = mesh
@@ -148,6 +151,9 @@ class _Problem:
         radius_mm = float(np.linalg.norm(mesh.vertices - self.centre_obj, axis=1).max())
         self.radius_px = max(radius_mm * self.K[0, 0] / self.z0, 1.0)
         h, w = image.shape
+        # The region holds the object's projection, grown ``grow`` times about its centre (a depth search's
+        # nearest candidate), with a margin for the blur and the pose's error.
+        lo, hi = self.uv0 - grow * (self.uv0 - lo), self.uv0 + grow * (hi - self.uv0)
         pad = 0.25 * (hi - lo) + 12
         x0, y0 = np.maximum(np.floor(lo - pad), 0).astype(int)
         x1, y1 = np.minimum(np.ceil(hi + pad), [w - 1, h - 1]).astype(int)
@@ -266,12 +272,25 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     if image.ndim != 2:
         raise ValueError(f"registration needs a grey X-ray (h, w); got shape {image.shape}")
     axis = mesh.axis
-    prob = _Problem(image, K, T0, mesh, k0, sigma0)
+    # Depth first, over a wide range: it is the one direction the network leaves far off (PnP on keypoints pulled
+    # together puts the screw up to 4x too far), and the least-squares basin along it is narrow (a long thin
+    # object's ends must overlap). The coarse search looks at a region that holds the nearest candidate.
+    wide = _Problem(image, K, T0, mesh, k0, sigma0, grow=float(np.exp(-DEPTH_SEARCH[0])))
+    wide.set_stage(WIDE_BLUR)
     x = np.zeros(7)
-    before = _rms(prob.residual(x), f_scale)
+    costs = []
+    for ld in DEPTH_SEARCH:
+        x[2] = ld * wide.size_px
+        costs.append(_rms(wide.residual(x), f_scale))
+    x[2] = DEPTH_SEARCH[int(np.argmin(costs))] * wide.size_px
+    T1 = wide.pose(x)
+    prob = _Problem(image, K, T1, mesh, k0, sigma0)
+    prob.evaluations = wide.evaluations
+    prob.rebase(T0)
+    x = np.zeros(7)
+    before = _rms(prob.residual(x), f_scale)  # the starting pose, judged on the region the fit uses
+    prob.rebase(T1)
     prob.set_stage(STAGES[0][0])
-    # Depth first: a change of scale is the one direction the network leaves far off, and the least-squares
-    # basin along it is narrow (a long thin object's ends must overlap).
     costs = []
     for s in SCALE_SEARCH:
         xs = x.copy()
@@ -300,10 +319,9 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     after = _rms(prob.residual(x), f_scale)
     T = prob.pose(x)
     moved_deg = rotation_error_deg(T0[:3, :3], T[:3, :3], axis)  # the spin about a symmetry axis is free
-    depth = abs(np.log(T[2, 3] / T0[2, 3])) if T0[2, 3] > 0 else np.inf
     # Kept only if it explains the pixels better, by an object that is there (its shadow well above the residual),
     # near where the network saw it: elsewhere the fit has followed clutter or noise.
     signal = prob.contrast * prob.peak
-    accepted = bool(after < before and signal > SIGNAL * after and moved_deg < TRUST_DEG and depth < TRUST_DEPTH)
+    accepted = bool(after < before and signal > SIGNAL * after and moved_deg < TRUST_DEG)
     return Registration(T, accepted, before, after, signal, prob.sigma0 * np.exp(x[6] / 5), moved_deg, float(np.linalg.norm(T[:3, 3] - T0[:3, 3])),
                         prob.evaluations)
