@@ -157,6 +157,11 @@ class _Problem:
         pad = 0.25 * (hi - lo) + 12
         x0, y0 = np.maximum(np.floor(lo - pad), 0).astype(int)
         x1, y1 = np.minimum(np.ceil(hi + pad), [w - 1, h - 1]).astype(int)
+        # Nothing to register where the pose puts the object behind the source or off the image.
+        self.empty = bool(np.any(V[:, 2] <= 1) or x1 - x0 < 4 or y1 - y0 < 4)
+        if self.empty:  # a pixel, so that the rest stays well formed; register() returns before using it
+            x0, y0 = min(max(x0, 0), w - 1), min(max(y0, 0), h - 1)
+            x1, y1 = x0, y0
         self.x0, self.y0 = int(x0), int(y0)
         self.shape = (int(y1 - y0 + 1), int(x1 - x0 + 1))
         self.image = np.ascontiguousarray(image[y0:y1 + 1, x0:x1 + 1], np.float64)
@@ -276,6 +281,8 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     # together puts the screw up to 4x too far), and the least-squares basin along it is narrow (a long thin
     # object's ends must overlap). The coarse search looks at a region that holds the nearest candidate.
     wide = _Problem(image, K, T0, mesh, k0, sigma0, grow=float(np.exp(-DEPTH_SEARCH[0])))
+    if wide.empty:
+        return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0, 0)
     wide.set_stage(WIDE_BLUR)
     x = np.zeros(7)
     costs = []
@@ -285,6 +292,9 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     x[2] = DEPTH_SEARCH[int(np.argmin(costs))] * wide.size_px
     T1 = wide.pose(x)
     prob = _Problem(image, K, T1, mesh, k0, sigma0)
+    if prob.empty:
+        return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0,
+                            wide.evaluations)
     prob.evaluations = wide.evaluations
     prob.rebase(T0)
     x = np.zeros(7)

@@ -122,3 +122,15 @@ def test_a_colour_image_is_refused(screw_frames):
     with pytest.raises(ValueError, match="grey X-ray"):
         register(np.zeros((742, 960, 3), np.float32), fr.K, fr.objects[0].T_src_from_obj, Mesh.of(info))
 
+
+
+def test_a_pose_off_the_image_or_behind_the_source_is_left_alone(screw_frames):
+    """A network can place a missed screw anywhere (on the phantom it did); there is nothing to fit there."""
+    info = screw_frames.objects[0]
+    fr = screw_frames.split("val")[0]
+    image = read_image(fr.image_path, 1)
+    for shift in ([5000.0, 0, 0], [0, 0, -5000.0]):
+        T0 = fr.objects[0].T_src_from_obj.copy()
+        T0[:3, 3] += shift
+        reg = register(image, fr.K, T0, Mesh.of(info))
+        assert not reg.accepted and np.array_equal(reg.T_src_from_obj, T0)
