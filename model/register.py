@@ -22,8 +22,9 @@ phantom frames, 0.97 mm median ADD-S with it free against 0.79 mm held). Nothing
 known.
 
 Two searches come before the least squares, along the directions it cannot find alone: the depth (a scale of the
-projection, in 5 % steps from a fifth to 1.5 times the network's depth), and, for an object with a continuous symmetry, its turn about the axis (every
-30 deg), which the network cannot know and a screw's thread shows (the thread advances a pitch per turn).
+projection, in 5 % steps from a fifth to 1.5 times the network's depth), and, for an object with a continuous
+symmetry, its turn about the axis (every 30 deg), which the network cannot know and a screw's thread shows (the
+thread advances a pitch per turn).
 
 Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
 """
@@ -107,7 +108,8 @@ class Mesh:
 class Registration:
     """What registering found: the refined ``T_src_from_obj`` (4, 4) and whether it is ``accepted`` (else the
     starting pose stands), the robust RMS residual of the fit before and after and the ``signal`` (the model's
-    darkest shadow), all fractions of full scale; the fitted blur ``sigma`` (px), the change from the starting pose (``moved_deg``, ``moved_mm``) and the model evaluations it took."""
+    darkest shadow), all fractions of full scale; the fitted blur ``sigma`` (px), the change from the starting
+    pose (``moved_deg``, ``moved_mm``) and the model evaluations it took."""
 
     T_src_from_obj: np.ndarray
     accepted: bool
@@ -272,7 +274,8 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     """Refine ``T0`` (4, 4) by registering ``mesh`` to ``image`` (h, w) float32 with intrinsics ``K`` (3, 3).
 
     ``k0`` (1/mm) is the attenuation and ``sigma0`` (px) starts the blur; ``f_scale`` is the residual (fraction of full
-    scale) beyond which a pixel counts less, as clutter behind the instrument does. Raises ValueError for an image that is not (h, w).
+    scale) beyond which a pixel counts less, as clutter behind the instrument does. Raises ValueError for an
+    image that is not (h, w).
     """
     if image.ndim != 2:
         raise ValueError(f"registration needs a grey X-ray (h, w); got shape {image.shape}")
@@ -333,5 +336,6 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     # near where the network saw it: elsewhere the fit has followed clutter or noise.
     signal = prob.contrast * prob.peak
     accepted = bool(after < before and signal > SIGNAL * after and moved_deg < TRUST_DEG)
-    return Registration(T, accepted, before, after, signal, prob.sigma0 * np.exp(x[6] / 5), moved_deg, float(np.linalg.norm(T[:3, 3] - T0[:3, 3])),
+    return Registration(T, accepted, before, after, signal, prob.sigma0 * np.exp(x[6] / 5), moved_deg,
+                        float(np.linalg.norm(T[:3, 3] - T0[:3, 3])),
                         prob.evaluations)
