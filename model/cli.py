@@ -139,7 +139,7 @@ FIDUCIALS_HELP = ("How a class with fiducials (the cube's steel balls) reads the
 
 
 REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) by registering its mesh to the X-ray "
-                 "at full resolution, where its depth shows (1 to 3 s a frame on 2 cores); the pose is kept only "
+                 "at full resolution, where its depth shows (seconds a frame on 2 cores); the pose is kept only "
                  "where the fit explains the pixels better. off: the network's pose.")
 
 

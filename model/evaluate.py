@@ -39,7 +39,7 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
     per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials``: how
     classes with fiducials read them in the source image (:func:`model.infer.detections`), as predict-pose does;
-    ``registration`` ``on``: the other classes' poses are registered to it (1 to 3 s a frame on 2 cores, so
+    ``registration`` ``on``: the other classes' poses are registered to it (seconds a frame on 2 cores, so
     training's per-epoch validation leaves it off).
 
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.

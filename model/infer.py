@@ -103,8 +103,8 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     read there (:func:`model.fiducials.resolve`): ``mode`` ``choose`` picks the pose among those the body cannot
     tell apart, ``refine`` also re-solves it on the fiducials' centres, ``off`` keeps the network's pose.
     ``meshes``: per class None or :class:`model.register.Mesh`; with ``registration`` ``on`` the pose of a class
-    that has one and no fiducials is refined by registering it to the source image (:func:`model.register.
-    register`), and kept where the fit is accepted.
+    that has one and no fiducials is refined by registering it to the source image
+    (:func:`model.register.register`), and kept where the fit is accepted.
     """
     if mode not in FIDUCIAL_MODES:
         raise ValueError(f"fiducials mode {mode!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
