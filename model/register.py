@@ -142,9 +142,7 @@ class _Problem:
         self.mesh = mesh
         self.k0, self.sigma0 = k0, sigma0
         self.centre_obj = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
-        c = self.T0[:3, :3] @ self.centre_obj + self.T0[:3, 3]
-        uvw = self.K @ c
-        self.uv0, self.z0 = uvw[:2] / uvw[2], c[2]
+        self.rebase(T0)
         V = mesh.vertices @ self.T0[:3, :3].T + self.T0[:3, 3]
         p = V @ self.K.T
         p = p[:, :2] / p[:, 2:]
