@@ -139,12 +139,13 @@ def clutter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     image. None of it is a model of the phantom a test may hold: the network learns that what lies behind an
     instrument is not the instrument, from clutter it can never have memorised.
 
-    Amplitudes are fractions of the full scale: a 70 mm soft-tissue slab at 60 keV is about 0.25 of it."""
+    Amplitudes are fractions of the full scale: a 70 mm soft-tissue slab at 60 keV is about 0.25 of it. The slab
+    reaches 0.45, so that an instrument's darkest pixels meet the detector's floor, as they do behind a patient."""
     h, w = img.shape
     # Drawn at half resolution and scaled up: bone edges are soft in a real detector, and it is 4x cheaper.
     hh, hw = (h + 1) // 2, (w + 1) // 2
     grid = rng.normal(0, 1, (4, 5)).astype(np.float32)
-    slab = np.full((hh, hw), rng.uniform(0, 0.3), np.float32)
+    slab = np.full((hh, hw), rng.uniform(0, 0.45), np.float32)
     if rng.random() < 0.3:  # the body's outline crosses the field: air beyond a straight edge
         n = rng.normal(0, 1, 2)
         yy, xx = np.mgrid[0:hh, 0:hw]
