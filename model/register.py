@@ -14,8 +14,10 @@ dark):
     m = B(x, y) - a * (-ln G_sigma * exp(-k L))        clipped below at 0 (a saturated detector)
 
 ``L`` (mm) is the path length through the mesh, ``k`` (1/mm) its attenuation, ``G_sigma`` the detector's blur, ``a``
-the stored values per unit of attenuation and ``B`` a quadratic background (the table, soft tissue). ``a`` and ``B``
-enter linearly and are solved for at every evaluation; ``sigma`` is fitted with the pose, since the apparent width
+the stored values per unit of attenuation and ``B`` a quadratic background (the table, soft tissue); in the last,
+sharp stage ``B`` adds the frame inpainted under the object's shadow, held fixed, which carries anatomy that crosses
+behind the object (a vertebra's edge) across it from its sides. ``a`` and the quadratic enter linearly and are
+solved for at every evaluation; ``sigma`` is fitted with the pose, since the apparent width
 of a dark object in a log image depends on it. ``k`` stays at a metal's 1/mm: ``a k`` is what the unsaturated
 pixels fix, and fitting ``k`` apart from it let the fit trade it against blur and depth over clutter (on the
 phantom frames, 0.97 mm median ADD-S with it free against 0.79 mm held). Nothing of the detector needs to be
@@ -62,6 +64,10 @@ AXIS_TURNS = np.radians(np.arange(0, 360, 30))
 DEPTH_SEARCH = np.linspace(-1.6, 0.4, 41)
 WIDE_BLUR = 3.0
 SCALE_SEARCH = np.exp(np.linspace(-0.06, 0.06, 5))
+#: The last stage's background: the image inpainted under the shadow grown by HOLD_GROW_PX, with OpenCV's
+#: inpainting radius INPAINT_PX (:meth:`_Problem.hold_background`).
+HOLD_GROW_PX = 3
+INPAINT_PX = 5
 
 
 @dataclass(frozen=True)
@@ -178,6 +184,7 @@ class _Problem:
         self.data = self.image
         self.evaluations = 0
         self.fixed = np.zeros(2)
+        self.background: np.ndarray | None = None  # (h*w,) held fixed under the model's shadow, or None
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (x, residual) of the last evaluation
 
     def rebase(self, T: np.ndarray) -> None:
@@ -202,16 +209,37 @@ class _Problem:
         self.extra = extra
         self.data = cv2.GaussianBlur(self.image, (0, 0), extra) if extra > 0 else self.image
 
-    def attenuation(self, x: np.ndarray) -> np.ndarray:
-        """-ln of the blurred transmission (h, w) under parameters ``x``."""
-        T = self.pose(x)
+    def hold_background(self, poses: list[np.ndarray]) -> None:
+        """From now on the background under the object is the image inpainted under the shadows of ``poses``
+        (each (4, 4)), grown by :data:`HOLD_GROW_PX`, plus the quadratic: anatomy that crosses behind the object (a
+        vertebra's edge, a process) is carried across it from its sides, where a quadratic over the whole region
+        would leave it in the residual and pull the pose towards it. Two poses judged on the shadows of both see
+        the same background, with neither's object in it."""
+        self.background = None
+        shadow = np.zeros(self.shape, np.uint8)
+        for T in poses:
+            shadow |= (self.path_lengths(T) > 0).astype(np.uint8)
+        k = 2 * (HOLD_GROW_PX + 2) + 1  # and 2 px for the blur's reach
+        shadow = cv2.dilate(shadow, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        # On a float image OpenCV's inpainting works in 8-bit units (measured: a [0, 1] ramp comes back 1.45 off
+        # as it is, 0.011 scaled), so it is scaled there and back.
+        filled = cv2.inpaint((255 * self.image).astype(np.float32), shadow, INPAINT_PX, cv2.INPAINT_TELEA)
+        self.background = filled.astype(np.float64).ravel() / 255
+
+    def path_lengths(self, T: np.ndarray) -> np.ndarray:
+        """Path lengths (h, w) mm through the mesh at pose ``T`` (4, 4) over the region; 0 off the object."""
         V = self.mesh.vertices @ T[:3, :3].T + T[:3, 3]
         L = np.zeros(self.shape)
-        self.evaluations += 1
         if np.all(V[:, 2] > 1):
             tile = rasterise(V, self.mesh.faces, self.K_roi, (self.shape[1], self.shape[0]))
             if tile is not None:
                 tile.paste_into(L)
+        return L
+
+    def attenuation(self, x: np.ndarray) -> np.ndarray:
+        """-ln of the blurred transmission (h, w) under parameters ``x``."""
+        L = self.path_lengths(self.pose(x))
+        self.evaluations += 1
         sigma = self.sigma0 * np.exp(x[6] / 5)
         k = self.k0
         trans = cv2.GaussianBlur(np.exp(-k * L), (0, 0), sigma)
@@ -224,9 +252,13 @@ class _Problem:
         # faster than an SVD of the region and well conditioned with the basis centred and scaled.
         A = np.concatenate([-P[:, None], self.basis], 1)
         Af = A[self.free]
-        coef = np.linalg.solve(Af.T @ Af + 1e-9 * np.eye(A.shape[1]), Af.T @ self.image_free)
+        target = self.image_free if self.background is None else self.image_free - self.background[self.free]
+        coef = np.linalg.solve(Af.T @ Af + 1e-9 * np.eye(A.shape[1]), Af.T @ target)
         self.contrast, self.peak = float(coef[0]), float(P.max())
-        m = np.maximum(A @ coef, 0.0).reshape(self.shape)
+        m = A @ coef
+        if self.background is not None:
+            m = m + self.background
+        m = np.maximum(m, 0.0).reshape(self.shape)
         if self.extra > 0:
             m = cv2.GaussianBlur(m, (0, 0), self.extra)
         return m.ravel()
@@ -297,10 +329,7 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
         return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0,
                             wide.evaluations)
     prob.evaluations = wide.evaluations
-    prob.rebase(T0)
     x = np.zeros(7)
-    before = _rms(prob.residual(x), f_scale)  # the starting pose, judged on the region the fit uses
-    prob.rebase(T1)
     prob.set_stage(STAGES[0][0])
     costs = []
     for s in SCALE_SEARCH:
@@ -310,11 +339,15 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     x[2] = np.log(SCALE_SEARCH[int(np.argmin(costs))]) * prob.size_px
     for i, (extra, free, nfev) in enumerate(STAGES):
         prob.set_stage(extra)
+        if i == len(STAGES) - 1:
+            prob.rebase(prob.pose(x))
+            x[:6] = 0
+            # Near the object now: what lies behind it can be told from it (a spin about the axis leaves the
+            # outline, and so this, alone).
+            prob.hold_background([prob.T0])
         if i == len(STAGES) - 1 and axis is not None:
             # The turn about a symmetry axis that the network cannot know shows only in detail the coarse stages
             # blur away (a screw's thread advances a pitch per turn): try a full turn before the last stage.
-            prob.rebase(prob.pose(x))
-            x[:6] = 0
             base = prob.T0
             costs = []
             for a in AXIS_TURNS:
@@ -327,12 +360,19 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
                             jac=lambda v: prob.jacobian(prob.full(v), len(v)), method="trf", loss="soft_l1",
                             f_scale=f_scale, max_nfev=nfev, bounds=(LOWER[:n], UPPER[:n]))
         x = prob.full(fit.x)
-    after = _rms(prob.residual(x), f_scale)
     T = prob.pose(x)
+    # The fit and the starting pose judged on one image model: the background held under both shadows, the
+    # fitted blur. Held under the fit's alone, the start would be drawn over an object still in the background.
+    prob.hold_background([T, T0])
+    blur = np.r_[np.zeros(6), x[6]]
+    prob.rebase(T)
+    after = _rms(prob.residual(blur), f_scale)
+    signal = prob.contrast * prob.peak
+    prob.rebase(T0)
+    before = _rms(prob.residual(blur), f_scale)
     moved_deg = rotation_error_deg(T0[:3, :3], T[:3, :3], axis)  # the spin about a symmetry axis is free
     # Kept only if it explains the pixels better, by an object that is there (its shadow well above the residual),
     # near where the network saw it: elsewhere the fit has followed clutter or noise.
-    signal = prob.contrast * prob.peak
     accepted = bool(after < before and signal > SIGNAL * after and moved_deg < TRUST_DEG)
     return Registration(T, accepted, before, after, signal, prob.sigma0 * np.exp(x[6] / 5), moved_deg,
                         float(np.linalg.norm(T[:3, 3] - T0[:3, 3])),

@@ -116,6 +116,20 @@ def test_over_the_phantom_an_accepted_fit_is_never_worse_than_its_start(screw_fr
             assert add_s(info.points_mm, T, reg.T_src_from_obj) < add_s(info.points_mm, T, T0)
 
 
+def test_over_the_phantom_a_near_start_comes_back_to_the_truth(screw_frames):
+    """Vertebrae crossing behind the screw are no quadratic: the background inpainted under its shadow carries them
+    across, where a quadratic left them in the residual to pull the pose (ADD-S up to 5.5 mm from 2 deg starts on
+    the phantom test before; bench/RESULTS.md)."""
+    info = screw_frames.objects[0]
+    mesh = Mesh.of(info)
+    rng = np.random.default_rng(12)
+    for fr in screw_frames.split("test"):
+        T = fr.objects[0].T_src_from_obj
+        T0 = _start(T, rng, 3.0, 1.0, 0.04)
+        reg = register(read_image(fr.image_path, 1), fr.K, T0, mesh)
+        assert reg.accepted and add_s(info.points_mm, T, reg.T_src_from_obj) < 1.0, fr.frame
+
+
 def test_a_colour_image_is_refused(screw_frames):
     info = screw_frames.objects[0]
     fr = screw_frames.split("val")[0]
