@@ -64,8 +64,8 @@ AXIS_TURNS = np.radians(np.arange(0, 360, 30))
 DEPTH_SEARCH = np.linspace(-1.6, 0.4, 41)
 WIDE_BLUR = 3.0
 SCALE_SEARCH = np.exp(np.linspace(-0.06, 0.06, 5))
-#: The last stage's background: the image inpainted under the shadow grown by HOLD_GROW_PX, with OpenCV's
-#: inpainting radius INPAINT_PX (:meth:`_Problem.hold_background`).
+#: The last stage's background: the image inpainted under the shadow grown by HOLD_GROW_PX (and 2 px for the
+#: blur's reach), with OpenCV's inpainting radius INPAINT_PX (:meth:`_Problem.hold_background`).
 HOLD_GROW_PX = 3
 INPAINT_PX = 5
 
@@ -221,6 +221,8 @@ class _Problem:
             shadow |= (self.path_lengths(T) > 0).astype(np.uint8)
         k = 2 * (HOLD_GROW_PX + 2) + 1  # and 2 px for the blur's reach
         shadow = cv2.dilate(shadow, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        if shadow.mean() > 0.9:  # nothing left around the shadows to carry across them: the quadratic alone
+            return
         # On a float image OpenCV's inpainting works in 8-bit units (measured: a [0, 1] ramp comes back 1.45 off
         # as it is, 0.011 scaled), so it is scaled there and back.
         filled = cv2.inpaint((255 * self.image).astype(np.float32), shadow, INPAINT_PX, cv2.INPAINT_TELEA)

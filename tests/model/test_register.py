@@ -14,7 +14,7 @@ from model.data import read_image
 from model.evaluate import object_records
 from model.infer import detections
 from model.metrics import add_s
-from model.register import Mesh, register
+from model.register import Mesh, _Problem, register
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -128,6 +128,27 @@ def test_over_the_phantom_a_near_start_comes_back_to_the_truth(screw_frames):
         T0 = _start(T, rng, 3.0, 1.0, 0.04)
         reg = register(read_image(fr.image_path, 1), fr.K, T0, mesh)
         assert reg.accepted and add_s(info.points_mm, T, reg.T_src_from_obj) < 1.0, fr.frame
+
+
+def test_the_held_background_needs_pixels_around_the_shadow(screw_frames):
+    """Held under its own shadow the background is the frame's pixels off it; a shadow that fills the region (a
+    start far too near) leaves nothing to carry across, and the quadratic stands alone."""
+    import trimesh
+
+    fr = screw_frames.split("test")[0]
+    image = read_image(fr.image_path, 1)
+    box = trimesh.creation.box(extents=(20.0, 20.0, 20.0))
+    mesh = Mesh(np.asarray(box.vertices, float), np.asarray(box.faces, np.int64))
+    T = np.eye(4)
+    T[:3, 3] = np.linalg.solve(fr.K, [480.0, 371.0, 1.0]) * 700.0  # at the frame's centre, 700 mm from the source
+    prob = _Problem(image, fr.K, T, mesh, 1.0, 0.7)
+    prob.hold_background([T])
+    off = prob.path_lengths(T).ravel() == 0
+    assert prob.background is not None and off.any()
+    near = T.copy()
+    near[:3, 3] *= 0.3  # its shadow three times as wide as the region's object
+    prob.hold_background([T, near])
+    assert prob.background is None
 
 
 def test_a_colour_image_is_refused(screw_frames):
