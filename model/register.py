@@ -185,6 +185,7 @@ class _Problem:
         self.evaluations = 0
         self.fixed = np.zeros(2)
         self.background: np.ndarray | None = None  # (h*w,) held fixed under the model's shadow, or None
+        self.target_free = self.image_free  # what the linear fit explains: the free pixels less any held background
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (x, residual) of the last evaluation
 
     def rebase(self, T: np.ndarray) -> None:
@@ -215,7 +216,7 @@ class _Problem:
         vertebra's edge, a process) is carried across it from its sides, where a quadratic over the whole region
         would leave it in the residual and pull the pose towards it. Two poses judged on the shadows of both see
         the same background, with neither's object in it."""
-        self.background = None
+        self.background, self.target_free = None, self.image_free
         shadow = np.zeros(self.shape, np.uint8)
         for T in poses:
             shadow |= (self.path_lengths(T) > 0).astype(np.uint8)
@@ -227,6 +228,7 @@ class _Problem:
         # as it is, 0.011 scaled), so it is scaled there and back.
         filled = cv2.inpaint((255 * self.image).astype(np.float32), shadow, INPAINT_PX, cv2.INPAINT_TELEA)
         self.background = filled.astype(np.float64).ravel() / 255
+        self.target_free = self.image_free - self.background[self.free]
 
     def path_lengths(self, T: np.ndarray) -> np.ndarray:
         """Path lengths (h, w) mm through the mesh at pose ``T`` (4, 4) over the region; 0 off the object."""
@@ -254,8 +256,7 @@ class _Problem:
         # faster than an SVD of the region and well conditioned with the basis centred and scaled.
         A = np.concatenate([-P[:, None], self.basis], 1)
         Af = A[self.free]
-        target = self.image_free if self.background is None else self.image_free - self.background[self.free]
-        coef = np.linalg.solve(Af.T @ Af + 1e-9 * np.eye(A.shape[1]), Af.T @ target)
+        coef = np.linalg.solve(Af.T @ Af + 1e-9 * np.eye(A.shape[1]), Af.T @ self.target_free)
         self.contrast, self.peak = float(coef[0]), float(P.max())
         m = A @ coef
         if self.background is not None:

@@ -103,31 +103,23 @@ def test_detections_register_only_when_asked(screw_frames):
         detections(*args, image=image, meshes=[Mesh.of(info)], registration="guess")
 
 
-def test_over_the_phantom_an_accepted_fit_is_never_worse_than_its_start(screw_frames):
-    """The spine behind the screw is not in the image model; where the fit follows it, it must be refused."""
-    info = screw_frames.objects[0]
-    mesh = Mesh.of(info)
-    rng = np.random.default_rng(11)
-    for fr in screw_frames.split("test"):
-        T = fr.objects[0].T_src_from_obj
-        T0 = _start(T, rng, 4.0, 1.0, 0.08)
-        reg = register(read_image(fr.image_path, 1), fr.K, T0, mesh)
-        if reg.accepted:
-            assert add_s(info.points_mm, T, reg.T_src_from_obj) < add_s(info.points_mm, T, T0)
-
-
-def test_over_the_phantom_a_near_start_comes_back_to_the_truth(screw_frames):
+def test_over_the_phantom_a_near_start_comes_back_and_a_far_one_never_gets_worse(screw_frames):
     """Vertebrae crossing behind the screw are no quadratic: the background inpainted under its shadow carries them
     across, where a quadratic left them in the residual to pull the pose (ADD-S up to 5.5 mm from 2 deg starts on
-    the phantom test before; bench/RESULTS.md)."""
+    the phantom test before; bench/RESULTS.md). From further off, where the fit may follow the spine, an accepted
+    fit is never worse than its start."""
     info = screw_frames.objects[0]
     mesh = Mesh.of(info)
     rng = np.random.default_rng(12)
     for fr in screw_frames.split("test"):
         T = fr.objects[0].T_src_from_obj
-        T0 = _start(T, rng, 3.0, 1.0, 0.04)
-        reg = register(read_image(fr.image_path, 1), fr.K, T0, mesh)
-        assert reg.accepted and add_s(info.points_mm, T, reg.T_src_from_obj) < 1.0, fr.frame
+        image = read_image(fr.image_path, 1)
+        near = register(image, fr.K, _start(T, rng, 3.0, 1.0, 0.04), mesh)
+        assert near.accepted and add_s(info.points_mm, T, near.T_src_from_obj) < 1.0, fr.frame
+        T0 = _start(T, rng, 4.0, 1.0, 0.08)
+        far = register(image, fr.K, T0, mesh)
+        if far.accepted:
+            assert add_s(info.points_mm, T, far.T_src_from_obj) < add_s(info.points_mm, T, T0), fr.frame
 
 
 def test_the_held_background_needs_pixels_around_the_shadow(screw_frames):
