@@ -133,14 +133,19 @@ def _profile(shape: tuple[int, int], centre, axes, angle: float, kind: str) -> n
     return out
 
 
-def clutter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def clutter(img: np.ndarray, rng: np.random.Generator, near: np.ndarray | None = None) -> np.ndarray:
     """An X-ray (h, w) seen through synthetic anatomy: a slab of uneven thickness and a few discs, shells and rods
     of bone-like contrast, their attenuation subtracted from the stored values, as line integrals add in a log
     image. None of it is a model of the phantom a test may hold: the network learns that what lies behind an
     instrument is not the instrument, from clutter it can never have memorised.
 
     Amplitudes are fractions of the full scale: a 70 mm soft-tissue slab at 60 keV is about 0.25 of it. The slab
-    reaches 0.45, so that an instrument's darkest pixels meet the detector's floor, as they do behind a patient."""
+    reaches 0.45, so that an instrument's darkest pixels meet the detector's floor, as they do behind a patient.
+
+    ``near`` (N, 2) px, the objects' keypoints: half the solids are centred among them, since an instrument in use
+    lies in or against bone, its outline crossed by bone's edges. Scattered over the frame alone, few solids met
+    the instrument, and a model trained so lost the screw in 3 of 10 phantom frames, where a spine crosses it
+    (RESULTS)."""
     h, w = img.shape
     # Drawn at half resolution and scaled up: bone edges are soft in a real detector, and it is 4x cheaper.
     hh, hw = (h + 1) // 2, (w + 1) // 2
@@ -152,14 +157,19 @@ def clutter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         slab *= (n[0] * (xx - rng.uniform(0, hw)) + n[1] * (yy - rng.uniform(0, hh))) > 0
     att = slab + rng.uniform(0, 0.08) * cv2.resize(grid, (hw, hh), interpolation=cv2.INTER_CUBIC)
     side = min(hh, hw)
-    for _ in range(rng.integers(1, 9)):
+    near = None if near is None or len(near) == 0 else np.asarray(near, np.float64).reshape(-1, 2) / 2
+    for _ in range(rng.integers(2, 13)):
         kind = ("ellipsoid", "shell", "rod")[rng.integers(3)]
         if kind == "rod":
             axes = (rng.uniform(0.1, 0.6) * side, rng.uniform(0.01, 0.08) * side)
         else:
             axes = tuple(rng.uniform(0.04, 0.3, 2) * side)
-        centre = rng.uniform(0, 1, 2) * (hw, hh)
-        att = att + rng.uniform(0.02, 0.25) * _profile((hh, hw), centre, axes, rng.uniform(0, np.pi), kind)
+        if near is not None and rng.random() < 0.5:
+            # About an object, within one half-axis: its edge or its body over the instrument.
+            centre = near[rng.integers(len(near))] + rng.uniform(-1, 1, 2) * max(axes)
+        else:
+            centre = rng.uniform(0, 1, 2) * (hw, hh)
+        att = att + rng.uniform(0.02, 0.3) * _profile((hh, hw), centre, axes, rng.uniform(0, np.pi), kind)
     att = cv2.resize(att.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
     return np.clip(img - att, 0, 1).astype(np.float32)
 
@@ -263,7 +273,7 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
             if mask is not None and mask.shape[:2] == img.shape[:2]:
                 img = replace_background(img, mask, backgrounds[rng.integers(len(backgrounds))], xray)
         if xray and aug["clutter"] > 0 and rng.random() < aug["clutter"]:
-            img = clutter(img, rng)
+            img = clutter(img, rng, kp.reshape(-1, 2))
         img = photometric(img, aug, rng)
         A = random_affine((w0, h0), aug, rng)
     L, _ = letterbox_matrix((w0, h0), size if crop_from is None else (crop_from, crop_from))

@@ -73,6 +73,23 @@ def test_clutter_adds_attenuation_whatever_the_image_holds():
     assert not np.allclose(clutter(air, np.random.default_rng(5)), a)
 
 
+def test_clutter_lies_over_the_instrument_it_is_told_of():
+    """Bone lies around an instrument in use: with the object's keypoints given, solids gather on it, so that a
+    corner object is crossed by far more than the frame-wide scatter puts there (measured against the slab's
+    level, the same with or without)."""
+    air = np.full((742, 960), 0.95, np.float32)
+    at = np.array([[60.0, 60.0], [90.0, 70.0]])
+
+    def over_object(near):
+        out = []
+        for seed in range(40):
+            field = air - clutter(air, np.random.default_rng(seed), near)
+            out.append(field[60:71, 60:91].mean() - np.median(field))
+        return np.mean(out)
+
+    assert over_object(at) > 0.05 and over_object(None) < 0.02  # measured: 0.10 and -0.003
+
+
 def test_no_clutter_leaves_the_augmentation_draws_alone(tiny_data):
     """clutter 0 (the default) draws nothing: runs from before it existed augment exactly as they did."""
     ds = read_dataset(tiny_data)
