@@ -26,7 +26,10 @@ known.
 Two searches come before the least squares, along the directions it cannot find alone: the depth (a scale of the
 projection, in 5 % steps from a fifth to 1.5 times the network's depth), and, for an object with a continuous
 symmetry, its turn about the axis (every 30 deg), which the network cannot know and a screw's thread shows (the
-thread advances a pitch per turn).
+thread advances a pitch per turn). The depth has two judges, the residual over the region and the share of the
+pixels around a candidate's shadow that it leaves unexplained (:meth:`_Problem.shadow_score`); over clutter the
+first errs near and the second far, so where they differ both go through the first stage and the fits are
+compared on one held background (:func:`_judge`).
 
 Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
 """
@@ -44,9 +47,9 @@ from model.metrics import rotation_error_deg
 
 #: Saturated pixels (the detector's floor) carry no shape inside them; they are fitted as "at most the floor".
 FLOOR = 1.0 / 255
-#: The coarse-to-fine schedule: per stage the extra blur (px) on image and model, which widens the basin of the
-#: first; whether the blur is fitted too (its effect is in the last pixel of an edge, which the extra blur
-#: hides); and the iterations allowed.
+#: The coarse-to-fine schedule, a first and a last stage: per stage the extra blur (px) on image and model, which
+#: widens the basin of the first; whether the blur is fitted too (its effect is in the last pixel of an edge,
+#: which the extra blur hides); and the iterations allowed.
 STAGES = ((2.0, False, 12), (0.0, True, 15))
 #: Bounds of the parameters (:class:`_Problem`): the pose is free, sigma within 1/4..4 x sigma0.
 LOWER = np.array([-np.inf] * 6 + [-5 * np.log(4)])
@@ -68,6 +71,11 @@ SCALE_SEARCH = np.exp(np.linspace(-0.06, 0.06, 5))
 #: blur's reach), with OpenCV's inpainting radius INPAINT_PX (:meth:`_Problem.hold_background`).
 HOLD_GROW_PX = 3
 INPAINT_PX = 5
+#: The depth search's second judge (:meth:`_Problem.shadow_score`): pixels within SCORE_GROW_PX of where a
+#: candidate's attenuation exceeds SHADOW_FRACTION of its peak. Depths closer than DEPTH_APART (log) count as one.
+SCORE_GROW_PX = 6
+SHADOW_FRACTION = 0.05
+DEPTH_APART = 0.1
 
 
 @dataclass(frozen=True)
@@ -251,7 +259,11 @@ class _Problem:
 
     def model(self, x: np.ndarray) -> np.ndarray:
         """The image model (h*w,) with ``a`` and the background solved for, at this stage's extra blur."""
-        P = self.attenuation(x).ravel()
+        return self.image_model(self.attenuation(x))
+
+    def image_model(self, attenuation: np.ndarray) -> np.ndarray:
+        """:meth:`model` from the attenuation (h, w) of a pose."""
+        P = attenuation.ravel()
         # The linear fit needs unsaturated pixels, where m is not clipped; normal equations (7 unknowns) are 10x
         # faster than an SVD of the region and well conditioned with the basis centred and scaled.
         A = np.concatenate([-P[:, None], self.basis], 1)
@@ -265,6 +277,28 @@ class _Problem:
         if self.extra > 0:
             m = cv2.GaussianBlur(m, (0, 0), self.extra)
         return m.ravel()
+
+    def shadow_score(self, attenuation: np.ndarray) -> float:
+        """How much of the image around a shadow the shadow leaves unexplained, 0..1: the residual sum of squares
+        of shadow and quadratic over that of the quadratic alone, on the free pixels within :data:`SCORE_GROW_PX`
+        of the shadow (``attenuation`` (h, w) of a pose, blurred here by this stage's extra blur). Unlike the
+        residual over the region it does not reward laying a large shadow over dark clutter; 1 for a shadow that
+        would have to be brighter than its surround."""
+        P = cv2.GaussianBlur(attenuation, (0, 0), self.extra) if self.extra > 0 else attenuation
+        P = P.ravel()
+        if P.max() <= 0:
+            return 1.0
+        k = 2 * SCORE_GROW_PX + 1
+        near = cv2.dilate((P > SHADOW_FRACTION * P.max()).reshape(self.shape).astype(np.uint8),
+                          cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))).ravel().astype(bool) & self.free
+        if near.sum() < 2 * self.basis.shape[1]:
+            return 1.0
+        y, B = self.data.ravel()[near], self.basis[near]
+        ss0 = np.sum((y - B @ np.linalg.lstsq(B, y, rcond=None)[0]) ** 2)
+        M = np.concatenate([-P[near, None], B], 1)
+        coef = np.linalg.lstsq(M, y, rcond=None)[0]
+        ss1 = np.sum((y - M @ coef) ** 2)
+        return float(ss1 / ss0) if coef[0] > 0 and ss0 > 0 else 1.0
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         r = self.model(x) - self.data.ravel()
@@ -302,6 +336,46 @@ def _rms(r: np.ndarray, f_scale: float) -> float:
     return float(f_scale * np.sqrt(np.mean(2 * (np.sqrt(1 + z) - 1))))
 
 
+def _fit(prob: _Problem, x: np.ndarray, stage: int, f_scale: float) -> np.ndarray:
+    """One stage of :data:`STAGES` from parameters ``x`` (7,): robust least squares, the blur fitted or held."""
+    extra, free, nfev = STAGES[stage]
+    prob.set_stage(extra)
+    n = 7 if free else 6
+    prob.fixed = x[n:].copy()
+    fit = least_squares(lambda v: prob.residual(prob.full(v)), x[:n],
+                        jac=lambda v: prob.jacobian(prob.full(v), len(v)), method="trf", loss="soft_l1",
+                        f_scale=f_scale, max_nfev=nfev, bounds=(LOWER[:n], UPPER[:n]))
+    return prob.full(fit.x)
+
+
+def _coarse(prob: _Problem, f_scale: float) -> np.ndarray:
+    """The relative scale search and the first, blurred stage from ``prob``'s starting pose: parameters (7,)."""
+    prob.set_stage(STAGES[0][0])
+    x = np.zeros(7)
+    costs = []
+    for s in SCALE_SEARCH:
+        x[2] = np.log(s) * prob.size_px
+        costs.append(_rms(prob.residual(x), f_scale))
+    x[2] = np.log(SCALE_SEARCH[int(np.argmin(costs))]) * prob.size_px
+    return _fit(prob, x, 0, f_scale)
+
+
+def _judge(poses: list[np.ndarray], image: np.ndarray, K: np.ndarray, mesh: Mesh, k0: float, sigma0: float,
+           f_scale: float) -> list[float]:
+    """Robust RMS residuals of ``poses`` (each (4, 4)) on one image model: a region around the nearest, the
+    background held under all their shadows, blur ``sigma0`` and the first stage's extra blur (the poses come
+    from it)."""
+    near = min(poses, key=lambda T: T[2, 3])
+    prob = _Problem(image, K, near, mesh, k0, sigma0)
+    prob.set_stage(STAGES[0][0])
+    prob.hold_background(poses)
+    out = []
+    for T in poses:
+        prob.rebase(T)
+        out.append(_rms(prob.residual(np.zeros(7)), f_scale))
+    return out
+
+
 def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float = 1.0, sigma0: float = 0.7,
              f_scale: float = 0.02) -> Registration:
     """Refine ``T0`` (4, 4) by registering ``mesh`` to ``image`` (h, w) float32 with intrinsics ``K`` (3, 3).
@@ -321,48 +395,53 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
         return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0, 0)
     wide.set_stage(WIDE_BLUR)
     x = np.zeros(7)
-    costs = []
+    costs, scores = [], []
     for ld in DEPTH_SEARCH:
         x[2] = ld * wide.size_px
-        costs.append(_rms(wide.residual(x), f_scale))
-    x[2] = DEPTH_SEARCH[int(np.argmin(costs))] * wide.size_px
-    T1 = wide.pose(x)
-    prob = _Problem(image, K, T1, mesh, k0, sigma0)
-    if prob.empty:
-        return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0,
-                            wide.evaluations)
-    prob.evaluations = wide.evaluations
-    x = np.zeros(7)
-    prob.set_stage(STAGES[0][0])
-    costs = []
-    for s in SCALE_SEARCH:
-        xs = x.copy()
-        xs[2] = np.log(s) * prob.size_px
-        costs.append(_rms(prob.residual(xs), f_scale))
-    x[2] = np.log(SCALE_SEARCH[int(np.argmin(costs))]) * prob.size_px
-    for i, (extra, free, nfev) in enumerate(STAGES):
-        prob.set_stage(extra)
-        if i == len(STAGES) - 1:
-            prob.rebase(prob.pose(x))
-            x[:6] = 0
-            # Near the object now: what lies behind it can be told from it (a spin about the axis leaves the
-            # outline, and so this, alone).
-            prob.hold_background([prob.T0])
-        if i == len(STAGES) - 1 and axis is not None:
-            # The turn about a symmetry axis that the network cannot know shows only in detail the coarse stages
-            # blur away (a screw's thread advances a pitch per turn): try a full turn before the last stage.
-            base = prob.T0
-            costs = []
-            for a in AXIS_TURNS:
-                prob.rebase(base @ _turn(axis, a, prob.centre_obj))
-                costs.append(_rms(prob.residual(x), f_scale))
-            prob.rebase(base @ _turn(axis, AXIS_TURNS[int(np.argmin(costs))], prob.centre_obj))
-        n = 7 if free else 6
-        prob.fixed = x[n:].copy()
-        fit = least_squares(lambda v: prob.residual(prob.full(v)), x[:n],
-                            jac=lambda v: prob.jacobian(prob.full(v), len(v)), method="trf", loss="soft_l1",
-                            f_scale=f_scale, max_nfev=nfev, bounds=(LOWER[:n], UPPER[:n]))
-        x = prob.full(fit.x)
+        P = wide.attenuation(x)
+        costs.append(_rms(wide.image_model(P) - wide.data.ravel(), f_scale))
+        scores.append(wide.shadow_score(P))
+    # Over air the two judges agree. Over clutter the region's residual favours a near candidate whose large
+    # shadow explains dark anatomy, and the shadow's own score a far one that covers only the object's darkest
+    # part: each is taken through the first stage, and the fits are judged on one image model.
+    picks = [DEPTH_SEARCH[int(np.argmin(costs))]]
+    other = DEPTH_SEARCH[int(np.argmin(scores))]
+    if abs(other - picks[0]) > DEPTH_APART:
+        picks.append(other)
+    evaluations = wide.evaluations
+    fits = []
+    for ld in picks:
+        x[2] = ld * wide.size_px
+        prob = _Problem(image, K, wide.pose(x), mesh, k0, sigma0)
+        if prob.empty:
+            continue
+        prob.evaluations = evaluations
+        fits.append((prob, _coarse(prob, f_scale)))
+        evaluations = prob.evaluations
+    if not fits:
+        return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0, evaluations)
+    if len(fits) > 1:
+        judged = _judge([p.pose(v) for p, v in fits], image, K, mesh, k0, sigma0, f_scale)
+        fits = [fits[int(np.argmin(judged))]]
+        evaluations += len(judged)
+    prob, x = fits[0]
+    prob.evaluations = evaluations
+    # Near the object now: what lies behind it can be told from it (a spin about the axis leaves the outline, and
+    # so this, alone).
+    prob.set_stage(STAGES[-1][0])
+    prob.rebase(prob.pose(x))
+    x[:6] = 0
+    prob.hold_background([prob.T0])
+    if axis is not None:
+        # The turn about a symmetry axis that the network cannot know shows only in detail the coarse stages
+        # blur away (a screw's thread advances a pitch per turn): try a full turn before the last stage.
+        base = prob.T0
+        costs = []
+        for a in AXIS_TURNS:
+            prob.rebase(base @ _turn(axis, a, prob.centre_obj))
+            costs.append(_rms(prob.residual(x), f_scale))
+        prob.rebase(base @ _turn(axis, AXIS_TURNS[int(np.argmin(costs))], prob.centre_obj))
+    x = _fit(prob, x, len(STAGES) - 1, f_scale)
     T = prob.pose(x)
     # The fit and the starting pose judged on one image model: the background held under both shadows, the
     # fitted blur. Held under the fit's alone, the start would be drawn over an object still in the background.

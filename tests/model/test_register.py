@@ -122,6 +122,22 @@ def test_over_the_phantom_a_near_start_comes_back_and_a_far_one_never_gets_worse
             assert add_s(info.points_mm, T, far.T_src_from_obj) < add_s(info.points_mm, T, T0), fr.frame
 
 
+def test_over_the_phantom_the_depth_is_not_pulled_near_by_dark_anatomy(screw_frames):
+    """From the poses a trained network gave on two phantom frames (its depth 12 and 28 % too far, its axis 2-3 deg
+    off), the fit comes back to the truth. Judged by the residual over the region alone, the depth search took a
+    candidate 2.7x too near there, whose large shadow explained the spine, and the network's pose stood (ADD-S 70.6
+    and 197 mm; phantom_frames/frames.yaml)."""
+    import yaml
+
+    here = Path(__file__).parent / "phantom_frames"
+    info = screw_frames.objects[0]
+    mesh = Mesh.of(info)
+    for name, fr in yaml.safe_load((here / "frames.yaml").read_text()).items():
+        T = np.array(fr["T_src_from_obj"])
+        r = register(read_image(here / fr["image"], 1), np.array(fr["K"]), np.array(fr["T_network"]), mesh)
+        assert r.accepted and add_s(info.points_mm, T, r.T_src_from_obj) < 1.0, name
+
+
 def test_the_held_background_needs_pixels_around_the_shadow(screw_frames):
     """Held under its own shadow the background is the frame's pixels off it; a shadow that fills the region (a
     start far too near) leaves nothing to carry across, and the quadratic stands alone."""
