@@ -300,6 +300,17 @@ class _Problem:
         ss1 = np.sum((y - M @ coef) ** 2)
         return float(ss1 / ss0) if coef[0] > 0 and ss0 > 0 else 1.0
 
+    def judge(self, poses: list[np.ndarray], x: np.ndarray, f_scale: float) -> list[float]:
+        """Robust RMS residuals (:func:`_rms`) of ``poses`` (each (4, 4)) at parameters ``x`` (7,) relative to each,
+        on one image model: the background held under all their shadows, so that none is judged over another's
+        object. Leaves the problem based at the last pose, its :attr:`contrast` and :attr:`peak` that pose's."""
+        self.hold_background(poses)
+        out = []
+        for T in poses:
+            self.rebase(T)
+            out.append(_rms(self.residual(x), f_scale))
+        return out
+
     def residual(self, x: np.ndarray) -> np.ndarray:
         r = self.model(x) - self.data.ravel()
         self._last = (x.copy(), r)
@@ -365,15 +376,9 @@ def _judge(poses: list[np.ndarray], image: np.ndarray, K: np.ndarray, mesh: Mesh
     """Robust RMS residuals of ``poses`` (each (4, 4)) on one image model: a region around the nearest, the
     background held under all their shadows, blur ``sigma0`` and the first stage's extra blur (the poses come
     from it)."""
-    near = min(poses, key=lambda T: T[2, 3])
-    prob = _Problem(image, K, near, mesh, k0, sigma0)
+    prob = _Problem(image, K, min(poses, key=lambda T: T[2, 3]), mesh, k0, sigma0)
     prob.set_stage(STAGES[0][0])
-    prob.hold_background(poses)
-    out = []
-    for T in poses:
-        prob.rebase(T)
-        out.append(_rms(prob.residual(np.zeros(7)), f_scale))
-    return out
+    return prob.judge(poses, np.zeros(7), f_scale)
 
 
 def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float = 1.0, sigma0: float = 0.7,
@@ -445,13 +450,8 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     T = prob.pose(x)
     # The fit and the starting pose judged on one image model: the background held under both shadows, the
     # fitted blur. Held under the fit's alone, the start would be drawn over an object still in the background.
-    prob.hold_background([T, T0])
-    blur = np.r_[np.zeros(6), x[6]]
-    prob.rebase(T)
-    after = _rms(prob.residual(blur), f_scale)
-    signal = prob.contrast * prob.peak
-    prob.rebase(T0)
-    before = _rms(prob.residual(blur), f_scale)
+    before, after = prob.judge([T0, T], np.r_[np.zeros(6), x[6]], f_scale)
+    signal = prob.contrast * prob.peak  # the fit's, judged last
     moved_deg = rotation_error_deg(T0[:3, :3], T[:3, :3], axis)  # the spin about a symmetry axis is free
     # Kept only if it explains the pixels better, by an object that is there (its shadow well above the residual),
     # near where the network saw it: elsewhere the fit has followed clutter or noise.

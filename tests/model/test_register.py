@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial.transform import Rotation
 
 from hardware.sim.oracle import SimGeometry, make_sim_dataset
@@ -127,8 +128,6 @@ def test_over_the_phantom_the_depth_is_not_pulled_near_by_dark_anatomy(screw_fra
     off), the fit comes back to the truth. Judged by the residual over the region alone, the depth search took a
     candidate 2.7x too near there, whose large shadow explained the spine, and the network's pose stood (ADD-S 70.6
     and 197 mm; phantom_frames/frames.yaml)."""
-    import yaml
-
     here = Path(__file__).parent / "phantom_frames"
     info = screw_frames.objects[0]
     mesh = Mesh.of(info)
