@@ -29,7 +29,8 @@ symmetry, its turn about the axis (every 30 deg), which the network cannot know 
 thread advances a pitch per turn). The depth has two judges, the residual over the region and the share of the
 pixels around a candidate's shadow that it leaves unexplained (:meth:`_Problem.shadow_score`); over clutter the
 first errs near and the second far, so where they differ both go through the first stage and the fits are
-compared on one held background (:func:`_judge`).
+compared on one held background (:func:`_judge`), where a fit whose shadow is faint beside its residual loses;
+where no fit's shadow is an object that is there, the network's own depth goes through the first stage too.
 
 Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
 """
@@ -49,8 +50,10 @@ from model.metrics import rotation_error_deg
 FLOOR = 1.0 / 255
 #: The coarse-to-fine schedule, a first and a last stage: per stage the extra blur (px) on image and model, which
 #: widens the basin of the first; whether the blur is fitted too (its effect is in the last pixel of an edge,
-#: which the extra blur hides); and the iterations allowed.
-STAGES = ((2.0, False, 12), (0.0, True, 15))
+#: which the extra blur hides); and the iterations allowed. The last stage's 40 let fits over clutter that start
+#: 15-20 deg off finish (on the phantom test, 4 more frames within 0.1d than 15 gave; it stops sooner where it
+#: converges).
+STAGES = ((2.0, False, 12), (0.0, True, 40))
 #: Bounds of the parameters (:class:`_Problem`): the pose is free, sigma within 1/4..4 x sigma0.
 LOWER = np.array([-np.inf] * 6 + [-5 * np.log(4)])
 UPPER = -LOWER
@@ -300,16 +303,18 @@ class _Problem:
         ss1 = np.sum((y - M @ coef) ** 2)
         return float(ss1 / ss0) if coef[0] > 0 and ss0 > 0 else 1.0
 
-    def judge(self, poses: list[np.ndarray], x: np.ndarray, f_scale: float) -> list[float]:
+    def judge(self, poses: list[np.ndarray], x: np.ndarray, f_scale: float) -> tuple[list[float], list[float]]:
         """Robust RMS residuals (:func:`_rms`) of ``poses`` (each (4, 4)) at parameters ``x`` (7,) relative to each,
         on one image model: the background held under all their shadows, so that none is judged over another's
-        object. Leaves the problem based at the last pose, its :attr:`contrast` and :attr:`peak` that pose's."""
+        object; and each one's signal, its darkest shadow (:attr:`contrast` times :attr:`peak`), fractions of full
+        scale. Leaves the problem based at the last pose."""
         self.hold_background(poses)
-        out = []
+        residuals, signals = [], []
         for T in poses:
             self.rebase(T)
-            out.append(_rms(self.residual(x), f_scale))
-        return out
+            residuals.append(_rms(self.residual(x), f_scale))
+            signals.append(self.contrast * self.peak)
+        return residuals, signals
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         r = self.model(x) - self.data.ravel()
@@ -372,13 +377,19 @@ def _coarse(prob: _Problem, f_scale: float) -> np.ndarray:
 
 
 def _judge(poses: list[np.ndarray], image: np.ndarray, K: np.ndarray, mesh: Mesh, k0: float, sigma0: float,
-           f_scale: float) -> list[float]:
-    """Robust RMS residuals of ``poses`` (each (4, 4)) on one image model: a region around the nearest, the
-    background held under all their shadows, blur ``sigma0`` and the first stage's extra blur (the poses come
-    from it)."""
+           f_scale: float) -> tuple[int, bool]:
+    """Which of ``poses`` (each (4, 4)) explains the image best, on one image model: a region around the nearest,
+    the background held under all their shadows, blur ``sigma0`` and the first stage's extra blur (the poses come
+    from it). The lowest robust residual among the poses whose shadow is an object that is there (its signal at
+    least :data:`SIGNAL` x the residual, as acceptance asks), and True; where none is, among all, and False."""
     prob = _Problem(image, K, min(poses, key=lambda T: T[2, 3]), mesh, k0, sigma0)
     prob.set_stage(STAGES[0][0])
-    return prob.judge(poses, np.zeros(7), f_scale)
+    residuals, signals = prob.judge(poses, np.zeros(7), f_scale)
+    # Over dark anatomy a near pose's large shadow, fitted pale, can explain more of the region than the object's
+    # own small dark one (on the phantom, 16 of 18 frames lost from good starts were lost to it); acceptance would
+    # reject it.
+    there = [i for i, (r, s) in enumerate(zip(residuals, signals)) if s > SIGNAL * r]
+    return min(there or range(len(poses)), key=residuals.__getitem__), bool(there)
 
 
 def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float = 1.0, sigma0: float = 0.7,
@@ -414,22 +425,35 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     if abs(other - picks[0]) > DEPTH_APART:
         picks.append(other)
     evaluations = wide.evaluations
-    fits = []
-    for ld in picks:
+    fits: list[tuple[_Problem, np.ndarray]] = []
+
+    def first_stage(ld: float) -> None:
+        nonlocal evaluations
+        x[:] = 0
         x[2] = ld * wide.size_px
         prob = _Problem(image, K, wide.pose(x), mesh, k0, sigma0)
-        if prob.empty:
-            continue
-        prob.evaluations = evaluations
-        fits.append((prob, _coarse(prob, f_scale)))
-        evaluations = prob.evaluations
+        if not prob.empty:
+            prob.evaluations = evaluations
+            fits.append((prob, _coarse(prob, f_scale)))
+            evaluations = prob.evaluations
+
+    def best() -> tuple[int, bool]:
+        nonlocal evaluations
+        evaluations += len(fits)
+        return _judge([p.pose(v) for p, v in fits], image, K, mesh, k0, sigma0, f_scale)
+
+    for ld in picks:
+        first_stage(ld)
+    pick, there = best() if fits else (0, False)
+    if not there and all(abs(ld) > DEPTH_APART for ld in picks):
+        # Where both judges are drawn to clutter (two near picks over a dark spine), the network's own depth,
+        # which is off by tens of percent there and not by the search's factors, is taken through the first stage
+        # too.
+        first_stage(0.0)
+        pick, there = best() if fits else (0, False)
     if not fits:
         return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0, evaluations)
-    if len(fits) > 1:
-        judged = _judge([p.pose(v) for p, v in fits], image, K, mesh, k0, sigma0, f_scale)
-        fits = [fits[int(np.argmin(judged))]]
-        evaluations += len(judged)
-    prob, x = fits[0]
+    prob, x = fits[pick]
     prob.evaluations = evaluations
     # Near the object now: what lies behind it can be told from it (a spin about the axis leaves the outline, and
     # so this, alone).
@@ -450,8 +474,7 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     T = prob.pose(x)
     # The fit and the starting pose judged on one image model: the background held under both shadows, the
     # fitted blur. Held under the fit's alone, the start would be drawn over an object still in the background.
-    before, after = prob.judge([T0, T], np.r_[np.zeros(6), x[6]], f_scale)
-    signal = prob.contrast * prob.peak  # the fit's, judged last
+    (before, after), (_, signal) = prob.judge([T0, T], np.r_[np.zeros(6), x[6]], f_scale)
     moved_deg = rotation_error_deg(T0[:3, :3], T[:3, :3], axis)  # the spin about a symmetry axis is free
     # Kept only if it explains the pixels better, by an object that is there (its shadow well above the residual),
     # near where the network saw it: elsewhere the fit has followed clutter or noise.

@@ -124,10 +124,11 @@ def test_over_the_phantom_a_near_start_comes_back_and_a_far_one_never_gets_worse
 
 
 def test_over_the_phantom_the_depth_is_not_pulled_near_by_dark_anatomy(screw_frames):
-    """From the poses a trained network gave on two phantom frames (its depth 12 and 28 % too far, its axis 2-3 deg
-    off), the fit comes back to the truth. Judged by the residual over the region alone, the depth search took a
-    candidate 2.7x too near there, whose large shadow explained the spine, and the network's pose stood (ADD-S 70.6
-    and 197 mm; phantom_frames/frames.yaml)."""
+    """From the poses trained networks gave on five phantom frames (their depth 12 to 45 % off, their axis 2-19 deg
+    off), the fit comes back to the truth. There a near depth's large shadow explains the spine: judged by the
+    residual over the region alone the search took it (94, 28), judged beside the far pick's fit it won over the
+    object's own small dark shadow (104), and on 107 both judges picked near depths; from 19 deg off (127) the
+    last stage needs more than 15 iterations (phantom_frames/frames.yaml)."""
     here = Path(__file__).parent / "phantom_frames"
     info = screw_frames.objects[0]
     mesh = Mesh.of(info)

@@ -1,7 +1,11 @@
-# Two frames of a phantom test split, kept because on them the registration's depth search, judged by the
-# residual over the region alone, took the screw 2.7x too near and the network's pose stood (ADD-S 70.6 and
-# 197 mm). Made by: bench/train.py --budget-min 60 --plan screw_train.yaml --test-plan screw_phantom_test.yaml
-#   --frames 600 --test-frames 200 --backgrounds 0 --clutter 0.6 (frames 94 and 28 of its test split).
+# Frames of a phantom test split on which registration from the network's pose failed, kept with what failed:
+# - 94 and 28: the depth search, judged by the residual over the region alone, took the screw 2.7x too near and
+#   the network's pose stood (ADD-S 70.6 and 197 mm);
+# - 104 and 107 (another network, the clutter gathered on the instrument): the near pick's pale, large shadow won
+#   the judgement of the two first-stage fits (104, 129 mm), and on 107 both picks were near (159 mm);
+# - 127 (the same network, its axis 19 deg off): the last stage ran out of its 15 iterations (67.5 mm).
+# Made by: bench/train.py --budget-min 60 --plan screw_train.yaml --test-plan screw_phantom_test.yaml
+#   --frames 600 --test-frames 200 --backgrounds 0 --clutter 0.6 (those frames of its test split).
 # T_src_from_obj is the simulator's truth; T_network the pose that run's network gave (mm, source frame).
 test-p0-00094:
   image: test-p0-00094.png
@@ -36,4 +40,55 @@ test-p0-00028:
   - [-0.276915414, 0.920590718, -0.275373535, 38.111354388]
   - [0.73205078, 0.387753187, 0.560133128, -4.484652675]
   - [0.622430324, -0.046477914, -0.781293988, 982.239622855]
+  - [0.0, 0.0, 0.0, 1.0]
+test-p0-00104:
+  image: test-p0-00104.png
+  image_size: [960, 742]
+  K:
+  - [3424.292988, 0.0, 479.5]
+  - [0.0, 3424.292988, 370.5]
+  - [0.0, 0.0, 1.0]
+  T_src_from_obj:
+  - [0.756096844, 0.30078709, 0.581244087, -11.42708808]
+  - [0.427629966, -0.899376456, -0.090854843, 12.84822874]
+  - [0.495429283, 0.31725245, -0.808641273, 775.0214671]
+  - [0.0, 0.0, 0.0, 1.0]
+  T_network:
+  - [0.844782148, -0.176410524, 0.505195457, -10.393693607]
+  - [-0.159704343, -0.984187301, -0.076615138, 10.285124738]
+  - [0.51072267, -0.015958808, -0.859597389, 636.199622638]
+  - [0.0, 0.0, 0.0, 1.0]
+test-p0-00107:
+  image: test-p0-00107.png
+  image_size: [960, 742]
+  K:
+  - [3033.882177, 0.0, 479.5]
+  - [0.0, 3033.882177, 370.5]
+  - [0.0, 0.0, 1.0]
+  T_src_from_obj:
+  - [0.687599481, -0.191698959, -0.700327397, -33.99994576]
+  - [-0.486432799, -0.83769585, -0.248291754, 23.87511316]
+  - [-0.539064083, 0.511387497, -0.669247893, 744.5939939]
+  - [0.0, 0.0, 0.0, 1.0]
+  T_network:
+  - [-0.741103301, -0.333670225, -0.58260628, -25.147853674]
+  - [-0.291598733, 0.941609363, -0.168350785, 17.3627138]
+  - [0.604761173, 0.045121931, -0.795127622, 576.328715979]
+  - [0.0, 0.0, 0.0, 1.0]
+test-p0-00127:
+  image: test-p0-00127.png
+  image_size: [960, 742]
+  K:
+  - [2592.397307, 0.0, 479.5]
+  - [0.0, 2592.397307, 370.5]
+  - [0.0, 0.0, 1.0]
+  T_src_from_obj:
+  - [-0.86863085, 0.394345075, -0.299954011, 14.97546045]
+  - [0.343564726, 0.915617242, 0.208826113, 23.13043659]
+  - [0.356992613, 0.078339186, -0.93081644, 796.0157365]
+  - [0.0, 0.0, 0.0, 1.0]
+  T_network:
+  - [-0.740970682, 0.317505797, -0.591736865, 21.527426151]
+  - [0.204933673, 0.946045424, 0.250998496, 34.95437349]
+  - [0.639503431, 0.064715717, -0.766059552, 1146.970238933]
   - [0.0, 0.0, 0.0, 1.0]
