@@ -37,7 +37,7 @@ Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source ima
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -63,6 +63,8 @@ STEP = 0.3
 #: pose (the network's rotation is good where its depth is not); the depth may move over the whole search.
 SIGNAL = 10.0
 TRUST_DEG = 30.0
+#: A fit that turns the starting rotation by more than this, degrees, is registered once more from (:func:`register`).
+AGAIN_DEG = 10.0
 #: Turns about a continuous symmetry axis tried before the last stage, radians.
 AXIS_TURNS = np.radians(np.arange(0, 360, 30))
 #: The wide depth search first (log of the depth's ratio to the network's, 5 % steps from 1/5 to 1.5 times it)
@@ -399,9 +401,32 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     ``k0`` (1/mm) is the attenuation and ``sigma0`` (px) starts the blur; ``f_scale`` is the residual (fraction of full
     scale) beyond which a pixel counts less, as clutter behind the instrument does. Raises ValueError for an
     image that is not (h, w).
+
+    Where the fit is accepted and has turned ``T0``'s rotation by more than :data:`AGAIN_DEG`, the registration
+    runs once more from it; the second fit is kept where it is accepted against the first and stays within
+    :data:`TRUST_DEG` of ``T0``. ``residual_before`` is then ``T0``'s as the first fit was judged against it.
     """
     if image.ndim != 2:
         raise ValueError(f"registration needs a grey X-ray (h, w); got shape {image.shape}")
+    first = _register_once(image, K, T0, mesh, k0, sigma0, f_scale)
+    if not (first.accepted and first.moved_deg > AGAIN_DEG):
+        return first
+    # The depth was searched at the starting rotation, and from that far off the network's depth is off too (PnP
+    # on keypoints pulled together): the fit can turn the rotation right and leave the depth where it began.
+    again = _register_once(image, K, first.T_src_from_obj, mesh, k0, sigma0, f_scale)
+    evaluations = first.evaluations + again.evaluations
+    T = again.T_src_from_obj
+    moved_deg = rotation_error_deg(T0[:3, :3], T[:3, :3], mesh.axis)
+    if not again.accepted or moved_deg >= TRUST_DEG:
+        return replace(first, evaluations=evaluations)
+    return replace(again, residual_before=first.residual_before, moved_deg=moved_deg,
+                   moved_mm=float(np.linalg.norm(T[:3, 3] - T0[:3, 3])), evaluations=evaluations)
+
+
+def _register_once(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float, sigma0: float,
+                   f_scale: float) -> Registration:
+    """One registration from ``T0``: the depth search, the first stage, the turn about the axis, the last stage and
+    acceptance (:func:`register`)."""
     axis = mesh.axis
     # Depth first, over a wide range: it is the one direction the network leaves far off (PnP on keypoints pulled
     # together puts the screw up to 4x too far), and the least-squares basin along it is narrow (a long thin

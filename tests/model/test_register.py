@@ -124,11 +124,13 @@ def test_over_the_phantom_a_near_start_comes_back_and_a_far_one_never_gets_worse
 
 
 def test_over_the_phantom_the_depth_is_not_pulled_near_by_dark_anatomy(screw_frames):
-    """From the poses trained networks gave on five phantom frames (their depth 12 to 45 % off, their axis 2-19 deg
-    off), the fit comes back to the truth. There a near depth's large shadow explains the spine: judged by the
-    residual over the region alone the search took it (94, 28), judged beside the far pick's fit it won over the
-    object's own small dark shadow (104), and on 107 both judges picked near depths; from 19 deg off (127) the
-    last stage needs more than 15 iterations (phantom_frames/frames.yaml)."""
+    """From the poses trained networks gave on six phantom frames (their depth 0.77 to 2.5 times the truth's, their
+    axis 2-22 deg off), the fit comes back to the truth. There a near depth's large shadow explains the spine:
+    judged by the residual over the region alone the search took it (94, 28), judged beside the far pick's fit it
+    won over the object's own small dark shadow (104), and on 107 both judges picked near depths. From 19 deg off
+    (127) the last stage needs more than 15 iterations; from 22 deg off (145) the depth searched at the network's
+    rotation stays wrong after the fit has turned the rotation right, and is searched again from the fit
+    (phantom_frames/frames.yaml)."""
     here = Path(__file__).parent / "phantom_frames"
     info = screw_frames.objects[0]
     mesh = Mesh.of(info)

@@ -3,7 +3,9 @@
 #   the network's pose stood (ADD-S 70.6 and 197 mm);
 # - 104 and 107 (another network, the clutter gathered on the instrument): the near pick's pale, large shadow won
 #   the judgement of the two first-stage fits (104, 129 mm), and on 107 both picks were near (159 mm);
-# - 127 (the same network, its axis 19 deg off): the last stage ran out of its 15 iterations (67.5 mm).
+# - 127 (the same network, its axis 19 deg off): the last stage ran out of its 15 iterations (67.5 mm);
+# - 145 (its axis 22 deg off, its depth 2.5x too far): the fit turned the axis right and left the depth 31 % too
+#   far, where the depth search at the network's rotation had put it (214 mm).
 # Made by: bench/train.py --budget-min 60 --plan screw_train.yaml --test-plan screw_phantom_test.yaml
 #   --frames 600 --test-frames 200 --backgrounds 0 --clutter 0.6 (those frames of its test split).
 # T_src_from_obj is the simulator's truth; T_network the pose that run's network gave (mm, source frame).
@@ -91,4 +93,21 @@ test-p0-00127:
   - [-0.740970682, 0.317505797, -0.591736865, 21.527426151]
   - [0.204933673, 0.946045424, 0.250998496, 34.95437349]
   - [0.639503431, 0.064715717, -0.766059552, 1146.970238933]
+  - [0.0, 0.0, 0.0, 1.0]
+test-p0-00145:
+  image: test-p0-00145.png
+  image_size: [960, 742]
+  K:
+  - [4256.366617, 0.0, 479.5]
+  - [0.0, 4256.366617, 370.5]
+  - [0.0, 0.0, 1.0]
+  T_src_from_obj:
+  - [0.812413058, -0.543460222, 0.211272361, -37.31105186]
+  - [-0.559887043, -0.828266466, 0.022386589, 21.84212539]
+  - [0.162823591, -0.136475815, -0.97717083, 779.4636253]
+  - [0.0, 0.0, 0.0, 1.0]
+  T_network:
+  - [0.671900612, 0.65249705, 0.350424268, -94.199016704]
+  - [0.54508933, -0.755967935, 0.362477729, 50.593945345]
+  - [0.501425159, -0.052536478, -0.863604498, 1968.317859386]
   - [0.0, 0.0, 0.0, 1.0]
