@@ -31,6 +31,8 @@ pixels around a candidate's shadow that it leaves unexplained (:meth:`_Problem.s
 first errs near and the second far, so where they differ both go through the first stage and the fits are
 compared on one held background (:func:`_judge`), where a fit whose shadow is faint beside its residual loses;
 where no fit's shadow is an object that is there, the network's own depth goes through the first stage too.
+A fit that turns the starting rotation by more than :data:`AGAIN_DEG` starts a second registration: its depth
+search was made at a rotation that far off.
 
 Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
 """
