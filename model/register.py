@@ -410,11 +410,13 @@ def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: f
     """
     if image.ndim != 2:
         raise ValueError(f"registration needs a grey X-ray (h, w); got shape {image.shape}")
+    T0 = np.asarray(T0, np.float64)
     first = _register_once(image, K, T0, mesh, k0, sigma0, f_scale)
     if not (first.accepted and first.moved_deg > AGAIN_DEG):
         return first
     # The depth was searched at the starting rotation, and from that far off the network's depth is off too (PnP
-    # on keypoints pulled together): the fit can turn the rotation right and leave the depth where it began.
+    # on keypoints pulled together): the fit can turn the rotation right and leave the depth where that search
+    # put it.
     again = _register_once(image, K, first.T_src_from_obj, mesh, k0, sigma0, f_scale)
     evaluations = first.evaluations + again.evaluations
     T = again.T_src_from_obj
