@@ -390,7 +390,7 @@ def _judge(poses: list[np.ndarray], image: np.ndarray, K: np.ndarray, mesh: Mesh
     prob.set_stage(STAGES[0][0])
     residuals, signals = prob.judge(poses, np.zeros(7), f_scale)
     # Over dark anatomy a near pose's large shadow, fitted pale, can explain more of the region than the object's
-    # own small dark one (on the phantom, 16 of 18 frames lost from good starts were lost to it); acceptance would
+    # own small dark one (on the phantom, 17 of 18 frames lost from good starts were lost to it); acceptance would
     # reject it.
     there = [i for i, (r, s) in enumerate(zip(residuals, signals)) if s > SIGNAL * r]
     return min(there or range(len(poses)), key=residuals.__getitem__), bool(there)
@@ -453,37 +453,31 @@ def _register_once(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh,
     other = DEPTH_SEARCH[int(np.argmin(scores))]
     if abs(other - picks[0]) > DEPTH_APART:
         picks.append(other)
-    evaluations = wide.evaluations
-    fits: list[tuple[_Problem, np.ndarray]] = []
+    fits: list[tuple[_Problem, np.ndarray]] = []  # each (problem, its first-stage parameters); each counts its own
 
     def first_stage(ld: float) -> None:
-        nonlocal evaluations
-        x[:] = 0
-        x[2] = ld * wide.size_px
-        prob = _Problem(image, K, wide.pose(x), mesh, k0, sigma0)
+        start = np.zeros(7)
+        start[2] = ld * wide.size_px
+        prob = _Problem(image, K, wide.pose(start), mesh, k0, sigma0)
         if not prob.empty:
-            prob.evaluations = evaluations
             fits.append((prob, _coarse(prob, f_scale)))
-            evaluations = prob.evaluations
 
-    def best() -> tuple[int, bool]:
-        nonlocal evaluations
-        evaluations += len(fits)
-        return _judge([p.pose(v) for p, v in fits], image, K, mesh, k0, sigma0, f_scale)
+    def judge() -> tuple[int, bool]:
+        return _judge([p.pose(v) for p, v in fits], image, K, mesh, k0, sigma0, f_scale) if fits else (0, False)
 
     for ld in picks:
         first_stage(ld)
-    pick, there = best() if fits else (0, False)
+    (pick, there), judged = judge(), len(fits)
     if not there and all(abs(ld) > DEPTH_APART for ld in picks):
         # Where both judges are drawn to clutter (two near picks over a dark spine), the network's own depth,
         # which is off by tens of percent there and not by the search's factors, is taken through the first stage
         # too.
         first_stage(0.0)
-        pick, there = best() if fits else (0, False)
+        (pick, there), judged = judge(), judged + len(fits)
     if not fits:
-        return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0, evaluations)
+        return Registration(np.asarray(T0, np.float64), False, np.nan, np.nan, 0.0, sigma0, 0.0, 0.0,
+                            wide.evaluations)
     prob, x = fits[pick]
-    prob.evaluations = evaluations
     # Near the object now: what lies behind it can be told from it (a spin about the axis leaves the outline, and
     # so this, alone).
     prob.set_stage(STAGES[-1][0])
@@ -510,4 +504,4 @@ def _register_once(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh,
     accepted = bool(after < before and signal > SIGNAL * after and moved_deg < TRUST_DEG)
     return Registration(T, accepted, before, after, signal, prob.sigma0 * np.exp(x[6] / 5), moved_deg,
                         float(np.linalg.norm(T[:3, 3] - T0[:3, 3])),
-                        prob.evaluations)
+                        wide.evaluations + judged + sum(p.evaluations for p, _ in fits))
