@@ -17,6 +17,7 @@ import numpy as np
 from calibration.errors import ConfigError
 
 MAX_CALIBRATION_FRAMES = 32
+CALIBRATION_PERCENTILE = 99.9999  # of each activation's histogram: its range (the two tails are clipped)
 
 
 def head_convolutions(model_path: str | Path) -> list[str]:
@@ -78,13 +79,16 @@ def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray],
         # 7-bit weights (reduce_range): without VNNI, onnxruntime's u8 x s8 kernels sum pairs of products in int16
         # (vpmaddubsw), which saturates at full 8-bit range; measured on an AVX2 CPU, full range gave outputs off
         # by more than the signal (127 px of keypoint), 7 bits 1.2 px. Activation ranges from percentiles rather
-        # than the extremes: 0.86 px (tests/model/test_train.py::test_int8_engine_against_fp32_on_a_trained_model).
+        # than the extremes, and the 99.9999th rather than onnxruntime's 99.999th: on the trained screw model
+        # (bench/quant.py) keypoints 2.4 px median, 6.4 max, against 3.0 and 18 at 99.999 and worse with min-max;
+        # on the cube model 6.8 / 14.5 against 7.2 / 96. The clipped tail is where the large activations are.
         known = {n.name for n in onnx.load(str(pre)).graph.node}
         unknown = sorted(set(fp32_nodes or []) - known)
         if unknown:
             raise ValueError(f"fp32_nodes: no such nodes in the graph: {unknown[:5]}")
         kw = dict(quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                   per_channel=True, reduce_range=True, calibrate_method=CalibrationMethod.Percentile,
+                  extra_options={"CalibPercentile": CALIBRATION_PERCENTILE, **overrides.pop("extra_options", {})},
                   nodes_to_exclude=head_convolutions(pre) + list(fp32_nodes or []))
         kw.update(overrides)
         quantize_static(str(pre), str(q), Frames(), **kw)
