@@ -11,6 +11,11 @@ compares on the validation split, frame by frame:
 - ``add_mm``: ADD between the two engines' poses (mm).
 
 Medians and maxima, one JSON line per variant. Issue 13's bar is 0.3 px and 0.05 mm.
+
+``--pipeline N`` also runs ``eval-pose``'s evaluation on N validation frames through each engine, with the
+fiducials read and the mesh registered as ``predict-pose`` does by default, and compares the poses users get:
+``pipeline_add_mm_median`` (and ``_p90``) is ADD (ADD-S for a symmetric class) between the two engines' final
+poses, and ``pipeline_add_01d`` each engine's ADD 0.1d against the truth. Registration takes seconds a frame.
 """
 
 from __future__ import annotations
@@ -32,7 +37,8 @@ from labeling.reader import read_dataset  # noqa: E402
 from model.checkpoint import load_checkpoint  # noqa: E402
 from model.data import read_image  # noqa: E402
 from model.infer import PoseEstimator, detections, export_onnx, preprocess  # noqa: E402
-from model.metrics import add  # noqa: E402
+from model.evaluate import evaluate  # noqa: E402
+from model.metrics import add, add_s  # noqa: E402
 from model.quantize import export_onnx_int8  # noqa: E402
 
 
@@ -52,13 +58,15 @@ def variants(names: list[str]) -> dict[str, dict]:
         "calib8": {"max_frames": 8},
         "calib128": {"max_frames": 128},
         "minmax": {"calibrate_method": CalibrationMethod.MinMax},
-        "percentile99.9999": {"extra_options": {"CalibPercentile": 99.9999}},
+        "percentile99.999": {"extra_options": {"CalibPercentile": 99.999}},
         "first_conv_fp32": {"fp32_nodes": names[:1]},
         "last3_fp32": {"fp32_nodes": names[-6:-3]},
         "last9_fp32": {"fp32_nodes": names[-12:-3]},
         "symmetric_s8_act": {"activation_type": QuantType.QInt8, "extra_options": {"ActivationSymmetric": True}},
         "u8_weights_full": {"weight_type": QuantType.QUInt8, "reduce_range": False},
         "s8_weights_full": {"reduce_range": False},
+        "silu_fp32": {"op_types_to_quantize": ["Conv", "Concat", "Add", "MaxPool", "Resize"]},
+        "conv_only": {"op_types_to_quantize": ["Conv"]},
     }
 
 
@@ -67,6 +75,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ckpt", type=Path, required=True, help="a trained checkpoint (best.pt or last.pt)")
     ap.add_argument("--data", type=Path, required=True, help="its dataset.yaml: train calibrates, val compares")
     ap.add_argument("--frames", type=int, default=40, help="validation frames compared")
+    ap.add_argument("--pipeline", type=int, default=0, metavar="N",
+                    help="also compare the final poses (fiducials, registration) on N validation frames")
     ap.add_argument("--variant", action="append", default=None,
                     help="variants to run (repeat); default all: " + ", ".join(variants([""] * 12)))
     a = ap.parse_args(argv)
@@ -79,6 +89,9 @@ def main(argv=None) -> int:
     pts = [np.asarray(o.points_mm) for o in ds.objects]
     ref = PoseEstimator(ck, "torch")
     names = [o["name"] for o in ck["objects"]]
+    if a.pipeline:
+        piped = ds.split("val")[:a.pipeline]
+        ref_rows, ref_sum = evaluate(ref, ds, piped, ref.img, bop=False, registration="on")
     with tempfile.TemporaryDirectory() as d:
         convs = _conv_names(export_onnx(ck, Path(d) / "fp32.onnx"))
         table = variants(convs)
@@ -108,6 +121,19 @@ def main(argv=None) -> int:
                    "same_cell_px_max": round(float(np.max(same)), 3), "switched": switched,
                    "add_mm_median": round(float(np.median(adds)), 3) if adds else None,
                    "export_s": round(export_s, 1)}
+            if a.pipeline:
+                rows, summary = evaluate(fast, ds, piped, ref.img, bop=False, registration="on")
+                d_add = []
+                for ra, rb in zip(ref_rows, rows):
+                    if ra["T_pred"] is not None and rb["T_pred"] is not None:
+                        info = ds.objects[names.index(ra["class"])]
+                        metric = add_s if info.symmetric else add
+                        d_add.append(metric(np.asarray(info.points_mm), ra["T_pred"], rb["T_pred"]))
+                row.update(pipeline_frames=len(piped),
+                           pipeline_add_mm_median=round(float(np.median(d_add)), 4) if d_add else None,
+                           pipeline_add_mm_p90=round(float(np.percentile(d_add, 90)), 4) if d_add else None,
+                           pipeline_add_01d={"fp32": {k: round(v["add_0.1d"], 2) for k, v in ref_sum.items()},
+                                             "int8": {k: round(v["add_0.1d"], 2) for k, v in summary.items()}})
             print(json.dumps(row), flush=True)
     return 0
 

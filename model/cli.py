@@ -187,19 +187,29 @@ def eval_pose(
                                                            "(default runs/eval-pose/<split>, numbered if taken)."),
     fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
     register: str = typer.Option("on", "--register", help=REGISTER_HELP),
+    engine: str = typer.Option("torch", "--engine", help="The network's engine, as predict-pose takes it: torch "
+                                                         "(eager fp32), fast, bf16, auto, or onnxruntime with "
+                                                         "--onnx (an int8 export measures what int8 costs)."),
+    onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime "
+                                                             "(predict-pose --export onnx or onnx-int8)."),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
     from calibration.errors import ConfigError
     from labeling.reader import read_dataset
     from model.evaluate import evaluate
     from model.checkpoint import build_model, load_checkpoint
-    from model.infer import parse_device
+    from model.infer import ENGINES, PoseEstimator, parse_device
     from model.train import next_run_dir
 
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
     _check_fiducials(fiducials)
     _check_register(register)
+    if engine not in ENGINES:
+        raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
+    if engine == "onnxruntime" and onnx is None:
+        raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE "
+                                          "(predict-pose --export onnx or onnx-int8)")
     device = parse_device(device)
     ckpt = load_checkpoint(weights)
     ds = read_dataset(data)
@@ -208,7 +218,9 @@ def eval_pose(
     if names != [o["name"] for o in ckpt["objects"]]:
         raise ConfigError(data, "names", f"are {names} but the model was trained on "
                           f"{[o['name'] for o in ckpt['objects']]}")
-    model = build_model(ckpt).to(device)
+    # Eager fp32 runs the network as training validated it; any other engine through PoseEstimator, as
+    # predict-pose runs it.
+    model = build_model(ckpt).to(device) if engine == "torch" else PoseEstimator(ckpt, engine, device, onnx)
 
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
@@ -219,7 +231,8 @@ def eval_pose(
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"weights": str(weights), "data": str(data), "split": split, "fiducials": fiducials,
-            "register": register, "summary": summary}
+            "register": register, "engine": getattr(model, "engine", "torch"),
+            "onnx": None if onnx is None else str(onnx), "summary": summary}
     (out / "metrics.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)

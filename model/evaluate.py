@@ -14,7 +14,7 @@ from labeling.reader import LabeledDataset
 from model.data import PoseDataset, collate, read_image
 from model.fiducials import Fiducials
 from model.geometry import canonical_frames, rect_size
-from model.infer import detections
+from model.infer import PoseEstimator, detections
 from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
 from model.network import decode_all
 from model.register import Mesh
@@ -31,10 +31,13 @@ def object_records(ds: LabeledDataset) -> list[dict]:
 
 
 @torch.no_grad()
-def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel], img: int, batch: int = 8,
-             device: str | torch.device = "cpu", progress=None, bop: bool = True, fiducials: str = "refine",
-             registration: str = "off") -> tuple[list[dict], dict]:
+def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames: list[FrameLabel], img: int,
+             batch: int = 8, device: str | torch.device = "cpu", progress=None, bop: bool = True,
+             fiducials: str = "refine", registration: str = "off") -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
+
+    ``model``: the network (eager, on ``device``), or a :class:`model.infer.PoseEstimator` to measure the engine
+    it runs (``eval-pose --engine``); its own fiducial and registration modes are not used, these arguments are.
 
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
     per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials``: how
@@ -44,9 +47,15 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
 
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
     """
-    model.eval()
-    det = model.module.detect if hasattr(model, "module") else model.detect
-    anchors = det.anchors.detach().cpu()
+    if isinstance(model, PoseEstimator):
+        anchors, forward = model.anchors, _engine_forward(model)
+    else:
+        model.eval()
+        det = model.module.detect if hasattr(model, "module") else model.detect
+        anchors = det.anchors.detach().cpu()
+
+        def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
+            return [r.float().cpu() for r in model(imgs.to(device))]
     rows: list[dict] = []
     kp3 = [o.keypoints_mm for o in ds.objects]
     names = [o.name for o in ds.objects]
@@ -58,8 +67,7 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
                                  or (meshes is not None and any(m is not None for m in meshes)))
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
-        raw = model(imgs.to(device))
-        kp, conf, cls = (t.numpy() for t in decode_all([r.float().cpu() for r in raw], anchors))
+        kp, conf, cls = (t.numpy() for t in decode_all(forward(imgs), anchors))
         for b, i in enumerate(idx.tolist()):
             fr = frames[i]
             K = Ks[b].numpy().astype(np.float64)
@@ -92,6 +100,18 @@ def evaluate(model: torch.nn.Module, ds: LabeledDataset, frames: list[FrameLabel
         if mine:
             summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric, bop_diameter(hull))
     return rows, summary
+
+
+def _engine_forward(est: PoseEstimator):
+    """Raw outputs of a batch through ``est``'s engine; an ONNX export takes one image at a time."""
+    def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
+        x = imgs.numpy()
+        if est.engine != "onnxruntime":
+            return est.raw(x)
+        outs = [est.raw(x[i:i + 1]) for i in range(len(x))]
+        return [torch.cat(scale) for scale in zip(*outs)]
+
+    return forward
 
 
 def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):

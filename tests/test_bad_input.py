@@ -303,6 +303,10 @@ CASES = {
                                                       "--register", "maybe"], "allowed: on, off"),
     "eval --batch 0": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--batch", "0"],
                        "--batch"),
+    "eval --engine warp": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--engine",
+                                                   "warp"], "allowed: auto, torch, fast, bf16, onnxruntime"),
+    "eval onnxruntime without --onnx": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data),
+                                                                "--engine", "onnxruntime"], "needs an ONNX model"),
     # -- predict-pose
     "predict --onnx garbage": ("predict-pose", lambda e: [str(e.dcm), "--weights", str(e.weights), "--engine",
                                                           "onnxruntime", "--onnx", str(e.file(b"\x08garbage",

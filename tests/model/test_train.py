@@ -289,12 +289,14 @@ def test_bf16_engine_matches_fp32_on_a_trained_model(overfit_run, overfit_data):
 
 def test_int8_engine_against_fp32_on_a_trained_model(overfit_run, overfit_data, tmp_path):
     """The int8 onnxruntime engine (``predict-pose --export onnx-int8``, head in fp32) against eager fp32 on a
-    trained model, frame by frame; a frame of another size than it was calibrated at is refused.
+    trained model, frame by frame; a frame of another size than it was calibrated at is refused; eval-pose
+    measures it.
 
-    Measured here: keypoints 0.86 px median (2.2 px max) from fp32, four times issue 13's 0.3 px bar, which is why
+    Measured here: keypoints 1.4 px median (2.1 px max) from fp32, five times issue 13's 0.3 px bar, which is why
     ``--engine auto`` never chooses int8; with full 8-bit weights on a CPU without VNNI it was 127 px (saturation).
-    At a real input scale the difference is larger (about 7 source px at img 384, ``bench/quant.py``); this check
-    runs at 160x128 to stay small."""
+    The activation ranges are the 99.9999th percentiles, which do better on the trained models at a real input
+    scale (2.4 px median at img 384 on the screw, ``bench/quant.py``) though not on this 160x128 check (0.86 px at
+    the 99.999th); it runs at that size to stay small."""
     from model.data import read_image
     from model.infer import PoseEstimator
 
@@ -310,9 +312,18 @@ def test_int8_engine_against_fp32_on_a_trained_model(overfit_run, overfit_data, 
         image = read_image(fr.image_path, 1)
         a, b = ref.predict(image, fr.K)[0], fast.predict(image, fr.K)[0]
         d_kp.append(np.abs(a.keypoints_px - b.keypoints_px).max())
-    assert np.median(d_kp) < 1.5 and np.max(d_kp) < 4.0, d_kp
+    assert np.median(d_kp) < 2.0 and np.max(d_kp) < 4.0, d_kp
     with pytest.raises(ConfigError, match="fixed-size"):
         fast.predict(np.zeros((image.shape[0] + 64, image.shape[1]), np.float32), fr.K)
+    # eval-pose measures the same engine, frame by frame through the one-image export.
+    out = tmp_path / "eval"
+    r = runner.invoke(eval_app, ["--weights", str(overfit_run / "best.pt"), "--data", str(overfit_data),
+                                 "--split", "train", "--out", str(out), "--engine", "onnxruntime", "--onnx", str(q)])
+    assert r.exit_code == 0, r.output
+    meta = json.loads((out / "metrics.json").read_text())
+    assert meta["engine"] == "onnxruntime" and meta["onnx"] == str(q)
+    s = meta["summary"]["cube"]
+    assert s["frames"] == 8 and s["detected"] == 8 and s["add_0.1d"] == 100.0, s
 
 
 def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny_data, tmp_path):
