@@ -43,7 +43,8 @@ def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray],
     in [0, 1], all of one size; at most ``max_frames`` are used, evenly spread).
 
     For experiments (``bench/quant.py``): ``fp32_nodes`` are more Conv node names to keep in fp32 besides the
-    head's, and ``overrides`` replace keyword arguments of onnxruntime's ``quantize_static``."""
+    head's, and ``overrides`` replace keyword arguments of onnxruntime's ``quantize_static`` (its ``extra_options``
+    are merged into the default ones)."""
     import onnx
     from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
                                           quantize_static)
