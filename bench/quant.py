@@ -126,9 +126,9 @@ def main(argv=None) -> int:
                 d_add = []
                 for ra, rb in zip(ref_rows, rows):
                     if ra["T_pred"] is not None and rb["T_pred"] is not None:
-                        info = ds.objects[names.index(ra["class"])]
-                        metric = add_s if info.symmetric else add
-                        d_add.append(metric(np.asarray(info.points_mm), ra["T_pred"], rb["T_pred"]))
+                        c = names.index(ra["class"])
+                        metric = add_s if ds.objects[c].symmetric else add
+                        d_add.append(metric(pts[c], ra["T_pred"], rb["T_pred"]))
                 row.update(pipeline_frames=len(piped),
                            pipeline_add_mm_median=round(float(np.median(d_add)), 4) if d_add else None,
                            pipeline_add_mm_p90=round(float(np.percentile(d_add, 90)), 4) if d_add else None,

@@ -48,7 +48,10 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
     """
     if isinstance(model, PoseEstimator):
-        anchors, forward = model.anchors, _engine_forward(model)
+        anchors = model.anchors
+
+        def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
+            return model.raw(imgs.numpy())
     else:
         model.eval()
         det = model.module.detect if hasattr(model, "module") else model.detect
@@ -100,18 +103,6 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
         if mine:
             summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric, bop_diameter(hull))
     return rows, summary
-
-
-def _engine_forward(est: PoseEstimator):
-    """Raw outputs of a batch through ``est``'s engine; an ONNX export takes one image at a time."""
-    def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
-        x = imgs.numpy()
-        if est.engine != "onnxruntime":
-            return est.raw(x)
-        outs = [est.raw(x[i:i + 1]) for i in range(len(x))]
-        return [torch.cat(scale) for scale in zip(*outs)]
-
-    return forward
 
 
 def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):

@@ -197,8 +197,9 @@ class PoseEstimator:
                 h, w = self.fixed_hw
                 raise ConfigError(self.onnx, "--onnx", f"takes {w}x{h} inputs only (a fixed-size export, as int8 "
                                                        f"is); this frame letterboxes to {x.shape[3]}x{x.shape[2]}")
-            outs = self.session.run(None, {"images": x})
-            return [torch.from_numpy(o) for o in outs]
+            # An export takes one image (export_onnx): a batch runs image by image.
+            outs = [self.session.run(None, {"images": x[i:i + 1]}) for i in range(len(x))]
+            return [torch.from_numpy(np.concatenate(scale)) for scale in zip(*outs)]
         t = torch.from_numpy(x).to(self.device)
         if self.engine in ("fast", "bf16"):
             t = t.contiguous(memory_format=torch.channels_last)
