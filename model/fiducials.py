@@ -80,7 +80,8 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
     deviations above the window's response, which the image's own noise sets, and, with ``expected`` pieces of one
     material and size, at least half the median of the ``expected`` strongest responses (pieces of one size and
     material answer alike, edges and noise far less). Each centre is the darkness-weighted centroid of the peak's
-    disk (sub-pixel), over a background plane fitted on the ring around it.
+    disk (sub-pixel), over a background plane fitted on the ring around it, the disk re-centred on its own
+    estimate where the blob is one ball alone (:func:`_centroid`).
     """
     x0, y0, x1, y1 = box
     win = image[y0:y1, x0:x1].astype(np.float32)
@@ -98,21 +99,61 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
         ranked = response[ys[order], xs[order]]
         order = order[ranked >= np.median(ranked[:expected]) / 2]
     r = max(diameter_px / 2, 1.0)
-    rr = int(np.ceil(r * 1.5))
+    peaks = np.column_stack([xs[order], ys[order]])
+    # Two balls whose disks reach into each other would each walk towards the other and meet between them: a
+    # crowded blob's disk stays where its peak is.
+    gaps = np.linalg.norm(peaks[:, None] - peaks[None], axis=-1) + np.eye(len(peaks)) * 1e9
+    crowded = gaps.min(axis=1, initial=np.inf) < CROWDED_RADII * r
+    out = [c for (x, y), near in zip(peaks, crowded)
+           if (c := _centroid(win, int(x), int(y), r, 1 if near else CENTRING)) is not None]
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2) + [x0, y0]
+
+
+#: re-centrings of a blob's window on its own sub-pixel centre (:func:`_centroid`)
+CENTRING = 4
+#: a blob whose darkness spreads this many times more along one axis than across is two balls merged
+#: (:func:`_centroid`): one ball's spread is the same in every direction, two at half a radius apart already
+#: spread 1.3 times more along their axis
+ELONGATED = 1.25
+#: peaks closer than this many ball radii reach into each other's disk or ring (:func:`dark_blobs`)
+CROWDED_RADII = 2.7
+
+
+def _centroid(win: np.ndarray, x: int, y: int, r: float, passes: int = CENTRING) -> np.ndarray | None:
+    """The darkness-weighted centre (2,) in ``win``'s pixels of the blob of radius ``r`` px whose peak is at the
+    pixel (``x``, ``y``), over a background plane fitted on the ring around it (both cut at the window's edge);
+    None where no ring or no darkness is left.
+
+    The first pass weighs the disk of 1.2 ``r`` around the peak. Held there, the disk cuts a blurred ball's rim
+    unevenly, which pulls the centre 0.1-0.2 px towards that pixel: the estimate depended on where the search
+    started, and PnP turned the difference into 1-2 mm of depth. So the disk is re-centred on its estimate up to
+    ``passes - 1`` more times, its rim weighted by the share of each pixel inside it. Where the first pass's
+    darkness is :data:`ELONGATED`, or the walk leaves the peak by more than 1.5 px (a quarter of ``r`` for large
+    balls; a ball's peak pixel is within 0.7 px of its centre), the blob is not one ball but two merged, and the
+    first pass, whose disk holds both about their midpoint, is kept.
+    """
     h, w = win.shape[:2]
-    out = []
-    for y, x in zip(ys[order], xs[order]):
-        ya, yb, xa, xb = max(0, y - rr), min(h, y + rr + 1), max(0, x - rr), min(w, x + rr + 1)
+    c, first = np.array([x, y], dtype=np.float64), None
+    for k in range(passes):
+        rr = int(np.ceil(r * 1.5)) + (k > 0)
+        xi, yi = int(round(c[0])), int(round(c[1]))
+        ya, yb, xa, xb = max(0, yi - rr), min(h, yi + rr + 1), max(0, xi - rr), min(w, xi + rr + 1)
         patch = win[ya:yb, xa:xb]
         gy, gx = np.mgrid[ya:yb, xa:xb]
-        inside = (gx - x) ** 2 + (gy - y) ** 2 <= (1.2 * r) ** 2
-        if inside.all():
-            continue
+        dist = np.hypot(gx - c[0], gy - c[1])
+        if k == 0:
+            share = (dist <= 1.2 * r).astype(np.float64)
+            ring = share == 0
+        else:
+            share = np.clip(1.2 * r + 0.5 - dist, 0.0, 1.0)
+            ring = (dist > 1.2 * r + 0.5) & (dist <= 1.5 * r + 1.0)
+        if ring.sum() < 3:
+            return None
         # The body around a ball thickens towards the object's middle; a constant background would pull the
         # centroid inwards by ~0.1 px, which PnP turns into ~1 mm of depth. A plane fitted on the ring does not.
         # A neighbouring ball in the ring would tilt the plane away from it; its pixels are dropped as outliers.
-        G = np.column_stack([np.ones(int((~inside).sum())), gx[~inside] - x, gy[~inside] - y])
-        v = patch[~inside]
+        G = np.column_stack([np.ones(int(ring.sum())), gx[ring] - c[0], gy[ring] - c[1]])
+        v = patch[ring]
         keep = np.ones(len(v), bool)
         for _ in range(3):
             coef = np.linalg.lstsq(G[keep], v[keep], rcond=None)[0]
@@ -122,12 +163,24 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
             if keep.sum() < 3:
                 keep[:] = True
                 break
-        bg = coef[0] + coef[1] * (gx - x) + coef[2] * (gy - y)
-        wts = np.clip(bg - patch, 0, None) * inside
+        bg = coef[0] + coef[1] * (gx - c[0]) + coef[2] * (gy - c[1])
+        wts = np.clip(bg - patch, 0, None) * share
         if wts.sum() <= 0:
-            continue
-        out.append([(wts * gx).sum() / wts.sum() + x0, (wts * gy).sum() / wts.sum() + y0])
-    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
+            return None if first is None else first
+        nxt = np.array([(wts * gx).sum(), (wts * gy).sum()]) / wts.sum()
+        if first is None:
+            first = nxt
+            dx, dy = gx - nxt[0], gy - nxt[1]
+            cov = np.array([[(wts * dx * dx).sum(), (wts * dx * dy).sum()],
+                            [(wts * dx * dy).sum(), (wts * dy * dy).sum()]]) / wts.sum()
+            lo, hi = np.linalg.eigvalsh(cov)
+            if hi > ELONGATED * max(lo, 1e-9):
+                return first
+        done = np.abs(nxt - c).max() < 1e-3
+        c = nxt
+        if done:
+            break
+    return first if np.linalg.norm(c - [x, y]) > max(1.5, 0.25 * r) else c
 
 
 def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float = 30.0,
@@ -223,6 +276,10 @@ SEARCH_DEPTH = 0.6
 #: a pose that brings every ball this close (px) to a blob ends the search: the blobs' centres are found to
 #: 0.05 px median, and no other pose of the body fits all of them within a pixel
 DECISIVE_PX = 0.25
+#: a fitted candidate looser than this (px) is checked against the pose solved from the balls alone
+#: (:func:`_search`): the true pose fits the centres to 0.01-0.1 px; at 0.5 a turned pose 8 mm off in depth, which
+#: fitted them to 0.44 px, was kept on 1 of 180 validation frames
+SETTLED_PX = 0.2
 
 
 def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: np.ndarray) -> np.ndarray | None:
@@ -255,8 +312,9 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     the centres onto themselves. The winner has the most centres matched within 1.5 px of a blob, less half a point
     for each centre that lands in the image on no blob, then the smallest mean distance. A candidate with fewer than
     4 centres matched is judged where it lies, shifted only. Unless the winner fits 4 or more balls to under
-    0.5 px, the pose is also solved from the balls alone (:func:`_search`) and the better of the two kept. With no
-    blob found ``T`` comes back unchanged (``matched`` 0).
+    :data:`SETTLED_PX`, the pose is also solved from the balls alone (:func:`_search`) and the better of the two
+    kept; a refined pose still that loose is fitted once more without its worst ball (:func:`_without_worst`).
+    With no blob found ``T`` comes back unchanged (``matched`` 0).
     """
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(T, dtype=np.float64)
@@ -316,7 +374,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     score, k, pose, fitted, matched, residual = best
     # Under near-orthographic viewing a pose mirrored in depth fits the balls to about a pixel; the true one fits
     # them to the blobs' own precision (0.05 px median), so anything looser is checked against the search.
-    if not (fitted and score[0] >= 4 and residual < 0.5):
+    if not (fitted and score[0] >= 4 and residual < SETTLED_PX):
         found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
         if found is not None:
             judged = judge(project_keypoints(K, found, fid.centres_mm), True)
@@ -325,7 +383,32 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
                 k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
     if not refine or not fitted:
         return Reading(cands[k], k, residual, matched, False)
+    if residual >= SETTLED_PX:
+        pose = _without_worst(K, pose, blobs, fid.centres_mm, d_px, gate)
     return Reading(pose, k, residual, matched, True)
+
+
+def _without_worst(K: np.ndarray, pose: np.ndarray, blobs: np.ndarray, centres: np.ndarray, d_px: float,
+                   gate: float) -> np.ndarray:
+    """``pose`` re-fitted without the one ball whose blob is off, where 5 or more are matched and the rest then
+    fit to under half of :data:`SETTLED_PX` while it lies over 1 px from its blob; else ``pose`` unchanged.
+
+    A ball whose disk straddles the body's edge in projection has its centroid pulled across the edge by up to
+    2 px; fitted with the others it spreads that error over all of them (0.56 px mean, 3.6 mm of depth on one
+    validation frame), without it the rest fit to 0.02 px."""
+    obj, img = _pairs(project_keypoints(K, pose, centres), blobs, gate, centres, d_px)
+    if len(obj) < 5:
+        return pose
+    best = None
+    for i in range(len(obj)):
+        rest = np.arange(len(obj)) != i
+        fit = _fit(K, pose, obj[rest], img[rest], pose)
+        if fit is None:
+            continue
+        err = np.linalg.norm(project_keypoints(K, fit, obj) - img, axis=1)
+        if err[rest].mean() < SETTLED_PX / 2 and err[i] > 1.0 and (best is None or err[rest].mean() < best[0]):
+            best = (err[rest].mean(), fit)
+    return pose if best is None else best[1]
 
 
 def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray, d_px: float, gate: float,

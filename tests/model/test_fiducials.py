@@ -12,7 +12,7 @@ from calibration.errors import ConfigError
 from hardware.sim.oracle import SimGeometry, make_sim_dataset
 from labeling.reader import read_dataset
 from model.data import read_image
-from model.fiducials import Fiducials, resolve
+from model.fiducials import Fiducials, _centroid, _fit, _without_worst, resolve
 from model.geometry import canonical_pose_discrete
 from model.infer import detections
 from model.metrics import add
@@ -78,6 +78,69 @@ def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames,
         adds.append(add(o.points_mm, T, refined.T_src_from_obj))
     assert max(adds) < 0.5, adds
     assert np.median(adds) < 0.3, adds
+
+
+def test_a_balls_centre_does_not_depend_on_where_its_search_starts(cube_frames):
+    """The centroid's disk is re-centred on its own estimate: from any of the four pixels around a ball's centre
+    (where its peak may lie), the centre comes out the same to 0.01 px, and within 0.15 px of its projected truth.
+    A disk held where the search started moved it by 0.1-0.2 px, which PnP turned into 1-2 mm of depth."""
+    from labeling.labels import project_keypoints
+
+    o = cube_frames.objects[0]
+    fid = Fiducials.of(o)
+    checked = 0
+    for fr in cube_frames.split("train") + cube_frames.split("val"):
+        image = read_image(fr.image_path, 1)
+        T = fr.objects[0].T_src_from_obj
+        truth = project_keypoints(fr.K, T, fid.centres_mm)
+        r = float(np.sqrt(fr.K[0, 0] * fr.K[1, 1])) * fid.diameter_mm / 2 / T[2, 3]
+        gaps = np.linalg.norm(truth[:, None] - truth[None], axis=-1) + np.eye(len(truth)) * 1e9
+        for k in np.flatnonzero(gaps.min(axis=1) > 4 * r):  # a ball with no neighbour in its ring
+            x, y = np.floor(truth[k]).astype(int)
+            found = np.array([_centroid(image, x + dx, y + dy, r) for dx in (0, 1) for dy in (0, 1)])
+            assert np.ptp(found, axis=0).max() < 0.01, (fr.frame, k, found)
+            assert np.linalg.norm(found.mean(axis=0) - truth[k]) < 0.15, (fr.frame, k)
+            checked += 1
+    assert checked >= 20
+
+
+def test_the_refined_pose_does_not_depend_on_the_start(cube_frames):
+    """From starts as far off as a network's (15 deg, 10 mm, 30 % of depth), the refined pose is the one the
+    labeled pose's own start gives, to 0.2 mm ADD: the search's start no longer leaks into the blob centres."""
+    o = cube_frames.objects[0]
+    fid = Fiducials.of(o)
+    rng = np.random.default_rng(5)
+    for fr in cube_frames.split("train") + cube_frames.split("val"):
+        image = read_image(fr.image_path, 1)
+        T = fr.objects[0].T_src_from_obj
+        at_truth = resolve(image, fr.K, canonical_pose_discrete(T, o.body_symmetries), fid).T_src_from_obj
+        for _ in range(3):
+            start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, 15.0, 10.0)
+            start[:3, 3] *= 1 + rng.uniform(-0.3, 0.3)
+            moved = resolve(image, fr.K, start, fid).T_src_from_obj
+            assert add(o.points_mm, at_truth, moved) < 0.2, fr.frame
+
+
+@pytest.mark.parametrize("ball", range(5))
+def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball):
+    """Blobs at the balls' exact projections but one 2 px off (a ball over the body's edge): the fit on all five
+    spreads the error and misses the pose; without the worst, the pose comes back to 0.05 mm ADD."""
+    from labeling.labels import project_keypoints
+
+    o = cube_frames.objects[0]
+    fid = Fiducials.of(o)
+    fr = cube_frames.split("val")[0]
+    T = fr.objects[0].T_src_from_obj
+    blobs = project_keypoints(fr.K, T, fid.centres_mm)
+    blobs[ball] += [0.0, 2.0]
+    d_px = float(np.sqrt(fr.K[0, 0] * fr.K[1, 1])) * fid.diameter_mm / T[2, 3]
+    on_all = _fit(fr.K, T, fid.centres_mm, blobs, T)
+    kept = _without_worst(fr.K, on_all, blobs, fid.centres_mm, d_px, 0.75 * d_px)
+    assert add(o.points_mm, T, on_all) > 0.3
+    assert add(o.points_mm, T, kept) < 0.05
+    # Where every blob is where its ball projects, nothing is left out.
+    exact = project_keypoints(fr.K, T, fid.centres_mm)
+    np.testing.assert_array_equal(_without_worst(fr.K, T, exact, fid.centres_mm, d_px, 0.75 * d_px), T)
 
 
 def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
