@@ -15,7 +15,8 @@ Medians and maxima, one JSON line per variant. Issue 13's bar is 0.3 px and 0.05
 ``--pipeline N`` also runs ``eval-pose``'s evaluation on N validation frames through each engine, with the
 fiducials read and the mesh registered as ``predict-pose`` does by default, and compares the poses users get:
 ``pipeline_add_mm_median`` (and ``_p90``) is ADD (ADD-S for a symmetric class) between the two engines' final
-poses, and ``pipeline_add_01d`` each engine's ADD 0.1d against the truth. Registration takes seconds a frame.
+poses, and ``pipeline_add_01d`` and ``pipeline_add_1mm`` each engine's ADD 0.1d and within 1 mm against the
+truth. Registration takes seconds a frame.
 """
 
 from __future__ import annotations
@@ -133,7 +134,9 @@ def main(argv=None) -> int:
                            pipeline_add_mm_median=round(float(np.median(d_add)), 4) if d_add else None,
                            pipeline_add_mm_p90=round(float(np.percentile(d_add, 90)), 4) if d_add else None,
                            pipeline_add_01d={"fp32": {k: round(v["add_0.1d"], 2) for k, v in ref_sum.items()},
-                                             "int8": {k: round(v["add_0.1d"], 2) for k, v in summary.items()}})
+                                             "int8": {k: round(v["add_0.1d"], 2) for k, v in summary.items()}},
+                           pipeline_add_1mm={"fp32": {k: round(v["add_1mm"], 2) for k, v in ref_sum.items()},
+                                             "int8": {k: round(v["add_1mm"], 2) for k, v in summary.items()}})
             print(json.dumps(row), flush=True)
     return 0
 
