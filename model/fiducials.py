@@ -128,9 +128,9 @@ def _centroid(win: np.ndarray, x: int, y: int, r: float, passes: int = CENTRING)
     unevenly, which pulls the centre 0.1-0.2 px towards that pixel: the estimate depended on where the search
     started, and PnP turned the difference into 1-2 mm of depth. So the disk is re-centred on its estimate up to
     ``passes - 1`` more times, its rim weighted by the share of each pixel inside it. Where the first pass's
-    darkness is :data:`ELONGATED`, or the walk leaves the peak by more than 1.5 px (a quarter of ``r`` for large
-    balls; a ball's peak pixel is within 0.7 px of its centre), the blob is not one ball but two merged, and the
-    first pass, whose disk holds both about their midpoint, is kept.
+    darkness spreads :data:`ELONGATED` times more along one axis than across, or the walk leaves the peak by more
+    than 1.5 px (a quarter of ``r`` for large balls; a ball's peak pixel is within 0.7 px of its centre), the blob
+    is not one ball but two merged, and the first pass, whose disk holds both about their midpoint, is kept.
     """
     h, w = win.shape[:2]
     c, first = np.array([x, y], dtype=np.float64), None
