@@ -99,13 +99,7 @@ def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: f
         ranked = response[ys[order], xs[order]]
         order = order[ranked >= np.median(ranked[:expected]) / 2]
     r = max(diameter_px / 2, 1.0)
-    peaks = np.column_stack([xs[order], ys[order]])
-    # Two balls whose disks reach into each other would each walk towards the other and meet between them: a
-    # crowded blob's disk stays where its peak is.
-    gaps = np.linalg.norm(peaks[:, None] - peaks[None], axis=-1) + np.eye(len(peaks)) * 1e9
-    crowded = gaps.min(axis=1, initial=np.inf) < CROWDED_RADII * r
-    out = [c for (x, y), near in zip(peaks, crowded)
-           if (c := _centroid(win, int(x), int(y), r, 1 if near else CENTRING)) is not None]
+    out = [c for y, x in zip(ys[order], xs[order]) if (c := _centroid(win, int(x), int(y), r)) is not None]
     return np.asarray(out, dtype=np.float64).reshape(-1, 2) + [x0, y0]
 
 
@@ -115,8 +109,6 @@ CENTRING = 4
 #: (:func:`_centroid`): one ball's spread is the same in every direction, two at half a radius apart already
 #: spread 1.3 times more along their axis
 ELONGATED = 1.25
-#: peaks closer than this many ball radii reach into each other's disk or ring (:func:`dark_blobs`)
-CROWDED_RADII = 2.7
 
 
 def _centroid(win: np.ndarray, x: int, y: int, r: float, passes: int = CENTRING) -> np.ndarray | None:
@@ -406,8 +398,9 @@ def _without_worst(K: np.ndarray, pose: np.ndarray, blobs: np.ndarray, centres: 
         if fit is None:
             continue
         err = np.linalg.norm(project_keypoints(K, fit, obj) - img, axis=1)
-        if err[rest].mean() < SETTLED_PX / 2 and err[i] > 1.0 and (best is None or err[rest].mean() < best[0]):
-            best = (err[rest].mean(), fit)
+        spread = float(err[rest].mean())
+        if spread < SETTLED_PX / 2 and err[i] > 1.0 and (best is None or spread < best[0]):
+            best = (spread, fit)
     return pose if best is None else best[1]
 
 
