@@ -134,8 +134,9 @@ def _print_table(summary: dict) -> None:
 
 
 FIDUCIALS_HELP = ("How a class with fiducials (the cube's steel balls) reads them in the source image: refine (the "
-                  "pose among those its body cannot tell apart, re-solved on the balls' centres), choose (that pose, "
-                  "as the network's keypoints place it) or off (the network's pose alone).")
+                  "pose among those its body cannot tell apart, re-solved on the balls' centres; with only three "
+                  "balls in view, as at the image's edge, the pose they allow whose body shadow fits the image "
+                  "best), choose (that pose, as the network's keypoints place it) or off (the network's pose alone).")
 
 
 REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) by registering its mesh to the X-ray "
@@ -164,6 +165,7 @@ def _fiducial_record(reading) -> dict:
     if reading is None:
         return {}
     return {"fiducials": {"member": reading.member, "matched": reading.matched, "refined": reading.refined,
+                          "outline": reading.outline,
                           "residual_px": reading.residual_px if np.isfinite(reading.residual_px) else None}}
 
 

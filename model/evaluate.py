@@ -65,9 +65,10 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
     syms = [symmetries(o.symmetric, o.symmetry_axis) for o in ds.objects]
     hulls = [extreme_points(o.points_mm) for o in ds.objects]
     fids = [Fiducials.of(o) for o in ds.objects]
-    meshes = [Mesh.of(o) for o in ds.objects] if registration == "on" else None
+    # A class with fiducials reads its body's mesh too, where few of them are in view; the others only register.
+    meshes = [Mesh.of(o) if (registration == "on" or f is not None) else None for o, f in zip(ds.objects, fids)]
     read = ds.channels == 1 and ((fiducials != "off" and any(f is not None for f in fids))
-                                 or (meshes is not None and any(m is not None for m in meshes)))
+                                 or (registration == "on" and any(m is not None for m in meshes)))
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
         kp, conf, cls = (t.numpy() for t in decode_all(forward(imgs), anchors))

@@ -10,7 +10,9 @@ In the source image the balls are 8 to 25 px wide and the darkest things there, 
 2. each of the 24 candidate poses projects the ball centres; the candidate whose projections lie nearest the blobs
    is the pose;
 3. where none fits, the pose solved from the balls alone by P3P, held near the network's position and depth;
-4. with ``refine``, PnP on the matched blob centres (sub-pixel, where the network's keypoints are pixels off).
+4. with ``refine``, PnP on the matched blob centres (sub-pixel, where the network's keypoints are pixels off);
+5. where fewer than four balls are there to fit (an object cut by the frame's edge), with ``refine`` and the body's
+   mesh: the poses three balls allow, judged by how well the body's shadow explains the image around it.
 
 Images are (h, w) float32 in [0, 1] with attenuation dark, as :func:`model.data.read_image` gives them; ``K`` (3, 3)
 is the source image's, poses are ``T_src_from_obj`` (4, 4) in mm.
@@ -26,6 +28,7 @@ import numpy as np
 
 from calibration.rotations import rotation_angle_between
 from labeling.labels import project_keypoints
+from model.register import Mesh, shadow_residual
 
 
 @dataclass(frozen=True)
@@ -62,13 +65,15 @@ class Fiducials:
 class Reading:
     """What :func:`resolve` found: the pose, the candidate it chose (index into ``body_symmetries``), the mean
     distance (px) from the chosen candidate's projected centres to their blobs, how many centres were matched and
-    whether the pose was refined on them."""
+    whether the pose was refined on them; ``outline``: whether it was solved from three balls and chosen by the
+    body's shadow (:func:`_from_body`), ``matched`` then counting those three."""
 
     T_src_from_obj: np.ndarray
     member: int
     residual_px: float
     matched: int
     refined: bool
+    outline: bool = False
 
 
 def dark_blobs(image: np.ndarray, box: tuple[int, int, int, int], diameter_px: float, expected: int = 0
@@ -268,6 +273,17 @@ SEARCH_DEPTH = 0.6
 #: a pose that brings every ball this close (px) to a blob ends the search: the blobs' centres are found to
 #: 0.05 px median, and no other pose of the body fits all of them within a pixel
 DECISIVE_PX = 0.25
+#: where fewer than four balls can be fitted (:func:`_from_body`): how far in depth (log of the ratio) a pose from
+#: three balls may lie from the network's, whose depth is farthest off on exactly these frames (more than 60 % on
+#: some); how many balls it may put in the image with no blob there (one ball in view can be missed where it lies
+#: over the body's edge or on another ball); and the blobs tried. The body's shadow judges, so the range is wide.
+BODY_DEPTH, BODY_MISSING, BODY_BLOBS = 0.7, 1, 5
+#: the body's linear attenuation (1/mm) in its image model: a plastic's (PMMA at diagnostic energies). Through a
+#: few cm of plastic the shadow is linear in the path length, so the fitted contrast takes up any error in it.
+BODY_MU = 0.02
+#: the body's shadow is judged first with about this many pixels across it, then the JUDGE_AGAIN best poses at
+#: full resolution
+JUDGE_PX, JUDGE_AGAIN = 40, 3
 #: a fitted candidate looser than this (px) is checked against the pose solved from the balls alone
 #: (:func:`_search`): the true pose fits the centres to 0.01-0.1 px; at 0.5 a turned pose 8 mm off in depth, which
 #: fitted them to 0.44 px, was kept on 1 of 180 validation frames
@@ -293,7 +309,7 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: 
 
 
 def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, refine: bool = True,
-            iterations: int = 3) -> Reading:
+            iterations: int = 3, body: Mesh | None = None) -> Reading:
     """The pose among ``T S`` (``S`` in ``fid.body_symmetries``) whose fiducial centres fit dark blobs of their
     size in ``image`` best and, with ``refine``, that pose re-solved by PnP on the matched blob centres.
 
@@ -306,7 +322,9 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     4 centres matched is judged where it lies, shifted only. Unless the winner fits 4 or more balls to under
     :data:`SETTLED_PX`, the pose is also solved from the balls alone (:func:`_search`) and the better of the two
     kept; a refined pose still that loose is fitted once more without its worst ball (:func:`_without_worst`).
-    With no blob found ``T`` comes back unchanged (``matched`` 0).
+    Where no pose fits four balls, with ``refine`` and the ``body`` mesh (``obj``, mm), the pose comes from three
+    balls and the body's shadow (:func:`_from_body`) where that explains the image better than the candidate
+    chosen. With no blob found ``T`` comes back unchanged (``matched`` 0).
     """
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(T, dtype=np.float64)
@@ -373,6 +391,12 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
             if judged[0] > score:
                 (score, matched, residual), pose, fitted = judged, found, True
                 k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
+    if refine and not fitted and body is not None:
+        found = _from_body(image, K, T, blobs, fid.centres_mm, d_px, body)
+        if found is not None and found[1] < shadow_residual(image, K, cands[k], body, BODY_MU):
+            pose = found[0]
+            k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
+            return Reading(pose, k, found[2], 3, True, outline=True)
     if not refine or not fitted:
         return Reading(cands[k], k, residual, matched, False)
     if residual >= SETTLED_PX:
@@ -411,7 +435,7 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     network's depth (:data:`SEARCH_DEPTH`) and a cube's width of its position, and judged on all the balls (two
     that overlap in projection by their shared blob). The network's translation is good long before its rotation
     is (measured: 2.5 mm and 8 % median, against 39 deg even modulo the body's symmetries, at half of a 60-minute
-    budget). Returns the pose that explains 4 or more balls best, re-fitted on them, or None."""
+    budget). Returns the pose that explains 4 or more balls on as many blobs best, re-fitted on them, or None."""
     b = blobs[:top]
     if len(b) < 3 or len(centres) < 4:
         return None
@@ -431,8 +455,11 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
                 pose[:3, 3] = tvec.ravel()
                 if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
                     continue
-                close, d = _explained(project_keypoints(K, pose, centres), blobs, d_px)
-                if close.sum() < 4:
+                p = project_keypoints(K, pose, centres)
+                close, d = _explained(p, blobs, d_px)
+                # Two balls overlapping on one blob are one point to fit: on three blobs a P3P pose can lay two
+                # centres on one of them and claim four balls (on frames cut by the edge, 100 mm off).
+                if close.sum() < 4 or len(np.unique(_nearest(p[close], blobs)[0])) < 4:
                     continue
                 score = (int(close.sum()), -float(d[close].mean()))
                 if best is None or score > best[0]:
@@ -447,3 +474,58 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     obj, img = _pairs(project_keypoints(K, pose, centres), blobs, gate, centres, d_px)
     fitted = _fit(K, pose, obj, img, pose) if len(obj) >= 4 else None  # held near the solved pose
     return pose if fitted is None else fitted
+
+
+def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarray, centres: np.ndarray,
+               d_px: float, body: Mesh) -> tuple[np.ndarray, float, float] | None:
+    """The pose from three balls where no more can be fitted (an object cut by the frame's edge): every 3 of the
+    centres on every 3 of the :data:`BODY_BLOBS` strongest blobs, solved by P3P, within :data:`BODY_DEPTH` of the
+    network's depth, putting at most :data:`BODY_MISSING` ball in the image where there is no blob; the one whose
+    body (``body`` (mesh, mm in ``obj``), its shadow modelled as registration models it,
+    :func:`model.register.shadow_residual`) explains the image best. Three balls allow up to 4 poses for each
+    assignment, and 4-22 survive on such frames; the body's outline, which alone has 24 equal poses, tells them
+    apart. Returns (pose (4, 4), its shadow's residual, mean distance (px) of the three balls to their blobs) or
+    None.
+
+    Measured on the 180 validation frames of a 20-minute cube model (``eval-pose``): it chose the pose on 6
+    frames with three blobs found, 118-361 mm ADD before; 5 came within 0.1d (0.02-2.9 mm), one to 24 mm, where
+    a blob was pulled off its ball. ADD 0.1d went from 94.4 to 97.2 %, 1 mm from 92.8 to 95.0 %."""
+    b = blobs[:BODY_BLOBS]
+    if len(b) < 3 or len(centres) < 3:
+        return None
+    h, w = image.shape[:2]
+    # Judged first on the image reduced f times to about JUDGE_PX across the body (the mean of each f x f block,
+    # so that the reduced K maps centres as u' = (u + 0.5) / f - 0.5), the few best again at full resolution.
+    f = max(1, int(np.sqrt(K[0, 0] * K[1, 1]) * float(np.ptp(body.vertices, axis=0).max()) / T[2, 3] // JUDGE_PX))
+    small = image
+    if f > 1:
+        small = cv2.resize(image[:h - h % f, :w - w % f], (w // f, h // f), interpolation=cv2.INTER_AREA)
+    K_small = np.array([[1 / f, 0, 0.5 / f - 0.5], [0, 1 / f, 0.5 / f - 0.5], [0, 0, 1]]) @ K
+    tried: list[tuple[float, np.ndarray, float]] = []
+    for sub in combinations(range(len(b)), 3):
+        img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
+        for perm in permutations(range(len(centres)), 3):
+            obj = np.ascontiguousarray(centres[list(perm)], dtype=np.float64)
+            n, rvecs, tvecs = cv2.solveP3P(obj, img, K, None, flags=cv2.SOLVEPNP_P3P)
+            for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
+                if not tvec[2, 0] > 0 or abs(np.log(tvec[2, 0] / T[2, 3])) > BODY_DEPTH:
+                    continue
+                pose = np.eye(4)
+                pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+                pose[:3, 3] = tvec.ravel()
+                p = project_keypoints(K, pose, centres)
+                close, d = _explained(p, blobs, d_px)
+                seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
+                if int((seen & ~close).sum()) > BODY_MISSING:
+                    continue
+                # Other triples of the same balls give the same pose again; its shadow is judged once.
+                if any(np.abs(q[:3, :3] - pose[:3, :3]).max() < 1e-3 and np.abs(q[:3, 3] - pose[:3, 3]).max() < 0.5
+                       for _, q, _ in tried):
+                    continue
+                tried.append((shadow_residual(small, K_small, pose, body, BODY_MU), pose, float(d[list(perm)].mean())))
+    if not tried:
+        return None
+    tried.sort(key=lambda t: t[0])
+    judged = [(shadow_residual(image, K, q, body, BODY_MU), q, e) for _, q, e in tried[:JUDGE_AGAIN]]
+    r, pose, e = min(judged, key=lambda t: t[0])
+    return pose, r, e

@@ -104,7 +104,9 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     tell apart, ``refine`` also re-solves it on the fiducials' centres, ``off`` keeps the network's pose.
     ``meshes``: per class None or :class:`model.register.Mesh`; with ``registration`` ``on`` the pose of a class
     that has one and no fiducials is refined by registering it to the source image
-    (:func:`model.register.register`), and kept where the fit is accepted.
+    (:func:`model.register.register`), and kept where the fit is accepted. A class with fiducials uses its mesh,
+    whatever ``registration`` says, where too few of them are in view to fit (``refine``): the body's shadow
+    then chooses among the poses three of them allow.
     """
     if mode not in FIDUCIAL_MODES:
         raise ValueError(f"fiducials mode {mode!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
@@ -117,10 +119,10 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
         T = solve_pnp(kp3[c], pts, K_input)
         fid = None if fiducials is None else fiducials[c]
         reading = None
-        if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
-            reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine")
-            T = reading.T_src_from_obj
         mesh = None if meshes is None else meshes[c]
+        if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
+            reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine", body=mesh)
+            T = reading.T_src_from_obj
         reg = None
         if (registration == "on" and mesh is not None and fid is None and image is not None and image.ndim == 2
                 and T is not None):

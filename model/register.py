@@ -396,6 +396,19 @@ def _judge(poses: list[np.ndarray], image: np.ndarray, K: np.ndarray, mesh: Mesh
     return min(there or range(len(poses)), key=residuals.__getitem__), bool(there)
 
 
+def shadow_residual(image: np.ndarray, K: np.ndarray, T: np.ndarray, mesh: Mesh, k0: float = 1.0,
+                    sigma0: float = 0.7, f_scale: float = 0.02) -> float:
+    """How well ``mesh`` at pose ``T`` (4, 4) explains ``image`` (h, w) around its projection: the robust RMS
+    residual (fraction of full scale) of the image model, its contrast and quadratic background solved for, the
+    blur ``sigma0`` (px) held; inf where the pose puts the object behind the source or off the image. What
+    registration minimises, without the fit: a judge among poses found otherwise (:mod:`model.fiducials`)."""
+    prob = _Problem(image, K, T, mesh, k0, sigma0)
+    if prob.empty:
+        return float("inf")
+    prob.set_stage(0.0)
+    return _rms(prob.residual(np.zeros(7)), f_scale)
+
+
 def register(image: np.ndarray, K: np.ndarray, T0: np.ndarray, mesh: Mesh, k0: float = 1.0, sigma0: float = 0.7,
              f_scale: float = 0.02) -> Registration:
     """Refine ``T0`` (4, 4) by registering ``mesh`` to ``image`` (h, w) float32 with intrinsics ``K`` (3, 3).

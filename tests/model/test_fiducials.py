@@ -121,6 +121,60 @@ def test_the_refined_pose_does_not_depend_on_the_start(cube_frames):
             assert add(o.points_mm, at_truth, moved) < 0.2, fr.frame
 
 
+def _cuts_to_three_balls(image, K, T, fid):
+    """The frame cut at each edge, vertical or horizontal, that leaves exactly three balls in view, each over a
+    diameter inside, the other two over a diameter outside, and the body's shadow cut across: a list of (image, K)
+    of the cuts. Cutting shifts the principal point and nothing else."""
+    from labeling.labels import project_keypoints
+
+    p = project_keypoints(K, T, fid.centres_mm)
+    d = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / T[2, 3]
+    out = []
+    for axis in (0, 1):
+        u = np.sort(p[:, axis])
+        for lo, hi, keep_low in ((u[1], u[2], False), (u[2], u[3], True)):
+            if hi - lo <= 2.5 * d:
+                continue
+            x = int(round((lo + hi) / 2))
+            Kc = K.copy()
+            if keep_low:
+                cut = image[:, :x] if axis == 0 else image[:x]
+            else:
+                cut = image[:, x:] if axis == 0 else image[x:]
+                Kc[axis, 2] -= x
+            out.append((np.ascontiguousarray(cut), Kc))
+    return out
+
+
+def test_three_balls_at_the_frames_edge_and_the_bodys_shadow_give_the_pose(cube_frames):
+    """An object cut by the frame's edge with three balls left in view (8 cuts of the 8 frames): no pose fits four,
+    so without the body the reader keeps the network's pose (27-216 mm ADD here; before two balls on one blob
+    stopped counting as two, it "fitted" two of the cuts 100 mm off); with the body's mesh, the pose among those
+    three balls allow whose shadow explains the image best comes back within 0.1d (3 mm) of the truth, from starts
+    as far off as a network's (measured: 0.03-0.63 mm)."""
+    from model.register import Mesh
+
+    o = cube_frames.objects[0]
+    fid, body = Fiducials.of(o), Mesh.of(o)
+    rng = np.random.default_rng(3)
+    adds, alone = [], []
+    for fr in cube_frames.split("train") + cube_frames.split("val"):
+        T = fr.objects[0].T_src_from_obj
+        for image, K in _cuts_to_three_balls(read_image(fr.image_path, 1), fr.K, T, fid):
+            start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, 6.0, 4.0)
+            start[:3, 3] *= 1 + rng.uniform(-0.3, 0.3)
+            without = resolve(image, K, start, fid)
+            assert not without.refined and not without.outline, fr.frame
+            alone.append(add(o.points_mm, T, without.T_src_from_obj))
+            r = resolve(image, K, start, fid, body=body)
+            assert r.refined and r.outline and r.matched == 3, fr.frame
+            adds.append(add(o.points_mm, T, r.T_src_from_obj))
+    assert len(adds) >= 8
+    assert max(adds) < 3.0, adds
+    assert np.median(adds) < 1.0, adds
+    assert np.median(alone) > 3.0, alone
+
+
 @pytest.mark.parametrize("ball", range(5))
 def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball):
     """Blobs at the balls' exact projections but one 2 px off (a ball over the body's edge): the fit on all five
