@@ -3,7 +3,9 @@ network's: how often the true pose among the 24 is chosen, the refined pose's AD
 
 Each frame's labeled pose is turned into the canonical member its view determines (what the network learns), then
 perturbed: a rotation of ``deg`` (rms over the three axes), a translation of ``mm`` and a depth scale drawn within
-``±z``. Frames come from ``--data`` (its val split) or are drawn here at the cube protocol's SID and FOV.
+``±z``. Frames come from ``--data`` (its val split) or are drawn here at the cube protocol's SID and FOV. Where
+fewer than four balls can be fitted, the body's mesh chooses among the poses three allow, as eval-pose and
+predict-pose do (``--body off`` leaves it out).
 
     .venv/bin/python bench/fiducials.py --frames 120
 """
@@ -31,6 +33,7 @@ from model.data import read_image  # noqa: E402
 from model.fiducials import Fiducials, resolve  # noqa: E402
 from model.geometry import canonical_pose_discrete  # noqa: E402
 from model.metrics import add  # noqa: E402
+from model.register import Mesh  # noqa: E402
 
 LEVELS = ((0.0, 0.0, 0.0), (3.0, 2.0, 0.0), (6.0, 5.0, 0.1), (10.0, 10.0, 0.2), (15.0, 10.0, 0.3), (40.0, 5.0, 0.15))
 
@@ -50,6 +53,8 @@ def main() -> None:
     ap.add_argument("--data", help="a dataset.yaml of a class with fiducials (its val split); default: draw frames")
     ap.add_argument("--frames", type=int, default=120, help="frames drawn when no --data is given")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--body", choices=("on", "off"), default="on",
+                    help="the body's shadow where fewer than four balls can be fitted (default on, as eval-pose)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         if a.data:
@@ -64,12 +69,13 @@ def main() -> None:
         fid = Fiducials.of(o)
         if fid is None:
             raise SystemExit(f"{a.data}: class {o.name!r} has no fiducials")
+        body = Mesh.of(o) if a.body == "on" else None
         images = [read_image(fr.image_path, 1) for fr in frames]
         out = {"machine": _cpu_name(), "threads": os.cpu_count(), "frames": len(frames),
-               "threshold_mm": 0.1 * o.diameter_mm, "levels": []}
+               "threshold_mm": 0.1 * o.diameter_mm, "body": a.body, "levels": []}
         rng = np.random.default_rng(a.seed)
         for deg, mm, zs in LEVELS:
-            right, adds, refined, secs = 0, [], 0, 0.0
+            right, adds, refined, outline, secs = 0, [], 0, 0, 0.0
             for fr, image in zip(frames, images):
                 T = fr.objects[0].T_src_from_obj
                 start = canonical_pose_discrete(T, o.body_symmetries)
@@ -77,22 +83,25 @@ def main() -> None:
                 start[:3, :3] = rot @ start[:3, :3]
                 start[:3, 3] = (start[:3, 3] + rng.normal(size=3) * mm / np.sqrt(3)) * (1 + rng.uniform(-zs, zs))
                 t0 = time.perf_counter()
-                r = resolve(image, fr.K, start, fid, refine=True)
+                r = resolve(image, fr.K, start, fid, refine=True, body=body)
                 secs += time.perf_counter() - t0
                 member = T[:3, :3].T @ start[:3, :3] @ fid.body_symmetries[r.member]
                 right += Rotation.from_matrix(member).magnitude() < np.deg2rad(deg * 3 + 5)
                 refined += r.refined
+                outline += r.outline
                 adds.append(add(o.points_mm, T, r.T_src_from_obj))
             adds = np.asarray(adds)
             row = {"deg": deg, "mm": mm, "depth": zs, "right_member_pct": round(100 * right / len(frames), 1),
                    "refined_pct": round(100 * refined / len(frames), 1),
+                   "outline_pct": round(100 * outline / len(frames), 1),
                    "add_01d_pct": round(100 * float(np.mean(adds < 0.1 * o.diameter_mm)), 1),
                    "add_1mm_pct": round(100 * float(np.mean(adds < 1.0)), 1),
                    "refined_add_median_mm": round(float(np.median(adds)), 3),
                    "ms_per_frame": round(1e3 * secs / len(frames), 1)}
             out["levels"].append(row)
             print(f"rot {deg:4.1f} deg  t {mm:4.1f} mm  depth ±{zs:.0%}: right pose {row['right_member_pct']:5.1f} %  "
-                  f"refined {row['refined_pct']:5.1f} %  ADD 0.1d {row['add_01d_pct']:5.1f} %  1 mm "
+                  f"refined {row['refined_pct']:5.1f} % (outline {row['outline_pct']:4.1f})  "
+                  f"ADD 0.1d {row['add_01d_pct']:5.1f} %  1 mm "
                   f"{row['add_1mm_pct']:5.1f} %  median {row['refined_add_median_mm']:.3f} mm  "
                   f"{row['ms_per_frame']:.1f} ms", file=sys.stderr)
     print(json.dumps(out))
