@@ -1,4 +1,6 @@
-"""The int8 engine's accuracy against eager fp32 on a trained model, for each quantisation variant.
+"""The int8 engine's accuracy against eager fp32 on a trained model, for each quantisation variant, and with
+``--variant bf16`` the bf16 engine's (``predict-pose --engine bf16``: fused, channels-last, bf16 autocast; emulated,
+and slow, on a CPU without AMX or AVX512-BF16, with the same rounding).
 
     .venv/bin/python bench/quant.py --ckpt runs/train-pose/cube-n/best.pt --data data/cube-sim/dataset.yaml
 
@@ -79,7 +81,8 @@ def main(argv=None) -> int:
     ap.add_argument("--pipeline", type=int, default=0, metavar="N",
                     help="also compare the final poses (fiducials, registration) on N validation frames")
     ap.add_argument("--variant", action="append", default=None,
-                    help="variants to run (repeat); default all: " + ", ".join(variants([""] * 12)))
+                    help="variants to run (repeat); default all int8 ones: " + ", ".join(variants([""] * 12))
+                    + "; bf16: the bf16 engine instead")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     ck = load_checkpoint(a.ckpt)
@@ -97,12 +100,15 @@ def main(argv=None) -> int:
         convs = _conv_names(export_onnx(ck, Path(d) / "fp32.onnx"))
         table = variants(convs)
         for name in a.variant or list(table):
-            if name not in table:
-                ap.error(f"--variant {name!r}: allowed: {', '.join(table)}")
+            if name not in table and name != "bf16":
+                ap.error(f"--variant {name!r}: allowed: {', '.join(table)}, bf16")
             t = time.perf_counter()
-            q = export_onnx_int8(ck, Path(d) / f"{name}.onnx", calib, **table[name])
+            if name == "bf16":
+                fast = PoseEstimator(ck, "bf16")
+            else:
+                q = export_onnx_int8(ck, Path(d) / f"{name}.onnx", calib, **table[name])
+                fast = PoseEstimator(ck, "onnxruntime", onnx=q)
             export_s = time.perf_counter() - t
-            fast = PoseEstimator(ck, "onnxruntime", onnx=q)
             kp, same, adds, switched = [], [], [], 0
             for fr, im in zip(frames, images):
                 x, A = preprocess(im, ref.img)
@@ -123,6 +129,7 @@ def main(argv=None) -> int:
                    "add_mm_median": round(float(np.median(adds)), 3) if adds else None,
                    "export_s": round(export_s, 1)}
             if a.pipeline:
+                fast_key = "bf16" if name == "bf16" else "int8"
                 rows, summary = evaluate(fast, ds, piped, ref.img, bop=False, registration="on")
                 d_add = []
                 for ra, rb in zip(ref_rows, rows):
@@ -134,9 +141,9 @@ def main(argv=None) -> int:
                            pipeline_add_mm_median=round(float(np.median(d_add)), 4) if d_add else None,
                            pipeline_add_mm_p90=round(float(np.percentile(d_add, 90)), 4) if d_add else None,
                            pipeline_add_01d={"fp32": {k: round(v["add_0.1d"], 2) for k, v in ref_sum.items()},
-                                             "int8": {k: round(v["add_0.1d"], 2) for k, v in summary.items()}},
+                                             fast_key: {k: round(v["add_0.1d"], 2) for k, v in summary.items()}},
                            pipeline_add_1mm={"fp32": {k: round(v["add_1mm"], 2) for k, v in ref_sum.items()},
-                                             "int8": {k: round(v["add_1mm"], 2) for k, v in summary.items()}})
+                                             fast_key: {k: round(v["add_1mm"], 2) for k, v in summary.items()}})
             print(json.dumps(row), flush=True)
     return 0
 
