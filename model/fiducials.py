@@ -276,8 +276,14 @@ DECISIVE_PX = 0.25
 #: where fewer than four balls can be fitted (:func:`_from_body`): how far in depth (log of the ratio) a pose from
 #: three balls may lie from the network's, whose depth is farthest off on exactly these frames (more than 60 % on
 #: some); how many balls it may put in the image with no blob there (one ball in view can be missed where it lies
-#: over the body's edge or on another ball); and the blobs tried. The body's shadow judges, so the range is wide.
-BODY_DEPTH, BODY_MISSING, BODY_BLOBS = 0.7, 1, 5
+#: over the body's edge or on another ball); and the strongest blobs tried (steel is the darkest thing there: 5
+#: instead of 4 changed no validation frame and took 2.5 times as long where edges add blobs). The body's shadow
+#: judges, so the range is wide.
+BODY_DEPTH, BODY_MISSING, BODY_BLOBS = 0.7, 1, 4
+#: and how far in the image (widths of the body's projection) its centre may lie from the network's: on the
+#: validation frames of a 20-minute cube model the network's centre was within 0.4 widths wherever a ball was in
+#: view (median 0.08), and the poses three wrong blobs allow are mostly elsewhere, each costing a judgement
+BODY_REACH = 1.0
 #: the body's linear attenuation (1/mm) in its image model: a plastic's (PMMA at diagnostic energies). Through a
 #: few cm of plastic the shadow is linear in the path length, so the fitted contrast takes up any error in it.
 BODY_MU = 0.02
@@ -480,9 +486,9 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
                d_px: float, body: Mesh) -> tuple[np.ndarray, float, float] | None:
     """The pose from three balls where no more can be fitted (an object cut by the frame's edge): every 3 of the
     centres on every 3 of the :data:`BODY_BLOBS` strongest blobs, solved by P3P, within :data:`BODY_DEPTH` of the
-    network's depth, putting at most :data:`BODY_MISSING` ball in the image where there is no blob; the one whose
-    body (``body`` (mesh, mm in ``obj``), its shadow modelled as registration models it,
-    :func:`model.register.shadow_residual`) explains the image best. Three balls allow up to 4 poses for each
+    network's depth and :data:`BODY_REACH` of its position, putting at most :data:`BODY_MISSING` ball in the image
+    where there is no blob; the one whose body (``body`` (mesh, mm in ``obj``), its shadow modelled as registration
+    models it, :func:`model.register.shadow_residual`) explains the image best. Three balls allow up to 4 poses for each
     assignment, and 4-22 survive on such frames; the body's outline, which alone has 24 equal poses, tells them
     apart. Returns (pose (4, 4), its shadow's residual, mean distance (px) of the three balls to their blobs) or
     None.
@@ -494,14 +500,17 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
     if len(b) < 3 or len(centres) < 3:
         return None
     h, w = image.shape[:2]
+    width = np.sqrt(K[0, 0] * K[1, 1]) * float(np.ptp(body.vertices, axis=0).max()) / T[2, 3]
+    centre = project_keypoints(K, T, np.zeros((1, 3)))[0]
     # Judged first on the image reduced f times to about JUDGE_PX across the body (the mean of each f x f block,
     # so that the reduced K maps centres as u' = (u + 0.5) / f - 0.5), the few best again at full resolution.
-    f = max(1, int(np.sqrt(K[0, 0] * K[1, 1]) * float(np.ptp(body.vertices, axis=0).max()) / T[2, 3] // JUDGE_PX))
+    f = max(1, int(width // JUDGE_PX))
     small = image
     if f > 1:
         small = cv2.resize(image[:h - h % f, :w - w % f], (w // f, h // f), interpolation=cv2.INTER_AREA)
     K_small = np.array([[1 / f, 0, 0.5 / f - 0.5], [0, 1 / f, 0.5 / f - 0.5], [0, 0, 1]]) @ K
     tried: list[tuple[float, np.ndarray, float]] = []
+    seen_keys: list[np.ndarray] = []
     for sub in combinations(range(len(b)), 3):
         img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
         for perm in permutations(range(len(centres)), 3):
@@ -513,15 +522,18 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
                 pose = np.eye(4)
                 pose[:3, :3] = cv2.Rodrigues(rvec)[0]
                 pose[:3, 3] = tvec.ravel()
+                if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - centre) > BODY_REACH * width:
+                    continue
                 p = project_keypoints(K, pose, centres)
                 close, d = _explained(p, blobs, d_px)
                 seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
                 if int((seen & ~close).sum()) > BODY_MISSING:
                     continue
                 # Other triples of the same balls give the same pose again; its shadow is judged once.
-                if any(np.abs(q[:3, :3] - pose[:3, :3]).max() < 1e-3 and np.abs(q[:3, 3] - pose[:3, 3]).max() < 0.5
-                       for _, q, _ in tried):
+                key = np.r_[pose[:3, :3].ravel(), pose[:3, 3] / 500.0]  # 1e-3 of rotation, 0.5 mm
+                if seen_keys and np.abs(np.asarray(seen_keys) - key).max(axis=1).min() < 1e-3:
                     continue
+                seen_keys.append(key)
                 tried.append((shadow_residual(small, K_small, pose, body, BODY_MU), pose, float(d[list(perm)].mean())))
     if not tried:
         return None
