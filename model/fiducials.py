@@ -494,7 +494,7 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
     None.
 
     Measured on the 180 validation frames of a 20-minute cube model (``eval-pose``): it chose the pose on 6
-    frames with three blobs found, 118-361 mm ADD before; 5 came within 0.1d (0.02-2.9 mm), one to 24 mm, where
+    frames with three blobs found, 118-577 mm ADD before; 5 came within 0.1d (0.02-2.9 mm), one to 24 mm, where
     a blob was pulled off its ball. ADD 0.1d went from 94.4 to 97.2 %, 1 mm from 92.8 to 95.0 %."""
     b = blobs[:BODY_BLOBS]
     if len(b) < 3 or len(centres) < 3:
