@@ -1,6 +1,6 @@
 """The int8 engine's accuracy against eager fp32 on a trained model, for each quantisation variant, and with
 ``--variant bf16`` the bf16 engine's (``predict-pose --engine bf16``: fused, channels-last, bf16 autocast; emulated,
-and slow, on a CPU without AMX or AVX512-BF16, with the same rounding).
+and slow, on a CPU without AMX or AVX512-BF16, the inputs rounded alike).
 
     .venv/bin/python bench/quant.py --ckpt runs/train-pose/cube-n/best.pt --data data/cube-sim/dataset.yaml
 
