@@ -359,7 +359,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         # overlapping in projection by the blob at their midpoint). One that falls in the image with no blob
         # there counts against the pose; one outside the image (an object cut by the frame's edge) says nothing.
         close, d = _explained(p, blobs, d_px, 1.5 if fitted else gate)
-        seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
+        seen = _in_view(p, d_px, w, h)
         residual = float(d[close].mean()) if close.any() else float("inf")
         return (int(close.sum()) - 0.5 * int((seen & ~close).sum()), -residual), int(close.sum()), residual
 
@@ -448,30 +448,21 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     origin = project_keypoints(K, T, np.zeros((1, 3)))[0]
     reach = float(np.ptp(project_keypoints(K, T, centres), axis=0).max()) + 2 * d_px
     best = None
-    for sub in combinations(range(len(b)), 3):
-        img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
-        for perm in permutations(range(len(centres)), 3):
-            obj = np.ascontiguousarray(centres[list(perm)], dtype=np.float64)
-            n, rvecs, tvecs = cv2.solveP3P(obj, img, K, None, flags=cv2.SOLVEPNP_P3P)
-            for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
-                if not tvec[2, 0] > 0 or abs(tvec[2, 0] / T[2, 3] - 1) > SEARCH_DEPTH:
-                    continue
-                pose = np.eye(4)
-                pose[:3, :3] = cv2.Rodrigues(rvec)[0]
-                pose[:3, 3] = tvec.ravel()
-                if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
-                    continue
-                p = project_keypoints(K, pose, centres)
-                close, d = _explained(p, blobs, d_px)
-                # Two balls overlapping on one blob are one point to fit: on three blobs a P3P pose can lay two
-                # centres on one of them and claim four balls (on frames cut by the edge, 100 mm off).
-                if close.sum() < 4 or len(np.unique(_nearest(p[close], blobs)[0])) < 4:
-                    continue
-                score = (int(close.sum()), -float(d[close].mean()))
-                if best is None or score > best[0]:
-                    best = (score, pose)
-            if best is not None and best[0][0] == len(centres) and -best[0][1] < DECISIVE_PX:
-                break
+    for _, poses in _p3p(K, b, centres):
+        for pose in poses:
+            if abs(pose[2, 3] / T[2, 3] - 1) > SEARCH_DEPTH:
+                continue
+            if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
+                continue
+            p = project_keypoints(K, pose, centres)
+            close, d = _explained(p, blobs, d_px)
+            # Two balls overlapping on one blob are one point to fit: on three blobs a P3P pose can lay two
+            # centres on one of them and claim four balls (on frames cut by the edge, 100 mm off).
+            if close.sum() < 4 or len(np.unique(_nearest(p[close], blobs)[0])) < 4:
+                continue
+            score = (int(close.sum()), -float(d[close].mean()))
+            if best is None or score > best[0]:
+                best = (score, pose)
         if best is not None and best[0][0] == len(centres) and -best[0][1] < DECISIVE_PX:
             break
     if best is None:
@@ -511,33 +502,48 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
     K_small = np.array([[1 / f, 0, 0.5 / f - 0.5], [0, 1 / f, 0.5 / f - 0.5], [0, 0, 1]]) @ K
     tried: list[tuple[float, np.ndarray, float]] = []
     seen_keys: list[np.ndarray] = []
-    for sub in combinations(range(len(b)), 3):
-        img = np.ascontiguousarray(b[list(sub)], dtype=np.float64)
-        for perm in permutations(range(len(centres)), 3):
-            obj = np.ascontiguousarray(centres[list(perm)], dtype=np.float64)
-            n, rvecs, tvecs = cv2.solveP3P(obj, img, K, None, flags=cv2.SOLVEPNP_P3P)
-            for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
-                if not tvec[2, 0] > 0 or abs(np.log(tvec[2, 0] / T[2, 3])) > BODY_DEPTH:
-                    continue
-                pose = np.eye(4)
-                pose[:3, :3] = cv2.Rodrigues(rvec)[0]
-                pose[:3, 3] = tvec.ravel()
-                if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - centre) > BODY_REACH * width:
-                    continue
-                p = project_keypoints(K, pose, centres)
-                close, d = _explained(p, blobs, d_px)
-                seen = np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
-                if int((seen & ~close).sum()) > BODY_MISSING:
-                    continue
-                # Other triples of the same balls give the same pose again; its shadow is judged once.
-                key = np.r_[pose[:3, :3].ravel(), pose[:3, 3] / 500.0]  # 1e-3 of rotation, 0.5 mm
-                if seen_keys and np.abs(np.asarray(seen_keys) - key).max(axis=1).min() < 1e-3:
-                    continue
-                seen_keys.append(key)
-                tried.append((shadow_residual(small, K_small, pose, body, BODY_MU), pose, float(d[list(perm)].mean())))
+    for perm, poses in _p3p(K, b, centres):
+        for pose in poses:
+            if abs(np.log(pose[2, 3] / T[2, 3])) > BODY_DEPTH:
+                continue
+            if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - centre) > BODY_REACH * width:
+                continue
+            p = project_keypoints(K, pose, centres)
+            close, d = _explained(p, blobs, d_px)
+            if int((_in_view(p, d_px, w, h) & ~close).sum()) > BODY_MISSING:
+                continue
+            # Other triples of the same balls give the same pose again; its shadow is judged once.
+            key = np.r_[pose[:3, :3].ravel(), pose[:3, 3] / 500.0]  # 1e-3 of rotation, 0.5 mm
+            if seen_keys and np.abs(np.asarray(seen_keys) - key).max(axis=1).min() < 1e-3:
+                continue
+            seen_keys.append(key)
+            tried.append((shadow_residual(small, K_small, pose, body, BODY_MU), pose, float(d[list(perm)].mean())))
     if not tried:
         return None
     tried.sort(key=lambda t: t[0])
     judged = [(shadow_residual(image, K, q, body, BODY_MU), q, e) for _, q, e in tried[:JUDGE_AGAIN]]
     r, pose, e = min(judged, key=lambda t: t[0])
     return pose, r, e
+
+
+def _p3p(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray):
+    """Every 3 of ``centres`` (M, 3) on every 3 of ``blobs`` (N, 2), solved by P3P: per assignment, the ordered
+    centres' indices and the poses (4, 4) in front of the source that send them onto those blobs (up to 4)."""
+    for sub in combinations(range(len(blobs)), 3):
+        img = np.ascontiguousarray(blobs[list(sub)], dtype=np.float64)
+        for perm in permutations(range(len(centres)), 3):
+            obj = np.ascontiguousarray(centres[list(perm)], dtype=np.float64)
+            n, rvecs, tvecs = cv2.solveP3P(obj, img, K, None, flags=cv2.SOLVEPNP_P3P)
+            poses = []
+            for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
+                if tvec[2, 0] > 0:
+                    pose = np.eye(4)
+                    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
+                    pose[:3, 3] = tvec.ravel()
+                    poses.append(pose)
+            yield perm, poses
+
+
+def _in_view(p: np.ndarray, d_px: float, w: int, h: int) -> np.ndarray:
+    """Per projected centre (M, 2), whether its ball lies wholly inside a ``w`` x ``h`` image."""
+    return np.all((p >= d_px / 2) & (p <= np.array([w, h]) - 1 - d_px / 2), axis=1)
