@@ -18,16 +18,13 @@ from typing import Callable
 
 import numpy as np
 
-from acquire.plan import Plan
-from calibration.frames import Pose
-from calibration.rotations import euler_to_matrix, matrix_to_euler
-from hardware.camera import VideoCaptureCamera
-from hardware.images import ExportFolder, StorageSCP
-from hardware.rig import Rig
-from hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
-from hardware.sim.backend import sim_rig
-from hardware.sim.device import SimRig
-from hardware.sim.lab import SimulatedLab
+from xray6d.acquire.plan import Plan
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.rotations import euler_to_matrix, matrix_to_euler
+from xray6d.hardware.camera import VideoCaptureCamera
+from xray6d.hardware.images import ExportFolder, StorageSCP
+from xray6d.hardware.rig import Rig
+from xray6d.hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
 
 
 class Scene:
@@ -58,7 +55,7 @@ class SimScene(Scene):
 
     has_truth = True
 
-    def __init__(self, sim: SimRig, seed: int):
+    def __init__(self, sim: "SimRig", seed: int):  # noqa: F821 - the simulator is imported only by open_sim
         self.sim, self.seed = sim, seed
 
     def place(self, plan: Plan, placement: int) -> None:
@@ -133,6 +130,11 @@ class Backend:
 
 
 def open_sim(plan: Plan, seed: int | None = None, time_scale: float = 0.0) -> Backend:
+    """The in-process simulator of the plan's lab. The one place a run imports ``hardware.sim``: a real run never
+    loads the simulator."""
+    from xray6d.hardware.sim.backend import sim_rig
+    from xray6d.hardware.sim.lab import SimulatedLab
+
     lab = SimulatedLab.from_file(plan.lab_path)
     seed = plan.spec.seed if seed is None else seed
     rig, sim = sim_rig(lab, seed=seed, time_scale=time_scale)

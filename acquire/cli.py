@@ -8,8 +8,8 @@ from typing import Optional
 
 import typer
 
-from calibration.errors import Xray6dError
-from calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.calibration.errors import Xray6dError
+from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Validate acquisition plans and run them on the simulated or a real rig.")
@@ -30,9 +30,9 @@ def _duration(s: float) -> str:
 def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the name of a bundled plan."),
          list_: bool = typer.Option(False, "--list", help="List the bundled plans, labs, objects and boards.")):
     """Validate a plan and print its frame count, traversal order and estimated motion time."""
-    from acquire.order import estimate_s
-    from acquire.plan import load_plan
-    from calibration.resources import bundle_root, bundled, resolve
+    from xray6d.acquire.order import estimate_s
+    from xray6d.acquire.plan import load_plan
+    from xray6d.calibration.resources import bundle_root, bundled, resolve
 
     if list_:
         typer.echo(f"bundled with xray6d ({bundle_root()}); pass a name, or a path (a local file wins):")
@@ -129,10 +129,10 @@ def run(
     --backend options again) and ends with exactly the planned frames. A frame whose capture fails after the retries
     is journaled as failed with its error.
     """
-    from acquire.backends import open_scpi, open_sim
-    from acquire.plan import load_plan
-    from acquire.run import run_plan
-    from acquire.session import SessionWriter
+    from xray6d.acquire.backends import open_scpi, open_sim
+    from xray6d.acquire.plan import load_plan
+    from xray6d.acquire.run import run_plan
+    from xray6d.acquire.session import SessionWriter
 
     if (out is None) == (resume is None):
         raise Xray6dError("give --out DIR for a new session or --resume DIR to continue one (not both)")
@@ -164,7 +164,7 @@ def run(
             raise Xray6dError(f"{resume}: not a session folder (no plan.yaml)")
     if plan_path is None:
         raise Xray6dError("--plan: a plan is needed for a new session")
-    from calibration.resources import resolve
+    from xray6d.calibration.resources import resolve
 
     p = load_plan(resolve(plan_path, "plans", "--plan"))
     if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())):

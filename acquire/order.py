@@ -11,8 +11,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from calibration.carm import CarmModel
-from hardware.state import AXES, axis_ranges
+from xray6d.calibration.carm import CarmModel
+from xray6d.hardware.state import AXES, axis_ranges
 
 
 

@@ -21,16 +21,16 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from calibration.carm import CarmModel
-from calibration.config import Strict, parse_model, read_yaml, resolve_relative
-from calibration.errors import ConfigError
-from calibration.frames import Pose
-from calibration.instrument import InstrumentModel
-from calibration.lab import PoseSpec, load_lab
-from calibration.placement import SIDES, resting_on_board
-from calibration.targets import Dome, Target, load_scene_object
-from hardware.errors import OutOfRange
-from hardware.state import AXES, RigState, axis_ranges, check_axes
+from xray6d.calibration.carm import CarmModel
+from xray6d.calibration.config import Strict, parse_model, read_yaml, resolve_relative
+from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.lab import PoseSpec, load_lab
+from xray6d.calibration.placement import SIDES, resting_on_board
+from xray6d.calibration.targets import Dome, Target, load_scene_object
+from xray6d.hardware.errors import OutOfRange
+from xray6d.hardware.state import AXES, RigState, axis_ranges, check_axes
 
 ORDERS = ("nearest", "serpentine", "lexicographic")
 
@@ -290,7 +290,7 @@ def _frames(spec: PlanSpec) -> list[PlannedFrame]:
 
 def load_plan(path: str | Path) -> Plan:
     """Read and validate a plan; every problem raises one :class:`ConfigError` naming file, field and value."""
-    from acquire.order import order_frames  # the order needs the C-arm model; import here to keep modules small
+    from xray6d.acquire.order import order_frames  # the order needs the C-arm model; import here to keep modules small
 
     path = Path(path)
     spec = parse_model(PlanSpec, read_yaml(path), path)

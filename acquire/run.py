@@ -15,11 +15,11 @@ from typing import Callable
 
 import cv2
 
-from acquire.backends import Backend
-from acquire.plan import Plan
-from acquire.session import SessionWriter
-from calibration.png import png_params
-from hardware.errors import DeviceError, OutOfRange
+from xray6d.acquire.backends import Backend
+from xray6d.acquire.plan import Plan
+from xray6d.acquire.session import SessionWriter
+from xray6d.calibration.png import png_params
+from xray6d.hardware.errors import DeviceError, OutOfRange
 
 
 class RunAborted(DeviceError):

@@ -26,8 +26,8 @@ from pathlib import Path
 import yaml
 from pydicom.dataset import Dataset
 
-from calibration.atomic import atomic_open, write_bytes_atomic
-from calibration.errors import ConfigError, Xray6dError
+from xray6d.calibration.atomic import atomic_open, write_bytes_atomic
+from xray6d.calibration.errors import ConfigError, Xray6dError
 
 JOURNAL = "frames.jsonl"
 CT_FOLDER = "ct"  # the CBCT series of a dome session, with CT_RECORD
@@ -320,3 +320,9 @@ class SessionReader:
 
     def path(self, record: dict, kind: str) -> Path:
         return self.folder / record["files"][kind]
+
+    def resolved_plan(self):
+        """The session's ``plan.yaml`` validated into a :class:`xray6d.acquire.plan.Plan` (raises its errors)."""
+        from xray6d.acquire.plan import load_plan
+
+        return load_plan(self.folder / "plan.yaml")

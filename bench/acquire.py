@@ -26,11 +26,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from acquire.backends import open_sim  # noqa: E402
-from acquire.order import estimate_s, order_frames  # noqa: E402
-from acquire.plan import load_plan  # noqa: E402
-from acquire.run import run_plan  # noqa: E402
-from acquire.session import SessionWriter  # noqa: E402
+from xray6d.acquire.backends import open_sim  # noqa: E402
+from xray6d.acquire.order import estimate_s, order_frames  # noqa: E402
+from xray6d.acquire.plan import load_plan  # noqa: E402
+from xray6d.acquire.run import run_plan  # noqa: E402
+from xray6d.acquire.session import SessionWriter  # noqa: E402
 
 
 def main() -> None:

@@ -27,9 +27,9 @@ sys.path.insert(0, str(ROOT))
 
 from typer.testing import CliRunner  # noqa: E402
 
-from calibration.cli import app  # noqa: E402
-from calibration.rotations import rotation_angle_between  # noqa: E402
-from hardware.sim.knobs import load_knobs  # noqa: E402
+from xray6d.calibration.cli import app  # noqa: E402
+from xray6d.calibration.rotations import rotation_angle_between  # noqa: E402
+from xray6d.hardware.sim.knobs import load_knobs  # noqa: E402
 from tests.calibration.calib_sessions import FIXTURES, acquire  # noqa: E402
 
 SOURCES = {  # one noise source at a time, on top of all-zero knobs

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from calibration.rotations import rotation_angle_between
+from xray6d.calibration.rotations import rotation_angle_between
 
 
 def _frames(session: Path) -> tuple[int, int]:

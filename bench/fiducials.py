@@ -27,13 +27,13 @@ from scipy.spatial.transform import Rotation
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from hardware.sim.oracle import SimGeometry, make_sim_dataset  # noqa: E402
-from labeling.reader import read_dataset  # noqa: E402
-from model.data import read_image  # noqa: E402
-from model.fiducials import Fiducials, resolve  # noqa: E402
-from model.geometry import canonical_pose_discrete  # noqa: E402
-from model.metrics import add  # noqa: E402
-from model.register import Mesh  # noqa: E402
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset  # noqa: E402
+from xray6d.dataset.reader import read_dataset  # noqa: E402
+from xray6d.model.data import read_image  # noqa: E402
+from xray6d.model.fiducials import Fiducials, resolve  # noqa: E402
+from xray6d.model.geometry import canonical_pose_discrete  # noqa: E402
+from xray6d.model.metrics import add  # noqa: E402
+from xray6d.model.register import Mesh  # noqa: E402
 
 LEVELS = ((0.0, 0.0, 0.0), (3.0, 2.0, 0.0), (6.0, 5.0, 0.1), (10.0, 10.0, 0.2), (15.0, 10.0, 0.3), (40.0, 5.0, 0.15))
 

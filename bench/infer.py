@@ -27,11 +27,11 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from calibration.instrument import load_instrument  # noqa: E402
-from model.checkpoint import FORMAT  # noqa: E402
-from model.geometry import rect_size  # noqa: E402
-from model.infer import PoseEstimator, export_onnx  # noqa: E402
-from model.network import NetConfig, YoloPose, count_parameters  # noqa: E402
+from xray6d.calibration.instrument import load_instrument  # noqa: E402
+from xray6d.model.checkpoint import FORMAT  # noqa: E402
+from xray6d.model.geometry import rect_size  # noqa: E402
+from xray6d.model.infer import PoseEstimator, export_onnx  # noqa: E402
+from xray6d.model.network import NetConfig, YoloPose, count_parameters  # noqa: E402
 
 ANCHORS = (((40, 40), (60, 50), (50, 70)), ((80, 80), (110, 90), (90, 120)), ((150, 150), (200, 180), (260, 260)))
 
@@ -58,7 +58,7 @@ def calibrated_checkpoint(channels: int, img: int, seed: int = 0) -> dict:
 
 def cpu_isa() -> str:
     """The vector extensions that decide convolution speed (AVX2 / AVX-512 / bf16 / AMX), from /proc/cpuinfo."""
-    from model.precision import cpu_flags
+    from xray6d.model.precision import cpu_flags
 
     flags = cpu_flags()
     return " ".join(f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx512_bf16", "amx_tile", "amx_bf16")
@@ -87,7 +87,7 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
     # int8: onnxruntime on the static-QDQ export (model/quantize.py), calibrated here on noise of the frame's size:
     # its speed does not depend on the ranges; its accuracy is tested on a trained model
     # (tests/model/test_train.py::test_int8_engine_against_fp32_on_a_trained_model).
-    from model.quantize import export_onnx_int8
+    from xray6d.model.quantize import export_onnx_int8
 
     noise = np.random.default_rng(1).uniform(0, 1, (4, h, w) if channels == 1 else (4, h, w, 3)).astype(np.float32)
     onnx_int8 = export_onnx_int8(ckpt, tmp / f"s_{w}_int8.onnx", list(noise))
@@ -113,8 +113,8 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
 def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path) -> dict:
     """DICOM file on disk to pose as predict-pose reads it (calibration.dicomfile: header, K, pixels in one read),
     then preprocess, forward, filter, PnP."""
-    from calibration.dicomfile import xray_frames
-    from hardware.sim.oracle import SimGeometry, make_sim_dataset
+    from xray6d.calibration.dicomfile import xray_frames
+    from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 
     ds_dir = make_sim_dataset(tmp / f"e2e-{engine}", [ROOT / "fixtures/objects/cube.yaml"], 1, SimGeometry(), seed=0,
                               val_fraction=0, dicom=True)
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
         out["e2e_engine_960"] = r960["fast_engine"]
         out["e2e_dicom_960_eager_ms"] = end_to_end(r960["ckpt"], r960["onnx"], "torch", max(a.repeats // 2, 5), tmp)
         out["e2e_fps_960"] = round(1e3 / out["e2e_dicom_960_ms"]["total"], 2)
-        from model.precision import native_bf16
+        from xray6d.model.precision import native_bf16
 
         out["native_bf16"] = native_bf16()
     print(json.dumps(out))

@@ -23,10 +23,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from acquire.plan import load_plan  # noqa: E402
-from acquire.session import SessionReader  # noqa: E402
+from xray6d.acquire.plan import load_plan  # noqa: E402
+from xray6d.acquire.session import SessionReader  # noqa: E402
 
-ACQUIRE = [sys.executable, "-m", "acquire.cli", "run"]
+ACQUIRE = [sys.executable, "-m", "xray6d.acquire.cli", "run"]
 
 
 def _temporaries(folder: Path) -> bool:

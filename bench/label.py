@@ -29,8 +29,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labeling.board import Gates  # noqa: E402
-from labeling.project import label_session  # noqa: E402
+from xray6d.labeling.board import Gates  # noqa: E402
+from xray6d.labeling.project import label_session  # noqa: E402
 from tests.calibration.calib_sessions import (FIXTURES, PRINTED, acquire, noiseless_plan,  # noqa: E402
                                               truth_calibration)
 
@@ -55,7 +55,7 @@ def uniform_plan(name: str, folder: Path, frames: int, seed: int, lab: Path | No
 def calibrate(folder: Path) -> Path:
     from typer.testing import CliRunner
 
-    from calibration.cli import app
+    from xray6d.calibration.cli import app
 
     cam_s = acquire(FIXTURES / "plans" / "calib_camera.yaml", folder / "calib_camera")
     dome_s = acquire(FIXTURES / "plans" / "calib_dome.yaml", folder / "calib_dome")

@@ -30,11 +30,11 @@ sys.path.insert(0, str(ROOT))
 from pydicom.dataset import Dataset  # noqa: E402
 from pydicom.uid import generate_uid  # noqa: E402
 
-from hardware.images import StorageSCP  # noqa: E402
-from hardware.scpi import ScpiLink  # noqa: E402
-from hardware.sim.cstore import CStoreSender  # noqa: E402
-from hardware.sim.device import SimRig  # noqa: E402
-from hardware.sim.lab import SimulatedLab  # noqa: E402
+from xray6d.hardware.images import StorageSCP  # noqa: E402
+from xray6d.hardware.scpi import ScpiLink  # noqa: E402
+from xray6d.hardware.sim.cstore import CStoreSender  # noqa: E402
+from xray6d.hardware.sim.device import SimRig  # noqa: E402
+from xray6d.hardware.sim.lab import SimulatedLab  # noqa: E402
 
 
 def _roundtrips(url: str, n: int) -> np.ndarray:
@@ -60,7 +60,7 @@ def main() -> None:
     out: dict[str, float] = {}
 
     scp = StorageSCP(port=0)
-    proc = subprocess.Popen([sys.executable, "-m", "hardware.cli", "serve", "--port", "0", "--pty", "--time-scale",
+    proc = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve", "--port", "0", "--pty", "--time-scale",
                              "0", "--dicom-dest", f"{scp.address[0]}:{scp.address[1]}"],
                             cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:

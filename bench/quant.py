@@ -36,13 +36,13 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labeling.reader import read_dataset  # noqa: E402
-from model.checkpoint import load_checkpoint  # noqa: E402
-from model.data import read_image  # noqa: E402
-from model.infer import PoseEstimator, detections, export_onnx, preprocess  # noqa: E402
-from model.evaluate import evaluate  # noqa: E402
-from model.metrics import add, add_s  # noqa: E402
-from model.quantize import export_onnx_int8  # noqa: E402
+from xray6d.dataset.reader import read_dataset  # noqa: E402
+from xray6d.model.checkpoint import load_checkpoint  # noqa: E402
+from xray6d.model.data import read_image  # noqa: E402
+from xray6d.model.infer import PoseEstimator, detections, export_onnx, preprocess  # noqa: E402
+from xray6d.model.evaluate import evaluate  # noqa: E402
+from xray6d.model.metrics import add, add_s  # noqa: E402
+from xray6d.model.quantize import export_onnx_int8  # noqa: E402
 
 
 def _conv_names(path: Path) -> list[str]:

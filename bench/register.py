@@ -29,11 +29,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from fiducials import _cpu_name  # noqa: E402  (bench/fiducials.py, beside this file)
-from hardware.sim.oracle import SimGeometry, make_sim_dataset  # noqa: E402
-from labeling.reader import read_dataset  # noqa: E402
-from model.data import read_image  # noqa: E402
-from model.metrics import add, add_s  # noqa: E402
-from model.register import Mesh, register  # noqa: E402
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset  # noqa: E402
+from xray6d.dataset.reader import read_dataset  # noqa: E402
+from xray6d.model.data import read_image  # noqa: E402
+from xray6d.model.metrics import add, add_s  # noqa: E402
+from xray6d.model.register import Mesh, register  # noqa: E402
 
 LEVELS = ((2.0, 1.0, 0.03), (5.0, 2.0, 0.1), (8.0, 3.0, 0.2))
 
@@ -78,8 +78,8 @@ def main() -> None:
         if a.weights:
             import torch
 
-            from model.checkpoint import build_model, load_checkpoint
-            from model.evaluate import evaluate
+            from xray6d.model.checkpoint import build_model, load_checkpoint
+            from xray6d.model.evaluate import evaluate
 
             torch.set_num_threads(2)
             ckpt = load_checkpoint(a.weights)

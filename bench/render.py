@@ -20,13 +20,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibration.instrument import load_instrument  # noqa: E402
-from hardware.sim.dicom import build_xa_dataset, representable  # noqa: E402
-from hardware.sim.kinematics import T_src_from_table, realise  # noqa: E402
-from hardware.sim.lab import SimulatedLab  # noqa: E402
-from calibration.placement import SIDES, resting_on_board  # noqa: E402
-from hardware.sim.scenes import random_state  # noqa: E402
-from hardware.sim.xray import Body, render_xray  # noqa: E402
+from xray6d.calibration.instrument import load_instrument  # noqa: E402
+from xray6d.hardware.sim.dicom import build_xa_dataset, representable  # noqa: E402
+from xray6d.hardware.sim.kinematics import T_src_from_table, realise  # noqa: E402
+from xray6d.hardware.sim.lab import SimulatedLab  # noqa: E402
+from xray6d.calibration.placement import SIDES, resting_on_board  # noqa: E402
+from xray6d.hardware.sim.scenes import random_state  # noqa: E402
+from xray6d.hardware.sim.xray import Body, render_xray  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

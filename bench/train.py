@@ -28,18 +28,18 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from labeling.reader import read_dataset  # noqa: E402
-from model.data import PoseDataset, collate  # noqa: E402
-from model.register import Mesh  # noqa: E402
-from model.evaluate import evaluate  # noqa: E402
-from model.checkpoint import build_model, load_checkpoint  # noqa: E402
-from model.loss import PoseLoss  # noqa: E402
-from model.network import NetConfig, YoloPose  # noqa: E402
-from model.config import HYP, TrainConfig  # noqa: E402
-from model.train import anchors_for, train  # noqa: E402
-from hardware.sim.oracle import SimGeometry, dataset_from_session, make_sim_dataset, render_backgrounds  # noqa: E402
-from calibration.config import read_yaml  # noqa: E402
-from calibration.resources import resolve  # noqa: E402
+from xray6d.dataset.reader import read_dataset  # noqa: E402
+from xray6d.model.data import PoseDataset, collate  # noqa: E402
+from xray6d.model.register import Mesh  # noqa: E402
+from xray6d.model.evaluate import evaluate  # noqa: E402
+from xray6d.model.checkpoint import build_model, load_checkpoint  # noqa: E402
+from xray6d.model.loss import PoseLoss  # noqa: E402
+from xray6d.model.network import NetConfig, YoloPose  # noqa: E402
+from xray6d.model.config import HYP, TrainConfig  # noqa: E402
+from xray6d.model.train import anchors_for, train  # noqa: E402
+from xray6d.hardware.sim.oracle import SimGeometry, dataset_from_session, make_sim_dataset, render_backgrounds  # noqa: E402
+from xray6d.calibration.config import read_yaml  # noqa: E402
+from xray6d.calibration.resources import resolve  # noqa: E402
 
 
 def plan_variant(plan: str, out: Path, samples: int, sid=None, fov=None, seed: int | None = None) -> Path:

@@ -1,6 +1,6 @@
 """Geometry of the imaging chain and of known rigid things.
 
-Frames and transforms (:mod:`calibration.frames`, :mod:`calibration.rotations`), the optical camera model
-(:mod:`calibration.camera`), the X-ray projection model (:mod:`calibration.xray`), ChArUco boards
-(:mod:`calibration.charuco`) and instrument models (:mod:`calibration.instrument`). Imports nothing of ours.
+Frames and transforms (:mod:`xray6d.calibration.frames`, :mod:`xray6d.calibration.rotations`), the optical camera model
+(:mod:`xray6d.calibration.camera`), the X-ray projection model (:mod:`xray6d.calibration.xray`), ChArUco boards
+(:mod:`xray6d.calibration.charuco`) and instrument models (:mod:`xray6d.calibration.instrument`). Imports nothing of ours.
 """

@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field, model_validator
 
-from calibration.config import Strict, load_model
-from calibration.frames import Pose, make_transform
-from calibration.rotations import EULER_ORDERS, euler_to_matrix
-from calibration.xray import XrayProjection
+from xray6d.calibration.config import Strict, load_model
+from xray6d.calibration.frames import Pose, make_transform
+from xray6d.calibration.rotations import EULER_ORDERS, euler_to_matrix
+from xray6d.calibration.xray import XrayProjection
 
 
 class Range(Strict):
@@ -94,5 +94,5 @@ class CarmModel(Strict):
 
 
 def load_carm(path: str | Path) -> CarmModel:
-    """Load and validate a C-arm model YAML; raises :class:`calibration.errors.ConfigError` naming the field."""
+    """Load and validate a C-arm model YAML; raises :class:`xray6d.calibration.errors.ConfigError` naming the field."""
     return load_model(CarmModel, path)

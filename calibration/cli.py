@@ -18,9 +18,9 @@ import numpy as np
 import typer
 import yaml
 
-from calibration.atomic import write_bytes_atomic
-from calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
-from calibration.errors import ConfigError
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.calibration.errors import ConfigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).")
@@ -83,10 +83,10 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
 
     Views where the target is not found, comes back flipped, or is an outlier are listed in the result, not used.
     """
-    from calibration.detect import detect_charuco, detect_circle_grid
-    from calibration.intrinsics import ViewRecord, calibrate_views, plot_residuals
-    from calibration.lab import load_lab
-    from calibration.targets import CirclePlate, load_target
+    from xray6d.calibration.detect import detect_charuco, detect_circle_grid
+    from xray6d.calibration.intrinsics import ViewRecord, calibrate_views, plot_residuals
+    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.targets import CirclePlate, load_target
 
     if target not in ("circles", "charuco"):
         raise ConfigError(None, "--target", f"{target!r}; allowed: circles, charuco")
@@ -155,12 +155,12 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
          gate_px: float = typer.Option(0.6, help="Refuse a result whose reprojection RMS exceeds this (px).")):
     """T_det_from_cam from the session's CBCT of the dome and its optical views, matched without being told which
     cylinder is which, solved jointly over all views with the C-arm's reported angles, SID and table position."""
-    from calibration.ct import read_ct_series
-    from calibration.detect import detect_bright_ends
-    from calibration.dome import calibrate_dome, segment_cylinders
-    from calibration.lab import load_lab
-    from calibration.results import load_camera
-    from calibration.targets import Dome, load_target
+    from xray6d.calibration.ct import read_ct_series
+    from xray6d.calibration.detect import detect_bright_ends
+    from xray6d.calibration.dome import calibrate_dome, segment_cylinders
+    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.results import load_camera
+    from xray6d.calibration.targets import Dome, load_target
 
     plan, records = _session(session)
     cam = load_camera(camera_file)

@@ -22,8 +22,8 @@ import numpy as np
 import pydicom
 from pydicom.errors import InvalidDicomError
 
-from calibration.errors import Xray6dError
-from calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
+from xray6d.calibration.errors import Xray6dError
+from xray6d.calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
 
 CT_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.2"
 PRIV_T_ISO_FROM_PATIENT = 0x10  # FD, 16 values: T_iso_from_patient row-major, mm

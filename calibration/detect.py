@@ -11,8 +11,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.charuco import BoardSpec
-from calibration.targets import CirclePlate
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.targets import CirclePlate
 
 
 @dataclass(frozen=True)

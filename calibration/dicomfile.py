@@ -7,7 +7,7 @@ What a folder of vendor exports holds besides the simulator's Explicit VR Little
 - compressed pixel data: RLE (pydicom itself), JPEG Lossless Process 14 SV1, JPEG baseline and 12-bit extended,
   JPEG-LS (pylibjpeg-libjpeg) and JPEG 2000 (pylibjpeg-openjpeg), all declared dependencies;
 - multi-frame objects: an XA cine run is one file of many frames, its geometry either once at the top level
-  (legacy XA) or per frame in functional groups (Enhanced XA; :func:`calibration.xray.frame_element`).
+  (legacy XA) or per frame in functional groups (Enhanced XA; :func:`xray6d.calibration.xray.frame_element`).
 
 Pixel values are normalised to [0, 1] by one rule, the stored range: unsigned data maps 0 .. 2^BitsStored - 1 and
 signed data -2^(BitsStored-1) .. 2^(BitsStored-1) - 1 onto 0 .. 1, MONOCHROME1 inverted. The same detector signal
@@ -22,8 +22,8 @@ from typing import Iterator
 
 import numpy as np
 
-from calibration.errors import ConfigError, DicomGeometryError
-from calibration.xray import XrayProjection, xray_from_dicom
+from xray6d.calibration.errors import ConfigError, DicomGeometryError
+from xray6d.calibration.xray import XrayProjection, xray_from_dicom
 
 
 class DicomReadError(ConfigError):
@@ -78,8 +78,13 @@ def frame_count(ds) -> int:
     return max(n, 1)
 
 
-def normalised_pixels(ds, path: str | Path | None = None) -> np.ndarray:
-    """All frames of ``ds`` as float32 in [0, 1]: (frames, rows, cols), colour reduced to luminance.
+def stored_pixels(ds, path: str | Path | None = None) -> tuple[np.ndarray, int]:
+    """All frames of ``ds`` as unsigned MONOCHROME2 values in 0 .. 2^bits - 1, and ``bits`` (BitsStored).
+
+    The one normalisation rule of the module docstring, in the stored integers: signed data is offset by
+    2^(bits-1), values outside the stored range are saturated, MONOCHROME1 is inverted, colour is reduced to
+    luminance (float32 then). Shape (frames, rows, cols). Everything that turns a frame into pixels -- the label
+    images, the network's input -- starts here, so one file gives one image whatever its encoding.
 
     Raises :class:`DicomReadError` naming the transfer syntax when the pixel data is missing or cannot be decoded.
     """
@@ -97,32 +102,57 @@ def normalised_pixels(ds, path: str | Path | None = None) -> np.ndarray:
     if samples == 3:
         arr = arr.reshape((n,) + arr.shape[-3:]) if arr.ndim >= 3 else arr
         # pydicom converts YBR to RGB for JPEG baseline by default, so luminance weights apply to RGB here.
-        arr = arr[..., 0] * 0.299 + arr[..., 1] * 0.587 + arr[..., 2] * 0.114
-        if arr.ndim == 2:
-            arr = arr[None]
-    elif arr.ndim == 2:
+        arr = (arr[..., 0] * 0.299 + arr[..., 1] * 0.587 + arr[..., 2] * 0.114).astype(np.float32)
+    if arr.ndim == 2:
         arr = arr[None]
     bits = int(ds.get("BitsStored", ds.get("BitsAllocated", 16)) or 16)
-    out = arr.astype(np.float32)
-    if arr.dtype.kind == "i" or int(ds.get("PixelRepresentation", 0) or 0) == 1:
-        out += float(2 ** (bits - 1))
-    out /= float(2**bits - 1)
-    np.clip(out, 0.0, 1.0, out=out)
+    top = 2**bits - 1
+    if arr.dtype.kind == "f":
+        out = arr
+    else:
+        out = arr.astype(np.int64)
+        if arr.dtype.kind == "i" or int(ds.get("PixelRepresentation", 0) or 0) == 1:
+            out += 2 ** (bits - 1)
+    out = np.clip(out, 0, top)
     if str(ds.get("PhotometricInterpretation", "MONOCHROME2")) == "MONOCHROME1":
-        out = 1.0 - out
-    return np.ascontiguousarray(out, dtype=np.float32)
+        out = top - out
+    dtype = np.float32 if out.dtype.kind == "f" else np.uint16 if bits <= 16 else np.uint32
+    return np.ascontiguousarray(out, dtype=dtype), bits
+
+
+def normalised_pixels(ds, path: str | Path | None = None) -> np.ndarray:
+    """All frames of ``ds`` as float32 in [0, 1]: (frames, rows, cols), :func:`stored_pixels` over 2^bits - 1."""
+    stored, bits = stored_pixels(ds, path)
+    return _normalise(stored, bits)
+
+
+def _normalise(stored: np.ndarray, bits: int) -> np.ndarray:
+    out = stored.astype(np.float32)
+    out /= float(2**bits - 1)
+    return out
 
 
 @dataclass(frozen=True)
 class XrayFrame:
-    """One frame of an X-ray file: ``name`` is the file's stem, with ``_NNNN`` (1-based) for multi-frame files."""
+    """One frame of an X-ray file: ``name`` is the file's stem, with ``_NNNN`` (1-based) for multi-frame files.
+
+    ``stored`` (rows, cols): the frame's values by :func:`stored_pixels`' rule (None when read header-only);
+    ``dataset``: the file's pydicom Dataset (for a de-identified copy), shared by all frames of the file.
+    """
 
     path: Path
     frame: int  # 0-based
     frames: int
     name: str
     xray: XrayProjection
-    pixels: np.ndarray | None  # (rows, cols) float32 in [0, 1]; None when read header-only
+    stored: np.ndarray | None
+    bits_stored: int
+    dataset: object = None
+
+    @property
+    def pixels(self) -> np.ndarray | None:
+        """(rows, cols) float32 in [0, 1]: the network's input."""
+        return None if self.stored is None else _normalise(self.stored, self.bits_stored)
 
 
 def xray_frames(path: str | Path, *, pixels: bool = True, sid_mm: float | None = None,
@@ -130,7 +160,7 @@ def xray_frames(path: str | Path, *, pixels: bool = True, sid_mm: float | None =
     """Every frame of the X-ray file ``path`` with its projection model (per frame where the file says so).
 
     ``sid_mm`` and ``pixel_spacing_mm`` are used only where the header lacks the value (see
-    :func:`calibration.xray.xray_from_dicom`). Raises :class:`DicomReadError` or :class:`DicomGeometryError`
+    :func:`xray6d.calibration.xray.xray_from_dicom`). Raises :class:`DicomReadError` or :class:`DicomGeometryError`
     before yielding anything, so a bad file gives no partial output.
     """
     path = Path(path)
@@ -138,7 +168,7 @@ def xray_frames(path: str | Path, *, pixels: bool = True, sid_mm: float | None =
     n = frame_count(ds)
     geometry = [xray_from_dicom(ds, path, frame=i, sid_mm=sid_mm, pixel_spacing_mm=pixel_spacing_mm)
                 for i in range(n)]
-    data = normalised_pixels(ds, path) if pixels else None
+    data, bits = stored_pixels(ds, path) if pixels else (None, int(ds.get("BitsStored", 16) or 16))
     if data is not None and (data.shape[0] != n or data.shape[1:] != (geometry[0].image_size[1],
                                                                       geometry[0].image_size[0])):
         raise DicomGeometryError(path, "NumberOfFrames/Rows/Columns",
@@ -146,4 +176,15 @@ def xray_frames(path: str | Path, *, pixels: bool = True, sid_mm: float | None =
                                  f"data decodes to {' x '.join(map(str, data.shape))}")
     for i, xray in enumerate(geometry):
         yield XrayFrame(path, i, n, path.stem if n == 1 else f"{path.stem}_{i + 1:04d}", xray,
-                        None if data is None else data[i])
+                        None if data is None else data[i], bits, ds)
+
+
+def read_xray_frame(path: str | Path, **geometry) -> XrayFrame:
+    """The one frame of a single-frame X-ray file (an acquired session's frame), as :func:`xray_frames` reads it.
+
+    Raises :class:`DicomReadError` for a file of several frames, besides :func:`xray_frames`' errors.
+    """
+    frames = list(xray_frames(path, **geometry))
+    if len(frames) != 1:
+        raise DicomReadError(path, "NumberOfFrames (0028,0008)", f"is {len(frames)}; a session frame holds one")
+    return frames[0]

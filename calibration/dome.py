@@ -27,13 +27,13 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import least_squares
 
-from calibration.camera import CameraModel
-from calibration.carm import CarmModel
-from calibration.ct import CtVolume
-from calibration.frames import invert_transform, make_transform, transform_points
-from calibration.intrinsics import CalibrationError, disk_bias
-from calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_between
-from calibration.targets import DomeSpec
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.carm import CarmModel
+from xray6d.calibration.ct import CtVolume
+from xray6d.calibration.frames import invert_transform, make_transform, transform_points
+from xray6d.calibration.intrinsics import CalibrationError, disk_bias
+from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_between
+from xray6d.calibration.targets import DomeSpec
 
 
 @dataclass(frozen=True)

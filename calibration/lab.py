@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field, field_validator
 
-from calibration.camera import CameraModel
-from calibration.carm import CarmModel, load_carm
-from calibration.charuco import BoardSpec, load_board
-from calibration.config import Strict, load_model, resolve_relative
-from calibration.errors import ConfigError
-from calibration.frames import Pose, make_transform
-from calibration.rotations import EULER_ORDERS, euler_to_matrix
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.carm import CarmModel, load_carm
+from xray6d.calibration.charuco import BoardSpec, load_board
+from xray6d.calibration.config import Strict, load_model, resolve_relative
+from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.frames import Pose, make_transform
+from xray6d.calibration.rotations import EULER_ORDERS, euler_to_matrix
 
 
 class PoseSpec(Strict):

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibration.charuco import BoardSpec
-from calibration.frames import Pose, make_transform
-from calibration.instrument import InstrumentModel
-from calibration.rotations import rodrigues_to_matrix, rotation_about
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.frames import Pose, make_transform
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.rotations import rodrigues_to_matrix, rotation_about
 
 #: The six "side up" orientations of an object resting on the board: which obj axis points up (-z of the board).
 SIDES = {"+z": (np.pi, "x"), "-z": (0.0, "x"), "+x": (np.pi / 2, "y"), "-x": (-np.pi / 2, "y"),

@@ -1,6 +1,6 @@
 """Bundled data files by name: ``--plan cube_sides.yaml`` or ``--object cube`` work from any folder.
 
-The toolkit ships ``fixtures/`` as the package ``xray6d_fixtures`` (plans, labs, boards, C-arm models, instruments,
+The toolkit ships ``fixtures/`` as the package ``xray6d.fixtures`` (plans, labs, boards, C-arm models, instruments,
 calibration targets, simulator knobs). A reference is a path first -- a local file wins over a bundled one of the
 same name -- and else the name of a bundled file of that kind, with or without ``.yaml``.
 """
@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib.resources
 from pathlib import Path
 
-from calibration.errors import ConfigError
+from xray6d.calibration.errors import ConfigError
 
 #: kind -> folder of the bundle
 KINDS = {"plans": "plans", "labs": "lab", "boards": "boards", "carms": "carm", "objects": "objects",
@@ -19,7 +19,7 @@ KINDS = {"plans": "plans", "labs": "lab", "boards": "boards", "carms": "carm", "
 
 def bundle_root() -> Path:
     """The folder of the bundled data files (the repository's ``fixtures/`` in a checkout)."""
-    return Path(str(importlib.resources.files("xray6d_fixtures")))
+    return Path(str(importlib.resources.files("xray6d.fixtures")))
 
 
 def bundled(kind: str) -> list[str]:

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 from pydantic import field_validator
 
-from calibration.camera import CameraModel
-from calibration.config import Strict, load_model
-from calibration.errors import ConfigError
-from calibration.frames import check_transform
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.config import Strict, load_model
+from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.frames import check_transform
 
 
 class CameraFile(Strict):

@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 from pydicom.multival import MultiValue
 
-from calibration.errors import DicomGeometryError
-from calibration.frames import Pose, make_transform
+from xray6d.calibration.errors import DicomGeometryError
+from xray6d.calibration.frames import Pose, make_transform
 
 # The private block that carries what legacy XA has no tag for (docs/formats.md, "DICOM"). Writer: hardware/sim/dicom.py.
 PRIVATE_GROUP = 0x0071

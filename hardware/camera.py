@@ -10,8 +10,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from hardware.devices import Camera
-from hardware.errors import CameraError
+from xray6d.hardware.devices import Camera
+from xray6d.hardware.errors import CameraError
 
 
 class VideoCaptureCamera(Camera):

@@ -13,9 +13,9 @@ from abc import ABC, abstractmethod
 import numpy as np
 from pydicom.dataset import Dataset
 
-from calibration.carm import CarmModel
-from hardware.errors import DeviceRefused, MotionInProgress
-from hardware.state import CARM_AXES, TABLE_AXES, check_axes
+from xray6d.calibration.carm import CarmModel
+from xray6d.hardware.errors import DeviceRefused, MotionInProgress
+from xray6d.hardware.state import CARM_AXES, TABLE_AXES, check_axes
 
 
 class _Axes(ABC):

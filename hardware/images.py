@@ -17,8 +17,8 @@ from pydicom.dataset import Dataset
 from pydicom.errors import InvalidDicomError
 from pynetdicom import AE, ALL_TRANSFER_SYNTAXES, StoragePresentationContexts, evt
 
-from hardware.devices import XrayImages
-from hardware.errors import DeviceError, ImageNotReceived
+from xray6d.hardware.devices import XrayImages
+from xray6d.hardware.errors import DeviceError, ImageNotReceived
 
 log = logging.getLogger(__name__)
 

@@ -15,9 +15,9 @@ from typing import Callable
 import numpy as np
 from pydicom.dataset import Dataset
 
-from hardware.devices import Camera, Carm, Table, XrayImages
-from hardware.errors import MotionTimeout, ReadbackMismatch
-from hardware.state import CARM_AXES, TABLE_AXES, RigState, check_in_range, travel_time_s
+from xray6d.hardware.devices import Camera, Carm, Table, XrayImages
+from xray6d.hardware.errors import MotionTimeout, ReadbackMismatch
+from xray6d.hardware.state import CARM_AXES, TABLE_AXES, RigState, check_in_range, travel_time_s
 
 
 @dataclass(frozen=True)

@@ -28,10 +28,10 @@ import cv2
 import numpy as np
 import serial
 
-from calibration.carm import CarmModel
-from hardware.devices import Camera, Carm, Table
-from hardware.errors import CameraError, DeviceRefused, ExposureUncertain, LinkError
-from hardware.protocol import MAX_LINE, TRANSIENT_CODES, ProtocolError, Reply, encode_command, parse_error_entry, \
+from xray6d.calibration.carm import CarmModel
+from xray6d.hardware.devices import Camera, Carm, Table
+from xray6d.hardware.errors import CameraError, DeviceRefused, ExposureUncertain, LinkError
+from xray6d.hardware.protocol import MAX_LINE, TRANSIENT_CODES, ProtocolError, Reply, encode_command, parse_error_entry, \
     parse_reply
 
 log = logging.getLogger(__name__)

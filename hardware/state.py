@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from calibration.carm import CarmModel, Range
-from hardware.errors import OutOfRange
+from xray6d.calibration.carm import CarmModel, Range
+from xray6d.hardware.errors import OutOfRange
 
 CARM_AXES = ("rx", "ry", "rz", "sid", "fov")
 TABLE_AXES = ("tx", "ty", "tz")

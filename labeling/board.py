@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calibration.camera import CameraModel
-from calibration.charuco import BoardSpec
-from calibration.frames import invert_transform, make_transform, transform_points
-from calibration.rotations import rotation_angle_between
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.frames import invert_transform, make_transform, transform_points
+from xray6d.calibration.rotations import rotation_angle_between
 
 
 @dataclass(frozen=True)
@@ -162,7 +162,7 @@ def board_pose(gray: np.ndarray | None, detector: BoardDetector, occluders: list
     ``occluders``: (hull points (M, 3) in ``obj`` mm, ``T_board_from_obj`` (4, 4)) per instrument on the board;
     ``expected_T_cam_from_board``: the pose the C-arm's read-back state predicts, for the plausibility gate (None:
     not checked); ``corners_board``: the corners' 3D points (N, 3) in ``board`` (default: the flat board; a
-    :class:`labeling.shape.BoardShape` gives them at their heights); ``detected``: corners found before (ids, px),
+    :class:`xray6d.labeling.shape.BoardShape` gives them at their heights); ``detected``: corners found before (ids, px),
     instead of detecting them in ``gray``.
     """
     cam, board = detector.camera, detector.board

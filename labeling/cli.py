@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Label acquisition sessions into datasets for pose training.")
@@ -71,15 +71,15 @@ def project(
     yolov5_6d.yaml, bop/, report.json (per-frame quality, frames left out and why, the error against truth for
     simulated sessions) and overlays/. Frames that fail a gate are listed and left out, never labeled wrongly.
     """
-    from labeling.board import Gates
-    from labeling.project import label_session
+    from xray6d.labeling.board import Gates
+    from xray6d.labeling.project import label_session
 
     if not 0 <= val < 1:
         raise typer.BadParameter("must be in [0, 1)", param_hint="--val")
     gates = Gates(min_corners=min_corners, max_rms_px=max_rms, max_sigma_mm=max_sigma, max_state_mm=max_state_mm,
                   max_state_deg=max_state_deg)
     if board is not None:
-        from calibration.resources import resolve
+        from xray6d.calibration.resources import resolve
 
         board = resolve(board, "boards", "--board")
     t0 = time.monotonic()

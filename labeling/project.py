@@ -1,13 +1,13 @@
 """``label project``: a session and its lab's two calibrations become a labeled dataset (DESIGN §2, §8).
 
 Per frame (:func:`label_frame`, run in a process pool): the board pose from the optical frame
-(:mod:`labeling.board`), then
+(:mod:`xray6d.labeling.board`), then
 
     T_src_from_obj = T_src_from_det(SID) · T_det_from_cam · T_cam_from_board · T_board_from_obj
 
 with SID, pixel spacing and principal point from that frame's DICOM, ``T_det_from_cam`` from ``dome.yaml`` and
 ``T_board_from_obj`` from the session's plan; then the 9 projected keypoints, the true silhouette (the mesh
-rasterised in the X-ray frame) and the frame's files. Nothing reads ``truth/``: :mod:`labeling.report` compares
+rasterised in the X-ray frame) and the frame's files. Nothing reads ``truth/``: :mod:`xray6d.labeling.report` compares
 with it afterwards, where a simulated session has it.
 
 The dataset folder is built in ``<out>.partial/`` and renamed when complete; a journal (``labeling.jsonl``) records
@@ -29,23 +29,23 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from acquire.session import SessionReader, read_journal
-from calibration.atomic import write_bytes_atomic
-from calibration.camera import CameraModel
-from calibration.charuco import BoardSpec, load_board
-from calibration.errors import ConfigError, DicomGeometryError, Xray6dError
-from calibration.dome import T_det_from_iso
-from calibration.frames import invert_transform
-from calibration.instrument import InstrumentModel
-from calibration.raster import silhouette
-from calibration.results import load_camera, load_dome
-from calibration.xray import xray_from_dicom
-from labeling.board import BoardDetector, Gates, board_pose
-from labeling.deid import new_secret
-from labeling.shape import BoardShape, estimate_shape
-from labeling.labels import project_keypoints
-from labeling.splits import split_frames
-from labeling.writer import MASK_DIR, outer_meshes, write_frame, write_index
+from xray6d.acquire.session import SessionReader, read_journal
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.charuco import BoardSpec, load_board
+from xray6d.calibration.errors import ConfigError, DicomGeometryError, Xray6dError
+from xray6d.calibration.dome import T_det_from_iso
+from xray6d.calibration.frames import invert_transform
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.raster import silhouette
+from xray6d.calibration.results import load_camera, load_dome
+from xray6d.calibration.dicomfile import DicomReadError, read_xray_frame
+from xray6d.labeling.board import BoardDetector, Gates, board_pose
+from xray6d.dataset.deid import new_secret
+from xray6d.labeling.shape import BoardShape, estimate_shape
+from xray6d.dataset.labels import project_keypoints
+from xray6d.dataset.splits import split_frames
+from xray6d.dataset.writer import MASK_DIR, outer_meshes, write_frame, write_index
 
 JOURNAL = "labeling.jsonl"
 INPUTS = "labeling.json"
@@ -102,13 +102,11 @@ class SessionGeometry:
 def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> SessionGeometry:
     """Load what the session's resolved plan names. ``board``: a board file to use instead of the lab's (the
     measured square size of the print, which absorbs the printer's scale error)."""
-    from acquire.plan import load_plan
-
-    plan = load_plan(reader.folder / "plan.yaml")
+    plan = reader.resolved_plan()
     if not isinstance(plan.instrument, InstrumentModel):
         raise LabelingError(f"{reader.folder}: the plan's object is the calibration target {plan.instrument.name}; "
                             "label project labels instrument sessions (calibrate takes target sessions)")
-    from calibration.lab import load_lab
+    from xray6d.calibration.lab import load_lab
 
     lab = load_lab(plan.lab_path)
     poses = [p.matrix.copy() for p in plan.board_poses]
@@ -196,7 +194,7 @@ def _optical(job: FrameJob, rec: dict) -> tuple[np.ndarray | None, str | None]:
 
 def observe_frame(job: FrameJob, rec: dict) -> dict:
     """The first pass over a frame: ChArUco corners and the board pose on a flat board, for the board-shape
-    estimate (:mod:`labeling.shape`). Returns ``frame``, ``detected`` (ids, px) and, where the pose passed the gates,
+    estimate (:mod:`xray6d.labeling.shape`). Returns ``frame``, ``detected`` (ids, px) and, where the pose passed the gates,
     ``used`` (ids, px) and ``T``."""
     out = {"frame": job.prefix + rec["frame"]}
     gray, why = _optical(job, rec)
@@ -215,8 +213,6 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     """Label one journal record of the session; returns the dataset journal's record for it (``status`` ``ok`` with
     ``T_src_from_obj`` and quality figures, or ``rejected`` with the ``reason``). Writes the frame's files when ok.
     ``detected``: the frame's ChArUco corners (ids, px) from :func:`observe_frame`, so they are not found twice."""
-    import pydicom
-
     frame = job.prefix + rec["frame"]
     out = {"frame": frame, "session_frame": rec["frame"], "session": str(job.geo.folder)}
     prep = _prepared(job)
@@ -227,12 +223,10 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
             return out | {"status": "rejected", "reason": why}
     xray_path = job.geo.folder / rec["files"]["xray"]
     try:
-        ds = pydicom.dcmread(xray_path)
-        xray = xray_from_dicom(ds, xray_path)
-    except DicomGeometryError as exc:
+        xframe = read_xray_frame(xray_path)
+    except (DicomGeometryError, DicomReadError) as exc:
         return out | {"status": "rejected", "reason": str(exc)}
-    except Exception as exc:  # noqa: BLE001 - pydicom raises many kinds on a broken file; the frame is listed
-        return out | {"status": "rejected", "reason": f"{xray_path}: not a readable DICOM file ({exc})"}
+    xray, ds = xframe.xray, xframe.dataset
     T_board_from_obj = prep.T_board_from_obj[int(rec["placement"])]
     state = rec.get("readback") or rec.get("commanded")
     expected = None if state is None else expected_T_cam_from_board(job.geo, job.calib.T_det_from_cam, state)
@@ -249,9 +243,8 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     mask = silhouette(outer_meshes(job.geo.instrument), T_src, xray.K, xray.image_size, 1)
     if not mask.any():
         return out | {"status": "rejected", "reason": "the instrument's silhouette misses the X-ray image"}
-    pixels = ds.pixel_array
-    write_frame(job.root, frame, pixels, xray.K, xray.pixel_spacing_mm, [(0, T_src)], [job.geo.instrument], mask,
-                bits_stored=int(ds.get("BitsStored", 12)), dicom=ds if job.write_dicom else None,
+    write_frame(job.root, frame, xframe.stored, xray.K, xray.pixel_spacing_mm, [(0, T_src)], [job.geo.instrument],
+                mask, bits_stored=xframe.bits_stored, dicom=ds if job.write_dicom else None,
                 secret=job.secret, in_place_dicom=True)
     return out | {"status": "ok", "T_src_from_obj": [np.round(T_src, 12).tolist()], "K": xray.K.tolist(),
                   "kp_px": np.round(kp, 4).tolist(), "mask_px": int(mask.sum())}
@@ -306,7 +299,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
                   progress=None) -> LabelResult:
     """Label ``session`` (and ``test_session``, whose frames become the test split) into the dataset ``out``.
 
-    ``board_shape``: estimate each session's board shape from all its views first (:mod:`labeling.shape`) and
+    ``board_shape``: estimate each session's board shape from all its views first (:mod:`xray6d.labeling.shape`) and
     label with it; False treats the board as flat. ``progress(done, total, new_records, phase)`` is called as frames
     finish (``phase``: ``shape`` for the first pass, ``label``). Raises :class:`LabelingError` or
     :class:`ConfigError` (exit 2) for input that cannot be labeled at all; frames that fail a gate are listed in the
@@ -422,7 +415,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
              "labeling": {"calibration": calib.files, "command": "label project"}}
     write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out)
     result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes)
-    from labeling.report import write_report
+    from xray6d.labeling.report import write_report
 
     write_report(root, result, readers, geos, splits)
     if root != out:

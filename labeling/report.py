@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.atomic import write_bytes_atomic
-from calibration.rotations import rotation_angle_between
-from labeling.labels import project_keypoints
-from calibration.png import png_bytes
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.dataset.labels import project_keypoints
+from xray6d.calibration.png import png_bytes
 
 EDGES = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6), (5, 7), (6, 7)]
 WORST = 16

@@ -18,10 +18,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.camera import CameraModel
-from calibration.charuco import BoardSpec
-from calibration.frames import make_transform
-from calibration.placement import rest_on_surface
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.frames import make_transform
+from xray6d.calibration.placement import rest_on_surface
 
 #: Gaussian width (mm) of the local quadratic fit that interpolates corner heights: a little over a square, so that a
 #: point under the instrument (whose own corners are hidden) takes its height from the ring of corners around it.

@@ -4,7 +4,7 @@ A checkpoint is a plain dict of tensors and primitives, so ``torch.load(path, we
 code in a file is ever run:
 
 - ``format``: :data:`FORMAT`;
-- ``net``: :class:`model.network.NetConfig` as a dict; ``model``: the EMA weights;
+- ``net``: :class:`xray6d.model.network.NetConfig` as a dict; ``model``: the EMA weights;
 - ``img``: the input size inference scales the long side to;
 - ``objects``: per class ``name``, ``diameter_mm``, ``keypoints_mm`` (9, 3), ``symmetric``, ``symmetry_axis``,
   ``fiducials``: None or ``centres_mm`` (M, 3), ``diameter_mm``, ``body_symmetries`` (S, 3, 3) (absent in older
@@ -20,9 +20,9 @@ from pathlib import Path
 
 import torch
 
-from calibration.atomic import write_bytes_atomic
-from calibration.errors import ConfigError
-from model.network import NetConfig, YoloPose
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.errors import ConfigError
+from xray6d.model.network import NetConfig, YoloPose
 
 FORMAT = "xray6d-yolov5-6d/1"
 

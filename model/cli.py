@@ -11,7 +11,7 @@ from typing import Optional
 import numpy as np
 import typer
 
-from calibration.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.calibration.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
 
 
 def _app(help_text: str) -> typer.Typer:
@@ -30,7 +30,7 @@ def _bar(done: int, total: int, width: int = 24) -> str:
 
 def _h(key: str, extra: str = "") -> str:
     """An option's help from the config schema (model/config.py): its meaning and its default, in one place."""
-    from model.config import TrainConfig
+    from xray6d.model.config import TrainConfig
 
     f = TrainConfig.model_fields[key]
     default = f.get_default(call_default_factory=True)
@@ -76,11 +76,11 @@ def train_pose(
     --config FILE takes any subset back, and options given here win over it.
     Several processes or GPUs: torchrun --nproc_per_node N $(which train-pose) --device cuda ...
     """
-    from model.config import build_config, defaults_yaml
-    from model.train import train
+    from xray6d.model.config import build_config, defaults_yaml
+    from xray6d.model.train import train
 
     if write_config is not None:
-        from calibration.atomic import write_bytes_atomic
+        from xray6d.calibration.atomic import write_bytes_atomic
 
         write_bytes_atomic(write_config, defaults_yaml().encode())
         typer.echo(f"{write_config}: every train-pose option with its default; edit it and pass --config")
@@ -92,7 +92,7 @@ def train_pose(
                         crop=crop, precision=precision)
     t0 = time.monotonic()
 
-    from model.precision import cpu_isa
+    from xray6d.model.precision import cpu_isa
 
     said = []
 
@@ -153,8 +153,8 @@ def _registration_record(reg) -> dict:
 
 
 def _check_register(mode: str) -> None:
-    from calibration.errors import ConfigError
-    from model.infer import REGISTER_MODES
+    from xray6d.calibration.errors import ConfigError
+    from xray6d.model.infer import REGISTER_MODES
 
     if mode not in REGISTER_MODES:
         raise ConfigError(None, "--register", f"is {mode[:40]!r}; allowed: {', '.join(REGISTER_MODES)}")
@@ -170,8 +170,8 @@ def _fiducial_record(reading) -> dict:
 
 
 def _check_fiducials(mode: str) -> None:
-    from calibration.errors import ConfigError
-    from model.infer import FIDUCIAL_MODES
+    from xray6d.calibration.errors import ConfigError
+    from xray6d.model.infer import FIDUCIAL_MODES
 
     if mode not in FIDUCIAL_MODES:
         raise ConfigError(None, "--fiducials", f"is {mode[:40]!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
@@ -196,12 +196,12 @@ def eval_pose(
                                                              "(predict-pose --export onnx or onnx-int8)."),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
-    from calibration.errors import ConfigError
-    from labeling.reader import read_dataset
-    from model.evaluate import evaluate
-    from model.checkpoint import build_model, load_checkpoint
-    from model.infer import ENGINES, PoseEstimator, parse_device
-    from model.train import next_run_dir
+    from xray6d.calibration.errors import ConfigError
+    from xray6d.dataset.reader import read_dataset
+    from xray6d.model.evaluate import evaluate
+    from xray6d.model.checkpoint import build_model, load_checkpoint
+    from xray6d.model.infer import ENGINES, PoseEstimator, parse_device
+    from xray6d.model.train import next_run_dir
 
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
@@ -263,7 +263,7 @@ def _plot_errors(rows: list[dict], summary: dict, path: Path) -> None:
 
 
 def _k_for_image(path: Path, k_file: Optional[Path]) -> np.ndarray:
-    from calibration.errors import ConfigError
+    from xray6d.calibration.errors import ConfigError
 
     src = k_file or path.with_suffix(".json")
     if not src.is_file():
@@ -282,7 +282,7 @@ def _k_for_image(path: Path, k_file: Optional[Path]) -> np.ndarray:
 
 
 def _sources(source: Path) -> list[Path]:
-    from calibration.errors import ConfigError
+    from xray6d.calibration.errors import ConfigError
 
     exts = {".dcm", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
     if source.is_dir():
@@ -316,7 +316,7 @@ def _overlay(image: np.ndarray, det, K: np.ndarray, kp3: np.ndarray) -> np.ndarr
 
 
 def _spacing(value: Optional[str]) -> Optional[tuple[float, float]]:
-    from calibration.errors import ConfigError
+    from xray6d.calibration.errors import ConfigError
 
     if value is None:
         return None
@@ -369,12 +369,12 @@ def predict_pose(
     In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end."""
     import cv2
 
-    from calibration.atomic import write_bytes_atomic
-    from calibration.dicomfile import xray_frames
-    from calibration.errors import ConfigError, Xray6dError
-    from model.data import read_image
-    from model.checkpoint import load_checkpoint
-    from model.infer import ENGINES, PoseEstimator, export_onnx
+    from xray6d.calibration.atomic import write_bytes_atomic
+    from xray6d.calibration.dicomfile import xray_frames
+    from xray6d.calibration.errors import ConfigError, Xray6dError
+    from xray6d.model.data import read_image
+    from xray6d.model.checkpoint import load_checkpoint
+    from xray6d.model.infer import ENGINES, PoseEstimator, export_onnx
 
     if export not in (None, "onnx", "onnx-int8"):
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx, onnx-int8")
@@ -404,7 +404,7 @@ def predict_pose(
         onnx = export_onnx(ckpt, out / "model.onnx")
         typer.echo(f"{onnx}: ONNX (opset 17), input 'images' (1, {channels}, H, W)")
     elif export == "onnx-int8":
-        from model.quantize import MAX_CALIBRATION_FRAMES, export_onnx_int8
+        from xray6d.model.quantize import MAX_CALIBRATION_FRAMES, export_onnx_int8
 
         if not files:
             raise ConfigError(None, "SOURCE", "--export onnx-int8 calibrates on frames: give DICOM files or images")

@@ -1,11 +1,11 @@
 """Images, labels and augmentation for training and evaluation (DESIGN §9, paper § Data Augmentation).
 
 Every sample carries its intrinsics: the letterbox and every geometric augmentation are one affine map ``A`` applied
-to the image, to the keypoints and to K (``K' = A K``, :mod:`model.geometry`), so the keypoints of a transformed
+to the image, to the keypoints and to K (``K' = A K``, :mod:`xray6d.model.geometry`), so the keypoints of a transformed
 image are exactly the projection of the rigid box under the transformed K.
 
 Images are read as float32 in [0, 1]: 8-bit PNG / 255, 16-bit PNG / 65535, DICOM by its stored range
-(:mod:`calibration.dicomfile`: any transfer syntax, signed or unsigned, MONOCHROME1 inverted).
+(:mod:`xray6d.calibration.dicomfile`: any transfer syntax, signed or unsigned, MONOCHROME1 inverted).
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import torch
 
-from calibration.errors import ConfigError
-from labeling.labels import FrameLabel, project_keypoints
-from model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
-from model.geometry import (apply_affine_2d, canonical_pose_discrete, image_rotation, letterbox_matrix, rect_size,
+from xray6d.calibration.errors import ConfigError
+from xray6d.dataset.labels import FrameLabel, project_keypoints
+from xray6d.model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
+from xray6d.model.geometry import (apply_affine_2d, canonical_pose_discrete, image_rotation, letterbox_matrix, rect_size,
                             warp)
 
 
@@ -29,7 +29,7 @@ def read_image(path: str | Path, channels: int, frame: int = 0) -> np.ndarray:
     picks one frame of a multi-frame DICOM."""
     path = Path(path)
     if path.suffix.lower() == ".dcm":
-        from calibration.dicomfile import normalised_pixels, read_dicom
+        from xray6d.calibration.dicomfile import normalised_pixels, read_dicom
 
         frames = normalised_pixels(read_dicom(path), path)
         if not 0 <= frame < len(frames):

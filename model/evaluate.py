@@ -1,7 +1,7 @@
 """Evaluation of a model on a dataset split: predict, PnP with each image's own K, per-frame errors, the table.
 
 Used by training (validation each epoch) and by ``eval-pose``. From the network's outputs on, it runs the same code
-as ``predict-pose`` (:func:`model.infer.detections`): what is measured is what users run.
+as ``predict-pose`` (:func:`xray6d.model.infer.detections`): what is measured is what users run.
 """
 
 from __future__ import annotations
@@ -9,15 +9,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from labeling.labels import FrameLabel
-from labeling.reader import LabeledDataset
-from model.data import PoseDataset, collate, read_image
-from model.fiducials import Fiducials
-from model.geometry import canonical_frames, rect_size
-from model.infer import PoseEstimator, detections
-from model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
-from model.network import decode_all
-from model.register import Mesh
+from xray6d.dataset.labels import FrameLabel
+from xray6d.dataset.reader import LabeledDataset
+from xray6d.model.data import PoseDataset, collate, read_image
+from xray6d.model.fiducials import Fiducials
+from xray6d.model.geometry import canonical_frames, rect_size
+from xray6d.model.infer import PoseEstimator, detections
+from xray6d.model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
+from xray6d.model.network import decode_all
+from xray6d.model.register import Mesh
 
 
 def object_records(ds: LabeledDataset) -> list[dict]:
@@ -36,12 +36,12 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
              fiducials: str = "refine", registration: str = "off") -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 
-    ``model``: the network (eager, on ``device``), or a :class:`model.infer.PoseEstimator` to measure the engine
+    ``model``: the network (eager, on ``device``), or a :class:`xray6d.model.infer.PoseEstimator` to measure the engine
     it runs (``eval-pose --engine``); its own fiducial and registration modes are not used, these arguments are.
 
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
     per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials``: how
-    classes with fiducials read them in the source image (:func:`model.infer.detections`), as predict-pose does;
+    classes with fiducials read them in the source image (:func:`xray6d.model.infer.detections`), as predict-pose does;
     ``registration`` ``on``: the other classes' poses are registered to it (seconds a frame on 2 cores, so
     training's per-epoch validation leaves it off).
 
@@ -119,6 +119,6 @@ def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):
 
 
 def overall_fitness(summary: dict) -> float:
-    """Mean of :func:`model.metrics.fitness` over the classes."""
+    """Mean of :func:`xray6d.model.metrics.fitness` over the classes."""
     vals = [fitness(s) for s in summary.values()]
     return float(np.mean(vals)) if vals else 0.0

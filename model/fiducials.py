@@ -3,7 +3,7 @@ one, and the pose refined on the fiducials' centres.
 
 The calibration cube's PMMA body has the 24 rotations of a cube; only its five 2 mm steel balls break them. At
 the input sizes a CPU trains in an hour the network cannot read the balls (4 px at a 384 letterbox of a 960x742
-frame), so it learns the pose its view determines among the 24 (:func:`model.geometry.canonical_pose_discrete`).
+frame), so it learns the pose its view determines among the 24 (:func:`xray6d.model.geometry.canonical_pose_discrete`).
 In the source image the balls are 8 to 25 px wide and the darkest things there, so they are found directly:
 
 1. dark blobs of the balls' projected size in the object's region (a difference of Gaussians at that scale);
@@ -14,7 +14,7 @@ In the source image the balls are 8 to 25 px wide and the darkest things there, 
 5. where fewer than four balls are there to fit (an object cut by the frame's edge), with ``refine`` and the body's
    mesh: the poses three balls allow, judged by how well the body's shadow explains the image around it.
 
-Images are (h, w) float32 in [0, 1] with attenuation dark, as :func:`model.data.read_image` gives them; ``K`` (3, 3)
+Images are (h, w) float32 in [0, 1] with attenuation dark, as :func:`xray6d.model.data.read_image` gives them; ``K`` (3, 3)
 is the source image's, poses are ``T_src_from_obj`` (4, 4) in mm.
 """
 
@@ -26,9 +26,9 @@ from itertools import combinations, permutations
 import cv2
 import numpy as np
 
-from calibration.rotations import rotation_angle_between
-from labeling.labels import project_keypoints
-from model.register import Mesh, shadow_residual
+from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.dataset.labels import project_keypoints
+from xray6d.model.register import Mesh, shadow_residual
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,7 @@ class Fiducials:
 
     @classmethod
     def of(cls, info) -> "Fiducials | None":
-        """From a dataset class (:class:`labeling.reader.ObjectInfo`), or None when it has no fiducials."""
+        """From a dataset class (:class:`xray6d.dataset.reader.ObjectInfo`), or None when it has no fiducials."""
         if info.fiducials_mm is None:
             return None
         return cls(info.fiducials_mm, info.fiducial_diameter_mm, info.body_symmetries)
@@ -479,7 +479,7 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
     centres on every 3 of the :data:`BODY_BLOBS` strongest blobs, solved by P3P, within :data:`BODY_DEPTH` of the
     network's depth and :data:`BODY_REACH` of its position, putting at most :data:`BODY_MISSING` ball in the image
     where there is no blob; the one whose body (``body`` (mesh, mm in ``obj``), its shadow modelled as registration
-    models it, :func:`model.register.shadow_residual`) explains the image best. Three balls allow up to 4 poses for each
+    models it, :func:`xray6d.model.register.shadow_residual`) explains the image best. Three balls allow up to 4 poses for each
     assignment, and 4-22 survive on such frames; the body's outline, which alone has 24 equal poses, tells them
     apart. Returns (pose (4, 4), its shadow's residual, mean distance (px) of the three balls to their blobs) or
     None.

@@ -146,14 +146,14 @@ def canonical_pose_discrete(T_src_from_obj: np.ndarray, syms: np.ndarray, Q: np.
 
 
 def canonical_frames(frames: list, objects) -> list:
-    """``frames`` (:class:`labeling.labels.FrameLabel`) with each object of a class that has a continuous symmetry
+    """``frames`` (:class:`xray6d.dataset.labels.FrameLabel`) with each object of a class that has a continuous symmetry
     axis relabeled at its :func:`canonical_pose`, and each of a class with ``body_symmetries`` at its
     :func:`canonical_pose_discrete`: ``T_src_from_obj`` and the 9 keypoints projected with the frame's K.
     ``objects``: the dataset's classes (``symmetric``, ``symmetry_axis``, ``body_symmetries``, ``keypoints_mm``).
     Other objects, and frames without such objects, are returned as they are."""
     from dataclasses import replace
 
-    from labeling.labels import project_keypoints
+    from xray6d.dataset.labels import project_keypoints
 
     axes = [o.symmetry_axis if o.symmetric else None for o in objects]
     bodies = [o.body_symmetries for o in objects]

@@ -1,6 +1,6 @@
 """From a checkpoint and an image with its K to poses: preprocess, forward, filter, PnP (DESIGN §9).
 
-The checkpoint format is :mod:`model.checkpoint`.
+The checkpoint format is :mod:`xray6d.model.checkpoint`.
 """
 
 from __future__ import annotations
@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from calibration.errors import ConfigError
-from model.data import resample, to_chw
-from model.fiducials import Fiducials, Reading, resolve
-from model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
-from model.checkpoint import build_model
-from model.network import decode_all, fuse_conv_bn
-from model.register import Mesh, Registration, register
+from xray6d.calibration.errors import ConfigError
+from xray6d.model.data import resample, to_chw
+from xray6d.model.fiducials import Fiducials, Reading, resolve
+from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
+from xray6d.model.checkpoint import build_model
+from xray6d.model.network import decode_all, fuse_conv_bn
+from xray6d.model.register import Mesh, Registration, register
 
 
 @dataclass(frozen=True)
@@ -32,9 +32,9 @@ class Detection:
     confidence: float
     keypoints_px: np.ndarray
     T_src_from_obj: np.ndarray | None
-    #: for a class with fiducials: what reading them in the source image found (:class:`model.fiducials.Reading`)
+    #: for a class with fiducials: what reading them in the source image found (:class:`xray6d.model.fiducials.Reading`)
     fiducials: Reading | None = None
-    #: for a class registered to the source image: what the fit found (:class:`model.register.Registration`)
+    #: for a class registered to the source image: what the fit found (:class:`xray6d.model.register.Registration`)
     registration: Registration | None = None
 
 
@@ -99,12 +99,12 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
-    ``fiducials``: per class None or :class:`model.fiducials.Fiducials`; with the source ``image`` (h, w) they are
-    read there (:func:`model.fiducials.resolve`): ``mode`` ``choose`` picks the pose among those the body cannot
+    ``fiducials``: per class None or :class:`xray6d.model.fiducials.Fiducials`; with the source ``image`` (h, w) they are
+    read there (:func:`xray6d.model.fiducials.resolve`): ``mode`` ``choose`` picks the pose among those the body cannot
     tell apart, ``refine`` also re-solves it on the fiducials' centres, ``off`` keeps the network's pose.
-    ``meshes``: per class None or :class:`model.register.Mesh`; with ``registration`` ``on`` the pose of a class
+    ``meshes``: per class None or :class:`xray6d.model.register.Mesh`; with ``registration`` ``on`` the pose of a class
     that has one and no fiducials is refined by registering it to the source image
-    (:func:`model.register.register`), and kept where the fit is accepted. A class with fiducials uses its mesh,
+    (:func:`xray6d.model.register.register`), and kept where the fit is accepted. A class with fiducials uses its mesh,
     whatever ``registration`` says, where too few of them are in view to fit (``refine``): the body's shadow
     then chooses among the poses three of them allow.
     """
@@ -160,7 +160,7 @@ class PoseEstimator:
         self.channels = int(ckpt["net"]["channels"])
         self.device = parse_device(str(device))
         if engine == "auto":
-            from model.precision import native_bf16
+            from xray6d.model.precision import native_bf16
 
             engine = "bf16" if self.device.type == "cpu" and native_bf16() else "fast"
         self.engine = engine

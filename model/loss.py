@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from model.network import NUM_KP, STRIDES, decode_keypoints
+from xray6d.model.network import NUM_KP, STRIDES, decode_keypoints
 
 BALANCE = (4.0, 1.0, 0.4)  # confidence-loss weight per scale, P3..P5 (YOLOv5's)
 

@@ -10,9 +10,9 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from calibration.frames import transform_points
-from calibration.rotations import axis_angle_to_matrix, rotation_angle_between
-from labeling.labels import project_keypoints
+from xray6d.calibration.frames import transform_points
+from xray6d.calibration.rotations import axis_angle_to_matrix, rotation_angle_between
+from xray6d.dataset.labels import project_keypoints
 
 THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
 

@@ -6,7 +6,7 @@ grid units of that scale (cell ``(gx, gy)``, anchor ``(aw, ah)`` in cells):
 
 - centroid ``2 σ(t) - 0.5 + g``: can reach half a cell beyond its own, so neighbouring cells can be trained on it;
 - corner ``i``: ``g + 0.5 + t_i * a``: offsets scale with the anchor, so one output range serves small and large
-  objects (anchors come from the dataset's keypoint extents, :func:`model.loss.dataset_anchors`).
+  objects (anchors come from the dataset's keypoint extents, :func:`xray6d.model.loss.dataset_anchors`).
 
 Input is (B, C, H, W) float in [0, 1] with C = 1 (X-ray) or 3 (RGB), H and W multiples of 32.
 """

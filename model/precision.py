@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 
-from calibration.errors import ConfigError
-from model.config import PRECISIONS
+from xray6d.calibration.errors import ConfigError
+from xray6d.model.config import PRECISIONS
 
 
 @functools.lru_cache(maxsize=1)

@@ -3,7 +3,7 @@ s8 weights) calibrated on the frames it will see, with the head's output convolu
 
 The keypoints are regressed by the last convolution of each scale; quantising it would round the offsets
 themselves, so those three convolutions stay fp32 and everything before them runs in int8. The model takes one
-fixed input size (the calibration frames' letterbox, :func:`model.geometry.rect_size`): the activation ranges
+fixed input size (the calibration frames' letterbox, :func:`xray6d.model.geometry.rect_size`): the activation ranges
 are measured there.
 """
 
@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.errors import ConfigError
+from xray6d.calibration.errors import ConfigError
 
 MAX_CALIBRATION_FRAMES = 32
 CALIBRATION_PERCENTILE = 99.9999  # of each activation's histogram: its range (the two tails are clipped)
@@ -50,8 +50,8 @@ def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray],
                                           quantize_static)
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from calibration.atomic import write_bytes_atomic
-    from model.infer import export_onnx, preprocess
+    from xray6d.calibration.atomic import write_bytes_atomic
+    from xray6d.model.infer import export_onnx, preprocess
 
     if not images:
         raise ConfigError(None, "SOURCE", "int8 export needs frames to calibrate on: give DICOM files or images")

@@ -5,10 +5,10 @@ The network finds an instrument and its image-plane pose from a letterbox a few 
 its depth is a small change of scale there: for the 34 mm screw, 0.1d is 0.5 % of its distance from the source, a
 fraction of an input pixel. In the source image the same 0.5 % is a pixel along the screw's length and its thread
 pitch. So the pose is refined where that is visible: the mesh is projected under the candidate pose with the
-DESIGN's X-ray model (exact path lengths, :func:`calibration.raster.rasterise`), turned into an image, and the
+DESIGN's X-ray model (exact path lengths, :func:`xray6d.calibration.raster.rasterise`), turned into an image, and the
 six pose parameters are fitted to the frame's pixels around the object by robust least squares.
 
-The image model, per pixel of the region (``I`` in [0, 1] as :func:`model.data.read_image` gives it, attenuation
+The image model, per pixel of the region (``I`` in [0, 1] as :func:`xray6d.model.data.read_image` gives it, attenuation
 dark):
 
     m = B(x, y) - a * (-ln G_sigma * exp(-k L))        clipped below at 0 (a saturated detector)
@@ -45,8 +45,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from calibration.raster import rasterise
-from model.metrics import rotation_error_deg
+from xray6d.calibration.raster import rasterise
+from xray6d.model.metrics import rotation_error_deg
 
 #: Saturated pixels (the detector's floor) carry no shape inside them; they are fitted as "at most the floor".
 FLOOR = 1.0 / 255
@@ -96,7 +96,7 @@ class Mesh:
 
     @classmethod
     def of(cls, info) -> "Mesh | None":
-        """From a dataset class (:class:`labeling.reader.ObjectInfo`); None without faces or when the mesh is not
+        """From a dataset class (:class:`xray6d.dataset.reader.ObjectInfo`); None without faces or when the mesh is not
         closed, since path lengths through an open surface mean nothing."""
         if info.faces is None or len(info.faces) == 0:
             return None
@@ -401,7 +401,7 @@ def shadow_residual(image: np.ndarray, K: np.ndarray, T: np.ndarray, mesh: Mesh,
     """How well ``mesh`` at pose ``T`` (4, 4) explains ``image`` (h, w) around its projection: the robust RMS
     residual (fraction of full scale) of the image model, its contrast and quadratic background solved for, the
     blur ``sigma0`` (px) held; inf where the pose puts the object behind the source or off the image. What
-    registration minimises, without the fit: a judge among poses found otherwise (:mod:`model.fiducials`)."""
+    registration minimises, without the fit: a judge among poses found otherwise (:mod:`xray6d.model.fiducials`)."""
     prob = _Problem(image, K, T, mesh, k0, sigma0)
     if prob.empty:
         return float("inf")

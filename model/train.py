@@ -21,18 +21,18 @@ import torch
 import yaml
 from torch import nn
 
-from calibration.atomic import write_bytes_atomic
-from calibration.errors import ConfigError
-from labeling.reader import read_dataset
-from model.config import TrainConfig
-from model.data import PoseDataset, collate, read_backgrounds
-from model.geometry import canonical_frames
-from model.evaluate import evaluate, object_records, overall_fitness
-from model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
-from model.infer import parse_device
-from model.precision import autocast, cpu_isa, resolve as resolve_precision
-from model.loss import PoseLoss, dataset_anchors
-from model.network import NetConfig, YoloPose
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.errors import ConfigError
+from xray6d.dataset.reader import read_dataset
+from xray6d.model.config import TrainConfig
+from xray6d.model.data import PoseDataset, collate, read_backgrounds
+from xray6d.model.geometry import canonical_frames
+from xray6d.model.evaluate import evaluate, object_records, overall_fitness
+from xray6d.model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from xray6d.model.infer import parse_device
+from xray6d.model.precision import autocast, cpu_isa, resolve as resolve_precision
+from xray6d.model.loss import PoseLoss, dataset_anchors
+from xray6d.model.network import NetConfig, YoloPose
 
 @dataclass
 class TrainResult:
@@ -63,7 +63,7 @@ class ModelEMA:
 
 
 def anchors_for(frames, img: int, seed: int = 0) -> tuple:
-    """:func:`model.loss.dataset_anchors` from the frames' keypoint extents at the training input size ``img``."""
+    """:func:`xray6d.model.loss.dataset_anchors` from the frames' keypoint extents at the training input size ``img``."""
     ext = [(o.keypoints_px.max(0) - o.keypoints_px.min(0)) * img / max(fr.image_size)
            for fr in frames for o in fr.objects]
     return dataset_anchors(np.array(ext), seed)

@@ -10,21 +10,21 @@ FIXTURES = ROOT / "fixtures"
 
 @pytest.fixture(scope="session")
 def lab():
-    from hardware.sim.lab import SimulatedLab
+    from xray6d.hardware.sim.lab import SimulatedLab
 
     return SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml")
 
 
 @pytest.fixture(scope="session")
 def cube():
-    from calibration.instrument import load_instrument
+    from xray6d.calibration.instrument import load_instrument
 
     return load_instrument(FIXTURES / "objects" / "cube.yaml")
 
 
 @pytest.fixture(scope="session")
 def screw():
-    from calibration.instrument import load_instrument
+    from xray6d.calibration.instrument import load_instrument
 
     return load_instrument(FIXTURES / "objects" / "screw.yaml")
 
@@ -50,7 +50,7 @@ def calibrated(sessions):
     as dicts; the files are in ``root/<noise>-cal/``."""
     from typer.testing import CliRunner
 
-    from calibration.cli import app
+    from xray6d.calibration.cli import app
 
     def _invoke(*args):
         return CliRunner().invoke(app, [str(a) for a in args])

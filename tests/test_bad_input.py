@@ -18,19 +18,19 @@ import numpy as np
 import pytest
 import yaml
 
-import calibration.cli_errors as cli_errors
-from calibration.cli_errors import run_app
+import xray6d.calibration.cli_errors as cli_errors
+from xray6d.calibration.cli_errors import run_app
 
 ROOT = Path(__file__).resolve().parents[1]
 FIX = ROOT / "fixtures"
 
 
 def _apps():
-    from acquire.cli import app as acquire
-    from calibration.cli import app as calibrate
-    from hardware.cli import app as carm_sim
-    from labeling.cli import app as label
-    from model.cli import eval_app, predict_app, train_app
+    from xray6d.acquire.cli import app as acquire
+    from xray6d.calibration.cli import app as calibrate
+    from xray6d.hardware.sim.cli import app as carm_sim
+    from xray6d.labeling.cli import app as label
+    from xray6d.model.cli import eval_app, predict_app, train_app
 
     return {"acquire": acquire, "calibrate": calibrate, "carm-sim": carm_sim, "label": label,
             "train-pose": train_app, "eval-pose": eval_app, "predict-pose": predict_app}
@@ -103,9 +103,9 @@ class Env:
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    from hardware.sim.oracle import SimGeometry, make_sim_dataset
-    from model.config import TrainConfig
-    from model.train import train
+    from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
+    from xray6d.model.config import TrainConfig
+    from xray6d.model.train import train
     from tests.calibration.calib_sessions import acquire, truth_calibration
 
     root = tmp_path_factory.mktemp("bad")
@@ -403,7 +403,7 @@ def test_the_table_has_sixty_classes():
 def _disk_full(monkeypatch):
     def fsync(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
-    monkeypatch.setattr("calibration.atomic.os.fsync", fsync)
+    monkeypatch.setattr("xray6d.calibration.atomic.os.fsync", fsync)
 
 
 FULL = {
@@ -443,7 +443,7 @@ def test_a_read_only_out_is_one_line_naming_the_file(env, cli, capsys, monkeypat
             raise OSError(errno.EROFS, "Read-only file system", str(path))
         return real_open(path, flags, mode, *a, **kw)
 
-    monkeypatch.setattr("calibration.atomic.os.open", read_only)
+    monkeypatch.setattr("xray6d.calibration.atomic.os.open", read_only)
     code, out, err = _invoke(_apps()[cli], argv, capsys)
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
     assert code == 2 and len(errors) == 1, (cli, err[-2000:])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -47,7 +48,7 @@ def test_an_installed_wheel_carries_the_bundle(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     code = ("import sys; sys.path.insert(0, sys.argv[1]); "
-            "from calibration.resources import resolve, bundle_root; from acquire.plan import load_plan; "
+            "from xray6d.calibration.resources import resolve, bundle_root; from xray6d.acquire.plan import load_plan; "
             "p = load_plan(resolve('cube_sides.yaml', 'plans')); "
             "print(len(p.frames), bundle_root(), p.object_path, p.instrument.name)")
     r = _run([sys.executable, "-c", code, str(tmp_path / "site")], empty)
@@ -56,3 +57,42 @@ def test_an_installed_wheel_carries_the_bundle(tmp_path):
     assert n == "6000" and name == "cube" and root.startswith(str(tmp_path / "site"))
     assert obj.startswith(str(tmp_path / "site")) and Path(obj).is_file()
     shutil.rmtree(tmp_path / "site")
+
+
+def test_the_wheel_installs_one_name_beside_a_distribution_that_ships_model(tmp_path):
+    """Everything installs under ``xray6d``: another distribution's ``model/`` and a user's own ``model.py`` in the
+    working folder neither replace ours nor break a command."""
+    site = tmp_path / "site"
+    r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
+              str(tmp_path / "dist"), str(ROOT)], tmp_path)
+    assert r.returncode == 0, r.stderr
+    wheel = next((tmp_path / "dist").glob("xray6d-*.whl"))
+    import zipfile
+
+    tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}
+    assert tops == {"xray6d", "xray6d-0.1.0.dist-info"}, tops
+    other = tmp_path / "other"
+    (other / "model").mkdir(parents=True)
+    (other / "model" / "__init__.py").write_text("OTHER = True\n")
+    (other / "pyproject.toml").write_text('[project]\nname = "other-model"\nversion = "1.0"\n'
+                                          '[tool.setuptools]\npackages = ["model"]\n')
+    for src in (str(wheel), str(other)):
+        r = _run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "-q", "--target",
+                  str(site), src], tmp_path)
+        assert r.returncode == 0, r.stderr
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code = ("import model, xray6d.model.checkpoint, xray6d.calibration.frames; "
+            "print(model.OTHER, xray6d.model.checkpoint.__file__)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=empty, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    other_ok, ours = r.stdout.split()
+    assert other_ok == "True" and ours.startswith(str(site / "xray6d" / "model"))
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "model.py").write_text("raise SystemExit('the user model.py was imported')\n")
+    for cmd in ([sys.executable, "-m", "xray6d.acquire.cli", "plan", "smoke"],
+                [sys.executable, "-m", "xray6d.model.cli", "--help"]):
+        r = subprocess.run(cmd, cwd=user, env=env, capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0 and "user model.py" not in r.stderr, r.stdout + r.stderr

@@ -1,7 +1,7 @@
 """The in-process simulated backend (``--backend sim``, the default): the device interfaces on a :class:`SimRig`.
 
-No server, no sockets: the same safety checks and the same :class:`hardware.rig.Rig` as with real devices, with the
-simulator's behaviour (motion times, positioning errors, encoder noise) from :mod:`hardware.sim.device`.
+No server, no sockets: the same safety checks and the same :class:`xray6d.hardware.rig.Rig` as with real devices, with the
+simulator's behaviour (motion times, positioning errors, encoder noise) from :mod:`xray6d.hardware.sim.device`.
 """
 
 from __future__ import annotations
@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 from pydicom.dataset import Dataset
 
-from hardware.devices import Camera, Carm, Table, XrayImages
-from hardware.errors import DeviceRefused
-from hardware.images import Inbox
-from hardware.rig import Rig
-from hardware.sim.device import SimRefused, SimRig
-from hardware.sim.lab import SimulatedLab
+from xray6d.hardware.devices import Camera, Carm, Table, XrayImages
+from xray6d.hardware.errors import DeviceRefused
+from xray6d.hardware.images import Inbox
+from xray6d.hardware.rig import Rig
+from xray6d.hardware.sim.device import SimRefused, SimRig
+from xray6d.hardware.sim.lab import SimulatedLab
 
 
 class _SimAxes:

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calibration.charuco import BoardSpec
-from calibration.frames import Pose
-from calibration.placement import rest_on_surface
-from hardware.sim.knobs import BoardKnobs
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.placement import rest_on_surface
+from xray6d.hardware.sim.knobs import BoardKnobs
 
 
 @dataclass

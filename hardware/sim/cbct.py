@@ -3,7 +3,7 @@
 A real C-arm reconstructs a volume from a rotational sweep. The simulator skips the projections and samples the
 dome's exact geometry instead: each voxel gets the area fraction of foam and plastic it holds (partial volume, from
 a linear ramp of the signed distance over one voxel), then the reconstruction's blur and noise (``CbctKnobs``). The
-volume is a cube centred on the isocentre in the patient frame of :mod:`calibration.ct`; only calibration domes are
+volume is a cube centred on the isocentre in the patient frame of :mod:`xray6d.calibration.ct`; only calibration domes are
 rendered (instruments are not part of the CBCT model).
 """
 
@@ -16,12 +16,12 @@ from pydicom.dataset import Dataset
 from pydicom.uid import generate_uid
 from scipy import ndimage
 
-from calibration.ct import CT_SOP_CLASS, PRIV_T_ISO_FROM_PATIENT, T_ISO_FROM_PATIENT
-from calibration.frames import Pose, invert_transform
-from calibration.targets import Dome
-from calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
-from hardware.sim.dicom import UID_PREFIX, base_dataset, ds_string
-from hardware.sim.knobs import CbctKnobs
+from xray6d.calibration.ct import CT_SOP_CLASS, PRIV_T_ISO_FROM_PATIENT, T_ISO_FROM_PATIENT
+from xray6d.calibration.frames import Pose, invert_transform
+from xray6d.calibration.targets import Dome
+from xray6d.calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
+from xray6d.hardware.sim.dicom import UID_PREFIX, base_dataset, ds_string
+from xray6d.hardware.sim.knobs import CbctKnobs
 
 AIR_HU = -1000.0
 
@@ -88,7 +88,7 @@ def cbct_volume(domes: list[tuple[Pose, Dome]], knobs: CbctKnobs, rng: np.random
 def build_ct_series(hu: np.ndarray, T_patient_from_index: np.ndarray, table_mm: tuple[float, float, float], *,
                     study_uid: str, when: _dt.datetime | None = None, device: str = "xray6d carm-sim"
                     ) -> list[Dataset]:
-    """One CT Image dataset per slice: int16 HU (rescale 1, 0), patient frame per :mod:`calibration.ct`, the
+    """One CT Image dataset per slice: int16 HU (rescale 1, 0), patient frame per :mod:`xray6d.calibration.ct`, the
     reported table position and ``T_iso_from_patient`` in the private block."""
     when = when or _dt.datetime.now()  # one acquisition time for the whole series
     series_uid = generate_uid(prefix=UID_PREFIX)

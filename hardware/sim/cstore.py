@@ -17,7 +17,7 @@ from pydicom.dataset import Dataset
 from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian
 from pynetdicom import AE
 
-from hardware.sim.dicom import XA_SOP_CLASS
+from xray6d.hardware.sim.dicom import XA_SOP_CLASS
 
 log = logging.getLogger(__name__)
 

@@ -21,15 +21,15 @@ import numpy as np
 from pydicom.dataset import Dataset
 from pydicom.uid import generate_uid
 
-from calibration.frames import Pose, make_transform
-from calibration.instrument import InstrumentModel
-from calibration.ct import T_ISO_FROM_PATIENT
-from calibration.targets import Dome, Target, load_scene_object
-from hardware.sim.cbct import build_ct_series, cbct_volume
-from hardware.sim.dicom import UID_PREFIX, build_xa_dataset
-from hardware.sim.lab import Placement, SimulatedLab, truth_record
-from hardware.sim.kinematics import clip_to_limits, encoder_noise, positioning_error
-from hardware.state import CARM_AXES, TABLE_AXES, RigState, check_axes, travel_time_s
+from xray6d.calibration.frames import Pose, make_transform
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.ct import T_ISO_FROM_PATIENT
+from xray6d.calibration.targets import Dome, Target, load_scene_object
+from xray6d.hardware.sim.cbct import build_ct_series, cbct_volume
+from xray6d.hardware.sim.dicom import UID_PREFIX, build_xa_dataset
+from xray6d.hardware.sim.lab import Placement, SimulatedLab, truth_record
+from xray6d.hardware.sim.kinematics import clip_to_limits, encoder_noise, positioning_error
+from xray6d.hardware.state import CARM_AXES, TABLE_AXES, RigState, check_axes, travel_time_s
 
 
 class SimRefused(Exception):
@@ -187,7 +187,7 @@ class SimRig:
 
     def place(self, instrument: str | Path | InstrumentModel | Target, T_board_from_obj: Pose) -> None:
         """Put an instrument or a calibration target on the board (the operator's job in a real lab); several may
-        lie there at once. A path is loaded as :func:`calibration.targets.load_scene_object` does."""
+        lie there at once. A path is loaded as :func:`xray6d.calibration.targets.load_scene_object` does."""
         if isinstance(instrument, (str, Path)):
             key = str(Path(instrument).resolve())
             if key not in self._instruments:

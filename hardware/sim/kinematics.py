@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from calibration.carm import CarmModel
-from calibration.frames import Pose
-from hardware.sim.knobs import SimKnobs
-from hardware.state import RigState, axis_ranges, check_in_range
+from xray6d.calibration.carm import CarmModel
+from xray6d.calibration.frames import Pose
+from xray6d.hardware.sim.knobs import SimKnobs
+from xray6d.hardware.state import RigState, axis_ranges, check_in_range
 
 
 def positioning_error(knobs: SimKnobs, axes: tuple[str, ...], rng: np.random.Generator) -> np.ndarray:
@@ -41,7 +41,7 @@ def clip_to_limits(model: CarmModel, axes: tuple[str, ...], values) -> np.ndarra
 
 def realise(model: CarmModel, knobs: SimKnobs, commanded: RigState,
             rng: np.random.Generator) -> tuple[RigState, RigState]:
-    """(true, reported) states after moving to ``commanded``: what :class:`hardware.sim.device.SimRig` does over a
+    """(true, reported) states after moving to ``commanded``: what :class:`xray6d.hardware.sim.device.SimRig` does over a
     move and a read-back, in one step. SID and FOV are exact, as the modality reports them."""
     check_in_range(model, commanded)
     angles, table = ("rx", "ry", "rz"), ("tx", "ty", "tz")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from calibration.config import Strict, load_model
+from xray6d.calibration.config import Strict, load_model
 
 
 class CarmKnobs(Strict):

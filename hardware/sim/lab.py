@@ -12,22 +12,22 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.camera import CameraModel
-from calibration.carm import CarmModel
-from calibration.charuco import BoardSpec
-from calibration.frames import Pose
-from calibration.instrument import InstrumentModel
-from calibration.lab import load_lab
-from calibration.targets import CirclePlate, Dome, Target
-from calibration.xray import XrayProjection
-from hardware.sim.dicom import representable
-from hardware.sim.kinematics import T_src_from_table, realise
-from hardware.state import RigState
-from hardware.sim.board import BoardSurface
-from hardware.sim.knobs import SimKnobs, load_knobs
-from hardware.sim.optical import OpticalRenderer
-from hardware.sim.phantom import spine_phantom
-from hardware.sim.xray import Body, render_xray
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.carm import CarmModel
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.lab import load_lab
+from xray6d.calibration.targets import CirclePlate, Dome, Target
+from xray6d.calibration.xray import XrayProjection
+from xray6d.hardware.sim.dicom import representable
+from xray6d.hardware.sim.kinematics import T_src_from_table, realise
+from xray6d.hardware.state import RigState
+from xray6d.hardware.sim.board import BoardSurface
+from xray6d.hardware.sim.knobs import SimKnobs, load_knobs
+from xray6d.hardware.sim.optical import OpticalRenderer
+from xray6d.hardware.sim.phantom import spine_phantom
+from xray6d.hardware.sim.xray import Body, render_xray
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 targets (circle plate, dome) on it.
 
 Each output pixel is traced back through the camera's exact distortion model (the cached ray map of
-:class:`calibration.camera.CameraModel`) onto the board plane and samples the printed board there, so the board
+:class:`xray6d.calibration.camera.CameraModel`) onto the board plane and samples the printed board there, so the board
 appears exactly where the geometry says. Instruments are rasterised in the undistorted pinhole view and resampled
 through the same ray map. Then exposure, vignetting, ambient light, lens blur and sensor noise (``OpticalKnobs``).
 """
@@ -14,15 +14,15 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from calibration.camera import CameraModel
-from calibration.charuco import BoardSpec
-from calibration.frames import Pose
-from calibration.targets import CirclePlate, Dome, Target
-from hardware.sim.board import BoardSurface
-from hardware.sim.knobs import OpticalKnobs
-from hardware.sim.noise import gaussian
-from calibration.raster import rasterise
-from hardware.sim.xray import Body
+from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.targets import CirclePlate, Dome, Target
+from xray6d.hardware.sim.board import BoardSurface
+from xray6d.hardware.sim.knobs import OpticalKnobs
+from xray6d.hardware.sim.noise import gaussian
+from xray6d.calibration.raster import rasterise
+from xray6d.hardware.sim.xray import Body
 
 #: Board texture resolution; the texture is low-passed to about the camera's sampling so that bilinear lookups
 #: do not alias the marker edges.

@@ -13,7 +13,7 @@ from functools import lru_cache
 import numpy as np
 import trimesh
 
-from hardware.sim.xray import Body
+from xray6d.hardware.sim.xray import Body
 
 MU_SOFT_TISSUE = 0.0217  # 1/mm at 60 keV (ICRU soft tissue, NIST XCOM)
 MU_CORTICAL = 0.0604

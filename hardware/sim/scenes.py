@@ -1,11 +1,11 @@
-"""Random rig states for rendering simulated frames without a plan (placements: :mod:`calibration.placement`)."""
+"""Random rig states for rendering simulated frames without a plan (placements: :mod:`xray6d.calibration.placement`)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from calibration.carm import CarmModel
-from hardware.state import RigState
+from xray6d.calibration.carm import CarmModel
+from xray6d.hardware.state import RigState
 
 
 def random_state(carm: CarmModel, rng: np.random.Generator, rotation_deg: float = 45.0,

@@ -1,7 +1,7 @@
 """X-ray frames: Beer-Lambert line integrals through meshes, detector blur and noise, 12-bit stored values.
 
 Image formation, per pixel: the line integral ``p = table + sum_parts mu_eff * L`` (L from
-:func:`calibration.raster.rasterise`), detected intensity ``I = exp(-p)`` blurred by the detector PSF, then stored
+:func:`xray6d.calibration.raster.rasterise`), detected intensity ``I = exp(-p)`` blurred by the detector PSF, then stored
 ``S = white_level - counts_per_attenuation * (-ln I) + noise`` (MONOCHROME2: attenuating things are dark). The noise
 is Gaussian with the variance of the quantum noise propagated through the log, ``(c / sqrt(N0 I))^2``, plus the
 read-out noise -- one draw per pixel, which keeps a 960x742 frame at a few milliseconds.
@@ -14,11 +14,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.frames import Pose
-from calibration.xray import XrayProjection
-from hardware.sim.knobs import XrayKnobs
-from hardware.sim.noise import gaussian
-from calibration.raster import Tile, rasterise
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.xray import XrayProjection
+from xray6d.hardware.sim.knobs import XrayKnobs
+from xray6d.hardware.sim.noise import gaussian
+from xray6d.calibration.raster import Tile, rasterise
 
 MAX_STORED = 4095  # 12 bits stored
 

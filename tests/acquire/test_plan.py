@@ -6,9 +6,9 @@ import sys
 import numpy as np
 import pytest
 
-from acquire.order import estimate_s, order_frames
-from acquire.plan import load_plan
-from calibration.errors import ConfigError
+from xray6d.acquire.order import estimate_s, order_frames
+from xray6d.acquire.plan import load_plan
+from xray6d.calibration.errors import ConfigError
 from tests.conftest import FIXTURES, ROOT
 
 PLANS = FIXTURES / "plans"
@@ -91,7 +91,7 @@ def test_each_class_of_plan_error_names_file_field_value(tmp_path, edit, field, 
 
 
 def test_acquire_plan_prints_count_order_and_both_estimates():
-    r = subprocess.run([sys.executable, "-m", "acquire.cli", "plan", str(PLANS / "cube_sides.yaml")], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "xray6d.acquire.cli", "plan", str(PLANS / "cube_sides.yaml")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "6000" in r.stdout and "nearest" in r.stdout and "lexicographic order would take" in r.stdout
@@ -99,6 +99,6 @@ def test_acquire_plan_prints_count_order_and_both_estimates():
 
 def test_acquire_plan_bad_plan_exits_2_with_one_line(tmp_path):
     path = _plan(tmp_path, SMOKE.replace("seed: 1", "seed: 1\ncolour: red"))
-    r = subprocess.run([sys.executable, "-m", "acquire.cli", "plan", str(path)], cwd=ROOT, capture_output=True,
+    r = subprocess.run([sys.executable, "-m", "xray6d.acquire.cli", "plan", str(path)], cwd=ROOT, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.strip().count("\n") == 0 and "colour: unknown key" in r.stderr

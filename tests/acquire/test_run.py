@@ -13,23 +13,23 @@ import numpy as np
 import pydicom
 import pytest
 
-from acquire.backends import Backend, WireSimScene
-from acquire.plan import load_plan
-from acquire.run import RunAborted, run_plan
-from acquire.session import SessionReader, SessionWriter
-from calibration.xray import xray_from_dicom
-from hardware.images import StorageSCP
-from hardware.rig import Rig
-from hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
-from hardware.sim.cstore import CStoreSender
-from hardware.sim.device import SimRig
-from hardware.sim.faults import FaultInjector, FaultSpec
-from hardware.sim.lab import SimulatedLab
-from hardware.sim.server import ProtocolServer
+from xray6d.acquire.backends import Backend, WireSimScene
+from xray6d.acquire.plan import load_plan
+from xray6d.acquire.run import RunAborted, run_plan
+from xray6d.acquire.session import SessionReader, SessionWriter
+from xray6d.calibration.xray import xray_from_dicom
+from xray6d.hardware.images import StorageSCP
+from xray6d.hardware.rig import Rig
+from xray6d.hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
+from xray6d.hardware.sim.cstore import CStoreSender
+from xray6d.hardware.sim.device import SimRig
+from xray6d.hardware.sim.faults import FaultInjector, FaultSpec
+from xray6d.hardware.sim.lab import SimulatedLab
+from xray6d.hardware.sim.server import ProtocolServer
 from tests.conftest import FIXTURES, ROOT
 
 SMOKE = FIXTURES / "plans" / "smoke.yaml"
-ACQUIRE = [sys.executable, "-m", "acquire.cli", "run"]
+ACQUIRE = [sys.executable, "-m", "xray6d.acquire.cli", "run"]
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +216,7 @@ def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
     faults.write_text("seed: 9\nstall_s: 0.5\nrates: {timeout: 0.02, garbled: 0.03, error: 0.03, disconnect: 0.02, "
                       "stall: 0.01, cstore_duplicate: 0.2}\n")
     scp_port = _free_port()
-    serve = subprocess.Popen([sys.executable, "-m", "hardware.cli", "serve", "--port", "0", "--time-scale", "0.002",
+    serve = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve", "--port", "0", "--time-scale", "0.002",
                               "--dicom-dest", f"127.0.0.1:{scp_port}", "--faults", str(faults)], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -238,7 +238,7 @@ def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
     text = out.stdout + out.stderr
     assert "XAImage" in text and [ln for ln in text.splitlines() if "Error" in ln] == []
     # label project works from the session folder alone, whichever backend wrote it
-    from labeling.project import label_session
+    from xray6d.labeling.project import label_session
     from tests.calibration.calib_sessions import PRINTED, truth_calibration
 
     res = label_session(tmp_path / "s", truth_calibration(tmp_path / "s", tmp_path / "calib"), tmp_path / "ds",
@@ -252,7 +252,7 @@ def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
     CT reads back with the truth's tie to the C-arm."""
     import yaml
 
-    from calibration.ct import read_ct_series
+    from xray6d.calibration.ct import read_ct_series
 
     plan = yaml.safe_load((FIXTURES / "plans" / "calib_dome.yaml").read_text())
     for key in ("lab", "object"):
@@ -264,7 +264,7 @@ def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
     scp_port = _free_port()
     faults = tmp_path / "faults.yaml"
     faults.write_text("seed: 3\nrates: {cstore_duplicate: 0.1}\n")
-    serve = subprocess.Popen([sys.executable, "-m", "hardware.cli", "serve", "--port", "0", "--time-scale", "0.002",
+    serve = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve", "--port", "0", "--time-scale", "0.002",
                               "--dicom-dest", f"127.0.0.1:{scp_port}", "--faults", str(faults)], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -285,8 +285,8 @@ def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
 
 
 def _acquire(argv, capsys):
-    from acquire.cli import app
-    from calibration.cli_errors import run_app
+    from xray6d.acquire.cli import app
+    from xray6d.calibration.cli_errors import run_app
 
     with pytest.raises(SystemExit) as e:
         run_app(app, ["run", *argv])

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import yaml
 
-from acquire.backends import open_sim
-from acquire.plan import load_plan
-from acquire.run import run_plan
-from acquire.session import SessionWriter
-from hardware.sim.knobs import load_knobs
+from xray6d.acquire.backends import open_sim
+from xray6d.acquire.plan import load_plan
+from xray6d.acquire.run import run_plan
+from xray6d.acquire.session import SessionWriter
+from xray6d.hardware.sim.knobs import load_knobs
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT / "fixtures"

@@ -11,8 +11,8 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from calibration.cli import app
-from calibration.rotations import rotation_angle_between
+from xray6d.calibration.cli import app
+from xray6d.calibration.rotations import rotation_angle_between
 from tests.calibration.calib_sessions import FIXTURES
 
 runner = CliRunner()
@@ -72,10 +72,10 @@ def test_ct_series_passes_dciodvfy(sessions):
 
 
 def test_cylinders_are_found_at_their_true_ends(sessions):
-    from calibration.ct import read_ct_series
-    from calibration.dome import segment_cylinders
-    from calibration.frames import transform_points
-    from calibration.targets import load_target
+    from xray6d.calibration.ct import read_ct_series
+    from xray6d.calibration.dome import segment_cylinders
+    from xray6d.calibration.frames import transform_points
+    from xray6d.calibration.targets import load_target
 
     _, s = sessions
     folder = s["default", "calib_dome"]
@@ -92,10 +92,10 @@ def test_cylinders_are_found_at_their_true_ends(sessions):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_correspondences_are_found_without_order(seed):
-    from calibration.dome import match_view
-    from calibration.frames import make_transform, transform_points
-    from calibration.rotations import euler_to_matrix
-    from calibration.targets import load_target
+    from xray6d.calibration.dome import match_view
+    from xray6d.calibration.frames import make_transform, transform_points
+    from xray6d.calibration.rotations import euler_to_matrix
+    from xray6d.calibration.targets import load_target
 
     rng = np.random.default_rng(seed)
     g = load_target(FIXTURES / "targets" / "dome.yaml").geometry
@@ -155,7 +155,7 @@ def test_a_volume_without_cylinders_exits_2(sessions, calibrated, tmp_path):
 def test_a_missing_slice_or_changed_spacing_is_refused(sessions, tmp_path):
     import pydicom
 
-    from calibration.ct import CtSeriesError, read_ct_series
+    from xray6d.calibration.ct import CtSeriesError, read_ct_series
 
     _, s = sessions
     files = sorted((s["default", "calib_dome"] / "ct").glob("*.dcm"))
@@ -192,7 +192,7 @@ def test_disk_bias_is_the_offset_of_the_area_centroid():
     """A tilted disk's image centroid, found by rasterising it densely, against disk_bias."""
     import cv2
 
-    from calibration.intrinsics import disk_bias
+    from xray6d.calibration.intrinsics import disk_bias
 
     K = np.array([[1050.0, 0, 640], [0, 1050.0, 512], [0, 0, 1]])
     dist = np.array([-0.12, 0.05, 0.0004, -0.0003, 0.0])

@@ -11,10 +11,10 @@ from pydicom.dataset import Dataset
 from pydicom.sequence import Sequence
 from pydicom.uid import JPEG2000Lossless, RLELossless, generate_uid
 
-from calibration.dicomfile import DicomReadError, normalised_pixels, read_dicom, xray_frames
-from calibration.errors import DicomGeometryError
-from calibration.xray import XrayProjection, xray_from_dicom
-from hardware.sim.dicom import build_xa_dataset, write_atomic
+from xray6d.calibration.dicomfile import DicomReadError, normalised_pixels, read_dicom, xray_frames
+from xray6d.calibration.errors import DicomGeometryError
+from xray6d.calibration.xray import XrayProjection, xray_from_dicom
+from xray6d.hardware.sim.dicom import build_xa_dataset, write_atomic
 
 STATE = dict(rx=10.0, ry=-20.0, rz=5.0, tx=0.0, ty=0.0, tz=700.0)
 XRAY = XrayProjection.from_fov(1000.0, 60.0, image_size=(160, 120), principal_offset_px=(3.0, -2.0))

@@ -7,11 +7,11 @@ import pytest
 import trimesh
 import yaml
 
-from calibration.carm import load_carm
-from calibration.charuco import load_board
-from calibration.errors import ConfigError, MeshError
-from calibration.instrument import load_instrument
-from hardware.sim.lab import SimulatedLab
+from xray6d.calibration.carm import load_carm
+from xray6d.calibration.charuco import load_board
+from xray6d.calibration.errors import ConfigError, MeshError
+from xray6d.calibration.instrument import load_instrument
+from xray6d.hardware.sim.lab import SimulatedLab
 from tests.conftest import FIXTURES
 
 

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from calibration.errors import FrameMismatchError
-from calibration.frames import Pose, check_transform, invert_transform, make_transform
-from calibration.rotations import euler_to_matrix
+from xray6d.calibration.errors import FrameMismatchError
+from xray6d.calibration.frames import Pose, check_transform, invert_transform, make_transform
+from xray6d.calibration.rotations import euler_to_matrix
 
 
 def random_pose(rng, to, frm):

@@ -81,14 +81,14 @@ def test_screw_model(screw):
 
 
 def test_titanium_screw_shares_the_mesh():
-    from calibration.instrument import load_instrument
+    from xray6d.calibration.instrument import load_instrument
 
     ti = load_instrument(FIXTURES / "objects" / "screw_ti.yaml")
     assert ti.parts[0].material.startswith("titanium") and ti.parts[0].mu_per_mm < 0.3
 
 
 def test_stl_and_obj_load_like_ply(tmp_path, cube):
-    from calibration.instrument import load_mesh
+    from xray6d.calibration.instrument import load_mesh
 
     for suffix in (".stl", ".obj"):
         p = tmp_path / f"body{suffix}"
@@ -98,8 +98,8 @@ def test_stl_and_obj_load_like_ply(tmp_path, cube):
 
 
 def test_fiducials_must_name_a_part_beside_the_body(tmp_path):
-    from calibration.errors import ConfigError
-    from calibration.instrument import load_instrument
+    from xray6d.calibration.errors import ConfigError
+    from xray6d.calibration.instrument import load_instrument
 
     src = (FIXTURES / "objects" / "cube.yaml").read_text().replace("meshes/", str(FIXTURES / "objects/meshes") + "/")
     bad = tmp_path / "cube.yaml"

@@ -3,7 +3,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from calibration.rotations import (
+from xray6d.calibration.rotations import (
     EULER_ORDERS, axis_angle_to_matrix, euler_to_matrix, matrix_to_axis_angle, matrix_to_euler,
     matrix_to_quaternion, matrix_to_rodrigues, quaternion_to_matrix, rodrigues_to_matrix, rotation_about,
     rotation_angle_between,

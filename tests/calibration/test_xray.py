@@ -6,11 +6,11 @@ import pydicom
 import pytest
 from pydicom.uid import RLELossless, generate_uid
 
-from calibration.errors import DicomGeometryError
-from calibration.frames import make_transform
-from calibration.rotations import euler_to_matrix
-from calibration.xray import XrayProjection, read_private_geometry, xray_from_dicom
-from hardware.sim.dicom import build_xa_dataset, representable, write_atomic
+from xray6d.calibration.errors import DicomGeometryError
+from xray6d.calibration.frames import make_transform
+from xray6d.calibration.rotations import euler_to_matrix
+from xray6d.calibration.xray import XrayProjection, read_private_geometry, xray_from_dicom
+from xray6d.hardware.sim.dicom import build_xa_dataset, representable, write_atomic
 
 STATE = dict(rx=12.5, ry=-30.25, rz=7.0, tx=1.0, ty=-2.0, tz=705.0)
 

@@ -6,13 +6,13 @@ import sys
 import numpy as np
 import pydicom
 
-from calibration.xray import xray_from_dicom
+from xray6d.calibration.xray import xray_from_dicom
 from tests.conftest import FIXTURES, ROOT
 
 
 def carm_sim(*args, cwd=ROOT):
     exe = shutil.which("carm-sim") or shutil.which("carm-sim", path=str(ROOT / ".venv" / "bin"))
-    cmd = [exe] if exe else [sys.executable, "-m", "hardware.cli"]
+    cmd = [exe] if exe else [sys.executable, "-m", "xray6d.hardware.sim.cli"]
     return subprocess.run(cmd + list(args), capture_output=True, text=True, cwd=cwd)
 
 

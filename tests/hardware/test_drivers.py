@@ -11,21 +11,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.xray import xray_from_dicom
-from hardware.errors import (
+from xray6d.calibration.xray import xray_from_dicom
+from xray6d.hardware.errors import (
     DeviceRefused, ExposureUncertain, ImageNotReceived, LinkError, MotionInProgress, MotionTimeout, OutOfRange,
     ReadbackMismatch,
 )
-from hardware.images import StorageSCP
-from hardware.rig import Rig
-from hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
-from hardware.sim.cstore import CStoreSender
-from hardware.sim.device import SimRig
-from hardware.sim.faults import FaultInjector, FaultSpec
-from hardware.sim.lab import SimulatedLab
-from calibration.placement import resting_on_board
-from hardware.sim.server import ProtocolServer
-from hardware.state import RigState
+from xray6d.hardware.images import StorageSCP
+from xray6d.hardware.rig import Rig
+from xray6d.hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
+from xray6d.hardware.sim.cstore import CStoreSender
+from xray6d.hardware.sim.device import SimRig
+from xray6d.hardware.sim.faults import FaultInjector, FaultSpec
+from xray6d.hardware.sim.lab import SimulatedLab
+from xray6d.calibration.placement import resting_on_board
+from xray6d.hardware.sim.server import ProtocolServer
+from xray6d.hardware.state import RigState
 from tests.conftest import FIXTURES
 
 STATES = [RigState(rx=10, ry=-5, rz=3, sid=1000, fov=250, tx=1, ty=2, tz=690),

@@ -7,11 +7,11 @@ import cv2
 import numpy as np
 import pytest
 
-from hardware.camera import VideoCaptureCamera
-from hardware.errors import CameraError, DeviceError, ImageNotReceived
-from hardware.images import ExportFolder
-from hardware.sim.device import SimRig
-from hardware.sim.dicom import write_atomic
+from xray6d.hardware.camera import VideoCaptureCamera
+from xray6d.hardware.errors import CameraError, DeviceError, ImageNotReceived
+from xray6d.hardware.images import ExportFolder
+from xray6d.hardware.sim.device import SimRig
+from xray6d.hardware.sim.dicom import write_atomic
 
 
 @pytest.fixture(scope="module")

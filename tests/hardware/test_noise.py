@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hardware.sim.noise import gaussian
+from xray6d.hardware.sim.noise import gaussian
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

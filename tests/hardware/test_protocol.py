@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hardware import protocol as P
+from xray6d.hardware import protocol as P
 
 printable = st.text(alphabet=st.characters(min_codepoint=0x20, max_codepoint=0x7E), max_size=40)
 numbers = st.floats(allow_nan=False, allow_infinity=False, width=64)

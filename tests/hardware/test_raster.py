@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from calibration.rotations import euler_to_matrix, rotation_about
-from calibration.xray import XrayProjection
-from calibration.raster import rasterise
+from xray6d.calibration.rotations import euler_to_matrix, rotation_about
+from xray6d.calibration.xray import XrayProjection
+from xray6d.calibration.raster import rasterise
 
 XRAY = XrayProjection(1100.0, (0.25, 0.25), (480.0, 371.0), (960, 742))
 

@@ -8,14 +8,14 @@ import time
 import numpy as np
 import pytest
 
-from calibration.xray import xray_from_dicom
-from hardware.images import StorageSCP
-from hardware.rig import Rig
-from hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
-from hardware.state import RigState
+from xray6d.calibration.xray import xray_from_dicom
+from xray6d.hardware.images import StorageSCP
+from xray6d.hardware.rig import Rig
+from xray6d.hardware.scpi import ScpiCamera, ScpiCarm, ScpiLink, ScpiTable
+from xray6d.hardware.state import RigState
 from tests.conftest import FIXTURES, ROOT
 
-CARM_SIM = [sys.executable, "-m", "hardware.cli"]
+CARM_SIM = [sys.executable, "-m", "xray6d.hardware.sim.cli"]
 
 
 def _start(args, cwd=ROOT):

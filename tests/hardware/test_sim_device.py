@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from calibration.xray import xray_from_dicom
-from hardware.sim.device import SimRefused, SimRig
-from calibration.placement import resting_on_board
-from hardware.state import RigState, travel_time_s
+from xray6d.calibration.xray import xray_from_dicom
+from xray6d.hardware.sim.device import SimRefused, SimRig
+from xray6d.calibration.placement import resting_on_board
+from xray6d.hardware.state import RigState, travel_time_s
 
 
 class Clock:
@@ -100,8 +100,8 @@ def test_exposure_header_and_truth_agree(rig, cube, lab):
 
 
 def test_in_process_backend_is_the_same_rig(lab, cube):
-    from hardware.errors import OutOfRange
-    from hardware.sim.backend import sim_rig
+    from xray6d.hardware.errors import OutOfRange
+    from xray6d.hardware.sim.backend import sim_rig
 
     rig, sim = sim_rig(lab, seed=4)
     sim.place(cube, resting_on_board(cube, lab.board, "-y", -30.0))

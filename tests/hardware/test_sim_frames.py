@@ -9,14 +9,14 @@ import pydicom
 import pytest
 from pydicom.uid import generate_uid
 
-from calibration.frames import Pose
-from calibration.rotations import rotation_angle_between
-from calibration.xray import xray_from_dicom
-from hardware.sim.dicom import build_xa_dataset, write_atomic
-from hardware.state import RigState
-from hardware.sim.lab import Placement, SimulatedLab
-from calibration.placement import resting_on_board
-from hardware.sim.scenes import random_state
+from xray6d.calibration.frames import Pose
+from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.calibration.xray import xray_from_dicom
+from xray6d.hardware.sim.dicom import build_xa_dataset, write_atomic
+from xray6d.hardware.state import RigState
+from xray6d.hardware.sim.lab import Placement, SimulatedLab
+from xray6d.calibration.placement import resting_on_board
+from xray6d.hardware.sim.scenes import random_state
 from tests.conftest import FIXTURES
 
 
@@ -68,7 +68,7 @@ def test_every_written_dicom_passes_dciodvfy(tmp_path, lab, cube, screw):
 def test_charuco_detection_recovers_true_board_pose(lab):
     """OpenCV 5's CharucoDetector on rendered frames, default optical noise, a board flat and printed to scale (the
     print's errors have their own test below): pose within 0.2 mm and 0.05 degrees."""
-    from hardware.sim.knobs import BoardKnobs
+    from xray6d.hardware.sim.knobs import BoardKnobs
 
     lab = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml",
                                  knobs=lab.knobs.model_copy(update={"board": BoardKnobs()}))
@@ -148,7 +148,7 @@ def test_phantom_adds_anatomy_to_the_xray_only(lab, screw):
     rng_a, rng_b = np.random.default_rng(4), np.random.default_rng(4)
     st = RigState(sid=1100, fov=400)
     pl = [Placement(screw, resting_on_board(screw, lab.board, "+z"))]
-    from calibration.frames import make_transform
+    from xray6d.calibration.frames import make_transform
 
     w, h = lab.board.size_mm
     ph = Pose(make_transform(np.diag([1.0, -1.0, -1.0]), [w / 2, h / 2, 1.0]), "board", "phantom")
@@ -162,7 +162,7 @@ def test_phantom_adds_anatomy_to_the_xray_only(lab, screw):
 def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, scale, flatness):
     """The board printed at ``scale`` and bulging by up to ``flatness`` mm: ChArUco corners detected in the
     rendered frame lie where the physical corners project, not where a flat, to-scale board's would."""
-    from hardware.sim.knobs import BoardKnobs
+    from xray6d.hardware.sim.knobs import BoardKnobs
 
     knobs = lab.knobs.noiseless().model_copy(update={"board": BoardKnobs(print_scale=scale, flatness_mm=flatness)})
     bent = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml", knobs=knobs)
@@ -185,8 +185,8 @@ def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, s
 
 def test_an_object_rests_on_the_bulge(lab, cube):
     """Lifted by the surface height under it and tilted with the surface: its bottom face lies on the surface."""
-    from calibration.frames import transform_points
-    from hardware.sim.knobs import BoardKnobs
+    from xray6d.calibration.frames import transform_points
+    from xray6d.hardware.sim.knobs import BoardKnobs
 
     knobs = lab.knobs.noiseless().model_copy(update={"board": BoardKnobs(flatness_mm=0.5, flatness_seed=3)})
     bent = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml", knobs=knobs)

@@ -17,11 +17,11 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from calibration.raster import silhouette
-from labeling.cli import app
-from labeling.project import label_session
-from labeling.reader import read_dataset
-from labeling.writer import outer_meshes
+from xray6d.calibration.raster import silhouette
+from xray6d.labeling.cli import app
+from xray6d.labeling.project import label_session
+from xray6d.dataset.reader import read_dataset
+from xray6d.dataset.writer import outer_meshes
 from tests.calibration.calib_sessions import FIXTURES, PRINTED, acquire, truth_calibration
 
 runner = CliRunner()

@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from hardware.sim.oracle import SimGeometry, make_sim_dataset
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from calibration.errors import ConfigError
-from model.config import DEFAULT_AUG, HYP, TrainConfig, build_config, defaults_yaml
+from xray6d.calibration.errors import ConfigError
+from xray6d.model.config import DEFAULT_AUG, HYP, TrainConfig, build_config, defaults_yaml
 
 
 def test_the_written_defaults_read_back_as_the_defaults(tmp_path):

@@ -5,9 +5,9 @@ import numpy as np
 import pydicom
 import pytest
 
-from calibration.errors import ConfigError
-from labeling.reader import read_dataset
-from model.data import DEFAULT_AUG, PoseDataset, clutter, occlude, photometric, read_image, replace_background
+from xray6d.calibration.errors import ConfigError
+from xray6d.dataset.reader import read_dataset
+from xray6d.model.data import DEFAULT_AUG, PoseDataset, clutter, occlude, photometric, read_image, replace_background
 
 
 def test_png_8_and_16_bit_and_dicom_read_to_the_same_scale(tiny_data, tmp_path):

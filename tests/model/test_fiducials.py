@@ -8,14 +8,14 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from calibration.errors import ConfigError
-from hardware.sim.oracle import SimGeometry, make_sim_dataset
-from labeling.reader import read_dataset
-from model.data import read_image
-from model.fiducials import Fiducials, _centroid, _fit, _without_worst, resolve
-from model.geometry import canonical_pose_discrete
-from model.infer import detections
-from model.metrics import add
+from xray6d.calibration.errors import ConfigError
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
+from xray6d.dataset.reader import read_dataset
+from xray6d.model.data import read_image
+from xray6d.model.fiducials import Fiducials, _centroid, _fit, _without_worst, resolve
+from xray6d.model.geometry import canonical_pose_discrete
+from xray6d.model.infer import detections
+from xray6d.model.metrics import add
 
 ROOT = Path(__file__).resolve().parents[2]
 CUBE_MARKERS_MM = [(-9.0, -9.0, -9.0), (9.0, -9.0, 4.0), (-4.0, 8.0, 9.0), (6.0, 5.0, -7.0), (0.0, -2.0, 1.0)]
@@ -84,7 +84,7 @@ def test_a_balls_centre_does_not_depend_on_where_its_search_starts(cube_frames):
     """The centroid's disk is re-centred on its own estimate: from any of the four pixels around a ball's centre
     (where its peak may lie), the centre comes out the same to 0.01 px, and within 0.15 px of its projected truth.
     A disk held where the search started moved it by 0.1-0.2 px, which PnP turned into 1-2 mm of depth."""
-    from labeling.labels import project_keypoints
+    from xray6d.dataset.labels import project_keypoints
 
     o = cube_frames.objects[0]
     fid = Fiducials.of(o)
@@ -125,7 +125,7 @@ def _cuts_to_three_balls(image, K, T, fid):
     """The frame cut at each edge, vertical or horizontal, that leaves exactly three balls in view, each over a
     diameter inside, the other two over a diameter outside, and the body's shadow cut across: a list of (image, K)
     of the cuts. Cutting shifts the principal point and nothing else."""
-    from labeling.labels import project_keypoints
+    from xray6d.dataset.labels import project_keypoints
 
     p = project_keypoints(K, T, fid.centres_mm)
     d = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / T[2, 3]
@@ -152,7 +152,7 @@ def test_three_balls_at_the_frames_edge_and_the_bodys_shadow_give_the_pose(cube_
     stopped counting as two, it "fitted" two of the cuts 100 mm off); with the body's mesh, the pose among those
     three balls allow whose shadow explains the image best comes back within 0.1d (3 mm) of the truth, from starts
     as far off as a network's (measured: 0.03-0.63 mm)."""
-    from model.register import Mesh
+    from xray6d.model.register import Mesh
 
     o = cube_frames.objects[0]
     fid, body = Fiducials.of(o), Mesh.of(o)
@@ -179,7 +179,7 @@ def test_three_balls_at_the_frames_edge_and_the_bodys_shadow_give_the_pose(cube_
 def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball):
     """Blobs at the balls' exact projections but one 2 px off (a ball over the body's edge): the fit on all five
     spreads the error and misses the pose; without the worst, the pose comes back to 0.05 mm ADD."""
-    from labeling.labels import project_keypoints
+    from xray6d.dataset.labels import project_keypoints
 
     o = cube_frames.objects[0]
     fid = Fiducials.of(o)
@@ -211,8 +211,8 @@ def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
 def test_detections_read_the_balls_as_predict_pose_and_eval_pose_do(cube_frames):
     """The shared post-processing path: keypoints of the canonical member in a letterboxed input come out as the
     labeled pose with ``refine``, as the canonical member with ``off``."""
-    from model.geometry import letterbox_matrix, rect_size
-    from labeling.labels import project_keypoints
+    from xray6d.model.geometry import letterbox_matrix, rect_size
+    from xray6d.dataset.labels import project_keypoints
 
     o = cube_frames.objects[0]
     fids = [Fiducials.of(o)]

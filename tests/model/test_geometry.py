@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from labeling.labels import FrameLabel, ObjectLabel, project_keypoints
-from model.data import DEFAULT_AUG, prepare, random_affine
-from model.geometry import letterbox_matrix, solve_pnp
+from xray6d.dataset.labels import FrameLabel, ObjectLabel, project_keypoints
+from xray6d.model.data import DEFAULT_AUG, prepare, random_affine
+from xray6d.model.geometry import letterbox_matrix, solve_pnp
 
 
 def _pose(rng, z=(500, 900)):
@@ -114,11 +114,10 @@ def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, 
     """A training crop is a translation of the frame letterboxed to the inference size: keypoints are the
     projection under the crop's K, the object's box lies inside the window, and the pixel scale is the one a
     whole-frame inference input at that size has."""
-    import model.data
+    import xray6d.model.data as data
+    from xray6d.model.infer import preprocess
 
-    from model.infer import preprocess
-
-    monkeypatch.setattr(model.data, "CROP_ANYWHERE", 0.0)  # object-centred windows only (the others: below)
+    monkeypatch.setattr(data, "CROP_ANYWHERE", 0.0)  # object-centred windows only (the others: below)
     rng = np.random.default_rng(seed)
     fr, img = _frame(tmp_path, cube, rng, w=640, h=496, z=(2000, 3000))  # the cube 50-130 px across
     aug = None if not augment else {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0, "translate": 0.0,
@@ -141,7 +140,7 @@ def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, 
 def test_some_training_crops_fall_anywhere_in_the_frame(tmp_path, cube):
     """About CROP_ANYWHERE of the windows are placed over the whole frame (the background the network must learn to
     reject); K stays exact in every one, and an object that left the window is no target."""
-    from model.data import CROP_ANYWHERE
+    from xray6d.model.data import CROP_ANYWHERE
 
     rng = np.random.default_rng(0)
     fr, img = _frame(tmp_path, cube, rng, w=640, h=496, z=(2000, 3000))
@@ -165,7 +164,7 @@ def test_some_training_crops_fall_anywhere_in_the_frame(tmp_path, cube):
 def test_canonical_pose_is_one_per_symmetric_family_and_points_along_the_ray(seed, theta, axis):
     """Every member T R(axis, θ) of a family gives the same canonical pose; it is a member itself (it differs from T
     by a rotation about the axis only), and its reference direction is the family's most nearly along the ray."""
-    from model.geometry import canonical_pose
+    from xray6d.model.geometry import canonical_pose
 
     rng = np.random.default_rng(seed)
     a = np.asarray(axis, float) / np.linalg.norm(axis)
@@ -190,9 +189,9 @@ def test_canonical_pose_is_one_per_symmetric_family_and_points_along_the_ray(see
 def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
     """A symmetric class's keypoints become those of the canonical pose, projected with the frame's K, and keep
     ADD-S; an asymmetric class's label is left as it is."""
-    from labeling.reader import ObjectInfo
-    from model.geometry import canonical_frames, canonical_pose
-    from model.metrics import add_s
+    from xray6d.dataset.reader import ObjectInfo
+    from xray6d.model.geometry import canonical_frames, canonical_pose
+    from xray6d.model.metrics import add_s
 
     rng = np.random.default_rng(3)
     kp3 = np.vstack([[0, 0, 0], [[x, y, z] for x in (-3.4, 3.4) for y in (-3.4, 3.4) for z in (-17, 17)]])
@@ -219,8 +218,8 @@ def test_canonical_cube_pose_is_one_per_family_and_turns_with_the_image(seed, me
     """Every member T S of a cube's 24-fold family gives the same canonical pose, itself a member and the one whose
     axes lie nearest the view's frame; an image turned in-plane by Q picks what a camera seeing the scene turned by
     Q picks (so the target is a function of the augmented image, not of the frame it came from)."""
-    from calibration.instrument import axis_rotations
-    from model.geometry import canonical_pose_discrete, image_rotation
+    from xray6d.calibration.instrument import axis_rotations
+    from xray6d.model.geometry import canonical_pose_discrete, image_rotation
 
     G = axis_rotations()
     rng = np.random.default_rng(seed)
@@ -252,7 +251,7 @@ def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_pa
     augmentation draw, and they are the canonical pose's keypoints under the augmented K."""
     from dataclasses import replace
 
-    from model.geometry import canonical_pose_discrete, image_rotation
+    from xray6d.model.geometry import canonical_pose_discrete, image_rotation
 
     G = cube.body_symmetries
     assert len(G) == 24

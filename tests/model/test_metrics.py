@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from model.metrics import add, add_s, frame_errors, proj_2d, rotation_error_deg, summarise
+from xray6d.model.metrics import add, add_s, frame_errors, proj_2d, rotation_error_deg, summarise
 
 
 def _T(R=np.eye(3), t=(0, 0, 700.0)):
@@ -83,7 +83,7 @@ def test_summary_thresholds_and_misses():
 
 
 def test_fitness_prefers_accuracy_then_smaller_distance():
-    from model.metrics import fitness
+    from xray6d.model.metrics import fitness
 
     base = {"diameter_mm": 30.0, "add_0.1d": 0.0}
     far, near = fitness({**base, "add_mm_mean": 900.0}), fitness({**base, "add_mm_mean": 100.0})
@@ -97,7 +97,7 @@ def test_library_plots_leave_the_callers_matplotlib_backend_alone(tmp_path):
 
     import matplotlib
 
-    from model.train import plot_results
+    from xray6d.model.train import plot_results
 
     matplotlib.use("svg")  # a notebook's or a GUI's choice
     p = tmp_path / "results.csv"
@@ -113,7 +113,7 @@ def test_library_plots_leave_the_callers_matplotlib_backend_alone(tmp_path):
 
 
 def test_bop_mssd_and_mspd_against_hand_computed_cases(cube, screw):
-    from model.metrics import extreme_points, frame_errors, mssd_mspd, symmetries
+    from xray6d.model.metrics import extreme_points, frame_errors, mssd_mspd, symmetries
 
     K = np.array([[5000.0, 0, 480], [0, 5000.0, 370], [0, 0, 1]])
     T = np.eye(4)

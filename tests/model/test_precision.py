@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-import model.precision as precision
-from calibration.errors import ConfigError
+import xray6d.model.precision as precision
+from xray6d.calibration.errors import ConfigError
 
 
 @pytest.mark.parametrize("flags, isa, auto", [

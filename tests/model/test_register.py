@@ -8,14 +8,14 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from hardware.sim.oracle import SimGeometry, make_sim_dataset
-from labeling.labels import project_keypoints
-from labeling.reader import read_dataset
-from model.data import read_image
-from model.evaluate import object_records
-from model.infer import detections
-from model.metrics import add_s
-from model.register import Mesh, _Problem, register
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
+from xray6d.dataset.labels import project_keypoints
+from xray6d.dataset.reader import read_dataset
+from xray6d.model.data import read_image
+from xray6d.model.evaluate import object_records
+from xray6d.model.infer import detections
+from xray6d.model.metrics import add_s
+from xray6d.model.register import Mesh, _Problem, register
 
 ROOT = Path(__file__).resolve().parents[2]
 

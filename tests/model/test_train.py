@@ -14,13 +14,13 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from calibration.errors import ConfigError
-from labeling.reader import read_dataset
-from model.cli import eval_app, predict_app, train_app
-from model.checkpoint import load_checkpoint
-from model.metrics import add
-from model.config import TrainConfig
-from model.train import train
+from xray6d.calibration.errors import ConfigError
+from xray6d.dataset.reader import read_dataset
+from xray6d.model.cli import eval_app, predict_app, train_app
+from xray6d.model.checkpoint import load_checkpoint
+from xray6d.model.metrics import add
+from xray6d.model.config import TrainConfig
+from xray6d.model.train import train
 
 ROOT = Path(__file__).resolve().parents[2]
 runner = CliRunner()
@@ -179,8 +179,8 @@ def test_ddp_two_processes_gloo(tiny_data, tmp_path):
 
 
 def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path, monkeypatch):
-    import model.data as data
-    from hardware.sim.oracle import render_backgrounds
+    import xray6d.model.data as data
+    from xray6d.hardware.sim.oracle import render_backgrounds
 
     from tests.model.conftest import TINY_GEO
 
@@ -246,9 +246,9 @@ def test_predict_image_needs_its_K(overfit_run, tiny_data, tmp_path):
 
 
 def test_precise_bn_statistics_are_the_population_statistics(tiny_data):
-    from model.data import PoseDataset, collate
-    from model.network import NetConfig, YoloPose
-    from model.train import recalibrate_bn
+    from xray6d.model.data import PoseDataset, collate
+    from xray6d.model.network import NetConfig, YoloPose
+    from xray6d.model.train import recalibrate_bn
 
     ds = read_dataset(tiny_data)
     frames = ds.split("train")
@@ -270,8 +270,8 @@ def test_bf16_engine_matches_fp32_on_a_trained_model(overfit_run, overfit_data):
     where 0.1 px of keypoint moves the depth by ~0.4 mm (0.15 mm median measured), so the issue's 0.05 mm is a
     figure for full-resolution frames, not for this 160x128 check. (Emulated bf16 on CPUs without it: slower, the
     same numbers.)"""
-    from model.data import read_image
-    from model.infer import PoseEstimator
+    from xray6d.model.data import read_image
+    from xray6d.model.infer import PoseEstimator
 
     ckpt = load_checkpoint(overfit_run / "best.pt")
     ref, fast = PoseEstimator(ckpt, "torch"), PoseEstimator(ckpt, "bf16")
@@ -297,13 +297,13 @@ def test_int8_engine_against_fp32_on_a_trained_model(overfit_run, overfit_data, 
     The activation ranges are the 99.9999th percentiles, which do better on the trained models at a real input
     scale (2.4 px median at img 384 on the screw, ``bench/quant.py``) though not on this 160x128 check (0.86 px at
     the 99.999th); it runs at that size to stay small."""
-    from model.data import read_image
-    from model.infer import PoseEstimator
+    from xray6d.model.data import read_image
+    from xray6d.model.infer import PoseEstimator
 
     ckpt = load_checkpoint(overfit_run / "best.pt")
     ds = read_dataset(overfit_data)
     frames = ds.split("train")
-    from model.quantize import export_onnx_int8
+    from xray6d.model.quantize import export_onnx_int8
 
     q = export_onnx_int8(ckpt, tmp_path / "int8.onnx", [read_image(fr.image_path, 1) for fr in frames])
     ref, fast = PoseEstimator(ckpt, "torch"), PoseEstimator(ckpt, "onnxruntime", onnx=q)
@@ -339,9 +339,9 @@ def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny
 def test_a_symmetric_class_trains_on_the_keypoints_its_view_determines(tmp_path):
     """The screw's training targets are those of its canonical pose (model.geometry.canonical_pose), unless the
     config asks for the labels as they are; the canonical keypoints differ from the labeled ones."""
-    from hardware.sim.oracle import make_sim_dataset
-    from model.geometry import canonical_frames
-    from model.train import Trainer
+    from xray6d.hardware.sim.oracle import make_sim_dataset
+    from xray6d.model.geometry import canonical_frames
+    from xray6d.model.train import Trainer
 
     from .conftest import ROOT, TINY_GEO
 

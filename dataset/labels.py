@@ -4,7 +4,7 @@
     fx fy sensor_w sensor_h u0 v0 image_w image_h   (pixels; sensor in mm at the detector),
     rvec(3) tvec(3)                                 (T_src_from_obj, Rodrigues; tvec in metres)
 
-The keypoints are the bbox centre then the 8 corners in :attr:`calibration.instrument.InstrumentModel.keypoints`
+The keypoints are the bbox centre then the 8 corners in :attr:`xray6d.calibration.instrument.InstrumentModel.keypoints`
 order. Metres in the label line are the YOLOv5-6D convention and the one exception to mm (DESIGN §2).
 """
 
@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.errors import ConfigError
-from calibration.frames import transform_points
+from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.frames import transform_points
 
 LABEL_COLUMNS = 35
 # Keypoints of an object cut by the image border may lie outside it; beyond this (in image sizes) a label is wrong.

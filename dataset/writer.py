@@ -2,9 +2,9 @@
 
 Per frame id ``F``: ``images/F.png`` (8-bit rendering of the X-ray), ``dicom/F.dcm`` (the de-identified source
 frame, when given), ``mask/F.png`` (0 background, ``k + 1`` where object ``k`` of the label file lies),
-``labels/F.txt`` (one line per object, :mod:`labeling.labels`). Once per dataset: ``models/<name>.ply`` (ASCII, metres,
+``labels/F.txt`` (one line per object, :mod:`xray6d.dataset.labels`). Once per dataset: ``models/<name>.ply`` (ASCII, metres,
 origin at the bbox centre), the split lists (``./images/F.png`` per line), ``dataset.yaml`` (ours),
-``yolov5_6d.yaml`` (the seed's own YOLOv5-6D code reads this one), and ``bop/`` (:mod:`labeling.bop`).
+``yolov5_6d.yaml`` (the seed's own YOLOv5-6D code reads this one), and ``bop/`` (:mod:`xray6d.dataset.bop`).
 
 Each per-frame file is written atomically by :func:`write_frame`, which any process may call; the index files are
 written by :func:`write_index` from what is on disk, so an export can be interrupted and continued.
@@ -19,16 +19,17 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from calibration.atomic import write_bytes_atomic
-from calibration.errors import ConfigError
-from calibration.instrument import InstrumentModel
-from labeling.bop import write_bop
-from labeling.deid import deidentify, new_secret
-from calibration.png import png_bytes
-from labeling.images import xray_to_8bit
-from labeling.labels import format_label
-from labeling.reader import image_size_of
-from labeling.splits import split_frames
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.raster import silhouette
+from xray6d.dataset.bop import write_bop
+from xray6d.dataset.deid import deidentify, new_secret
+from xray6d.calibration.png import png_bytes
+from xray6d.dataset.images import xray_to_8bit
+from xray6d.dataset.labels import format_label
+from xray6d.dataset.reader import image_size_of
+from xray6d.dataset.splits import split_frames
 
 MASK_DIR = "mask"  # the seed's YOLOv5-6D code looks for masks here
 
@@ -44,6 +45,20 @@ def _outer_mesh(instrument: InstrumentModel):
     return trimesh.util.concatenate(outer_meshes(instrument))
 
 
+def instance_mask(instruments: list[InstrumentModel], placed: list[tuple[int, np.ndarray]], K: np.ndarray,
+                  image_size: tuple[int, int]) -> np.ndarray:
+    """The true mask (h, w) uint8 of DESIGN §8: ``k + 1`` where a ray passes through the k-th placed object.
+
+    ``placed``: ``(class index into instruments, T_src_from_obj (4, 4) mm)`` per object; ``K`` (3, 3) the X-ray's
+    intrinsics; ``image_size`` (w, h) pixels. Later objects are drawn over earlier ones.
+    """
+    w, h = image_size
+    mask = np.zeros((h, w), np.uint8)
+    for k, (c, T) in enumerate(placed):
+        silhouette(outer_meshes(instruments[c]), T, K, image_size, k + 1, mask)
+    return mask
+
+
 def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_spacing_mm: tuple[float, float],
                 objects: list[tuple[int, np.ndarray]], instruments: list[InstrumentModel],
                 mask: np.ndarray | None = None, *, bits_stored: int = 12, dicom=None,
@@ -55,7 +70,7 @@ def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_
     ``K`` (3, 3) pixels; ``pixel_spacing_mm`` (row, col) at the detector; ``objects``: (class id,
     ``T_src_from_obj`` (4, 4) mm) pairs; ``mask``: (h, w) uint8, 0 background and ``k + 1`` on object ``k``;
     ``dicom``: a pydicom Dataset of the source frame, written de-identified with ``secret`` (see
-    :func:`labeling.deid.deidentify`; ``in_place_dicom``: de-identify that Dataset itself rather than a copy).
+    :func:`xray6d.dataset.deid.deidentify`; ``in_place_dicom``: de-identify that Dataset itself rather than a copy).
     """
     root = Path(root)
     h, w = image.shape[:2]
@@ -86,7 +101,7 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
                 extra: dict | None = None, final_root: Path | None = None) -> None:
     """Write the once-per-dataset files for the frames already under ``root``: split lists, meshes,
     ``dataset.yaml``, ``yolov5_6d.yaml`` and ``bop/``. ``extra``: more keys for ``dataset.yaml`` (its schema,
-    :class:`labeling.reader.DatasetYaml`, lists the allowed ones); ``final_root``: where the folder will be once
+    :class:`xray6d.dataset.reader.DatasetYaml`, lists the allowed ones); ``final_root``: where the folder will be once
     renamed into place (the seed's yaml holds that absolute path)."""
     root = Path(root)
     listed = [f for fs in splits.values() for f in fs]
@@ -173,7 +188,7 @@ class DatasetWriter:
 
     def finish(self, splits: dict[str, list[str]] | None = None, seed: int = 0, val_fraction: float = 0.3) -> Path:
         """Write the index files (:func:`write_index`) and move the folder into place. ``splits``: frame ids per
-        split name; default :func:`labeling.splits.split_frames` (the paper's 70/30)."""
+        split name; default :func:`xray6d.dataset.splits.split_frames` (the paper's 70/30)."""
         if not self.frames:
             raise ValueError("no frames were added")
         if splits is None:

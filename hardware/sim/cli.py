@@ -12,15 +12,15 @@ import numpy as np
 import typer
 from pydicom.uid import generate_uid
 
-from calibration.atomic import write_bytes_atomic
-from calibration.cli_errors import exits_2_on_bad_input, run_app
-from calibration.errors import Xray6dError
-from calibration.frames import Pose, make_transform
-from calibration.instrument import load_instrument
-from hardware.sim.dicom import UID_PREFIX, build_xa_dataset, write_atomic
-from hardware.sim.lab import Placement, SimulatedLab
-from calibration.placement import SIDES, resting_on_board
-from hardware.sim.scenes import random_state
+from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.calibration.cli_errors import exits_2_on_bad_input, run_app
+from xray6d.calibration.errors import Xray6dError
+from xray6d.calibration.frames import Pose, make_transform
+from xray6d.calibration.instrument import load_instrument
+from xray6d.hardware.sim.dicom import UID_PREFIX, build_xa_dataset, write_atomic
+from xray6d.hardware.sim.lab import Placement, SimulatedLab
+from xray6d.calibration.placement import SIDES, resting_on_board
+from xray6d.hardware.sim.scenes import random_state
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="The simulated C-arm, table, detector camera and modality of xray6d.")
@@ -56,7 +56,7 @@ def render(
     """
     if side is not None and side not in SIDES:
         raise Xray6dError(f"--side: {side!r} is not one of {', '.join(SIDES)}")
-    from calibration.resources import resolve
+    from xray6d.calibration.resources import resolve
 
     lab, object = resolve(lab, "labs", "--lab"), resolve(object, "objects", "--object")
     sim = SimulatedLab.from_file(lab)
@@ -132,14 +132,14 @@ def serve(
     import signal
     import threading
 
-    from hardware.sim.cstore import CStoreSender
-    from hardware.sim.device import SimRig
-    from hardware.sim.faults import FaultInjector, load_faults
-    from hardware.sim.server import ProtocolServer
+    from xray6d.hardware.sim.cstore import CStoreSender
+    from xray6d.hardware.sim.device import SimRig
+    from xray6d.hardware.sim.faults import FaultInjector, load_faults
+    from xray6d.hardware.sim.server import ProtocolServer
 
     spec = load_faults(faults) if faults is not None else None
     dest = _host_port(dicom_dest, "--dicom-dest") if dicom_dest else None
-    from calibration.resources import resolve
+    from xray6d.calibration.resources import resolve
 
     lab = resolve(lab, "labs", "--lab")
     sim_lab = SimulatedLab.from_file(lab)
@@ -150,7 +150,7 @@ def serve(
         signal.signal(sig, lambda *_: stop.set())
     sim = SimRig(sim_lab, seed=seed, time_scale=time_scale)
     sender = CStoreSender(*dest, called_ae=called_ae) if dest else None
-    from calibration.resources import bundle_root
+    from xray6d.calibration.resources import bundle_root
 
     server = ProtocolServer(sim, FaultInjector(spec), sender, place_roots=[bundle_root(), *(place_root or [])],
                             max_connections=max_connections, idle_timeout_s=idle_timeout)

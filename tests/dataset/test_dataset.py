@@ -12,11 +12,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from calibration.errors import ConfigError
-from hardware.sim.oracle import SimGeometry, make_sim_dataset
-from labeling.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file, project_keypoints
-from labeling.reader import read_dataset
-from labeling.writer import DatasetWriter
+from xray6d.calibration.errors import ConfigError
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
+from xray6d.dataset.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file, project_keypoints
+from xray6d.dataset.reader import read_dataset
+from xray6d.dataset.writer import DatasetWriter
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = SimGeometry(image_size=(240, 186), fov_mm=(300, 400), depth_mm=(600, 800))
@@ -174,39 +174,3 @@ def test_linemod_style_folder_reads_with_poses_from_its_keypoints(sim_ds, tmp_pa
     (root / "cube.data").write_text("train = train.txt\nmesh = cube.ply\n")
     with pytest.raises(ConfigError, match="diam"):
         read_dataset(root / "cube.data")
-
-
-def test_session_labeled_from_truth_keeps_dicom_valid_and_anonymous(tmp_path):
-    """A simulated session exported with truth labels: the oracle `label project` will be measured against."""
-    import shutil
-    import subprocess
-
-    import pydicom
-
-    from hardware.sim.oracle import dataset_from_session
-
-    session = tmp_path / "session"
-    p = subprocess.run([str(Path(sys.executable).with_name("acquire")), "run", "--plan",
-                        str(ROOT / "fixtures/plans/smoke.yaml"), "--out", str(session)], capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
-    # The same session again as the test split, as `label project --test` names a second session's frames.
-    out = dataset_from_session(session, tmp_path / "ds", test_session=session)
-    ds = read_dataset(out)
-    frames = ds.splits["train"] + ds.splits["val"]
-    assert len(frames) == 8
-    assert sorted(f.frame for f in ds.splits["test"]) == sorted(f"test-{f.frame}" for f in frames)
-    for fr in ds.splits["test"]:
-        truth = json.loads((session / "truth" / f"{fr.frame[5:]}.json").read_text())
-        np.testing.assert_allclose(fr.objects[0].T_src_from_obj, truth["T_src_from_obj"][0], atol=1e-6)
-    for fr in frames:
-        truth = json.loads((session / "truth" / f"{fr.frame}.json").read_text())
-        np.testing.assert_allclose(fr.K, truth["K_xray"], rtol=1e-9)
-        np.testing.assert_allclose(fr.objects[0].T_src_from_obj, truth["T_src_from_obj"][0], atol=1e-6)
-    dcm = out / "dicom" / f"{frames[0].frame}.dcm"
-    d = pydicom.dcmread(dcm)
-    assert d.PatientIdentityRemoved == "YES" and str(d.PatientName) == ""
-    if shutil.which("dciodvfy") is None:
-        pytest.fail("dciodvfy (Debian package dicom3tools) is required; .ci/run installs it")
-    r = subprocess.run(["dciodvfy", str(dcm)], capture_output=True, text=True)
-    errors = [line for line in (r.stdout + r.stderr).splitlines() if line.startswith("Error")]
-    assert not errors, errors

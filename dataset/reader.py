@@ -1,5 +1,6 @@
 """Reading and validating a labeled dataset (DESIGN §8): ``dataset.yaml`` with a strict schema, its split lists,
-label files, masks and meshes. The model trains and evaluates from what :func:`read_dataset` returns.
+label files, masks and meshes; or a LINEMOD-style YOLOv5-6D ``.data`` file, so that the model trains on the seed's
+own datasets too. The model trains and evaluates from what :func:`read_dataset` returns.
 """
 
 from __future__ import annotations
@@ -12,10 +13,10 @@ import cv2
 import numpy as np
 from pydantic import Field, model_validator
 
-from calibration.config import Strict, parse_model, read_yaml
-from calibration.errors import ConfigError
-from calibration.instrument import UNIT_TO_MM, box_keypoints
-from labeling.labels import FrameLabel, frame_from_rows, parse_label_file
+from xray6d.calibration.config import Strict, parse_model, read_yaml
+from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.instrument import UNIT_TO_MM, box_keypoints
+from xray6d.dataset.labels import FrameLabel, ObjectLabel, frame_from_rows, parse_label_file
 
 SPLITS = ("train", "val", "test")
 
@@ -140,8 +141,6 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
     if path.is_dir():
         path = path / "dataset.yaml"
     if path.suffix == ".data":
-        from labeling.linemod import read_linemod
-
         return read_linemod(path, check_images)
     if not path.is_file():
         _fail(path, "data", "dataset file not found; pass D/dataset.yaml written by `label project`")
@@ -215,7 +214,7 @@ def image_size_of(path: Path) -> tuple[int, int]:
             _fail(path, "image", "is a truncated PNG (no IEND chunk at its end); copy or export it again")
         return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
     if path.suffix.lower() == ".dcm":
-        from calibration.dicomfile import read_dicom
+        from xray6d.calibration.dicomfile import read_dicom
 
         d = read_dicom(path, pixels=False)
         if not d.get("Rows") or not d.get("Columns"):
@@ -240,3 +239,48 @@ def _frame_for_image(img: Path, nc: int, check_images: bool, listed_in: Path) ->
         _fail(label, "labels", "is empty; every listed image needs at least one object")
     mask = img.parent.parent / "mask" / f"{frame}.png"
     return frame_from_rows(frame, img, rows, mask if mask.is_file() else None)
+
+
+def read_linemod(path: Path, check_images: bool = True) -> LabeledDataset:
+    """A ``.data`` file (``key = value`` lines: train, valid, mesh, diam, fx, fy, u0, v0, width, height) with
+    21-column label files next to ``JPEGImages/``; the pose comes from PnP on the label's own keypoints, and the mesh
+    unit is metres as in LINEMOD."""
+    kv = {}
+    for line in path.read_text().splitlines():
+        if "=" in line:
+            k, v = line.split("=", 1)
+            kv[k.strip()] = v.strip()
+    for key in ("train", "mesh", "diam", "fx", "fy", "u0", "v0"):
+        if key not in kv:
+            raise ConfigError(path, key, "is missing; a LINEMOD .data file has train, valid, mesh, diam, fx, fy, "
+                              "u0, v0")
+    root = path.parent
+    pts, faces = load_mesh(root, kv["mesh"], "m", path)
+    kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
+    diam = float(kv["diam"]) * 1000.0
+    K = np.array([[float(kv["fx"]), 0, float(kv["u0"])], [0, float(kv["fy"]), float(kv["v0"])], [0, 0, 1]])
+    ds = LabeledDataset(root, (ObjectInfo(kv.get("name", path.stem), diam, pts, kp3, False, faces=faces),), 3)
+    for split, key in (("train", "train"), ("val", "valid"), ("test", "test")):
+        if key not in kv:
+            continue
+        frames = []
+        for line in (root / kv[key]).read_text().splitlines():
+            if not line.strip():
+                continue
+            img = root / line.strip()
+            label = img.parent.parent / "labels" / f"{img.stem}.txt"
+            vals = np.array([float(x) for x in label.read_text().split()])
+            if len(vals) < 21:
+                raise ConfigError(label, "labels", f"has {len(vals)} numbers; LINEMOD lines have 21")
+            size = image_size_of(img) if check_images else (int(kv.get("width", 640)), int(kv.get("height", 480)))
+            kp = vals[1:19].reshape(9, 2) * np.array(size)
+            ok, rvec, tvec = cv2.solvePnP(kp3, kp, K, None, flags=cv2.SOLVEPNP_EPNP)
+            ok, rvec, tvec = cv2.solvePnP(kp3, kp, K, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
+            T = np.eye(4)
+            T[:3, :3] = cv2.Rodrigues(rvec)[0]
+            T[:3, 3] = tvec.ravel()
+            mask = img.parent.parent / "mask" / f"{img.stem}.png"
+            frames.append(FrameLabel(img.stem, img, size, K, (0.0, 0.0), (ObjectLabel(int(vals[0]), T, kp),),
+                                     mask if mask.is_file() else None))
+        ds.splits[split] = frames
+    return ds

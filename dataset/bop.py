@@ -24,9 +24,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.instrument import InstrumentModel
-from labeling.labels import LABEL_COLUMNS, frame_from_rows, parse_label_file
-from calibration.png import png_bytes
+from xray6d.calibration.instrument import InstrumentModel
+from xray6d.dataset.labels import LABEL_COLUMNS, frame_from_rows, parse_label_file
+from xray6d.calibration.png import png_bytes
 
 SCENE = "000000"
 
@@ -96,7 +96,7 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
         _write(scene / "scene_camera.json", _dumps(cams))
         _write(scene / "scene_gt.json", _dumps(gts))
         _write(scene / "scene_gt_info.json", _dumps(infos))
-    from labeling.reader import image_size_of
+    from xray6d.dataset.reader import image_size_of
 
     w, h = image_size_of(root / "images" / f"{next(iter(splits.values()))[0]}.png")
     _write(stage / "camera.json", _dumps({"cx": first_K[0, 2], "cy": first_K[1, 2], "fx": first_K[0, 0],
