@@ -55,7 +55,7 @@ class SimScene(Scene):
 
     has_truth = True
 
-    def __init__(self, sim: "SimRig", seed: int):  # noqa: F821 - the simulator is imported only by open_sim
+    def __init__(self, sim, seed: int):  # sim: hardware.sim.device.SimRig, imported only by open_sim
         self.sim, self.seed = sim, seed
 
     def place(self, plan: Plan, placement: int) -> None:

@@ -24,11 +24,12 @@ from pydantic import Field, model_validator
 from xray6d.calibration.carm import CarmModel
 from xray6d.calibration.config import Strict, parse_model, read_yaml, resolve_relative
 from xray6d.calibration.errors import ConfigError
-from xray6d.calibration.frames import Pose
+from xray6d.calibration.frames import Pose, transform_points
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.lab import PoseSpec, load_lab
 from xray6d.calibration.placement import SIDES, resting_on_board
 from xray6d.calibration.targets import Dome, Target, load_scene_object
+from xray6d.calibration.xray import project
 from xray6d.hardware.errors import OutOfRange
 from xray6d.hardware.state import AXES, RigState, axis_ranges, check_axes
 
@@ -238,21 +239,18 @@ def in_view(frames, poses, lab) -> np.ndarray:
     carm = lab.carm
     T_table_from_board = lab.T_table_from_board.matrix
     centres = [(T_table_from_board @ p.matrix)[:3, 3] for p in poses]  # in ``table``
-    rotations: dict[tuple, np.ndarray] = {}  # stepped plans revisit few angle triples
+    views: dict[tuple, np.ndarray] = {}  # stepped plans revisit few angle triples
     out = np.zeros(len(frames), bool)
     for k, f in enumerate(frames):
         st = f.state
         key = (st.rx, st.ry, st.rz)
-        if key not in rotations:
-            rotations[key] = carm.R_iso_from_src(*key)
-        R = rotations[key]
+        if key not in views:
+            views[key] = carm.T_src_from_iso(st).matrix
         p_iso = centres[f.placement] + np.array([st.tx, st.ty, st.tz - carm.table.iso_height_mm])
-        # T_iso_from_src puts the focal spot at R (0, 0, -d): its inverse is R^T p + (0, 0, d).
-        x, y, z = R.T @ p_iso + np.array([0.0, 0.0, carm.source_isocenter_mm])
-        if z <= 0:
+        p_src = transform_points(views[key], p_iso)
+        if p_src[2] <= 0:
             continue
-        K = carm.xray_projection(st.sid, st.fov).K
-        u, v = K[0, 0] * x / z + K[0, 2], K[1, 1] * y / z + K[1, 2]
+        u, v = project(carm.xray_projection(st.sid, st.fov).K, None, p_src)[0]
         out[k] = 0 <= u < carm.image_size_px[0] and 0 <= v < carm.image_size_px[1]
     return out
 

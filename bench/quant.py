@@ -115,8 +115,8 @@ def main(argv=None) -> int:
                 ka, ca, cla = ref.decode(ref.raw(x[None]))
                 kb, cb, clb = fast.decode(fast.raw(x[None]))
                 K_in = A @ fr.K
-                da = detections(ka[0], ca[0], cla[0], K_in, A, ref.kp3, names)[0]
-                db = detections(kb[0], cb[0], clb[0], K_in, A, ref.kp3, names)[0]
+                da = detections(ka[0], ca[0], cla[0], K_in, A, ref.objects)[0]
+                db = detections(kb[0], cb[0], clb[0], K_in, A, ref.objects)[0]
                 ja, jb = int(np.argmax(ca[0])), int(np.argmax(cb[0]))
                 switched += ja != jb
                 kp.append(float(np.abs(da.keypoints_px - db.keypoints_px).max()))

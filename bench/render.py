@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from xray6d.calibration.instrument import load_instrument  # noqa: E402
 from xray6d.hardware.sim.dicom import build_xa_dataset, representable  # noqa: E402
-from xray6d.hardware.sim.kinematics import T_src_from_table, realise  # noqa: E402
+from xray6d.hardware.sim.kinematics import realise  # noqa: E402
 from xray6d.hardware.sim.lab import SimulatedLab  # noqa: E402
 from xray6d.calibration.placement import SIDES, resting_on_board  # noqa: E402
 from xray6d.hardware.sim.scenes import random_state  # noqa: E402
@@ -45,7 +45,7 @@ def main() -> None:
         for i in range(args.frames):
             st, _ = realise(lab.carm, lab.knobs, random_state(lab.carm, rng), rng)
             T_board_from_obj = resting_on_board(obj, lab.board, list(SIDES)[i % 6], rng.uniform(-180, 180))
-            T = T_src_from_table(lab.carm, st) @ lab.T_table_from_board @ T_board_from_obj
+            T = lab.carm.T_src_from_table(st) @ lab.T_table_from_board @ T_board_from_obj
             xray = representable(lab.carm.xray_projection(st.sid, st.fov))
             t0 = time.perf_counter()
             render_xray([(T, b) for b in bodies], xray, lab.knobs.xray, rng)
@@ -56,7 +56,7 @@ def main() -> None:
     times, dicom_times = [], []
     for i in range(args.frames):
         st, _ = realise(lab.carm, lab.knobs, random_state(lab.carm, rng, rotation_deg=30.0), rng)
-        T_src_from_board = T_src_from_table(lab.carm, st) @ lab.T_table_from_board
+        T_src_from_board = lab.carm.T_src_from_table(st) @ lab.T_table_from_board
         xray = representable(lab.carm.xray_projection(st.sid, st.fov))
         T_cam_from_board = lab.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse() @ T_src_from_board
         T_cam_from_obj = T_cam_from_board @ resting_on_board(obj, lab.board)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from xray6d.calibration.rotations import matrix_to_rodrigues
 
 
 def _as_K(K) -> np.ndarray:
@@ -54,7 +55,7 @@ class CameraModel:
     def project_from(self, T_cam_from_x, points_x) -> np.ndarray:
         """Project points (N, 3) given in another frame through ``T_cam_from_x`` (4, 4); pixels (N, 2)."""
         T = np.asarray(T_cam_from_x, dtype=np.float64)
-        rvec, _ = cv2.Rodrigues(T[:3, :3])
+        rvec = matrix_to_rodrigues(T[:3, :3])
         p = np.asarray(points_x, dtype=np.float64).reshape(-1, 3)
         uv, _ = cv2.projectPoints(p, rvec, T[:3, 3], self.K, self.dist)
         return uv.reshape(-1, 2)

@@ -12,6 +12,7 @@ in mm, and ``tz == table.iso_height_mm`` puts the table top level with the isoce
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,40 @@ from xray6d.calibration.config import Strict, load_model
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.rotations import EULER_ORDERS, euler_to_matrix
 from xray6d.calibration.xray import XrayProjection
+
+CARM_AXES = ("rx", "ry", "rz", "sid", "fov")
+TABLE_AXES = ("tx", "ty", "tz")
+AXES = CARM_AXES + TABLE_AXES
+
+
+@dataclass(frozen=True)
+class RigState:
+    """C-arm angles (deg), SID and FOV diagonal (mm), table position (mm)."""
+
+    rx: float = 0.0
+    ry: float = 0.0
+    rz: float = 0.0
+    sid: float = 1100.0
+    fov: float = 300.0
+    tx: float = 0.0
+    ty: float = 0.0
+    tz: float = 700.0
+
+    def to_dict(self) -> dict:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def of(cls, state: "RigState | dict") -> "RigState":
+        """A state, or a journal's ``commanded``/``readback`` dict (its axes; other keys ignored)."""
+        if isinstance(state, cls):
+            return state
+        return cls(**{a: float(state[a]) for a in AXES if a in state})
+
+    def carm(self) -> tuple[float, ...]:
+        return tuple(getattr(self, a) for a in CARM_AXES)
+
+    def table(self) -> tuple[float, ...]:
+        return tuple(getattr(self, a) for a in TABLE_AXES)
 
 
 class Range(Strict):
@@ -91,6 +126,23 @@ class CarmModel(Strict):
 
     def T_iso_from_table(self, tx_mm: float, ty_mm: float, tz_mm: float) -> Pose:
         return Pose(make_transform(np.eye(3), [tx_mm, ty_mm, tz_mm - self.table.iso_height_mm]), "iso", "table")
+
+    # The forward kinematics: where the room and the table are seen from the focal spot and from the detector at a
+    # rig state (RigState, or a journal's state dict). The one place the C-arm's angles and SID become poses.
+
+    def T_src_from_iso(self, state: "RigState | dict") -> Pose:
+        s = RigState.of(state)
+        return self.T_iso_from_src(s.rx, s.ry, s.rz).inverse()
+
+    def T_det_from_iso(self, state: "RigState | dict") -> Pose:
+        """The isocentre seen from the detector: the source's view moved along the central ray by the SID."""
+        s = RigState.of(state)
+        T_src_from_det = Pose(make_transform(np.eye(3), [0.0, 0.0, s.sid]), "src", "det")
+        return T_src_from_det.inverse() @ self.T_src_from_iso(s)
+
+    def T_src_from_table(self, state: "RigState | dict") -> Pose:
+        s = RigState.of(state)
+        return self.T_src_from_iso(s) @ self.T_iso_from_table(s.tx, s.ty, s.tz)
 
 
 def load_carm(path: str | Path) -> CarmModel:

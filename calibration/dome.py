@@ -30,7 +30,7 @@ from scipy.optimize import least_squares
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.carm import CarmModel
 from xray6d.calibration.ct import CtVolume
-from xray6d.calibration.frames import invert_transform, make_transform, transform_points
+from xray6d.calibration.frames import invert_transform, make_transform, transform_from_rvec, transform_points
 from xray6d.calibration.intrinsics import CalibrationError, disk_bias
 from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_between
 from xray6d.calibration.targets import DomeSpec
@@ -188,7 +188,7 @@ def match_view(name: str, obs: np.ndarray, X_iso: np.ndarray, N_iso: np.ndarray,
         for mt in itertools.permutations(range(len(X_iso)), 3):
             n_sol, rvecs, tvecs = cv2.solveP3P(X_iso[list(mt)], img, K, None, flags=cv2.SOLVEPNP_P3P)
             for k in range(n_sol):
-                R = cv2.Rodrigues(rvecs[k])[0]
+                R = rodrigues_to_matrix(rvecs[k])
                 score, pairs = _score(R, tvecs[k].reshape(3), X_iso, N_iso, obs, tol)
                 if score >= 3:
                     key = tuple(sorted(pairs))
@@ -209,7 +209,7 @@ def match_view(name: str, obs: np.ndarray, X_iso: np.ndarray, N_iso: np.ndarray,
     mi, oi = pairs[:, 0], pairs[:, 1]
     ok, rvec, tvec = cv2.solvePnP(X_iso[mi], obs[oi], K, None, flags=cv2.SOLVEPNP_SQPNP)
     rvec, tvec = cv2.solvePnPRefineLM(X_iso[mi], obs[oi], K, None, rvec, tvec)
-    R = cv2.Rodrigues(rvec)[0]
+    R = rodrigues_to_matrix(rvec)
     # Re-match with the refined pose: a cylinder missed by the hypothesis may now fall on its detection.
     _, pairs = _score(R, tvec.reshape(3), X_iso, N_iso, obs, tol)
     pairs = np.array(pairs)
@@ -217,7 +217,7 @@ def match_view(name: str, obs: np.ndarray, X_iso: np.ndarray, N_iso: np.ndarray,
         return ViewMatch(name, "too_few", M)
     mi, oi = pairs[:, 0], pairs[:, 1]
     rvec, tvec = cv2.solvePnPRefineLM(X_iso[mi], obs[oi], K, None, rvec, tvec)
-    T = make_transform(cv2.Rodrigues(rvec)[0], tvec.reshape(3))
+    T = transform_from_rvec(rvec, tvec)
     P = transform_points(T, X_iso[mi])
     rms = float(np.sqrt(np.mean(np.sum((P[:, :2] / P[:, 2:] - obs[oi]) ** 2, 1)))) * f_px
     if rms > max_rms_px:
@@ -235,13 +235,6 @@ class DomeCalibration:
     views: list[ViewMatch]
     per_view: list[dict]
     cylinders: int
-
-
-def T_det_from_iso(carm: CarmModel, state: dict) -> np.ndarray:
-    """Where the isocentre frame is, seen from the detector, at a reported C-arm state (deg, mm)."""
-    T_iso_from_src = carm.T_iso_from_src(state["rx"], state["ry"], state["rz"]).matrix
-    T_src_from_det = make_transform(np.eye(3), [0.0, 0.0, state["sid"]])
-    return invert_transform(T_src_from_det) @ invert_transform(T_iso_from_src)
 
 
 def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
@@ -295,7 +288,7 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
         matches.append(m)
         if m.status == "used":
             X_views.append(X_iso)
-            Tds.append(T_det_from_iso(carm, state))
+            Tds.append(carm.T_det_from_iso(state).matrix)
     # Consensus: a wrong match can still fit its own view; it cannot agree with the others on T_det_from_cam.
     Xs = [Td @ invert_transform(m.T_cam_from_iso) for m, Td in zip([m for m in matches if m.status == "used"], Tds)]
     if Xs:
@@ -325,7 +318,7 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
             for m, X, Td in zip(used, X_views, Tds):
                 Tci = T_cam_from_det @ Td
                 apex, axes = X[m.model], N_iso[m.model]
-                bias = disk_bias(apex - sag * axes, axes, end_radius_mm, cv2.Rodrigues(Tci[:3, :3])[0], Tci[:3, 3],
+                bias = disk_bias(apex - sag * axes, axes, end_radius_mm, matrix_to_rodrigues(Tci[:3, :3]), Tci[:3, 3],
                                  camera.K, camera.dist, apex=apex)
                 m.obs = camera.undistort_points(raw[m.name][m.detection_index] - bias)
             T, res, cov = solve_joint(used, X_views, Tds, f)

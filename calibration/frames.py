@@ -51,6 +51,12 @@ def invert_transform(T) -> np.ndarray:
     return make_transform(R.T, -R.T @ t)
 
 
+def transform_from_rvec(rvec, tvec) -> np.ndarray:
+    """(4, 4) transform from OpenCV's Rodrigues ``rvec`` (radians) and ``tvec`` (mm), either (3,) or (3, 1), as
+    ``cv2.solvePnP`` returns them."""
+    return make_transform(rodrigues_to_matrix(rvec), np.asarray(tvec, dtype=np.float64).reshape(3))
+
+
 def transform_points(T, points) -> np.ndarray:
     """Apply a (4, 4) transform to points (N, 3) or (3,); returns the same shape, float64."""
     p = np.asarray(points, dtype=np.float64)
@@ -86,7 +92,7 @@ class Pose:
     @classmethod
     def from_rvec_tvec(cls, rvec, tvec, to: str, frm: str) -> "Pose":
         """From OpenCV's Rodrigues ``rvec`` (radians) and ``tvec`` (mm), as returned by ``cv2.solvePnP``."""
-        return cls.from_rt(rodrigues_to_matrix(rvec), tvec, to, frm)
+        return cls(transform_from_rvec(rvec, tvec), to, frm)
 
     @property
     def name(self) -> str:

@@ -266,3 +266,167 @@ def load_instrument(path: str | Path) -> InstrumentModel:
         raise ConfigError(path, "threshold_diameter_mm", f"{d} exceeds the model's diameter {model.diameter_mm:.3f} mm")
     object.__setattr__(model, "threshold_diameter_mm", float(d))
     return model
+
+
+@dataclass(frozen=True, eq=False)
+class Symmetry:
+    """The rotations in ``obj`` that map an object onto itself, as BOP's models_info lists them: the toolkit's one
+    symmetry value, serialised once (:meth:`record`) in dataset.yaml, checkpoints and BOP's models_info.
+
+    ``kind``: ``none``, ``continuous`` (about ``axis`` (3,) through the ``obj`` origin) or ``discrete``
+    (``transforms`` (S, 4, 4) in mm, the identity among them or not). Any kind but ``none`` makes ADD-S the metric.
+    """
+
+    kind: str = "none"
+    axis: tuple[float, float, float] | None = None
+    transforms: np.ndarray | None = None
+
+    KINDS = ("none", "continuous", "discrete")
+
+    def __post_init__(self):
+        if self.kind not in self.KINDS:
+            raise ValueError(f"symmetry kind {self.kind!r}; allowed: {', '.join(self.KINDS)}")
+        if self.kind == "continuous" and (self.axis is None or not np.linalg.norm(self.axis) > 0):
+            raise ValueError("a continuous symmetry needs a non-zero axis [x, y, z] in obj")
+        if self.axis is not None:
+            object.__setattr__(self, "axis", tuple(float(v) for v in self.axis))
+        if self.transforms is not None:
+            object.__setattr__(self, "transforms", np.asarray(self.transforms, dtype=np.float64).reshape(-1, 4, 4))
+
+    @property
+    def symmetric(self) -> bool:
+        """Whether ADD-S (nearest-point distance) applies instead of ADD."""
+        return self.kind != "none"
+
+    @property
+    def continuous_axis(self) -> tuple[float, float, float] | None:
+        """The axis of a continuous symmetry, None for any other kind."""
+        return self.axis if self.kind == "continuous" else None
+
+    def rotations(self, step_deg: float = 1.0) -> np.ndarray:
+        """(S, 3, 3) rotations that map the object onto itself, the identity first: for a continuous symmetry its
+        turns every ``step_deg``, for a discrete one its transforms' rotations."""
+        eye = np.eye(3)[None]
+        if self.kind == "continuous":
+            from xray6d.calibration.rotations import axis_angle_to_matrix
+
+            return np.stack([axis_angle_to_matrix(self.axis, t) for t in np.radians(np.arange(0.0, 360.0, step_deg))])
+        if self.kind == "discrete" and self.transforms is not None:
+            rest = [T[:3, :3] for T in self.transforms if not np.allclose(T[:3, :3], np.eye(3))]
+            return np.concatenate([eye, np.asarray(rest).reshape(-1, 3, 3)])
+        return eye
+
+    def record(self) -> dict:
+        """As dataset.yaml's ``symmetry`` entry and a checkpoint's ``objects[k]["symmetry"]`` hold it (lists)."""
+        out: dict = {"kind": self.kind}
+        if self.axis is not None:
+            out["axis"] = [float(v) for v in self.axis]
+        if self.transforms is not None:
+            out["transforms"] = np.round(self.transforms, 9).tolist()
+        return out
+
+    @classmethod
+    def from_record(cls, rec: dict | None, symmetric: bool | None = None, axis=None) -> "Symmetry":
+        """From :meth:`record`; without one, from the older pair of fields (``symmetric``, ``symmetry_axis``) that
+        datasets and checkpoints before the ``symmetry`` entry hold: an axis is continuous, a bare ``symmetric``
+        a discrete symmetry whose transforms were not kept."""
+        if rec:
+            return cls(str(rec.get("kind", "none")), rec.get("axis"), rec.get("transforms"))
+        if axis is not None:
+            return cls("continuous", axis)
+        return cls("discrete") if symmetric else cls()
+
+    @classmethod
+    def from_spec(cls, spec: "SymmetrySpec") -> "Symmetry":
+        """From an instrument YAML's ``symmetry``."""
+        return cls(spec.kind, spec.axis, spec.transforms if spec.kind == "discrete" else None)
+
+
+@dataclass(frozen=True, eq=False)
+class Fiducials:
+    """One class's fiducials: ``centres_mm`` (M, 3) in ``obj``, ``diameter_mm`` of each piece, and the
+    ``body_symmetries`` (S, 3, 3) that only they tell apart (identity first)."""
+
+    centres_mm: np.ndarray
+    diameter_mm: float
+    body_symmetries: np.ndarray
+
+    @classmethod
+    def of(cls, obj) -> "Fiducials | None":
+        """The fiducials of an :class:`ObjectModel` (or anything with a ``fiducials`` attribute), or None."""
+        return getattr(obj, "fiducials", None)
+
+    def record(self) -> dict:
+        """As dataset.yaml's and a checkpoint's ``fiducials`` entry holds it (lists)."""
+        return {"centres_mm": np.asarray(self.centres_mm).tolist(), "diameter_mm": float(self.diameter_mm),
+                "body_symmetries": np.asarray(self.body_symmetries).tolist()}
+
+    @classmethod
+    def from_record(cls, rec: dict | None) -> "Fiducials | None":
+        """From :meth:`record` (``body_symmetries`` as (S, 3, 3) or rows of 9), or None."""
+        if not rec:
+            return None
+        return cls(np.asarray(rec["centres_mm"], dtype=np.float64).reshape(-1, 3), float(rec["diameter_mm"]),
+                   np.asarray(rec["body_symmetries"], dtype=np.float64).reshape(-1, 3, 3))
+
+
+@dataclass(frozen=True, eq=False)
+class ObjectModel:
+    """What detection, evaluation, refinement and reports need of one class, from a dataset or a checkpoint.
+
+    ``diameter_mm``: the d of ADD thresholds; ``points_mm`` (N, 3) the model points in ``obj`` (the mesh's
+    vertices, over which ``faces`` (F, 3) are triangles; None in a checkpoint without a mesh); ``keypoints_mm``
+    (9, 3) the box centre and corners; ``symmetry`` (:class:`Symmetry`); ``fiducials`` (:class:`Fiducials`) or None.
+    """
+
+    name: str
+    diameter_mm: float
+    points_mm: np.ndarray | None
+    keypoints_mm: np.ndarray
+    symmetry: Symmetry = field(default_factory=Symmetry)
+    fiducials: Fiducials | None = None
+    faces: np.ndarray | None = None
+
+    @property
+    def symmetric(self) -> bool:
+        return self.symmetry.symmetric
+
+    @property
+    def symmetry_axis(self) -> tuple[float, float, float] | None:
+        return self.symmetry.continuous_axis
+
+    @property
+    def fiducials_mm(self) -> np.ndarray | None:
+        return None if self.fiducials is None else self.fiducials.centres_mm
+
+    @property
+    def fiducial_diameter_mm(self) -> float | None:
+        return None if self.fiducials is None else self.fiducials.diameter_mm
+
+    @property
+    def body_symmetries(self) -> np.ndarray | None:
+        return None if self.fiducials is None else self.fiducials.body_symmetries
+
+    def record(self) -> dict:
+        """As a checkpoint's ``objects[k]`` holds it, less the mesh (primitives)."""
+        return {"name": self.name, "diameter_mm": float(self.diameter_mm),
+                "keypoints_mm": np.asarray(self.keypoints_mm).tolist(), "symmetry": self.symmetry.record(),
+                "fiducials": None if self.fiducials is None else self.fiducials.record()}
+
+    @classmethod
+    def from_record(cls, rec: dict, points_mm: np.ndarray | None = None, faces: np.ndarray | None = None
+                    ) -> "ObjectModel":
+        """From :meth:`record` (or an older checkpoint's ``symmetric`` and ``symmetry_axis``)."""
+        sym = Symmetry.from_record(rec.get("symmetry"), rec.get("symmetric"), rec.get("symmetry_axis"))
+        return cls(str(rec["name"]), float(rec["diameter_mm"]), points_mm,
+                   np.asarray(rec["keypoints_mm"], dtype=np.float64).reshape(9, 3), sym,
+                   Fiducials.from_record(rec.get("fiducials")), faces)
+
+
+def object_model(instrument: InstrumentModel) -> ObjectModel:
+    """The :class:`ObjectModel` of an instrument, as the dataset it is labeled into describes it."""
+    fid = None
+    if instrument.fiducials is not None:
+        fid = Fiducials(instrument.fiducials_mm, instrument.fiducial_diameter_mm, instrument.body_symmetries)
+    return ObjectModel(instrument.name, instrument.threshold_diameter_mm, instrument.vertices, instrument.keypoints,
+                       Symmetry.from_spec(instrument.symmetry), fid)

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from xray6d.calibration.xray import project
+
 SNAP_BITS = 17
 SNAP = 1 << SNAP_BITS
 
@@ -84,8 +86,8 @@ def rasterise(vertices_src, faces, K, image_size, weight: str = "depth") -> Tile
     if weight not in ("depth", "count", "front"):
         raise ValueError(f"unknown weight {weight!r}; allowed: depth, count, front")
 
-    uvw = V @ K.T
-    u_v, v_v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    uv = project(K, None, V)
+    u_v, v_v = uv[:, 0], uv[:, 1]
     ref_x, ref_y = float(np.round(u_v.mean())), float(np.round(v_v.mean()))
     limit = 2.0 ** (62 - 2 * SNAP_BITS - 2) - 2
     if max(np.abs(u_v - ref_x).max(), np.abs(v_v - ref_y).max()) > limit:

@@ -8,6 +8,7 @@ Quaternions are scalar-first ``(w, x, y, z)``.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -56,14 +57,17 @@ def matrix_to_euler(R: np.ndarray, order: str = "xyz") -> np.ndarray:
 
 
 def rodrigues_to_matrix(rvec) -> np.ndarray:
-    """Rodrigues vector (3,) (axis times angle in radians) to a (3, 3) rotation matrix."""
-    r = np.asarray(rvec, dtype=np.float64).reshape(3)
-    return Rotation.from_rotvec(r).as_matrix()
+    """Rodrigues vector (3,) or (3, 1) (axis times angle in radians) to a (3, 3) rotation matrix.
+
+    The toolkit's one rvec -> matrix (and :func:`matrix_to_rodrigues` the one way back): OpenCV's, so that a pose
+    from ``cv2.solvePnP`` and one composed here agree to the bit."""
+    r = np.asarray(rvec, dtype=np.float64).reshape(3, 1)
+    return cv2.Rodrigues(r)[0]
 
 
 def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix to its Rodrigues vector (3,), angle in [0, pi]."""
-    return Rotation.from_matrix(_check_matrix(R)).as_rotvec()
+    return cv2.Rodrigues(np.ascontiguousarray(_check_matrix(R)))[0].reshape(3)
 
 
 def quaternion_to_matrix(q) -> np.ndarray:

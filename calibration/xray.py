@@ -19,7 +19,7 @@ import numpy as np
 from pydicom.multival import MultiValue
 
 from xray6d.calibration.errors import DicomGeometryError
-from xray6d.calibration.frames import Pose, make_transform
+from xray6d.calibration.frames import Pose, make_transform, transform_points
 
 # The private block that carries what legacy XA has no tag for (docs/formats.md, "DICOM"). Writer: hardware/sim/dicom.py.
 PRIVATE_GROUP = 0x0071
@@ -89,18 +89,39 @@ class XrayProjection:
         return Pose(make_transform(np.eye(3), [0.0, 0.0, self.sid_mm]), "src", "det")
 
     def project(self, points_src) -> np.ndarray:
-        """Points (N, 3) in ``src`` (mm, z > 0) to pixels (N, 2)."""
+        """Points (N, 3) in ``src`` (mm, z > 0) to pixels (N, 2) (:func:`project`)."""
         p = np.asarray(points_src, dtype=np.float64).reshape(-1, 3)
         if np.any(p[:, 2] <= 0):
             raise ValueError("points must lie in front of the source (z > 0 in the src frame)")
-        q = p @ self.K.T
-        return q[:, :2] / q[:, 2:3]
+        return project(self.K, None, p)
 
     def pixel_rays(self, uv) -> np.ndarray:
-        """Pixels (N, 2) to ray directions (N, 3) in ``src`` with z = 1."""
-        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-        K = self.K
+        """Pixels (N, 2) to ray directions (N, 3) in ``src`` with z = 1 (:func:`pixel_rays`)."""
+        return pixel_rays(self.K, uv)
+
+
+def project(K: np.ndarray, T_src_from_obj: np.ndarray | None, points_mm: np.ndarray) -> np.ndarray:
+    """The projection of DESIGN §3: (N, 3) points in ``obj`` (mm) to (N, 2) pixels, ``λ [u v 1]ᵀ = K (R X + t)``.
+
+    ``K`` (3, 3) may be any affine intrinsic matrix (last row 0 0 1), as rotation or shear augmentation and crop
+    windows make it; ``T_src_from_obj`` (4, 4) mm, or None for points already in ``src``. Points behind the source
+    project through it (no check: callers that need z > 0 test it where it matters to them).
+    """
+    p = np.asarray(points_mm, dtype=np.float64) if T_src_from_obj is None else transform_points(T_src_from_obj,
+                                                                                                points_mm)
+    q = p.reshape(-1, 3) @ np.asarray(K, dtype=np.float64).T
+    return q[:, :2] / q[:, 2:3]
+
+
+def pixel_rays(K: np.ndarray, uv) -> np.ndarray:
+    """The inverse of :func:`project`: pixels (N, 2) to ray directions (N, 3) in ``src`` with z = 1, so that the
+    point at depth z mm on pixel ``uv`` is ``z * ray``. ``K`` (3, 3) any affine intrinsic matrix."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    K = np.asarray(K, dtype=np.float64)
+    if K[0, 1] == 0 and K[1, 0] == 0:  # the DICOM header's K: the closed form, exact to the last bit
         return np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], axis=1)
+    rays = np.c_[uv, np.ones(len(uv))] @ np.linalg.inv(K).T
+    return rays / rays[:, 2:3]
 
 
 #: Plausible ranges of the geometry read from a header; a value outside is a defective export, not a C-arm.

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.instrument import InstrumentModel, Symmetry
 from xray6d.dataset.labels import LABEL_COLUMNS, frame_from_rows, parse_label_file
 from xray6d.calibration.png import png_bytes
 
@@ -110,11 +110,11 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
         entry = {"diameter": float(inst.diameter_mm), "min_x": float(lo[0]), "min_y": float(lo[1]),
                  "min_z": float(lo[2]), "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]),
                  "size_z": float(hi[2] - lo[2])}
-        sym = inst.symmetry
+        sym = Symmetry.from_spec(inst.symmetry)
         if sym.kind == "continuous":
-            entry["symmetries_continuous"] = [{"axis": [float(v) for v in sym.axis], "offset": [0.0, 0.0, 0.0]}]
+            entry["symmetries_continuous"] = [{"axis": list(sym.axis), "offset": [0.0, 0.0, 0.0]}]
         elif sym.kind == "discrete":
-            entry["symmetries_discrete"] = [np.asarray(t, dtype=float).ravel().tolist() for t in sym.transforms]
+            entry["symmetries_discrete"] = [T.ravel().tolist() for T in sym.transforms]
         info[str(k + 1)] = entry
         _write(stage / "models" / f"obj_{k + 1:06d}.ply", outer_meshes[k].export(file_type="ply"))
     _write(stage / "models" / "models_info.json", _dumps(info))

@@ -13,11 +13,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from xray6d.calibration.errors import ConfigError
-from xray6d.calibration.frames import transform_points
+from xray6d.calibration.xray import project
+from xray6d.calibration.frames import transform_from_rvec
+from xray6d.calibration.rotations import matrix_to_rodrigues
 
 LABEL_COLUMNS = 35
 # Keypoints of an object cut by the image border may lie outside it; beyond this (in image sizes) a label is wrong.
@@ -46,21 +47,14 @@ class FrameLabel:
     mask_path: Path | None = None
 
 
-def project_keypoints(K: np.ndarray, T_src_from_obj: np.ndarray, keypoints_mm: np.ndarray) -> np.ndarray:
-    """Pinhole projection of (N, 3) points in ``obj`` (mm) to (N, 2) pixels under ``K`` (3, 3), which may be a
-    general affine intrinsic matrix (last row 0 0 1) after rotation or shear augmentation."""
-    q = transform_points(T_src_from_obj, keypoints_mm) @ np.asarray(K, dtype=np.float64).T
-    return q[:, :2] / q[:, 2:3]
-
-
 def format_label(class_id: int, K: np.ndarray, T_src_from_obj: np.ndarray, keypoints_mm: np.ndarray,
                  image_size: tuple[int, int], sensor_mm: tuple[float, float]) -> str:
     """One label line (module docstring) for an object of ``class_id`` at ``T_src_from_obj`` (mm)."""
     w, h = image_size
-    kp = project_keypoints(K, T_src_from_obj, keypoints_mm)
+    kp = project(K, T_src_from_obj, keypoints_mm)
     norm = kp / np.array([w, h])
     ext = (kp.max(axis=0) - kp.min(axis=0)) / np.array([w, h])
-    rvec = cv2.Rodrigues(np.ascontiguousarray(T_src_from_obj[:3, :3]))[0].ravel()
+    rvec = matrix_to_rodrigues(T_src_from_obj[:3, :3])
     tvec_m = T_src_from_obj[:3, 3] / 1000.0
     vals = [*norm.ravel(), *ext, K[0, 0], K[1, 1], sensor_mm[0], sensor_mm[1], K[0, 2], K[1, 2], w, h, *rvec, *tvec_m]
     return f"{class_id} " + " ".join(f"{v:.10g}" for v in vals)
@@ -128,9 +122,7 @@ def frame_from_rows(frame: str, image_path: Path, rows: np.ndarray, mask_path: P
     K = np.array([[fx, 0, u0], [0, fy, v0], [0, 0, 1.0]])
     objs = []
     for r in rows:
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(r[29:32])[0]
-        T[:3, 3] = r[32:35] * 1000.0
+        T = transform_from_rvec(r[29:32], r[32:35] * 1000.0)
         kp = r[1:19].reshape(9, 2) * np.array([iw, ih])
         objs.append(ObjectLabel(int(r[0]), T, kp))
     return FrameLabel(frame, image_path, (int(iw), int(ih)), K, (float(sw), float(sh)), tuple(objs), mask_path)

@@ -15,8 +15,9 @@ from pydantic import Field, model_validator
 
 from xray6d.calibration.config import Strict, parse_model, read_yaml
 from xray6d.calibration.errors import ConfigError
-from xray6d.calibration.instrument import UNIT_TO_MM, box_keypoints
+from xray6d.calibration.instrument import UNIT_TO_MM, Fiducials, ObjectModel, Symmetry, box_keypoints
 from xray6d.dataset.labels import FrameLabel, ObjectLabel, frame_from_rows, parse_label_file
+from xray6d.calibration.frames import transform_from_rvec
 
 SPLITS = ("train", "val", "test")
 
@@ -30,6 +31,24 @@ class FiducialsYaml(Strict):
     body_symmetries: list[tuple[float, float, float, float, float, float, float, float, float]] = Field(min_length=1)
 
 
+class SymmetryYaml(Strict):
+    """One class's symmetry (:class:`xray6d.calibration.instrument.Symmetry`): ``kind`` and, by kind, the ``axis``
+    [x, y, z] in ``obj`` or the ``transforms`` (4 x 4, mm) that map the object onto itself."""
+
+    kind: Literal["none", "continuous", "discrete"]
+    axis: tuple[float, float, float] | None = None
+    transforms: list[tuple[tuple[float, float, float, float], ...]] | None = None
+
+    @model_validator(mode="after")
+    def _by_kind(self) -> "SymmetryYaml":
+        if self.kind == "continuous" and (self.axis is None or not np.linalg.norm(self.axis) > 0):
+            raise ValueError("a continuous symmetry needs a non-zero axis: [x, y, z] in the obj frame")
+        for j, T in enumerate(self.transforms or []):
+            if len(T) != 4:
+                raise ValueError(f"transforms[{j}] has {len(T)} rows; a transform is 4 x 4 (mm)")
+        return self
+
+
 class DatasetYaml(Strict):
     """``dataset.yaml``: the classes (names, ADD diameter d in mm, symmetry, mesh), the channel count and the split
     lists; ``source`` and ``labeling`` say where the labels came from (``label project`` fills them)."""
@@ -38,6 +57,8 @@ class DatasetYaml(Strict):
     nc: int | None = Field(default=None, ge=1)
     channels: Literal[1, 3] = 1
     diameter_mm: list[float]
+    symmetry: list[SymmetryYaml | None] | None = None
+    #: before ``symmetry``: whether ADD-S applies, and a continuous symmetry's axis (read, never written)
     symmetric: list[bool] | None = None
     symmetry_axis: list[tuple[float, float, float] | None] | None = None
     mesh: list[str]
@@ -53,6 +74,8 @@ class DatasetYaml(Strict):
     def _per_class(self) -> "DatasetYaml":
         nc = len(self.names) if self.nc is None else self.nc
         lens = {"names": len(self.names), "diameter_mm": len(self.diameter_mm), "mesh": len(self.mesh)}
+        if self.symmetry is not None:
+            lens["symmetry"] = len(self.symmetry)
         if self.symmetric is not None:
             lens["symmetric"] = len(self.symmetric)
         if self.symmetry_axis is not None:
@@ -76,32 +99,12 @@ class DatasetYaml(Strict):
         return self
 
 
-@dataclass(frozen=True)
-class ObjectInfo:
-    """What evaluation needs of a class: its name, ADD threshold diameter d (mm), model points (N, 3) in mm in
-    ``obj``, its 9 keypoints (9, 3) in mm, whether ADD-S applies, and the axis (3,) of a continuous symmetry.
-    ``fiducials_mm`` (M, 3): centres of the pieces, ``fiducial_diameter_mm`` across, that alone break the
-    ``body_symmetries`` (S, 3, 3) of the rest; all None for an object without fiducials. ``faces`` (F, 3): the
-    mesh's triangles over ``points_mm`` (its vertices), which registration to an X-ray renders."""
-
-    name: str
-    diameter_mm: float
-    points_mm: np.ndarray
-    keypoints_mm: np.ndarray
-    symmetric: bool
-    symmetry_axis: tuple[float, float, float] | None = None
-    fiducials_mm: np.ndarray | None = None
-    body_symmetries: np.ndarray | None = None
-    fiducial_diameter_mm: float | None = None
-    faces: np.ndarray | None = None
-
-
 @dataclass
 class LabeledDataset:
     """A read dataset: its folder, classes, channel count and frames per split."""
 
     root: Path
-    objects: tuple[ObjectInfo, ...]
+    objects: tuple[ObjectModel, ...]
     channels: int
     splits: dict[str, list[FrameLabel]] = field(default_factory=dict)
 
@@ -147,8 +150,11 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
     meta = parse_model(DatasetYaml, read_yaml(path), path)
     root = path.parent
     nc = len(meta.names)
-    sym = meta.symmetric or [False] * nc
-    axes = meta.symmetry_axis or [None] * nc
+    if meta.symmetry is not None:
+        syms = [Symmetry.from_record(None if y is None else y.model_dump(exclude_none=True)) for y in meta.symmetry]
+    else:
+        syms = [Symmetry.from_record(None, bool(b), a) for b, a in zip(meta.symmetric or [False] * nc,
+                                                                       meta.symmetry_axis or [None] * nc)]
     fids = meta.fiducials or [None] * nc
     objects = []
     for k in range(nc):
@@ -158,13 +164,10 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
         if not (0.05 * ext <= d <= 1.5 * ext):
             _fail(path, f"diameter_mm.{k}", f"is {d} mm but the mesh spans {ext:.4g} mm; check mesh_unit "
                   f"({meta.mesh_unit})")
-        axis = None if axes[k] is None else tuple(float(v) for v in axes[k])
         kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
         f = fids[k]
-        fid = None if f is None else (np.asarray(f.centres_mm, dtype=np.float64),
-                                      np.asarray(f.body_symmetries, dtype=np.float64).reshape(-1, 3, 3), f.diameter_mm)
-        objects.append(ObjectInfo(meta.names[k], d, pts, kp3, bool(sym[k]), axis, *(fid or (None, None, None)),
-                                  faces=faces))
+        fid = None if f is None else Fiducials.from_record(f.model_dump())
+        objects.append(ObjectModel(meta.names[k], d, pts, kp3, syms[k], fid, faces))
     ds = LabeledDataset(root, tuple(objects), meta.channels)
     for split in SPLITS:
         rel = getattr(meta, split)
@@ -259,7 +262,7 @@ def read_linemod(path: Path, check_images: bool = True) -> LabeledDataset:
     kp3 = box_keypoints(pts.min(axis=0), pts.max(axis=0))
     diam = float(kv["diam"]) * 1000.0
     K = np.array([[float(kv["fx"]), 0, float(kv["u0"])], [0, float(kv["fy"]), float(kv["v0"])], [0, 0, 1]])
-    ds = LabeledDataset(root, (ObjectInfo(kv.get("name", path.stem), diam, pts, kp3, False, faces=faces),), 3)
+    ds = LabeledDataset(root, (ObjectModel(kv.get("name", path.stem), diam, pts, kp3, faces=faces),), 3)
     for split, key in (("train", "train"), ("val", "valid"), ("test", "test")):
         if key not in kv:
             continue
@@ -276,9 +279,7 @@ def read_linemod(path: Path, check_images: bool = True) -> LabeledDataset:
             kp = vals[1:19].reshape(9, 2) * np.array(size)
             ok, rvec, tvec = cv2.solvePnP(kp3, kp, K, None, flags=cv2.SOLVEPNP_EPNP)
             ok, rvec, tvec = cv2.solvePnP(kp3, kp, K, None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE)
-            T = np.eye(4)
-            T[:3, :3] = cv2.Rodrigues(rvec)[0]
-            T[:3, 3] = tvec.ravel()
+            T = transform_from_rvec(rvec, tvec)
             mask = img.parent.parent / "mask" / f"{img.stem}.png"
             frames.append(FrameLabel(img.stem, img, size, K, (0.0, 0.0), (ObjectLabel(int(vals[0]), T, kp),),
                                      mask if mask.is_file() else None))

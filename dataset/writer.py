@@ -21,7 +21,7 @@ import yaml
 
 from xray6d.calibration.atomic import write_bytes_atomic
 from xray6d.calibration.errors import ConfigError
-from xray6d.calibration.instrument import InstrumentModel
+from xray6d.calibration.instrument import InstrumentModel, Symmetry
 from xray6d.calibration.raster import silhouette
 from xray6d.dataset.bop import write_bop
 from xray6d.dataset.deid import deidentify, new_secret
@@ -122,9 +122,7 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
         "nc": len(instruments),
         "channels": channels,
         "diameter_mm": [float(i.threshold_diameter_mm) for i in instruments],
-        "symmetric": [bool(i.is_symmetric) for i in instruments],
-        "symmetry_axis": [list(map(float, i.symmetry.axis)) if i.symmetry.kind == "continuous" else None
-                          for i in instruments],
+        "symmetry": [Symmetry.from_spec(i.symmetry).record() for i in instruments],
         "mesh": meshes,
         "mesh_unit": "m",
         **_fiducial_meta(instruments),

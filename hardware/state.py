@@ -6,37 +6,11 @@ Angles in degrees, lengths in mm, speeds in deg/s and mm/s (``fixtures/carm/*.ya
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 
-from xray6d.calibration.carm import CarmModel, Range
+# The state type is the C-arm model's (its forward kinematics take it); the drivers speak it from here.
+from xray6d.calibration.carm import AXES, CARM_AXES, TABLE_AXES, CarmModel, Range, RigState  # noqa: F401
 from xray6d.hardware.errors import OutOfRange
-
-CARM_AXES = ("rx", "ry", "rz", "sid", "fov")
-TABLE_AXES = ("tx", "ty", "tz")
-AXES = CARM_AXES + TABLE_AXES
-
-
-@dataclass(frozen=True)
-class RigState:
-    """C-arm angles (deg), SID and FOV diagonal (mm), table position (mm)."""
-
-    rx: float = 0.0
-    ry: float = 0.0
-    rz: float = 0.0
-    sid: float = 1100.0
-    fov: float = 300.0
-    tx: float = 0.0
-    ty: float = 0.0
-    tz: float = 700.0
-
-    def to_dict(self) -> dict:
-        return {k: float(v) for k, v in asdict(self).items()}
-
-    def carm(self) -> tuple[float, ...]:
-        return tuple(getattr(self, a) for a in CARM_AXES)
-
-    def table(self) -> tuple[float, ...]:
-        return tuple(getattr(self, a) for a in TABLE_AXES)
 
 
 def axis_ranges(model: CarmModel) -> dict[str, Range]:

@@ -14,8 +14,8 @@ import numpy as np
 
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec
-from xray6d.calibration.frames import invert_transform, make_transform, transform_points
-from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.calibration.frames import invert_transform, transform_from_rvec, transform_points
+from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float
         if len(keep) < 6 or np.array_equal(keep, inl):
             break
         inl = keep
-    return make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()), inl
+    return transform_from_rvec(rvec, tvec), inl
 
 
 def _rms(T: np.ndarray, obj: np.ndarray, img: np.ndarray, camera: CameraModel) -> np.ndarray:
@@ -129,7 +129,7 @@ def _position_sigma(T: np.ndarray, obj: np.ndarray, camera: CameraModel, rms_px:
     """1-sigma uncertainty (mm, root of the covariance trace) of a board-frame point seen through the PnP pose
     ``T``, from the Gauss-Newton covariance of the pose with the residual RMS as the corner noise: how well this
     view of the board places the instrument, before any calibration error."""
-    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    rvec = matrix_to_rodrigues(T[:3, :3])
     _, J = cv2.projectPoints(obj, rvec, T[:3, 3], camera.K, camera.dist)
     J = J[:, :6]  # d(u, v) / d(rvec, tvec)
     cov = np.linalg.pinv(J.T @ J) * max(rms_px, 1e-3) ** 2 * len(obj) * 2 / max(len(obj) * 2 - 6, 1)
@@ -139,7 +139,7 @@ def _position_sigma(T: np.ndarray, obj: np.ndarray, camera: CameraModel, rms_px:
     for k in range(6):
         d = np.zeros(6)
         d[k] = eps
-        Tk = make_transform(cv2.Rodrigues(rvec.ravel() + d[:3])[0], T[:3, 3] + d[3:])
+        Tk = transform_from_rvec(rvec + d[:3], T[:3, 3] + d[3:])
         G[:, k] = (transform_points(Tk, point_board[None])[0] - base) / eps
     return float(np.sqrt(np.trace(G @ cov @ G.T)))
 

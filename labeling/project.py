@@ -34,7 +34,6 @@ from xray6d.calibration.atomic import write_bytes_atomic
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec, load_board
 from xray6d.calibration.errors import ConfigError, DicomGeometryError, Xray6dError
-from xray6d.calibration.dome import T_det_from_iso
 from xray6d.calibration.frames import invert_transform
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.raster import silhouette
@@ -43,7 +42,7 @@ from xray6d.calibration.dicomfile import DicomReadError, read_xray_frame
 from xray6d.labeling.board import BoardDetector, Gates, board_pose
 from xray6d.dataset.deid import new_secret
 from xray6d.labeling.shape import BoardShape, estimate_shape
-from xray6d.dataset.labels import project_keypoints
+from xray6d.calibration.xray import project
 from xray6d.dataset.splits import split_frames
 from xray6d.dataset.writer import MASK_DIR, outer_meshes, write_frame, write_index
 
@@ -128,7 +127,8 @@ def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> S
 def expected_T_cam_from_board(geo: SessionGeometry, T_det_from_cam: np.ndarray, state: dict) -> np.ndarray:
     """The board pose a read-back rig state (deg, mm) predicts through the C-arm model and the lab fixture."""
     T_iso_from_table = geo.carm.T_iso_from_table(state["tx"], state["ty"], state["tz"]).matrix
-    return invert_transform(T_det_from_cam) @ T_det_from_iso(geo.carm, state) @ T_iso_from_table @ geo.T_table_from_board
+    return (invert_transform(T_det_from_cam) @ geo.carm.T_det_from_iso(state).matrix @ T_iso_from_table
+            @ geo.T_table_from_board)
 
 
 # ----------------------------------------------------------------------------------------------------- the worker
@@ -236,7 +236,7 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     if bp.status != "ok":
         return out | {"status": "rejected", "reason": bp.status}
     T_src = (xray.T_src_from_det.matrix @ job.calib.T_det_from_cam @ bp.T_cam_from_board @ T_board_from_obj)
-    kp = project_keypoints(xray.K, T_src, job.geo.instrument.keypoints)
+    kp = project(xray.K, T_src, job.geo.instrument.keypoints)
     w, h = xray.image_size
     if not (0 <= kp[0, 0] <= w - 1 and 0 <= kp[0, 1] <= h - 1) or T_src[2, 3] <= 0:
         return out | {"status": "rejected", "reason": "the instrument's centre projects outside the X-ray image"}

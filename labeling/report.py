@@ -17,10 +17,10 @@ import numpy as np
 
 from xray6d.calibration.atomic import write_bytes_atomic
 from xray6d.calibration.rotations import rotation_angle_between
-from xray6d.dataset.labels import project_keypoints
+from xray6d.calibration.xray import project
 from xray6d.calibration.png import png_bytes
+from xray6d.dataset.images import draw_box
 
-EDGES = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6), (5, 7), (6, 7)]
 WORST = 16
 
 
@@ -30,7 +30,7 @@ def pose_errors(T_label: np.ndarray, T_true: np.ndarray, K: np.ndarray, points_m
     rotation (deg) and translation (mm, at the obj origin)."""
     P1 = points_mm @ T_label[:3, :3].T + T_label[:3, 3]
     P2 = points_mm @ T_true[:3, :3].T + T_true[:3, 3]
-    kp = np.linalg.norm(project_keypoints(K, T_label, keypoints_mm) - project_keypoints(K, T_true, keypoints_mm),
+    kp = np.linalg.norm(project(K, T_label, keypoints_mm) - project(K, T_true, keypoints_mm),
                         axis=1)
     return {"add_mm": float(np.linalg.norm(P1 - P2, axis=1).mean()), "kp_px": float(kp.mean()),
             "rot_deg": float(np.degrees(rotation_angle_between(T_true[:3, :3], T_label[:3, :3]))),
@@ -76,11 +76,7 @@ def overlay(root: Path, rec: dict, keypoints_mm: np.ndarray, T_true: np.ndarray 
     for T, colour in ((T_true, (0, 0, 255)), (np.array(rec["T_src_from_obj"][0]), (0, 255, 0))):
         if T is None:
             continue
-        kp = project_keypoints(K, T, keypoints_mm)
-        pts = np.round(kp * 16).astype(np.int32)
-        for a, b in EDGES:
-            cv2.line(img, tuple(pts[a + 1]), tuple(pts[b + 1]), colour, 1, cv2.LINE_AA, shift=4)
-        cv2.circle(img, tuple(pts[0]), 3 * 16, colour, 1, cv2.LINE_AA, shift=4)
+        draw_box(img, project(K, T, keypoints_mm), colour)
     return img
 
 

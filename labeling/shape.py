@@ -20,8 +20,9 @@ import numpy as np
 
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec
-from xray6d.calibration.frames import make_transform
+from xray6d.calibration.frames import transform_from_rvec
 from xray6d.calibration.placement import rest_on_surface
+from xray6d.calibration.rotations import matrix_to_rodrigues
 
 #: Gaussian width (mm) of the local quadratic fit that interpolates corner heights: a little over a square, so that a
 #: point under the instrument (whose own corners are hidden) takes its height from the ring of corners around it.
@@ -81,7 +82,7 @@ class BoardShape:
 
 
 def _project(T: np.ndarray, P: np.ndarray, camera: CameraModel) -> np.ndarray:
-    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    rvec = matrix_to_rodrigues(T[:3, :3])
     return cv2.projectPoints(P, rvec, T[:3, 3], camera.K, camera.dist)[0].reshape(-1, 2)
 
 
@@ -111,10 +112,10 @@ def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board
         plane = np.linalg.lstsq(A * w[:, None], P[seen, 2] * w, rcond=None)[0]
         P[:, 2] -= np.c_[np.ones(N), P[:, 0], P[:, 1]] @ plane
         for k, ((ids, uv, _), T) in enumerate(zip(views, Ts)):
-            rvec = cv2.Rodrigues(T[:3, :3])[0]
+            rvec = matrix_to_rodrigues(T[:3, :3]).reshape(3, 1)
             rvec, tvec = cv2.solvePnPRefineLM(P[ids], uv, camera.K, camera.dist, rvec, T[:3, 3].reshape(3, 1).copy(),
                                               crit)
-            Ts[k] = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
+            Ts[k] = transform_from_rvec(rvec, tvec)
     w = info / info.max()
     shape = BoardShape(tuple(map(tuple, P[:, :2])), tuple(map(float, P[:, 2])), tuple(map(float, w)), len(views))
     seen = info > 0

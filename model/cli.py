@@ -144,29 +144,12 @@ REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) b
                  "where the fit explains the pixels better. off: the network's pose.")
 
 
-def _registration_record(reg) -> dict:
-    """A detection's ``registration`` entry in predict-pose's JSON (empty where none ran)."""
-    if reg is None:
-        return {}
-    return {"registration": {"accepted": reg.accepted, "residual_before": reg.residual_before,
-                             "residual": reg.residual, "moved_deg": reg.moved_deg, "moved_mm": reg.moved_mm}}
-
-
 def _check_register(mode: str) -> None:
     from xray6d.calibration.errors import ConfigError
     from xray6d.model.infer import REGISTER_MODES
 
     if mode not in REGISTER_MODES:
         raise ConfigError(None, "--register", f"is {mode[:40]!r}; allowed: {', '.join(REGISTER_MODES)}")
-
-
-def _fiducial_record(reading) -> dict:
-    """A detection's ``fiducials`` entry in predict-pose's JSON: what reading them found (empty without)."""
-    if reading is None:
-        return {}
-    return {"fiducials": {"member": reading.member, "matched": reading.matched, "refined": reading.refined,
-                          "outline": reading.outline,
-                          "residual_px": reading.residual_px if np.isfinite(reading.residual_px) else None}}
 
 
 def _check_fiducials(mode: str) -> None:
@@ -262,59 +245,6 @@ def _plot_errors(rows: list[dict], summary: dict, path: Path) -> None:
     fig.savefig(path, dpi=80)
 
 
-def _k_for_image(path: Path, k_file: Optional[Path]) -> np.ndarray:
-    from xray6d.calibration.errors import ConfigError
-
-    src = k_file or path.with_suffix(".json")
-    if not src.is_file():
-        raise ConfigError(path, "K", f"an image needs its intrinsics: pass --k FILE or put {src.name} beside it "
-                          "holding {\"K\": [[fx, 0, u0], [0, fy, v0], [0, 0, 1]]}")
-    import yaml
-
-    try:
-        K = np.array(yaml.safe_load(src.read_text())["K"], dtype=np.float64)
-    except Exception as exc:  # YAML/JSON syntax, missing key, ragged lists
-        raise ConfigError(src, "K", f"cannot be read as a 3x3 matrix: {exc}") from None
-    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ConfigError(src, "K", "must be a finite 3x3 matrix with positive fx, fy"
-                          + (f"; got {K.tolist()}" if K.size <= 9 else f"; got shape {K.shape}"))
-    return K
-
-
-def _sources(source: Path) -> list[Path]:
-    from xray6d.calibration.errors import ConfigError
-
-    exts = {".dcm", ".png", ".jpg", ".jpeg", ".tif", ".tiff"}
-    if source.is_dir():
-        files = sorted(p for p in source.rglob("*") if p.suffix.lower() in exts and not p.name.startswith("."))
-        if not files:
-            raise ConfigError(source, "SOURCE", "holds no DICOM (.dcm) or image files")
-        return files
-    if not source.is_file():
-        raise ConfigError(source, "SOURCE", "not found")
-    return [source]
-
-
-def _overlay(image: np.ndarray, det, K: np.ndarray, kp3: np.ndarray) -> np.ndarray:
-    import cv2
-
-    vis = np.clip(image * 255, 0, 255).astype(np.uint8)
-    vis = cv2.cvtColor(vis, cv2.COLOR_GRAY2BGR) if vis.ndim == 2 else cv2.cvtColor(vis, cv2.COLOR_RGB2BGR)
-    edges = [(1, 2), (1, 3), (2, 4), (3, 4), (5, 6), (5, 7), (6, 8), (7, 8), (1, 5), (2, 6), (3, 7), (4, 8)]
-    for d in det:
-        pts = d.keypoints_px
-        if d.T_src_from_obj is not None:
-            p = kp3[d.class_id] @ d.T_src_from_obj[:3, :3].T + d.T_src_from_obj[:3, 3]
-            q = p @ K.T
-            pts = q[:, :2] / q[:, 2:]
-        for a, b in edges:
-            cv2.line(vis, tuple(int(round(v)) for v in pts[a]), tuple(int(round(v)) for v in pts[b]), (255, 128, 0),
-                     1, cv2.LINE_AA)
-        cv2.putText(vis, f"{d.name} {d.confidence:.2f}", tuple(int(v) for v in pts[0] + 6), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.5, (255, 128, 0), 1, cv2.LINE_AA)
-    return vis
-
-
 def _spacing(value: Optional[str]) -> Optional[tuple[float, float]]:
     from xray6d.calibration.errors import ConfigError
 
@@ -367,14 +297,10 @@ def predict_pose(
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
 
     In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end."""
-    import cv2
-
-    from xray6d.calibration.atomic import write_bytes_atomic
-    from xray6d.calibration.dicomfile import xray_frames
-    from xray6d.calibration.errors import ConfigError, Xray6dError
-    from xray6d.model.data import read_image
+    from xray6d.calibration.errors import ConfigError
     from xray6d.model.checkpoint import load_checkpoint
     from xray6d.model.infer import ENGINES, PoseEstimator, export_onnx
+    from xray6d.model.predict import calibration_images, frames_of, predict_files, sources
 
     if export not in (None, "onnx", "onnx-int8"):
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx, onnx-int8")
@@ -388,17 +314,11 @@ def predict_pose(
     if sid is not None and not np.isfinite(sid):
         raise ConfigError(None, "--sid", "is not a number; give the source-to-detector distance in mm")
     ckpt = load_checkpoint(weights)
-    files = _sources(source) if source is not None else []
+    files = sources(source) if source is not None else []
     channels = int(ckpt["net"]["channels"])
 
-    def frames_of(f: Path):
-        if f.suffix.lower() == ".dcm":
-            for fr in xray_frames(f, sid_mm=sid, pixel_spacing_mm=spacing):
-                image = fr.pixels if channels == 1 else np.repeat(fr.pixels[..., None], 3, axis=2)
-                yield fr.name, fr.frame, fr.frames, image, fr.xray.K
-        else:
-            K = _k_for_image(f, k_file)
-            yield f.stem, 0, 1, read_image(f, channels), K
+    def read(f: Path):
+        return frames_of(f, channels, sid_mm=sid, pixel_spacing_mm=spacing, k_file=k_file)
 
     if export == "onnx":
         onnx = export_onnx(ckpt, out / "model.onnx")
@@ -408,20 +328,11 @@ def predict_pose(
 
         if not files:
             raise ConfigError(None, "SOURCE", "--export onnx-int8 calibrates on frames: give DICOM files or images")
-        step = max(len(files) // MAX_CALIBRATION_FRAMES, 1)
-        calib: list[np.ndarray] = []
-        for f in files[::step]:
-            try:
-                calib += [item[3] for item in frames_of(f)]
-            except Xray6dError:  # listed and skipped by the loop below, as every unreadable file is
-                continue
-            if len(calib) >= MAX_CALIBRATION_FRAMES:
-                break
-        onnx = export_onnx_int8(ckpt, out / "model_int8.onnx", calib[:MAX_CALIBRATION_FRAMES])
+        calib = calibration_images(files, read, MAX_CALIBRATION_FRAMES)
+        onnx = export_onnx_int8(ckpt, out / "model_int8.onnx", calib)
         if engine == "auto":
             engine = "onnxruntime"
-        typer.echo(f"{onnx}: ONNX int8 (QDQ, head in fp32), calibrated on {min(len(calib), MAX_CALIBRATION_FRAMES)} "
-                   f"frame(s)", err=True)
+        typer.echo(f"{onnx}: ONNX int8 (QDQ, head in fp32), calibrated on {len(calib)} frame(s)", err=True)
     if source is None:
         if export is None:
             raise ConfigError(None, "SOURCE", "missing: give DICOM files or images to predict on, or --export onnx")
@@ -429,43 +340,14 @@ def predict_pose(
     if engine == "onnxruntime" and onnx is None:
         raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE or --export onnx")
     est = PoseEstimator(ckpt, engine, device, onnx, fiducials=fiducials, registration=register)
-    out.mkdir(parents=True, exist_ok=True)
     root = source if source.is_dir() else source.parent
-    skipped: list[str] = []
-    written = 0
-
-    for n, f in enumerate(files, 1):
-        try:
-            # A file's frames are read and checked before anything of it is written.
-            items = list(frames_of(f))
-        except Xray6dError as exc:
-            if not source.is_dir():
-                raise
-            skipped.append(f"{exc}")
-            error_line(str(exc), "skipped")
-            continue
-        rel = f.parent.relative_to(root)
-        for name, frame, frames, image, K in items:
-            dets = est.predict(image, K, conf)
-            rec = {"source": str(f), "frame": frame + 1, "frames": frames,
-                   "image_size": [image.shape[1], image.shape[0]], "K": K.tolist(),
-                   "engine": est.engine, "timing_ms": vars(est.timing),
-                   "detections": [{"class": d.class_id, "name": d.name, "confidence": d.confidence,
-                                   "keypoints_px": d.keypoints_px.tolist(),
-                                   "T_src_from_obj": None if d.T_src_from_obj is None or
-                                   not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist(),
-                                   **_fiducial_record(d.fiducials), **_registration_record(d.registration)}
-                                  for d in dets if np.isfinite(d.keypoints_px).all()]}
-            dest = out / rel
-            write_bytes_atomic(dest / f"{name}.json", (json.dumps(rec, indent=1, allow_nan=False) + "\n").encode())
-            ok, png = cv2.imencode(".png", _overlay(image, dets, K, est.kp3))
-            write_bytes_atomic(dest / f"{name}.png", png.tobytes())
-            written += 1
-        progress(f"{_bar(n, len(files))} {n}/{len(files)}")
+    res = predict_files(est, files, root, out, read, conf, skip_unreadable=source.is_dir(),
+                        on_skip=lambda msg: error_line(msg, "skipped"),
+                        progress=lambda n, total: progress(f"{_bar(n, total)} {n}/{total}"))
     progress_done()
-    typer.echo(f"{out}: {written} pose file(s) and overlay(s) from {len(files) - len(skipped)} file(s)"
-               + (f"; {len(skipped)} file(s) skipped" if skipped else ""))
-    if skipped:
+    typer.echo(f"{out}: {res.written} pose file(s) and overlay(s) from {res.files} file(s)"
+               + (f"; {len(res.skipped)} file(s) skipped" if res.skipped else ""))
+    if res.skipped:
         raise typer.Exit(1)
 
 

@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 from xray6d.calibration.errors import ConfigError
-from xray6d.dataset.labels import FrameLabel, project_keypoints
+from xray6d.dataset.labels import FrameLabel
+from xray6d.calibration.xray import project
 from xray6d.model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
 from xray6d.model.geometry import (apply_affine_2d, canonical_pose_discrete, image_rotation, letterbox_matrix, rect_size,
                             warp)
@@ -290,7 +291,7 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
         for j, o in enumerate(frame.objects):
             if bodies[o.class_id] is not None:
                 syms, kp_mm = bodies[o.class_id]
-                kp[j] = project_keypoints(frame.K, canonical_pose_discrete(o.T_src_from_obj, syms, Q), kp_mm)
+                kp[j] = project(frame.K, canonical_pose_discrete(o.T_src_from_obj, syms, Q), kp_mm)
     kp_out = apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, kp_out, xray, rng)

@@ -12,22 +12,11 @@ import torch
 from xray6d.dataset.labels import FrameLabel
 from xray6d.dataset.reader import LabeledDataset
 from xray6d.model.data import PoseDataset, collate, read_image
-from xray6d.model.fiducials import Fiducials
 from xray6d.model.geometry import canonical_frames, rect_size
 from xray6d.model.infer import PoseEstimator, detections
-from xray6d.model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise, symmetries
+from xray6d.model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise
 from xray6d.model.network import decode_all
 from xray6d.model.register import Mesh
-
-
-def object_records(ds: LabeledDataset) -> list[dict]:
-    """The ``objects`` entry of a checkpoint: what inference needs of each class, as primitives."""
-    return [{"name": o.name, "diameter_mm": float(o.diameter_mm), "keypoints_mm": o.keypoints_mm.tolist(),
-             "symmetric": bool(o.symmetric),
-             "symmetry_axis": None if o.symmetry_axis is None else [float(v) for v in o.symmetry_axis],
-             "fiducials": f.record() if (f := Fiducials.of(o)) is not None else None,
-             "mesh": m.record() if (m := Mesh.of(o)) is not None else None}
-            for o in ds.objects]
 
 
 @torch.no_grad()
@@ -60,15 +49,11 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
         def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
             return [r.float().cpu() for r in model(imgs.to(device))]
     rows: list[dict] = []
-    kp3 = [o.keypoints_mm for o in ds.objects]
-    names = [o.name for o in ds.objects]
-    syms = [symmetries(o.symmetric, o.symmetry_axis) for o in ds.objects]
-    hulls = [extreme_points(o.points_mm) for o in ds.objects]
-    fids = [Fiducials.of(o) for o in ds.objects]
-    # A class with fiducials reads its body's mesh too, where few of them are in view; the others only register.
-    meshes = [Mesh.of(o) if (registration == "on" or f is not None) else None for o, f in zip(ds.objects, fids)]
-    read = ds.channels == 1 and ((fiducials != "off" and any(f is not None for f in fids))
-                                 or (registration == "on" and any(m is not None for m in meshes)))
+    objects = ds.objects
+    syms = [o.symmetry.rotations() for o in objects]
+    hulls = [extreme_points(o.points_mm) for o in objects]
+    read = ds.channels == 1 and ((fiducials != "off" and any(o.fiducials is not None for o in objects))
+                                 or (registration == "on" and any(Mesh.of(o) is not None for o in objects)))
     done = 0
     for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
         kp, conf, cls = (t.numpy() for t in decode_all(forward(imgs), anchors))
@@ -77,8 +62,8 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
             K = Ks[b].numpy().astype(np.float64)
             # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
             image = read_image(fr.image_path, ds.channels) if read else None
-            found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), kp3,
-                                                       names, 0.0, image, fids, fiducials, meshes, registration)}
+            found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), objects,
+                                                       0.0, image, fiducials, registration)}
             # Keypoint errors of a class with a continuous symmetry are against the keypoints of the pose the view
             # determines, which is what the network learns (model.geometry.canonical_pose); ADD-S is the same.
             canon = canonical_frames([fr], ds.objects)[0].objects
@@ -86,7 +71,7 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
                 info = ds.objects[o.class_id]
                 d = found.get(o.class_id)
                 T = None if d is None else d.T_src_from_obj
-                err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetric, info.symmetry_axis,
+                err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetry,
                                    fr.image_size[0] if bop else None, syms[o.class_id], hulls[o.class_id])
                 if d is not None:
                     dist = np.linalg.norm(d.keypoints_px - oc.keypoints_px, axis=1)

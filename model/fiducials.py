@@ -26,39 +26,11 @@ from itertools import combinations, permutations
 import cv2
 import numpy as np
 
-from xray6d.calibration.rotations import rotation_angle_between
-from xray6d.dataset.labels import project_keypoints
+from xray6d.calibration.frames import transform_from_rvec
+from xray6d.calibration.instrument import Fiducials  # noqa: F401 - the value this module reads, where callers find it
+from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
+from xray6d.calibration.xray import project
 from xray6d.model.register import Mesh, shadow_residual
-
-
-@dataclass(frozen=True)
-class Fiducials:
-    """One class's fiducials: ``centres_mm`` (M, 3) in ``obj``, ``diameter_mm`` of each piece, and the
-    ``body_symmetries`` (S, 3, 3) that only they tell apart (identity first)."""
-
-    centres_mm: np.ndarray
-    diameter_mm: float
-    body_symmetries: np.ndarray
-
-    @classmethod
-    def of(cls, info) -> "Fiducials | None":
-        """From a dataset class (:class:`xray6d.dataset.reader.ObjectInfo`), or None when it has no fiducials."""
-        if info.fiducials_mm is None:
-            return None
-        return cls(info.fiducials_mm, info.fiducial_diameter_mm, info.body_symmetries)
-
-    def record(self) -> dict:
-        """As a checkpoint's ``objects[k]["fiducials"]`` holds it (lists)."""
-        return {"centres_mm": self.centres_mm.tolist(), "diameter_mm": float(self.diameter_mm),
-                "body_symmetries": self.body_symmetries.tolist()}
-
-    @classmethod
-    def from_record(cls, rec: dict | None) -> "Fiducials | None":
-        """From a checkpoint's ``objects[k]["fiducials"]`` (:meth:`record`), or None."""
-        if not rec:
-            return None
-        return cls(np.asarray(rec["centres_mm"], dtype=np.float64).reshape(-1, 3), float(rec["diameter_mm"]),
-                   np.asarray(rec["body_symmetries"], dtype=np.float64).reshape(-1, 3, 3))
 
 
 @dataclass(frozen=True)
@@ -300,14 +272,12 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: 
     """PnP of ``obj`` (n, 3) onto ``img`` (n, 2) from ``T``; None when it fails or leaves the trust region around
     ``start`` (the candidate as the network placed it): four points on four wrong blobs can often be fitted
     exactly by a pose far away in depth or turned, which no candidate near the network's answer is."""
-    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    rvec = matrix_to_rodrigues(T[:3, :3]).reshape(3, 1)
     done, rvec, tvec = cv2.solvePnP(obj, img, K, None, rvec.copy(), T[:3, 3].reshape(3, 1).copy(),
                                     useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
     if not done or not tvec[2, 0] > 0:
         return None
-    out = np.eye(4)
-    out[:3, :3] = cv2.Rodrigues(rvec)[0]
-    out[:3, 3] = tvec.ravel()
+    out = transform_from_rvec(rvec, tvec)
     turn = np.degrees(rotation_angle_between(start[:3, :3], out[:3, :3]))
     if abs(out[2, 3] / start[2, 3] - 1) > TRUST_DEPTH or turn > TRUST_DEG:
         return None
@@ -342,7 +312,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         c[:3, :3] = T[:3, :3] @ S
         cands.append(c)
     d_px = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / float(T[2, 3])
-    proj = np.stack([project_keypoints(K, c, fid.centres_mm) for c in cands])  # (S, M, 2)
+    proj = np.stack([project(K, c, fid.centres_mm) for c in cands])  # (S, M, 2)
     h, w = image.shape[:2]
     spread = float(np.ptp(proj[0], axis=0).max())
     lo = np.floor(proj.reshape(-1, 2).min(axis=0) - 3 * d_px - 0.5 * spread).astype(int)
@@ -376,7 +346,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
             nxt = _fit(K, pose, obj, img, c)
             if nxt is None:
                 break
-            pose, p, fitted = nxt, project_keypoints(K, nxt, fid.centres_mm), len(obj) >= 4
+            pose, p, fitted = nxt, project(K, nxt, fid.centres_mm), len(obj) >= 4
         # A fitted candidate must bring its centres within 1.5 px. One with too few blobs in view to fit (an
         # object cut by the frame's edge) is judged on its projection shifted, not scaled or turned, within the
         # gate: two balls fit any similarity exactly, so the network's scale and turn are all there is to go on.
@@ -393,7 +363,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     if not (fitted and score[0] >= 4 and residual < SETTLED_PX):
         found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
         if found is not None:
-            judged = judge(project_keypoints(K, found, fid.centres_mm), True)
+            judged = judge(project(K, found, fid.centres_mm), True)
             if judged[0] > score:
                 (score, matched, residual), pose, fitted = judged, found, True
                 k = int(np.argmax([np.trace(pose[:3, :3].T @ c[:3, :3]) for c in cands]))
@@ -418,7 +388,7 @@ def _without_worst(K: np.ndarray, pose: np.ndarray, blobs: np.ndarray, centres: 
     A ball whose disk straddles the body's edge in projection has its centroid pulled across the edge by up to
     2 px; fitted with the others it spreads that error over all of them (0.56 px mean, 3.6 mm of depth on one
     validation frame), without it the rest fit to 0.02 px."""
-    obj, img = _pairs(project_keypoints(K, pose, centres), blobs, gate, centres, d_px)
+    obj, img = _pairs(project(K, pose, centres), blobs, gate, centres, d_px)
     if len(obj) < 5:
         return pose
     best = None
@@ -427,7 +397,7 @@ def _without_worst(K: np.ndarray, pose: np.ndarray, blobs: np.ndarray, centres: 
         fit = _fit(K, pose, obj[rest], img[rest], pose)
         if fit is None:
             continue
-        err = np.linalg.norm(project_keypoints(K, fit, obj) - img, axis=1)
+        err = np.linalg.norm(project(K, fit, obj) - img, axis=1)
         spread = float(err[rest].mean())
         if spread < SETTLED_PX / 2 and err[i] > 1.0 and (best is None or spread < best[0]):
             best = (spread, fit)
@@ -445,16 +415,16 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     b = blobs[:top]
     if len(b) < 3 or len(centres) < 4:
         return None
-    origin = project_keypoints(K, T, np.zeros((1, 3)))[0]
-    reach = float(np.ptp(project_keypoints(K, T, centres), axis=0).max()) + 2 * d_px
+    origin = project(K, T, np.zeros((1, 3)))[0]
+    reach = float(np.ptp(project(K, T, centres), axis=0).max()) + 2 * d_px
     best = None
     for _, poses in _p3p(K, b, centres):
         for pose in poses:
             if abs(pose[2, 3] / T[2, 3] - 1) > SEARCH_DEPTH:
                 continue
-            if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
+            if np.linalg.norm(project(K, pose, np.zeros((1, 3)))[0] - origin) > reach:
                 continue
-            p = project_keypoints(K, pose, centres)
+            p = project(K, pose, centres)
             close, d = _explained(p, blobs, d_px)
             # Two balls overlapping on one blob are one point to fit: on three blobs a P3P pose can lay two
             # centres on one of them and claim four balls (on frames cut by the edge, 100 mm off).
@@ -468,7 +438,7 @@ def _search(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray, T: np.ndarray
     if best is None:
         return None
     pose = best[1]
-    obj, img = _pairs(project_keypoints(K, pose, centres), blobs, gate, centres, d_px)
+    obj, img = _pairs(project(K, pose, centres), blobs, gate, centres, d_px)
     fitted = _fit(K, pose, obj, img, pose) if len(obj) >= 4 else None  # held near the solved pose
     return pose if fitted is None else fitted
 
@@ -492,7 +462,7 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
         return None
     h, w = image.shape[:2]
     width = np.sqrt(K[0, 0] * K[1, 1]) * float(np.ptp(body.vertices, axis=0).max()) / T[2, 3]
-    centre = project_keypoints(K, T, np.zeros((1, 3)))[0]
+    centre = project(K, T, np.zeros((1, 3)))[0]
     # Judged first on the image reduced f times to about JUDGE_PX across the body (the mean of each f x f block,
     # so that the reduced K maps centres as u' = (u + 0.5) / f - 0.5), the few best again at full resolution.
     f = max(1, int(width // JUDGE_PX))
@@ -506,9 +476,9 @@ def _from_body(image: np.ndarray, K: np.ndarray, T: np.ndarray, blobs: np.ndarra
         for pose in poses:
             if abs(np.log(pose[2, 3] / T[2, 3])) > BODY_DEPTH:
                 continue
-            if np.linalg.norm(project_keypoints(K, pose, np.zeros((1, 3)))[0] - centre) > BODY_REACH * width:
+            if np.linalg.norm(project(K, pose, np.zeros((1, 3)))[0] - centre) > BODY_REACH * width:
                 continue
-            p = project_keypoints(K, pose, centres)
+            p = project(K, pose, centres)
             close, d = _explained(p, blobs, d_px)
             if int((_in_view(p, d_px, w, h) & ~close).sum()) > BODY_MISSING:
                 continue
@@ -537,10 +507,7 @@ def _p3p(K: np.ndarray, blobs: np.ndarray, centres: np.ndarray):
             poses = []
             for rvec, tvec in zip(rvecs[:n], tvecs[:n]):
                 if tvec[2, 0] > 0:
-                    pose = np.eye(4)
-                    pose[:3, :3] = cv2.Rodrigues(rvec)[0]
-                    pose[:3, 3] = tvec.ravel()
-                    poses.append(pose)
+                    poses.append(transform_from_rvec(rvec, tvec))
             yield perm, poses
 
 

@@ -13,6 +13,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from xray6d.calibration.xray import pixel_rays
+from xray6d.calibration.frames import transform_from_rvec
+from xray6d.calibration.rotations import rodrigues_to_matrix
+
 
 def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
     """Inference input (w, h): the long side scaled to ``img`` as in training, the other padded to a multiple of 32."""
@@ -63,16 +67,13 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, K: np.ndarray) -> np
     # OpenCV's camera model has no skew and no in-plane rotation, so PnP runs on the rays K^-1 x drawn by a
     # virtual pinhole of the same scale: exact for any affine K (rotated, sheared, even mirrored images).
     f = float(np.sqrt(abs(np.linalg.det(K[:2, :2]))))
-    rays = np.c_[img, np.ones(len(img))] @ np.linalg.inv(K).T
-    img = np.ascontiguousarray(f * rays[:, :2] / rays[:, 2:3])
+    img = np.ascontiguousarray(f * pixel_rays(K, img)[:, :2])
     U = np.diag([f, f, 1.0])
     ok, rvec, tvec = cv2.solvePnP(obj, img, U, None, flags=cv2.SOLVEPNP_EPNP)
     if not ok:
         return None
     rvec, tvec = cv2.solvePnPRefineLM(obj, img, U, None, rvec, tvec)
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(rvec)[0]
-    T[:3, 3] = tvec.ravel()
+    T = transform_from_rvec(rvec, tvec)
     if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
         return None
     return T
@@ -90,8 +91,6 @@ def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:
     source to the ``obj`` origin. It is unique except when the symmetry axis lies along that ray, and the same for
     every member of a family, so ADD-S, which all of them share, is unchanged.
     """
-    from scipy.spatial.transform import Rotation
-
     T = np.asarray(T_src_from_obj, dtype=np.float64)
     a = np.asarray(axis, dtype=np.float64)
     a = a / np.linalg.norm(a)
@@ -103,7 +102,7 @@ def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:
     d = t / np.linalg.norm(t)
     theta = np.arctan2(d @ (R @ e2), d @ (R @ e1))
     out = T.copy()
-    out[:3, :3] = R @ Rotation.from_rotvec(a * theta).as_matrix()
+    out[:3, :3] = R @ rodrigues_to_matrix(a * theta)
     return out
 
 
@@ -153,7 +152,7 @@ def canonical_frames(frames: list, objects) -> list:
     Other objects, and frames without such objects, are returned as they are."""
     from dataclasses import replace
 
-    from xray6d.dataset.labels import project_keypoints
+    from xray6d.calibration.xray import project
 
     axes = [o.symmetry_axis if o.symmetric else None for o in objects]
     bodies = [o.body_symmetries for o in objects]
@@ -172,6 +171,6 @@ def canonical_frames(frames: list, objects) -> list:
                 objs.append(o)
                 continue
             objs.append(replace(o, T_src_from_obj=T,
-                                keypoints_px=project_keypoints(fr.K, T, objects[o.class_id].keypoints_mm)))
+                                keypoints_px=project(fr.K, T, objects[o.class_id].keypoints_mm)))
         out.append(replace(fr, objects=tuple(objs)))
     return out

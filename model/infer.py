@@ -14,8 +14,9 @@ import numpy as np
 import torch
 
 from xray6d.calibration.errors import ConfigError
+from xray6d.calibration.instrument import ObjectModel
 from xray6d.model.data import resample, to_chw
-from xray6d.model.fiducials import Fiducials, Reading, resolve
+from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
 from xray6d.model.network import decode_all, fuse_conv_bn
@@ -91,19 +92,18 @@ REGISTER_MODES = ("on", "off")
 
 
 def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
-               kp3: list[np.ndarray], names: list[str], conf_thres: float = 0.0, image: np.ndarray | None = None,
-               fiducials: list | None = None, mode: str = "refine", meshes: list | None = None,
-               registration: str = "off") -> list[Detection]:
+               objects: list[ObjectModel], conf_thres: float = 0.0, image: np.ndarray | None = None,
+               mode: str = "refine", registration: str = "off") -> list[Detection]:
     """The one post-processing path from decoded network outputs to poses, for ``predict-pose`` and ``eval-pose``
     alike: the best prediction per class above ``conf_thres`` (:func:`select`), PnP of its keypoints with the input's
     K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
-    ``fiducials``: per class None or :class:`xray6d.model.fiducials.Fiducials`; with the source ``image`` (h, w) they are
-    read there (:func:`xray6d.model.fiducials.resolve`): ``mode`` ``choose`` picks the pose among those the body cannot
-    tell apart, ``refine`` also re-solves it on the fiducials' centres, ``off`` keeps the network's pose.
-    ``meshes``: per class None or :class:`xray6d.model.register.Mesh`; with ``registration`` ``on`` the pose of a class
-    that has one and no fiducials is refined by registering it to the source image
+    ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
+    ``fiducials``, with the source ``image`` (h, w), are read there (:func:`xray6d.model.fiducials.resolve`):
+    ``mode`` ``choose`` picks the pose among those the body cannot tell apart, ``refine`` also re-solves it on the
+    fiducials' centres, ``off`` keeps the network's pose. With ``registration`` ``on`` the pose of a class with a
+    closed mesh and no fiducials is refined by registering it to the source image
     (:func:`xray6d.model.register.register`), and kept where the fit is accepted. A class with fiducials uses its mesh,
     whatever ``registration`` says, where too few of them are in view to fit (``refine``): the body's shadow
     then chooses among the poses three of them allow.
@@ -115,22 +115,36 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     A_inv = np.linalg.inv(A)
     out = []
     for c, score, j in select(kp, conf, cls, conf_thres):
+        obj = objects[c]
         pts = kp[j].astype(np.float64)
-        T = solve_pnp(kp3[c], pts, K_input)
-        fid = None if fiducials is None else fiducials[c]
+        T = solve_pnp(obj.keypoints_mm, pts, K_input)
+        fid = obj.fiducials
         reading = None
-        mesh = None if meshes is None else meshes[c]
         if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
-            reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine", body=mesh)
+            reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine", body=Mesh.of(obj))
             T = reading.T_src_from_obj
         reg = None
-        if (registration == "on" and mesh is not None and fid is None and image is not None and image.ndim == 2
-                and T is not None):
-            reg = register(image, A_inv @ K_input, T, mesh)
-            if reg.accepted:
-                T = reg.T_src_from_obj
-        out.append(Detection(c, names[c], score, apply_affine_2d(A_inv, pts), T, reading, reg))
+        if registration == "on" and fid is None and image is not None and image.ndim == 2 and T is not None:
+            mesh = Mesh.of(obj)
+            if mesh is not None:
+                reg = register(image, A_inv @ K_input, T, mesh)
+                if reg.accepted:
+                    T = reg.T_src_from_obj
+        out.append(Detection(c, obj.name, score, apply_affine_2d(A_inv, pts), T, reading, reg))
     return out
+
+
+def object_from_checkpoint(rec: dict) -> ObjectModel:
+    """A checkpoint's ``objects[k]`` as the class's :class:`ObjectModel`, its points and faces from the mesh it
+    carries (``mesh``, absent before registration)."""
+    mesh = Mesh.from_record(rec.get("mesh"))
+    return ObjectModel.from_record(rec, None if mesh is None else mesh.vertices, None if mesh is None else mesh.faces)
+
+
+def object_records(objects) -> list[dict]:
+    """The ``objects`` entry of a checkpoint: :meth:`ObjectModel.record` of each class with its closed mesh
+    (:class:`xray6d.model.register.Mesh`, tensors) where it has one."""
+    return [o.record() | {"mesh": m.record() if (m := Mesh.of(o)) is not None else None} for o in objects]
 
 
 ENGINES = ("auto", "torch", "fast", "bf16", "onnxruntime")
@@ -146,17 +160,15 @@ class PoseEstimator:
                  threads: int | None = None, fiducials: str = "refine", registration: str = "on"):
         self.ckpt = ckpt
         self.img = int(ckpt["img"])
-        self.objects = ckpt["objects"]
-        self.kp3 = [np.asarray(o["keypoints_mm"], dtype=np.float64) for o in self.objects]
+        #: the classes (:class:`xray6d.calibration.instrument.ObjectModel`); checkpoints from before registration
+        #: carry no mesh, and their classes keep the network's pose
+        self.objects = [object_from_checkpoint(o) for o in ckpt["objects"]]
         if fiducials not in FIDUCIAL_MODES:
             raise ConfigError(None, "--fiducials", f"is {fiducials[:40]!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
         self.fiducial_mode = fiducials
-        self.fiducials = [Fiducials.from_record(o.get("fiducials")) for o in self.objects]
         if registration not in REGISTER_MODES:
             raise ConfigError(None, "--register", f"is {registration[:40]!r}; allowed: {', '.join(REGISTER_MODES)}")
         self.registration = registration
-        # Checkpoints from before registration carry no mesh: their classes keep the network's pose.
-        self.meshes = [Mesh.from_record(o.get("mesh")) for o in self.objects]
         self.channels = int(ckpt["net"]["channels"])
         self.device = parse_device(str(device))
         if engine == "auto":
@@ -221,9 +233,8 @@ class PoseEstimator:
         t2 = time.perf_counter()
         kp, conf, cls = self.decode(raw)
         t3 = time.perf_counter()
-        dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.kp3,
-                          [o["name"] for o in self.objects], conf_thres, image, self.fiducials, self.fiducial_mode,
-                          self.meshes, self.registration)
+        dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.objects, conf_thres,
+                          image, self.fiducial_mode, self.registration)
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

@@ -11,8 +11,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from xray6d.calibration.frames import transform_points
-from xray6d.calibration.rotations import axis_angle_to_matrix, rotation_angle_between
-from xray6d.dataset.labels import project_keypoints
+from xray6d.calibration.instrument import Symmetry
+from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.calibration.xray import project
 
 THRESHOLDS = (("add_0.1d", 0.1), ("add_0.05d", 0.05), ("add_0.02d", 0.02))
 
@@ -32,7 +33,7 @@ def add_s(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
 
 def proj_2d(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
     """Mean pixel distance between the model points projected under the two poses."""
-    d = project_keypoints(K, T_gt, points) - project_keypoints(K, T_pred, points)
+    d = project(K, T_gt, points) - project(K, T_pred, points)
     return float(np.linalg.norm(d, axis=1).mean())
 
 
@@ -47,27 +48,17 @@ def rotation_error_deg(R_gt: np.ndarray, R_pred: np.ndarray, axis: np.ndarray | 
     return math.degrees(rotation_angle_between(R_gt, R_pred))
 
 
-def symmetries(symmetric: bool, axis: np.ndarray | None, step_deg: float = 1.0) -> np.ndarray:
-    """(S, 3, 3) rotations in ``obj`` that map the object onto itself, as BOP's models_info lists them: the identity,
-    and for a continuous symmetry about ``axis`` (through the obj origin) its rotations every ``step_deg``."""
-    if not symmetric or axis is None:
-        return np.eye(3)[None]
-    return np.stack([axis_angle_to_matrix(axis, t) for t in np.radians(np.arange(0.0, 360.0, step_deg))])
-
-
 def mssd_mspd(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray,
               syms: np.ndarray) -> tuple[float, float]:
     """BOP's Maximum Symmetry-aware Surface Distance (mm) and Maximum Symmetry-aware Projection Distance (px):
     the largest vertex displacement, minimised over the object's symmetries ``syms`` (S, 3, 3)."""
     pred = transform_points(T_pred, points)
-    uv_pred = pred @ K.T
-    uv_pred = uv_pred[:, :2] / uv_pred[:, 2:]
+    uv_pred = project(K, None, pred)
     best_s, best_p = np.inf, np.inf
     for S in syms:
         gt = points @ (T_gt[:3, :3] @ S).T + T_gt[:3, 3]
         best_s = min(best_s, float(np.linalg.norm(pred - gt, axis=1).max()))
-        uv = gt @ K.T
-        best_p = min(best_p, float(np.linalg.norm(uv_pred - uv[:, :2] / uv[:, 2:], axis=1).max()))
+        best_p = min(best_p, float(np.linalg.norm(uv_pred - project(K, None, gt), axis=1).max()))
     return best_s, best_p
 
 
@@ -93,26 +84,28 @@ def extreme_points(points: np.ndarray) -> np.ndarray:
     return points[ConvexHull(points).vertices] if len(points) > 4 else points
 
 
-def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray | None, symmetric: bool,
-                 axis: np.ndarray | None = None, image_width: int | None = None,
+def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray | None,
+                 symmetry: Symmetry = Symmetry(), image_width: int | None = None,
                  syms: np.ndarray | None = None, extreme: np.ndarray | None = None) -> dict:
     """Per-frame errors; a missing prediction (``T_pred`` None) has infinite errors and fails every threshold.
 
-    With ``image_width``, also BOP's ``mssd_mm`` and ``mspd_px640`` (MSPD scaled to a 640 px wide image, as BOP
-    normalises its thresholds), over ``syms`` (default :func:`symmetries` of the object) and the hull vertices
-    ``extreme`` (default :func:`extreme_points`)."""
+    ``symmetry``: the object's (:class:`xray6d.calibration.instrument.Symmetry`): ADD-S for any, the angle of a
+    continuous one's axis. With ``image_width``, also BOP's ``mssd_mm`` and ``mspd_px640`` (MSPD scaled to a 640 px
+    wide image, as BOP normalises its thresholds), over ``syms`` (default ``symmetry.rotations()``) and the hull
+    vertices ``extreme`` (default :func:`extreme_points`)."""
     if T_pred is None:
         inf = float("inf")
         out = {"detected": False, "add_mm": inf, "proj_px": inf, "trans_mm": inf, "rot_deg": inf}
         if image_width is not None:
             out.update(mssd_mm=inf, mspd_px640=inf)
         return out
-    dist = add_s(points, T_gt, T_pred) if symmetric else add(points, T_gt, T_pred)
+    axis = symmetry.continuous_axis
+    dist = add_s(points, T_gt, T_pred) if symmetry.symmetric else add(points, T_gt, T_pred)
     out = {"detected": True, "add_mm": dist, "proj_px": proj_2d(points, K, T_gt, T_pred),
            "trans_mm": float(np.linalg.norm(T_gt[:3, 3] - T_pred[:3, 3])),
            "rot_deg": rotation_error_deg(T_gt[:3, :3], T_pred[:3, :3], axis)}
     if image_width is not None:
-        syms = symmetries(symmetric, axis) if syms is None else syms
+        syms = symmetry.rotations() if syms is None else syms
         s, p = mssd_mspd(extreme_points(points) if extreme is None else extreme, K, T_gt, T_pred, syms)
         out.update(mssd_mm=s, mspd_px640=p * 640.0 / image_width)
     return out

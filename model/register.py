@@ -39,14 +39,18 @@ Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source ima
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from xray6d.calibration.frames import transform_points
 from xray6d.calibration.raster import rasterise
+from xray6d.calibration.xray import pixel_rays, project
 from xray6d.model.metrics import rotation_error_deg
+from xray6d.calibration.rotations import rodrigues_to_matrix
 
 #: Saturated pixels (the detector's floor) carry no shape inside them; they are fitted as "at most the floor".
 FLOOR = 1.0 / 255
@@ -85,6 +89,9 @@ SHADOW_FRACTION = 0.05
 DEPTH_APART = 0.1
 
 
+_MESHES: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()  # ObjectModel -> Mesh | None
+
+
 @dataclass(frozen=True)
 class Mesh:
     """A closed instrument mesh: ``vertices`` (V, 3) mm and ``faces`` (F, 3) in ``obj``, and the ``axis`` (3,) of
@@ -95,17 +102,25 @@ class Mesh:
     axis: np.ndarray | None = None
 
     @classmethod
-    def of(cls, info) -> "Mesh | None":
-        """From a dataset class (:class:`xray6d.dataset.reader.ObjectInfo`); None without faces or when the mesh is not
-        closed, since path lengths through an open surface mean nothing."""
-        if info.faces is None or len(info.faces) == 0:
-            return None
-        import trimesh
+    def of(cls, obj) -> "Mesh | None":
+        """The mesh of a class (:class:`xray6d.calibration.instrument.ObjectModel`), made once per object; None
+        without faces or when the mesh is not closed, since path lengths through an open surface mean nothing."""
+        try:
+            return _MESHES[obj]
+        except (KeyError, TypeError):
+            pass
+        mesh = None
+        if obj.faces is not None and len(obj.faces) and obj.points_mm is not None:
+            import trimesh
 
-        if not trimesh.Trimesh(info.points_mm, info.faces, process=False).is_watertight:
-            return None
-        return cls(np.asarray(info.points_mm, np.float64), np.asarray(info.faces, np.int64),
-                   None if info.symmetry_axis is None else np.asarray(info.symmetry_axis, np.float64))
+            if trimesh.Trimesh(obj.points_mm, obj.faces, process=False).is_watertight:
+                mesh = cls(np.asarray(obj.points_mm, np.float64), np.asarray(obj.faces, np.int64),
+                           None if obj.symmetry_axis is None else np.asarray(obj.symmetry_axis, np.float64))
+        try:
+            _MESHES[obj] = mesh
+        except TypeError:  # an object that cannot be weakly referenced is measured each time
+            pass
+        return mesh
 
     def record(self) -> dict:
         """As a checkpoint's ``objects[k]["mesh"]`` holds it: tensors, which a weights-only load reads."""
@@ -143,11 +158,6 @@ class Registration:
     evaluations: int
 
 
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    R, _ = cv2.Rodrigues(np.asarray(w, np.float64).reshape(3, 1))
-    return R
-
-
 class _Problem:
     """The region of one frame, the pose parameterisation around a starting pose, and the image model.
 
@@ -164,9 +174,8 @@ class _Problem:
         self.k0, self.sigma0 = k0, sigma0
         self.centre_obj = 0.5 * (mesh.vertices.min(0) + mesh.vertices.max(0))
         self.rebase(T0)
-        V = mesh.vertices @ self.T0[:3, :3].T + self.T0[:3, 3]
-        p = V @ self.K.T
-        p = p[:, :2] / p[:, 2:]
+        V = transform_points(self.T0, mesh.vertices)
+        p = project(self.K, None, V)
         lo, hi = p.min(0), p.max(0)
         self.size_px = float(np.linalg.norm(hi - lo))
         radius_mm = float(np.linalg.norm(mesh.vertices - self.centre_obj, axis=1).max())
@@ -207,14 +216,13 @@ class _Problem:
         """Parameters from now on relative to ``T`` (4, 4); the region stays."""
         self.T0 = np.asarray(T, np.float64)
         c = self.T0[:3, :3] @ self.centre_obj + self.T0[:3, 3]
-        uvw = self.K @ c
-        self.uv0, self.z0 = uvw[:2] / uvw[2], c[2]
+        self.uv0, self.z0 = project(self.K, None, c)[0], c[2]
 
     def pose(self, x: np.ndarray) -> np.ndarray:
         du, dv, ds = x[:3]
-        R = _rodrigues(x[3:6] / self.radius_px) @ self.T0[:3, :3]
+        R = rodrigues_to_matrix(x[3:6] / self.radius_px) @ self.T0[:3, :3]
         z = self.z0 * np.exp(ds / self.size_px)
-        c = z * np.linalg.solve(self.K, np.array([self.uv0[0] + du, self.uv0[1] + dv, 1.0]))
+        c = z * pixel_rays(self.K, self.uv0 + np.array([du, dv]))[0]
         T = np.eye(4)
         T[:3, :3] = R
         T[:3, 3] = c - R @ self.centre_obj
@@ -345,7 +353,7 @@ class _Problem:
 def _turn(axis: np.ndarray, angle: float, centre: np.ndarray) -> np.ndarray:
     """(4, 4) in ``obj``: a turn by ``angle`` radians about ``axis`` (3,) through ``centre`` (3,)."""
     M = np.eye(4)
-    M[:3, :3] = _rodrigues(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle)
+    M[:3, :3] = rodrigues_to_matrix(np.asarray(axis, np.float64) / np.linalg.norm(axis) * angle)
     M[:3, 3] = centre - M[:3, :3] @ centre
     return M
 

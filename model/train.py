@@ -27,7 +27,8 @@ from xray6d.dataset.reader import read_dataset
 from xray6d.model.config import TrainConfig
 from xray6d.model.data import PoseDataset, collate, read_backgrounds
 from xray6d.model.geometry import canonical_frames
-from xray6d.model.evaluate import evaluate, object_records, overall_fitness
+from xray6d.model.evaluate import evaluate, overall_fitness
+from xray6d.model.infer import object_records
 from xray6d.model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
 from xray6d.model.infer import parse_device
 from xray6d.model.precision import autocast, cpu_isa, resolve as resolve_precision
@@ -354,7 +355,7 @@ class Trainer:
         if not (due or write_best):
             return
         state = {"format": FORMAT, "net": self.net.to_dict(), "model": _cpu_state(self.ema.ema),
-                 "img": self.opts.img, "objects": object_records(self.ds), "epoch": epoch,
+                 "img": self.opts.img, "objects": object_records(self.ds.objects), "epoch": epoch,
                  "best_fitness": self.best, "opts": self.opts.model_dump(), "hyp": self.hyp,
                  "summary": _plain(summary)}
         if due:

@@ -1,4 +1,4 @@
-"""Simulated C-arm and table: commanded state in, true and reported state out, and the rig's poses.
+"""Simulated C-arm and table: commanded state in, true and reported state out (the poses are the C-arm model's).
 
 The true state differs from the commanded one by the positioning error knobs, and the reported (encoder) state from
 the true one by the encoder noise knobs. Only the true state decides what is rendered; the reported one goes to the
@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from xray6d.calibration.carm import CarmModel
-from xray6d.calibration.frames import Pose
 from xray6d.hardware.sim.knobs import SimKnobs
 from xray6d.hardware.state import RigState, axis_ranges, check_in_range
 
@@ -54,9 +53,3 @@ def realise(model: CarmModel, knobs: SimKnobs, commanded: RigState,
     for axes in (angles, table):
         reported.update(zip(axes, map(float, np.array([true[a] for a in axes]) + encoder_noise(knobs, axes, rng))))
     return RigState(**true), RigState(**reported)
-
-
-def T_src_from_table(model: CarmModel, state: RigState) -> Pose:
-    """Where the table is, seen from the focal spot, for a (true) rig state."""
-    T_iso_from_src = model.T_iso_from_src(state.rx, state.ry, state.rz)
-    return T_iso_from_src.inverse() @ model.T_iso_from_table(state.tx, state.ty, state.tz)

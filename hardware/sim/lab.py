@@ -21,7 +21,7 @@ from xray6d.calibration.lab import load_lab
 from xray6d.calibration.targets import CirclePlate, Dome, Target
 from xray6d.calibration.xray import XrayProjection
 from xray6d.hardware.sim.dicom import representable
-from xray6d.hardware.sim.kinematics import T_src_from_table, realise
+from xray6d.hardware.sim.kinematics import realise
 from xray6d.hardware.state import RigState
 from xray6d.hardware.sim.board import BoardSurface
 from xray6d.hardware.sim.knobs import SimKnobs, load_knobs
@@ -124,7 +124,7 @@ class SimulatedLab:
     def poses(self, true: RigState, xray: XrayProjection) -> tuple[Pose, Pose]:
         """(``T_src_from_board``, ``T_cam_from_board``) at a DICOM-representable true state
         (:meth:`representable_state`)."""
-        T_src_from_board = T_src_from_table(self.carm, true) @ self.T_table_from_board
+        T_src_from_board = self.carm.T_src_from_table(true) @ self.T_table_from_board
         T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
         return T_src_from_board, T_cam_from_src @ T_src_from_board
 

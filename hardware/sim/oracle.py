@@ -22,12 +22,11 @@ from xray6d.calibration.errors import ConfigError
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.instrument import load_instrument
 from xray6d.calibration.resources import bundle_root, resolve
-from xray6d.calibration.xray import XrayProjection
+from xray6d.calibration.xray import XrayProjection, pixel_rays, project
 from xray6d.hardware.sim.dicom import build_xa_dataset, representable
 from xray6d.hardware.sim.knobs import load_knobs
 from xray6d.hardware.sim.phantom import spine_phantom
 from xray6d.hardware.sim.xray import Body, expose, line_integral_tiles
-from xray6d.dataset.labels import project_keypoints
 from xray6d.dataset.splits import split_frames
 from xray6d.dataset.images import xray_to_8bit
 from xray6d.dataset.writer import DatasetWriter, instance_mask
@@ -66,7 +65,7 @@ def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[
         z = rng.uniform(*geo.depth_mm)
         K = xray.K
         u, v = rng.uniform(geo.margin * w, (1 - geo.margin) * w), rng.uniform(geo.margin * h, (1 - geo.margin) * h)
-        t = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+        t = pixel_rays(K, [u, v])[0] * z
         if geo.max_rotation_deg is None:
             R = Rotation.random(random_state=rng)
         else:
@@ -75,7 +74,7 @@ def draw_frame(instrument, geo: SimGeometry, rng: np.random.Generator) -> tuple[
             R = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle) * Rotation.from_euler("xyz", [20, 30, 10],
                                                                                                   degrees=True)
         T = make_transform(R.as_matrix(), t)
-        uv = project_keypoints(K, T, kp)
+        uv = project(K, T, kp)
         lo, hi = np.array([geo.margin * w, geo.margin * h]), np.array([(1 - geo.margin) * w, (1 - geo.margin) * h])
         if np.all(uv >= lo) and np.all(uv <= hi):
             return xray, T

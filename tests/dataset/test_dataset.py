@@ -1,7 +1,6 @@
 """The DESIGN §8 dataset: writer and reader round trip against the simulator's truth; bad datasets fail loudly."""
 
 import json
-import sys
 from pathlib import Path
 
 import cv2
@@ -14,7 +13,8 @@ from scipy.spatial.transform import Rotation
 
 from xray6d.calibration.errors import ConfigError
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
-from xray6d.dataset.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file, project_keypoints
+from xray6d.dataset.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file
+from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.dataset.writer import DatasetWriter
 
@@ -48,7 +48,7 @@ def test_round_trip_equals_truth(sim_ds, cube, screw):
             gt = bop[im_id][0]
             np.testing.assert_allclose(o.T_src_from_obj[:3, 3], gt["cam_t_m2c"], atol=1e-6)
             np.testing.assert_allclose(o.T_src_from_obj[:3, :3].ravel(), gt["cam_R_m2c"], atol=1e-8)
-            kp = project_keypoints(fr.K, o.T_src_from_obj, ds.objects[o.class_id].keypoints_mm)
+            kp = project(fr.K, o.T_src_from_obj, ds.objects[o.class_id].keypoints_mm)
             np.testing.assert_allclose(o.keypoints_px, kp, atol=1e-3)
             mask = cv2.imread(str(fr.mask_path), cv2.IMREAD_UNCHANGED)
             img = cv2.imread(str(fr.image_path), cv2.IMREAD_UNCHANGED)
@@ -78,7 +78,7 @@ def test_label_line_round_trip(seed, cls):
     fr = frame_from_rows("f", Path("f.png"), vals[None], None)
     np.testing.assert_allclose(fr.K, K, rtol=1e-9)
     np.testing.assert_allclose(fr.objects[0].T_src_from_obj, T, atol=1e-6)
-    np.testing.assert_allclose(fr.objects[0].keypoints_px, project_keypoints(K, T, kp3), atol=1e-5)
+    np.testing.assert_allclose(fr.objects[0].keypoints_px, project(K, T, kp3), atol=1e-5)
     assert fr.objects[0].class_id == cls
 
 
@@ -157,7 +157,7 @@ def test_linemod_style_folder_reads_with_poses_from_its_keypoints(sim_ds, tmp_pa
         cv2.imwrite(str(root / "JPEGImages" / f"{fr.frame}.png"), img)
         o = fr.objects[0]
         # the same pose seen through the one K of the folder
-        kp = project_keypoints(K, o.T_src_from_obj, ds.objects[0].keypoints_mm) / [240, 186]
+        kp = project(K, o.T_src_from_obj, ds.objects[0].keypoints_mm) / [240, 186]
         ext = kp.max(0) - kp.min(0)
         (root / "labels" / f"{fr.frame}.txt").write_text(" ".join(f"{v:.12g}" for v in [0, *kp.ravel(), *ext]))
         names.append(f"JPEGImages/{fr.frame}.png")

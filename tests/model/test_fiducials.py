@@ -84,7 +84,7 @@ def test_a_balls_centre_does_not_depend_on_where_its_search_starts(cube_frames):
     """The centroid's disk is re-centred on its own estimate: from any of the four pixels around a ball's centre
     (where its peak may lie), the centre comes out the same to 0.01 px, and within 0.15 px of its projected truth.
     A disk held where the search started moved it by 0.1-0.2 px, which PnP turned into 1-2 mm of depth."""
-    from xray6d.dataset.labels import project_keypoints
+    from xray6d.calibration.xray import project
 
     o = cube_frames.objects[0]
     fid = Fiducials.of(o)
@@ -92,7 +92,7 @@ def test_a_balls_centre_does_not_depend_on_where_its_search_starts(cube_frames):
     for fr in cube_frames.split("train") + cube_frames.split("val"):
         image = read_image(fr.image_path, 1)
         T = fr.objects[0].T_src_from_obj
-        truth = project_keypoints(fr.K, T, fid.centres_mm)
+        truth = project(fr.K, T, fid.centres_mm)
         r = float(np.sqrt(fr.K[0, 0] * fr.K[1, 1])) * fid.diameter_mm / 2 / T[2, 3]
         gaps = np.linalg.norm(truth[:, None] - truth[None], axis=-1) + np.eye(len(truth)) * 1e9
         for k in np.flatnonzero(gaps.min(axis=1) > 4 * r):  # a ball with no neighbour in its ring
@@ -125,9 +125,9 @@ def _cuts_to_three_balls(image, K, T, fid):
     """The frame cut at each edge, vertical or horizontal, that leaves exactly three balls in view, each over a
     diameter inside, the other two over a diameter outside, and the body's shadow cut across: a list of (image, K)
     of the cuts. Cutting shifts the principal point and nothing else."""
-    from xray6d.dataset.labels import project_keypoints
+    from xray6d.calibration.xray import project
 
-    p = project_keypoints(K, T, fid.centres_mm)
+    p = project(K, T, fid.centres_mm)
     d = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / T[2, 3]
     out = []
     for axis in (0, 1):
@@ -179,13 +179,13 @@ def test_three_balls_at_the_frames_edge_and_the_bodys_shadow_give_the_pose(cube_
 def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball):
     """Blobs at the balls' exact projections but one 2 px off (a ball over the body's edge): the fit on all five
     spreads the error and misses the pose; without the worst, the pose comes back to 0.05 mm ADD."""
-    from xray6d.dataset.labels import project_keypoints
+    from xray6d.calibration.xray import project
 
     o = cube_frames.objects[0]
     fid = Fiducials.of(o)
     fr = cube_frames.split("val")[0]
     T = fr.objects[0].T_src_from_obj
-    blobs = project_keypoints(fr.K, T, fid.centres_mm)
+    blobs = project(fr.K, T, fid.centres_mm)
     blobs[ball] += [0.0, 2.0]
     d_px = float(np.sqrt(fr.K[0, 0] * fr.K[1, 1])) * fid.diameter_mm / T[2, 3]
     on_all = _fit(fr.K, T, fid.centres_mm, blobs, T)
@@ -193,7 +193,7 @@ def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball
     assert add(o.points_mm, T, on_all) > 0.3
     assert add(o.points_mm, T, kept) < 0.05
     # Where every blob is where its ball projects, nothing is left out.
-    exact = project_keypoints(fr.K, T, fid.centres_mm)
+    exact = project(fr.K, T, fid.centres_mm)
     np.testing.assert_array_equal(_without_worst(fr.K, T, exact, fid.centres_mm, d_px, 0.75 * d_px), T)
 
 
@@ -212,24 +212,23 @@ def test_detections_read_the_balls_as_predict_pose_and_eval_pose_do(cube_frames)
     """The shared post-processing path: keypoints of the canonical member in a letterboxed input come out as the
     labeled pose with ``refine``, as the canonical member with ``off``."""
     from xray6d.model.geometry import letterbox_matrix, rect_size
-    from xray6d.dataset.labels import project_keypoints
+    from xray6d.calibration.xray import project
 
     o = cube_frames.objects[0]
-    fids = [Fiducials.of(o)]
     fr = cube_frames.split("val")[1]
     T = fr.objects[0].T_src_from_obj
     Tc = canonical_pose_discrete(T, o.body_symmetries)
     A, _ = letterbox_matrix(fr.image_size, rect_size(fr.image_size, 384))
     K_in = A @ fr.K
-    kp = project_keypoints(K_in, Tc, o.keypoints_mm)[None]
+    kp = project(K_in, Tc, o.keypoints_mm)[None]
     conf, cls = np.array([0.9]), np.ones((1, 1))
     image = read_image(fr.image_path, 1)
-    off = detections(kp, conf, cls, K_in, A, [o.keypoints_mm], ["cube"], 0.0, image, fids, "off")[0]
+    off = detections(kp, conf, cls, K_in, A, [o], 0.0, image, "off")[0]
     assert off.fiducials is None and add(o.points_mm, Tc, off.T_src_from_obj) < 0.01
-    ref = detections(kp, conf, cls, K_in, A, [o.keypoints_mm], ["cube"], 0.0, image, fids, "refine")[0]
+    ref = detections(kp, conf, cls, K_in, A, [o], 0.0, image, "refine")[0]
     assert ref.fiducials.refined and add(o.points_mm, T, ref.T_src_from_obj) < 0.5
     with pytest.raises(ValueError, match="allowed: refine, choose, off"):
-        detections(kp, conf, cls, K_in, A, [o.keypoints_mm], ["cube"], 0.0, image, fids, "guess")
+        detections(kp, conf, cls, K_in, A, [o], 0.0, image, "guess")
 
 
 def test_a_body_symmetry_that_is_not_a_rotation_is_refused_by_name(cube_frames, tmp_path):

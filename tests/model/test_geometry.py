@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from xray6d.dataset.labels import FrameLabel, ObjectLabel, project_keypoints
+from xray6d.dataset.labels import FrameLabel, ObjectLabel
+from xray6d.calibration.xray import project
 from xray6d.model.data import DEFAULT_AUG, prepare, random_affine
 from xray6d.model.geometry import letterbox_matrix, solve_pnp
 
@@ -32,7 +33,7 @@ def _frame(tmp_path, cube, rng, w=320, h=248, z=(500, 900)):
     img = rng.uniform(0, 1, (h, w)).astype(np.float32)
     path = tmp_path / "f.png"
     cv2.imwrite(str(path), (img * 255).astype(np.uint8))
-    kp = project_keypoints(K, T, cube.keypoints)
+    kp = project(K, T, cube.keypoints)
     return FrameLabel("f", path, (w, h), K, (1.0, 1.0), (ObjectLabel(0, T, kp),)), img
 
 
@@ -48,7 +49,7 @@ def test_transformed_keypoints_are_the_projection_under_transformed_K(tmp_path, 
     aug = None if kind == "letterbox" else {**DEFAULT_AUG, **off, **on, "background": 0.0, "occlusion": 0.0}
     s = prepare(fr, 1, (256, 256), aug, np.random.default_rng(seed + 100), image=img)
     T = fr.objects[0].T_src_from_obj
-    expected = project_keypoints(s.K, T, cube.keypoints)
+    expected = project(s.K, T, cube.keypoints)
     if len(s.keypoints):
         np.testing.assert_allclose(s.keypoints[0], expected, atol=1e-6)
     np.testing.assert_allclose(s.K[2], [0, 0, 1], atol=1e-12)
@@ -94,7 +95,7 @@ def test_pnp_under_any_rotated_sheared_K(deg, scale, shx, shy, seed):
     K2 = A @ K
     pts = rng.uniform(-15, 15, (9, 3))
     T = _pose(rng)
-    uv = project_keypoints(K2, T, pts)
+    uv = project(K2, T, pts)
     T_hat = solve_pnp(pts, uv, K2)
     np.testing.assert_allclose(T_hat[:3, 3], T[:3, 3], atol=1e-3)
 
@@ -104,7 +105,7 @@ def test_pnp_through_a_mirrored_image():
     K = np.diag([-1000.0, 1000.0, 1.0]) @ _K(rng, 960, 742)
     pts = rng.uniform(-15, 15, (9, 3))
     T = _pose(rng)
-    T_hat = solve_pnp(pts, project_keypoints(K, T, pts), K)
+    T_hat = solve_pnp(pts, project(K, T, pts), K)
     np.testing.assert_allclose(T_hat, T, atol=1e-4)
 
 
@@ -125,7 +126,7 @@ def test_crops_keep_K_exact_the_object_inside_and_the_inference_scale(tmp_path, 
     s = prepare(fr, 1, (128, 128), aug, np.random.default_rng(seed + 7), image=img, crop_from=640)
     T = fr.objects[0].T_src_from_obj
     assert s.image.shape == (1, 128, 128)
-    np.testing.assert_allclose(s.keypoints[0], project_keypoints(s.K, T, cube.keypoints), atol=1e-6)
+    np.testing.assert_allclose(s.keypoints[0], project(s.K, T, cube.keypoints), atol=1e-6)
     assert s.keypoints[0].min() >= 0 and s.keypoints[0].max() <= 127
     if not augment:
         # Same focal length in pixels as the whole frame's inference input at 640: one scale for train and test.
@@ -150,7 +151,7 @@ def test_some_training_crops_fall_anywhere_in_the_frame(tmp_path, cube):
     away = 0
     for k in range(200):
         s = prepare(fr, 1, (128, 128), aug, np.random.default_rng(k), image=img, crop_from=640)
-        kp = project_keypoints(s.K, T, cube.keypoints)
+        kp = project(s.K, T, cube.keypoints)
         if len(s.keypoints):
             np.testing.assert_allclose(s.keypoints[0], kp, atol=1e-6)
         else:
@@ -189,7 +190,7 @@ def test_canonical_pose_is_one_per_symmetric_family_and_points_along_the_ray(see
 def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
     """A symmetric class's keypoints become those of the canonical pose, projected with the frame's K, and keep
     ADD-S; an asymmetric class's label is left as it is."""
-    from xray6d.dataset.reader import ObjectInfo
+    from xray6d.calibration.instrument import ObjectModel, Symmetry
     from xray6d.model.geometry import canonical_frames, canonical_pose
     from xray6d.model.metrics import add_s
 
@@ -197,17 +198,17 @@ def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
     kp3 = np.vstack([[0, 0, 0], [[x, y, z] for x in (-3.4, 3.4) for y in (-3.4, 3.4) for z in (-17, 17)]])
     ring = np.array([[3.4 * np.cos(a), 3.4 * np.sin(a), z] for a in np.linspace(0, 2 * np.pi, 360, endpoint=False)
                      for z in (-17, 0, 17)])
-    objects = (ObjectInfo("screw", 34.3, ring, kp3, True, (0.0, 0.0, 1.0)),
-               ObjectInfo("cube", 30.0, kp3, kp3, False, None))
+    objects = (ObjectModel("screw", 34.3, ring, kp3, Symmetry("continuous", (0.0, 0.0, 1.0))),
+               ObjectModel("cube", 30.0, kp3, kp3))
     K = np.array([[1800.0, 0, 480], [0, 1800.0, 371], [0, 0, 1]])
     T0, T1 = _pose(rng, (600, 800)), _pose(rng, (600, 800))
     fr = FrameLabel("f", tmp_path / "f.png", (960, 742), K, (300.0, 232.0),
-                    (ObjectLabel(0, T0, project_keypoints(K, T0, kp3)),
-                     ObjectLabel(1, T1, project_keypoints(K, T1, kp3))))
+                    (ObjectLabel(0, T0, project(K, T0, kp3)),
+                     ObjectLabel(1, T1, project(K, T1, kp3))))
     out = canonical_frames([fr], objects)[0]
     Tc = canonical_pose(T0, (0, 0, 1))
     np.testing.assert_allclose(out.objects[0].T_src_from_obj, Tc)
-    np.testing.assert_allclose(out.objects[0].keypoints_px, project_keypoints(K, Tc, kp3))
+    np.testing.assert_allclose(out.objects[0].keypoints_px, project(K, Tc, kp3))
     assert add_s(ring, T0, out.objects[0].T_src_from_obj) < 0.05  # the ring's points are 0.06 mm apart
     assert out.objects[1] is fr.objects[1]
 
@@ -261,7 +262,7 @@ def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_pa
     T2 = T.copy()
     T2[:3, :3] = T[:3, :3] @ G[7]
     fr2 = replace(fr, objects=(replace(fr.objects[0], T_src_from_obj=T2,
-                                       keypoints_px=project_keypoints(fr.K, T2, cube.keypoints)),))
+                                       keypoints_px=project(fr.K, T2, cube.keypoints)),))
     bodies = [(G, cube.keypoints)]
     aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0}
     differs = 0
@@ -273,6 +274,6 @@ def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_pa
             continue
         np.testing.assert_allclose(s1.keypoints, s2.keypoints, atol=1e-9)
         Tc = canonical_pose_discrete(T, G, image_rotation(s1.K))
-        np.testing.assert_allclose(s1.keypoints[0], project_keypoints(s1.K, Tc, cube.keypoints), atol=1e-6)
+        np.testing.assert_allclose(s1.keypoints[0], project(s1.K, Tc, cube.keypoints), atol=1e-6)
         differs += not np.allclose(s1.keypoints, plain.keypoints)
     assert differs > 0  # the labeled corner order is not already the canonical one for every draw

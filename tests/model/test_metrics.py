@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from xray6d.calibration.instrument import Symmetry
 from xray6d.model.metrics import add, add_s, frame_errors, proj_2d, rotation_error_deg, summarise
 
 
@@ -42,9 +43,9 @@ def test_symmetric_object_rotated_about_its_axis_has_add_s_zero():
     assert add_s(pts, T_gt, T_pred) == pytest.approx(0.0, abs=1e-9)
     assert add(pts, T_gt, T_pred) > 1.0
     # the continuous-symmetry angle error ignores the spin about the axis, the plain one does not
-    e = frame_errors(pts, np.eye(3), T_gt, T_pred, True, (0, 0, 1))
+    e = frame_errors(pts, np.eye(3), T_gt, T_pred, Symmetry("continuous", (0, 0, 1)))
     assert e["rot_deg"] == pytest.approx(0.0, abs=1e-6) and e["add_mm"] == pytest.approx(0.0, abs=1e-9)
-    assert frame_errors(pts, np.eye(3), T_gt, T_pred, False)["rot_deg"] == pytest.approx(63.0)
+    assert frame_errors(pts, np.eye(3), T_gt, T_pred, Symmetry())["rot_deg"] == pytest.approx(63.0)
 
 
 def test_screw_spun_about_its_axis_is_near_zero_under_add_s(screw):
@@ -72,7 +73,7 @@ def test_proj_2d_of_a_lateral_shift():
 
 def test_summary_thresholds_and_misses():
     rows = [{"detected": True, "add_mm": a, "proj_px": 1.0, "trans_mm": a, "rot_deg": 0.5} for a in (0.5, 1.2, 2.0)]
-    rows.append(frame_errors(np.zeros((1, 3)), np.eye(3), _T(), None, False))
+    rows.append(frame_errors(np.zeros((1, 3)), np.eye(3), _T(), None, Symmetry()))
     s = summarise(rows, 30.0, False)
     assert s["frames"] == 4 and s["detected"] == 3
     assert s["add_0.1d"] == 75.0  # 3 mm: the three detected frames; the miss fails
@@ -113,7 +114,7 @@ def test_library_plots_leave_the_callers_matplotlib_backend_alone(tmp_path):
 
 
 def test_bop_mssd_and_mspd_against_hand_computed_cases(cube, screw):
-    from xray6d.model.metrics import extreme_points, frame_errors, mssd_mspd, symmetries
+    from xray6d.model.metrics import extreme_points, frame_errors, mssd_mspd
 
     K = np.array([[5000.0, 0, 480], [0, 5000.0, 370], [0, 0, 1]])
     T = np.eye(4)
@@ -123,19 +124,19 @@ def test_bop_mssd_and_mspd_against_hand_computed_cases(cube, screw):
     T2 = T.copy()
     T2[0, 3] += 0.5
     pts = cube.parts[0].mesh.vertices
-    s, p = mssd_mspd(extreme_points(pts), K, T, T2, symmetries(False, None))
+    s, p = mssd_mspd(extreme_points(pts), K, T, T2, Symmetry().rotations())
     assert np.isclose(s, 0.5)
     z_near = 700.0 + pts[:, 2].min()
     assert 5000 * 0.5 / 700.0 < p <= 5000 * 0.5 / z_near + 1e-9
     # A spin about the screw's own axis is no error under its symmetry, and a large one without it.
     spin = np.eye(4)
-    spin[:3, :3] = symmetries(True, screw.symmetry.axis, 37.0)[1]
+    spin[:3, :3] = Symmetry("continuous", screw.symmetry.axis).rotations(37.0)[1]
     pts = np.vstack([q.mesh.vertices for q in screw.parts])
-    e_sym = frame_errors(pts, K, T, T @ spin, True, screw.symmetry.axis, 960)
-    e_none = frame_errors(pts, K, T, T @ spin, False, None, 960)
+    e_sym = frame_errors(pts, K, T, T @ spin, Symmetry("continuous", screw.symmetry.axis), 960)
+    e_none = frame_errors(pts, K, T, T @ spin, Symmetry(), 960)
     assert e_sym["mssd_mm"] < 0.05 and e_none["mssd_mm"] > 1.0
     # The MSSD over the hull equals the MSSD over every vertex (the displacement is convex in the vertex).
     R = np.eye(4)
-    R[:3, :3] = symmetries(True, [1.0, 0.3, 0.2], 3.0)[1]
+    R[:3, :3] = Symmetry("continuous", [1.0, 0.3, 0.2]).rotations(3.0)[1]
     full = max(np.linalg.norm(pts @ (T @ R)[:3, :3].T + (T @ R)[:3, 3] - (pts + T[:3, 3]), axis=1))
-    assert np.isclose(mssd_mspd(extreme_points(pts), K, T, T @ R, symmetries(False, None))[0], full)
+    assert np.isclose(mssd_mspd(extreme_points(pts), K, T, T @ R, Symmetry().rotations())[0], full)

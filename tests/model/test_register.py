@@ -9,10 +9,10 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
-from xray6d.dataset.labels import project_keypoints
+from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.data import read_image
-from xray6d.model.evaluate import object_records
+from xray6d.model.infer import object_records
 from xray6d.model.infer import detections
 from xray6d.model.metrics import add_s
 from xray6d.model.register import Mesh, _Problem, register
@@ -45,7 +45,7 @@ def test_the_mesh_of_a_class_is_closed_and_travels_in_the_checkpoint(screw_frame
     mesh = Mesh.of(info)
     assert mesh is not None and len(mesh.faces) == len(info.faces)
     np.testing.assert_allclose(mesh.axis, [0, 0, 1])
-    back = Mesh.from_record(object_records(screw_frames)[0]["mesh"])
+    back = Mesh.from_record(object_records(screw_frames.objects)[0]["mesh"])
     np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-4)  # float32 in the checkpoint: 0.1 um
     np.testing.assert_array_equal(back.faces, mesh.faces)
     # Half of the surface gone: path lengths through it mean nothing, so there is nothing to register.
@@ -81,9 +81,9 @@ def test_an_image_without_the_screw_keeps_the_networks_pose(screw_frames):
     reg = register(air.astype(np.float32), fr.K, T0, Mesh.of(info))
     assert not reg.accepted
     # Through the one post-processing path: keypoints at the start pose, PnP, no registration accepted.
-    kp = project_keypoints(fr.K, T0, info.keypoints_mm)[None]
-    dets = detections(kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info.keypoints_mm], ["screw"],
-                      image=air.astype(np.float32), meshes=[Mesh.of(info)], registration="on")
+    kp = project(fr.K, T0, info.keypoints_mm)[None]
+    dets = detections(kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info], image=air.astype(np.float32),
+                      registration="on")
     assert dets[0].registration is not None and not dets[0].registration.accepted
     assert np.abs(dets[0].T_src_from_obj[:3, 3] - T0[:3, 3]).max() < 0.5
 
@@ -93,15 +93,15 @@ def test_detections_register_only_when_asked(screw_frames):
     fr = screw_frames.split("train")[0]
     T = fr.objects[0].T_src_from_obj
     T0 = _start(T, np.random.default_rng(7), 3.0, 1.0, 0.06)
-    kp = project_keypoints(fr.K, T0, info.keypoints_mm)[None]
+    kp = project(fr.K, T0, info.keypoints_mm)[None]
     image = read_image(fr.image_path, 1)
-    args = (kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info.keypoints_mm], ["screw"])
-    off = detections(*args, image=image, meshes=[Mesh.of(info)], registration="off")[0]
-    on = detections(*args, image=image, meshes=[Mesh.of(info)], registration="on")[0]
+    args = (kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info])
+    off = detections(*args, image=image, registration="off")[0]
+    on = detections(*args, image=image, registration="on")[0]
     assert off.registration is None and add_s(info.points_mm, T, off.T_src_from_obj) > 5.0
     assert on.registration.accepted and add_s(info.points_mm, T, on.T_src_from_obj) < 1.0
     with pytest.raises(ValueError, match="allowed: on, off"):
-        detections(*args, image=image, meshes=[Mesh.of(info)], registration="guess")
+        detections(*args, image=image, registration="guess")
 
 
 def test_over_the_phantom_a_near_start_comes_back_and_a_far_one_never_gets_worse(screw_frames):
