@@ -8,8 +8,8 @@ from typing import Optional
 
 import typer
 
-from xray6d.calibration.errors import Xray6dError
-from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.errors import Xray6dError
+from xray6d.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Validate acquisition plans and run them on the simulated or a real rig.")
@@ -32,7 +32,7 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     """Validate a plan and print its frame count, traversal order and estimated motion time."""
     from xray6d.acquire.order import estimate_s
     from xray6d.acquire.plan import load_plan
-    from xray6d.calibration.resources import bundle_root, bundled, resolve
+    from xray6d.resources import bundle_root, bundled, resolve
 
     if list_:
         typer.echo(f"bundled with xray6d ({bundle_root()}); pass a name, or a path (a local file wins):")
@@ -78,18 +78,6 @@ class _Interrupts:
         signal.signal(signal.SIGINT, self._old)
 
 
-def _last_run(folder: Path) -> dict:
-    """The last run entry of a session's session.json ({} when there is none or the file is unreadable: the resume
-    itself reports that)."""
-    import json
-
-    try:
-        runs = json.loads((folder / "session.json").read_text()).get("runs") or []
-        return runs[-1] if isinstance(runs[-1], dict) else {}
-    except (OSError, ValueError, AttributeError, IndexError, UnicodeDecodeError):
-        return {}
-
-
 def _progress_printer(stream=None):
     def show(p) -> None:
         eta = "" if p.eta_s is None else f" ETA {_duration(p.eta_s)}"
@@ -131,42 +119,16 @@ def run(
     """
     from xray6d.acquire.backends import open_scpi, open_sim
     from xray6d.acquire.plan import load_plan
-    from xray6d.acquire.run import run_plan
+    from xray6d.acquire.run import RunOptions, run_options, run_plan
     from xray6d.acquire.session import SessionWriter
 
-    if (out is None) == (resume is None):
-        raise Xray6dError("give --out DIR for a new session or --resume DIR to continue one (not both)")
-    if retry_failed and resume is None:
-        raise Xray6dError("--retry-failed: only with --resume DIR")
-    if resume is not None:
-        # The options the session was acquired with, unless given again: a resumed scpi session talks to the
-        # same devices without the user retyping the links.
-        last = _last_run(resume)
-        backend = backend or last.get("backend")
-        if backend == "scpi" and last.get("backend") == "scpi":
-            opts = last.get("options", {})
-            carm = carm or opts.get("carm")
-            table = table or opts.get("table")
-            camera = camera if camera != "scpi" else opts.get("camera", camera)
-            if export_folder is None and opts.get("export_folder"):
-                export_folder = Path(opts["export_folder"])
-            scp_port = scp_port or opts.get("scp_port")
-            scp_host = scp_host or opts.get("scp_host")
-    backend = backend or "sim"
-    scp_port, scp_host = scp_port or 11112, scp_host or "127.0.0.1"
-    if backend not in ("sim", "scpi"):
-        raise Xray6dError(f"--backend: {backend!r} is not one of sim, scpi")
-    if backend == "scpi" and not carm:
-        raise Xray6dError("--carm: the scpi backend needs the C-arm link (socket://HOST:PORT or a serial port)")
-    if resume is not None and plan_path is None:
-        plan_path = resume / "plan.yaml"
-        if not plan_path.is_file():
-            raise Xray6dError(f"{resume}: not a session folder (no plan.yaml)")
-    if plan_path is None:
-        raise Xray6dError("--plan: a plan is needed for a new session")
-    from xray6d.calibration.resources import resolve
+    o = run_options(plan_path, out, resume, retry_failed,
+                    RunOptions(backend, carm, table, camera, scp_host, scp_port, export_folder))
+    backend, carm, table, camera = o.backend, o.carm, o.table, o.camera
+    scp_host, scp_port, export_folder = o.scp_host, o.scp_port, o.export_folder
+    from xray6d.resources import resolve
 
-    p = load_plan(resolve(plan_path, "plans", "--plan"))
+    p = load_plan(resolve(o.plan_path, "plans", "--plan"))
     if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise Xray6dError(f"--out: {out} exists and is not empty; choose a new folder, or continue it with "
                           f"--resume {out}")

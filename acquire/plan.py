@@ -22,8 +22,8 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from xray6d.calibration.carm import CarmModel
-from xray6d.calibration.config import Strict, parse_model, read_yaml, resolve_relative
-from xray6d.calibration.errors import ConfigError
+from xray6d.config import Strict, parse_model, read_yaml, resolve_relative
+from xray6d.errors import ConfigError
 from xray6d.calibration.frames import Pose, transform_points
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.lab import PoseSpec, load_lab
@@ -127,7 +127,7 @@ class CbctSpec(Strict):
 
 
 class OutputSpec(Strict):
-    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs (Sub filter, Huffman coding: calibration.png)")
+    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs (Sub filter, Huffman coding: xray6d.png)")
 
 
 class PlanSpec(Strict):

@@ -26,8 +26,8 @@ from pathlib import Path
 import yaml
 from pydicom.dataset import Dataset
 
-from xray6d.calibration.atomic import atomic_open, write_bytes_atomic
-from xray6d.calibration.errors import ConfigError, Xray6dError
+from xray6d.atomic import atomic_open, write_bytes_atomic
+from xray6d.errors import ConfigError, Xray6dError
 
 JOURNAL = "frames.jsonl"
 CT_FOLDER = "ct"  # the CBCT series of a dome session, with CT_RECORD

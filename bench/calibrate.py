@@ -30,7 +30,9 @@ from typer.testing import CliRunner  # noqa: E402
 from xray6d.calibration.cli import app  # noqa: E402
 from xray6d.calibration.rotations import rotation_angle_between  # noqa: E402
 from xray6d.hardware.sim.knobs import load_knobs  # noqa: E402
-from tests.calibration.calib_sessions import FIXTURES, acquire  # noqa: E402
+from xray6d.acquire.run import acquire_session as acquire  # noqa: E402
+
+FIXTURES = ROOT / "fixtures"
 
 SOURCES = {  # one noise source at a time, on top of all-zero knobs
     "optical_noise": {"optical": {"noise_sigma": 2.0, "blur_sigma_px": 0.6, "vignetting": 0.25}},

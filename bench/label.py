@@ -31,8 +31,13 @@ sys.path.insert(0, str(ROOT))
 
 from xray6d.labeling.board import Gates  # noqa: E402
 from xray6d.labeling.project import label_session  # noqa: E402
-from tests.calibration.calib_sessions import (FIXTURES, PRINTED, acquire, noiseless_plan,  # noqa: E402
-                                              truth_calibration)
+from xray6d.acquire.run import acquire_session as acquire  # noqa: E402
+from xray6d.hardware.sim.knobs import noiseless_plan  # noqa: E402
+from xray6d.labeling.oracle import truth_calibration  # noqa: E402
+
+FIXTURES = ROOT / "fixtures"
+# The simulated lab's board as printed (0.2 % large) and measured (issue 31 replaces this with a measured print).
+PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
 
 
 def uniform_plan(name: str, folder: Path, frames: int, seed: int, lab: Path | None = None) -> Path:

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field, model_validator
 
-from xray6d.calibration.config import Strict, load_model
+from xray6d.config import Strict, load_model
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.rotations import EULER_ORDERS, euler_to_matrix
 from xray6d.calibration.xray import XrayProjection
@@ -146,5 +146,5 @@ class CarmModel(Strict):
 
 
 def load_carm(path: str | Path) -> CarmModel:
-    """Load and validate a C-arm model YAML; raises :class:`xray6d.calibration.errors.ConfigError` naming the field."""
+    """Load and validate a C-arm model YAML; raises :class:`xray6d.errors.ConfigError` naming the field."""
     return load_model(CarmModel, path)

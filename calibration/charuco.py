@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from xray6d.calibration.config import Strict, load_model
+from xray6d.config import Strict, load_model
 
 DICTIONARIES = {name: getattr(cv2.aruco, name) for name in dir(cv2.aruco) if name.startswith("DICT_")}
 _DICT_SIZES = {"_50": 50, "_100": 100, "_250": 250, "_1000": 1000}
@@ -94,5 +94,5 @@ class BoardSpec(Strict):
 
 
 def load_board(path: str | Path) -> BoardSpec:
-    """Load and validate a board YAML; raises :class:`xray6d.calibration.errors.ConfigError` naming the field."""
+    """Load and validate a board YAML; raises :class:`xray6d.errors.ConfigError` naming the field."""
     return load_model(BoardSpec, path)

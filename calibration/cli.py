@@ -17,9 +17,9 @@ import numpy as np
 import typer
 import yaml
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
-from xray6d.calibration.errors import ConfigError
+from xray6d.atomic import write_bytes_atomic
+from xray6d.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.errors import ConfigError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).")

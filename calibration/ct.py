@@ -22,7 +22,7 @@ import numpy as np
 import pydicom
 from pydicom.errors import InvalidDicomError
 
-from xray6d.calibration.errors import Xray6dError
+from xray6d.errors import Xray6dError
 from xray6d.calibration.xray import PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP
 
 CT_SOP_CLASS = "1.2.840.10008.5.1.4.1.1.2"

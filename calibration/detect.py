@@ -133,14 +133,40 @@ def detect_circle_grid(gray: np.ndarray, plate: CirclePlate, refine: bool = True
     return GridDetection("found", uv, plate.object_points)
 
 
-def detect_charuco(gray: np.ndarray, board: BoardSpec, min_corners: int = 12) -> GridDetection:
-    """ChArUco corners of the board (sub-pixel, OpenCV's detector) with their board-frame points."""
-    detector = cv2.aruco.CharucoDetector(board.cv_board)
+def charuco_detector(board: BoardSpec, K: np.ndarray | None = None, dist: np.ndarray | None = None):
+    """The toolkit's one ChArUco detector (``cv2.aruco.CharucoDetector``), for camera calibration and labeling.
+
+    With a calibrated camera (``K`` (3, 3), ``dist`` in OpenCV order) the corners are interpolated from the markers
+    through its model, which is more exact than a homography on a distorted image; without, by homography.
+    """
+    params = cv2.aruco.CharucoParameters()
+    if K is not None:
+        params.cameraMatrix = np.asarray(K, dtype=np.float64)
+        params.distCoeffs = np.asarray(dist if dist is not None else np.zeros(5), dtype=np.float64)
+    markers = cv2.aruco.DetectorParameters()
+    # Two adaptive-threshold windows (7 and 21 px) instead of OpenCV's three (3, 13, 23): measured on 150
+    # simulated lab frames, as many corners (9957 against 9950) in 7.7 ms instead of 11.6 ms.
+    markers.adaptiveThreshWinSizeMin, markers.adaptiveThreshWinSizeMax = 7, 21
+    markers.adaptiveThreshWinSizeStep = 14
+    return cv2.aruco.CharucoDetector(board.cv_board, params, markers)
+
+
+def charuco_corners(detector, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(image points (N, 2) px, corner ids (N,)) that ``detector`` (:func:`charuco_detector`) finds in ``gray``;
+    empty arrays when the board is not found."""
     corners, ids, _, _ = detector.detectBoard(gray)
-    if corners is None or ids is None or len(ids) < min_corners:
+    if corners is None or ids is None or len(ids) == 0:
+        return np.zeros((0, 2)), np.zeros(0, int)
+    return np.asarray(corners, np.float64).reshape(-1, 2), np.asarray(ids).reshape(-1)
+
+
+def detect_charuco(gray: np.ndarray, board: BoardSpec, min_corners: int = 12) -> GridDetection:
+    """ChArUco corners of the board (sub-pixel, :func:`charuco_detector` without a camera model yet) with their
+    board-frame points."""
+    uv, ids = charuco_corners(charuco_detector(board), gray)
+    if len(ids) < min_corners:
         return GridDetection("not_found")
-    ids = np.asarray(ids).reshape(-1)
-    return GridDetection("found", np.asarray(corners, dtype=np.float64).reshape(-1, 2), board.corners_board[ids])
+    return GridDetection("found", uv, board.corners_board[ids])
 
 
 def detect_bright_ends(gray: np.ndarray, min_area: float = 12, max_area: float = 2000,

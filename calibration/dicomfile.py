@@ -22,7 +22,7 @@ from typing import Iterator
 
 import numpy as np
 
-from xray6d.calibration.errors import ConfigError, DicomGeometryError
+from xray6d.errors import ConfigError, DicomGeometryError
 from xray6d.calibration.xray import XrayProjection, xray_from_dicom
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from xray6d.calibration.errors import FrameMismatchError
+from xray6d.errors import FrameMismatchError
 from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
 
 FRAMES = ("obj", "board", "table", "iso", "src", "det", "cam")

@@ -19,8 +19,8 @@ import numpy as np
 import trimesh
 from pydantic import Field, model_validator
 
-from xray6d.calibration.config import Strict, load_model, resolve_relative
-from xray6d.calibration.errors import ConfigError, MeshError
+from xray6d.config import Strict, load_model, resolve_relative
+from xray6d.errors import ConfigError, MeshError
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}
 MESH_SUFFIXES = (".ply", ".stl", ".obj")

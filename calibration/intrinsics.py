@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from xray6d.calibration.errors import Xray6dError
+from xray6d.errors import Xray6dError
 
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
 

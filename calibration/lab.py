@@ -17,8 +17,8 @@ from pydantic import Field, field_validator
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.carm import CarmModel, load_carm
 from xray6d.calibration.charuco import BoardSpec, load_board
-from xray6d.calibration.config import Strict, load_model, resolve_relative
-from xray6d.calibration.errors import ConfigError
+from xray6d.config import Strict, load_model, resolve_relative
+from xray6d.errors import ConfigError
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.rotations import EULER_ORDERS, euler_to_matrix
 

@@ -10,8 +10,8 @@ import numpy as np
 from pydantic import field_validator
 
 from xray6d.calibration.camera import CameraModel
-from xray6d.calibration.config import Strict, load_model
-from xray6d.calibration.errors import ConfigError
+from xray6d.config import Strict, load_model
+from xray6d.errors import ConfigError
 from xray6d.calibration.frames import check_transform
 
 

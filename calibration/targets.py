@@ -25,8 +25,8 @@ import numpy as np
 import trimesh
 from pydantic import Field, model_validator
 
-from xray6d.calibration.config import Strict, parse_model, read_yaml
-from xray6d.calibration.errors import ConfigError
+from xray6d.config import Strict, parse_model, read_yaml
+from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import InstrumentModel, load_instrument
 
 TARGET_KINDS = ("circle_plate", "dome")
@@ -229,7 +229,7 @@ Target = CirclePlate | Dome
 
 def load_target(path: str | Path, data: dict | None = None) -> Target:
     """Load a calibration target YAML (``data``: its already-read contents); raises
-    :class:`xray6d.calibration.errors.ConfigError` naming the field."""
+    :class:`xray6d.errors.ConfigError` naming the field."""
     path = Path(path)
     data = read_yaml(path) if data is None else data
     kind = data.get("kind")

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from pydicom.multival import MultiValue
 
-from xray6d.calibration.errors import DicomGeometryError
+from xray6d.errors import DicomGeometryError
 from xray6d.calibration.frames import Pose, make_transform, transform_points
 
 # The private block that carries what legacy XA has no tag for (docs/formats.md, "DICOM"). Writer: hardware/sim/dicom.py.

@@ -26,7 +26,7 @@ import numpy as np
 
 from xray6d.calibration.instrument import InstrumentModel, Symmetry
 from xray6d.dataset.labels import LABEL_COLUMNS, frame_from_rows, parse_label_file
-from xray6d.calibration.png import png_bytes
+from xray6d.png import png_bytes
 
 SCENE = "000000"
 

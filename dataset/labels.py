@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.calibration.xray import project
 from xray6d.calibration.frames import transform_from_rvec
 from xray6d.calibration.rotations import matrix_to_rodrigues

@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 from pydantic import Field, model_validator
 
-from xray6d.calibration.config import Strict, parse_model, read_yaml
-from xray6d.calibration.errors import ConfigError
+from xray6d.config import Strict, parse_model, read_yaml
+from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import UNIT_TO_MM, Fiducials, ObjectModel, Symmetry, box_keypoints
 from xray6d.dataset.labels import FrameLabel, ObjectLabel, frame_from_rows, parse_label_file
 from xray6d.calibration.frames import transform_from_rvec

@@ -19,13 +19,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.errors import ConfigError
+from xray6d.atomic import write_bytes_atomic
+from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import InstrumentModel, Symmetry
 from xray6d.calibration.raster import silhouette
 from xray6d.dataset.bop import write_bop
 from xray6d.dataset.deid import deidentify, new_secret
-from xray6d.calibration.png import png_bytes
+from xray6d.png import png_bytes
 from xray6d.dataset.images import xray_to_8bit
 from xray6d.dataset.labels import format_label
 from xray6d.dataset.reader import image_size_of

@@ -6,7 +6,7 @@ anything is sent. The rest are device faults: what the drivers could not recover
 
 from __future__ import annotations
 
-from xray6d.calibration.errors import Xray6dError
+from xray6d.errors import Xray6dError
 
 
 class DeviceError(Xray6dError):

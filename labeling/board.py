@@ -14,6 +14,7 @@ import numpy as np
 
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec
+from xray6d.calibration.detect import charuco_corners, charuco_detector
 from xray6d.calibration.frames import invert_transform, transform_from_rvec, transform_points
 from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
 
@@ -68,28 +69,16 @@ class BoardPose:
 
 
 class BoardDetector:
-    """ChArUco detection with the calibrated camera: the detector interpolates corners from the markers through
-    the camera's K and distortion, which is more exact than a homography on a distorted image."""
+    """ChArUco detection with the calibrated camera (:func:`xray6d.calibration.detect.charuco_detector`)."""
 
     def __init__(self, board: BoardSpec, camera: CameraModel):
         self.board = board
         self.camera = camera
-        params = cv2.aruco.CharucoParameters()
-        params.cameraMatrix = camera.K
-        params.distCoeffs = camera.dist
-        markers = cv2.aruco.DetectorParameters()
-        # Two adaptive-threshold windows (7 and 21 px) instead of OpenCV's three (3, 13, 23): measured on 150
-        # simulated lab frames, as many corners (9957 against 9950) in 7.7 ms instead of 11.6 ms.
-        markers.adaptiveThreshWinSizeMin, markers.adaptiveThreshWinSizeMax = 7, 21
-        markers.adaptiveThreshWinSizeStep = 14
-        self._detector = cv2.aruco.CharucoDetector(board.cv_board, params, markers)
+        self._detector = charuco_detector(board, camera.K, camera.dist)
 
     def corners(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(image points (N, 2) distorted px, corner ids (N,)); empty arrays when the board is not found."""
-        corners, ids, _, _ = self._detector.detectBoard(gray)
-        if corners is None or ids is None or len(ids) == 0:
-            return np.zeros((0, 2)), np.zeros(0, int)
-        return np.asarray(corners, np.float64).reshape(-1, 2), np.asarray(ids).reshape(-1)
+        return charuco_corners(self._detector, gray)
 
 
 def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float, floor_px: float = 0.25):

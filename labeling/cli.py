@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Label acquisition sessions into datasets for pose training.")
@@ -78,7 +78,7 @@ def project(
     gates = Gates(min_corners=min_corners, max_rms_px=max_rms, max_sigma_mm=max_sigma, max_state_mm=max_state_mm,
                   max_state_deg=max_state_deg)
     if board is not None:
-        from xray6d.calibration.resources import resolve
+        from xray6d.resources import resolve
 
         board = resolve(board, "boards", "--board")
     t0 = time.monotonic()

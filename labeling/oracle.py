@@ -23,8 +23,8 @@ import numpy as np
 import typer
 
 from xray6d.acquire.session import SessionReader
-from xray6d.calibration.cli_errors import exits_2_on_bad_input, progress as show_progress, progress_done, run_app
-from xray6d.calibration.errors import ConfigError
+from xray6d.cli_errors import exits_2_on_bad_input, progress as show_progress, progress_done, run_app
+from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import load_instrument
 from xray6d.calibration.dicomfile import read_xray_frame
 from xray6d.dataset.splits import split_frames
@@ -75,6 +75,30 @@ def dataset_from_session(session: str | Path, out: str | Path, val_fraction: flo
         if names[1]:
             splits["test"] = names[1]
         return writer.finish(splits)
+
+
+def truth_calibration(session: str | Path, folder: str | Path, camera_from: Path | None = None,
+                      dome_from: Path | None = None) -> Path:
+    """``camera.yaml`` and ``dome.yaml`` written into ``folder`` from a simulated session's ``truth/rig.json``, or
+    copied from the folders ``camera_from`` / ``dome_from`` (to swap one calibration for truth at a time): the
+    calibrations a ``label project`` of the session would use if calibration made no error. Returns ``folder``."""
+    import shutil
+
+    import yaml
+
+    session, folder = Path(session), Path(folder)
+    rig = json.loads((session / "truth" / "rig.json").read_text())
+    folder.mkdir(parents=True, exist_ok=True)
+    cam = {"K": rig["camera"]["K"], "dist": rig["camera"]["dist"], "image_size": rig["camera"]["image_size"],
+           "rms_px": 0.0}
+    (folder / "camera.yaml").write_text(yaml.safe_dump(cam))
+    (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
+                                                       "rms_px": 0.0}))
+    if camera_from is not None:
+        shutil.copy(Path(camera_from) / "camera.yaml", folder / "camera.yaml")
+    if dome_from is not None:
+        shutil.copy(Path(dome_from) / "dome.yaml", folder / "dome.yaml")
+    return folder
 
 
 app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,

@@ -30,10 +30,10 @@ import cv2
 import numpy as np
 
 from xray6d.acquire.session import SessionReader, read_journal
-from xray6d.calibration.atomic import write_bytes_atomic
+from xray6d.atomic import write_bytes_atomic
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec, load_board
-from xray6d.calibration.errors import ConfigError, DicomGeometryError, Xray6dError
+from xray6d.errors import ConfigError, DicomGeometryError, Xray6dError
 from xray6d.calibration.frames import invert_transform
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.raster import silhouette

@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.atomic import write_bytes_atomic
+from xray6d.calibration.pose_error import add, proj_2d, rotation_error_deg
 from xray6d.calibration.xray import project
-from xray6d.calibration.png import png_bytes
+from xray6d.png import png_bytes
 from xray6d.dataset.images import draw_box
 
 WORST = 16
@@ -28,12 +28,8 @@ def pose_errors(T_label: np.ndarray, T_true: np.ndarray, K: np.ndarray, points_m
                 keypoints_mm: np.ndarray) -> dict:
     """Errors of a label against truth: ADD (mean distance of the model points, mm), mean keypoint distance (px),
     rotation (deg) and translation (mm, at the obj origin)."""
-    P1 = points_mm @ T_label[:3, :3].T + T_label[:3, 3]
-    P2 = points_mm @ T_true[:3, :3].T + T_true[:3, 3]
-    kp = np.linalg.norm(project(K, T_label, keypoints_mm) - project(K, T_true, keypoints_mm),
-                        axis=1)
-    return {"add_mm": float(np.linalg.norm(P1 - P2, axis=1).mean()), "kp_px": float(kp.mean()),
-            "rot_deg": float(np.degrees(rotation_angle_between(T_true[:3, :3], T_label[:3, :3]))),
+    return {"add_mm": add(points_mm, T_true, T_label), "kp_px": proj_2d(keypoints_mm, K, T_true, T_label),
+            "rot_deg": rotation_error_deg(T_true[:3, :3], T_label[:3, :3]),
             "trans_mm": float(np.linalg.norm(T_label[:3, 3] - T_true[:3, 3]))}
 
 

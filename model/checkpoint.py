@@ -20,8 +20,8 @@ from pathlib import Path
 
 import torch
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.errors import ConfigError
+from xray6d.atomic import write_bytes_atomic
+from xray6d.errors import ConfigError
 from xray6d.model.network import NetConfig, YoloPose
 
 FORMAT = "xray6d-yolov5-6d/1"

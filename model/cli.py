@@ -11,7 +11,7 @@ from typing import Optional
 import numpy as np
 import typer
 
-from xray6d.calibration.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
 
 
 def _app(help_text: str) -> typer.Typer:
@@ -80,7 +80,7 @@ def train_pose(
     from xray6d.model.train import train
 
     if write_config is not None:
-        from xray6d.calibration.atomic import write_bytes_atomic
+        from xray6d.atomic import write_bytes_atomic
 
         write_bytes_atomic(write_config, defaults_yaml().encode())
         typer.echo(f"{write_config}: every train-pose option with its default; edit it and pass --config")
@@ -145,7 +145,7 @@ REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) b
 
 
 def _check_register(mode: str) -> None:
-    from xray6d.calibration.errors import ConfigError
+    from xray6d.errors import ConfigError
     from xray6d.model.infer import REGISTER_MODES
 
     if mode not in REGISTER_MODES:
@@ -153,7 +153,7 @@ def _check_register(mode: str) -> None:
 
 
 def _check_fiducials(mode: str) -> None:
-    from xray6d.calibration.errors import ConfigError
+    from xray6d.errors import ConfigError
     from xray6d.model.infer import FIDUCIAL_MODES
 
     if mode not in FIDUCIAL_MODES:
@@ -179,7 +179,7 @@ def eval_pose(
                                                              "(predict-pose --export onnx or onnx-int8)."),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
-    from xray6d.calibration.errors import ConfigError
+    from xray6d.errors import ConfigError
     from xray6d.dataset.reader import read_dataset
     from xray6d.model.evaluate import evaluate
     from xray6d.model.checkpoint import build_model, load_checkpoint
@@ -246,7 +246,7 @@ def _plot_errors(rows: list[dict], summary: dict, path: Path) -> None:
 
 
 def _spacing(value: Optional[str]) -> Optional[tuple[float, float]]:
-    from xray6d.calibration.errors import ConfigError
+    from xray6d.errors import ConfigError
 
     if value is None:
         return None
@@ -297,7 +297,7 @@ def predict_pose(
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
 
     In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end."""
-    from xray6d.calibration.errors import ConfigError
+    from xray6d.errors import ConfigError
     from xray6d.model.checkpoint import load_checkpoint
     from xray6d.model.infer import ENGINES, PoseEstimator, export_onnx
     from xray6d.model.predict import calibration_images, frames_of, predict_files, sources

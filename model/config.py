@@ -14,8 +14,8 @@ from typing import Literal, Optional
 import yaml
 from pydantic import Field, ValidationError, field_validator
 
-from xray6d.calibration.config import Strict, read_yaml, validation_error_to_config_error
-from xray6d.calibration.errors import ConfigError
+from xray6d.config import Strict, read_yaml, validation_error_to_config_error
+from xray6d.errors import ConfigError
 
 VARIANTS = ("n", "s", "m", "l", "x")  # model.network.VARIANTS holds their depth and width multipliers
 PRECISIONS = ("auto", "fp32", "bf16")  # model.precision.resolve maps them to the arithmetic that runs

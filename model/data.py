@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import torch
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.dataset.labels import FrameLabel
 from xray6d.calibration.xray import project
 from xray6d.model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import ObjectModel
 from xray6d.model.data import resample, to_chw
 from xray6d.model.fiducials import Reading, resolve

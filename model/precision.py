@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.model.config import PRECISIONS
 
 

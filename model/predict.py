@@ -14,8 +14,8 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.errors import ConfigError, Xray6dError
+from xray6d.atomic import write_bytes_atomic
+from xray6d.errors import ConfigError, Xray6dError
 from xray6d.calibration.xray import project
 from xray6d.dataset.images import draw_box
 

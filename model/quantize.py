@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 
 MAX_CALIBRATION_FRAMES = 32
 CALIBRATION_PERCENTILE = 99.9999  # of each activation's histogram: its range (the two tails are clipped)
@@ -50,7 +50,7 @@ def export_onnx_int8(ckpt: dict, out: str | Path, images: list[np.ndarray],
                                           quantize_static)
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    from xray6d.calibration.atomic import write_bytes_atomic
+    from xray6d.atomic import write_bytes_atomic
     from xray6d.model.infer import export_onnx, preprocess
 
     if not images:

@@ -21,8 +21,8 @@ import torch
 import yaml
 from torch import nn
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.errors import ConfigError
+from xray6d.atomic import write_bytes_atomic
+from xray6d.errors import ConfigError
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.config import TrainConfig
 from xray6d.model.data import PoseDataset, collate, read_backgrounds

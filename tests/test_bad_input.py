@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-import xray6d.calibration.cli_errors as cli_errors
-from xray6d.calibration.cli_errors import run_app
+import xray6d.cli_errors as cli_errors
+from xray6d.cli_errors import run_app
 
 ROOT = Path(__file__).resolve().parents[1]
 FIX = ROOT / "fixtures"
@@ -402,7 +402,7 @@ def test_the_table_has_sixty_classes():
 def _disk_full(monkeypatch):
     def fsync(fd):
         raise OSError(errno.ENOSPC, "No space left on device")
-    monkeypatch.setattr("xray6d.calibration.atomic.os.fsync", fsync)
+    monkeypatch.setattr("xray6d.atomic.os.fsync", fsync)
 
 
 FULL = {
@@ -442,7 +442,7 @@ def test_a_read_only_out_is_one_line_naming_the_file(env, cli, capsys, monkeypat
             raise OSError(errno.EROFS, "Read-only file system", str(path))
         return real_open(path, flags, mode, *a, **kw)
 
-    monkeypatch.setattr("xray6d.calibration.atomic.os.open", read_only)
+    monkeypatch.setattr("xray6d.atomic.os.open", read_only)
     code, out, err = _invoke(_apps()[cli], argv, capsys)
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
     assert code == 2 and len(errors) == 1, (cli, err[-2000:])

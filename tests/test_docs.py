@@ -63,7 +63,7 @@ def shell_blocks(path: Path) -> list[list[str]]:
 
 def _plan_frames(plan: str, cwd: Path) -> int:
     from xray6d.acquire.plan import load_plan
-    from xray6d.calibration.resources import resolve
+    from xray6d.resources import resolve
 
     local = cwd / plan  # as the command resolves it: a file in its folder first, then a bundled name
     return len(load_plan(local if local.is_file() else resolve(plan, "plans", "--plan")).frames)

@@ -1,6 +1,7 @@
 """The floors of docs/design.md §1, read off the code: every import of every module (at the top and inside
-functions) runs down the floors, no package or file imports itself round a cycle, and the simulator is reached
-only by the backend that opens it and the oracle's command."""
+functions) runs down the floors, no package or file imports itself round a cycle, the simulator is reached only by
+the backend that opens it and the oracle's command, and the shared infrastructure (``xray6d/*.py``) imports nothing
+of the packages."""
 
 from __future__ import annotations
 
@@ -11,8 +12,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("calibration", "dataset", "hardware", "acquire", "labeling", "model")
 
-#: what each package may import of ours (design §1); ``hardware.sim`` is a node of its own.
+#: what each package may import of ours (design §1); ``hardware.sim`` is a node of its own, and ``infra`` the
+#: modules at the namespace's root (errors, atomic writes, PNG, resources, config, the CLI error rule), which all
+#: may import.
 MAY_IMPORT = {
+    "infra": set(),
     "calibration": set(),
     "dataset": {"calibration"},
     "hardware": {"calibration"},
@@ -29,6 +33,8 @@ LABELING_FROM_ACQUIRE = {"xray6d.acquire.session"}
 
 def _modules() -> dict[str, Path]:
     mods = {}
+    for p in (ROOT / "xray6d").glob("*.py"):
+        mods["xray6d" if p.stem == "__init__" else f"xray6d.{p.stem}"] = p
     for pkg in PACKAGES:
         for p in (ROOT / pkg).rglob("*.py"):
             parts = p.relative_to(ROOT).with_suffix("").parts
@@ -60,8 +66,10 @@ def _imports(path: Path) -> list[tuple[str, int, bool]]:
 
 def _node(module: str) -> str | None:
     parts = module.split(".")
-    if parts[0] != "xray6d" or len(parts) < 2 or parts[1] not in PACKAGES:
+    if parts[0] != "xray6d" or len(parts) < 2:
         return None
+    if parts[1] not in PACKAGES:
+        return "infra" if (ROOT / "xray6d" / f"{parts[1]}.py").is_file() else None
     return "hardware.sim" if parts[1:3] == ["hardware", "sim"] else parts[1]
 
 
@@ -85,7 +93,7 @@ def test_every_import_runs_down_the_floors():
     bad = []
     for name, path, line, target, nested in arrows:
         src, dst = _node(name), _node(target)
-        if dst is None or src == dst:
+        if dst is None or src == dst or (dst == "infra" and src is not None):
             continue
         where = f"{path.relative_to(ROOT)}:{line} imports {target}"
         if dst == "hardware.sim" and src != "hardware.sim":

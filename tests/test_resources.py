@@ -48,7 +48,7 @@ def test_an_installed_wheel_carries_the_bundle(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     code = ("import sys; sys.path.insert(0, sys.argv[1]); "
-            "from xray6d.calibration.resources import resolve, bundle_root; from xray6d.acquire.plan import load_plan; "
+            "from xray6d.resources import resolve, bundle_root; from xray6d.acquire.plan import load_plan; "
             "p = load_plan(resolve('cube_sides.yaml', 'plans')); "
             "print(len(p.frames), bundle_root(), p.object_path, p.instrument.name)")
     r = _run([sys.executable, "-c", code, str(tmp_path / "site")], empty)

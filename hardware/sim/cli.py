@@ -12,9 +12,9 @@ import numpy as np
 import typer
 from pydicom.uid import generate_uid
 
-from xray6d.calibration.atomic import write_bytes_atomic
-from xray6d.calibration.cli_errors import exits_2_on_bad_input, run_app
-from xray6d.calibration.errors import Xray6dError
+from xray6d.atomic import write_bytes_atomic
+from xray6d.cli_errors import exits_2_on_bad_input, run_app
+from xray6d.errors import Xray6dError
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.instrument import load_instrument
 from xray6d.hardware.sim.dicom import UID_PREFIX, build_xa_dataset, write_atomic
@@ -56,7 +56,7 @@ def render(
     """
     if side is not None and side not in SIDES:
         raise Xray6dError(f"--side: {side!r} is not one of {', '.join(SIDES)}")
-    from xray6d.calibration.resources import resolve
+    from xray6d.resources import resolve
 
     lab, object = resolve(lab, "labs", "--lab"), resolve(object, "objects", "--object")
     sim = SimulatedLab.from_file(lab)
@@ -139,7 +139,7 @@ def serve(
 
     spec = load_faults(faults) if faults is not None else None
     dest = _host_port(dicom_dest, "--dicom-dest") if dicom_dest else None
-    from xray6d.calibration.resources import resolve
+    from xray6d.resources import resolve
 
     lab = resolve(lab, "labs", "--lab")
     sim_lab = SimulatedLab.from_file(lab)
@@ -150,7 +150,7 @@ def serve(
         signal.signal(sig, lambda *_: stop.set())
     sim = SimRig(sim_lab, seed=seed, time_scale=time_scale)
     sender = CStoreSender(*dest, called_ae=called_ae) if dest else None
-    from xray6d.calibration.resources import bundle_root
+    from xray6d.resources import bundle_root
 
     server = ProtocolServer(sim, FaultInjector(spec), sender, place_roots=[bundle_root(), *(place_root or [])],
                             max_connections=max_connections, idle_timeout_s=idle_timeout)

@@ -15,7 +15,7 @@ import numpy as np
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import ExplicitVRLittleEndian, PYDICOM_IMPLEMENTATION_UID, generate_uid
 
-from xray6d.calibration.atomic import atomic_open
+from xray6d.atomic import atomic_open
 from xray6d.calibration.xray import (
     PRIV_ANGLES_DEG, PRIV_DETECTOR_MM, PRIV_FOV_DIAG_MM, PRIV_PRINCIPAL_POINT, PRIV_RZ_DEG, PRIV_SOURCE_ISO_MM,
     PRIV_TABLE_MM, PRIVATE_CREATOR, PRIVATE_GROUP, XrayProjection,

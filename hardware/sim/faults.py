@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field, field_validator
 
-from xray6d.calibration.config import Strict, load_model
+from xray6d.config import Strict, load_model
 
 _P = Field(default=0.0, ge=0.0, le=1.0)
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from xray6d.calibration.config import Strict, load_model
+from xray6d.config import Strict, load_model
 
 
 class CarmKnobs(Strict):
@@ -81,3 +81,27 @@ class SimKnobs(Strict):
 
 def load_knobs(path: str | Path) -> SimKnobs:
     return load_model(SimKnobs, path)
+
+
+def noiseless_plan(name: str, folder: str | Path) -> Path:
+    """A copy of the bundled plan ``name`` whose lab (a copy of the default lab, its board at the designed size)
+    names knobs with every noise source at zero; written under ``folder``, returns the plan's path. For measuring
+    what the toolkit's methods give when the lab itself adds no error."""
+    import yaml
+
+    from xray6d.resources import bundle_root
+
+    root, folder = bundle_root(), Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    knobs = load_knobs(root / "sim" / "default.yaml").noiseless()
+    (folder / "knobs.yaml").write_text(yaml.safe_dump(knobs.model_dump()))
+    lab = yaml.safe_load((root / "lab" / "default.yaml").read_text())
+    lab["carm"] = str(root / "carm" / "generic_ceiling.yaml")
+    lab["board"] = str(root / "boards" / "charuco_11x9_25mm.yaml")
+    lab["knobs"] = str(folder / "knobs.yaml")
+    (folder / "lab.yaml").write_text(yaml.safe_dump(lab))
+    plan = yaml.safe_load((root / "plans" / f"{name}.yaml").read_text())
+    plan["lab"] = str(folder / "lab.yaml")
+    plan["object"] = str((root / "plans" / plan["object"]).resolve())
+    (folder / f"{name}.yaml").write_text(yaml.safe_dump(plan))
+    return folder / f"{name}.yaml"

@@ -18,10 +18,10 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from xray6d.calibration.carm import load_carm
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.instrument import load_instrument
-from xray6d.calibration.resources import bundle_root, resolve
+from xray6d.resources import bundle_root, resolve
 from xray6d.calibration.xray import XrayProjection, pixel_rays, project
 from xray6d.hardware.sim.dicom import build_xa_dataset, representable
 from xray6d.hardware.sim.knobs import load_knobs

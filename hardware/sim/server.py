@@ -21,9 +21,9 @@ from typing import Callable
 
 import numpy as np
 
-from xray6d.calibration.errors import Xray6dError
+from xray6d.errors import Xray6dError
 from xray6d.calibration.frames import Pose, make_transform
-from xray6d.calibration.png import png_bytes
+from xray6d.png import png_bytes
 from xray6d.calibration.rotations import euler_to_matrix
 from xray6d.hardware import protocol as P
 from xray6d.hardware.sim.cstore import CStoreSender
@@ -68,7 +68,7 @@ class ProtocolServer:
         # SIM:PLACE opens files named by the client: only instrument YAML under these folders (the bundled
         # fixtures unless told otherwise), so that a client cannot make the server read what its user can.
         if place_roots is None:
-            from xray6d.calibration.resources import bundle_root
+            from xray6d.resources import bundle_root
 
             place_roots = [bundle_root()]
         self.place_roots = [Path(r).resolve() for r in place_roots]

@@ -8,7 +8,7 @@ import pytest
 
 from xray6d.acquire.order import estimate_s, order_frames
 from xray6d.acquire.plan import load_plan
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from tests.conftest import FIXTURES, ROOT
 
 PLANS = FIXTURES / "plans"

@@ -286,7 +286,7 @@ def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
 
 def _acquire(argv, capsys):
     from xray6d.acquire.cli import app
-    from xray6d.calibration.cli_errors import run_app
+    from xray6d.cli_errors import run_app
 
     with pytest.raises(SystemExit) as e:
         run_app(app, ["run", *argv])

@@ -12,7 +12,7 @@ from pydicom.sequence import Sequence
 from pydicom.uid import JPEG2000Lossless, RLELossless, generate_uid
 
 from xray6d.calibration.dicomfile import DicomReadError, normalised_pixels, read_dicom, xray_frames
-from xray6d.calibration.errors import DicomGeometryError
+from xray6d.errors import DicomGeometryError
 from xray6d.calibration.xray import XrayProjection, xray_from_dicom
 from xray6d.hardware.sim.dicom import build_xa_dataset, write_atomic
 

@@ -9,7 +9,7 @@ import yaml
 
 from xray6d.calibration.carm import load_carm
 from xray6d.calibration.charuco import load_board
-from xray6d.calibration.errors import ConfigError, MeshError
+from xray6d.errors import ConfigError, MeshError
 from xray6d.calibration.instrument import load_instrument
 from xray6d.hardware.sim.lab import SimulatedLab
 from tests.conftest import FIXTURES

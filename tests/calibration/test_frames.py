@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from xray6d.calibration.errors import FrameMismatchError
+from xray6d.errors import FrameMismatchError
 from xray6d.calibration.frames import Pose, check_transform, invert_transform, make_transform
 from xray6d.calibration.rotations import euler_to_matrix
 

@@ -98,7 +98,7 @@ def test_stl_and_obj_load_like_ply(tmp_path, cube):
 
 
 def test_fiducials_must_name_a_part_beside_the_body(tmp_path):
-    from xray6d.calibration.errors import ConfigError
+    from xray6d.errors import ConfigError
     from xray6d.calibration.instrument import load_instrument
 
     src = (FIXTURES / "objects" / "cube.yaml").read_text().replace("meshes/", str(FIXTURES / "objects/meshes") + "/")

@@ -6,7 +6,7 @@ import pydicom
 import pytest
 from pydicom.uid import RLELossless, generate_uid
 
-from xray6d.calibration.errors import DicomGeometryError
+from xray6d.errors import DicomGeometryError
 from xray6d.calibration.frames import make_transform
 from xray6d.calibration.rotations import euler_to_matrix
 from xray6d.calibration.xray import XrayProjection, read_private_geometry, xray_from_dicom

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 from xray6d.dataset.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file
 from xray6d.calibration.xray import project

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.model.config import DEFAULT_AUG, HYP, TrainConfig, build_config, defaults_yaml
 
 

@@ -5,7 +5,7 @@ import numpy as np
 import pydicom
 import pytest
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.data import DEFAULT_AUG, PoseDataset, clutter, occlude, photometric, read_image, replace_background
 

@@ -8,7 +8,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.data import read_image

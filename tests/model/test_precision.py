@@ -4,7 +4,7 @@ import pytest
 import torch
 
 import xray6d.model.precision as precision
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 
 
 @pytest.mark.parametrize("flags, isa, auto", [

@@ -14,7 +14,7 @@ import torch
 import yaml
 from typer.testing import CliRunner
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.cli import eval_app, predict_app, train_app
 from xray6d.model.checkpoint import load_checkpoint

@@ -12,7 +12,7 @@ from typing import Any, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
 

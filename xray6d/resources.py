@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib.resources
 from pathlib import Path
 
-from xray6d.calibration.errors import ConfigError
+from xray6d.errors import ConfigError
 
 #: kind -> folder of the bundle
 KINDS = {"plans": "plans", "labs": "lab", "boards": "boards", "carms": "carm", "objects": "objects",

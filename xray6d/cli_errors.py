@@ -16,7 +16,7 @@ import sys
 
 import typer
 
-from xray6d.calibration.errors import Xray6dError
+from xray6d.errors import Xray6dError
 
 # Typer 0.2x carries its own click; older Typer runs on click itself. Usage errors derive from one or the other.
 _USAGE: tuple[type[BaseException], ...] = (typer.TyperException,)

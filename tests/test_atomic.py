@@ -2,7 +2,7 @@ import os
 
 import pytest
 
-from xray6d.calibration.atomic import atomic_open, write_bytes_atomic
+from xray6d.atomic import atomic_open, write_bytes_atomic
 
 
 def test_atomic_file_gets_the_ordinary_mode_and_content(tmp_path):
