@@ -34,7 +34,7 @@ from xray6d.atomic import write_bytes_atomic
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec, load_board
 from xray6d.errors import ConfigError, DicomGeometryError, Xray6dError
-from xray6d.calibration.frames import invert_transform
+from xray6d.calibration.frames import Pose
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.raster import silhouette
 from xray6d.calibration.results import load_camera, load_dome
@@ -126,9 +126,9 @@ def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> S
 
 def expected_T_cam_from_board(geo: SessionGeometry, T_det_from_cam: np.ndarray, state: dict) -> np.ndarray:
     """The board pose a read-back rig state (deg, mm) predicts through the C-arm model and the lab fixture."""
-    T_iso_from_table = geo.carm.T_iso_from_table(state["tx"], state["ty"], state["tz"]).matrix
-    return (invert_transform(T_det_from_cam) @ geo.carm.T_det_from_iso(state).matrix @ T_iso_from_table
-            @ geo.T_table_from_board)
+    T_iso_from_table = geo.carm.T_iso_from_table(state["tx"], state["ty"], state["tz"])
+    return (Pose(T_det_from_cam, "det", "cam").inverse() @ geo.carm.T_det_from_iso(state) @ T_iso_from_table
+            @ Pose(geo.T_table_from_board, "table", "board")).matrix
 
 
 # ----------------------------------------------------------------------------------------------------- the worker
@@ -235,7 +235,9 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     out["board"] = bp.record()
     if bp.status != "ok":
         return out | {"status": "rejected", "reason": bp.status}
-    T_src = (xray.T_src_from_det.matrix @ job.calib.T_det_from_cam @ bp.T_cam_from_board @ T_board_from_obj)
+    # DESIGN §2's chain, frame-checked: a term in the wrong place raises instead of labeling wrongly.
+    T_src = (xray.T_src_from_det @ Pose(job.calib.T_det_from_cam, "det", "cam")
+             @ Pose(bp.T_cam_from_board, "cam", "board") @ Pose(T_board_from_obj, "board", "obj")).matrix
     kp = project(xray.K, T_src, job.geo.instrument.keypoints)
     w, h = xray.image_size
     if not (0 <= kp[0, 0] <= w - 1 and 0 <= kp[0, 1] <= h - 1) or T_src[2, 3] <= 0:

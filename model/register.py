@@ -123,12 +123,12 @@ class Mesh:
         return mesh
 
     def record(self) -> dict:
-        """As a checkpoint's ``objects[k]["mesh"]`` holds it: tensors, which a weights-only load reads."""
+        """As a checkpoint's ``objects[k]["mesh"]`` holds it: tensors, which a weights-only load reads. The axis is
+        not written: the class's ``symmetry`` beside it is the one record of it."""
         import torch
 
         return {"vertices_mm": torch.as_tensor(self.vertices, dtype=torch.float32),
-                "faces": torch.as_tensor(self.faces, dtype=torch.int32),
-                "axis": None if self.axis is None else [float(v) for v in self.axis]}
+                "faces": torch.as_tensor(self.faces, dtype=torch.int32)}
 
     @classmethod
     def from_record(cls, rec: dict | None) -> "Mesh | None":

@@ -7,9 +7,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from xray6d.acquire.run import acquire_session as acquire  # noqa: F401 - the tests' name for it
-from xray6d.hardware.sim.knobs import noiseless_plan  # noqa: F401
-from xray6d.labeling.oracle import truth_calibration  # noqa: F401
+from xray6d.acquire.run import acquire_session as acquire
+from xray6d.hardware.sim.knobs import noiseless_plan
+from xray6d.labeling.oracle import truth_calibration
+
+__all__ = ["FIXTURES", "PRINTED", "acquire", "noiseless_plan", "truth_calibration"]
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT / "fixtures"

@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 from xray6d.dataset.labels import LABEL_COLUMNS, format_label, frame_from_rows, parse_label_file
+from xray6d.calibration.instrument import Symmetry
 from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.dataset.writer import DatasetWriter
@@ -174,3 +175,56 @@ def test_linemod_style_folder_reads_with_poses_from_its_keypoints(sim_ds, tmp_pa
     (root / "cube.data").write_text("train = train.txt\nmesh = cube.ply\n")
     with pytest.raises(ConfigError, match="diam"):
         read_dataset(root / "cube.data")
+
+
+def test_a_discrete_symmetry_travels_whole_to_the_reader_bop_and_the_metrics(tmp_path, cube):
+    """One Symmetry value: what the instrument declares is what dataset.yaml, BOP's models_info and the reader
+    carry, and MSSD minimises over its rotations (a turn of the symmetric cube by 90 deg costs nothing)."""
+    from dataclasses import replace
+
+    from xray6d.calibration.instrument import SymmetrySpec
+    from xray6d.calibration.rotations import rotation_about
+    from xray6d.model.metrics import extreme_points, mssd_mspd
+
+    turns = [np.eye(4)] + [np.eye(4) for _ in range(3)]
+    for k in (1, 2, 3):
+        turns[k][:3, :3] = rotation_about("z", k * np.pi / 2)
+    sym_cube = replace(cube, symmetry=SymmetrySpec(kind="discrete", transforms=[t.tolist() for t in turns]))
+    T = np.eye(4)
+    T[:3, 3] = [0, 0, 700]
+    with DatasetWriter(tmp_path / "ds", [sym_cube]) as w:
+        for name in ("a", "b"):
+            w.add(name, np.full((256, 256), 2000, np.uint16), np.array([[2000.0, 0, 128], [0, 2000.0, 128], [0, 0, 1]]),
+                  (0.3, 0.3), [(0, T)])
+        w.finish({"train": ["a"], "val": ["b"]})
+    ds = read_dataset(tmp_path / "ds")
+    sym = ds.objects[0].symmetry
+    assert sym.kind == "discrete" and ds.objects[0].symmetric
+    np.testing.assert_allclose(sym.transforms, np.array(turns), atol=1e-9)
+    info = json.loads((tmp_path / "ds" / "bop" / "models" / "models_info.json").read_text())["1"]
+    np.testing.assert_allclose(np.array(info["symmetries_discrete"]).reshape(-1, 4, 4), np.array(turns), atol=1e-9)
+    R = np.eye(4)
+    R[:3, :3] = rotation_about("z", np.pi / 2)
+    pts = extreme_points(ds.objects[0].points_mm)
+    K = np.diag([2000.0, 2000.0, 1.0])
+    assert mssd_mspd(pts, K, T, T @ R, sym.rotations())[0] < 1e-9
+    assert mssd_mspd(pts, K, T, T @ R, Symmetry().rotations())[0] > 10.0
+
+
+@given(kind=st.sampled_from(["none", "continuous", "discrete"]),
+       axis=st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 3).filter(lambda a: np.linalg.norm(a) > 0.1),
+       angle=st.floats(0.1, 3.0))
+@settings(max_examples=40, deadline=None)
+def test_symmetry_records_round_trip(kind, axis, angle):
+    from xray6d.calibration.rotations import axis_angle_to_matrix
+
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_to_matrix(axis, angle)
+    sym = Symmetry(kind, axis if kind == "continuous" else None, [np.eye(4), T] if kind == "discrete" else None)
+    back = Symmetry.from_record(yaml.safe_load(yaml.safe_dump(sym.record())))
+    assert back.kind == sym.kind and back.symmetric == (kind != "none")
+    np.testing.assert_allclose(back.rotations(7.0), sym.rotations(7.0), atol=1e-8)
+    # the older pair of fields: an axis is continuous, a bare "symmetric" discrete, neither no symmetry
+    assert Symmetry.from_record(None, True, axis).kind == "continuous"
+    assert Symmetry.from_record(None, True, None).kind == "discrete"
+    assert Symmetry.from_record(None, False, None).kind == "none"

@@ -1,6 +1,7 @@
 """Registering the screw's mesh to simulated X-rays: poses as far off as the network's come back to the truth, a
 fit that does not explain the pixels is refused, and the mesh travels in the checkpoint."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.data import read_image
-from xray6d.model.infer import object_records
+from xray6d.model.infer import object_from_checkpoint, object_records
 from xray6d.model.infer import detections
 from xray6d.model.metrics import add_s
 from xray6d.model.register import Mesh, _Problem, register
@@ -45,12 +46,17 @@ def test_the_mesh_of_a_class_is_closed_and_travels_in_the_checkpoint(screw_frame
     mesh = Mesh.of(info)
     assert mesh is not None and len(mesh.faces) == len(info.faces)
     np.testing.assert_allclose(mesh.axis, [0, 0, 1])
-    back = Mesh.from_record(object_records(screw_frames.objects)[0]["mesh"])
+    rec = object_records(screw_frames.objects)[0]
+    back = Mesh.from_record(rec["mesh"])
     np.testing.assert_allclose(back.vertices, mesh.vertices, atol=1e-4)  # float32 in the checkpoint: 0.1 um
     np.testing.assert_array_equal(back.faces, mesh.faces)
+    # The class as inference rebuilds it from the checkpoint: its symmetry, recorded once, gives the mesh its axis.
+    obj = object_from_checkpoint(rec)
+    assert obj.symmetry.kind == "continuous" and "axis" not in rec["mesh"]
+    np.testing.assert_allclose(Mesh.of(obj).axis, [0, 0, 1])
+    np.testing.assert_array_equal(Mesh.of(obj).faces, mesh.faces)
     # Half of the surface gone: path lengths through it mean nothing, so there is nothing to register.
-    open_half = type(info)(info.name, info.diameter_mm, info.points_mm, info.keypoints_mm, True,
-                           info.symmetry_axis, faces=info.faces[: len(info.faces) // 2])
+    open_half = replace(info, faces=info.faces[: len(info.faces) // 2])
     assert Mesh.of(open_half) is None
 
 
