@@ -60,7 +60,8 @@ def main() -> None:
     out: dict[str, float] = {}
 
     scp = StorageSCP(port=0)
-    proc = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve", "--port", "0", "--pty", "--time-scale",
+    proc = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve",
+                              "--port", "0", "--pty", "--time-scale",
                              "0", "--dicom-dest", f"{scp.address[0]}:{scp.address[1]}"],
                             cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:

@@ -37,7 +37,8 @@ from xray6d.model.loss import PoseLoss  # noqa: E402
 from xray6d.model.network import NetConfig, YoloPose  # noqa: E402
 from xray6d.model.config import HYP, TrainConfig  # noqa: E402
 from xray6d.model.train import anchors_for, train  # noqa: E402
-from xray6d.hardware.sim.oracle import SimGeometry, dataset_from_session, make_sim_dataset, render_backgrounds  # noqa: E402
+from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
+from xray6d.labeling.oracle import dataset_from_session  # noqa: E402
 from xray6d.config import read_yaml  # noqa: E402
 from xray6d.resources import resolve  # noqa: E402
 

@@ -59,15 +59,18 @@ def matrix_to_euler(R: np.ndarray, order: str = "xyz") -> np.ndarray:
 def rodrigues_to_matrix(rvec) -> np.ndarray:
     """Rodrigues vector (3,) or (3, 1) (axis times angle in radians) to a (3, 3) rotation matrix.
 
-    The toolkit's one rvec -> matrix (and :func:`matrix_to_rodrigues` the one way back): OpenCV's, so that a pose
+    The toolkit's one rvec -> matrix (and :func:`matrix_to_rodrigues` the one way back). OpenCV's, so that a pose
     from ``cv2.solvePnP`` and one composed here agree to the bit."""
     r = np.asarray(rvec, dtype=np.float64).reshape(3, 1)
     return cv2.Rodrigues(r)[0]
 
 
 def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix to its Rodrigues vector (3,), angle in [0, pi]."""
-    return cv2.Rodrigues(np.ascontiguousarray(_check_matrix(R)))[0].reshape(3)
+    """(3, 3) rotation matrix to its Rodrigues vector (3,), angle in [0, pi].
+
+    Not OpenCV's way back: ``cv2.Rodrigues`` returns zero for every rotation under 1e-5 rad (its small-angle branch;
+    the round-trip property test found it), where the quaternion path is exact."""
+    return Rotation.from_matrix(_check_matrix(R)).as_rotvec()
 
 
 def quaternion_to_matrix(q) -> np.ndarray:

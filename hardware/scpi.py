@@ -31,8 +31,8 @@ import serial
 from xray6d.calibration.carm import CarmModel
 from xray6d.hardware.devices import Camera, Carm, Table
 from xray6d.hardware.errors import CameraError, DeviceRefused, ExposureUncertain, LinkError
-from xray6d.hardware.protocol import MAX_LINE, TRANSIENT_CODES, ProtocolError, Reply, encode_command, parse_error_entry, \
-    parse_reply
+from xray6d.hardware.protocol import (MAX_LINE, TRANSIENT_CODES, ProtocolError, Reply, encode_command,
+                                     parse_error_entry, parse_reply)
 
 log = logging.getLogger(__name__)
 

@@ -21,8 +21,8 @@ from xray6d.errors import ConfigError
 from xray6d.dataset.labels import FrameLabel
 from xray6d.calibration.xray import project
 from xray6d.model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
-from xray6d.model.geometry import (apply_affine_2d, canonical_pose_discrete, image_rotation, letterbox_matrix, rect_size,
-                            warp)
+from xray6d.model.geometry import (apply_affine_2d, canonical_pose_discrete, image_rotation, letterbox_matrix,
+                                   rect_size, warp)
 
 
 def read_image(path: str | Path, channels: int, frame: int = 0) -> np.ndarray:
@@ -247,12 +247,12 @@ def crop_matrix(kp: np.ndarray, crop: int, rng: np.random.Generator,
 def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict | None = None,
             rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
             image: np.ndarray | None = None, crop_from: int | None = None,
-            bodies: list | None = None) -> Sample:
+            canonical: tuple | None = None) -> Sample:
     """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h).
 
-    ``bodies``: per class, None or ``(body_symmetries (S, 3, 3), keypoints_mm (9, 3))``; the keypoints of such a
-    class become those of :func:`canonical_pose_discrete` in the augmented image, whose in-plane rotation changes
-    which member of the family the view determines.
+    ``canonical``: the dataset's classes (:class:`xray6d.calibration.instrument.ObjectModel`) when targets are
+    canonical; the keypoints of a class with ``body_symmetries`` become those of :func:`canonical_pose_discrete`
+    in the augmented image, whose in-plane rotation changes which member of the family the view determines.
 
     ``crop_from``: instead of the whole frame, a ``size`` window around an object of the frame letterboxed to
     ``crop_from`` (its long side): the pixel scale inference uses at input size ``crop_from``, on a fraction of the
@@ -285,13 +285,14 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
                         rng or np.random.default_rng(), rect_size((w0, h0), crop_from) if aug is not None else None
                         ) @ A
     out = resample(img, A, size)
-    if bodies is not None and any(bodies[c] is not None for c in cls):
+    if canonical is not None and any(canonical[c].body_symmetries is not None for c in cls):
         Q = image_rotation(A @ frame.K)
         kp = kp.copy()
         for j, o in enumerate(frame.objects):
-            if bodies[o.class_id] is not None:
-                syms, kp_mm = bodies[o.class_id]
-                kp[j] = project(frame.K, canonical_pose_discrete(o.T_src_from_obj, syms, Q), kp_mm)
+            obj = canonical[o.class_id]
+            if obj.body_symmetries is not None:
+                kp[j] = project(frame.K, canonical_pose_discrete(o.T_src_from_obj, obj.body_symmetries, Q),
+                                obj.keypoints_mm)
     kp_out = apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, kp_out, xray, rng)
@@ -312,9 +313,9 @@ class PoseDataset(torch.utils.data.Dataset):
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
                  cache: bool = False, size: tuple[int, int] | None = None, crop: int = 0,
-                 bodies: list | None = None):
+                 canonical: tuple | None = None):
         self.frames = frames
-        self.bodies = bodies
+        self.canonical = canonical
         self.channels = channels
         self.crop_from = img if crop else None
         self.size = (crop, crop) if crop else (size or (img, img))
@@ -336,7 +337,7 @@ class PoseDataset(torch.utils.data.Dataset):
                 self._cache[i] = read_image(self.frames[i].image_path, self.channels)
             image = self._cache[i]
         s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image,
-                    self.crop_from, self.bodies)
+                    self.crop_from, self.canonical)
         t = np.zeros((len(s.classes), 2 + 18), np.float32)
         t[:, 1] = s.classes
         t[:, 2:] = s.keypoints.reshape(-1, 18)

@@ -26,7 +26,8 @@ SOURCE_SUFFIXES = (".dcm", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
 def sources(source: Path) -> list[Path]:
     """The files to predict on: ``source`` itself, or every DICOM and image file under the folder (sorted)."""
     if source.is_dir():
-        files = sorted(p for p in source.rglob("*") if p.suffix.lower() in SOURCE_SUFFIXES and not p.name.startswith("."))
+        files = sorted(p for p in source.rglob("*")
+                       if p.suffix.lower() in SOURCE_SUFFIXES and not p.name.startswith("."))
         if not files:
             raise ConfigError(source, "SOURCE", "holds no DICOM (.dcm) or image files")
         return files

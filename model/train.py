@@ -237,12 +237,10 @@ class Trainer:
     def _setup_data(self) -> None:
         opts, ds = self.opts, self.ds
         backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
-        bodies = None
-        if opts.symmetric_targets == "canonical":
-            bodies = [None if o.body_symmetries is None else (o.body_symmetries, o.keypoints_mm) for o in ds.objects]
         self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment,
                                    opts.hyp.aug.model_dump(), backgrounds, opts.seed, cache=opts.cache,
-                                   crop=opts.crop, bodies=bodies)
+                                   crop=opts.crop,
+                                   canonical=ds.objects if opts.symmetric_targets == "canonical" else None)
         self.per_rank = max(opts.batch // self.world, 1)
         self.shuffle = torch.Generator()
         self.sampler = torch.utils.data.distributed.DistributedSampler(

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,11 +38,26 @@ def test_bundled_names_work_from_an_empty_folder_and_a_local_file_wins(tmp_path)
     assert r.returncode == 0 and (tmp_path / "f" / "xray" / "000000.dcm").is_file(), r.stderr
 
 
-def test_an_installed_wheel_carries_the_bundle(tmp_path):
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> Path:
+    """The wheel, built from a copy of the checkout's files (tracked, and untracked ones git does not ignore): a
+    build/ folder left in the checkout by an older layout cannot slip stale modules into it, and the checkout gets
+    none."""
+    tmp = tmp_path_factory.mktemp("wheel")
+    files = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=ROOT,
+                           capture_output=True, check=True).stdout
+    src = tmp / "src"
+    for rel in filter(None, files.decode().split("\0")):
+        if (ROOT / rel).is_file():
+            (src / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(ROOT / rel, src / rel)
     r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-              str(tmp_path / "dist"), str(ROOT)], tmp_path)
+              str(tmp / "dist"), str(src)], tmp)
     assert r.returncode == 0, r.stderr
-    wheel = next((tmp_path / "dist").glob("xray6d-*.whl"))
+    return next((tmp / "dist").glob("xray6d-*.whl"))
+
+
+def test_an_installed_wheel_carries_the_bundle(tmp_path, wheel):
     r = _run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(tmp_path / "site"),
               str(wheel)], tmp_path)
     assert r.returncode == 0, r.stderr
@@ -59,14 +75,10 @@ def test_an_installed_wheel_carries_the_bundle(tmp_path):
     shutil.rmtree(tmp_path / "site")
 
 
-def test_the_wheel_installs_one_name_beside_a_distribution_that_ships_model(tmp_path):
+def test_the_wheel_installs_one_name_beside_a_distribution_that_ships_model(tmp_path, wheel):
     """Everything installs under ``xray6d``: another distribution's ``model/`` and a user's own ``model.py`` in the
     working folder neither replace ours nor break a command."""
     site = tmp_path / "site"
-    r = _run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w",
-              str(tmp_path / "dist"), str(ROOT)], tmp_path)
-    assert r.returncode == 0, r.stderr
-    wheel = next((tmp_path / "dist").glob("xray6d-*.whl"))
     import zipfile
 
     tops = {n.split("/")[0] for n in zipfile.ZipFile(wheel).namelist()}

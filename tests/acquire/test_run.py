@@ -216,7 +216,8 @@ def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
     faults.write_text("seed: 9\nstall_s: 0.5\nrates: {timeout: 0.02, garbled: 0.03, error: 0.03, disconnect: 0.02, "
                       "stall: 0.01, cstore_duplicate: 0.2}\n")
     scp_port = _free_port()
-    serve = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve", "--port", "0", "--time-scale", "0.002",
+    serve = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve",
+                              "--port", "0", "--time-scale", "0.002",
                               "--dicom-dest", f"127.0.0.1:{scp_port}", "--faults", str(faults)], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -264,7 +265,8 @@ def test_dome_plan_with_its_cbct_over_scpi(tmp_path):
     scp_port = _free_port()
     faults = tmp_path / "faults.yaml"
     faults.write_text("seed: 3\nrates: {cstore_duplicate: 0.1}\n")
-    serve = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve", "--port", "0", "--time-scale", "0.002",
+    serve = subprocess.Popen([sys.executable, "-m", "xray6d.hardware.sim.cli", "serve",
+                              "--port", "0", "--time-scale", "0.002",
                               "--dicom-dest", f"127.0.0.1:{scp_port}", "--faults", str(faults)], cwd=ROOT,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

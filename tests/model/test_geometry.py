@@ -263,12 +263,14 @@ def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_pa
     T2[:3, :3] = T[:3, :3] @ G[7]
     fr2 = replace(fr, objects=(replace(fr.objects[0], T_src_from_obj=T2,
                                        keypoints_px=project(fr.K, T2, cube.keypoints)),))
-    bodies = [(G, cube.keypoints)]
+    from xray6d.calibration.instrument import object_model
+
+    canonical = (object_model(cube),)  # the cube's class: its fiducials carry the body's symmetries G
     aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0}
     differs = 0
     for k in range(20):
-        s1 = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img, bodies=bodies)
-        s2 = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, bodies=bodies)
+        s1 = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img, canonical=canonical)
+        s2 = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, canonical=canonical)
         plain = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img)
         if not len(s1.keypoints):
             continue
