@@ -65,12 +65,20 @@ def rodrigues_to_matrix(rvec) -> np.ndarray:
     return cv2.Rodrigues(r)[0]
 
 
+#: Below this angle (rad) OpenCV's matrix -> rvec is not used: its small-angle branch returns zero for every
+#: rotation under about 1e-5 rad (the round-trip property test found it).
+_SMALL_ANGLE = 1e-3
+
+
 def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix to its Rodrigues vector (3,), angle in [0, pi].
 
-    Not OpenCV's way back: ``cv2.Rodrigues`` returns zero for every rotation under 1e-5 rad (its small-angle branch;
-    the round-trip property test found it), where the quaternion path is exact."""
-    return Rotation.from_matrix(_check_matrix(R)).as_rotvec()
+    OpenCV's, as PnP and projectPoints take it back, except for rotations under :data:`_SMALL_ANGLE`, where the
+    quaternion path is exact and OpenCV's is not."""
+    R = np.ascontiguousarray(_check_matrix(R))
+    if (np.trace(R) - 1.0) / 2.0 > np.cos(_SMALL_ANGLE):
+        return Rotation.from_matrix(R).as_rotvec()
+    return cv2.Rodrigues(R)[0].reshape(3)
 
 
 def quaternion_to_matrix(q) -> np.ndarray:
