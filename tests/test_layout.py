@@ -26,7 +26,7 @@ MAY_IMPORT = {
     "model": {"dataset", "calibration"},
 }
 #: the only modules outside hardware/sim that may import it, and only inside a function (never at load time)
-SIM_OPENERS = {"xray6d.acquire.backends", "xray6d.labeling.oracle"}
+SIM_OPENERS = {"xray6d.acquire.backends", "xray6d.labeling.cli"}
 #: labeling reads sessions and nothing else of acquire
 LABELING_FROM_ACQUIRE = {"xray6d.acquire.session"}
 
