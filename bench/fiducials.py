@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset  # noqa: E402
 from xray6d.dataset.reader import read_dataset  # noqa: E402
 from xray6d.model.data import read_image  # noqa: E402
-from xray6d.model.fiducials import Fiducials, resolve  # noqa: E402
+from xray6d.model.fiducials import resolve  # noqa: E402
 from xray6d.model.geometry import canonical_pose_discrete  # noqa: E402
 from xray6d.model.metrics import add  # noqa: E402
 from xray6d.model.register import Mesh  # noqa: E402
@@ -66,7 +66,7 @@ def main() -> None:
                                                geo, seed=a.seed, val_fraction=0.0))
             frames = ds.split("train")
         o = ds.objects[0]
-        fid = Fiducials.of(o)
+        fid = o.fiducials
         if fid is None:
             raise SystemExit(f"{a.data}: class {o.name!r} has no fiducials")
         body = Mesh.of(o) if a.body == "on" else None

@@ -21,7 +21,7 @@ from pydantic import Field, model_validator
 from xray6d.config import Strict, load_model
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.rotations import EULER_ORDERS, euler_to_matrix
-from xray6d.calibration.xray import XrayProjection
+from xray6d.calibration.xray import T_src_from_det, XrayProjection
 
 CARM_AXES = ("rx", "ry", "rz", "sid", "fov")
 TABLE_AXES = ("tx", "ty", "tz")
@@ -137,8 +137,7 @@ class CarmModel(Strict):
     def T_det_from_iso(self, state: "RigState | dict") -> Pose:
         """The isocentre seen from the detector: the source's view moved along the central ray by the SID."""
         s = RigState.of(state)
-        T_src_from_det = Pose(make_transform(np.eye(3), [0.0, 0.0, s.sid]), "src", "det")
-        return T_src_from_det.inverse() @ self.T_src_from_iso(s)
+        return T_src_from_det(s.sid).inverse() @ self.T_src_from_iso(s)
 
     def T_src_from_table(self, state: "RigState | dict") -> Pose:
         s = RigState.of(state)

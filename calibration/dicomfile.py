@@ -105,19 +105,24 @@ def stored_pixels(ds, path: str | Path | None = None) -> tuple[np.ndarray, int]:
         arr = (arr[..., 0] * 0.299 + arr[..., 1] * 0.587 + arr[..., 2] * 0.114).astype(np.float32)
     if arr.ndim == 2:
         arr = arr[None]
-    bits = int(ds.get("BitsStored", ds.get("BitsAllocated", 16)) or 16)
+    bits = _bits_stored(ds)
     top = 2**bits - 1
-    if arr.dtype.kind == "f":
-        out = arr
+    if arr.dtype.kind == "i" or int(ds.get("PixelRepresentation", 0) or 0) == 1:
+        out = np.clip(arr.astype(np.int64) + 2 ** (bits - 1), 0, top)
+    elif arr.dtype.kind == "f":
+        out = np.clip(arr, 0, top)
     else:
-        out = arr.astype(np.int64)
-        if arr.dtype.kind == "i" or int(ds.get("PixelRepresentation", 0) or 0) == 1:
-            out += 2 ** (bits - 1)
-    out = np.clip(out, 0, top)
+        # Unsigned, as nearly every frame is: no wider copy (1.4 ms a 960x742 frame against 0.06); values above
+        # the stored range, from a decoder that leaves the high bits set, saturate.
+        out = arr if arr.max() <= top else np.minimum(arr, top)
     if str(ds.get("PhotometricInterpretation", "MONOCHROME2")) == "MONOCHROME1":
         out = top - out
     dtype = np.float32 if out.dtype.kind == "f" else np.uint16 if bits <= 16 else np.uint32
     return np.ascontiguousarray(out, dtype=dtype), bits
+
+
+def _bits_stored(ds) -> int:
+    return int(ds.get("BitsStored", ds.get("BitsAllocated", 16)) or 16)
 
 
 def normalised_pixels(ds, path: str | Path | None = None) -> np.ndarray:
@@ -168,7 +173,7 @@ def xray_frames(path: str | Path, *, pixels: bool = True, sid_mm: float | None =
     n = frame_count(ds)
     geometry = [xray_from_dicom(ds, path, frame=i, sid_mm=sid_mm, pixel_spacing_mm=pixel_spacing_mm)
                 for i in range(n)]
-    data, bits = stored_pixels(ds, path) if pixels else (None, int(ds.get("BitsStored", 16) or 16))
+    data, bits = stored_pixels(ds, path) if pixels else (None, _bits_stored(ds))
     if data is not None and (data.shape[0] != n or data.shape[1:] != (geometry[0].image_size[1],
                                                                       geometry[0].image_size[0])):
         raise DicomGeometryError(path, "NumberOfFrames/Rows/Columns",

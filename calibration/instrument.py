@@ -351,11 +351,6 @@ class Fiducials:
     diameter_mm: float
     body_symmetries: np.ndarray
 
-    @classmethod
-    def of(cls, obj) -> "Fiducials | None":
-        """The fiducials of an :class:`ObjectModel` (or anything with a ``fiducials`` attribute), or None."""
-        return getattr(obj, "fiducials", None)
-
     def record(self) -> dict:
         """As dataset.yaml's and a checkpoint's ``fiducials`` entry holds it (lists)."""
         return {"centres_mm": np.asarray(self.centres_mm).tolist(), "diameter_mm": float(self.diameter_mm),

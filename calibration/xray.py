@@ -86,7 +86,7 @@ class XrayProjection:
 
     @property
     def T_src_from_det(self) -> Pose:
-        return Pose(make_transform(np.eye(3), [0.0, 0.0, self.sid_mm]), "src", "det")
+        return T_src_from_det(self.sid_mm)
 
     def project(self, points_src) -> np.ndarray:
         """Points (N, 3) in ``src`` (mm, z > 0) to pixels (N, 2) (:func:`project`)."""
@@ -98,6 +98,11 @@ class XrayProjection:
     def pixel_rays(self, uv) -> np.ndarray:
         """Pixels (N, 2) to ray directions (N, 3) in ``src`` with z = 1 (:func:`pixel_rays`)."""
         return pixel_rays(self.K, uv)
+
+
+def T_src_from_det(sid_mm: float) -> Pose:
+    """The detector seen from the focal spot: parallel to ``src``, ``sid_mm`` along the central ray."""
+    return Pose(make_transform(np.eye(3), [0.0, 0.0, float(sid_mm)]), "src", "det")
 
 
 def project(K: np.ndarray, T_src_from_obj: np.ndarray | None, points_mm: np.ndarray) -> np.ndarray:

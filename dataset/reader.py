@@ -15,7 +15,8 @@ from pydantic import Field, model_validator
 
 from xray6d.config import Strict, parse_model, read_yaml
 from xray6d.errors import ConfigError
-from xray6d.calibration.instrument import UNIT_TO_MM, Fiducials, ObjectModel, Symmetry, box_keypoints
+from xray6d.calibration.instrument import (UNIT_TO_MM, Fiducials, ObjectModel, Symmetry, SymmetrySpec,
+                                          box_keypoints)
 from xray6d.dataset.labels import FrameLabel, ObjectLabel, frame_from_rows, parse_label_file
 from xray6d.calibration.frames import transform_from_rvec
 
@@ -31,24 +32,6 @@ class FiducialsYaml(Strict):
     body_symmetries: list[tuple[float, float, float, float, float, float, float, float, float]] = Field(min_length=1)
 
 
-class SymmetryYaml(Strict):
-    """One class's symmetry (:class:`xray6d.calibration.instrument.Symmetry`): ``kind`` and, by kind, the ``axis``
-    [x, y, z] in ``obj`` or the ``transforms`` (4 x 4, mm) that map the object onto itself."""
-
-    kind: Literal["none", "continuous", "discrete"]
-    axis: tuple[float, float, float] | None = None
-    transforms: list[tuple[tuple[float, float, float, float], ...]] | None = None
-
-    @model_validator(mode="after")
-    def _by_kind(self) -> "SymmetryYaml":
-        if self.kind == "continuous" and (self.axis is None or not np.linalg.norm(self.axis) > 0):
-            raise ValueError("a continuous symmetry needs a non-zero axis: [x, y, z] in the obj frame")
-        for j, T in enumerate(self.transforms or []):
-            if len(T) != 4:
-                raise ValueError(f"transforms[{j}] has {len(T)} rows; a transform is 4 x 4 (mm)")
-        return self
-
-
 class DatasetYaml(Strict):
     """``dataset.yaml``: the classes (names, ADD diameter d in mm, symmetry, mesh), the channel count and the split
     lists; ``source`` and ``labeling`` say where the labels came from (``label project`` fills them)."""
@@ -57,7 +40,8 @@ class DatasetYaml(Strict):
     nc: int | None = Field(default=None, ge=1)
     channels: Literal[1, 3] = 1
     diameter_mm: list[float]
-    symmetry: list[SymmetryYaml | None] | None = None
+    #: per class, as an instrument YAML's ``symmetry`` (:class:`xray6d.calibration.instrument.SymmetrySpec`)
+    symmetry: list[SymmetrySpec | None] | None = None
     #: before ``symmetry``: whether ADD-S applies, and a continuous symmetry's axis (read, never written)
     symmetric: list[bool] | None = None
     symmetry_axis: list[tuple[float, float, float] | None] | None = None
@@ -151,7 +135,7 @@ def read_dataset(path: str | Path, check_images: bool = True) -> LabeledDataset:
     root = path.parent
     nc = len(meta.names)
     if meta.symmetry is not None:
-        syms = [Symmetry.from_record(None if y is None else y.model_dump(exclude_none=True)) for y in meta.symmetry]
+        syms = [Symmetry() if y is None else Symmetry.from_spec(y) for y in meta.symmetry]
     else:
         syms = [Symmetry.from_record(None, bool(b), a) for b, a in zip(meta.symmetric or [False] * nc,
                                                                        meta.symmetry_axis or [None] * nc)]

@@ -103,7 +103,7 @@ def project(
 # ------------------------------------------------------------------------------------------- sim-oracle
 
 oracle_app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
-                  help="Datasets from the simulator's truth: drawn frames, a simulated session, or backgrounds.")
+                         help="Datasets from the simulator's truth: drawn frames, a simulated session, or backgrounds.")
 
 
 def _show(done: int, total: int) -> None:

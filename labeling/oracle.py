@@ -57,9 +57,9 @@ def dataset_from_session(session: str | Path, out: str | Path, val_fraction: flo
                     raise ConfigError(f"{rec['frame']}: the DICOM header's K differs from the truth K")
                 placed = [(0, np.array(T)) for T in truth["T_src_from_obj"]]
                 name = ("test-" if k else "") + rec["frame"]
-                writer.add(name, frame.stored, xray.K, xray.pixel_spacing_mm, placed, bits_stored=frame.bits_stored,
-                           mask=
-                           instance_mask([instrument], placed, xray.K, xray.image_size), dicom=frame.dataset)
+                writer.add(name, frame.stored, xray.K, xray.pixel_spacing_mm, placed,
+                           instance_mask([instrument], placed, xray.K, xray.image_size),
+                           bits_stored=frame.bits_stored, dicom=frame.dataset)
                 names[k].append(name)
                 n += 1
                 if progress:

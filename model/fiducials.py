@@ -27,7 +27,7 @@ import cv2
 import numpy as np
 
 from xray6d.calibration.frames import transform_from_rvec
-from xray6d.calibration.instrument import Fiducials  # noqa: F401 - the value this module reads, where callers find it
+from xray6d.calibration.instrument import Fiducials
 from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
 from xray6d.calibration.xray import project
 from xray6d.model.register import Mesh, shadow_residual

@@ -93,7 +93,7 @@ def test_every_import_runs_down_the_floors():
     bad = []
     for name, path, line, target, nested in arrows:
         src, dst = _node(name), _node(target)
-        if dst is None or src == dst or (dst == "infra" and src is not None):
+        if dst is None or src == dst or dst == "infra":
             continue
         where = f"{path.relative_to(ROOT)}:{line} imports {target}"
         if dst == "hardware.sim" and src != "hardware.sim":

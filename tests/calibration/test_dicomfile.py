@@ -103,6 +103,23 @@ def test_signed_and_deeper_copies_of_one_signal_give_one_network_input(tmp_path)
     np.testing.assert_allclose(normalised_pixels(inverted), 1 - ref, atol=1e-6)
 
 
+def test_stored_values_feed_the_label_image_and_the_network_alike(tmp_path):
+    """The stored values come back as written (MONOCHROME1 as full scale less them), and the label image (their
+    8-bit rendering) and the network's input (them over full scale) are the same picture."""
+    from xray6d.calibration.dicomfile import stored_pixels
+    from xray6d.dataset.images import xray_to_8bit
+
+    src, px = _xa(tmp_path)
+    ds = read_dicom(src)
+    stored, bits = stored_pixels(ds)
+    assert bits == 12 and stored.dtype == np.uint16 and np.array_equal(stored[0], px)
+    ds.PhotometricInterpretation = "MONOCHROME1"
+    assert np.array_equal(stored_pixels(ds)[0][0].astype(int), 4095 - px.astype(int))
+    (frame,) = xray_frames(src)
+    img8 = xray_to_8bit(frame.stored, frame.bits_stored)
+    assert np.abs(img8.astype(int) - np.round(frame.pixels * 255).astype(int)).max() <= 1
+
+
 def test_file_without_preamble_or_meta_is_read(tmp_path):
     src, px = _xa(tmp_path)
     ds = read_dicom(src)

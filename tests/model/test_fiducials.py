@@ -12,7 +12,7 @@ from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.data import read_image
-from xray6d.model.fiducials import Fiducials, _centroid, _fit, _without_worst, resolve
+from xray6d.model.fiducials import _centroid, _fit, _without_worst, resolve
 from xray6d.model.geometry import canonical_pose_discrete
 from xray6d.model.infer import detections
 from xray6d.model.metrics import add
@@ -62,7 +62,7 @@ def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames,
     ``choose`` within the perturbation, ``refine`` within 0.5 mm ADD (0.1d is 3 mm). 40 deg off, no candidate is
     near enough to fit, and the pose comes from the balls alone."""
     o = cube_frames.objects[0]
-    fid = Fiducials.of(o)
+    fid = o.fiducials
     rng = np.random.default_rng(int(deg * 10 + mm))
     frames = cube_frames.split("train") + cube_frames.split("val")
     adds = []
@@ -87,7 +87,7 @@ def test_a_balls_centre_does_not_depend_on_where_its_search_starts(cube_frames):
     from xray6d.calibration.xray import project
 
     o = cube_frames.objects[0]
-    fid = Fiducials.of(o)
+    fid = o.fiducials
     checked = 0
     for fr in cube_frames.split("train") + cube_frames.split("val"):
         image = read_image(fr.image_path, 1)
@@ -108,7 +108,7 @@ def test_the_refined_pose_does_not_depend_on_the_start(cube_frames):
     """From starts as far off as a network's (15 deg, 10 mm, 30 % of depth), the refined pose is the one the
     labeled pose's own start gives, to 0.2 mm ADD: the search's start no longer leaks into the blob centres."""
     o = cube_frames.objects[0]
-    fid = Fiducials.of(o)
+    fid = o.fiducials
     rng = np.random.default_rng(5)
     for fr in cube_frames.split("train") + cube_frames.split("val"):
         image = read_image(fr.image_path, 1)
@@ -155,7 +155,7 @@ def test_three_balls_at_the_frames_edge_and_the_bodys_shadow_give_the_pose(cube_
     from xray6d.model.register import Mesh
 
     o = cube_frames.objects[0]
-    fid, body = Fiducials.of(o), Mesh.of(o)
+    fid, body = o.fiducials, Mesh.of(o)
     rng = np.random.default_rng(3)
     adds, alone = [], []
     for fr in cube_frames.split("train") + cube_frames.split("val"):
@@ -182,7 +182,7 @@ def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball
     from xray6d.calibration.xray import project
 
     o = cube_frames.objects[0]
-    fid = Fiducials.of(o)
+    fid = o.fiducials
     fr = cube_frames.split("val")[0]
     T = fr.objects[0].T_src_from_obj
     blobs = project(fr.K, T, fid.centres_mm)
@@ -199,7 +199,7 @@ def test_one_ball_pulled_off_its_centre_is_left_out_of_the_fit(cube_frames, ball
 
 def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
     o = cube_frames.objects[0]
-    fid = Fiducials.of(o)
+    fid = o.fiducials
     fr = cube_frames.split("val")[0]
     T = canonical_pose_discrete(fr.objects[0].T_src_from_obj, o.body_symmetries)
     blank = np.full((742, 960), 0.8, np.float32)
