@@ -185,7 +185,17 @@ class InstrumentModel:
             tol = 1e-4 * self.diameter_mm
             found = [R for R in axis_rotations() if tree.query(body @ R.T)[0].max() <= tol]
             self._cache["body_symmetries"] = np.stack(found)
+            # A point-symmetric body's depth mirror is a proper pose of it (model.geometry.view_poses).
+            self._cache["body_point_symmetric"] = bool(tree.query(-body)[0].max() <= tol)
         return self._cache["body_symmetries"]
+
+    @property
+    def body_point_symmetric(self) -> bool | None:
+        """Whether the instrument without its fiducials maps onto itself through the ``obj`` origin (x -> -x); None
+        without fiducials."""
+        if self.body_symmetries is None:
+            return None
+        return self._cache["body_point_symmetric"]
 
 
 def axis_rotations() -> np.ndarray:
@@ -345,24 +355,30 @@ class Symmetry:
 @dataclass(frozen=True, eq=False)
 class Fiducials:
     """One class's fiducials: ``centres_mm`` (M, 3) in ``obj``, ``diameter_mm`` of each piece, and the
-    ``body_symmetries`` (S, 3, 3) that only they tell apart (identity first)."""
+    ``body_symmetries`` (S, 3, 3) that only they tell apart (identity first); ``point_symmetric``: whether the body
+    alone also maps onto itself through the ``obj`` origin, which makes its depth mirror a pose an X-ray shows alike
+    (:func:`xray6d.model.geometry.view_poses`)."""
 
     centres_mm: np.ndarray
     diameter_mm: float
     body_symmetries: np.ndarray
+    point_symmetric: bool = False
 
     def record(self) -> dict:
         """As dataset.yaml's and a checkpoint's ``fiducials`` entry holds it (lists)."""
         return {"centres_mm": np.asarray(self.centres_mm).tolist(), "diameter_mm": float(self.diameter_mm),
-                "body_symmetries": np.asarray(self.body_symmetries).tolist()}
+                "body_symmetries": np.asarray(self.body_symmetries).tolist(),
+                "point_symmetric": bool(self.point_symmetric)}
 
     @classmethod
     def from_record(cls, rec: dict | None) -> "Fiducials | None":
         """From :meth:`record` (``body_symmetries`` as (S, 3, 3) or rows of 9), or None."""
         if not rec:
             return None
+        # Records from before the mirror was modelled lack point_symmetric: no mirror is assumed.
         return cls(np.asarray(rec["centres_mm"], dtype=np.float64).reshape(-1, 3), float(rec["diameter_mm"]),
-                   np.asarray(rec["body_symmetries"], dtype=np.float64).reshape(-1, 3, 3))
+                   np.asarray(rec["body_symmetries"], dtype=np.float64).reshape(-1, 3, 3),
+                   bool(rec.get("point_symmetric", False)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -422,6 +438,7 @@ def object_model(instrument: InstrumentModel) -> ObjectModel:
     """The :class:`ObjectModel` of an instrument, as the dataset it is labeled into describes it."""
     fid = None
     if instrument.fiducials is not None:
-        fid = Fiducials(instrument.fiducials_mm, instrument.fiducial_diameter_mm, instrument.body_symmetries)
+        fid = Fiducials(instrument.fiducials_mm, instrument.fiducial_diameter_mm, instrument.body_symmetries,
+                        bool(instrument.body_point_symmetric))
     return ObjectModel(instrument.name, instrument.threshold_diameter_mm, instrument.vertices, instrument.keypoints,
                        Symmetry.from_spec(instrument.symmetry), fid)

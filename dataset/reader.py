@@ -30,6 +30,7 @@ class FiducialsYaml(Strict):
     centres_mm: list[tuple[float, float, float]] = Field(min_length=1)
     diameter_mm: float = Field(gt=0)
     body_symmetries: list[tuple[float, float, float, float, float, float, float, float, float]] = Field(min_length=1)
+    point_symmetric: bool = Field(False, description="the body alone maps onto itself through the obj origin")
 
 
 class DatasetYaml(Strict):

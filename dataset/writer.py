@@ -144,14 +144,16 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
 
 def _fiducial_meta(instruments) -> dict:
     """dataset.yaml's ``fiducials``, only when some class has them: per class null or the pieces' ``centres_mm``,
-    their ``diameter_mm`` and the ``body_symmetries`` they alone break (rotations row-major, 9 numbers each), which
-    inference needs to tell those poses apart."""
+    their ``diameter_mm``, the ``body_symmetries`` they alone break (rotations row-major, 9 numbers each), which
+    inference needs to tell those poses apart, and whether the body is ``point_symmetric`` (its depth mirror is then
+    a pose too, model.geometry.view_poses)."""
     if all(i.fiducials is None for i in instruments):
         return {}
     return {"fiducials": [None if i.fiducials is None else
                           {"centres_mm": np.round(i.fiducials_mm, 6).tolist(),
                            "diameter_mm": round(float(i.fiducial_diameter_mm), 6),
-                           "body_symmetries": np.round(i.body_symmetries.reshape(-1, 9), 9).tolist()}
+                           "body_symmetries": np.round(i.body_symmetries.reshape(-1, 9), 9).tolist(),
+                           "point_symmetric": bool(i.body_point_symmetric)}
                           for i in instruments]}
 
 

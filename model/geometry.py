@@ -1,6 +1,6 @@
 """Image-space geometry the model needs: affine maps of images with their intrinsics, PnP under any such K, and
-the one pose a view determines of an object with a continuous symmetry, or among the discrete symmetries of a body
-whose fiducials are too small for the network to read.
+the poses an X-ray of an object cannot tell apart (its symmetries, those of a body whose fiducials are too small to
+read, and the mirror in depth), which the keypoint targets range over.
 
 An affine image map ``A`` (3, 3, last row 0 0 1) sends pixel ``x`` to ``A x``; the projection of a 3-D point then
 becomes ``A K X``, so the image's intrinsics become ``K' = A K`` exactly. After a rotation or shear ``K'`` is no
@@ -106,71 +106,141 @@ def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:
     return out
 
 
-def image_rotation(M: np.ndarray) -> np.ndarray:
-    """The rotation Q (3, 3) about the optical axis in ``M = U Q`` (RQ decomposition, ``U`` upper triangular with a
-    positive diagonal) of an image's intrinsics ``M = A K``: what an in-plane rotation of the image did to the
-    camera. The image under ``M`` is the image under ``U`` of the scene turned by Q."""
-    import scipy.linalg
+def depth_mirror(T_src_from_obj: np.ndarray) -> np.ndarray:
+    """The reflection ``M = I - 2 d dᵀ`` (3, 3) through the plane facing the ray ``d`` from the source to the ``obj``
+    origin of ``T_src_from_obj`` (4, 4): an X-ray sums along rays, so a scene and its mirror ``M X`` through that
+    plane project alike except for the perspective's change of scale with depth (about 2 px on a 30 mm cube at 384
+    px, 0.7 m from the source)."""
+    t = np.asarray(T_src_from_obj, dtype=np.float64)[:3, 3]
+    d = t / np.linalg.norm(t)
+    return np.eye(3) - 2.0 * np.outer(d, d)
 
-    U, Q = scipy.linalg.rq(np.asarray(M, dtype=np.float64))
-    D = np.diag(np.sign(np.diag(U)))
-    return D @ Q
 
-
-def canonical_pose_discrete(T_src_from_obj: np.ndarray, syms: np.ndarray, Q: np.ndarray | None = None
-                            ) -> np.ndarray:
-    """The pose (4, 4, mm) that an image of the body determines among ``T S`` for ``S`` in ``syms`` (S, 3, 3), the
-    rotations of an object's body that only its fiducials tell apart.
-
-    The network cannot read a cube's 2 mm balls at the input sizes a CPU trains in an hour; labels at the true pose
-    then ask for 24 different corner orders from one silhouette, and an L1 loss sends each corner to the median of
-    its 24 places (measured: 87 px off even modulo the symmetries). The canonical member is the one whose axes lie
-    nearest (largest ``trace``) to the view's frame: z along the ray from the source to the ``obj`` origin, x the
-    image's u axis made perpendicular to it. ``Q``: :func:`image_rotation` of an augmented image, whose u axis is
-    turned; without it, the frame's own. Every member of a family gives the same choice, so the fiducials, read
-    at inference (``model.fiducials``), recover the true pose from it.
-    """
-    T = np.asarray(T_src_from_obj, dtype=np.float64)
-    Q = np.eye(3) if Q is None else np.asarray(Q, dtype=np.float64)
-    t = Q @ T[:3, 3]
-    z = t / np.linalg.norm(t)
-    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
-    x /= np.linalg.norm(x)
-    V = np.stack([x, np.cross(z, x), z], axis=1)
-    R = Q @ T[:3, :3]
-    score = np.trace(V.T @ R @ np.asarray(syms), axis1=1, axis2=2)
+def _mirrored(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """The proper pose ``M R P`` (4, 4): the depth mirror of ``T``, made proper again by ``P`` (3, 3), an improper
+    symmetry of the object (``det P = -1``), so that it maps the object onto the same shadow."""
     out = T.copy()
-    out[:3, :3] = T[:3, :3] @ syms[int(np.argmax(score))]
+    out[:3, :3] = depth_mirror(T) @ T[:3, :3] @ P
     return out
 
 
+def view_poses(T_src_from_obj: np.ndarray, obj, mirror: bool = True, fiducials: bool = False) -> np.ndarray:
+    """(G, 4, 4): the poses of ``obj`` (:class:`xray6d.calibration.instrument.ObjectModel`) that its X-ray cannot
+    tell from ``T_src_from_obj``, the pose itself (or its canonical member) first. They are what a keypoint target
+    may be: the loss takes its minimum over them (:class:`xray6d.model.loss.PoseLoss`), so the network learns what
+    the image determines and a small turn of the object never swaps the target for a distant one.
+
+    - A continuous symmetry about ``axis``: :func:`canonical_pose`, the one member the view picks.
+    - A discrete symmetry: ``T S`` for each of its rotations.
+    - Fiducials too small to read (``fiducials`` False: the whole-frame stage, where a cube's 2 mm balls are
+      4 px): ``T S`` for each of the body's symmetries; with ``fiducials`` True (the native-resolution zoom-in,
+      where they are 8-25 px) the pose itself, which they determine.
+    - ``mirror``: each of those also mirrored in depth (:func:`depth_mirror`) where the object has an improper
+      symmetry that makes the mirror a proper pose again: a body of revolution (a reflection through a plane
+      holding its axis) or a point-symmetric body (``x -> -x``, the cube's). Under the near-orthographic views of
+      a C-arm the mirror's keypoints differ from the pose's by about 2 px at 384 px, while their canonical
+      members among the 24 rotations of a cube differ by 29 px (median over 60 frames): only the perspective tells
+      them apart, which the zoom-in stage sees at native scale, so it is trained with ``mirror`` False.
+    """
+    T = np.asarray(T_src_from_obj, dtype=np.float64)
+    sym = obj.symmetry
+    axis = sym.continuous_axis
+    if axis is not None:
+        a = np.asarray(axis, dtype=np.float64)
+        a = a / np.linalg.norm(a)
+        out = [canonical_pose(T, a)]
+        if mirror:
+            e = np.eye(3)[int(np.argmin(np.abs(a)))]
+            e = e - (e @ a) * a
+            e /= np.linalg.norm(e)
+            out.append(canonical_pose(_mirrored(T, np.eye(3) - 2.0 * np.outer(e, e)), a))
+        return np.stack(out)
+    rots, point_symmetric = None, False
+    if sym.kind == "discrete":
+        rots = sym.rotations()
+    elif obj.fiducials is not None and not fiducials:
+        rots, point_symmetric = obj.fiducials.body_symmetries, obj.fiducials.point_symmetric
+    if rots is None:
+        return T[None].copy()
+    out = np.repeat(T[None], len(rots), axis=0)
+    out[:, :3, :3] = T[:3, :3] @ rots
+    if mirror and point_symmetric:
+        m = out.copy()
+        m[:, :3, :3] = -(depth_mirror(T) @ T[:3, :3]) @ rots
+        out = np.concatenate([out, m])
+    return out
+
+
+def view_keypoints(K: np.ndarray, T_src_from_obj: np.ndarray, obj, mirror: bool = True,
+                   fiducials: bool = False) -> np.ndarray:
+    """(G, 9, 2) pixels: ``obj``'s keypoints under ``K`` at each of :func:`view_poses`."""
+    from xray6d.calibration.xray import project
+
+    return np.stack([project(K, P, obj.keypoints_mm) for P in view_poses(T_src_from_obj, obj, mirror, fiducials)])
+
+
+def view_rotation_error_deg(R_pred: np.ndarray, poses: np.ndarray, axis=None) -> float:
+    """The rotation error (degrees) of ``R_pred`` (3, 3) modulo what the view cannot resolve: the smallest over
+    ``poses`` (G, 4, 4) from :func:`view_poses`, about ``axis`` (3,) alone for a continuous symmetry."""
+    from xray6d.calibration.pose_error import rotation_error_deg
+
+    if axis is not None:
+        return float(min(rotation_error_deg(P[:3, :3], R_pred, axis) for P in poses))
+    # All G at once (validation scores 48 a frame): the angle of R_gᵀ R_pred from its trace, and from the
+    # antisymmetric part where the trace is near 3 and arccos loses precision.
+    M = np.einsum("gji,jk->gik", np.asarray(poses)[:, :3, :3], np.asarray(R_pred, dtype=np.float64))
+    c = (np.trace(M, axis1=1, axis2=2) - 1.0) / 2.0
+    s = 0.5 * np.linalg.norm(np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]],
+                                      axis=1), axis=1)
+    return float(np.degrees(np.arctan2(s, c)).min())
+
+
 def canonical_frames(frames: list, objects) -> list:
-    """``frames`` (:class:`xray6d.dataset.labels.FrameLabel`) with each object of a class that has a continuous symmetry
-    axis relabeled at its :func:`canonical_pose`, and each of a class with ``body_symmetries`` at its
-    :func:`canonical_pose_discrete`: ``T_src_from_obj`` and the 9 keypoints projected with the frame's K.
-    ``objects``: the dataset's classes (``symmetric``, ``symmetry_axis``, ``body_symmetries``, ``keypoints_mm``).
-    Other objects, and frames without such objects, are returned as they are."""
+    """``frames`` (:class:`xray6d.dataset.labels.FrameLabel`) with each object of a class that has a continuous
+    symmetry relabeled at its :func:`canonical_pose` (the first of its :func:`view_poses`; for any other class that
+    is the labeled pose, left as it is): ``T_src_from_obj`` and the 9 keypoints projected with the frame's K.
+    ``objects``: the dataset's classes."""
     from dataclasses import replace
 
     from xray6d.calibration.xray import project
 
-    axes = [o.symmetry_axis if o.symmetric else None for o in objects]
-    bodies = [o.body_symmetries for o in objects]
-    if all(a is None for a in axes) and all(b is None for b in bodies):
+    axes = [o.symmetry_axis for o in objects]
+    if all(a is None for a in axes):
         return list(frames)
     out = []
     for fr in frames:
         objs = []
         for o in fr.objects:
-            axis, body = axes[o.class_id], bodies[o.class_id]
-            if axis is not None:
-                T = canonical_pose(o.T_src_from_obj, axis)
-            elif body is not None:
-                T = canonical_pose_discrete(o.T_src_from_obj, body)
-            else:
+            if axes[o.class_id] is None:
                 objs.append(o)
                 continue
-            objs.append(replace(o, T_src_from_obj=T,
-                                keypoints_px=project(fr.K, T, objects[o.class_id].keypoints_mm)))
+            T = canonical_pose(o.T_src_from_obj, axes[o.class_id])
+            objs.append(replace(o, T_src_from_obj=T, keypoints_px=project(fr.K, T, objects[o.class_id].keypoints_mm)))
         out.append(replace(fr, objects=tuple(objs)))
     return out
+
+
+def zoom_matrix(keypoints_px: np.ndarray, size: int, context: float, rng: np.random.Generator | None = None,
+                shift: float = 0.0, scale: float = 0.0, degrees: float = 0.0, shear: float = 0.0) -> np.ndarray:
+    """The affine map A (3, 3) from a source image to the ``size`` x ``size`` window of the zoom-in stage: centred on
+    the centroid keypoint of ``keypoints_px`` (9, 2) and ``context`` times their larger extent across, as CDPN's and
+    GDR-Net's dynamic zoom-in crop. K under the window is ``A K`` exactly.
+
+    With ``rng`` (training) the window is jittered as a first stage errs: its centre by up to ``shift`` of its side,
+    its side by a factor up to ``exp(±scale)``, and turned by up to ``degrees`` and sheared by up to ``shear``
+    degrees about its centre."""
+    kp = np.asarray(keypoints_px, dtype=np.float64).reshape(-1, 2)
+    c = kp[0].copy()
+    side = context * max(float(np.ptp(kp, axis=0).max()), 1.0)
+    a, sh = 0.0, np.zeros(2)
+    if rng is not None:
+        c += rng.uniform(-shift, shift, 2) * side
+        side *= float(np.exp(rng.uniform(-scale, scale)))
+        a = np.deg2rad(rng.uniform(-degrees, degrees))
+        sh = np.tan(np.deg2rad(rng.uniform(-shear, shear, 2)))
+    r = size / side
+    half = (size - 1) / 2.0
+    R = np.array([[r * np.cos(a), -r * np.sin(a), 0], [r * np.sin(a), r * np.cos(a), 0], [0, 0, 1.0]])
+    S = np.array([[1, sh[0], 0], [sh[1], 1, 0], [0, 0, 1.0]])
+    return np.array([[1, 0, half], [0, 1, half], [0, 0, 1.0]]) @ S @ R @ np.array([[1, 0, -c[0]], [0, 1, -c[1]],
+                                                                                     [0, 0, 1.0]])

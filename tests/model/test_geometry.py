@@ -213,49 +213,123 @@ def test_canonical_frames_relabel_symmetric_classes_only(tmp_path):
     assert out.objects[1] is fr.objects[1]
 
 
-@settings(max_examples=80, deadline=None)
-@given(st.integers(0, 2**31), st.integers(0, 23), st.floats(-np.pi, np.pi))
-def test_canonical_cube_pose_is_one_per_family_and_turns_with_the_image(seed, member, turn):
-    """Every member T S of a cube's 24-fold family gives the same canonical pose, itself a member and the one whose
-    axes lie nearest the view's frame; an image turned in-plane by Q picks what a camera seeing the scene turned by
-    Q picks (so the target is a function of the augmented image, not of the frame it came from)."""
-    from xray6d.calibration.instrument import axis_rotations
-    from xray6d.model.geometry import canonical_pose_discrete, image_rotation
+def _cube_class(cube):
+    from xray6d.calibration.instrument import object_model
 
-    G = axis_rotations()
+    return object_model(cube)  # the cube's class: its fiducials carry the body's 24 rotations and its point symmetry
+
+
+def _set_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Hausdorff distance (px) between two sets of keypoint arrangements (G, 9, 2), each arrangement a point."""
+    d = np.abs(a[:, None] - b[None]).max(axis=(2, 3))
+    return float(max(d.min(1).max(), d.min(0).max()))
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31), st.integers(0, 23))
+def test_cube_view_poses_are_its_24_and_their_depth_mirrors(cube, seed, member):
+    """The whole frame's view of the cube: the 24 rotations of its body and their mirrors in depth, 48 proper poses.
+    Each mirror casts the pose's shadow (its box corners within the perspective's few pixels of the pose's, as a
+    set) yet is not one of the 24; and every member T S of the family gives the same set, so the targets are a
+    function of the image, not of which member was labeled."""
+    obj = _cube_class(cube)
     rng = np.random.default_rng(seed)
     T = _pose(rng, (600, 800))
-    other = T.copy()
-    other[:3, :3] = T[:3, :3] @ G[member]
-    c = canonical_pose_discrete(T, G)
-    np.testing.assert_allclose(canonical_pose_discrete(other, G), c, atol=1e-12)
-    rel = T[:3, :3].T @ c[:3, :3]
-    assert np.min(np.abs(G - rel).reshape(24, -1).max(axis=1)) < 1e-9  # a member of the family
-    z = T[:3, 3] / np.linalg.norm(T[:3, 3])
-    x = np.array([1.0, 0, 0]) - z[0] * z
-    V = np.stack([x / np.linalg.norm(x), np.cross(z, x / np.linalg.norm(x)), z], axis=1)
-    assert all(np.trace(V.T @ T[:3, :3] @ S) <= np.trace(V.T @ c[:3, :3]) + 1e-9 for S in G)
-
-    A = np.array([[np.cos(turn), -np.sin(turn), 40.0], [np.sin(turn), np.cos(turn), -25.0], [0, 0, 1]])
     K = _K(rng, 960, 742)
-    Q = image_rotation(A @ K)
-    # The turn itself, up to what K's 2 % pixel aspect shears.
-    assert abs((np.arctan2(Q[1, 0], Q[0, 0]) - turn + np.pi) % (2 * np.pi) - np.pi) < 0.03
-    QT = T.copy()
-    QT[:3] = Q @ T[:3]
-    turned = canonical_pose_discrete(QT, G)
-    np.testing.assert_allclose(Q @ canonical_pose_discrete(T, G, Q)[:3], turned[:3], atol=1e-9)
+    from xray6d.model.geometry import view_keypoints, view_poses
+    from xray6d.model.metrics import add
+
+    P = view_poses(T, obj)
+    assert P.shape == (48, 4, 4)
+    assert np.allclose(np.linalg.det(P[:, :3, :3]), 1.0)
+    np.testing.assert_allclose(P[0], T, atol=1e-12)
+    kp = view_keypoints(K, T, obj)
+    # The mirror is the body turned 180 degrees about the ray; where the ray runs along one of the cube's 2-fold
+    # axes (3 face normals, 6 edge midpoints) that turn is one of the 24 and the view is unambiguous after all.
+    d = T[:3, :3].T @ T[:3, 3] / np.linalg.norm(T[:3, 3])
+    twofold = np.array([*np.eye(3), *[(np.eye(3)[i] + s * np.eye(3)[j]) / np.sqrt(2)
+                                      for i in range(3) for j in range(i + 1, 3) for s in (1, -1)]])
+    off_axis = np.degrees(np.arccos(np.abs(twofold @ d).max()))
+    for g in range(24, 48):
+        # a set of corners nearly the pose's own: each mirrored corner lies next to one of the pose's
+        near = np.linalg.norm(kp[g][:, None] - kp[0][None], axis=2).min(axis=1)
+        assert near.max() < 0.05 * np.ptp(kp[0], axis=0).max(), near
+        if off_axis > 5.0:
+            assert min(add(cube.keypoints, P[h], P[g]) for h in range(24)) > 1.0  # but not a rotation of the body
+    other = T.copy()
+    other[:3, :3] = T[:3, :3] @ obj.fiducials.body_symmetries[member]
+    assert _set_distance(view_keypoints(K, other, obj), kp) < 1e-6
 
 
-def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_path, cube):
-    """Labels at T and at T S (a rotation only the markers tell apart) give the same training targets under the same
-    augmentation draw, and they are the canonical pose's keypoints under the augmented K."""
+def test_view_targets_never_jump_over_a_sweep_of_orientations(cube):
+    """Turned 0.25 degrees at a time through 120 degrees about random axes, the set of targets moves as little as
+    the object does (every arrangement has a neighbour in the next step's set), for the cube and for a body of
+    revolution; the canonical member among the 24 that the targets used to be jumped by tens of pixels."""
+    from xray6d.calibration.instrument import ObjectModel, Symmetry
+    from xray6d.model.geometry import view_keypoints
+
+    kp3 = np.vstack([[0, 0, 0], [[x, y, z] for x in (-3.4, 3.4) for y in (-3.4, 3.4) for z in (-17, 17)]])
+    screw = ObjectModel("screw", 34.3, kp3, kp3, Symmetry("continuous", (0.0, 0.0, 1.0)))
+    K = np.array([[1800.0, 0, 480], [0, 1800.0, 371], [0, 0, 1]])
+    rng = np.random.default_rng(11)
+    for obj in (_cube_class(cube), screw):
+        for _ in range(4):
+            T = _pose(rng, (600, 800))
+            axis = rng.normal(size=3)
+            axis /= np.linalg.norm(axis)
+            prev, worst, step_px = None, 0.0, 0.0
+            for ang in np.deg2rad(np.arange(0, 120, 0.25)):
+                Tk = T.copy()
+                Tk[:3, :3] = Rotation.from_rotvec(axis * ang).as_matrix() @ T[:3, :3]
+                # A body of revolution's canonical turn is undefined with its axis along the ray: skip those views.
+                a = Tk[:3, :3] @ np.array([0, 0, 1.0])
+                if obj is screw and abs(a @ Tk[:3, 3]) / np.linalg.norm(Tk[:3, 3]) > 0.97:
+                    prev = None
+                    continue
+                cur = view_keypoints(K, Tk, obj)
+                if prev is not None:
+                    worst = max(worst, _set_distance(prev, cur))
+                    step_px = max(step_px, np.abs(prev[0] - cur[0]).max())
+                prev = cur
+            # A 0.25 degree turn moves a corner of this box by at most ~0.7 px here; the set moves as much.
+            assert worst <= 1.5 * step_px + 1e-6, (obj.name, worst, step_px)
+
+
+def test_zoom_window_is_an_affine_map_with_exact_K(tmp_path, cube):
+    """The zoom-in window puts the object's centroid at its centre and its extent at size / context, jittered within
+    the ranges asked for; PnP on the window's keypoints under its K gives back the pose."""
+    from xray6d.model.geometry import zoom_matrix
+
+    rng = np.random.default_rng(4)
+    for k in range(8):
+        fr, img = _frame(tmp_path, cube, rng, 960, 742, (600, 800))
+        kp = fr.objects[0].keypoints_px
+        A = zoom_matrix(kp, 256, 1.5)
+        w = apply_affine(A, kp)
+        np.testing.assert_allclose(w[0], [127.5, 127.5], atol=1e-9)
+        assert abs(np.ptp(w, axis=0).max() - 256 / 1.5) < 1e-6
+        J = zoom_matrix(kp, 256, 1.5, np.random.default_rng(k), shift=0.1, scale=0.2, degrees=180, shear=2)
+        wj = apply_affine(J, kp)
+        assert np.abs(wj[0] - 127.5).max() <= 0.1 * 256 * np.exp(0.2) * 1.05
+        T_hat = solve_pnp(cube.keypoints, wj, J @ fr.K)
+        np.testing.assert_allclose(T_hat[:3, 3], fr.objects[0].T_src_from_obj[:3, 3], atol=1e-3)
+
+
+def apply_affine(A, pts):
+    return pts @ A[:2, :2].T + A[:2, 2]
+
+
+def test_cube_targets_hold_every_view_pose_whichever_member_was_labeled(tmp_path, cube):
+    """Labels at T and at T S (a rotation only the markers tell apart) give the same set of training targets under
+    the same augmentation draw: the keypoints of each of the 48 view poses under the augmented K. The zoom-in
+    stage's targets are the labeled pose alone (its fiducials are read there)."""
     from dataclasses import replace
 
-    from xray6d.model.geometry import canonical_pose_discrete, image_rotation
+    from xray6d.model.data import STAGES, target_count
+    from xray6d.model.geometry import view_keypoints
 
-    G = cube.body_symmetries
-    assert len(G) == 24
+    obj = _cube_class(cube)
+    G = obj.fiducials.body_symmetries
     rng = np.random.default_rng(5)
     fr, img = _frame(tmp_path, cube, rng)
     T = fr.objects[0].T_src_from_obj
@@ -263,19 +337,35 @@ def test_augmented_cube_targets_do_not_depend_on_which_member_was_labeled(tmp_pa
     T2[:3, :3] = T[:3, :3] @ G[7]
     fr2 = replace(fr, objects=(replace(fr.objects[0], T_src_from_obj=T2,
                                        keypoints_px=project(fr.K, T2, cube.keypoints)),))
-    from xray6d.calibration.instrument import object_model
-
-    canonical = (object_model(cube),)  # the cube's class: its fiducials carry the body's symmetries G
+    assert target_count((obj,), "whole") == 48 and target_count((obj,), "zoom") == 1
     aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0}
-    differs = 0
+    seen = 0
     for k in range(20):
-        s1 = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img, canonical=canonical)
-        s2 = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, canonical=canonical)
-        plain = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img)
-        if not len(s1.keypoints):
+        s1 = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img, objects=(obj,), groups=48)
+        s2 = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, objects=(obj,), groups=48)
+        if not len(s1.classes):
             continue
-        np.testing.assert_allclose(s1.keypoints, s2.keypoints, atol=1e-9)
-        Tc = canonical_pose_discrete(T, G, image_rotation(s1.K))
-        np.testing.assert_allclose(s1.keypoints[0], project(s1.K, Tc, cube.keypoints), atol=1e-6)
-        differs += not np.allclose(s1.keypoints, plain.keypoints)
-    assert differs > 0  # the labeled corner order is not already the canonical one for every draw
+        seen += 1
+        assert _set_distance(s1.targets[0], s2.targets[0]) < 1e-6
+        np.testing.assert_allclose(s1.targets[0], view_keypoints(s1.K, T, obj, **STAGES["whole"]), atol=1e-6)
+        z = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, objects=(obj,), stage="zoom",
+                    zoom=(128, 1.5))
+        np.testing.assert_allclose(z.targets[0, 0], project(z.K, T2, cube.keypoints), atol=1e-6)
+    assert seen > 5
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**31), st.floats(0.0, 1e-3))
+def test_view_rotation_error_is_the_smallest_angle_over_the_poses(seed, tiny):
+    """The vectorised angle over G poses equals the smallest of rotation_error_deg's, at large angles and at
+    angles under a millidegree (where arccos alone loses precision)."""
+    from xray6d.calibration.pose_error import rotation_error_deg
+    from xray6d.model.geometry import view_rotation_error_deg
+
+    rng = np.random.default_rng(seed)
+    P = np.repeat(np.eye(4)[None], 6, axis=0)
+    P[:, :3, :3] = Rotation.random(6, random_state=rng).as_matrix()
+    for R in (Rotation.random(random_state=rng).as_matrix(),
+              P[3, :3, :3] @ Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(tiny)).as_matrix()):
+        want = min(rotation_error_deg(p[:3, :3], R) for p in P)
+        assert abs(view_rotation_error_deg(R, P) - want) < 1e-6
