@@ -19,10 +19,8 @@ import torch
 
 from xray6d.errors import ConfigError
 from xray6d.dataset.labels import FrameLabel
-from xray6d.calibration.xray import project
 from xray6d.model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
-from xray6d.model.geometry import (apply_affine_2d, canonical_pose_discrete, image_rotation, letterbox_matrix,
-                                   rect_size, warp)
+from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, view_keypoints, warp, zoom_matrix
 
 
 def read_image(path: str | Path, channels: int, frame: int = 0) -> np.ndarray:
@@ -66,15 +64,36 @@ def read_backgrounds(folder: str | Path, channels: int, limit: int = 500) -> lis
 
 @dataclass
 class Sample:
-    """One prepared image: ``image`` (C, H, W) float32, ``K`` (3, 3) of that image, ``keypoints`` (M, 9, 2) pixels,
-    ``classes`` (M,), and the affine ``A`` (3, 3) from the source image to this one."""
+    """One prepared image: ``image`` (C, H, W) float32, ``K`` (3, 3) of that image, ``targets`` (M, G, 9, 2) pixels
+    (per object the keypoints of each pose the view cannot tell apart, :func:`xray6d.model.geometry.view_poses`,
+    padded to G by repeating the first), ``classes`` (M,), and the affine ``A`` (3, 3) from the source image to this
+    one."""
 
     image: np.ndarray
     K: np.ndarray
-    keypoints: np.ndarray
+    targets: np.ndarray
     classes: np.ndarray
     A: np.ndarray
     frame: str
+
+    @property
+    def keypoints(self) -> np.ndarray:
+        """(M, 9, 2): the first target of each object (the labeled pose, or its canonical member)."""
+        return self.targets[:, 0]
+
+
+#: Which poses an X-ray shows alike, per stage (:func:`xray6d.model.geometry.view_poses`): the whole frame sees no
+#: fiducial and no perspective, the native-resolution zoom-in both.
+STAGES = {"whole": {"mirror": True, "fiducials": False}, "zoom": {"mirror": False, "fiducials": True}}
+
+
+def target_count(objects, stage: str) -> int:
+    """G: the most poses any class of ``objects`` has in :func:`xray6d.model.geometry.view_poses` at ``stage``."""
+    from xray6d.model.geometry import view_poses
+
+    T = np.eye(4)
+    T[2, 3] = 1000.0
+    return max(len(view_poses(T, o, **STAGES[stage])) for o in objects)
 
 
 def random_affine(size: tuple[int, int], aug: dict, rng: np.random.Generator) -> np.ndarray:
@@ -247,12 +266,16 @@ def crop_matrix(kp: np.ndarray, crop: int, rng: np.random.Generator,
 def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict | None = None,
             rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
             image: np.ndarray | None = None, crop_from: int | None = None,
-            canonical: tuple | None = None) -> Sample:
+            objects: tuple | None = None, stage: str = "whole", groups: int = 1,
+            zoom: tuple[int, float] | None = None, hyp: dict | None = None) -> Sample:
     """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h).
 
-    ``canonical``: the dataset's classes (:class:`xray6d.calibration.instrument.ObjectModel`) when targets are
-    canonical; the keypoints of a class with ``body_symmetries`` become those of :func:`canonical_pose_discrete`
-    in the augmented image, whose in-plane rotation changes which member of the family the view determines.
+    ``objects``: the dataset's classes (:class:`xray6d.calibration.instrument.ObjectModel`) for targets over the
+    poses the view of ``stage`` cannot tell apart (:data:`STAGES`), padded to ``groups``; None: the labeled pose.
+
+    ``zoom`` (size, context): instead of the frame, the zoom-in stage's window around one of its objects
+    (:func:`xray6d.model.geometry.zoom_matrix`), jittered in training by ``hyp``'s ``zoom_shift`` and
+    ``zoom_scale`` and turned by the augmentation's ``degrees``; ``size`` is then that square.
 
     ``crop_from``: instead of the whole frame, a ``size`` window around an object of the frame letterboxed to
     ``crop_from`` (its long side): the pixel scale inference uses at input size ``crop_from``, on a fraction of the
@@ -276,30 +299,38 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
         if xray and aug["clutter"] > 0 and rng.random() < aug["clutter"]:
             img = clutter(img, rng, kp.reshape(-1, 2))
         img = photometric(img, aug, rng)
-        A = random_affine((w0, h0), aug, rng)
-    L, _ = letterbox_matrix((w0, h0), size if crop_from is None else (crop_from, crop_from))
-    A = L @ A
-    if crop_from is not None:
+        if zoom is None:
+            A = random_affine((w0, h0), aug, rng)
+    if zoom is not None:
+        rng = rng or np.random.default_rng()
+        pick = kp[rng.integers(len(kp))] if len(kp) else np.array([[w0 / 2, h0 / 2], [0, 0], [w0, h0]])
+        h = hyp or {}
+        A = zoom_matrix(pick, zoom[0], zoom[1], rng if aug is not None else None, h.get("zoom_shift", 0.0),
+                        h.get("zoom_scale", 0.0), aug["degrees"] if aug else 0.0, aug["shear"] if aug else 0.0)
+        size = (zoom[0], zoom[0])
+    else:
+        L, _ = letterbox_matrix((w0, h0), size if crop_from is None else (crop_from, crop_from))
+        A = L @ A
+    if crop_from is not None and zoom is None:
         # The frame as inference feeds it: the long side at crop_from, padded to multiples of 32.
         A = crop_matrix(apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2), size[0],
                         rng or np.random.default_rng(), rect_size((w0, h0), crop_from) if aug is not None else None
                         ) @ A
     out = resample(img, A, size)
-    if canonical is not None and any(canonical[c].body_symmetries is not None for c in cls):
-        Q = image_rotation(A @ frame.K)
-        kp = kp.copy()
+    tg = np.repeat(kp[:, None], groups, axis=1)
+    if objects is not None:
         for j, o in enumerate(frame.objects):
-            obj = canonical[o.class_id]
-            if obj.body_symmetries is not None:
-                kp[j] = project(frame.K, canonical_pose_discrete(o.T_src_from_obj, obj.body_symmetries, Q),
-                                obj.keypoints_mm)
-    kp_out = apply_affine_2d(A, kp.reshape(-1, 2)).reshape(-1, 9, 2)
+            v = view_keypoints(frame.K, o.T_src_from_obj, objects[o.class_id], **STAGES[stage])
+            if len(v) > groups:
+                raise ValueError(f"class {objects[o.class_id].name} has {len(v)} view poses, {groups} allowed")
+            tg[j] = np.concatenate([v, np.repeat(v[:1], groups - len(v), axis=0)])
+    tg = apply_affine_2d(A, tg.reshape(-1, 2)).reshape(-1, groups, 9, 2)
     if aug is not None and rng.random() < aug["occlusion"]:
-        out = occlude(out, kp_out, xray, rng)
+        out = occlude(out, tg[:, 0], xray, rng)
     # A target whose centroid left the image cannot be assigned to a cell; drop it.
-    inside = np.all((kp_out[:, 0] >= 0) & (kp_out[:, 0] <= np.array(size) - 1), axis=1) if len(kp_out) else []
-    kp_out, cls = kp_out[inside], cls[inside]
-    return Sample(to_chw(out), A @ frame.K, kp_out, cls, A, frame.frame)
+    inside = np.all((tg[:, 0, 0] >= 0) & (tg[:, 0, 0] <= np.array(size) - 1), axis=1) if len(tg) else []
+    tg, cls = tg[inside], cls[inside]
+    return Sample(to_chw(out), A @ frame.K, tg, cls, A, frame.frame)
 
 
 class PoseDataset(torch.utils.data.Dataset):
@@ -307,15 +338,18 @@ class PoseDataset(torch.utils.data.Dataset):
 
     Inputs are ``img`` x ``img`` (training), or ``size`` (w, h) for the rectangular inputs of evaluation; with
     ``crop`` > 0, ``crop`` x ``crop`` windows around the objects at the scale of input size ``img``
-    (:func:`prepare`).
+    (:func:`prepare`); with ``zoom`` (size, context), the zoom-in stage's windows. ``objects``: targets over the
+    poses the view of ``stage`` cannot tell apart (:func:`prepare`); each row of targets then holds G of them.
     """
 
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
                  cache: bool = False, size: tuple[int, int] | None = None, crop: int = 0,
-                 canonical: tuple | None = None):
+                 objects: tuple | None = None, stage: str = "whole", zoom: tuple[int, float] | None = None,
+                 hyp: dict | None = None):
         self.frames = frames
-        self.canonical = canonical
+        self.objects, self.stage, self.zoom, self.hyp = objects, stage, zoom, hyp
+        self.groups = 1 if objects is None else target_count(objects, stage)
         self.channels = channels
         self.crop_from = img if crop else None
         self.size = (crop, crop) if crop else (size or (img, img))
@@ -337,15 +371,15 @@ class PoseDataset(torch.utils.data.Dataset):
                 self._cache[i] = read_image(self.frames[i].image_path, self.channels)
             image = self._cache[i]
         s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image,
-                    self.crop_from, self.canonical)
-        t = np.zeros((len(s.classes), 2 + 18), np.float32)
+                    self.crop_from, self.objects, self.stage, self.groups, self.zoom, self.hyp)
+        t = np.zeros((len(s.classes), 2 + 18 * self.groups), np.float32)
         t[:, 1] = s.classes
-        t[:, 2:] = s.keypoints.reshape(-1, 18)
+        t[:, 2:] = s.targets.reshape(len(s.classes), 18 * self.groups)
         return torch.from_numpy(s.image), torch.from_numpy(t), torch.from_numpy(s.K), i
 
 
 def collate(batch):
-    """Stack images and K; concatenate targets with their image index in column 0."""
+    """Stack images and K; concatenate targets (T, 2 + 18 G) with their image index in column 0."""
     imgs, targets, Ks, idx = zip(*batch)
     for j, t in enumerate(targets):
         t[:, 0] = j

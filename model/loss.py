@@ -1,11 +1,15 @@
 """The YOLOv5-6D training objective (DESIGN §9, paper § Training Objective) and the anchors it assigns against.
 
-Targets are (T, 2 + 18) rows ``image index, class, 9 x (x, y)`` keypoints in input pixels. Each target goes to
-every scale and anchor whose size matches the keypoints' extent within ``anchor_t`` (ratio either way), at the cell
-that holds its centroid and the two neighbours nearest to it (the decoded centroid reaches half a cell out).
+Targets are (T, 2 + 18 G) rows ``image index, class, G x 9 x (x, y)`` keypoints in input pixels: the keypoints of
+each of the G poses the image cannot tell apart (:func:`xray6d.model.geometry.view_poses`; G = 1 for an object the
+view determines). Each target goes to every scale and anchor whose size matches the first keypoints' extent within
+``anchor_t`` (ratio either way), at the cell that holds its centroid and the two neighbours nearest to it (the
+decoded centroid reaches half a cell out).
 
 Per assignment:
-- keypoint loss: L1 between decoded and target keypoints in grid units of the scale;
+- keypoint loss: L1 between decoded and target keypoints in grid units of the scale, the smallest over the G (the
+  minimum over admissible assignments: the prediction is pulled to the nearest pose the image allows, never to the
+  midpoint of two);
 - confidence target: ``c = (exp(α (1 - D / d_T)) - 1) / (exp(α) - 1)`` for ``D < d_T``, else 0, with ``D`` the mean
   L1 distance of the 9 decoded points from the target (grid units, detached) and ``d_T = β sqrt(W² + H²)`` of the
   scale's grid. The paper writes ``exp(α(1 - D/d_T))``, which is ``e^α`` at a perfect prediction; the normalisation
@@ -70,22 +74,22 @@ class PoseLoss:
         return torch.where(dist < d_t, c, torch.zeros_like(c))
 
     def assign(self, raw: list[torch.Tensor], targets: torch.Tensor):
-        """Per scale: (image, anchor, gy, gx) indices and the targets' keypoints (n, 9, 2) in grid units, classes."""
+        """Per scale: (image, anchor, gy, gx) indices and the targets' keypoints (n, G, 9, 2) in grid units, classes."""
         out = []
         for i, r in enumerate(raw):
             _, na, ny, nx, _ = r.shape
             if len(targets) == 0:
                 out.append(None)
                 continue
-            kp = targets[:, 2:].view(-1, NUM_KP, 2) / STRIDES[i]
-            ext = (kp.amax(1) - kp.amin(1)).clamp(min=1e-3)  # (T, 2)
+            kp = targets[:, 2:].reshape(len(targets), -1, NUM_KP, 2) / STRIDES[i]  # (T, G, 9, 2)
+            ext = (kp[:, 0].amax(1) - kp[:, 0].amin(1)).clamp(min=1e-3)  # (T, 2)
             ratio = ext[None] / self.anchors[i][:, None]  # (na, T, 2)
             match = torch.max(ratio, 1 / ratio).amax(2) < self.hyp["anchor_t"]  # (na, T)
             a_idx, t_idx = match.nonzero(as_tuple=True)
             if len(t_idx) == 0:
                 out.append(None)
                 continue
-            c = kp[t_idx, 0]  # centroids (n, 2)
+            c = kp[t_idx, 0, 0]  # centroids (n, 2)
             frac = c - c.floor()
             cands = [torch.zeros_like(c)]
             sel = [torch.ones(len(c), dtype=torch.bool, device=c.device)]
@@ -124,8 +128,11 @@ class PoseLoss:
                 t = ps[:, :2 * NUM_KP].view(-1, NUM_KP, 2)
                 cell = torch.stack((gx, gy), 1).to(t.dtype)[:, None]
                 pkp = decode_keypoints(t, cell, self.anchors[i][a][:, None])
-                lkp = lkp + (pkp - tkp).abs().mean()
-                dist = (pkp.detach() - tkp).abs().sum(-1).mean(-1)
+                l1 = (pkp[:, None] - tkp).abs().mean((2, 3))  # (n, G)
+                best = l1.detach().argmin(1)
+                lkp = lkp + l1.gather(1, best[:, None]).mean()
+                near = tkp[torch.arange(len(best), device=dev), best]
+                dist = (pkp.detach() - near).abs().sum(-1).mean(-1)
                 tobj[b, a, gy, gx] = self.confidence_target(dist, (nx, ny)).to(tobj.dtype)
                 if self.nc > 1:
                     tc = torch.zeros_like(ps[:, 2 * NUM_KP + 1:])

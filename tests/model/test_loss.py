@@ -1,0 +1,73 @@
+"""The keypoint loss over the poses a view cannot tell apart: its minimum over the admissible assignments."""
+
+import numpy as np
+import torch
+
+from xray6d.model.config import HYP
+from xray6d.model.loss import PoseLoss
+from xray6d.model.network import NetConfig, YoloPose
+
+
+def _setup(seed=0):
+    torch.manual_seed(seed)
+    model = YoloPose(NetConfig("n", 1, 1, (((12, 12), (20, 20), (30, 30)),) * 3)).train()
+    raw = model(torch.rand(2, 1, 96, 96))
+    rng = np.random.default_rng(seed)
+
+    def box(cx, cy, s):
+        corners = [[cx + dx * s, cy + dy * s * 0.8] for dx in (-1, 1) for dy in (-1, 1) for _ in (0, 1)]
+        return np.vstack([[cx, cy], corners]) + rng.normal(0, 0.5, (9, 2))
+
+    return model, raw, box
+
+
+def _targets(arrangements):
+    """One object in image 0 with the given (G, 9, 2) arrangements, centroid from the first."""
+    a = np.asarray(arrangements, np.float32)
+    t = np.zeros((1, 2 + 18 * len(a)), np.float32)
+    t[0, 2:] = a.reshape(-1)
+    return torch.from_numpy(t)
+
+
+def test_the_loss_is_the_smallest_over_the_admissible_targets_whatever_their_order_or_padding():
+    model, raw, box = _setup()
+    loss = PoseLoss(model, HYP)
+    x = box(40, 44, 14)
+    # The same centroid, the corners in another order (what a symmetry or the mirror in depth does).
+    y = x.copy()
+    y[1:] = x[1:][::-1]
+    _, one_x = loss(raw, _targets([x]))
+    _, one_y = loss(raw, _targets([y]))
+    _, both = loss(raw, _targets([x, y]))
+    _, swapped = loss(raw, _targets([y, x]))
+    _, padded = loss(raw, _targets([x, x, x]))
+    # The cells assigned come from the first arrangement's centroid and extent, which x and y share.
+    torch.testing.assert_close(both, swapped)
+    torch.testing.assert_close(padded, one_x)
+    assert both[0] <= min(one_x[0], one_y[0]) + 1e-7
+    assert one_x[0] != one_y[0]
+
+
+def test_a_prediction_pulled_to_either_target_is_not_pulled_to_their_midpoint():
+    """Gradient descent on the raw outputs under two admissible targets ends on one of them, where an L1 loss
+    against their average (the effect of hard targets that flip between near-identical images) ends between:
+    measured by the minimum-over-targets loss, the first ends at a fifth of the second or less."""
+    model, raw, box = _setup(1)
+    loss = PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0})
+    x = box(48, 48, 16)
+    y = x.copy()
+    y[1:] = x[1:][::-1]
+
+    def descend(targets):
+        p = [r.detach().clone().requires_grad_(True) for r in raw]
+        opt = torch.optim.Adam(p, 0.05)
+        for _ in range(300):
+            total, _ = loss(p, targets)
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+        return loss(p, _targets([x, y]))[1][0]
+
+    either = descend(_targets([x, y]))
+    midpoint = descend(_targets([(x + y) / 2]))
+    assert either < 0.2 * midpoint, (either, midpoint)
