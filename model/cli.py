@@ -68,9 +68,17 @@ def train_pose(
                                                            "of --write-config's file: lr0, lrf, kp, obj, cls, "
                                                            "alpha, beta, ...; aug: {degrees, scale, ...}); wins "
                                                            "over --config."),
+    zoom: Optional[int] = typer.Option(None, "--zoom", help=_h("zoom", " (e.g. 256)")),
+    first: Optional[Path] = typer.Option(None, "--first", help="With --zoom: best.pt of the whole-frame run; "
+                                                               "the zoom-in run's best.pt then holds both stages."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue a run from its last.pt (or run folder)."),
 ):
     """Train YOLOv5-6D. Writes results.csv, results.png, opts.yaml, best.pt (by ADD(-S) 0.1d on val) and last.pt.
+
+    Two stages, as predict-pose runs them. The whole-frame stage (the default) learns what the letterboxed frame
+    shows: the poses its view cannot tell apart (symmetries, a body whose fiducials are too small to read, the
+    mirror in depth), and is chosen by ADD 0.1d modulo them. The zoom-in stage (--zoom 256 --first RUN/best.pt)
+    learns the true pose on windows around the object at about native scale; its best.pt runs both stages.
 
     Every option and hyper-parameter has a default (--write-config FILE writes them all, with what they mean);
     --config FILE takes any subset back, and options given here win over it.
@@ -89,7 +97,7 @@ def train_pose(
                         batch=batch, device=device, name=name, project=None if project is None else str(project),
                         workers=workers, seed=seed, augment=False if no_augment else None,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=True if cache else None,
-                        crop=crop, precision=precision)
+                        crop=crop, precision=precision, zoom=zoom, first=None if first is None else str(first))
     t0 = time.monotonic()
 
     from xray6d.model.precision import cpu_isa
@@ -108,7 +116,8 @@ def train_pose(
     def on_epoch(r):
         val = "" if not np.isfinite(r["fitness"]) else (
             f"  val ADD(-S) 0.1d {r['add_0.1d']:.1f}%  0.05d {r['add_0.05d']:.1f}%  1mm {r['add_1mm']:.1f}%  "
-            f"t {r['trans_mm_mean']:.2f} mm  R {r['rot_deg_mean']:.2f} deg")
+            f"t {r['trans_mm_mean']:.2f} mm  R {r['rot_deg_mean']:.2f} deg  modulo the view: "
+            f"0.1d {r['add_0.1d_view']:.1f}%  R {r['rot_view_deg_median']:.2f} deg (median)")
         progress_done()
         typer.echo(f"  {r['imgs_per_s']:.1f} img/s{val}", err=True)
 
@@ -116,10 +125,19 @@ def train_pose(
     typer.echo(f"{res.run_dir}: best.pt, last.pt, results.csv, results.png")
 
 
-def _print_table(summary: dict) -> None:
+def _print_table(summary: dict, refine: str = "") -> None:
     for name, s in summary.items():
         m = s["metric"]
-        typer.echo(f"{name} ({m}, d = {s['diameter_mm']:g} mm): {s['frames']} frames, {s['detected']} detected")
+        typer.echo(f"{name} ({m}, d = {s['diameter_mm']:g} mm): {s['frames']} frames, {s['detected']} detected"
+                   + (f"; refined by {refine}" if "network" in s else "; the network alone"))
+        if "network" in s:
+            n = s["network"]
+            typer.echo(f"  {'':<14} {'network':>8} {'refined':>8}")
+            for key, label in (("add_0.1d", "0.1d"), ("add_0.05d", "0.05d"), ("add_0.02d", "0.02d"),
+                               ("add_1mm", "1.0 mm")):
+                typer.echo(f"  {m} {label:<9} {n[key]:7.2f}% {s[key]:7.2f}%")
+            typer.echo(f"  angle err. med {n['rot_view_deg_median']:7.2f}° {s['rot_view_deg_median']:7.2f}°")
+            continue
         for key, label in (("add_0.1d", "0.1d"), ("add_0.05d", "0.05d"), ("add_1mm", "1.0 mm"),
                            ("add_0.02d", "0.02d")):
             typer.echo(f"  {m} {label:<7} {s[key]:6.2f} %")
@@ -128,20 +146,36 @@ def _print_table(summary: dict) -> None:
         typer.echo(f"  3D angle err.   {s['rot_deg_mean']:.2f} ± {s['rot_deg_std']:.2f} deg")
         typer.echo(f"  2D keypoint err. {s['kp_px_mean']:.2f} ± {s['kp_px_std']:.2f} px "
                    f"(centroid {s['centre_px_mean']:.2f} px)")
+        typer.echo(f"  modulo what the view cannot tell apart: {m} 0.1d {s['add_0.1d_view']:.2f} %, "
+                   f"angle err. {s['rot_view_deg_median']:.2f} deg (median)")
         if "ar_mssd" in s:
             typer.echo(f"  BOP AR_MSSD {s['ar_mssd']:6.2f} %  AR_MSPD {s['ar_mspd']:6.2f} %  (symmetry-aware, "
                        f"BOP thresholds)")
 
 
-FIDUCIALS_HELP = ("How a class with fiducials (the cube's steel balls) reads them in the source image: refine (the "
-                  "pose among those its body cannot tell apart, re-solved on the balls' centres; with only three "
-                  "balls in view, as at the image's edge, the pose they allow whose body shadow fits the image "
-                  "best), choose (that pose, as the network's keypoints place it) or off (the network's pose alone).")
+FIDUCIALS_HELP = ("Refinement of a class with fiducials (the cube's steel balls), read in the source image: refine "
+                  "(the pose among those its body cannot tell apart, re-solved on the balls' centres; with only "
+                  "three balls in view, as at the image's edge, the pose they allow whose body shadow fits the "
+                  "image best), choose (that pose, as the network's keypoints place it) or off (the network's pose). "
+                  "Default: refine with --refine, else off.")
 
 
 REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) by registering its mesh to the X-ray "
                  "at full resolution, where its depth shows (seconds a frame on 2 cores); the pose is kept only "
-                 "where the fit explains the pixels better. off: the network's pose.")
+                 "where the fit explains the pixels better. off: the network's pose. Default: on with --refine, "
+                 "else off.")
+
+REFINE_HELP = ("Refine the network's pose by the classical steps: read a cube's fiducials (--fiducials refine) and "
+               "register a mesh (--register on). Off by default: the pose is the network's, both stages.")
+
+
+def _refinement(refine: bool, fiducials: Optional[str], register: Optional[str]) -> tuple[str, str]:
+    """(fiducials mode, register mode): the ones given, else --refine's."""
+    fiducials = fiducials or ("refine" if refine else "off")
+    register = register or ("on" if refine else "off")
+    _check_fiducials(fiducials)
+    _check_register(register)
+    return fiducials, register
 
 
 def _check_register(mode: str) -> None:
@@ -170,15 +204,17 @@ def eval_pose(
     device: str = typer.Option("cpu", "--device"),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, frames.csv and plots "
                                                            "(default runs/eval-pose/<split>, numbered if taken)."),
-    fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
-    register: str = typer.Option("on", "--register", help=REGISTER_HELP),
+    refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
+    fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
+    register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
     engine: str = typer.Option("torch", "--engine", help="The network's engine, as predict-pose takes it: torch "
                                                          "(eager fp32), fast, bf16, auto, or onnxruntime with "
                                                          "--onnx (an int8 export measures what int8 costs)."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime "
                                                              "(predict-pose --export onnx or onnx-int8)."),
 ):
-    """The paper's X-ray results table for one split, a per-frame CSV and error plots."""
+    """The paper's X-ray results table for one split, a per-frame CSV and error plots: the network alone (both
+    stages, where the checkpoint has the zoom-in), and with --refine the refined figures beside it."""
     from xray6d.errors import ConfigError
     from xray6d.dataset.reader import read_dataset
     from xray6d.model.evaluate import evaluate
@@ -188,8 +224,7 @@ def eval_pose(
 
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
-    _check_fiducials(fiducials)
-    _check_register(register)
+    fiducials, register = _refinement(refine, fiducials, register)
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     if engine == "onnxruntime" and onnx is None:
@@ -205,13 +240,18 @@ def eval_pose(
                           f"{[o['name'] for o in ckpt['objects']]}")
     # Eager fp32 runs the network as training validated it; any other engine through PoseEstimator, as
     # predict-pose runs it.
-    model = build_model(ckpt).to(device) if engine == "torch" else PoseEstimator(ckpt, engine, device, onnx)
+    from xray6d.model.zoom import ZoomStage
+
+    if engine == "torch":
+        model, zoom = build_model(ckpt).to(device), ZoomStage.from_checkpoint(ckpt, device)
+    else:
+        model, zoom = PoseEstimator(ckpt, engine, device, onnx), True
 
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
 
     rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show, fiducials=fiducials,
-                             registration=register)
+                             registration=register, zoom=zoom)
     progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
@@ -227,7 +267,8 @@ def eval_pose(
             w.writerow([r["frame"], r["class"], f"{r['confidence']:.4f}", int(r["detected"])]
                        + [f"{r[k]:.4f}" for k in cols])
     _plot_errors(rows, summary, out / "errors.png")
-    _print_table(summary)
+    _print_table(summary, ", ".join(x for x, on in ((f"fiducials {fiducials}", fiducials != "off"),
+                                                    ("registration", register == "on")) if on))
     typer.echo(f"{out}: metrics.json, frames.csv, errors.png")
 
 
@@ -290,11 +331,15 @@ def predict_pose(
                                                 help="Detector pixel spacing in mm, for DICOM files whose "
                                                      "ImagerPixelSpacing (0018,1164) is missing (a CR that has "
                                                      "only PixelSpacing)."),
-    fiducials: str = typer.Option("refine", "--fiducials", help=FIDUCIALS_HELP),
-    register: str = typer.Option("on", "--register", help=REGISTER_HELP),
+    refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
+    fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
+    register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
 ):
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
+
+    The pose is the network's: the whole-frame stage, then the zoom-in stage where the checkpoint has one
+    (train-pose --zoom). --refine adds the classical refinements (fiducials, registration).
 
     In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end."""
     from xray6d.errors import ConfigError
@@ -306,8 +351,7 @@ def predict_pose(
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx, onnx-int8")
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
-    _check_fiducials(fiducials)
-    _check_register(register)
+    fiducials, register = _refinement(refine, fiducials, register)
     spacing = _spacing(pixel_spacing)
     if not np.isfinite(conf):
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")

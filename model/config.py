@@ -65,6 +65,12 @@ class Hyper(Strict):
     # sees; on the simulated cube that gap moved the best prediction by 230 px.
     bn_recal_images: int = Field(256, ge=0, description="un-augmented training images that recompute BatchNorm "
                                                         "statistics before each validation (precise BN)")
+    # The zoom-in stage's windows in training are placed as a first stage errs; bench/RESULTS.md (the zoom-in)
+    # gives the first stage's measured centre and extent errors against these ranges.
+    zoom_shift: float = Field(0.06, ge=0, le=0.5, description="zoom-in windows: centre jitter, up to this "
+                                                              "fraction of the side")
+    zoom_scale: float = Field(0.12, ge=0, le=1, description="zoom-in windows: side jitter, a factor up to "
+                                                            "exp(+-zoom_scale)")
     aug: Augment = Field(default_factory=Augment, description="augmentation ranges")
 
 
@@ -87,15 +93,21 @@ class TrainConfig(Strict):
     precision: Literal[PRECISIONS] = Field("auto", description="CPU arithmetic: auto is bf16 where the "
                                                                            "CPU has AMX or AVX512-BF16")
     crop: int = Field(0, ge=0, description="train on crop x crop windows at the scale of img; 0: whole frames")
-    symmetric_targets: Literal["canonical", "as-labeled"] = Field(
-        "canonical", description="keypoint targets of a class with a continuous symmetry, or with fiducials that "
-                                 "alone break its body's symmetries: at the pose the view determines "
-                                 "(model.geometry.canonical_pose, canonical_pose_discrete), or at the labeled one")
+    symmetric_targets: Literal["view", "canonical", "as-labeled"] = Field(
+        "view", description="keypoint targets: the nearest of the poses the stage's view cannot tell apart "
+                            "(model.geometry.view_poses: symmetries, a body's that only small fiducials break, "
+                            "the mirror in depth; canonical is its older name), or the labeled pose")
+    zoom: int = Field(0, ge=0, description="train the zoom-in stage (model.zoom) on windows of zoom x zoom pixels "
+                                           "around the objects, against their true pose; needs first; 0: the "
+                                           "whole-frame stage")
+    zoom_context: float = Field(1.5, ge=1, le=4, description="zoom-in window side over the keypoints' extent")
+    first: Optional[str] = Field(None, description="with zoom: best.pt of the whole-frame stage, which the zoom-in "
+                                                   "stage runs after; the run's checkpoints hold both")
     save_period_s: float = Field(60.0, ge=0, description="last.pt and results.png at most this often")
     exist_ok: bool = Field(False, description="reuse the run folder of this name instead of numbering")
     hyp: Hyper = Field(default_factory=Hyper, description="hyper-parameters")
 
-    @field_validator("img", "crop")
+    @field_validator("img", "crop", "zoom")
     @classmethod
     def _stride(cls, v: int) -> int:
         if v % 32:

@@ -12,9 +12,11 @@ import torch
 from xray6d.dataset.labels import FrameLabel
 from xray6d.dataset.reader import LabeledDataset
 from xray6d.model.data import PoseDataset, collate, read_image
-from xray6d.model.geometry import canonical_frames, rect_size
+from xray6d.model.data import STAGES
+from xray6d.model.geometry import rect_size, view_poses, view_rotation_error_deg
 from xray6d.model.infer import PoseEstimator, detections
-from xray6d.model.metrics import bop_diameter, extreme_points, fitness, frame_errors, summarise
+from xray6d.model.metrics import add, bop_diameter, extreme_points, fitness, frame_errors, summarise
+from xray6d.model.zoom import ZoomStage
 from xray6d.model.network import decode_all
 from xray6d.model.register import Mesh
 
@@ -22,26 +24,39 @@ from xray6d.model.register import Mesh
 @torch.no_grad()
 def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames: list[FrameLabel], img: int,
              batch: int = 8, device: str | torch.device = "cpu", progress=None, bop: bool = True,
-             fiducials: str = "refine", registration: str = "off") -> tuple[list[dict], dict]:
+             fiducials: str = "off", registration: str = "off", zoom: ZoomStage | None | bool = True,
+             first_cache: dict | None = None) -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 
-    ``model``: the network (eager, on ``device``), or a :class:`xray6d.model.infer.PoseEstimator` to measure the engine
-    it runs (``eval-pose --engine``); its own fiducial and registration modes are not used, these arguments are.
+    ``model``: the whole-frame network (eager, on ``device``), or a :class:`xray6d.model.infer.PoseEstimator` to
+    measure the engine it runs (``eval-pose --engine``); its own refinement modes are not used, these arguments are.
+    ``zoom``: the zoom-in stage (:class:`xray6d.model.zoom.ZoomStage`) that runs after it, True for the
+    estimator's own (where its checkpoint has one), None or False for the whole-frame stage alone.
 
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
-    per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials``: how
-    classes with fiducials read them in the source image (:func:`xray6d.model.infer.detections`), as predict-pose does;
-    ``registration`` ``on``: the other classes' poses are registered to it (seconds a frame on 2 cores, so
-    training's per-epoch validation leaves it off).
+    per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials`` and
+    ``registration``: the optional refinements (:func:`xray6d.model.infer.detections`), as ``predict-pose
+    --refine`` runs them; where either is on, each class's summary also holds ``network``, the same table for the
+    network's own poses, so that the refinement's gain is read beside it.
+
+    Each summary holds, besides the paper's table, ``add_0.1d_view`` and ``rot_view_deg_median``: ADD at 0.1 d and
+    the rotation error modulo the poses the view of the last stage that ran cannot tell apart
+    (:func:`xray6d.model.geometry.view_poses`; the whole frame's 48 for a cube, the true pose after the zoom-in), the
+    measure of whether the network learnt what its input shows.
+
+    ``first_cache``: a dict kept between calls on the same frames and whole-frame model (training's validation of
+    the zoom-in stage, whose first stage is fixed): the first stage's decoded outputs are computed once.
 
     Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
     """
     if isinstance(model, PoseEstimator):
         anchors = model.anchors
+        zoom = model.zoom if zoom is True else (zoom or None)
 
         def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
             return model.raw(imgs.numpy())
     else:
+        zoom = None if zoom is True else (zoom or None)
         model.eval()
         det = model.module.detect if hasattr(model, "module") else model.detect
         anchors = det.anchors.detach().cpu()
@@ -49,46 +64,95 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
         def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
             return [r.float().cpu() for r in model(imgs.to(device))]
     rows: list[dict] = []
+    net_rows: list[dict] = []
+    refined = fiducials != "off" or registration == "on"
     objects = ds.objects
+    stage = "whole" if zoom is None else "zoom"
     syms = [o.symmetry.rotations() for o in objects]
     hulls = [extreme_points(o.points_mm) for o in objects]
-    read = ds.channels == 1 and ((fiducials != "off" and any(o.fiducials is not None for o in objects))
-                                 or (registration == "on" and any(Mesh.of(o) is not None for o in objects)))
+    read = zoom is not None or (ds.channels == 1 and (
+        (fiducials != "off" and any(o.fiducials is not None for o in objects))
+        or (registration == "on" and any(Mesh.of(o) is not None for o in objects))))
     done = 0
-    for imgs, _, Ks, idx in _batches(frames, ds.channels, img, batch):
-        kp, conf, cls = (t.numpy() for t in decode_all(forward(imgs), anchors))
-        for b, i in enumerate(idx.tolist()):
+    for idx, decoded in _first_stage(frames, ds.channels, img, batch, forward, anchors, first_cache):
+        for i, (kp, conf, cls, K) in zip(idx, decoded):
             fr = frames[i]
-            K = Ks[b].numpy().astype(np.float64)
             # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
             image = read_image(fr.image_path, ds.channels) if read else None
-            found = {d.class_id: d for d in detections(kp[b], conf[b], cls[b], K, K @ np.linalg.inv(fr.K), objects,
-                                                       0.0, image, fiducials, registration)}
-            # Keypoint errors of a class with a continuous symmetry are against the keypoints of the pose the view
-            # determines, which is what the network learns (model.geometry.canonical_pose); ADD-S is the same.
-            canon = canonical_frames([fr], ds.objects)[0].objects
-            for o, oc in zip(fr.objects, canon):
-                info = ds.objects[o.class_id]
+            found = {d.class_id: d for d in detections(kp, conf, cls, K, K @ np.linalg.inv(fr.K), objects,
+                                                       0.0, image, fiducials, registration, zoom)}
+            for o in fr.objects:
+                info = objects[o.class_id]
                 d = found.get(o.class_id)
-                T = None if d is None else d.T_src_from_obj
-                err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetry,
-                                   fr.image_size[0] if bop else None, syms[o.class_id], hulls[o.class_id])
-                if d is not None:
-                    dist = np.linalg.norm(d.keypoints_px - oc.keypoints_px, axis=1)
-                    err.update(kp_px=float(dist.mean()), centre_px=float(dist[0]))
-                else:
-                    err.update(kp_px=float("inf"), centre_px=float("inf"))
-                rows.append({"frame": fr.frame, "class": info.name, "confidence": 0.0 if d is None else d.confidence,
-                             **err, "T_gt": o.T_src_from_obj, "T_pred": T})
+                views = view_poses(o.T_src_from_obj, info, **STAGES[stage])
+                poses = [("final", None if d is None else d.T_src_from_obj)]
+                if refined:
+                    poses.append(("network", None if d is None else d.T_network))
+                for which, T in poses:
+                    err = frame_errors(info.points_mm, fr.K, o.T_src_from_obj, T, info.symmetry,
+                                       fr.image_size[0] if bop and which == "final" else None, syms[o.class_id],
+                                       hulls[o.class_id])
+                    err.update(_view_errors(info, fr.K, views, T, d))
+                    row = {"frame": fr.frame, "class": info.name,
+                           "confidence": 0.0 if d is None else d.confidence, **err, "T_gt": o.T_src_from_obj,
+                           "T_pred": T}
+                    (rows if which == "final" else net_rows).append(row)
         done += len(idx)
         if progress:
             progress(done, len(frames))
     summary = {}
-    for info, hull in zip(ds.objects, hulls):
+    for info, hull in zip(objects, hulls):
         mine = [r for r in rows if r["class"] == info.name]
         if mine:
-            summary[info.name] = summarise(mine, info.diameter_mm, info.symmetric, bop_diameter(hull))
+            summary[info.name] = _summary(mine, info, hull)
+            if refined:
+                summary[info.name]["network"] = _summary([r for r in net_rows if r["class"] == info.name], info,
+                                                         hull)
     return rows, summary
+
+
+def _view_errors(info, K: np.ndarray, views: np.ndarray, T: np.ndarray | None, d) -> dict:
+    """Errors modulo the poses ``views`` (G, 4, 4) the view cannot tell apart: ADD to the nearest, the rotation
+    error to the nearest, and the keypoints' mean and centroid distance (source px) to the nearest's."""
+    inf = float("inf")
+    if T is None or d is None:
+        return {"add_view_mm": inf, "rot_view_deg": inf, "kp_px": inf, "centre_px": inf}
+    from xray6d.calibration.xray import project
+
+    add_view = min(add(info.points_mm, P, T) for P in views)
+    kp = np.stack([project(K, P, info.keypoints_mm) for P in views])
+    dist = np.linalg.norm(kp - d.keypoints_px[None], axis=2)  # (G, 9)
+    g = int(np.argmin(dist.mean(1)))
+    return {"add_view_mm": float(add_view),
+            "rot_view_deg": view_rotation_error_deg(T[:3, :3], views, info.symmetry.continuous_axis),
+            "kp_px": float(dist[g].mean()), "centre_px": float(dist[g, 0])}
+
+
+def _summary(rows: list[dict], info, hull: np.ndarray) -> dict:
+    """:func:`xray6d.model.metrics.summarise` plus the figures modulo the view."""
+    s = summarise(rows, info.diameter_mm, info.symmetric, bop_diameter(hull))
+    v = np.array([r["add_view_mm"] for r in rows], dtype=float)
+    r = np.array([r["rot_view_deg"] for r in rows], dtype=float)
+    s["add_0.1d_view"] = 100.0 * float(np.mean(v < 0.1 * info.diameter_mm)) if len(v) else 0.0
+    s["rot_view_deg_median"] = float(np.median(r)) if len(r) else float("nan")
+    return s
+
+
+def _first_stage(frames: list[FrameLabel], channels: int, img: int, batch: int, forward, anchors,
+                 cache: dict | None):
+    """(frame indices, [(kp (N, 9, 2), conf (N,), cls (N, nc), K_input (3, 3)) per frame]) batch by batch: the
+    whole-frame network's decoded outputs, from ``cache`` where it holds them."""
+    if cache is not None and cache.get("n") == len(frames):
+        yield from cache["batches"]
+        return
+    kept = []
+    for imgs, _, Ks, idx in _batches(frames, channels, img, batch):
+        kp, conf, cls = (t.numpy() for t in decode_all(forward(imgs), anchors))
+        out = (idx.tolist(), [(kp[b], conf[b], cls[b], Ks[b].numpy().astype(np.float64)) for b in range(len(idx))])
+        kept.append(out)
+        yield out
+    if cache is not None:
+        cache.update(n=len(frames), batches=kept)
 
 
 def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):
@@ -103,7 +167,7 @@ def _batches(frames: list[FrameLabel], channels: int, img: int, batch: int):
             yield imgs, t, Ks, torch.tensor([idx[k] for k in j.tolist()])
 
 
-def overall_fitness(summary: dict) -> float:
-    """Mean of :func:`xray6d.model.metrics.fitness` over the classes."""
-    vals = [fitness(s) for s in summary.values()]
+def overall_fitness(summary: dict, key: str = "add_0.1d") -> float:
+    """Mean of :func:`xray6d.model.metrics.fitness` (by ``key``) over the classes."""
+    vals = [fitness(s, key) for s in summary.values()]
     return float(np.mean(vals)) if vals else 0.0

@@ -1,14 +1,15 @@
 """Reading an instrument's fiducials in the X-ray: which of the poses its body alone cannot tell apart is the true
 one, and the pose refined on the fiducials' centres.
 
-The calibration cube's PMMA body has the 24 rotations of a cube; only its five 2 mm steel balls break them. At
-the input sizes a CPU trains in an hour the network cannot read the balls (4 px at a 384 letterbox of a 960x742
-frame), so it learns the pose its view determines among the 24 (:func:`xray6d.model.geometry.canonical_pose_discrete`).
-In the source image the balls are 8 to 25 px wide and the darkest things there, so they are found directly:
+The calibration cube's PMMA body has the 24 rotations of a cube; only its five 2 mm steel balls break them. The
+whole-frame network cannot read the balls (4 px at a 384 letterbox of a 960x742 frame) and learns the poses its view
+allows (:func:`xray6d.model.geometry.view_poses`: the 24 and their mirrors in depth); the zoom-in stage
+(:mod:`xray6d.model.zoom`) learns the true one. As an optional refinement (``--refine``) the balls are also read
+directly: in the source image they are 8 to 25 px wide and the darkest things there.
 
 1. dark blobs of the balls' projected size in the object's region (a difference of Gaussians at that scale);
-2. each of the 24 candidate poses projects the ball centres; the candidate whose projections lie nearest the blobs
-   is the pose;
+2. each of the 24 candidate poses (48 with the mirrors) projects the ball centres; the candidate whose projections
+   lie nearest the blobs is the pose;
 3. where none fits, the pose solved from the balls alone by P3P, held near the network's position and depth;
 4. with ``refine``, PnP on the matched blob centres (sub-pixel, where the network's keypoints are pixels off);
 5. where fewer than four balls are there to fit (an object cut by the frame's edge), with ``refine`` and the body's
@@ -30,12 +31,14 @@ from xray6d.calibration.frames import transform_from_rvec
 from xray6d.calibration.instrument import Fiducials
 from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
 from xray6d.calibration.xray import project
+from xray6d.model.geometry import depth_mirror
 from xray6d.model.register import Mesh, shadow_residual
 
 
 @dataclass(frozen=True)
 class Reading:
-    """What :func:`resolve` found: the pose, the candidate it chose (index into ``body_symmetries``), the mean
+    """What :func:`resolve` found: the pose, the candidate it chose (index into ``body_symmetries``, then their
+    mirrors), the mean
     distance (px) from the chosen candidate's projected centres to their blobs, how many centres were matched and
     whether the pose was refined on them; ``outline``: whether it was solved from three balls and chosen by the
     body's shadow (:func:`_from_body`), ``matched`` then counting those three."""
@@ -286,11 +289,11 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: 
 
 def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, refine: bool = True,
             iterations: int = 3, body: Mesh | None = None) -> Reading:
-    """The pose among ``T S`` (``S`` in ``fid.body_symmetries``) whose fiducial centres fit dark blobs of their
-    size in ``image`` best and, with ``refine``, that pose re-solved by PnP on the matched blob centres.
+    """The pose among ``T S`` (``S`` in ``fid.body_symmetries``, and their mirrors in depth where the body is
+    point-symmetric: :func:`xray6d.model.geometry.view_poses`) whose fiducial centres fit dark blobs of their size in
+    ``image`` best and, with ``refine``, that pose re-solved by PnP on the matched blob centres.
 
-    ``T`` is any member of the family (what the network predicts: :func:`canonical_pose_discrete`'s member),
-    tens of pixels and percent of depth off. Each candidate's projected centres are first aligned to the blobs by
+    ``T`` is any of those poses (what the whole-frame network predicts), tens of pixels and percent of depth off. Each candidate's projected centres are first aligned to the blobs by
     an image similarity (:func:`_align`), then fitted (match the nearest, PnP from the candidate, match again,
     ``iterations`` times): only the true one brings every centre onto a blob, because no rotation of the body maps
     the centres onto themselves. The winner has the most centres matched within 1.5 px of a blob, less half a point
@@ -311,6 +314,14 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         c = T.copy()
         c[:3, :3] = T[:3, :3] @ S
         cands.append(c)
+    if fid.point_symmetric:
+        # A point-symmetric body's depth mirror casts the same shadow (model.geometry.view_poses): a network that
+        # reads the body alone may have predicted it, so its members are candidates too, after the others.
+        M = depth_mirror(T)
+        for S in fid.body_symmetries:
+            c = T.copy()
+            c[:3, :3] = -(M @ T[:3, :3]) @ S
+            cands.append(c)
     d_px = float(np.sqrt(K[0, 0] * K[1, 1])) * fid.diameter_mm / float(T[2, 3])
     proj = np.stack([project(K, c, fid.centres_mm) for c in cands])  # (S, M, 2)
     h, w = image.shape[:2]

@@ -37,6 +37,10 @@ class Detection:
     fiducials: Reading | None = None
     #: for a class registered to the source image: what the fit found (:class:`xray6d.model.register.Registration`)
     registration: Registration | None = None
+    #: the network's own pose (both stages, before any refinement): what ``--refine`` is measured against
+    T_network: np.ndarray | None = None
+    #: the zoom-in stage's confidence in its window, None where it did not run
+    zoom_confidence: float | None = None
 
 
 @dataclass
@@ -46,7 +50,7 @@ class Timing:
     preprocess: float = 0.0
     forward: float = 0.0
     filter: float = 0.0
-    pnp: float = 0.0  # with reading the fiducials or registering the mesh, where the class has them
+    pnp: float = 0.0  # with the zoom-in stage, and the refinements where they are on
     extra: dict = field(default_factory=dict)
 
 
@@ -93,10 +97,14 @@ REGISTER_MODES = ("on", "off")
 
 def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
                objects: list[ObjectModel], conf_thres: float = 0.0, image: np.ndarray | None = None,
-               mode: str = "refine", registration: str = "off") -> list[Detection]:
+               mode: str = "off", registration: str = "off", zoom=None) -> list[Detection]:
     """The one post-processing path from decoded network outputs to poses, for ``predict-pose`` and ``eval-pose``
     alike: the best prediction per class above ``conf_thres`` (:func:`select`), PnP of its keypoints with the input's
     K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
+
+    ``zoom`` (:class:`xray6d.model.zoom.ZoomStage`), with the source ``image``: the second pass on a window around
+    each detection; its keypoints and their PnP under the window's K replace the first stage's where it finds a
+    pose. The result is the network's pose (``T_network``), which the refinements below start from.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -113,24 +121,35 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     if registration not in REGISTER_MODES:
         raise ValueError(f"registration {registration!r}; allowed: {', '.join(REGISTER_MODES)}")
     A_inv = np.linalg.inv(A)
+    K_src = A_inv @ K_input
     out = []
     for c, score, j in select(kp, conf, cls, conf_thres):
         obj = objects[c]
         pts = kp[j].astype(np.float64)
         T = solve_pnp(obj.keypoints_mm, pts, K_input)
+        pts_src = apply_affine_2d(A_inv, pts)
+        zconf = None
+        if zoom is not None and image is not None:
+            z = zoom(image, pts_src, c)
+            if z is not None:
+                zconf = z.confidence
+                T2 = solve_pnp(obj.keypoints_mm, z.keypoints_px, z.A @ K_src)
+                if T2 is not None:
+                    T, pts_src = T2, apply_affine_2d(np.linalg.inv(z.A), z.keypoints_px)
+        T_net = None if T is None else T.copy()
         fid = obj.fiducials
         reading = None
         if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
-            reading = resolve(image, A_inv @ K_input, T, fid, refine=mode == "refine", body=Mesh.of(obj))
+            reading = resolve(image, K_src, T, fid, refine=mode == "refine", body=Mesh.of(obj))
             T = reading.T_src_from_obj
         reg = None
         if registration == "on" and fid is None and image is not None and image.ndim == 2 and T is not None:
             mesh = Mesh.of(obj)
             if mesh is not None:
-                reg = register(image, A_inv @ K_input, T, mesh)
+                reg = register(image, K_src, T, mesh)
                 if reg.accepted:
                     T = reg.T_src_from_obj
-        out.append(Detection(c, obj.name, score, apply_affine_2d(A_inv, pts), T, reading, reg))
+        out.append(Detection(c, obj.name, score, pts_src, T, reading, reg, T_net, zconf))
     return out
 
 
@@ -154,10 +173,14 @@ class PoseEstimator:
     """A trained model ready to predict. ``engine``: ``torch`` (eager fp32), ``fast`` (Conv+BN fused, channels-last,
     fp32), ``bf16`` (``fast`` under bf16 autocast: for CPUs with AMX or AVX512-BF16), ``onnxruntime`` (``onnx`` =
     path of an exported model), or ``auto``: ``bf16`` where the CPU multiplies bf16 natively, else ``fast``.
-    :attr:`engine` says which one runs. Decoding, selection and PnP are fp32 whatever the engine."""
+    :attr:`engine` says which one runs the whole-frame stage; the zoom-in stage of a checkpoint that has one
+    (:mod:`xray6d.model.zoom`; ``zoom`` False skips it) runs eager for ``torch``, fused otherwise. Decoding,
+    selection and PnP are fp32 whatever the engine. ``fiducials`` and ``registration``: the optional refinements
+    (:func:`detections`), off by default: the network's pose is what comes out."""
 
     def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
-                 threads: int | None = None, fiducials: str = "refine", registration: str = "on"):
+                 threads: int | None = None, fiducials: str = "off", registration: str = "off",
+                 zoom: bool = True):
         self.ckpt = ckpt
         self.img = int(ckpt["img"])
         #: the classes (:class:`xray6d.calibration.instrument.ObjectModel`); checkpoints from before registration
@@ -178,6 +201,11 @@ class PoseEstimator:
         self.engine = engine
         self.model = build_model(ckpt).to(self.device)
         self.anchors = self.model.detect.anchors.detach().cpu()
+        from xray6d.model.zoom import ZoomStage
+
+        #: the zoom-in stage where the checkpoint has one (and ``zoom``); it runs eager or fused as ``engine``
+        self.zoom = ZoomStage.from_checkpoint(ckpt, self.device, fast=engine in ("fast", "bf16", "onnxruntime")) \
+            if zoom else None
         self.timing = Timing()
         if engine in ("fast", "bf16"):
             fuse_conv_bn(self.model)
@@ -234,7 +262,7 @@ class PoseEstimator:
         kp, conf, cls = self.decode(raw)
         t3 = time.perf_counter()
         dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.objects, conf_thres,
-                          image, self.fiducial_mode, self.registration)
+                          image, self.fiducial_mode, self.registration, self.zoom)
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

@@ -109,10 +109,11 @@ def summarise(rows: list[dict], diameter_mm: float, symmetric: bool, bop_diamete
     return out
 
 
-def fitness(summary: dict) -> float:
-    """What `best.pt` is chosen by: ADD(-S) at 0.1d; ties (all at 0 % early in training, say) broken by the mean
-    distance relative to d, through log1p so that it never saturates and never outweighs one frame of accuracy
-    (<= 1.5e-3 for any finite mean; one frame of 10 000 is 1e-2)."""
+def fitness(summary: dict, key: str = "add_0.1d") -> float:
+    """What `best.pt` is chosen by: ADD(-S) at 0.1d (``key``: ``add_0.1d_view`` for a whole-frame stage, which
+    can learn only what its view shows); ties (all at 0 % early in training, say) broken by the mean distance
+    relative to d, through log1p so that it never saturates and never outweighs one frame of accuracy (<= 1.5e-3
+    for any finite mean; one frame of 10 000 is 1e-2)."""
     mean = summary.get("add_mm_mean", float("nan"))
     tie = 15.0 if not np.isfinite(mean) else min(float(np.log1p(mean / summary["diameter_mm"])), 15.0)
-    return summary["add_0.1d"] - 1e-4 * tie
+    return summary.get(key, summary["add_0.1d"]) - 1e-4 * tie

@@ -114,8 +114,8 @@ def _registration_record(reg) -> dict:
 
 def frame_record(fr: InputFrame, dets: list, engine: str, timing: dict) -> dict:
     """``<frame>.json`` (docs/formats.md, "predict-pose"): the frame, its K, the engine and per detection the
-    class, confidence, keypoints (9, 2 px), ``T_src_from_obj`` (4, 4 mm, null when PnP failed) and what the
-    refinements found."""
+    class, confidence, keypoints (9, 2 px), ``T_src_from_obj`` (4, 4 mm, null when PnP failed), the zoom-in
+    stage's confidence where it ran, and what the refinements found."""
     return {"source": str(fr.source), "frame": fr.frame + 1, "frames": fr.frames,
             "image_size": [fr.image.shape[1], fr.image.shape[0]], "K": fr.K.tolist(), "engine": engine,
             "timing_ms": timing,
@@ -123,6 +123,7 @@ def frame_record(fr: InputFrame, dets: list, engine: str, timing: dict) -> dict:
                             "keypoints_px": d.keypoints_px.tolist(),
                             "T_src_from_obj": None if d.T_src_from_obj is None or
                             not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist(),
+                            **({"zoom_confidence": d.zoom_confidence} if d.zoom_confidence is not None else {}),
                             **_fiducial_record(d.fiducials), **_registration_record(d.registration)}
                            for d in dets if np.isfinite(d.keypoints_px).all()]}
 

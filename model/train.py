@@ -26,7 +26,6 @@ from xray6d.errors import ConfigError
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.config import TrainConfig
 from xray6d.model.data import PoseDataset, collate, read_backgrounds
-from xray6d.model.geometry import canonical_frames
 from xray6d.model.evaluate import evaluate, overall_fitness
 from xray6d.model.infer import object_records
 from xray6d.model.checkpoint import FORMAT, load_checkpoint, save_checkpoint
@@ -63,23 +62,28 @@ class ModelEMA:
                 v.copy_(msd[k])
 
 
-def anchors_for(frames, img: int, seed: int = 0) -> tuple:
-    """:func:`xray6d.model.loss.dataset_anchors` from the frames' keypoint extents at the training input size ``img``."""
-    ext = [(o.keypoints_px.max(0) - o.keypoints_px.min(0)) * img / max(fr.image_size)
-           for fr in frames for o in fr.objects]
+def anchors_for(frames, img: int, seed: int = 0, zoom: tuple[int, float] | None = None) -> tuple:
+    """:func:`xray6d.model.loss.dataset_anchors` from the frames' keypoint extents at the training input size
+    ``img``, or in the zoom-in stage's windows of ``zoom`` (size, context)."""
+    ext = []
+    for fr in frames:
+        for o in fr.objects:
+            e = o.keypoints_px.max(0) - o.keypoints_px.min(0)
+            ext.append(e * (zoom[0] / (zoom[1] * max(e.max(), 1.0)) if zoom else img / max(fr.image_size)))
     return dataset_anchors(np.array(ext), seed)
 
 
 @torch.no_grad()
 def recalibrate_bn(model: nn.Module, frames, channels: int, img: int, images: int, batch: int,
-                   device: torch.device) -> None:
+                   device: torch.device, zoom: tuple[int, float] | None = None) -> None:
     """Recompute every BatchNorm's running mean and variance of ``model`` as the plain average over ``images``
-    un-augmented frames (evenly spread over ``frames``), at the training input size."""
+    un-augmented frames (evenly spread over ``frames``), at the training input size (or in the zoom-in stage's
+    windows of ``zoom`` (size, context))."""
     bns = [m for m in model.modules() if isinstance(m, nn.BatchNorm2d)]
     if not bns or images <= 0 or not frames:
         return
     idx = np.linspace(0, len(frames) - 1, min(images, len(frames))).round().astype(int)
-    data = PoseDataset([frames[i] for i in np.unique(idx)], channels, img)
+    data = PoseDataset([frames[i] for i in np.unique(idx)], channels, img, zoom=zoom)
     momenta = [m.momentum for m in bns]
     for m in bns:
         m.reset_running_stats()
@@ -117,7 +121,7 @@ def lr_factor(epoch_float: float, epochs: int, lrf: float) -> float:
 
 CSV_FIELDS = ["epoch", "lr", "loss_kp", "loss_obj", "loss_cls", "imgs_per_s", "add_0.1d", "add_0.05d", "add_0.02d",
               "add_1mm", "proj_5px", "trans_mm_mean", "rot_deg_mean", "add_mm_mean", "kp_px_mean", "centre_px_mean",
-              "fitness"]
+              "add_0.1d_view", "rot_view_deg_median", "fitness"]
 
 
 class Trainer:
@@ -154,6 +158,21 @@ class Trainer:
                                            "project": str(Path(opts.project).resolve())})
         if opts.crop and not 64 <= opts.crop <= opts.img:
             raise ConfigError(None, "--crop", f"is {opts.crop}; a multiple of 32 from 64 to --img ({opts.img})")
+        self.first = None
+        if opts.zoom:
+            if opts.zoom < 64:
+                raise ConfigError(None, "--zoom", f"is {opts.zoom}; a multiple of 32 from 64")
+            if ckpt is not None:
+                self.first = {k: ckpt[k] for k in ("net", "model", "img", "objects")}
+            elif opts.first is None:
+                raise ConfigError(None, "--first", "is missing: the zoom-in stage runs after a whole-frame stage; "
+                                  "give its best.pt")
+            else:
+                first = load_checkpoint(opts.first)
+                self.first = {k: first[k] for k in ("net", "model", "img", "objects")}
+                opts = opts.model_copy(update={"first": str(Path(opts.first).resolve())})
+        elif opts.first is not None:
+            raise ConfigError(None, "--first", "is given without --zoom; it is the zoom-in stage's first stage")
         parse_device(opts.device)
         project = Path(opts.project)
         if project.exists() and not project.is_dir():
@@ -163,9 +182,13 @@ class Trainer:
         self.opts = opts
         self.hyp = opts.hyp.model_dump(exclude={"aug"})
         self.ds = ds = read_dataset(opts.data)
+        if self.first is not None:
+            names = [o["name"] for o in self.first["objects"]]
+            if names != [o.name for o in ds.objects]:
+                raise ConfigError(opts.first, "--first", f"was trained on classes {names}, this dataset has "
+                                  f"{[o.name for o in ds.objects]}")
+        self.zoom = (opts.zoom, opts.zoom_context) if opts.zoom else None
         self.train_frames = ds.split("train")
-        if opts.symmetric_targets == "canonical":
-            self.train_frames = canonical_frames(self.train_frames, ds.objects)
         self.val_frames = ds.splits.get("val") or []
         if self.world > 1:
             import torch.distributed as dist
@@ -181,10 +204,10 @@ class Trainer:
 
         if ckpt is None:
             self.net = NetConfig(opts.cfg, ds.channels, len(ds.objects),
-                                 anchors_for(self.train_frames, opts.img, opts.seed))
+                                 anchors_for(self.train_frames, opts.img, opts.seed, self.zoom))
             self.run_dir = next_run_dir(project, opts.name, opts.exist_ok)
         else:
-            self.net = NetConfig.from_dict(ckpt["net"])
+            self.net = NetConfig.from_dict(ckpt["zoom"]["net"] if opts.zoom else ckpt["net"])
         model = YoloPose(self.net).to(self.device)
         if ckpt is not None:
             model.load_state_dict(ckpt["train"]["model"])
@@ -221,7 +244,7 @@ class Trainer:
         if ckpt is not None:
             self.optimizer.load_state_dict(ckpt["train"]["optimizer"])
             if self.ema is not None:
-                self.ema.ema.load_state_dict(ckpt["model"])
+                self.ema.ema.load_state_dict(ckpt["zoom"]["model"] if self.opts.zoom else ckpt["model"])
                 self.ema.updates = int(ckpt["train"]["ema_updates"])
             self.start_epoch, self.best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
         self.mode = resolve_precision(self.opts.precision, self.device)
@@ -240,7 +263,8 @@ class Trainer:
         self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment,
                                    opts.hyp.aug.model_dump(), backgrounds, opts.seed, cache=opts.cache,
                                    crop=opts.crop,
-                                   canonical=ds.objects if opts.symmetric_targets == "canonical" else None)
+                                   objects=None if opts.symmetric_targets == "as-labeled" else ds.objects,
+                                   stage="zoom" if self.zoom else "whole", zoom=self.zoom, hyp=self.hyp)
         self.per_rank = max(opts.batch // self.world, 1)
         self.shuffle = torch.Generator()
         self.sampler = torch.utils.data.distributed.DistributedSampler(
@@ -263,7 +287,7 @@ class Trainer:
             if not self.frozen(epoch - 1):
                 # Freeze at precise statistics, so that the last epochs fit the weights to what inference uses.
                 recalibrate_bn(model, self.train_frames, self.ds.channels, opts.img, int(hyp["bn_recal_images"]),
-                               self.per_rank, self.device)
+                               self.per_rank, self.device, self.zoom)
             for mod in model.modules():
                 if isinstance(mod, nn.BatchNorm2d):
                     mod.eval()
@@ -315,14 +339,27 @@ class Trainer:
 
     # -- validation and saving (rank 0) -------------------------------------------------------------------------
     def validate(self, epoch: int) -> tuple[dict, float]:
-        """The EMA model on the val split, as ``predict-pose`` runs it; returns (summary, fitness or NaN)."""
+        """The EMA model on the val split, as ``predict-pose`` runs it without refinement (the network alone; for the
+        zoom-in stage, after its first stage); returns (summary, fitness or NaN). A whole-frame stage is judged by
+        ADD modulo what its view cannot tell apart, the zoom-in stage by ADD against the true pose."""
         if not self.frozen(epoch):  # frozen statistics are the ones the weights now fit; the EMA converges to them
             recalibrate_bn(self.ema.ema, self.train_frames, self.ds.channels, self.opts.img,
-                           int(self.hyp["bn_recal_images"]), self.per_rank, self.device)
+                           int(self.hyp["bn_recal_images"]), self.per_rank, self.device, self.zoom)
         if not self.val_frames:
             return {}, float("nan")
-        _, summary = evaluate(self.ema.ema, self.ds, self.val_frames, self.opts.img, self.per_rank, self.device,
-                              bop=False)
+        if self.zoom is None:
+            _, summary = evaluate(self.ema.ema, self.ds, self.val_frames, self.opts.img, self.per_rank, self.device,
+                                  bop=False)
+            return summary, overall_fitness(summary, "add_0.1d_view")
+        from xray6d.model.checkpoint import build_model
+        from xray6d.model.zoom import ZoomStage, module_forward
+
+        if not hasattr(self, "_first_model"):
+            self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
+        stage = ZoomStage(module_forward(self.ema.ema, self.device), self.ema.ema.detect.anchors.detach().cpu(),
+                          *self.zoom)
+        _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.per_rank,
+                              self.device, bop=False, zoom=stage, first_cache=self._first_cache)
         return summary, overall_fitness(summary)
 
     def log(self, epoch: int, mloss: torch.Tensor, imgs_per_s: float, summary: dict, fit: float) -> dict:
@@ -352,8 +389,14 @@ class Trainer:
         write_best = improved and (bool(self.val_frames) or final)
         if not (due or write_best):
             return
-        state = {"format": FORMAT, "net": self.net.to_dict(), "model": _cpu_state(self.ema.ema),
-                 "img": self.opts.img, "objects": object_records(self.ds.objects), "epoch": epoch,
+        if self.zoom is None:
+            stages = {"net": self.net.to_dict(), "model": _cpu_state(self.ema.ema), "img": self.opts.img}
+        else:
+            # One file runs both stages: the whole-frame one it was given at the top, this one under zoom.
+            stages = {"net": self.first["net"], "model": self.first["model"], "img": self.first["img"],
+                      "zoom": {"net": self.net.to_dict(), "model": _cpu_state(self.ema.ema), "img": self.zoom[0],
+                               "context": self.zoom[1]}}
+        state = {"format": FORMAT, **stages, "objects": object_records(self.ds.objects), "epoch": epoch,
                  "best_fitness": self.best, "opts": self.opts.model_dump(), "hyp": self.hyp,
                  "summary": _plain(summary)}
         if due:
@@ -432,11 +475,11 @@ def plot_results(csv_path: Path, out: Path) -> None:
         return
     ep = [int(r["epoch"]) for r in rows]
     keys = ["loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d", "add_1mm",
-            "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean"]
-    fig = Figure(figsize=(19, 6))
-    axes = fig.subplots(2, 6)
+            "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean", "add_0.1d_view", "rot_view_deg_median"]
+    fig = Figure(figsize=(22, 6))
+    axes = fig.subplots(2, 7)
     for ax, k in zip(axes.ravel(), keys):
-        ax.plot(ep, [float(r[k]) for r in rows], marker=".")
+        ax.plot(ep, [float(r.get(k) or "nan") for r in rows], marker=".")
         ax.set_title(k)
         ax.set_xlabel("epoch")
     fig.tight_layout()

@@ -13,7 +13,7 @@ from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 from xray6d.dataset.reader import read_dataset
 from xray6d.model.data import read_image
 from xray6d.model.fiducials import _centroid, _fit, _without_worst, resolve
-from xray6d.model.geometry import canonical_pose_discrete
+from xray6d.model.geometry import view_poses
 from xray6d.model.infer import detections
 from xray6d.model.metrics import add
 
@@ -33,9 +33,17 @@ def _angle_deg(Ra, Rb):
     return float(np.degrees(Rotation.from_matrix(Ra.T @ Rb).magnitude()))
 
 
+def _member(T, o, k):
+    """One of the 48 poses the whole-frame network may predict for the cube (view_poses: the body's 24 rotations
+    and their mirrors in depth); k >= 24 is a mirror."""
+    return view_poses(T, o)[int(k) % 48]
+
+
 def _perturbed(T, rng, deg, mm):
     out = T.copy()
-    out[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(deg) / np.sqrt(3)).as_matrix() @ T[:3, :3]
+    # A turn of exactly deg about a random axis (a normal draw's length would reach twice deg now and then).
+    axis = rng.normal(size=3)
+    out[:3, :3] = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(deg)).as_matrix() @ T[:3, :3]
     out[:3, 3] += rng.normal(size=3) * mm / np.sqrt(3)
     return out
 
@@ -56,9 +64,23 @@ def test_the_dataset_carries_the_cubes_fiducials_and_its_24_body_symmetries(cube
     assert screw.fiducials_mm is None and screw.body_symmetries is None
 
 
+def test_every_mirrored_member_is_read_back_to_the_true_pose(cube_frames):
+    """From each of the 24 mirrors in depth (view_poses), which cast the cube's shadow but are no rotation of it,
+    the balls give back the labeled pose: the reader's candidates include the mirrors."""
+    o = cube_frames.objects[0]
+    assert o.fiducials.point_symmetric
+    fr = cube_frames.split("val")[0]
+    image = read_image(fr.image_path, 1)
+    T = fr.objects[0].T_src_from_obj
+    for k in range(24, 48):
+        r = resolve(image, fr.K, _member(T, o, k), o.fiducials)
+        assert r.refined and add(o.points_mm, T, r.T_src_from_obj) < 0.5, k
+
+
 @pytest.mark.parametrize("deg,mm", [(0.0, 0.0), (3.0, 2.0), (6.0, 4.0), (40.0, 4.0)])
 def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames, deg, mm):
-    """From the canonical member, as far off as the network's poses are, the balls give back the labeled pose:
+    """From any of the 48 view poses (a mirror in depth half the time), as far off as the network's poses are, the
+    balls give back the labeled pose:
     ``choose`` within the perturbation, ``refine`` within 0.5 mm ADD (0.1d is 3 mm). 40 deg off, no candidate is
     near enough to fit, and the pose comes from the balls alone."""
     o = cube_frames.objects[0]
@@ -69,7 +91,7 @@ def test_the_balls_pick_the_true_pose_from_any_member_and_refine_it(cube_frames,
     for fr in frames:
         image = read_image(fr.image_path, 1)
         T = fr.objects[0].T_src_from_obj
-        start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, deg, mm)
+        start = _perturbed(_member(T, o, rng.integers(48)), rng, deg, mm)
         chosen = resolve(image, fr.K, start, fid, refine=False)
         if deg < 10:
             assert _angle_deg(chosen.T_src_from_obj[:3, :3], T[:3, :3]) < deg + 5, fr.frame
@@ -113,9 +135,9 @@ def test_the_refined_pose_does_not_depend_on_the_start(cube_frames):
     for fr in cube_frames.split("train") + cube_frames.split("val"):
         image = read_image(fr.image_path, 1)
         T = fr.objects[0].T_src_from_obj
-        at_truth = resolve(image, fr.K, canonical_pose_discrete(T, o.body_symmetries), fid).T_src_from_obj
+        at_truth = resolve(image, fr.K, T, fid).T_src_from_obj
         for _ in range(3):
-            start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, 15.0, 10.0)
+            start = _perturbed(_member(T, o, rng.integers(48)), rng, 15.0, 10.0)
             start[:3, 3] *= 1 + rng.uniform(-0.3, 0.3)
             moved = resolve(image, fr.K, start, fid).T_src_from_obj
             assert add(o.points_mm, at_truth, moved) < 0.2, fr.frame
@@ -161,7 +183,7 @@ def test_three_balls_at_the_frames_edge_and_the_bodys_shadow_give_the_pose(cube_
     for fr in cube_frames.split("train") + cube_frames.split("val"):
         T = fr.objects[0].T_src_from_obj
         for image, K in _cuts_to_three_balls(read_image(fr.image_path, 1), fr.K, T, fid):
-            start = _perturbed(canonical_pose_discrete(T, o.body_symmetries), rng, 6.0, 4.0)
+            start = _perturbed(_member(T, o, rng.integers(48)), rng, 6.0, 4.0)
             start[:3, 3] *= 1 + rng.uniform(-0.3, 0.3)
             without = resolve(image, K, start, fid)
             assert not without.refined and not without.outline, fr.frame
@@ -201,7 +223,7 @@ def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
     o = cube_frames.objects[0]
     fid = o.fiducials
     fr = cube_frames.split("val")[0]
-    T = canonical_pose_discrete(fr.objects[0].T_src_from_obj, o.body_symmetries)
+    T = _member(fr.objects[0].T_src_from_obj, o, 30)
     blank = np.full((742, 960), 0.8, np.float32)
     r = resolve(blank, fr.K, T, fid)
     assert r.matched == 0 and not r.refined
@@ -209,15 +231,15 @@ def test_without_balls_in_the_image_the_pose_is_left_alone(cube_frames):
 
 
 def test_detections_read_the_balls_as_predict_pose_and_eval_pose_do(cube_frames):
-    """The shared post-processing path: keypoints of the canonical member in a letterboxed input come out as the
-    labeled pose with ``refine``, as the canonical member with ``off``."""
+    """The shared post-processing path: keypoints of a mirrored member in a letterboxed input come out as the
+    labeled pose with ``refine``, as that member with ``off``."""
     from xray6d.model.geometry import letterbox_matrix, rect_size
     from xray6d.calibration.xray import project
 
     o = cube_frames.objects[0]
     fr = cube_frames.split("val")[1]
     T = fr.objects[0].T_src_from_obj
-    Tc = canonical_pose_discrete(T, o.body_symmetries)
+    Tc = _member(T, o, 37)
     A, _ = letterbox_matrix(fr.image_size, rect_size(fr.image_size, 384))
     K_in = A @ fr.K
     kp = project(K_in, Tc, o.keypoints_mm)[None]

@@ -28,9 +28,11 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def overfit_run(overfit_data, tmp_path_factory):
+    # Targets at the labeled pose: eight frames, unaugmented, can be memorised pose and all, which proves loss,
+    # decode, filtering and PnP against the true pose without the zoom-in stage that the true pose needs otherwise.
     project = tmp_path_factory.mktemp("runs")
     opts = TrainConfig(data=str(overfit_data / "dataset.yaml"), cfg="n", img=160, epochs=350, batch=4, workers=0,
-                       augment=False, cache=True, project=str(project), name="overfit",
+                       augment=False, cache=True, project=str(project), name="overfit", symmetric_targets="as-labeled",
                        hyp={"lr0": 3e-3, "lrf": 0.05, "warmup_epochs": 5, "bn_freeze": 0.25})
     return train(opts).run_dir
 
@@ -318,12 +320,16 @@ def test_int8_engine_against_fp32_on_a_trained_model(overfit_run, overfit_data, 
     # eval-pose measures the same engine, frame by frame through the one-image export.
     out = tmp_path / "eval"
     r = runner.invoke(eval_app, ["--weights", str(overfit_run / "best.pt"), "--data", str(overfit_data),
-                                 "--split", "train", "--out", str(out), "--engine", "onnxruntime", "--onnx", str(q)])
+                                 "--split", "train", "--out", str(out), "--engine", "onnxruntime", "--onnx", str(q),
+                                 "--refine"])
     assert r.exit_code == 0, r.output
     meta = json.loads((out / "metrics.json").read_text())
     assert meta["engine"] == "onnxruntime" and meta["onnx"] == str(q)
     s = meta["summary"]["cube"]
+    # The int8 keypoints' pixel (at 160 px) moves the network-alone depth past 0.1d on some frames; the ball reader,
+    # seeded by them, recovers every one, and the summary keeps both figures.
     assert s["frames"] == 8 and s["detected"] == 8 and s["add_0.1d"] == 100.0, s
+    assert s["network"]["frames"] == 8 and s["network"]["add_0.1d"] <= s["add_0.1d"], s
 
 
 def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny_data, tmp_path):
@@ -337,10 +343,11 @@ def test_bf16_training_keeps_fp32_master_weights_and_records_its_arithmetic(tiny
 
 
 def test_a_symmetric_class_trains_on_the_keypoints_its_view_determines(tmp_path):
-    """The screw's training targets are those of its canonical pose (model.geometry.canonical_pose), unless the
-    config asks for the labels as they are; the canonical keypoints differ from the labeled ones."""
+    """The screw's training targets are those of its canonical pose (model.geometry.canonical_pose) and of its
+    mirror in depth, which casts the same shadow, unless the config asks for the labels as they are; the zoom-in
+    stage's targets are the canonical pose alone."""
     from xray6d.hardware.sim.oracle import make_sim_dataset
-    from xray6d.model.geometry import canonical_frames
+    from xray6d.model.geometry import canonical_frames, view_keypoints
     from xray6d.model.train import Trainer
 
     from .conftest import ROOT, TINY_GEO
@@ -351,8 +358,68 @@ def test_a_symmetric_class_trains_on_the_keypoints_its_view_determines(tmp_path)
     canon = canonical_frames(labeled, ds.objects)
     moved = [np.abs(a.objects[0].keypoints_px - b.objects[0].keypoints_px).max() for a, b in zip(labeled, canon)]
     assert min(moved) > 0.5, moved
-    for mode, want in (("canonical", canon), ("as-labeled", labeled)):
-        t = Trainer(_small_opts(data, tmp_path / mode, epochs=1, symmetric_targets=mode))
-        got = [fr.objects[0].keypoints_px for fr in t.train_frames]
-        np.testing.assert_allclose(got, [fr.objects[0].keypoints_px for fr in want], atol=1e-9)
-        assert t.dataset.frames is t.train_frames
+    for mode, groups in (("view", 2), ("as-labeled", 1)):
+        t = Trainer(_small_opts(data, tmp_path / mode, epochs=1, symmetric_targets=mode, augment=False))
+        assert t.dataset.groups == groups
+        for i, fr in enumerate(labeled):
+            tg = t.dataset[i][1][:, 2:].numpy().reshape(-1, groups, 9, 2)[0]
+            A = t.dataset.size[0] / max(fr.image_size)
+            if mode == "view":
+                want = view_keypoints(fr.K, fr.objects[0].T_src_from_obj, ds.objects[0])
+                np.testing.assert_allclose(want[0], canon[i].objects[0].keypoints_px, atol=1e-9)
+            else:
+                want = fr.objects[0].keypoints_px[None]
+            np.testing.assert_allclose(tg, (want + 0.5) * A - 0.5, atol=1e-3)
+
+
+def test_two_stages_train_save_in_one_checkpoint_and_run_alike_in_eval_and_predict(tiny_data, tmp_path):
+    """The zoom-in stage trains after a whole-frame run (--zoom --first) into a checkpoint that holds both; its
+    validation runs both; eval-pose and predict-pose run both by default and agree frame by frame; resume keeps
+    the first stage."""
+    res1 = train(_small_opts(tiny_data, tmp_path, name="whole", epochs=1))
+    res2 = train(_small_opts(tiny_data, tmp_path, name="zoom", epochs=2, zoom=64, first=str(res1.run_dir / "best.pt")))
+    ck = load_checkpoint(res2.run_dir / "last.pt")
+    first = load_checkpoint(res1.run_dir / "best.pt")
+    assert ck["zoom"]["img"] == 64 and ck["zoom"]["context"] == 1.5 and ck["img"] == first["img"]
+    assert all(torch.equal(ck["model"][k], first["model"][k]) for k in first["model"])
+    assert not all(torch.equal(ck["zoom"]["model"][k], ck["model"].get(k, torch.zeros(0)))
+                   for k in ck["zoom"]["model"])
+    rows = list(csv.DictReader(open(res2.run_dir / "results.csv")))
+    assert len(rows) == 2 and all(r["add_0.1d_view"] != "" for r in rows)
+    with pytest.raises(ConfigError, match="--first"):
+        train(_small_opts(tiny_data, tmp_path, name="nofirst", zoom=64))
+
+    from xray6d.model.data import read_image
+    from xray6d.model.infer import PoseEstimator
+
+    ds = read_dataset(tiny_data)
+    frames = ds.split("train") + ds.split("val")
+    both, whole = PoseEstimator(ck, "torch"), PoseEstimator(ck, "torch", zoom=False)
+    assert both.zoom is not None and whole.zoom is None
+    out = tmp_path / "eval"
+    r = runner.invoke(eval_app, ["--weights", str(res2.run_dir / "last.pt"), "--data", str(tiny_data),
+                                 "--split", "val", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "the network alone" in r.output
+    evaluated = {row["frame"]: row for row in csv.DictReader(open(out / "frames.csv"))}
+    pred = tmp_path / "pred"
+    r = runner.invoke(predict_app, [str(tiny_data / "dicom"), "--weights", str(res2.run_dir / "last.pt"), "--out",
+                                    str(pred), "--conf", "0", "--engine", "torch"])
+    assert r.exit_code == 0, r.output
+    for fr in frames:
+        # predict-pose read the DICOM and its header's K: the same input here.
+        rec = json.loads((pred / f"{fr.frame}.json").read_text())
+        image, K = read_image(tiny_data / "dicom" / f"{fr.frame}.dcm", 1), np.array(rec["K"])
+        a, b = both.predict(image, K)[0], whole.predict(image, K)[0]
+        assert a.zoom_confidence is not None and b.zoom_confidence is None
+        z = both.zoom(image, b.keypoints_px, 0)  # the second pass, on the window around the first's keypoints
+        assert z.confidence == pytest.approx(a.zoom_confidence) and not np.allclose(z.keypoints_px, b.keypoints_px)
+        det = rec["detections"][0]
+        np.testing.assert_allclose(det["keypoints_px"], a.keypoints_px, atol=0.05)
+        assert det["zoom_confidence"] == pytest.approx(a.zoom_confidence, abs=1e-3)
+        a = both.predict(read_image(fr.image_path, 1), fr.K)[0]  # eval-pose reads the dataset's images
+        if fr.frame in evaluated:
+            assert float(evaluated[fr.frame]["add_mm"]) == pytest.approx(
+                add(ds.objects[0].points_mm, fr.objects[0].T_src_from_obj, a.T_src_from_obj), rel=1e-3, abs=1e-3)
+    resumed = train(TrainConfig(), resume=res2.run_dir / "last.pt")
+    assert resumed.run_dir == res2.run_dir

@@ -1,0 +1,96 @@
+"""The zoom-in stage: the bundled YOLOv5-6D network run a second time on a window around the whole-frame
+detection, at about the source's own pixel scale, as CDPN's and GDR-Net's dynamic zoom-in (DESIGN §9).
+
+The whole frame at 384 px shows a 30 mm cube about 99 px across, its 2 mm balls 4 px and 0.1 d of depth as 0.17 px of
+keypoint motion: no network can read the true pose there, only the set of poses the view allows
+(:func:`xray6d.model.geometry.view_poses`). A window ``context`` times the detection's extent, resampled to
+``img`` x ``img`` (256 px for a cube about 250 px across in a 960 px frame), keeps the balls at 6-18 px and the
+perspective's cue, so this stage is trained against the true pose. K under the window is ``A K`` exactly
+(:func:`xray6d.model.geometry.zoom_matrix`), so PnP needs no special case.
+
+A checkpoint that has the stage holds it under ``zoom``: ``net``, ``model`` (EMA weights), ``img``, ``context``; the
+whole-frame stage stays at the top level, so one ``best.pt`` runs both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from xray6d.model.data import resample, to_chw
+from xray6d.model.geometry import zoom_matrix
+from xray6d.model.network import decode_all
+
+#: The default window: 256 px square, 1.5 times the detection's larger keypoint extent (the box's corners span the
+#: object, so a quarter of its size is left on each side for the first stage's error).
+ZOOM_IMG = 256
+ZOOM_CONTEXT = 1.5
+
+
+@dataclass
+class ZoomResult:
+    """What the zoom-in found: ``keypoints_px`` (9, 2) in the window, its ``confidence``, and ``A`` (3, 3) from the
+    source image to the window."""
+
+    keypoints_px: np.ndarray
+    confidence: float
+    A: np.ndarray
+
+
+class ZoomStage:
+    """``stage(image, kp_src, class_id) -> ZoomResult | None``: the window around ``kp_src`` (9, 2), the first
+    stage's keypoints in the source ``image`` (h, w[, 3]) float32, through the network ``forward`` ((B, C, H, W)
+    float32 -> raw per-scale outputs), the best prediction of ``class_id`` in it."""
+
+    def __init__(self, forward, anchors: torch.Tensor, img: int = ZOOM_IMG, context: float = ZOOM_CONTEXT):
+        self.forward, self.anchors, self.img, self.context = forward, anchors, int(img), float(context)
+
+    def window(self, image: np.ndarray, kp_src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((C, img, img) float32, A (3, 3)): the window's input and its map from the source image."""
+        A = zoom_matrix(kp_src, self.img, self.context)
+        return to_chw(resample(image, A, (self.img, self.img))), A
+
+    def __call__(self, image: np.ndarray, kp_src: np.ndarray, class_id: int) -> ZoomResult | None:
+        if not np.all(np.isfinite(kp_src)):
+            return None
+        x, A = self.window(image, kp_src)
+        kp, conf, cls = decode_all(self.forward(x[None]), self.anchors)
+        kp, conf, cls = kp[0].numpy(), conf[0].numpy(), cls[0].numpy()
+        score = conf * cls[:, class_id] if cls.shape[-1] > 1 else conf
+        j = int(np.argmax(score))
+        return ZoomResult(kp[j].astype(np.float64), float(score[j]), A)
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False) -> "ZoomStage | None":
+        """The stage a checkpoint holds under ``zoom``, or None for a whole-frame-only checkpoint. ``fast``: Conv+BN
+        fused, channels-last (the ``fast`` engine's arithmetic)."""
+        z = ckpt.get("zoom")
+        if not z:
+            return None
+        from xray6d.model.checkpoint import build_model
+        from xray6d.model.network import fuse_conv_bn
+
+        model = build_model(z).to(device)
+        if fast:
+            fuse_conv_bn(model)
+            model = model.to(memory_format=torch.channels_last)
+        return cls(module_forward(model, device, fast), model.detect.anchors.detach().cpu(), z["img"], z["context"])
+
+
+def module_forward(model: torch.nn.Module, device: torch.device | str = "cpu", channels_last: bool = False):
+    """A forward function for :class:`ZoomStage` from an eval-mode network."""
+
+    @torch.inference_mode()
+    def forward(x: np.ndarray) -> list[torch.Tensor]:
+        t = torch.from_numpy(x).to(device)
+        if channels_last:
+            t = t.contiguous(memory_format=torch.channels_last)
+        was = model.training
+        model.eval()
+        out = [r.float().cpu() for r in model(t)]
+        model.train(was)
+        return out
+
+    return forward
