@@ -1,7 +1,8 @@
 """Reading the cube's steel balls (model/fiducials.py) against the simulator's truth, from poses as far off as a
-network's: how often the true pose among the 24 is chosen, the refined pose's ADD, and the time per frame.
+network's: how often the true pose among the 48 is chosen, the refined pose's ADD, and the time per frame.
 
-Each frame's labeled pose is turned into the canonical member its view determines (what the network learns), then
+Each frame's labeled pose is turned into one of the 48 poses its view allows (the body's 24 rotations and their
+mirrors in depth, model.geometry.view_poses: what the whole-frame network learns), drawn at random, then
 perturbed: a rotation of ``deg`` (rms over the three axes), a translation of ``mm`` and a depth scale drawn within
 ``±z``. Frames come from ``--data`` (its val split) or are drawn here at the cube protocol's SID and FOV. Where
 fewer than four balls can be fitted, the body's mesh chooses among the poses three allow, as eval-pose and
@@ -31,7 +32,7 @@ from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset  # noqa: E4
 from xray6d.dataset.reader import read_dataset  # noqa: E402
 from xray6d.model.data import read_image  # noqa: E402
 from xray6d.model.fiducials import resolve  # noqa: E402
-from xray6d.model.geometry import canonical_pose_discrete  # noqa: E402
+from xray6d.model.geometry import view_poses  # noqa: E402
 from xray6d.model.metrics import add  # noqa: E402
 from xray6d.model.register import Mesh  # noqa: E402
 
@@ -78,15 +79,16 @@ def main() -> None:
             right, adds, refined, outline, secs = 0, [], 0, 0, 0.0
             for fr, image in zip(frames, images):
                 T = fr.objects[0].T_src_from_obj
-                start = canonical_pose_discrete(T, o.body_symmetries)
+                # Any of the 48 poses a whole-frame network may predict: a body rotation, or its mirror in depth.
+                start = view_poses(T, o)[rng.integers(48)].copy()
                 rot = Rotation.from_rotvec(rng.normal(size=3) * np.deg2rad(deg) / np.sqrt(3)).as_matrix()
                 start[:3, :3] = rot @ start[:3, :3]
                 start[:3, 3] = (start[:3, 3] + rng.normal(size=3) * mm / np.sqrt(3)) * (1 + rng.uniform(-zs, zs))
                 t0 = time.perf_counter()
                 r = resolve(image, fr.K, start, fid, refine=True, body=body)
                 secs += time.perf_counter() - t0
-                member = T[:3, :3].T @ start[:3, :3] @ fid.body_symmetries[r.member]
-                right += Rotation.from_matrix(member).magnitude() < np.deg2rad(deg * 3 + 5)
+                right += Rotation.from_matrix(T[:3, :3].T @ r.T_src_from_obj[:3, :3]).magnitude() < np.deg2rad(
+                    deg * 3 + 5)
                 refined += r.refined
                 outline += r.outline
                 adds.append(add(o.points_mm, T, r.T_src_from_obj))

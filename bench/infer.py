@@ -36,9 +36,11 @@ from xray6d.model.network import NetConfig, YoloPose, count_parameters  # noqa: 
 ANCHORS = (((40, 40), (60, 50), (50, 70)), ((80, 80), (110, 90), (90, 120)), ((150, 150), (200, 180), (260, 260)))
 
 
-def calibrated_checkpoint(channels: int, img: int, seed: int = 0) -> dict:
+def calibrated_checkpoint(channels: int, img: int, seed: int = 0, variant: str = "s", zoom: int = 0) -> dict:
+    """Random weights of ``variant`` at input ``img`` with BatchNorm statistics from a few passes (timing only);
+    with ``zoom``, a zoom-in stage of the same variant on ``zoom`` x ``zoom`` windows under ``zoom``."""
     torch.manual_seed(seed)
-    model = YoloPose(NetConfig("s", channels, 1, ANCHORS))
+    model = YoloPose(NetConfig(variant, channels, 1, ANCHORS))
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
             m.reset_running_stats()
@@ -50,10 +52,14 @@ def calibrated_checkpoint(channels: int, img: int, seed: int = 0) -> dict:
             model(torch.rand(2, channels, h, w))
     model.eval()
     cube = load_instrument(ROOT / "fixtures/objects/cube.yaml")
-    return {"format": FORMAT, "net": model.cfg.to_dict(), "model": model.state_dict(), "img": img,
-            "objects": [{"name": "cube", "diameter_mm": 30.0, "keypoints_mm": cube.keypoints.tolist(),
-                         "symmetric": False, "symmetry_axis": None}],
-            "epoch": 0, "best_fitness": 0.0, "opts": {}, "hyp": {}}
+    out = {"format": FORMAT, "net": model.cfg.to_dict(), "model": model.state_dict(), "img": img,
+           "objects": [{"name": "cube", "diameter_mm": 30.0, "keypoints_mm": cube.keypoints.tolist(),
+                        "symmetric": False, "symmetry_axis": None}],
+           "epoch": 0, "best_fitness": 0.0, "opts": {}, "hyp": {}}
+    if zoom:
+        z = calibrated_checkpoint(channels, zoom, seed + 1, variant)
+        out["zoom"] = {"net": z["net"], "model": z["model"], "img": zoom, "context": 1.5}
+    return out
 
 
 def cpu_isa() -> str:
@@ -112,7 +118,8 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
 
 def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path) -> dict:
     """DICOM file on disk to pose as predict-pose reads it (calibration.dicomfile: header, K, pixels in one read),
-    then preprocess, forward, filter, PnP."""
+    then preprocess, forward, filter, PnP (with the zoom-in stage where ``ckpt`` has one: its window, forward and
+    PnP count in ``pnp``)."""
     from xray6d.calibration.dicomfile import xray_frames
     from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 
@@ -170,6 +177,11 @@ def main(argv=None) -> int:
         out["e2e_engine_960"] = r960["fast_engine"]
         out["e2e_dicom_960_eager_ms"] = end_to_end(r960["ckpt"], r960["onnx"], "torch", max(a.repeats // 2, 5), tmp)
         out["e2e_fps_960"] = round(1e3 / out["e2e_dicom_960_ms"]["total"], 2)
+        # What the cube protocol trains on this CPU (bench/train.py): variant n, the whole frame at 384, then the
+        # zoom-in stage on a 256 px window; no refinement.
+        two = calibrated_checkpoint(1, 384, variant="n", zoom=256)
+        out["e2e_two_stage_n384_zoom256_ms"] = end_to_end(two, {}, "fast", a.repeats, tmp)
+        out["e2e_fps_960_two_stage"] = round(1e3 / out["e2e_two_stage_n384_zoom256_ms"]["total"], 2)
         from xray6d.model.precision import native_bf16
 
         out["native_bf16"] = native_bf16()

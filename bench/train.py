@@ -9,8 +9,12 @@ validation split (and test split, where there is one).
 The budget run renders a cube dataset at the C-arm geometry of the paper (960x742, SID 900-1200 mm, FOV 250-400 mm,
 cube 600-800 mm from the source), or, with ``--plan``, acquires the plan's distribution in the simulator (its
 ``samples`` set to ``--frames``) and labels it from the truth, with ``--test-plan`` as the test split. It measures
-images/s at the run's settings, sets the epoch count that fills the budget, trains with the paper's augmentation
-(backgrounds rendered by the simulator), and evaluates best.pt. Prints one JSON object on its last line.
+images/s at the run's settings, sets the epoch counts that fill the budget, trains with the paper's augmentation
+(backgrounds rendered by the simulator) the whole-frame stage (``--first-share`` of the budget) and then the
+zoom-in stage (``--zoom``; 0 trains the whole-frame stage alone), and evaluates best.pt: the network alone (both
+stages, no refinement: ``val_add_01d_net``, ``val_add_1mm_net``, ``val_rot_deg_net``, the median rotation error
+modulo what the view cannot tell apart) beside the refined pipeline (fiducials read, meshes registered:
+``val_add_01d``, ``val_add_1mm``). Prints one JSON object on its last line.
 """
 
 from __future__ import annotations
@@ -80,14 +84,17 @@ def acquire_sim(plan: Path, session: Path) -> Path:
 
 
 def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6, augment: bool = True,
-                 crop: int = 0) -> float:
-    """Steady-state training images/s (data loading in the main process, as --workers 0)."""
+                 crop: int = 0, zoom: tuple[int, float] | None = None) -> float:
+    """Steady-state training images/s (data loading in the main process, as --workers 0), with the targets
+    training uses (the whole frame's view poses, or the zoom-in stage's windows)."""
     ds = read_dataset(data)
     frames = ds.split("train")
-    model = YoloPose(NetConfig(variant, ds.channels, len(ds.objects), anchors_for(frames, img)))
+    model = YoloPose(NetConfig(variant, ds.channels, len(ds.objects), anchors_for(frames, img, zoom=zoom)))
     loss_fn = PoseLoss(model, HYP)
     opt = torch.optim.Adam(model.parameters(), 1e-3)
-    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img, augment=augment, crop=crop),
+    loader = torch.utils.data.DataLoader(PoseDataset(frames, ds.channels, img, augment=augment, crop=crop,
+                                                     objects=ds.objects, stage="zoom" if zoom else "whole",
+                                                     zoom=zoom, hyp=HYP),
                                          batch_size=batch,
                                          shuffle=True, num_workers=0, collate_fn=collate, drop_last=True)
     it = iter(loader)
@@ -106,6 +113,131 @@ def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6,
         opt.step()
         n += len(imgs)
     return n / (time.perf_counter() - t0)
+
+
+def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict):
+    """on_epoch for train(): the learning curve [stage, epoch, wall s, val ADD 0.1d %, rot modulo view (median)]
+    and a line on stderr."""
+
+    def on_epoch(row):
+        last.update(row)
+        curve.append([stage, row["epoch"] + 1, round(time.perf_counter() - t0), round(row["add_0.1d"], 2),
+                      round(row["rot_view_deg_median"], 2)])
+        print(f"{stage} epoch {row['epoch'] + 1}/{epochs}  kp {row['loss_kp']:.4f}  "
+              f"ADD 0.1d {row['add_0.1d']:.1f} % (modulo the view {row['add_0.1d_view']:.1f} %)  "
+              f"kp {row['kp_px_mean']:.2f} px  centre {row['centre_px_mean']:.2f} px  t {row['trans_mm_mean']:.2f} mm  "
+              f"R {row['rot_view_deg_median']:.2f} deg median modulo the view  {time.perf_counter() - t0:.0f} s",
+              file=sys.stderr, flush=True)
+
+    return on_epoch
+
+
+def first_stage_errors(ckpt_path: Path, ds, frames, context: float) -> dict:
+    """How far the whole-frame stage puts the zoom-in window from where the truth would: the centroid's offset as a
+    fraction of the window's side and the log ratio of the keypoints' extent (90th percentiles of the absolute
+    values), against which the training jitter (hyp zoom_shift, zoom_scale) is set."""
+    import numpy as np
+
+    from xray6d.model.data import read_image
+    from xray6d.model.infer import PoseEstimator
+
+    est = PoseEstimator(load_checkpoint(ckpt_path), "fast", zoom=False)
+    shift, scale = [], []
+    for fr in frames:
+        dets = {d.class_id: d for d in est.predict(read_image(fr.image_path, ds.channels), fr.K)}
+        for o in fr.objects:
+            d = dets.get(o.class_id)
+            if d is None:
+                continue
+            ext_t = float(np.ptp(o.keypoints_px, axis=0).max())
+            ext_p = float(np.ptp(d.keypoints_px, axis=0).max())
+            shift.append(float(np.abs(d.keypoints_px[0] - o.keypoints_px[0]).max()) / (context * ext_t))
+            scale.append(abs(np.log(max(ext_p, 1e-3) / ext_t)))
+    if not shift:
+        return {}
+    return {"first_shift_p90": round(float(np.percentile(shift, 90)), 4),
+            "first_scale_p90": round(float(np.percentile(scale, 90)), 4), "first_frames": len(shift)}
+
+
+def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
+    """The fixed-budget run: whole-frame stage, zoom-in stage, the network alone and refined on val (and test)."""
+    out: dict = {}
+    ds0 = read_dataset(data)
+    n_train = len(ds0.split("train"))
+    # Validation runs on whole frames at --img every epoch: time one pass (an untrained net costs the same)
+    # and give each epoch its training and its validation (plus the precise-BN pass, about as long).
+    probe = YoloPose(NetConfig("n", ds0.channels, 1, anchors_for(ds0.split("train"), a.img))).eval()
+    tv = time.perf_counter()
+    evaluate(probe, ds0, ds0.split("val"), a.img, bop=False)
+    val_s = (time.perf_counter() - tv) * 1.5
+    share = a.first_share if a.zoom else 1.0
+    epochs = a.epochs or max(int(a.budget_min * 60 * share / (n_train / ips + val_s)), 1)
+    out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
+    bg = render_backgrounds(work / "backgrounds", a.backgrounds, SimGeometry(), seed=1) if a.backgrounds else None
+    hyp = {} if a.bn_recal is None else {"bn_recal_images": a.bn_recal}
+    if a.clutter:
+        hyp["aug"] = {"clutter": a.clutter}
+    common = dict(data=str(data / "dataset.yaml"), cfg="n", batch=a.batch, workers=0, project=str(work / "runs"),
+                  backgrounds=bg and str(bg), cache=True, augment=not a.no_augment, hyp=hyp)
+    t = time.perf_counter()
+    curve: list = []
+    last: dict = {}
+    res = train(TrainConfig(img=a.img, epochs=epochs, name="budget", crop=a.crop, **common),
+                on_epoch=_epoch_row(t, "whole", epochs, curve, last))
+    best = res.run_dir / "best.pt"
+    out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
+    zoom_epochs = 0
+    if a.zoom:
+        out.update(first_stage_errors(best, ds0, ds0.split("val"), 1.5))
+        zoom = (a.zoom, 1.5)
+        zips = images_per_s(data / "dataset.yaml", "n", a.img, a.batch, zoom=zoom)
+        out[f"train_imgs_per_s_n_zoom{a.zoom}"] = round(zips, 2)
+        left = a.budget_min * 60 - (time.perf_counter() - t)
+        # The zoom-in stage's validation: the cached first stage, one window per frame, and precise BN on windows.
+        zoom_val_s = val_s / 3
+        zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + zoom_val_s)), 1)
+        res = train(TrainConfig(img=a.img, epochs=zoom_epochs, name="budget-zoom", zoom=a.zoom, first=str(best),
+                                **common), on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last))
+        best = res.run_dir / "best.pt"
+    wall = time.perf_counter() - t
+    ds = read_dataset(data)
+    name = ds.objects[0].name
+    ckpt = load_checkpoint(best)
+    from xray6d.model.zoom import ZoomStage
+
+    model, zstage = build_model(ckpt), ZoomStage.from_checkpoint(ckpt)
+    refined_by = "fiducials" if ds.objects[0].fiducials_mm is not None else (
+        "registration" if Mesh.of(ds.objects[0]) is not None else None)
+    splits = [("val", ds.split("val"))] + ([("test", ds.split("test"))] if ds.splits.get("test") else [])
+    for split, frames in splits:
+        # The network alone (both stages), as predict-pose runs by default; then --refine beside it.
+        _, net = evaluate(model, ds, frames, a.img, zoom=zstage)
+        n = net[name]
+        out.update({f"{split}_add_01d_net": round(n["add_0.1d"], 2), f"{split}_add_1mm_net": round(n["add_1mm"], 2),
+                    f"{split}_add_005d_net": round(n["add_0.05d"], 2),
+                    f"{split}_add_002d_net": round(n["add_0.02d"], 2),
+                    f"{split}_rot_deg_net": round(n["rot_view_deg_median"], 3),
+                    f"{split}_kp_px_net": round(n["kp_px_mean"], 2)})
+        if refined_by:
+            _, ref = evaluate(model, ds, frames, a.img, zoom=zstage, fiducials="refine", registration="on", bop=False)
+            r = ref[name]
+            out.update({f"{split}_add_01d": round(r["add_0.1d"], 2), f"{split}_add_1mm": round(r["add_1mm"], 2),
+                        f"{split}_rot_deg": round(r["rot_view_deg_median"], 3)})
+        else:
+            out.update({f"{split}_add_01d": round(n["add_0.1d"], 2), f"{split}_add_1mm": round(n["add_1mm"], 2)})
+        out[f"budget_{split}"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in n.items()}
+    out.update({"object": name, "metric": net[name]["metric"], "plan": a.plan, "test_plan": a.test_plan,
+                "refined_by": refined_by, "minutes": round(wall / 60, 1), "imgs_per_s": ips,
+                "settings": {"variant": "n", "img": a.img, "crop": a.crop, "zoom": a.zoom, "batch": a.batch,
+                             "frames": a.frames, "epochs": epochs, "zoom_epochs": zoom_epochs,
+                             "augment": not a.no_augment,
+                             "sid_mm": a.sid or (None if a.plan else list(geo.sid_mm)),
+                             "fov_mm": a.fov or (None if a.plan else list(geo.fov_mm)),
+                             "test_sid_mm": a.test_sid, "test_fov_mm": a.test_fov,
+                             "backgrounds": a.backgrounds, "clutter": a.clutter},
+                "curve_stage_epoch_s_add01d_rotdeg": curve, "budget_wall_s": round(wall, 1),
+                "budget_train_frames": n_train, "budget_val_frames": net[name]["frames"]})
+    return out
 
 
 def main(argv=None) -> int:
@@ -140,6 +272,11 @@ def main(argv=None) -> int:
                     "X-ray (hyp aug.clutter, model.data.clutter): clutter that is not the phantom test's")
     ap.add_argument("--epochs", type=int, default=None, help="epochs of the budget run instead of the probe's "
                     "count, e.g. the count an idle machine's probe gave when this one is shared")
+    ap.add_argument("--zoom", type=int, default=256, help="window size of the zoom-in stage; 0: the whole-frame "
+                    "stage alone")
+    ap.add_argument("--first-share", type=float, default=0.35, help="share of the budget for the whole-frame stage")
+    ap.add_argument("--zoom-epochs", type=int, default=None, help="epochs of the zoom-in stage instead of the "
+                    "probe's count")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -171,75 +308,7 @@ def main(argv=None) -> int:
         key = f"train_imgs_per_s_n_{a.img}" + (f"_crop{a.crop}" if a.crop else "")
         out[key] = round(images_per_s(data / "dataset.yaml", "n", a.img, a.batch, crop=a.crop), 2)
         if a.budget_min > 0:
-            ips = out[key]
-            ds0 = read_dataset(data)
-            n_train = len(ds0.split("train"))
-            # Validation runs on whole frames at --img every epoch: time one pass (an untrained net costs the same)
-            # and give each epoch its training and its validation (plus the precise-BN pass, about as long).
-            probe = YoloPose(NetConfig("n", ds0.channels, 1, anchors_for(ds0.split("train"), a.img))).eval()
-            tv = time.perf_counter()
-            evaluate(probe, ds0, ds0.split("val"), a.img, bop=False)
-            val_s = (time.perf_counter() - tv) * 1.5
-            epoch_s = n_train / ips + val_s
-            epochs = a.epochs or max(int(a.budget_min * 60 / epoch_s), 1)
-            out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
-            bg = render_backgrounds(work / "backgrounds", a.backgrounds, SimGeometry(), seed=1) \
-                if a.backgrounds else None
-            hyp = {} if a.bn_recal is None else {"bn_recal_images": a.bn_recal}
-            if a.clutter:
-                hyp["aug"] = {"clutter": a.clutter}
-            opts = TrainConfig(data=str(data / "dataset.yaml"), cfg="n", img=a.img, epochs=epochs, batch=a.batch,
-                               workers=0, project=str(work / "runs"), name="budget", backgrounds=bg and str(bg),
-                               cache=True, augment=not a.no_augment, crop=a.crop, hyp=hyp)
-            t = time.perf_counter()
-            last = {}
-            curve = []  # the learning curve: [epoch, wall s, val ADD 0.1d %]
-
-            def on_epoch(row):
-                last.update(row)
-                curve.append([row["epoch"] + 1, round(time.perf_counter() - t), round(row["add_0.1d"], 2)])
-                print(f"epoch {row['epoch'] + 1}/{epochs}  kp {row['loss_kp']:.4f}  "
-                      f"ADD 0.1d {row['add_0.1d']:.1f} %  kp {row['kp_px_mean']:.2f} px  "
-                      f"centre {row['centre_px_mean']:.2f} px  t {row['trans_mm_mean']:.2f} mm  "
-                      f"R {row['rot_deg_mean']:.2f} deg  {time.perf_counter() - t:.0f} s", file=sys.stderr,
-                      flush=True)
-
-            res = train(opts, on_epoch=on_epoch)
-            wall = time.perf_counter() - t
-            ds = read_dataset(data)
-            model = build_model(load_checkpoint(res.run_dir / "best.pt"))
-            name = ds.objects[0].name
-            # What predict-pose reports (fiducials read, meshes registered), and the network alone beside it.
-            _, summary = evaluate(model, ds, ds.split("val"), a.img, registration="on")
-            s = summary[name]
-            refined = ds.objects[0].fiducials_mm is not None or Mesh.of(ds.objects[0]) is not None
-            if refined:
-                _, net = evaluate(model, ds, ds.split("val"), a.img, bop=False, fiducials="off")
-                out.update({"refined_by": "fiducials" if ds.objects[0].fiducials_mm is not None else "registration",
-                            "val_add_01d_network": round(net[name]["add_0.1d"], 2),
-                            "val_kp_px_network": round(net[name]["kp_px_mean"], 2)})
-            if ds.splits.get("test"):
-                _, tsum = evaluate(model, ds, ds.split("test"), a.img, registration="on")
-                t_ = tsum[name]
-                out.update({"test_add_01d": round(t_["add_0.1d"], 2), "test_add_1mm": round(t_["add_1mm"], 2),
-                            "budget_test": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in t_.items()}})
-                if refined:
-                    _, tnet = evaluate(model, ds, ds.split("test"), a.img, bop=False, fiducials="off")
-                    out["test_add_01d_network"] = round(tnet[name]["add_0.1d"], 2)
-            out.update({"object": name, "metric": s["metric"], "plan": a.plan, "test_plan": a.test_plan,
-                        "val_add_01d": round(s["add_0.1d"], 2), "val_add_1mm": round(s["add_1mm"], 2),
-                        "minutes": round(wall / 60, 1), "imgs_per_s": ips,
-                        "settings": {"variant": "n", "img": a.img, "crop": a.crop, "batch": a.batch,
-                                     "frames": a.frames, "epochs": epochs, "augment": not a.no_augment,
-                                     "sid_mm": a.sid or (None if a.plan else list(geo.sid_mm)),
-                                     "fov_mm": a.fov or (None if a.plan else list(geo.fov_mm)),
-                                     "test_sid_mm": a.test_sid, "test_fov_mm": a.test_fov,
-                                     "backgrounds": a.backgrounds, "clutter": a.clutter},
-                        "budget_crop": a.crop, "curve_epoch_s_add01d": curve,
-                        "budget_max_rotation_deg": a.max_rotation, "budget_augment": not a.no_augment,
-                        "budget_epochs": epochs, "budget_wall_s": round(wall, 1), "budget_train_frames": n_train,
-                        "budget_val_frames": s["frames"], "budget_img": a.img,
-                        "budget_val": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in s.items()}})
+            out.update(budget_run(a, data, work, out[key], geo))
     print(json.dumps(out))
     return 0
 
