@@ -211,6 +211,12 @@ class Trainer:
         model = YoloPose(self.net).to(self.device)
         if ckpt is not None:
             model.load_state_dict(ckpt["train"]["model"])
+        elif self.first is not None and self.first["net"]["variant"] == self.net.variant:
+            # The zoom-in stage starts from the first stage's weights: the object's outline and the view's poses,
+            # which it already reads, are most of what it has to learn (from scratch it spends its budget there).
+            # Its anchors are its windows' own.
+            state = {k: v for k, v in self.first["model"].items() if not k.endswith("anchors")}
+            model.load_state_dict(state, strict=False)
         self._setup_optimiser(model, ckpt)
         self._setup_data()
         self.train_model = self.model
