@@ -65,12 +65,19 @@ class Hyper(Strict):
     # sees; on the simulated cube that gap moved the best prediction by 230 px.
     bn_recal_images: int = Field(256, ge=0, description="un-augmented training images that recompute BatchNorm "
                                                         "statistics before each validation (precise BN)")
-    # The zoom-in stage's windows in training are placed as a first stage errs; bench/RESULTS.md (the zoom-in)
-    # gives the first stage's measured centre and extent errors against these ranges.
+    # The zoom-in stage's windows in training are placed as a first stage errs: a 12-minute whole-frame cube model
+    # (img 256) put the window's centre 0.056 of its side off and its extent exp(0.186) off, 90th percentiles over
+    # 180 validation frames (bench/RESULTS.md, the zoom-in); a better first stage errs less.
     zoom_shift: float = Field(0.06, ge=0, le=0.5, description="zoom-in windows: centre jitter, up to this "
                                                               "fraction of the side")
-    zoom_scale: float = Field(0.12, ge=0, le=1, description="zoom-in windows: side jitter, a factor up to "
+    zoom_scale: float = Field(0.19, ge=0, le=1, description="zoom-in windows: side jitter, a factor up to "
                                                             "exp(+-zoom_scale)")
+    # Trained on the true pose alone (zoom_true 1), a zoom-in stage starts at the average of the cube's 24
+    # corner assignments and stays there (the balls that break the tie are a late feature): its keypoints sat
+    # 109 px off after 6 epochs. With the whole frame's set beside it the average is no minimum.
+    zoom_true: float = Field(0.33, ge=0, le=1, description="zoom-in stage: weight w of the true pose's keypoint "
+                             "loss beside (1 - w) times the smallest over the poses the whole frame cannot tell "
+                             "apart")
     aug: Augment = Field(default_factory=Augment, description="augmentation ranges")
 
 

@@ -87,13 +87,26 @@ class Sample:
 STAGES = {"whole": {"mirror": True, "fiducials": False}, "zoom": {"mirror": False, "fiducials": True}}
 
 
+def stage_keypoints(K: np.ndarray, T_src_from_obj: np.ndarray, obj, stage: str) -> np.ndarray:
+    """(G, 9, 2) px: the keypoint targets of one object at ``stage``. The whole frame's: its view poses
+    (:data:`STAGES`). The zoom-in's: the pose its window determines first (the true pose where fiducials break the
+    body's symmetry), then the whole frame's set, which :class:`xray6d.model.loss.PoseLoss` takes its minimum over
+    beside it (``first_weight``) so that a network not yet reading the balls settles on one of them rather than on
+    their average."""
+    if stage == "zoom":
+        return np.concatenate([view_keypoints(K, T_src_from_obj, obj, **STAGES["zoom"])[:1],
+                               view_keypoints(K, T_src_from_obj, obj, **STAGES["whole"])])
+    return view_keypoints(K, T_src_from_obj, obj, **STAGES[stage])
+
+
 def target_count(objects, stage: str) -> int:
-    """G: the most poses any class of ``objects`` has in :func:`xray6d.model.geometry.view_poses` at ``stage``."""
+    """G: the most targets any class of ``objects`` has at ``stage`` (:func:`stage_keypoints`)."""
     from xray6d.model.geometry import view_poses
 
     T = np.eye(4)
     T[2, 3] = 1000.0
-    return max(len(view_poses(T, o, **STAGES[stage])) for o in objects)
+    whole = max(len(view_poses(T, o, **STAGES["whole"])) for o in objects)
+    return whole + 1 if stage == "zoom" else max(len(view_poses(T, o, **STAGES[stage])) for o in objects)
 
 
 def random_affine(size: tuple[int, int], aug: dict, rng: np.random.Generator) -> np.ndarray:
@@ -320,7 +333,7 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
     tg = np.repeat(kp[:, None], groups, axis=1)
     if objects is not None:
         for j, o in enumerate(frame.objects):
-            v = view_keypoints(frame.K, o.T_src_from_obj, objects[o.class_id], **STAGES[stage])
+            v = stage_keypoints(frame.K, o.T_src_from_obj, objects[o.class_id], stage)
             if len(v) > groups:
                 raise ValueError(f"class {objects[o.class_id].name} has {len(v)} view poses, {groups} allowed")
             tg[j] = np.concatenate([v, np.repeat(v[:1], groups - len(v), axis=0)])

@@ -57,14 +57,17 @@ def dataset_anchors(extents_px: np.ndarray, seed: int = 0) -> tuple:
 class PoseLoss:
     """Callable ``loss(raw_outputs, targets) -> (total, parts (3,) = keypoint, confidence, class)``.
 
-    ``hyp``: ``kp``, ``obj``, ``cls`` weights, ``alpha``, ``beta``, ``anchor_t``.
+    ``hyp``: ``kp``, ``obj``, ``cls`` weights, ``alpha``, ``beta``, ``anchor_t``. ``first_weight`` w: the keypoint
+    term is ``(1 - w) min_g L1_g + w L1_0``, the first target weighed beside the smallest (the zoom-in stage's true
+    pose beside the whole frame's set, :func:`xray6d.model.data.stage_keypoints`); 0 for the whole frame.
     """
 
-    def __init__(self, model: nn.Module, hyp: dict):
+    def __init__(self, model: nn.Module, hyp: dict, first_weight: float = 0.0):
         det = model.module.detect if hasattr(model, "module") else model.detect
         self.anchors = det.anchors  # (3, na, 2) grid units
         self.nc = det.nc
         self.hyp = hyp
+        self.first_weight = float(first_weight)
         self.bce = nn.BCEWithLogitsLoss()
 
     def confidence_target(self, dist: torch.Tensor, grid_wh: tuple[int, int]) -> torch.Tensor:
@@ -130,7 +133,8 @@ class PoseLoss:
                 pkp = decode_keypoints(t, cell, self.anchors[i][a][:, None])
                 l1 = (pkp[:, None] - tkp).abs().mean((2, 3))  # (n, G)
                 best = l1.detach().argmin(1)
-                lkp = lkp + l1.gather(1, best[:, None]).mean()
+                w = self.first_weight
+                lkp = lkp + (1.0 - w) * l1.gather(1, best[:, None]).mean() + w * l1[:, 0].mean()
                 near = tkp[torch.arange(len(best), device=dev), best]
                 dist = (pkp.detach() - near).abs().sum(-1).mean(-1)
                 tobj[b, a, gy, gx] = self.confidence_target(dist, (nx, ny)).to(tobj.dtype)

@@ -223,7 +223,7 @@ class Trainer:
         if self.world > 1:
             self.train_model = nn.parallel.DistributedDataParallel(
                 self.model, device_ids=[local_rank] if self.amp else None)
-        self.criterion = PoseLoss(self.model, self.hyp)
+        self.criterion = PoseLoss(self.model, self.hyp, self.hyp["zoom_true"] if self.zoom else 0.0)
         nb = len(self.loader)
         self.n_warm = min(max(round(self.hyp["warmup_epochs"] * nb), 1), max(opts.epochs * nb // 2, 1))
         self.csv_path = self.run_dir / "results.csv"

@@ -322,7 +322,8 @@ def apply_affine(A, pts):
 def test_cube_targets_hold_every_view_pose_whichever_member_was_labeled(tmp_path, cube):
     """Labels at T and at T S (a rotation only the markers tell apart) give the same set of training targets under
     the same augmentation draw: the keypoints of each of the 48 view poses under the augmented K. The zoom-in
-    stage's targets are the labeled pose alone (its fiducials are read there)."""
+    stage's targets are the labeled pose (its fiducials are read there) and then the same 48, beside which the
+    loss weighs it."""
     from dataclasses import replace
 
     from xray6d.model.data import STAGES, target_count
@@ -337,7 +338,7 @@ def test_cube_targets_hold_every_view_pose_whichever_member_was_labeled(tmp_path
     T2[:3, :3] = T[:3, :3] @ G[7]
     fr2 = replace(fr, objects=(replace(fr.objects[0], T_src_from_obj=T2,
                                        keypoints_px=project(fr.K, T2, cube.keypoints)),))
-    assert target_count((obj,), "whole") == 48 and target_count((obj,), "zoom") == 1
+    assert target_count((obj,), "whole") == 48 and target_count((obj,), "zoom") == 49
     aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0}
     seen = 0
     for k in range(20):
@@ -349,8 +350,9 @@ def test_cube_targets_hold_every_view_pose_whichever_member_was_labeled(tmp_path
         assert _set_distance(s1.targets[0], s2.targets[0]) < 1e-6
         np.testing.assert_allclose(s1.targets[0], view_keypoints(s1.K, T, obj, **STAGES["whole"]), atol=1e-6)
         z = prepare(fr2, 1, (256, 256), aug, np.random.default_rng(k), image=img, objects=(obj,), stage="zoom",
-                    zoom=(128, 1.5))
+                    zoom=(128, 1.5), groups=49)
         np.testing.assert_allclose(z.targets[0, 0], project(z.K, T2, cube.keypoints), atol=1e-6)
+        assert _set_distance(z.targets[0, 1:], view_keypoints(z.K, T, obj, **STAGES["whole"])) < 1e-6
     assert seen > 5
 
 

@@ -71,3 +71,35 @@ def test_a_prediction_pulled_to_either_target_is_not_pulled_to_their_midpoint():
     either = descend(_targets([x, y]))
     midpoint = descend(_targets([(x + y) / 2]))
     assert either < 0.2 * midpoint, (either, midpoint)
+
+
+def test_a_true_target_weighed_beside_the_set_settles_on_a_member_where_the_image_cannot_tell():
+    """The zoom-in stage's loss (``first_weight`` w): the true pose's L1 beside the smallest over the whole
+    frame's set. One cell sees two objects alike in the image whose true poses are the two members x and y (a
+    network not yet reading the balls): on the true poses alone (w = 1) descent ends between them, with the set
+    beside them (w = 0.33) on one of them; and w = 0 is the minimum alone."""
+    model, raw, box = _setup(2)
+    x = box(48, 48, 16)
+    y = x.copy()
+    y[1:] = x[1:][::-1]
+    two = torch.cat([_targets([x, x, y]), _targets([y, x, y])])
+
+    def descend(w):
+        loss = PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0}, first_weight=w)
+        p = [r.detach().clone().requires_grad_(True) for r in raw]
+        opt = torch.optim.Adam(p, 0.05)
+        for _ in range(300):
+            total, _ = loss(p, two)
+            opt.zero_grad()
+            total.backward()
+            opt.step()
+        return PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0})(p, _targets([x, y]))[1][0]
+
+    settled, between = descend(0.33), descend(1.0)
+    assert settled < 0.2 * between, (settled, between)
+    base = PoseLoss(model, HYP)
+    only_min = PoseLoss(model, HYP, first_weight=0.0)
+    torch.testing.assert_close(base(raw, two)[1], only_min(raw, two)[1])
+    # w = 1 is the L1 against the first target alone
+    torch.testing.assert_close(PoseLoss(model, HYP, first_weight=1.0)(raw, _targets([y, x, y]))[1][0],
+                               base(raw, _targets([y]))[1][0])
