@@ -104,7 +104,7 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
 
     ``zoom`` (:class:`xray6d.model.zoom.ZoomStage`), with the source ``image``: the second pass on a window around
     each detection; its keypoints and their PnP under the window's K replace the first stage's where it finds a
-    pose at least as confidently. The result is the network's pose (``T_network``), which the refinements below start from.
+    pose whose confidence stands for a smaller error in source pixels (:meth:`ZoomStage.replaces`). The result is the network's pose (``T_network``), which the refinements below start from.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -133,11 +133,10 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
             z = zoom(image, pts_src, c)
             if z is not None:
                 zconf = z.confidence
-                # Both stages' confidences estimate their keypoints' error as a share of their own grid; the
-                # window's grid spans a few object sizes, the frame's the whole field, so a zoom-in at least as
-                # confident as the first stage is the more precise of the two. A zoom-in that is less sure (one
-                # not yet trained to read the balls) leaves the first stage's pose to the refinements.
-                T2 = solve_pnp(obj.keypoints_mm, z.keypoints_px, z.A @ K_src) if zconf >= score else None
+                # Both confidences estimate the keypoints' error as a share of their input's diagonal: the one
+                # with the smaller error in source pixels wins. An untrained zoom-in leaves the first stage's pose.
+                T2 = solve_pnp(obj.keypoints_mm, z.keypoints_px, z.A @ K_src) \
+                    if zoom.replaces(score, image.shape, z) else None
                 if T2 is not None:
                     T, pts_src = T2, apply_affine_2d(np.linalg.inv(z.A), z.keypoints_px)
         T_net = None if T is None else T.copy()

@@ -363,7 +363,7 @@ class Trainer:
         if not hasattr(self, "_first_model"):
             self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
         stage = ZoomStage(module_forward(self.ema.ema, self.device), self.ema.ema.detect.anchors.detach().cpu(),
-                          *self.zoom)
+                          *self.zoom, self.hyp["alpha"], self.hyp["beta"])
         _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.per_rank,
                               self.device, bop=False, zoom=stage, first_cache=self._first_cache)
         return summary, overall_fitness(summary)

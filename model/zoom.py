@@ -14,11 +14,13 @@ whole-frame stage stays at the top level, so one ``best.pt`` runs both.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from xray6d.model.config import HYP
 from xray6d.model.data import resample, to_chw
 from xray6d.model.geometry import zoom_matrix
 from xray6d.model.network import decode_all
@@ -39,13 +41,31 @@ class ZoomResult:
     A: np.ndarray
 
 
+def predicted_error_px(confidence: float, alpha: float, beta: float, diagonal_px: float) -> float:
+    """The keypoint error (px of an image whose diagonal is ``diagonal_px``) that a confidence stands for: the
+    inverse of the loss's target ``(exp(alpha (1 - d / d_t)) - 1) / (exp(alpha) - 1)``, ``d_t = beta`` times the
+    grid's diagonal (:class:`xray6d.model.loss.PoseLoss`), which is the input's diagonal in any scale's units."""
+    c = min(max(float(confidence), 0.0), 1.0)
+    return beta * diagonal_px * max(1.0 - math.log1p(c * math.expm1(alpha)) / alpha, 0.0)
+
+
 class ZoomStage:
     """``stage(image, kp_src, class_id) -> ZoomResult | None``: the window around ``kp_src`` (9, 2), the first
     stage's keypoints in the source ``image`` (h, w[, 3]) float32, through the network ``forward`` ((B, C, H, W)
     float32 -> raw per-scale outputs), the best prediction of ``class_id`` in it."""
 
-    def __init__(self, forward, anchors: torch.Tensor, img: int = ZOOM_IMG, context: float = ZOOM_CONTEXT):
+    def __init__(self, forward, anchors: torch.Tensor, img: int = ZOOM_IMG, context: float = ZOOM_CONTEXT,
+                 alpha: float = HYP["alpha"], beta: float = HYP["beta"]):
         self.forward, self.anchors, self.img, self.context = forward, anchors, int(img), float(context)
+        self.alpha, self.beta = float(alpha), float(beta)
+
+    def replaces(self, first_confidence: float, source_shape: tuple, z: "ZoomResult") -> bool:
+        """Whether the zoom-in's keypoints are the better estimate: the error its confidence stands for, in source
+        pixels, at most the first stage's (whose input spans the source image ``source_shape`` (h, w[, c])). A
+        zoom-in not yet trained gives near-zero confidence, and the first stage's pose is kept."""
+        first = predicted_error_px(first_confidence, self.alpha, self.beta, math.hypot(*source_shape[:2]))
+        scale = math.sqrt(abs(np.linalg.det(z.A[:2, :2])))
+        return predicted_error_px(z.confidence, self.alpha, self.beta, self.img * math.sqrt(2) / scale) <= first
 
     def window(self, image: np.ndarray, kp_src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((C, img, img) float32, A (3, 3)): the window's input and its map from the source image."""
@@ -76,7 +96,9 @@ class ZoomStage:
         if fast:
             fuse_conv_bn(model)
             model = model.to(memory_format=torch.channels_last)
-        return cls(module_forward(model, device, fast), model.detect.anchors.detach().cpu(), z["img"], z["context"])
+        hyp = {**HYP, **(ckpt.get("hyp") or {})}
+        return cls(module_forward(model, device, fast), model.detect.anchors.detach().cpu(), z["img"], z["context"],
+                   hyp["alpha"], hyp["beta"])
 
 
 def module_forward(model: torch.nn.Module, device: torch.device | str = "cpu", channels_last: bool = False):
