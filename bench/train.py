@@ -193,8 +193,9 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         zips = images_per_s(data / "dataset.yaml", "n", a.img, a.batch, zoom=zoom)
         out[f"train_imgs_per_s_n_zoom{a.zoom}"] = round(zips, 2)
         left = a.budget_min * 60 - (time.perf_counter() - t)
-        # The zoom-in stage's validation: the cached first stage, one window per frame, and precise BN on windows.
-        zoom_val_s = val_s / 3
+        # The zoom-in stage's validation (the cached first stage, a window per frame, precise BN on windows) took as
+        # long as the whole frame's: a third of it, as first assumed, planned 79 epochs of 35 s for 34 minutes.
+        zoom_val_s = val_s
         zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + zoom_val_s)), 1)
         res = train(TrainConfig(img=a.img, epochs=zoom_epochs, name="budget-zoom", zoom=a.zoom, first=str(best),
                                 **common), on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last))

@@ -11,8 +11,7 @@ import torch
 
 from xray6d.dataset.labels import FrameLabel
 from xray6d.dataset.reader import LabeledDataset
-from xray6d.model.data import PoseDataset, collate, read_image
-from xray6d.model.data import STAGES
+from xray6d.model.data import STAGES, PoseDataset, collate, read_image
 from xray6d.model.geometry import rect_size, view_poses, view_rotation_error_deg
 from xray6d.model.infer import PoseEstimator, detections
 from xray6d.model.metrics import add, bop_diameter, extreme_points, fitness, frame_errors, summarise

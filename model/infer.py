@@ -104,7 +104,8 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
 
     ``zoom`` (:class:`xray6d.model.zoom.ZoomStage`), with the source ``image``: the second pass on a window around
     each detection; its keypoints and their PnP under the window's K replace the first stage's where it finds a
-    pose whose confidence stands for a smaller error in source pixels (:meth:`ZoomStage.replaces`). The result is the network's pose (``T_network``), which the refinements below start from.
+    pose whose confidence stands for a smaller error in source pixels (:meth:`ZoomStage.replaces`). The result is
+    the network's pose (``T_network``), which the refinements below start from.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
