@@ -29,6 +29,18 @@ def _targets(arrangements):
     return torch.from_numpy(t)
 
 
+def _descend(loss, raw, targets, steps=300):
+    """The raw outputs after ``steps`` of Adam on ``loss`` against ``targets``, from ``raw``."""
+    p = [r.detach().clone().requires_grad_(True) for r in raw]
+    opt = torch.optim.Adam(p, 0.05)
+    for _ in range(steps):
+        total, _ = loss(p, targets)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+    return p
+
+
 def test_the_loss_is_the_smallest_over_the_admissible_targets_whatever_their_order_or_padding():
     model, raw, box = _setup()
     loss = PoseLoss(model, HYP)
@@ -59,14 +71,7 @@ def test_a_prediction_pulled_to_either_target_is_not_pulled_to_their_midpoint():
     y[1:] = x[1:][::-1]
 
     def descend(targets):
-        p = [r.detach().clone().requires_grad_(True) for r in raw]
-        opt = torch.optim.Adam(p, 0.05)
-        for _ in range(300):
-            total, _ = loss(p, targets)
-            opt.zero_grad()
-            total.backward()
-            opt.step()
-        return loss(p, _targets([x, y]))[1][0]
+        return loss(_descend(loss, raw, targets), _targets([x, y]))[1][0]
 
     either = descend(_targets([x, y]))
     midpoint = descend(_targets([(x + y) / 2]))
@@ -85,14 +90,7 @@ def test_a_true_target_weighed_beside_the_set_settles_on_a_member_where_the_imag
     two = torch.cat([_targets([x, x, y]), _targets([y, x, y])])
 
     def descend(w):
-        loss = PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0}, first_weight=w)
-        p = [r.detach().clone().requires_grad_(True) for r in raw]
-        opt = torch.optim.Adam(p, 0.05)
-        for _ in range(300):
-            total, _ = loss(p, two)
-            opt.zero_grad()
-            total.backward()
-            opt.step()
+        p = _descend(PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0}, first_weight=w), raw, two)
         return PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0})(p, _targets([x, y]))[1][0]
 
     settled, between = descend(0.33), descend(1.0)
