@@ -133,7 +133,7 @@ def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path) -> 
         (frame,) = xray_frames(path)
         K, image = frame.xray.K, frame.pixels
         t1 = time.perf_counter()
-        est.predict(image, K)
+        est.predict(image, K, 0.0)
         t2 = time.perf_counter()
         if k >= 3:
             tm = est.timing

@@ -144,7 +144,7 @@ def first_stage_errors(ckpt_path: Path, ds, frames, context: float) -> dict:
     est = PoseEstimator(load_checkpoint(ckpt_path), "fast", zoom=False)
     shift, scale = [], []
     for fr in frames:
-        dets = {d.class_id: d for d in est.predict(read_image(fr.image_path, ds.channels), fr.K)}
+        dets = {d.class_id: d for d in est.predict(read_image(fr.image_path, ds.channels), fr.K, 0.0)}
         for o in fr.objects:
             d = dets.get(o.class_id)
             if d is None:

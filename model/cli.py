@@ -12,6 +12,7 @@ import numpy as np
 import typer
 
 from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.model.config import CONF_THRES
 
 
 def _app(help_text: str) -> typer.Typer:
@@ -125,10 +126,11 @@ def train_pose(
     typer.echo(f"{res.run_dir}: best.pt, last.pt, results.csv, results.png")
 
 
-def _print_table(summary: dict, refine: str = "") -> None:
+def _print_table(summary: dict, refine: str = "", conf: float | None = None) -> None:
+    above = "" if conf is None else f" (score above --conf {conf:g})"
     for name, s in summary.items():
         m = s["metric"]
-        typer.echo(f"{name} ({m}, d = {s['diameter_mm']:g} mm): {s['frames']} frames, {s['detected']} detected"
+        typer.echo(f"{name} ({m}, d = {s['diameter_mm']:g} mm): {s['frames']} frames, {s['detected']} detected{above}"
                    + (f"; refined by {refine}" if "network" in s else "; the network alone"))
         if "network" in s:
             n = s["network"]
@@ -164,6 +166,15 @@ REGISTER_HELP = ("on: refine the pose of a class without fiducials (the screw) b
                  "at full resolution, where its depth shows (seconds a frame on 2 cores); the pose is kept only "
                  "where the fit explains the pixels better. off: the network's pose. Default: on with --refine, "
                  "else off.")
+
+CONF_HELP = ("Report an object only where its score (confidence; times the class probability with several "
+             "classes) is above this, 0 to 1. eval-pose and predict-pose share the default, so that the same "
+             "weights on the same frame give the same detections in both; an object below it is a miss in "
+             "eval-pose's table and absent from predict-pose's files.")
+
+ENGINE_HELP = ("The network's engine: auto (bf16 on CPUs with AMX or AVX512-BF16, else fast), torch (eager fp32), "
+               "fast (fused Conv+BN, channels-last, fp32), bf16, or onnxruntime with --onnx. eval-pose and "
+               "predict-pose share the default.")
 
 REFINE_HELP = ("Refine the network's pose by the classical steps: read a cube's fiducials (--fiducials refine) and "
                "register a mesh (--register on). Off by default: the pose is the network's, both stages.")
@@ -207,18 +218,21 @@ def eval_pose(
     refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
     fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
     register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
-    engine: str = typer.Option("torch", "--engine", help="The network's engine, as predict-pose takes it: torch "
-                                                         "(eager fp32), fast, bf16, auto, or onnxruntime with "
-                                                         "--onnx (an int8 export measures what int8 costs)."),
+    conf: float = typer.Option(CONF_THRES, "--conf", min=0.0, max=1.0, help=CONF_HELP),
+    engine: str = typer.Option("auto", "--engine", help=ENGINE_HELP + " An int8 export (--onnx) measures what "
+                                                                      "int8 costs."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime "
                                                              "(predict-pose --export onnx or onnx-int8)."),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots: the network alone (both
-    stages, where the checkpoint has the zoom-in), and with --refine the refined figures beside it."""
+    stages, where the checkpoint has the zoom-in), and with --refine the refined figures beside it.
+
+    Each frame is read and predicted as predict-pose does (its DICOM where the dataset has one, the same engine
+    and --conf): the frames it counts as detected are those predict-pose writes a detection for."""
     from xray6d.errors import ConfigError
     from xray6d.dataset.reader import read_dataset
     from xray6d.model.evaluate import evaluate
-    from xray6d.model.checkpoint import build_model, load_checkpoint
+    from xray6d.model.checkpoint import load_checkpoint
     from xray6d.model.infer import ENGINES, PoseEstimator, parse_device
     from xray6d.model.train import next_run_dir
 
@@ -238,25 +252,21 @@ def eval_pose(
     if names != [o["name"] for o in ckpt["objects"]]:
         raise ConfigError(data, "names", f"are {names} but the model was trained on "
                           f"{[o['name'] for o in ckpt['objects']]}")
-    # Eager fp32 runs the network as training validated it; any other engine through PoseEstimator, as
-    # predict-pose runs it.
-    from xray6d.model.zoom import ZoomStage
-
-    if engine == "torch":
-        model, zoom = build_model(ckpt).to(device), ZoomStage.from_checkpoint(ckpt, device)
-    else:
-        model, zoom = PoseEstimator(ckpt, engine, device, onnx), True
+    if not np.isfinite(conf):
+        raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
+    # Through PoseEstimator, as predict-pose runs it: one engine, one reading of each frame, one threshold.
+    model, zoom = PoseEstimator(ckpt, engine, device, onnx), True
 
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
 
     rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show, fiducials=fiducials,
-                             registration=register, zoom=zoom)
+                             registration=register, zoom=zoom, conf_thres=conf)
     progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"weights": str(weights), "data": str(data), "split": split, "fiducials": fiducials,
-            "register": register, "engine": getattr(model, "engine", "torch"),
+            "register": register, "engine": model.engine, "conf": conf,
             "onnx": None if onnx is None else str(onnx), "summary": summary}
     (out / "metrics.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
@@ -264,11 +274,11 @@ def eval_pose(
         cols = ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px", "mssd_mm", "mspd_px640")
         w.writerow(["frame", "class", "confidence", "detected", *cols])
         for r in rows:
-            w.writerow([r["frame"], r["class"], f"{r['confidence']:.4f}", int(r["detected"])]
+            w.writerow([r["frame"], r["class"], f"{r['confidence']:.6f}", int(r["detected"])]
                        + [f"{r[k]:.4f}" for k in cols])
     _plot_errors(rows, summary, out / "errors.png")
     _print_table(summary, ", ".join(x for x, on in ((f"fiducials {fiducials}", fiducials != "off"),
-                                                    ("registration", register == "on")) if on))
+                                                    ("registration", register == "on")) if on), conf)
     typer.echo(f"{out}: metrics.json, frames.csv, errors.png")
 
 
@@ -314,11 +324,8 @@ def predict_pose(
     out: Path = typer.Option(Path("runs/predict-pose"), "--out", help="Folder for <frame>.json and overlays "
                                                                        "(subfolders of SOURCE mirrored)."),
     k_file: Optional[Path] = typer.Option(None, "--k", help="YAML/JSON with K (3x3) for every image in SOURCE."),
-    conf: float = typer.Option(0.1, "--conf", min=0.0, max=1.0,
-                               help="Report an object only above this confidence (0 to 1)."),
-    engine: str = typer.Option("auto", "--engine", help="auto (bf16 on CPUs with AMX or AVX512-BF16, else fast), "
-                                                        "torch (eager fp32), fast (fused Conv+BN, channels-last), "
-                                                        "bf16 or onnxruntime. The one that ran is in each JSON."),
+    conf: float = typer.Option(CONF_THRES, "--conf", min=0.0, max=1.0, help=CONF_HELP),
+    engine: str = typer.Option("auto", "--engine", help=ENGINE_HELP + " The one that ran is in each JSON."),
     export: Optional[str] = typer.Option(None, "--export", help="onnx: write OUT/model.onnx; onnx-int8: write "
                                                                "OUT/model_int8.onnx, quantised and calibrated on "
                                                                "SOURCE's frames (one frame size; up to 32 of "
@@ -391,6 +398,7 @@ def predict_pose(
     progress_done()
     typer.echo(f"{out}: {res.written} pose file(s) and overlay(s) from {res.files} file(s)"
                + (f"; {len(res.skipped)} file(s) skipped" if res.skipped else ""))
+    typer.echo(f"{res.detected} of {res.written} frames with a detection (score above --conf {conf:g})")
     if res.skipped:
         raise typer.Exit(1)
 

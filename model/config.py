@@ -17,6 +17,14 @@ from pydantic import Field, ValidationError, field_validator
 from xray6d.config import Strict, read_yaml, validation_error_to_config_error
 from xray6d.errors import ConfigError
 
+#: The one detection threshold of ``predict-pose``, ``eval-pose`` and training's validation: an object is reported
+#: where its score (confidence, times the class probability with several classes) is above it. With the loss's
+#: alpha = 2 and beta = 0.2, a confidence of 0.1 stands for keypoints about 15 % of the input's diagonal off
+#: (:func:`xray6d.model.zoom.predicted_error_px`): a loose bar, which a trained model clears on every frame that
+#: shows the object and a model of a few epochs may not.
+CONF_THRES = 0.1
+
+
 VARIANTS = ("n", "s", "m", "l", "x")  # model.network.VARIANTS holds their depth and width multipliers
 PRECISIONS = ("auto", "fp32", "bf16")  # model.precision.resolve maps them to the arithmetic that runs
 
@@ -110,7 +118,9 @@ class TrainConfig(Strict):
     zoom_context: float = Field(1.5, ge=1, le=4, description="zoom-in window side over the keypoints' extent")
     first: Optional[str] = Field(None, description="with zoom: best.pt of the whole-frame stage, which the zoom-in "
                                                    "stage runs after; the run's checkpoints hold both")
-    save_period_s: float = Field(60.0, ge=0, description="last.pt and results.png at most this often")
+    save_period_s: float = Field(0.0, ge=0, description="last.pt and results.png at most this often (s); 0, the "
+                                 "default, writes them after every epoch, so that --resume always has the last "
+                                 "finished one")
     exist_ok: bool = Field(False, description="reuse the run folder of this name instead of numbering")
     hyp: Hyper = Field(default_factory=Hyper, description="hyper-parameters")
 

@@ -13,7 +13,7 @@ from xray6d.dataset.labels import FrameLabel
 from xray6d.dataset.reader import LabeledDataset
 from xray6d.model.data import STAGES, PoseDataset, collate, read_image
 from xray6d.model.geometry import rect_size, view_poses, view_rotation_error_deg
-from xray6d.model.infer import PoseEstimator, detections
+from xray6d.model.infer import CONF_THRES, PoseEstimator, detections, preprocess
 from xray6d.model.metrics import add, bop_diameter, extreme_points, fitness, frame_errors, summarise
 from xray6d.model.zoom import ZoomStage
 from xray6d.model.network import decode_all
@@ -24,7 +24,7 @@ from xray6d.model.register import Mesh
 def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames: list[FrameLabel], img: int,
              batch: int = 8, device: str | torch.device = "cpu", progress=None, bop: bool = True,
              fiducials: str = "off", registration: str = "off", zoom: ZoomStage | None | bool = True,
-             first_cache: dict | None = None) -> tuple[list[dict], dict]:
+             first_cache: dict | None = None, conf_thres: float = CONF_THRES) -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 
     ``model``: the whole-frame network (eager, on ``device``), or a :class:`xray6d.model.infer.PoseEstimator` to
@@ -46,14 +46,15 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
     ``first_cache``: a dict kept between calls on the same frames and whole-frame model (training's validation of
     the zoom-in stage, whose first stage is fixed): the first stage's decoded outputs are computed once.
 
-    Each labeled object is matched to the best prediction of its class; no prediction counts as a miss.
+    Each labeled object is matched to the best prediction of its class; one whose score is not above
+    ``conf_thres`` is a miss, as ``predict-pose`` leaves it out (the row's ``confidence`` is its score all the same).
+    A :class:`PoseEstimator` reads each frame as ``predict-pose`` does, one by one: its DICOM where the dataset has
+    one (``dicom/<frame>.dcm``), else its image, so that the two commands see the same pixels; an eager model
+    (training's validation) reads the images in batches.
     """
     if isinstance(model, PoseEstimator):
-        anchors = model.anchors
         zoom = model.zoom if zoom is True else (zoom or None)
-
-        def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
-            return model.raw(imgs.numpy())
+        stage_one = _estimator_stage(frames, model, ds.channels)
     else:
         zoom = None if zoom is True else (zoom or None)
         model.eval()
@@ -62,6 +63,7 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
 
         def forward(imgs: torch.Tensor) -> list[torch.Tensor]:
             return [r.float().cpu() for r in model(imgs.to(device))]
+        stage_one = _first_stage(frames, ds.channels, img, batch, forward, anchors, first_cache)
     rows: list[dict] = []
     net_rows: list[dict] = []
     refined = fiducials != "off" or registration == "on"
@@ -73,16 +75,19 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
         (fiducials != "off" and any(o.fiducials is not None for o in objects))
         or (registration == "on" and any(Mesh.of(o) is not None for o in objects))))
     done = 0
-    for idx, decoded in _first_stage(frames, ds.channels, img, batch, forward, anchors, first_cache):
-        for i, (kp, conf, cls, K) in zip(idx, decoded):
+    for idx, decoded in stage_one:
+        for i, (kp, conf, cls, K, A, image) in zip(idx, decoded):
             fr = frames[i]
-            # What predict-pose would report for this image (the input is A x with A = K_input K^-1).
-            image = read_image(fr.image_path, ds.channels) if read else None
-            found = {d.class_id: d for d in detections(kp, conf, cls, K, K @ np.linalg.inv(fr.K), objects,
-                                                       0.0, image, fiducials, registration, zoom)}
+            # What predict-pose would report for this image (the input is A x with A = K_input K^-1), its score
+            # kept for the row where it is not above the threshold.
+            if image is None and read:
+                image = read_image(fr.image_path, ds.channels)
+            scored = {d.class_id: d for d in detections(kp, conf, cls, K, A, objects, 0.0, image, fiducials,
+                                                        registration, zoom)}
             for o in fr.objects:
                 info = objects[o.class_id]
-                d = found.get(o.class_id)
+                best = scored.get(o.class_id)
+                d = best if best is not None and best.confidence > conf_thres else None
                 views = view_poses(o.T_src_from_obj, info, **STAGES[stage])
                 poses = [("final", None if d is None else d.T_src_from_obj)]
                 if refined:
@@ -93,7 +98,7 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
                                        hulls[o.class_id])
                     err.update(_view_errors(info, fr.K, views, T, d))
                     row = {"frame": fr.frame, "class": info.name,
-                           "confidence": 0.0 if d is None else d.confidence, **err, "T_gt": o.T_src_from_obj,
+                           "confidence": 0.0 if best is None else best.confidence, **err, "T_gt": o.T_src_from_obj,
                            "T_pred": T}
                     (rows if which == "final" else net_rows).append(row)
         done += len(idx)
@@ -137,17 +142,37 @@ def _summary(rows: list[dict], info, hull: np.ndarray) -> dict:
     return s
 
 
+def source_image_path(fr: FrameLabel):
+    """The file ``predict-pose`` would be given for a dataset frame: its DICOM (``dicom/<frame>.dcm``, the
+    stored pixels) where the dataset has one, else its image."""
+    dcm = fr.image_path.parent.parent / "dicom" / f"{fr.frame}.dcm"
+    return dcm if dcm.is_file() else fr.image_path
+
+
+def _estimator_stage(frames: list[FrameLabel], est: PoseEstimator, channels: int):
+    """([frame index], [(kp, conf, cls, K_input, A, image)]) frame by frame, as :meth:`PoseEstimator.predict`
+    runs: the frame's source image letterboxed, the engine's forward, decoding."""
+    for i, fr in enumerate(frames):
+        image = read_image(source_image_path(fr), channels)
+        x, A = preprocess(image, est.img)
+        kp, conf, cls = est.decode(est.raw(x[None]))
+        yield [i], [(kp[0], conf[0], cls[0], A @ fr.K, A, image)]
+
+
 def _first_stage(frames: list[FrameLabel], channels: int, img: int, batch: int, forward, anchors,
                  cache: dict | None):
-    """(frame indices, [(kp (N, 9, 2), conf (N,), cls (N, nc), K_input (3, 3)) per frame]) batch by batch: the
-    whole-frame network's decoded outputs, from ``cache`` where it holds them."""
+    """(frame indices, [(kp (N, 9, 2), conf (N,), cls (N, nc), K_input (3, 3), A (3, 3), None) per frame]) batch
+    by batch: the whole-frame network's decoded outputs, from ``cache`` where it holds them; A = K_input K^-1 maps
+    the source image to the input."""
     if cache is not None and cache.get("n") == len(frames):
         yield from cache["batches"]
         return
     kept = []
     for imgs, _, Ks, idx in _batches(frames, channels, img, batch):
         kp, conf, cls = (t.numpy() for t in decode_all(forward(imgs), anchors))
-        out = (idx.tolist(), [(kp[b], conf[b], cls[b], Ks[b].numpy().astype(np.float64)) for b in range(len(idx))])
+        Kb = [Ks[b].numpy().astype(np.float64) for b in range(len(idx))]
+        out = (idx.tolist(), [(kp[b], conf[b], cls[b], Kb[b], Kb[b] @ np.linalg.inv(frames[i].K), None)
+                              for b, i in enumerate(idx.tolist())])
         kept.append(out)
         yield out
     if cache is not None:

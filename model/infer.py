@@ -19,6 +19,7 @@ from xray6d.model.data import resample, to_chw
 from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
+from xray6d.model.config import CONF_THRES
 from xray6d.model.network import decode_all, fuse_conv_bn
 from xray6d.model.register import Mesh, Registration, register
 
@@ -89,6 +90,7 @@ def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float 
         if score[j] > conf_thres:
             out.append((c, float(score[j]), j))
     return out
+
 
 
 FIDUCIAL_MODES = ("refine", "choose", "off")
@@ -256,8 +258,9 @@ class PoseEstimator:
         kp, conf, cls = decode_all(raw, self.anchors)
         return kp.numpy(), conf.numpy(), cls.numpy()
 
-    def predict(self, image: np.ndarray, K: np.ndarray, conf_thres: float = 0.0) -> list[Detection]:
-        """Poses in one image: ``image`` (h, w) or (h, w, 3) float32 in [0, 1]; ``K`` (3, 3) of that image."""
+    def predict(self, image: np.ndarray, K: np.ndarray, conf_thres: float = CONF_THRES) -> list[Detection]:
+        """Poses in one image: ``image`` (h, w) or (h, w, 3) float32 in [0, 1]; ``K`` (3, 3) of that image; the
+        objects whose score is above ``conf_thres`` (:data:`CONF_THRES`, as both commands default to)."""
         t0 = time.perf_counter()
         x, A = preprocess(image, self.img)
         t1 = time.perf_counter()

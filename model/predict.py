@@ -128,9 +128,10 @@ def frame_record(fr: InputFrame, dets: list, engine: str, timing: dict) -> dict:
                            for d in dets if np.isfinite(d.keypoints_px).all()]}
 
 
-def overlay(image: np.ndarray, dets: list, K: np.ndarray, objects) -> np.ndarray:
+def overlay(image: np.ndarray, dets: list, K: np.ndarray, objects, conf: float | None = None) -> np.ndarray:
     """The frame (BGR uint8) with each detection's box: projected from its pose where PnP gave one, else its
-    keypoints as the network put them."""
+    keypoints as the network put them. A frame without a detection says so on the image (with the threshold
+    ``conf`` where given), so that a bare X-ray is never read as an unrendered one."""
     import cv2
 
     vis = np.clip(image * 255, 0, 255).astype(np.uint8)
@@ -141,14 +142,22 @@ def overlay(image: np.ndarray, dets: list, K: np.ndarray, objects) -> np.ndarray
             pts = project(K, d.T_src_from_obj, objects[d.class_id].keypoints_mm)
         if np.isfinite(pts).all():
             draw_box(vis, pts, (255, 128, 0), f"{d.name} {d.confidence:.2f}")
+    if not dets:
+        text = "no detection" + ("" if conf is None else f" above conf {conf:.2f}")
+        scale = max(vis.shape[1] / 640, 0.3)
+        org = (4, 4 + int(18 * scale))
+        cv2.putText(vis, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), max(int(3 * scale), 2), cv2.LINE_AA)
+        cv2.putText(vis, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 64, 255), max(int(scale), 1), cv2.LINE_AA)
     return vis
 
 
 @dataclass
 class PredictResult:
-    """What :func:`predict_files` did: frames written, files read and the files it skipped (one message each)."""
+    """What :func:`predict_files` did: frames written, those with a detection, files read and the files it skipped
+    (one message each)."""
 
     written: int = 0
+    detected: int = 0
     files: int = 0
     skipped: list[str] = field(default_factory=list)
 
@@ -180,9 +189,10 @@ def predict_files(est, files: list[Path], root: Path, out: Path, read: Callable[
             dets = est.predict(fr.image, fr.K, conf)
             rec = frame_record(fr, dets, est.engine, vars(est.timing))
             write_bytes_atomic(dest / f"{fr.name}.json", (json.dumps(rec, indent=1, allow_nan=False) + "\n").encode())
-            ok, png = cv2.imencode(".png", overlay(fr.image, dets, fr.K, est.objects))
+            ok, png = cv2.imencode(".png", overlay(fr.image, dets, fr.K, est.objects, conf))
             write_bytes_atomic(dest / f"{fr.name}.png", png.tobytes())
             res.written += 1
+            res.detected += bool(dets)
         if progress:
             progress(n, len(files))
     return res

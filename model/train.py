@@ -390,7 +390,8 @@ class Trainer:
         if improved:
             self.best = fit if np.isfinite(fit) else self.best
         final = epoch == self.opts.epochs - 1
-        # Epochs of a few batches would spend most of their time writing; a resume loses at most the period.
+        # By default after every epoch: a run killed in its first minute still resumes. Epochs of a few batches,
+        # which would spend most of their time writing, may set a period; a resume then loses at most that.
         due = final or time.monotonic() - self.last_save >= self.opts.save_period_s
         write_best = improved and (bool(self.val_frames) or final)
         if not (due or write_best):

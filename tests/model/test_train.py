@@ -33,7 +33,8 @@ def overfit_run(overfit_data, tmp_path_factory):
     project = tmp_path_factory.mktemp("runs")
     opts = TrainConfig(data=str(overfit_data / "dataset.yaml"), cfg="n", img=160, epochs=350, batch=4, workers=0,
                        augment=False, cache=True, project=str(project), name="overfit", symmetric_targets="as-labeled",
-                       hyp={"lr0": 3e-3, "lrf": 0.05, "warmup_epochs": 5, "bn_freeze": 0.25})
+                       hyp={"lr0": 3e-3, "lrf": 0.05, "warmup_epochs": 5, "bn_freeze": 0.25},
+                       save_period_s=60.0)  # 350 epochs of two batches, never resumed: last.pt once a minute
     return train(opts).run_dir
 
 
@@ -136,7 +137,7 @@ def test_predict_reads_a_vendor_folder_frame_by_frame_and_skips_what_it_cannot(o
 
 def _small_opts(data, project, **kw):
     return TrainConfig(**{"data": str(data / "dataset.yaml"), "cfg": "n", "img": 96, "epochs": 4, "batch": 2,
-                          "workers": 0, "project": str(project), "save_period_s": 0.0, **kw})
+                          "workers": 0, "project": str(project), **kw})
 
 
 def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
@@ -398,7 +399,7 @@ def test_two_stages_train_save_in_one_checkpoint_and_run_alike_in_eval_and_predi
     assert both.zoom is not None and whole.zoom is None
     out = tmp_path / "eval"
     r = runner.invoke(eval_app, ["--weights", str(res2.run_dir / "last.pt"), "--data", str(tiny_data),
-                                 "--split", "val", "--out", str(out)])
+                                 "--split", "val", "--out", str(out), "--conf", "0", "--engine", "torch"])
     assert r.exit_code == 0, r.output
     assert "the network alone" in r.output
     evaluated = {row["frame"]: row for row in csv.DictReader(open(out / "frames.csv"))}
@@ -410,16 +411,62 @@ def test_two_stages_train_save_in_one_checkpoint_and_run_alike_in_eval_and_predi
         # predict-pose read the DICOM and its header's K: the same input here.
         rec = json.loads((pred / f"{fr.frame}.json").read_text())
         image, K = read_image(tiny_data / "dicom" / f"{fr.frame}.dcm", 1), np.array(rec["K"])
-        a, b = both.predict(image, K)[0], whole.predict(image, K)[0]
+        a, b = both.predict(image, K, 0.0)[0], whole.predict(image, K, 0.0)[0]
         assert a.zoom_confidence is not None and b.zoom_confidence is None
         z = both.zoom(image, b.keypoints_px, 0)  # the second pass, on the window around the first's keypoints
         assert z.confidence == pytest.approx(a.zoom_confidence) and not np.allclose(z.keypoints_px, b.keypoints_px)
         det = rec["detections"][0]
         np.testing.assert_allclose(det["keypoints_px"], a.keypoints_px, atol=0.05)
         assert det["zoom_confidence"] == pytest.approx(a.zoom_confidence, abs=1e-3)
-        a = both.predict(read_image(fr.image_path, 1), fr.K)[0]  # eval-pose reads the dataset's images
-        if fr.frame in evaluated:
+        a = both.predict(image, fr.K, 0.0)[0]  # eval-pose reads the dataset's DICOM, with the label's K
+        if fr.frame in evaluated and a.T_src_from_obj is None:  # PnP failed on an untrained network's keypoints
+            assert float(evaluated[fr.frame]["add_mm"]) == float("inf")
+        elif fr.frame in evaluated:
             assert float(evaluated[fr.frame]["add_mm"]) == pytest.approx(
                 add(ds.objects[0].points_mm, fr.objects[0].T_src_from_obj, a.T_src_from_obj), rel=1e-3, abs=1e-3)
     resumed = train(TrainConfig(), resume=res2.run_dir / "last.pt")
     assert resumed.run_dir == res2.run_dir
+
+
+def _detected_by_both(weights: Path, data: Path, split: str, tmp_path: Path, *conf: str) -> tuple[dict, dict]:
+    """eval-pose's and predict-pose's verdicts per frame of ``split``, at their defaults or at ``conf``: frame ->
+    (detected, score) from eval's frames.csv, and frame -> the detection's confidence or None from predict's JSON."""
+    tag = "-".join(conf) or "default"
+    r = runner.invoke(eval_app, ["--weights", str(weights), "--data", str(data), "--split", split,
+                                 "--out", str(tmp_path / f"eval-{tag}"), *conf])
+    assert r.exit_code == 0, r.output
+    rows = {row["frame"]: (bool(int(row["detected"])), float(row["confidence"]))
+            for row in csv.DictReader(open(tmp_path / f"eval-{tag}" / "frames.csv"))}
+    r = runner.invoke(predict_app, [str(data / "dicom"), "--weights", str(weights), "--out",
+                                    str(tmp_path / f"pred-{tag}"), *conf])
+    assert r.exit_code == 0, r.output
+    recs = {f: json.loads((tmp_path / f"pred-{tag}" / f"{f}.json").read_text()) for f in rows}
+    found = {f: (rec["detections"][0]["confidence"] if rec["detections"] else None) for f, rec in recs.items()}
+    n_pred = sum(json.loads(p.read_text())["detections"] != [] for p in (tmp_path / f"pred-{tag}").glob("*.json"))
+    assert f"{n_pred} of " in r.output and "frames with a detection" in r.output
+    return rows, found
+
+
+def test_eval_and_predict_detect_the_same_frames(tiny_data, tmp_path):
+    """One threshold policy: the frames eval-pose counts as detected are, frame by frame, those predict-pose writes
+    a detection for, with the same score, at both commands' defaults and at a threshold between the frames'
+    scores; an overlay without a detection says so on the image."""
+    res = train(_small_opts(tiny_data, tmp_path, name="whole", epochs=2))
+    weights = res.run_dir / "best.pt"
+    rows, found = _detected_by_both(weights, tiny_data, "train", tmp_path)
+    for f, (detected, score) in rows.items():
+        assert detected == (found[f] is not None), (f, rows, found)
+        if found[f] is not None:
+            assert found[f] == pytest.approx(score, abs=1e-6)
+    scores = sorted(s for _, s in rows.values())
+    assert len(scores) == 4 and scores[1] < scores[2], scores
+    cut = (scores[1] + scores[2]) / 2
+    rows, found = _detected_by_both(weights, tiny_data, "train", tmp_path, "--conf", f"{cut:.8f}")
+    assert sum(d for d, _ in rows.values()) == 2
+    assert {f for f, (d, _) in rows.items() if d} == {f for f, c in found.items() if c is not None}
+
+    from xray6d.model.predict import overlay
+
+    image = np.full((80, 96), 0.5, np.float32)
+    said = overlay(image, [], np.eye(3), [], 0.1)  # the bare frame would be 127 everywhere
+    assert said.shape == (80, 96, 3) and (said != 127).any()
