@@ -21,6 +21,7 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
@@ -295,6 +296,19 @@ def _same_inputs(a: dict, b: dict) -> bool:
     return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
 
 
+def die_with_parent(parent: int) -> None:
+    """Pool-worker initializer: the kernel kills the worker when the process that started it dies, so that a
+    SIGKILLed ``label project`` leaves no worker behind (reparented, asleep, ~140 MB each). Linux only
+    (prctl PR_SET_PDEATHSIG); elsewhere the pool's own shutdown is all there is."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL))  # 1 = PR_SET_PDEATHSIG
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+
 def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *, test_session: str | Path | None = None,
                   gates: Gates = Gates(), seed: int = 0, val_fraction: float = 0.3, jobs: int | None = None,
                   board: str | Path | None = None, dicom: bool = True, board_shape: bool = True,
@@ -352,7 +366,8 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         for tmp in (root / sub).glob(".*.tmp"):
             tmp.unlink()  # left by a killed write; its frame has no journal line and is redone
     jobs = jobs or min(os.cpu_count() or 1, 8)
-    pool = ProcessPoolExecutor(jobs) if jobs > 1 and len(todo) > 1 else None
+    pool = ProcessPoolExecutor(jobs, initializer=die_with_parent, initargs=(os.getpid(),)) \
+        if jobs > 1 and len(todo) > 1 else None
 
     def run(fn, items):
         if pool is None:

@@ -325,3 +325,49 @@ def test_help_explains():
     r = _invoke("project", "--help")
     assert r.exit_code == 0 and "--calib" in r.output and "report.json" in r.output
     assert subprocess.run([str(Path(sys.executable).with_name("label")), "--help"], capture_output=True).returncode == 0
+
+
+def _children(pid: int) -> list[int]:
+    """The live (not zombie) processes whose parent is ``pid``."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                status = (d / "status").read_text()
+            except OSError:
+                continue
+            fields = dict(line.split(":\t", 1) for line in status.splitlines() if ":\t" in line)
+            if fields.get("PPid", "").strip() == str(pid) and not fields.get("State", "").startswith("Z"):
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return not (Path("/proc") / str(pid) / "status").read_text().split("State:\t", 1)[1].startswith("Z")
+    except (OSError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers die with their parent through prctl")
+def test_sigkill_of_label_project_leaves_no_worker_alive(cube_session, tmp_path):
+    import os
+    import signal
+    import time
+
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    proc = subprocess.Popen([sys.executable, "-m", "xray6d.labeling.cli", "project", str(cube_session), "--calib",
+                             str(calib), "--out", str(tmp_path / "ds"), "--jobs", "2", "--board", str(PRINTED)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    deadline = time.monotonic() + 120
+    while len(workers) < 2 and proc.poll() is None and time.monotonic() < deadline:
+        workers = _children(proc.pid)
+        time.sleep(0.05)
+    assert len(workers) == 2, "the pool never started"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(w) for w in workers), [w for w in workers if _alive(w)]
