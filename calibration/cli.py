@@ -7,19 +7,17 @@ one YAML result; nothing is written when the input or the result fails a check (
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from pathlib import Path
 
-import cv2
 import numpy as np
 import typer
 import yaml
 
-from xray6d.atomic import write_bytes_atomic
-from xray6d.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.atomic import atomic_open, remove_temporaries, write_bytes_atomic
+from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
 from xray6d.errors import ConfigError
+from xray6d.png import read_gray
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).")
@@ -106,8 +104,9 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
     t0 = time.monotonic()
     for n, r in enumerate(records):
         path = session / r["files"]["optical"]
-        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        img, why = read_gray(path)
         if img is None:
+            error_line(why, "view left out")
             rejected.append(ViewRecord(r["frame"], "unreadable"))
             continue
         if size is None:
@@ -127,15 +126,12 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
                           rejected=rejected)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot = out.with_name(out.stem + "_residuals.png")
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=".plot-", suffix=".png")
-    os.close(fd)
-    try:
-        plot_residuals(cal, tmp)
-        _dump(out, cal.to_dict(str(session)))
-        os.replace(tmp, plot)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    for f in (out, plot):
+        remove_temporaries(f)  # what a killed run left
+    # The plot is drawn into a temporary named as atomic_open names its own, so that the next run cleans it too.
+    with atomic_open(plot) as fh:
+        plot_residuals(cal, fh)
+    _dump(out, cal.to_dict(str(session)))
     bad = [v for v in cal.views if v.status != "used"]
     typer.echo(f"{out}: {len(cal.views_used)} views used, RMS {cal.rms_px:.4f} px; fx {cal.K[0, 0]:.3f} "
                f"fy {cal.K[1, 1]:.3f} cx {cal.K[0, 2]:.3f} cy {cal.K[1, 2]:.3f} (+-{cal.std['fx']:.3f}, "
@@ -178,12 +174,14 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
         rb = scan["readback"]
         table = (rb["tx"], rb["ty"], rb["tz"])
     scan_goal = [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")]
-    views = []
+    views, unreadable = [], []
     t0 = time.monotonic()
     for n, r in enumerate(records):
         path = session / r["files"]["optical"]
-        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        img, why = read_gray(path)
         if img is None:
+            error_line(why, "view left out")
+            unreadable.append({"view": r["frame"], "status": "unreadable", "file": str(path), "why": why})
             continue
         if (img.shape[1], img.shape[0]) != cam.image_size:
             raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
@@ -205,10 +203,11 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
             "std_deg": [round(v, 6) for v in res.std_deg], "cylinders": res.cylinders, "session": str(session),
             "camera": str(camera_file), "views_used": used,
             "per_view": res.per_view + [{"view": m.name, "status": m.status, "detections": m.detections}
-                                        for m in res.views if m.status != "used"]}
+                                        for m in res.views if m.status != "used"] + unreadable}
     out.parent.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(out)  # what a killed run left
     _dump(out, data)
-    typer.echo(f"{out}: {len(used)} of {len(res.views)} views, {res.cylinders} cylinders; residual "
+    typer.echo(f"{out}: {len(used)} of {len(res.views) + len(unreadable)} views, {res.cylinders} cylinders; residual "
                f"{res.residual_mm:.4f} mm RMS ({res.rms_px:.3f} px); 1-sigma {np.round(res.std_mm, 4).tolist()} mm, "
                f"{np.round(res.std_deg, 5).tolist()} deg")
 

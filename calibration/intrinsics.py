@@ -170,4 +170,4 @@ def plot_residuals(cal: CameraCalibration, path) -> None:
     bx.set_xticks(range(len(rms)), names, rotation=90, fontsize=6)
     bx.set_ylabel("view RMS (px); red: rejected")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, format="png")  # path may be an open file

@@ -7,6 +7,7 @@ writes files that must never be seen half-written.
 from __future__ import annotations
 
 import contextlib
+import glob
 import os
 import secrets
 from pathlib import Path
@@ -53,3 +54,16 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
     with atomic_open(path) as fh:
         fh.write(data)
     return Path(path)
+
+
+def remove_temporaries(path: str | Path) -> int:
+    """Delete what killed writes of ``path`` left beside it (``.<name>.<random>.tmp``, :func:`atomic_open`'s
+    temporaries); returns how many. A command calls it for its outputs before it writes them, so that its next
+    run cleans what an interrupted one left."""
+    path = Path(path)
+    n = 0
+    for tmp in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):
+        tmp.unlink(missing_ok=True)
+        n += 1
+    return n
+

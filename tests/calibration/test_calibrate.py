@@ -216,3 +216,35 @@ def test_disk_bias_is_the_offset_of_the_area_centroid():
     area_centroid = (uv * J[:, None]).sum(0) / J.sum()
     assert np.linalg.norm(b[0] - (area_centroid - centre)) < 2e-3
     assert np.linalg.norm(b[0] - b_coarse[0]) < 1e-3 and 0.01 < np.linalg.norm(b[0]) < 0.5
+
+
+def test_a_truncated_view_is_named_and_recorded_and_temporaries_of_a_killed_run_are_cleaned(sessions, calibrated,
+                                                                                            tmp_path):
+    """A cut-short optical PNG is one line naming the file (not libpng's anonymous 'Read Error'), and the view is
+    recorded as unreadable in camera.yaml and dome.yaml; what killed runs left beside the outputs (atomic writes'
+    temporaries, the plot's too) is gone after the next run."""
+    root, s = sessions
+    out = tmp_path / "cal"
+    out.mkdir()
+    stale = [out / ".camera.yaml.0a1b2c3d.tmp", out / ".camera_residuals.png.0a1b2c3d.tmp",
+             out / ".dome.yaml.deadbeef.tmp"]
+    for f in stale:
+        f.write_bytes(b"")
+    keep = out / ".notes.txt.0a1b2c3d.tmp"  # another file's temporary is not this command's to remove
+    keep.write_bytes(b"")
+    for name, args, target in (("calib_camera", ("camera",), "camera.yaml"),
+                               ("calib_dome", ("dome", "--camera", root / "default-cal" / "camera.yaml"),
+                                "dome.yaml")):
+        session = tmp_path / name
+        shutil.copytree(s["default", name], session)
+        views = sorted((session / "optical").glob("*.png"))
+        cut = views[1]
+        cut.write_bytes(cut.read_bytes()[: cut.stat().st_size // 2])
+        r = _invoke(args[0], session, *args[1:], "--out", out / target)
+        assert r.exit_code == 0, r.output
+        assert str(cut) in r.output and "truncated PNG" in r.output and "libpng" not in r.output
+        saved = yaml.safe_load((out / target).read_text())
+        frame = cut.stem
+        assert any(v["view"] == frame and v["status"] == "unreadable" for v in saved["per_view"]), saved["per_view"]
+    assert not any(f.exists() for f in stale) and keep.exists()
+    assert (out / "camera_residuals.png").stat().st_size > 0
