@@ -141,6 +141,15 @@ class SessionWriter:
         except BlockingIOError:
             self._lock.close()
             raise SessionError(f"{folder}: another run is writing this session") from None
+        # close() removes the lock file; a run that opened it just before may hold a lock on the removed file,
+        # so the lock counts only where the name is still the file locked.
+        try:
+            same = os.stat(folder / "session.lock").st_ino == os.fstat(self._lock.fileno()).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
+            self._lock.close()
+            raise SessionError(f"{folder}: another run was writing this session just now; try again") from None
         self._journal = open(folder / JOURNAL, "ab")  # noqa: SIM115
 
     @classmethod
@@ -277,7 +286,10 @@ class SessionWriter:
         self.done[record["frame"]] = record
 
     def close(self) -> None:
+        """Close the journal and give up the session: its lock file goes (removed while still held, so that
+        no other run sees a stale one)."""
         self._journal.close()
+        (self.folder / "session.lock").unlink(missing_ok=True)
         self._lock.close()
 
 

@@ -9,7 +9,7 @@ from typing import Optional
 
 import typer
 
-from xray6d.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Label acquisition sessions into datasets for pose training.")
@@ -38,6 +38,40 @@ def _progress(t0: float):
             progress_done()
 
     return show
+
+
+#: frames left out that ``label project`` lists on the console; the rest are counted, and all are in report.json
+SHOWN_REASONS = 10
+
+
+def _partial_session(folder: Path) -> str | None:
+    """One line where ``folder``'s journal holds fewer frames than its plan (an acquisition stopped early), else
+    None; a folder that is not a session is left to labeling's own error."""
+    from xray6d.acquire.session import SessionReader
+    from xray6d.errors import Xray6dError
+
+    try:
+        s = SessionReader.open(folder)
+    except (Xray6dError, OSError):
+        return None
+    planned = s.meta.get("frames_planned")
+    if not isinstance(planned, int) or len(s.frames) >= planned:
+        return None
+    return (f"{folder}: a partial session, {len(s.frames)} of {planned} planned frames journaled; labeling those "
+            f"(acquire run --resume {folder} acquires the rest, and label project then adds them)")
+
+
+def _kept(out: Path) -> str:
+    """What an interrupted ``label project`` left and how it goes on."""
+    from xray6d.labeling.project import JOURNAL
+
+    root = out if out.exists() else out.with_name(out.name + ".partial")
+    try:
+        n = sum(1 for line in (root / JOURNAL).read_bytes().splitlines() if line.strip())
+    except FileNotFoundError:
+        return f"nothing was labeled yet; {out} is not written"
+    return (f"{n} frame(s) labeled so far are kept in {root}/ ({JOURNAL}); run the same command again to go on "
+            f"from there")
 
 
 @app.command()
@@ -82,18 +116,31 @@ def project(
         from xray6d.resources import resolve
 
         board = resolve(board, "boards", "--board")
+    partial = [_partial_session(s) for s in (session, test) if s is not None]
+    for line in filter(None, partial):
+        error_line(line, "warning")
     t0 = time.monotonic()
-    res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,
-                        jobs=jobs or None, board=board, dicom=not no_dicom, board_shape=not flat_board,
-                        progress=_progress(t0))
+    try:
+        res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,
+                            jobs=jobs or None, board=board, dicom=not no_dicom, board_shape=not flat_board,
+                            progress=_progress(t0))
+    except KeyboardInterrupt:
+        error_line(_kept(out), "interrupted")
+        raise typer.Exit(130) from None
     import json
 
     rep = json.loads((res.out / "report.json").read_text())
     c = rep["counts"]
     typer.echo(f"{res.out}: {c['labeled']} frames labeled, {c['rejected']} left out, "
                f"{c['acquisition_failed']} failed in acquisition ({res.new} labeled now, {res.elapsed_s:.1f} s)")
-    for r in rep["rejected"][:5]:
+    shown = rep["rejected"] if len(rep["rejected"]) <= SHOWN_REASONS else rep["rejected"][:SHOWN_REASONS - 1]
+    for r in shown:
         typer.echo(f"  left out {r['frame']}: {r['reason']}")
+    if len(shown) < len(rep["rejected"]):
+        typer.echo(f"  ... and {len(rep['rejected']) - len(shown)} more left out: every frame and its reason is "
+                   f"in {res.out / 'report.json'} (\"rejected\")")
+    for line in filter(None, partial):
+        typer.echo(f"  {line}")
     if "truth_error" in rep:
         t = rep["truth_error"]
         typer.echo(f"  against truth: ADD median {t['add_mm_median']:.4f} mm, p99 {t['add_mm_p99']:.4f} mm, "

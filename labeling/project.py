@@ -27,7 +27,6 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from xray6d.acquire.session import SessionReader, read_journal
@@ -35,6 +34,7 @@ from xray6d.atomic import write_bytes_atomic
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec, load_board
 from xray6d.errors import ConfigError, DicomGeometryError, Xray6dError
+from xray6d.png import read_gray
 from xray6d.calibration.frames import Pose
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.raster import silhouette
@@ -184,9 +184,9 @@ def _optical(job: FrameJob, rec: dict) -> tuple[np.ndarray | None, str | None]:
     """The frame's optical image, or (None, why not)."""
     cam = job.calib.camera
     opt_path = job.geo.folder / rec["files"]["optical"]
-    gray = cv2.imread(str(opt_path), cv2.IMREAD_GRAYSCALE)
+    gray, why = read_gray(opt_path)
     if gray is None:
-        return None, f"{opt_path}: cannot be read as an image"
+        return None, why
     if (gray.shape[1], gray.shape[0]) != cam.image_size:
         return None, (f"optical frame is {gray.shape[1]}x{gray.shape[0]}, the calibrated camera "
                       f"{cam.image_size[0]}x{cam.image_size[1]}")
@@ -296,6 +296,46 @@ def _same_inputs(a: dict, b: dict) -> bool:
     return json.loads(json.dumps(a)) == json.loads(json.dumps(b))
 
 
+#: the ``label project`` option each recorded input comes from, for the message that refuses a re-run
+_GATE_OPTIONS = {"min_corners": "--min-corners", "max_rms_px": "--max-rms", "max_sigma_mm": "--max-sigma",
+                 "max_state_mm": "--max-state-mm", "max_state_deg": "--max-state-deg"}
+
+
+def changed_inputs(before: dict, now: dict) -> list[str]:
+    """What differs between the inputs a dataset was labeled from and this run's, each as the option (or
+    argument) that sets it with both values: ``--seed: 0 before, 1 now``."""
+    a, b = json.loads(json.dumps(before)), json.loads(json.dumps(now))
+    out = []
+
+    def differ(name: str, x, y) -> None:
+        if x != y:
+            out.append(f"{name}: {x} before, {y} now")
+
+    sa, sb = a.get("sessions", []), b.get("sessions", [])
+    for k, name in enumerate(("SESSION", "--test")):
+        x, y = (sa[k] if k < len(sa) else None), (sb[k] if k < len(sb) else None)
+        if x is None or y is None:
+            differ(name, None if x is None else x["folder"], None if y is None else y["folder"])
+            continue
+        differ(name, x["folder"], y["folder"])
+        if x["folder"] == y["folder"] and x["plan_digest"] != y["plan_digest"]:
+            out.append(f"{name}: its plan changed since ({x['plan_digest'][:12]} before, {y['plan_digest'][:12]} now)")
+        differ("--board (square mm)", x.get("board_square_mm"), y.get("board_square_mm"))
+    ca, cb = a.get("calibration", {}), b.get("calibration", {})
+    if ca != cb:
+        files = [k for k in sorted(set(ca) | set(cb)) if k != "digest" and ca.get(k) != cb.get(k)]
+        out.append("--calib: " + (", ".join(f"{k} {ca.get(k)} before, {cb.get(k)} now" for k in files)
+                                  or "the calibration files' contents changed"))
+    for key, name in _GATE_OPTIONS.items():
+        differ(name, a.get("gates", {}).get(key), b.get("gates", {}).get(key))
+    differ("--seed", a.get("seed"), b.get("seed"))
+    differ("--val", a.get("val_fraction"), b.get("val_fraction"))
+    if a.get("board_shape", True) != b.get("board_shape", True):
+        out.append(f"--flat-board: {'off' if a.get('board_shape', True) else 'on'} before, "
+                   f"{'off' if b.get('board_shape', True) else 'on'} now")
+    return out or ["the recorded inputs differ"]
+
+
 def die_with_parent(parent: int) -> None:
     """Pool-worker initializer: the kernel kills the worker when the process that started it dies, so that a
     SIGKILLed ``label project`` leaves no worker behind (reparented, asleep, ~140 MB each). Linux only
@@ -339,7 +379,8 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         prev = json.loads((root / INPUTS).read_text())
         if not _same_inputs(prev["inputs"], inputs):
             raise LabelingError(f"{out}: was labeled from other sessions, calibration or options "
-                                f"({root / INPUTS}); choose a new --out or remove it")
+                                f"({root / INPUTS}): {'; '.join(changed_inputs(prev['inputs'], inputs))}; "
+                                "choose a new --out, or remove it to label it anew")
         shapes = prev.get("shapes", {})
         if (root / SECRET).is_file():
             secret = (root / SECRET).read_text().strip()
@@ -469,7 +510,7 @@ def _check_first(todo: list, calib: Calibration) -> None:
         return
     job, rec = todo[0][0], todo[0][1]
     path = job.geo.folder / rec["files"]["optical"]
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    img, _ = read_gray(path)  # an unreadable frame is that frame's reason, given when it is labeled
     if img is not None and (img.shape[1], img.shape[0]) != calib.camera.image_size:
         raise ConfigError(calib.files["camera"], "image_size", f"is {list(calib.camera.image_size)} but the "
                           f"session's optical frames are [{img.shape[1]}, {img.shape[0]}] ({path}); this "

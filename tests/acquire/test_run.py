@@ -54,6 +54,7 @@ def check_session(folder, plan):
         truth = json.loads(s.path(r, "truth").read_text())
         np.testing.assert_array_equal(xray_from_dicom(ds).K, truth["K_xray"])
         assert truth["state_commanded"] == r["commanded"] and truth["sop_instance_uid"] == r["sop_instance_uid"]
+    assert not (folder / "session.lock").exists(), "a session no run is writing keeps its lock file"
     for sub in ("xray", "optical", "truth"):
         names = {p.stem for p in (folder / sub).iterdir()}
         assert names - {"rig"} == set(ids), f"{sub}/ holds other files than the journal's"

@@ -244,7 +244,7 @@ def test_rerun_rewrites_nothing_and_an_interrupted_run_resumes(cube_session, cub
     dome["T_det_from_cam"][0][3] += 1.0
     (other / "dome.yaml").write_text(yaml.safe_dump(dome))
     r = _invoke("project", cube_session, "--calib", other, "--out", out)
-    assert r.exit_code == 2 and "other sessions, calibration or options" in r.output
+    assert r.exit_code == 2 and "other sessions, calibration or options" in r.output and "--calib: " in r.output
 
 
 def test_a_board_partly_covered_labels_or_is_gated(cube_session, tmp_path):
@@ -371,3 +371,46 @@ def test_sigkill_of_label_project_leaves_no_worker_alive(cube_session, tmp_path)
     while any(_alive(w) for w in workers) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not any(_alive(w) for w in workers), [w for w in workers if _alive(w)]
+
+
+def test_a_partial_session_is_said_and_a_changed_option_is_named(cube_session, cube_dataset, tmp_path):
+    session = tmp_path / "partial"
+    shutil.copytree(cube_session, session)
+    journal = session / "frames.jsonl"
+    lines = journal.read_text().splitlines(keepends=True)
+    journal.write_text("".join(lines[:5]))
+    calib = cube_dataset.parent / "calib"
+    r = _invoke("project", session, "--calib", calib, "--out", tmp_path / "ds", "--jobs", 1, "--board", PRINTED)
+    assert r.exit_code == 0, r.output
+    assert r.output.count("a partial session, 5 of 8 planned frames journaled") == 2  # first on stderr, then last
+    assert f"acquire run --resume {session}" in r.output
+    r = _invoke("project", cube_session, "--calib", calib, "--out", cube_dataset, "--seed", 3, "--board", PRINTED)
+    assert r.exit_code == 2 and "--seed: 0 before, 3 now" in r.output, r.output
+    r = _invoke("project", cube_session, "--calib", calib, "--out", cube_dataset, "--board", PRINTED, "--max-rms", 0.4)
+    assert r.exit_code == 2 and "--max-rms: 0.5 before, 0.4 now" in r.output, r.output
+
+
+def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
+    import signal
+    import time
+
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    out = tmp_path / "ds"
+    cmd = [sys.executable, "-m", "xray6d.labeling.cli", "project", str(cube_session), "--calib", str(calib),
+           "--out", str(out), "--jobs", "1", "--board", str(PRINTED)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    journal = tmp_path / "ds.partial" / "labeling.jsonl"
+    deadline = time.monotonic() + 120
+    while proc.poll() is None and time.monotonic() < deadline:
+        if journal.is_file() and journal.read_text().count("\n") >= 2:
+            break
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    n = journal.read_text().count("\n")
+    assert 2 <= n < 8 and not out.exists()
+    assert f"interrupted: {n} frame(s) labeled so far are kept in {tmp_path / 'ds.partial'}/" in err, err
+    assert "run the same command again" in err and "Traceback" not in err
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and f"({8 - n} labeled now" in r.stdout, r.stdout + r.stderr
