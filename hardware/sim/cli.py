@@ -13,7 +13,7 @@ import typer
 from pydicom.uid import generate_uid
 
 from xray6d.atomic import write_bytes_atomic
-from xray6d.cli_errors import exits_2_on_bad_input, run_app
+from xray6d.cli_errors import exits_2_on_bad_input, make_app, run_app
 from xray6d.errors import Xray6dError
 from xray6d.calibration.frames import Pose, make_transform
 from xray6d.calibration.instrument import load_instrument
@@ -22,8 +22,7 @@ from xray6d.hardware.sim.lab import Placement, SimulatedLab
 from xray6d.calibration.placement import SIDES, resting_on_board
 from xray6d.hardware.sim.scenes import random_state
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="The simulated C-arm, table, detector camera and modality of xray6d.")
+app = make_app("The simulated C-arm, table, detector camera and modality of xray6d.", no_args_is_help=True)
 
 
 @app.callback()
@@ -53,6 +52,12 @@ def render(
 
     States are drawn uniformly from the paper's cube protocol (rotations within ±45°, SID and FOV over the C-arm's
     ranges, table ±40 mm), with the instrument resting on the board's centre.
+
+    Examples:
+
+        carm-sim render --frames 8 --out renders/cube
+
+        carm-sim render --object screw --side +x --phantom --noiseless --out renders/screw
     """
     if side is not None and side not in SIDES:
         raise Xray6dError(f"--side: {side!r} is not one of {', '.join(SIDES)}")
@@ -111,7 +116,8 @@ def serve(
     dicom_dest: Optional[str] = typer.Option(None, help="HOST:PORT of the storage SCP that receives each exposure "
                                                         "by C-STORE."),
     called_ae: str = typer.Option("XRAY6D", help="AE title of that storage SCP."),
-    faults: Optional[Path] = typer.Option(None, help="Fault injection YAML (docs/protocol.md)."),
+    faults: Optional[Path] = typer.Option(None, help="Fault injection YAML (the docs' page 'The device wire "
+                                                     "protocol', section on faults)."),
     time_scale: float = typer.Option(1.0, min=0.0, help="Wall seconds per second of modelled motion (0: instant)."),
     seed: int = typer.Option(0, help="Seed of positioning errors, encoder and image noise."),
     noiseless: bool = typer.Option(False, help="Turn every noise and error knob to zero."),
@@ -122,12 +128,21 @@ def serve(
     max_connections: int = typer.Option(32, min=1, help="Connections served at once; more are refused."),
     idle_timeout: float = typer.Option(600.0, min=0.1, help="Seconds of silence after which a connection is "
                                                             "closed."),
+    reclaim_after: float = typer.Option(10.0, min=0.0, help="When all connections are taken, a new one takes the "
+                                                            "slot of the one silent longest, if silent for this "
+                                                            "many seconds; else it is refused."),
 ):
     """Run the simulated C-arm, table, camera and modality as a separate process speaking the line protocol.
 
     Prints one line per endpoint ("listening on socket://HOST:PORT", "serial on /dev/pts/N"), then serves until
     SIGTERM or Ctrl-C, when it stops motion, sends the images still queued and exits 0. The protocol, the optical
-    frame channel (CAM:GRAB?) and the faults file are specified in docs/protocol.md.
+    frame channel (CAM:GRAB?) and the faults file are specified in the docs' page "The device wire protocol".
+
+    Examples:
+
+        carm-sim serve --port 5025
+
+        carm-sim serve --port 0 --pty --time-scale 0 --faults faults.yaml
     """
     import signal
     import threading
@@ -153,7 +168,8 @@ def serve(
     from xray6d.resources import bundle_root
 
     server = ProtocolServer(sim, FaultInjector(spec), sender, place_roots=[bundle_root(), *(place_root or [])],
-                            max_connections=max_connections, idle_timeout_s=idle_timeout)
+                            max_connections=max_connections, idle_timeout_s=idle_timeout,
+                            reclaim_after_s=reclaim_after)
     try:
         bound = server.serve_tcp(host, port)
     except OSError as exc:

@@ -14,8 +14,9 @@ import os
 import socket
 import socketserver
 import threading
+import time
 import tty
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -35,6 +36,9 @@ log = logging.getLogger(__name__)
 ERROR_QUEUE_DEPTH = 16
 MAX_CONNECTIONS = 32  # a rig needs three (C-arm, table, camera); the rest is a leak or an attack
 IDLE_TIMEOUT_S = 600.0  # a connection silent this long is closed (a driver reconnects on its next command)
+# A full server hands the slot of the connection silent longest, if silent this long, to a new one: idle sockets
+# (a crashed client's, a scanner's) must not lock a rig's drivers out for the idle timeout.
+RECLAIM_AFTER_S = 10.0
 LISTEN_BACKLOG = 64
 
 
@@ -45,11 +49,17 @@ class _Close(Exception):
 DEVICES = ("carm", "table")
 
 
-@dataclass
+@dataclass(eq=False)  # one per connection, kept in a set by identity
 class Connection:
-    """What the server keeps per connection: the device its last command addressed."""
+    """What the server keeps per connection: the device its last command addressed, and for a TCP connection its
+    socket and when it last finished a command (monotonic s), so that a full server can reclaim the slot of the
+    one silent longest."""
 
     device: str = "carm"
+    sock: socket.socket | None = None
+    last_active: float = field(default_factory=time.monotonic)
+    busy: bool = False
+    reclaimed: bool = False
 
 
 class ProtocolServer:
@@ -63,7 +73,7 @@ class ProtocolServer:
 
     def __init__(self, sim: SimRig, faults: FaultInjector | None = None, sender: CStoreSender | None = None, *,
                  place_roots: list[str | Path] | None = None, max_connections: int = MAX_CONNECTIONS,
-                 idle_timeout_s: float = IDLE_TIMEOUT_S):
+                 idle_timeout_s: float = IDLE_TIMEOUT_S, reclaim_after_s: float = RECLAIM_AFTER_S):
         self.sim = sim
         # SIM:PLACE opens files named by the client: only instrument YAML under these folders (the bundled
         # fixtures unless told otherwise), so that a client cannot make the server read what its user can.
@@ -75,6 +85,9 @@ class ProtocolServer:
         self.max_connections, self.idle_timeout_s = max_connections, idle_timeout_s
         self.connections = 0
         self.refused_connections = 0
+        self.reclaimed_connections = 0
+        self.reclaim_after_s = reclaim_after_s
+        self._open: set[Connection] = set()
         self.faults = faults or FaultInjector()
         self.sender = sender
         # One error queue per device, as two real devices have (the C-arm with its modality and camera, and the
@@ -237,7 +250,9 @@ class ProtocolServer:
     def execute(self, cmd: P.Command, conn: "Connection | None" = None) -> bytes:
         """The reply to one parsed command (errors also go to the error queue of the device addressed)."""
         conn = conn or self._default
-        self.headers_received[cmd.header + ("?" if cmd.query else "")] += 1
+        # Known headers by name; anything else under one key, so that garbage cannot grow the counter.
+        known = (cmd.header, cmd.query) in self._handlers or cmd.header in ("SYST:ERR", "*CLS", "*RST")
+        self.headers_received[cmd.header + ("?" if cmd.query else "") if known else "<unknown>"] += 1
         if not cmd.header.startswith("*") and cmd.header != "SYST:ERR":
             conn.device = "table" if cmd.header.startswith("TABL") else "carm"
         device = conn.device
@@ -293,10 +308,21 @@ class ProtocolServer:
 
     # -- transports ----
 
-    def _serve_stream(self, readline: Callable[[], bytes], write: Callable[[bytes], None]) -> None:
-        conn = Connection()
+    def _reclaimable(self) -> Connection | None:
+        """The open TCP connection silent longest, between commands, for at least :attr:`reclaim_after_s`; None
+        when every one is in use. Called under the lock by a connection that finds the server full."""
+        now = time.monotonic()
+        idle = [c for c in self._open
+                if not c.busy and c.sock is not None and now - c.last_active >= self.reclaim_after_s]
+        return min(idle, key=lambda c: c.last_active) if idle else None
+
+    def _serve_stream(self, readline: Callable[[], bytes], write: Callable[[bytes], None],
+                      conn: Connection | None = None) -> None:
+        conn = conn or Connection()
         while not self._stop.is_set():
+            conn.busy, conn.last_active = False, time.monotonic()
             line = readline()
+            conn.busy = True  # a command is being read and answered: never reclaimed in the middle of one
             if not line:
                 return
             if len(line) > P.MAX_LINE or not line.endswith(b"\n"):
@@ -329,12 +355,29 @@ class ProtocolServer:
                 def write(data: bytes) -> None:
                     self.wfile.write(data)
 
+                conn = Connection(sock=self.connection)
+                victim = None
                 with server._lock:
                     full = server.connections >= server.max_connections
                     if full:
-                        server.refused_connections += 1
+                        victim = server._reclaimable()
+                        if victim is not None:  # its slot passes to this connection
+                            victim.reclaimed, full = True, False
+                            server.reclaimed_connections += 1
+                            server._open.discard(victim)
+                        else:
+                            server.refused_connections += 1
                     else:
                         server.connections += 1
+                    if not full:
+                        server._open.add(conn)
+                if victim is not None:
+                    log.info("connection silent for %.0f s closed: its slot went to a new one",
+                             time.monotonic() - victim.last_active)
+                    try:
+                        victim.sock.shutdown(socket.SHUT_RDWR)  # its handler reads EOF and ends
+                    except OSError:
+                        pass
                 if full:
                     try:
                         write(P.encode_error(P.HARDWARE_ERROR, f"Hardware error; too many connections "
@@ -343,12 +386,14 @@ class ProtocolServer:
                         pass
                     return
                 try:
-                    server._serve_stream(lambda: self.rfile.readline(P.MAX_LINE + 1), write)
+                    server._serve_stream(lambda: self.rfile.readline(P.MAX_LINE + 1), write, conn)
                 except (ConnectionError, OSError):
                     pass  # the client went away or was idle too long; its next connection starts afresh
                 finally:
                     with server._lock:
-                        server.connections -= 1
+                        server._open.discard(conn)
+                        if not conn.reclaimed:  # a reclaimed slot was handed on, not freed
+                            server.connections -= 1
 
         class TCP(socketserver.ThreadingTCPServer):
             daemon_threads = True

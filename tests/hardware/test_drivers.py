@@ -274,7 +274,7 @@ def test_sim_place_opens_only_instrument_files_under_its_roots_and_echoes_no_con
 def test_connection_cap_idle_timeout_and_backlog(lab):
     import socket
 
-    with _bare_server(lab, max_connections=3, idle_timeout_s=0.5) as (server, host, port):
+    with _bare_server(lab, max_connections=3, idle_timeout_s=0.5, reclaim_after_s=60) as (server, host, port):
         socks = [socket.create_connection((host, port)) for _ in range(3)]
         for s in socks:
             assert _ask(s, b"*IDN?\n").startswith(b'"XRAY6D')
@@ -299,4 +299,40 @@ def test_connection_cap_idle_timeout_and_backlog(lab):
         assert all(_ask(s, b"*IDN?\n").startswith(b'"XRAY6D') for s in many)
         assert server._tcp.request_queue_size >= 64
         for s in many:
+            s.close()
+
+
+def test_a_full_server_reclaims_the_slot_of_the_socket_silent_longest_and_memory_stays_flat(lab):
+    """32 idle sockets must not lock a driver out for the idle timeout: a new connection takes the slot of the one
+    silent longest (beyond reclaim_after_s); one in use is never taken. Garbage does not grow the server."""
+    import socket
+
+    with _bare_server(lab, max_connections=3, reclaim_after_s=1.0) as (server, host, port):
+        socks = [socket.create_connection((host, port), timeout=5) for _ in range(3)]
+        for s in socks:
+            assert _ask(s, b"*IDN?\n").startswith(b'"XRAY6D')
+            time.sleep(0.05)  # socks[0] is the one silent longest
+        fresh = socket.create_connection((host, port), timeout=5)
+        assert b"too many connections" in _ask(fresh, b"*IDN?\n")  # none silent long enough yet
+        fresh.close()
+        time.sleep(1.1)
+        assert _ask(socks[1], b"*IDN?\n").startswith(b'"XRAY6D')  # in use again: not the one to go
+        newcomer = socket.create_connection((host, port), timeout=5)
+        assert _ask(newcomer, b"*IDN?\n").startswith(b'"XRAY6D')
+        assert socks[0].recv(10) == b""  # its slot was reclaimed
+        assert _ask(socks[1], b"*IDN?\n").startswith(b'"XRAY6D') and _ask(socks[2], b"*IDN?\n").startswith(
+            b'"XRAY6D')
+        assert server.connections == 3 and server.reclaimed_connections == 1 and server.refused_connections == 1
+
+        def rss_mb() -> float:
+            return int(Path("/proc/self/status").read_text().split("VmRSS:")[1].split()[0]) / 1024
+
+        rng = np.random.default_rng(0)
+        before = rss_mb()
+        for i in range(600):
+            line = bytes(rng.integers(33, 127, int(rng.integers(1, 80)), dtype=np.uint8)) + b"\n"
+            _ask(newcomer, line)
+        assert len(server.headers_received) < 40  # the known headers and one key for all the rest
+        assert rss_mb() - before < 20, (before, rss_mb())
+        for s in socks + [newcomer]:
             s.close()
