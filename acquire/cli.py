@@ -9,10 +9,9 @@ from typing import Optional
 import typer
 
 from xray6d.errors import Xray6dError
-from xray6d.cli_errors import exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import exits_2_on_bad_input, make_app, progress, progress_done, run_app
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Validate acquisition plans and run them on the simulated or a real rig.")
+app = make_app("Validate acquisition plans and run them on the simulated or a real rig.", no_args_is_help=True)
 
 
 @app.callback()
@@ -29,7 +28,14 @@ def _duration(s: float) -> str:
 @exits_2_on_bad_input
 def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the name of a bundled plan."),
          list_: bool = typer.Option(False, "--list", help="List the bundled plans, labs, objects and boards.")):
-    """Validate a plan and print its frame count, traversal order and estimated motion time."""
+    """Validate a plan and print its frame count, traversal order and estimated motion time.
+
+    Examples:
+
+        acquire plan --list
+
+        acquire plan cube_sides.yaml
+    """
     from xray6d.acquire.order import estimate_s
     from xray6d.acquire.plan import load_plan
     from xray6d.resources import bundle_root, bundled, resolve
@@ -54,7 +60,9 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     typer.echo(f"  lexicographic order would take {_duration(lex)} ({lex / est:.2f}x)" if est > 0 else "")
     typer.echo(f"  in view:    {p.frames_in_view} of {n} frames have the object's centre inside the X-ray image")
     first = p.frames[0]
-    typer.echo(f"  first frame: {first.id} {first.state.to_dict()}")
+    # Rounded as a person reads them (0.01 deg, 0.01 mm); the plan keeps full precision.
+    state = ", ".join(f"{k} {v:.2f}" for k, v in first.state.to_dict().items())
+    typer.echo(f"  first frame: {first.id} ({state}; deg and mm)")
 
 
 class _Interrupts:
@@ -97,7 +105,8 @@ def run(
     resume: Optional[Path] = typer.Option(None, help="Continue this session folder where it stopped."),
     backend: Optional[str] = typer.Option(None, help="sim: the in-process simulator (default); scpi: the "
                                                      "line-protocol drivers. --resume reuses the session's."),
-    limit: Optional[int] = typer.Option(None, min=1, help="Stop after this many frames (the session resumes)."),
+    limit: Optional[int] = typer.Option(None, "--frames", min=1, help="Acquire at most this many frames in this "
+                                                                     "run, then stop (the session resumes)."),
     carm: Optional[str] = typer.Option(None, help="scpi: C-arm link, e.g. socket://127.0.0.1:5025 or /dev/ttyUSB0."),
     table: Optional[str] = typer.Option(None, help="scpi: table link (default: the C-arm's)."),
     camera: str = typer.Option("scpi", help="scpi: 'scpi' (frames over the C-arm link), a device index or a URL."),
@@ -107,8 +116,8 @@ def run(
     export_folder: Optional[Path] = typer.Option(None, help="scpi: read images from this folder instead of C-STORE."),
     time_scale: float = typer.Option(0.0, min=0.0, help="sim: wall seconds per second of modelled motion."),
     retries: int = typer.Option(2, min=0, help="Further attempts at a frame whose capture failed."),
-    retry_failed: bool = typer.Option(False, "--retry-failed", help="With --resume: redo the frames journaled as "
-                                                                    "failed too."),
+    retry_failed: bool = typer.Option(False, "--retry-failed/--no-retry-failed", help="With --resume: redo the "
+                                      "frames journaled as failed too."),
 ):
     """Run a plan into a session folder: xray/*.dcm, optical/*.png, frames.jsonl, plan.yaml, session.json, and
     truth/ for simulated runs.
@@ -116,6 +125,14 @@ def run(
     Ctrl-C stops after the current frame; a stopped or killed run continues with --resume DIR (give the same
     --backend options again) and ends with exactly the planned frames. A frame whose capture fails after the retries
     is journaled as failed with its error.
+
+    Examples:
+
+        acquire run --plan cube_sides.yaml --out sessions/cube
+
+        acquire run --resume sessions/cube
+
+        acquire run --plan smoke.yaml --backend scpi --carm socket://127.0.0.1:5025 --frames 4 --out sessions/wire
     """
     from xray6d.acquire.backends import open_scpi, open_sim
     from xray6d.acquire.plan import load_plan

@@ -15,12 +15,11 @@ import typer
 import yaml
 
 from xray6d.atomic import atomic_open, remove_temporaries, write_bytes_atomic
-from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progress, progress_done, run_app
 from xray6d.errors import ConfigError
 from xray6d.png import read_gray
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).")
+app = make_app("Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).", no_args_is_help=True)
 
 
 @app.callback()
@@ -72,13 +71,20 @@ def _dump(path: Path, data: dict) -> None:
 
 @app.command()
 @exits_2_on_bad_input
-def camera(session: Path = typer.Argument(..., help="Session folder of a plate plan (fixtures/plans/calib_camera.yaml)."),
+def camera(session: Path = typer.Argument(..., help="Session folder of a plate plan (the bundled "
+                                                "calib_camera plan)."),
            out: Path = typer.Option(..., "--out", help="camera.yaml to write; the residual plot goes beside it."),
            target: str = typer.Option("circles", help="circles: the plan's circle plate; charuco: the lab's board."),
            min_views: int = typer.Option(8, min=3, help="Fewest usable views to accept.")):
     """Intrinsics and distortion from the optical views of a session (cv2.calibrateCameraExtended).
 
     Views where the target is not found, comes back flipped, or is an outlier are listed in the result, not used.
+
+    Examples:
+
+        acquire run --plan calib_camera.yaml --out sessions/calib-camera
+
+        calibrate camera sessions/calib-camera --out calib/camera.yaml
     """
     from xray6d.calibration.detect import detect_charuco, detect_circle_grid
     from xray6d.calibration.intrinsics import ViewRecord, calibrate_views, plot_residuals
@@ -143,13 +149,21 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
 
 @app.command()
 @exits_2_on_bad_input
-def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan (fixtures/plans/calib_dome.yaml)."),
+def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan (the bundled "
+                                              "calib_dome plan)."),
          camera_file: Path = typer.Option(..., "--camera", help="camera.yaml from calibrate camera."),
          out: Path = typer.Option(..., "--out", help="dome.yaml to write."),
          gate_mm: float = typer.Option(0.3, help="Refuse a result whose RMS ray residual exceeds this (mm)."),
          gate_px: float = typer.Option(0.6, help="Refuse a result whose reprojection RMS exceeds this (px).")):
     """T_det_from_cam from the session's CBCT of the dome and its optical views, matched without being told which
-    cylinder is which, solved jointly over all views with the C-arm's reported angles, SID and table position."""
+    cylinder is which, solved jointly over all views with the C-arm's reported angles, SID and table position.
+
+    Examples:
+
+        acquire run --plan calib_dome.yaml --out sessions/calib-dome
+
+        calibrate dome sessions/calib-dome --camera calib/camera.yaml --out calib/dome.yaml
+    """
     from xray6d.calibration.ct import read_ct_series
     from xray6d.calibration.detect import detect_bright_ends
     from xray6d.calibration.dome import calibrate_dome, segment_cylinders

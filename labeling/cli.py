@@ -9,10 +9,9 @@ from typing import Optional
 
 import typer
 
-from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progress, progress_done, run_app
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
-                  help="Label acquisition sessions into datasets for pose training.")
+app = make_app("Label acquisition sessions into datasets for pose training.", no_args_is_help=True)
 
 
 @app.callback()
@@ -94,9 +93,11 @@ def project(
                                     "the board view allows (PnP covariance)."),
     max_state_mm: float = typer.Option(20.0, help="Gate: board position vs the C-arm read-back's prediction, mm."),
     max_state_deg: float = typer.Option(3.0, help="Gate: board rotation vs the C-arm read-back's prediction, deg."),
-    no_dicom: bool = typer.Option(False, "--no-dicom", help="Leave out the de-identified DICOM copies."),
-    flat_board: bool = typer.Option(False, "--flat-board", help="Take the board as flat instead of estimating its "
-                                    "shape from all the session's views (a board on a flat plate)."),
+    dicom: bool = typer.Option(True, "--dicom/--no-dicom", help="Write de-identified DICOM copies of the frames "
+                               "(dicom/), which predict-pose and eval-pose read; --no-dicom leaves them out."),
+    flat_board: bool = typer.Option(False, "--flat-board/--no-flat-board", help="Take the board as flat instead "
+                                    "of estimating its shape from all the session's views (a board on a flat "
+                                    "plate)."),
 ):
     """Label a session: the board pose from each optical frame, the chain to the X-ray frame, keypoints, masks.
 
@@ -104,6 +105,12 @@ def project(
     is labeled with it. Writes OUT/: images/, dicom/ (de-identified), mask/, labels/, models/, train/val(/test).txt, dataset.yaml,
     yolov5_6d.yaml, bop/, report.json (per-frame quality, frames left out and why, the error against truth for
     simulated sessions) and overlays/. Frames that fail a gate are listed and left out, never labeled wrongly.
+
+    Examples:
+
+        label project sessions/cube --calib calib --out data/cube
+
+        label project sessions/screw --test sessions/screw-phantom --calib calib --out data/screw --jobs 2
     """
     from xray6d.labeling.board import Gates
     from xray6d.labeling.project import label_session
@@ -122,7 +129,7 @@ def project(
     t0 = time.monotonic()
     try:
         res = label_session(session, calib, out, test_session=test, gates=gates, seed=seed, val_fraction=val,
-                            jobs=jobs or None, board=board, dicom=not no_dicom, board_shape=not flat_board,
+                            jobs=jobs or None, board=board, dicom=dicom, board_shape=not flat_board,
                             progress=_progress(t0))
     except KeyboardInterrupt:
         error_line(_kept(out), "interrupted")
@@ -149,8 +156,7 @@ def project(
 
 # ------------------------------------------------------------------------------------------- sim-oracle
 
-oracle_app = typer.Typer(add_completion=False, pretty_exceptions_enable=False,
-                         help="Datasets from the simulator's truth: drawn frames, a simulated session, or backgrounds.")
+oracle_app = make_app("Datasets from the simulator's truth: drawn frames, a simulated session, or backgrounds.")
 
 
 def _show(done: int, total: int) -> None:

@@ -11,17 +11,13 @@ from typing import Optional
 import numpy as np
 import typer
 
-from xray6d.cli_errors import error_line, exits_2_on_bad_input, progress, progress_done, run_app
+from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progress, progress_done, run_app
 from xray6d.model.config import CONF_THRES
 
 
-def _app(help_text: str) -> typer.Typer:
-    return typer.Typer(add_completion=False, pretty_exceptions_enable=False, help=help_text)
-
-
-train_app = _app("Train the YOLOv5-6D pose model on a labeled dataset (DESIGN §8).")
-eval_app = _app("Evaluate a trained model: ADD(-S), 2D projection, translation and angle error.")
-predict_app = _app("Predict 6-DoF poses in DICOM X-ray frames or images with a K file; export ONNX.")
+train_app = make_app("Train the YOLOv5-6D pose model on a labeled dataset (DESIGN §8).")
+eval_app = make_app("Evaluate a trained model: ADD(-S), 2D projection, translation and angle error.")
+predict_app = make_app("Predict 6-DoF poses in DICOM X-ray frames or images with a K file; export ONNX.")
 
 
 def _bar(done: int, total: int, width: int = 24) -> str:
@@ -41,8 +37,9 @@ def _h(key: str, extra: str = "") -> str:
 @train_app.command()
 @exits_2_on_bad_input
 def train_pose(
-    data: Optional[Path] = typer.Option(None, "--data", help="D/dataset.yaml from `label project` (or a LINEMOD "
-                                                             ".data file); required unless --config gives it."),
+    data: Optional[Path] = typer.Option(None, "--data", help="The dataset from `label project`: its folder or its "
+                                                             "dataset.yaml (or a LINEMOD .data file); required "
+                                                             "unless --config gives it."),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML with any subset of the options and "
                                                                  "hyper-parameters (--write-config writes them "
                                                                  "all); options given here win over it."),
@@ -58,8 +55,8 @@ def train_pose(
     project: Optional[Path] = typer.Option(None, "--project", help=_h("project")),
     workers: Optional[int] = typer.Option(None, "--workers", help=_h("workers")),
     backgrounds: Optional[Path] = typer.Option(None, "--backgrounds", help=_h("backgrounds", " through masks")),
-    no_augment: bool = typer.Option(False, "--no-augment", help="Turn the augmentation pipeline off."),
-    cache: bool = typer.Option(False, "--cache", help="Keep decoded images in memory."),
+    augment: Optional[bool] = typer.Option(None, "--augment/--no-augment", help=_h("augment")),
+    cache: Optional[bool] = typer.Option(None, "--cache/--no-cache", help=_h("cache")),
     precision: Optional[str] = typer.Option(None, "--precision", help=_h("precision", "; fp32 or bf16 force one; "
                                                                                       "CUDA uses fp16 AMP")),
     crop: Optional[int] = typer.Option(None, "--crop", help=_h("crop", " (e.g. --img 960 --crop 384: native "
@@ -84,9 +81,16 @@ def train_pose(
     Every option and hyper-parameter has a default (--write-config FILE writes them all, with what they mean);
     --config FILE takes any subset back, and options given here win over it.
     Several processes or GPUs: torchrun --nproc_per_node N $(which train-pose) --device cuda ...
+
+    Examples:
+
+        train-pose --data data/cube --cfg n --img 384 --epochs 50
+
+        train-pose --data data/cube --cfg n --zoom 256 --first runs/train-pose/exp/best.pt --epochs 50
+
+        train-pose --resume runs/train-pose/exp
     """
     from xray6d.model.config import build_config, defaults_yaml
-    from xray6d.model.train import train
 
     if write_config is not None:
         from xray6d.atomic import write_bytes_atomic
@@ -96,12 +100,13 @@ def train_pose(
         return
     opts = build_config(config, hyp, data=None if data is None else str(data), cfg=cfg, img=img, epochs=epochs,
                         batch=batch, device=device, name=name, project=None if project is None else str(project),
-                        workers=workers, seed=seed, augment=False if no_augment else None,
-                        backgrounds=None if backgrounds is None else str(backgrounds), cache=True if cache else None,
+                        workers=workers, seed=seed, augment=augment,
+                        backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
                         crop=crop, precision=precision, zoom=zoom, first=None if first is None else str(first))
     t0 = time.monotonic()
 
     from xray6d.model.precision import cpu_isa
+    from xray6d.model.train import train  # torch: after the options are known to be good
 
     said = []
 
@@ -110,6 +115,10 @@ def train_pose(
             said.append(True)
             mode = i["arithmetic"]
             typer.echo(f"arithmetic: {mode} ({'CUDA' if mode == 'amp' else 'CPU ' + cpu_isa()})", err=True)
+        if i.get("phase") == "val":
+            progress(f"epoch {i['epoch'] + 1}/{i['epochs']} validation {_bar(i['batch'], i['batches'])} "
+                     f"{i['batch']}/{i['batches']} frames  {time.monotonic() - t0:.0f}s")
+            return
         progress(f"epoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
                  f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
                  f"lr {i['lr']:.2e}  {time.monotonic() - t0:.0f}s")
@@ -176,6 +185,8 @@ ENGINE_HELP = ("The network's engine: auto (bf16 on CPUs with AMX or AVX512-BF16
                "fast (fused Conv+BN, channels-last, fp32), bf16, or onnxruntime with --onnx. eval-pose and "
                "predict-pose share the default.")
 
+DEVICE_HELP = "cpu, cuda or cuda:N: where the network runs (decoding and PnP stay on the CPU)."
+
 REFINE_HELP = ("Refine the network's pose by the classical steps: read a cube's fiducials (--fiducials refine) and "
                "register a mesh (--register on). Off by default: the pose is the network's, both stages.")
 
@@ -191,7 +202,7 @@ def _refinement(refine: bool, fiducials: Optional[str], register: Optional[str])
 
 def _check_register(mode: str) -> None:
     from xray6d.errors import ConfigError
-    from xray6d.model.infer import REGISTER_MODES
+    from xray6d.model.config import REGISTER_MODES
 
     if mode not in REGISTER_MODES:
         raise ConfigError(None, "--register", f"is {mode[:40]!r}; allowed: {', '.join(REGISTER_MODES)}")
@@ -199,7 +210,7 @@ def _check_register(mode: str) -> None:
 
 def _check_fiducials(mode: str) -> None:
     from xray6d.errors import ConfigError
-    from xray6d.model.infer import FIDUCIAL_MODES
+    from xray6d.model.config import FIDUCIAL_MODES
 
     if mode not in FIDUCIAL_MODES:
         raise ConfigError(None, "--fiducials", f"is {mode[:40]!r}; allowed: {', '.join(FIDUCIAL_MODES)}")
@@ -209,10 +220,9 @@ def _check_fiducials(mode: str) -> None:
 @exits_2_on_bad_input
 def eval_pose(
     weights: Path = typer.Option(..., "--weights", help="best.pt or last.pt of a train-pose run."),
-    data: Path = typer.Option(..., "--data", help="D/dataset.yaml."),
+    data: Path = typer.Option(..., "--data", help="The labeled dataset: its folder or its dataset.yaml."),
     split: str = typer.Option("val", "--split", help="val or test (or train)."),
-    batch: int = typer.Option(8, "--batch", min=1),
-    device: str = typer.Option("cpu", "--device"),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     out: Optional[Path] = typer.Option(None, "--out", help="Folder for metrics.json, frames.csv and plots "
                                                            "(default runs/eval-pose/<split>, numbered if taken)."),
     refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
@@ -228,14 +238,18 @@ def eval_pose(
     stages, where the checkpoint has the zoom-in), and with --refine the refined figures beside it.
 
     Each frame is read and predicted as predict-pose does (its DICOM where the dataset has one, the same engine
-    and --conf): the frames it counts as detected are those predict-pose writes a detection for."""
-    from xray6d.errors import ConfigError
-    from xray6d.dataset.reader import read_dataset
-    from xray6d.model.evaluate import evaluate
-    from xray6d.model.checkpoint import load_checkpoint
-    from xray6d.model.infer import ENGINES, PoseEstimator, parse_device
-    from xray6d.model.train import next_run_dir
+    and --conf): the frames it counts as detected are those predict-pose writes a detection for.
 
+    Examples:
+
+        eval-pose --weights runs/train-pose/exp-zoom/best.pt --data data/cube --split val
+
+        eval-pose --weights runs/train-pose/exp-zoom/best.pt --data data/cube --split test --refine
+    """
+    from xray6d.errors import ConfigError
+    from xray6d.model.config import ENGINES
+
+    # Options first, before torch is imported (seconds): a typo is answered at once.
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
     fiducials, register = _refinement(refine, fiducials, register)
@@ -244,6 +258,14 @@ def eval_pose(
     if engine == "onnxruntime" and onnx is None:
         raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE "
                                           "(predict-pose --export onnx or onnx-int8)")
+    if not np.isfinite(conf):
+        raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
+    from xray6d.dataset.reader import read_dataset
+    from xray6d.model.evaluate import evaluate
+    from xray6d.model.checkpoint import load_checkpoint
+    from xray6d.model.infer import PoseEstimator, parse_device
+    from xray6d.model.train import next_run_dir
+
     device = parse_device(device)
     ckpt = load_checkpoint(weights)
     ds = read_dataset(data)
@@ -252,15 +274,13 @@ def eval_pose(
     if names != [o["name"] for o in ckpt["objects"]]:
         raise ConfigError(data, "names", f"are {names} but the model was trained on "
                           f"{[o['name'] for o in ckpt['objects']]}")
-    if not np.isfinite(conf):
-        raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
     # Through PoseEstimator, as predict-pose runs it: one engine, one reading of each frame, one threshold.
     model, zoom = PoseEstimator(ckpt, engine, device, onnx), True
 
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
 
-    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), batch, device, show, fiducials=fiducials,
+    rows, summary = evaluate(model, ds, frames, int(ckpt["img"]), 1, device, show, fiducials=fiducials,
                              registration=register, zoom=zoom, conf_thres=conf)
     progress_done()
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
@@ -277,9 +297,12 @@ def eval_pose(
             w.writerow([r["frame"], r["class"], f"{r['confidence']:.6f}", int(r["detected"])]
                        + [f"{r[k]:.4f}" for k in cols])
     _plot_errors(rows, summary, out / "errors.png")
+    from xray6d.model.report import write_eval_html
+
+    write_eval_html(out, ds, frames, rows, meta)
     _print_table(summary, ", ".join(x for x, on in ((f"fiducials {fiducials}", fiducials != "off"),
                                                     ("registration", register == "on")) if on), conf)
-    typer.echo(f"{out}: metrics.json, frames.csv, errors.png")
+    typer.echo(f"{out}: metrics.json, frames.csv, errors.png, report.html")
 
 
 def _plot_errors(rows: list[dict], summary: dict, path: Path) -> None:
@@ -331,7 +354,7 @@ def predict_pose(
                                                                "SOURCE's frames (one frame size; up to 32 of "
                                                                "them). Then predicts if SOURCE is given."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="ONNX model for --engine onnxruntime."),
-    device: str = typer.Option("cpu", "--device"),
+    device: str = typer.Option("cpu", "--device", help=DEVICE_HELP),
     sid: Optional[float] = typer.Option(None, "--sid", help="Source-to-detector distance in mm, for DICOM files "
                                                             "whose DistanceSourceToDetector (0018,1110) is missing."),
     pixel_spacing: Optional[str] = typer.Option(None, "--pixel-spacing", metavar="ROW,COL",
@@ -348,12 +371,20 @@ def predict_pose(
     The pose is the network's: the whole-frame stage, then the zoom-in stage where the checkpoint has one
     (train-pose --zoom). --refine adds the classical refinements (fiducials, registration).
 
-    In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end."""
-    from xray6d.errors import ConfigError
-    from xray6d.model.checkpoint import load_checkpoint
-    from xray6d.model.infer import ENGINES, PoseEstimator, export_onnx
-    from xray6d.model.predict import calibration_images, frames_of, predict_files, sources
+    In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end.
 
+    Examples:
+
+        predict-pose data/cube/dicom --weights runs/train-pose/exp-zoom/best.pt --out predictions
+
+        predict-pose frame.png --k K.yaml --weights best.pt --refine
+
+        predict-pose --export onnx --weights best.pt --out export
+    """
+    from xray6d.errors import ConfigError
+    from xray6d.model.config import ENGINES
+
+    # Options first, before torch is imported (seconds): a typo is answered at once.
     if export not in (None, "onnx", "onnx-int8"):
         raise ConfigError(None, "--export", f"is {export[:40]!r}; allowed: onnx, onnx-int8")
     if engine not in ENGINES:
@@ -364,6 +395,10 @@ def predict_pose(
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
     if sid is not None and not np.isfinite(sid):
         raise ConfigError(None, "--sid", "is not a number; give the source-to-detector distance in mm")
+    from xray6d.model.checkpoint import load_checkpoint
+    from xray6d.model.infer import PoseEstimator, export_onnx
+    from xray6d.model.predict import calibration_images, frames_of, predict_files, sources
+
     ckpt = load_checkpoint(weights)
     files = sources(source) if source is not None else []
     channels = int(ckpt["net"]["channels"])

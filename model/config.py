@@ -24,6 +24,11 @@ from xray6d.errors import ConfigError
 #: shows the object and a model of a few epochs may not.
 CONF_THRES = 0.1
 
+# The choices of eval-pose and predict-pose, here (no torch) so that the commands check them before importing it.
+ENGINES = ("auto", "torch", "fast", "bf16", "onnxruntime")  # model.infer.PoseEstimator runs them
+FIDUCIAL_MODES = ("refine", "choose", "off")  # model.infer.detections
+REGISTER_MODES = ("on", "off")
+
 
 VARIANTS = ("n", "s", "m", "l", "x")  # model.network.VARIANTS holds their depth and width multipliers
 PRECISIONS = ("auto", "fp32", "bf16")  # model.precision.resolve maps them to the arithmetic that runs

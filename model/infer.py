@@ -19,7 +19,7 @@ from xray6d.model.data import resample, to_chw
 from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
-from xray6d.model.config import CONF_THRES
+from xray6d.model.config import CONF_THRES, ENGINES, FIDUCIAL_MODES, REGISTER_MODES  # noqa: F401 - re-exported
 from xray6d.model.network import decode_all, fuse_conv_bn
 from xray6d.model.register import Mesh, Registration, register
 
@@ -93,8 +93,6 @@ def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float 
 
 
 
-FIDUCIAL_MODES = ("refine", "choose", "off")
-REGISTER_MODES = ("on", "off")
 
 
 def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
@@ -172,7 +170,6 @@ def object_records(objects) -> list[dict]:
     return [o.record() | {"mesh": m.record() if (m := Mesh.of(o)) is not None else None} for o in objects]
 
 
-ENGINES = ("auto", "torch", "fast", "bf16", "onnxruntime")
 
 
 class PoseEstimator:

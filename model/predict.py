@@ -172,7 +172,7 @@ def predict_files(est, files: list[Path], root: Path, out: Path, read: Callable[
     import cv2
 
     res = PredictResult()
-    out.mkdir(parents=True, exist_ok=True)
+    # No folder is made up front: the atomic writes make what they need, so a run that fails writes no empty one.
     for n, f in enumerate(files, 1):
         try:
             items = list(read(f))

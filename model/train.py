@@ -353,9 +353,15 @@ class Trainer:
                            int(self.hyp["bn_recal_images"]), self.per_rank, self.device, self.zoom)
         if not self.val_frames:
             return {}, float("nan")
+
+        def shown(done: int, total: int) -> None:
+            if self.on_batch and self.rank == 0:
+                self.on_batch({"phase": "val", "epoch": epoch, "epochs": self.opts.epochs, "batch": done,
+                               "batches": total})
+
         if self.zoom is None:
             _, summary = evaluate(self.ema.ema, self.ds, self.val_frames, self.opts.img, self.per_rank, self.device,
-                                  bop=False)
+                                  shown, bop=False)
             return summary, overall_fitness(summary, "add_0.1d_view")
         from xray6d.model.checkpoint import build_model
         from xray6d.model.zoom import ZoomStage, module_forward
@@ -365,7 +371,7 @@ class Trainer:
         stage = ZoomStage(module_forward(self.ema.ema, self.device), self.ema.ema.detect.anchors.detach().cpu(),
                           *self.zoom, self.hyp["alpha"], self.hyp["beta"])
         _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.per_rank,
-                              self.device, bop=False, zoom=stage, first_cache=self._first_cache)
+                              self.device, shown, bop=False, zoom=stage, first_cache=self._first_cache)
         return summary, overall_fitness(summary)
 
     def log(self, epoch: int, mloss: torch.Tensor, imgs_per_s: float, summary: dict, fit: float) -> dict:
@@ -475,12 +481,13 @@ def plot_results(csv_path: Path, out: Path) -> None:
     """Losses and validation metrics per epoch as one PNG."""
     # A Figure of its own, not pyplot: no backend is switched in the caller's process (a notebook keeps its own).
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     with open(csv_path) as fh:
         rows = list(csv.DictReader(fh))
     if not rows:
         return
-    ep = [int(r["epoch"]) for r in rows]
+    ep = [int(r["epoch"]) + 1 for r in rows]  # counted from 1, as the console counts them
     keys = ["loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d", "add_1mm",
             "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean", "add_0.1d_view", "rot_view_deg_median"]
     fig = Figure(figsize=(22, 6))
@@ -489,6 +496,7 @@ def plot_results(csv_path: Path, out: Path) -> None:
         ax.plot(ep, [float(r.get(k) or "nan") for r in rows], marker=".")
         ax.set_title(k)
         ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     tmp = out.with_name(f".{out.name}.tmp.png")
     fig.savefig(tmp, dpi=80)

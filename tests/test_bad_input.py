@@ -191,8 +191,8 @@ CASES = {
     "lab Euler order qqq": ("acquire", lambda e: ["plan", str(e.plan(lab=e.lab(
         lambda s: s["T_det_from_cam"].update(order="qqq"))))], "order 'qqq' unknown"),
     "plan neither path nor --list": ("acquire", lambda e: ["plan"], "give a plan"),
-    "run --limit 0": ("acquire", lambda e: ["run", "--plan", "smoke.yaml", "--limit", "0", "--out",
-                                            str(e.tmp())], "--limit"),
+    "run --limit 0": ("acquire", lambda e: ["run", "--plan", "smoke.yaml", "--frames", "0", "--out",
+                                            str(e.tmp())], "--frames"),
     "run --backend unknown": ("acquire", lambda e: ["run", "--plan", "smoke.yaml", "--backend", "usb",
                                                     "--out", str(e.tmp())], "backend"),
     "run bundled plan unknown": ("acquire", lambda e: ["run", "--plan", "nosuch.yaml", "--out", str(e.tmp())],
@@ -300,8 +300,8 @@ CASES = {
                                                        "--fiducials", "guess"], "allowed: refine, choose, off"),
     "eval --register maybe": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data),
                                                       "--register", "maybe"], "allowed: on, off"),
-    "eval --batch 0": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--batch", "0"],
-                       "--batch"),
+    "eval --conf 2": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--conf", "2"],
+                      "--conf"),
     "eval --engine warp": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data), "--engine",
                                                    "warp"], "allowed: auto, torch, fast, bf16, onnxruntime"),
     "eval onnxruntime without --onnx": ("eval-pose", lambda e: ["--weights", str(e.weights), "--data", str(e.data),
@@ -406,7 +406,7 @@ def _disk_full(monkeypatch):
 
 
 FULL = {
-    "acquire": lambda e: ["run", "--plan", "smoke.yaml", "--limit", "1", "--out", str(e.tmp("s"))],
+    "acquire": lambda e: ["run", "--plan", "smoke.yaml", "--frames", "1", "--out", str(e.tmp("s"))],
     "carm-sim": lambda e: ["render", "--frames", "1", "--out", str(e.tmp("r"))],
     "calibrate": lambda e: ["camera", str(e.plate), "--out", str(e.tmp("c") / "camera.yaml")],
     "label": lambda e: ["project", str(e.session), "--calib", str(e.calib), "--out", str(e.tmp("o")), "--jobs",

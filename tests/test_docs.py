@@ -3,7 +3,7 @@ folder, as a user would type them (so a renamed option, a bundled name that went
 writes fails here).
 
 The commands run as written except for their sizes, which `_scaled` lowers (a 6000-frame plan stops after a few
-frames with `--limit`, the session resumable as documented; 50 epochs become 1; a sim-oracle dataset of 600 frames
+frames with `--frames`, the session resumable as documented; 50 epochs become 1; a sim-oracle dataset of 600 frames
 becomes 12): what the docs promise is that the commands work, and the sizes only change how long they take.
 A line ending in `&` starts a server that the rest of its document talks to; it is stopped at the document's end.
 The toolkit's commands run in this process through their console-script entry points (`[project.scripts]`, the
@@ -37,7 +37,7 @@ SCRIPTS = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scrip
 # Set-up commands a reader runs once in the checkout, never inside a scratch folder: `.ci/run` and the README's
 # two commands cover them.
 SETUP = {"make", "pip", "git", "python3", "source"}
-BIG_PLAN = 100     # frames; a larger plan (or the resume of its session) runs with --limit LIMIT
+BIG_PLAN = 100     # frames; a larger plan (or the resume of its session) runs with --frames LIMIT
 LIMIT = 6
 CAPS = {"--epochs": 1, "--frames": 12, "--backgrounds": 2, "--screw-frames": 6}
 
@@ -75,12 +75,12 @@ def _scaled(argv: list[str], cwd: Path, big_sessions: set[Path]) -> list[str]:
     for i, a in enumerate(out[:-1]):
         if a in CAPS and re.fullmatch(r"\d+", out[i + 1]):
             out[i + 1] = str(min(int(out[i + 1]), CAPS[a]))
-    if Path(out[0]).name == "acquire" and out[1:2] == ["run"] and "--limit" not in out:  # out[0]: the command
+    if Path(out[0]).name == "acquire" and out[1:2] == ["run"] and "--frames" not in out:  # out[0]: the command
         if "--plan" in out and _plan_frames(out[out.index("--plan") + 1], cwd) > BIG_PLAN:
             big_sessions.add((cwd / out[out.index("--out") + 1]).resolve())
         session = out[out.index("--out") + 1] if "--out" in out else out[out.index("--resume") + 1]
         if (cwd / session).resolve() in big_sessions:
-            out += ["--limit", str(LIMIT)]
+            out += ["--frames", str(LIMIT)]
     return out
 
 

@@ -31,6 +31,14 @@ except ImportError:
 
 MAX_CHARS = 400
 
+
+def make_app(help_text: str, **kw) -> typer.Typer:
+    """The Typer app of every command, in one style: plain help (click's layout, no boxes, whose narrow columns
+    cut sentences mid-line and show a ``<bool>`` beside every flag), no shell-completion options, and no
+    pretty tracebacks (a bug's traceback is printed as Python prints it)."""
+    return typer.Typer(add_completion=False, pretty_exceptions_enable=False, rich_markup_mode=None,
+                       help=help_text, **kw)
+
 _pending = False  # a progress line ends in \r without a newline
 
 

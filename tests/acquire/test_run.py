@@ -119,7 +119,7 @@ def test_sigkill_at_random_points_then_resume_gives_exactly_the_plan(smoke, tmp_
 
 def test_ctrl_c_stops_after_the_current_frame_and_limit_stops_early(smoke, tmp_path):
     folder = tmp_path / "s"
-    r = subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(folder), "--limit", "3"], cwd=ROOT,
+    r = subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(folder), "--frames", "3"], cwd=ROOT,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "stopped (limit)" in r.stdout
     assert len(SessionReader.open(folder).frames) == 3
@@ -151,7 +151,7 @@ def test_bad_run_arguments_exit_2_and_write_nothing(tmp_path, args, words):
     out.mkdir()
     (out / "x").write_text("")
     other = tmp_path / "other"
-    subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(other), "--limit", "1"], cwd=ROOT, check=True,
+    subprocess.run(ACQUIRE + ["--plan", str(SMOKE), "--out", str(other), "--frames", "1"], cwd=ROOT, check=True,
                    capture_output=True, timeout=300)
     before = sorted(p.name for p in tmp_path.rglob("*"))
     args = [a.format(out=out, other=other, new=tmp_path / "new") for a in args]
@@ -325,7 +325,7 @@ def test_resume_verifies_files_and_redoes_what_is_damaged(smoke, tmp_path, capsy
 ])
 def test_resume_refuses_a_journal_that_is_not_this_plans(tmp_path, capsys, line, words):
     folder = tmp_path / "s"
-    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "2"], capsys)[0] == 0
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--frames", "2"], capsys)[0] == 0
     with open(folder / "frames.jsonl", "a") as fh:
         fh.write(json.dumps(line) + "\n")
     code, text = _acquire(["--resume", str(folder)], capsys)
@@ -335,7 +335,7 @@ def test_resume_refuses_a_journal_that_is_not_this_plans(tmp_path, capsys, line,
 
 def test_retry_failed_redoes_frames_journaled_as_failed(smoke, tmp_path, capsys):
     folder = tmp_path / "s"
-    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "3"], capsys)[0] == 0
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--frames", "3"], capsys)[0] == 0
     journal = folder / "frames.jsonl"
     lines = journal.read_text().splitlines()
     first = json.loads(lines[0])
@@ -355,13 +355,13 @@ def test_a_session_killed_while_being_created_leaves_nothing_half_made(tmp_path,
     stale = tmp_path / ".s.4242.creating"  # what a kill during creation leaves: a hidden sibling, not the session
     (stale / "xray").mkdir(parents=True)
     folder.mkdir()  # an empty folder the user made for it is fine too
-    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "1"], capsys)[0] == 0
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--frames", "1"], capsys)[0] == 0
     assert not stale.exists() and (folder / "session.json").is_file()
 
 
 def test_resume_of_an_scpi_session_reuses_its_recorded_links(tmp_path, capsys):
     folder = tmp_path / "s"
-    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--limit", "1"], capsys)[0] == 0
+    assert _acquire(["--plan", str(SMOKE), "--out", str(folder), "--frames", "1"], capsys)[0] == 0
     meta = json.loads((folder / "session.json").read_text())
     # As an scpi run records it; port 9 (discard) is closed on loopback, so the resume fails on the link it read.
     meta["runs"][-1] = {"backend": "scpi", "options": {"carm": "socket://127.0.0.1:9", "table": None,
