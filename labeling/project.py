@@ -475,7 +475,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes)
     from xray6d.labeling.report import write_report
 
-    write_report(root, result, readers, geos, splits)
+    write_report(root, result, readers, geos, splits, calib.files)
     if root != out:
         # The key of the UID replacement would let whoever holds the original UIDs confirm a match: it stays with
         # an unfinished build only. Frames added to a finished dataset later get UIDs under a new key.

@@ -91,8 +91,10 @@ def contact_sheet(tiles: list[tuple[str, np.ndarray]], cols: int = 4, width: int
     return np.vstack([np.hstack(cells[i:i + cols]) for i in range(0, len(cells), cols)])
 
 
-def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]) -> dict:
-    """Write ``report.json`` and ``overlays/`` under ``root``; returns the report."""
+def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]],
+                 calibration: dict[str, str] | None = None) -> dict:
+    """Write ``report.json``, ``overlays/`` and ``report.html`` under ``root``; returns the report.
+    ``calibration``: the paths of the ``camera.yaml`` and ``dome.yaml`` used, whose figures the page shows."""
     summary, per, true_T = truth_errors(result.records, readers, geos)
     ok = [r for r in result.records if r["status"] == "ok"]
     rejected = [{"frame": r["frame"], "reason": r.get("reason", "")} for r in result.records if r["status"] != "ok"]
@@ -133,4 +135,86 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
         tiles.append((label, img))
     if tiles:
         write_bytes_atomic(root / "overlays" / "worst.png", png_bytes(contact_sheet(tiles)))
+    write_html(root, report, per, [r["frame"] for r in worst], calibration or {})
     return report
+
+
+def _calibration_section(calibration: dict[str, str]) -> str:
+    """The calibrations' figures: camera RMS and views, dome residuals and 1-sigma, and the camera's residual
+    plot (embedded: it lives beside camera.yaml, outside the dataset)."""
+    import yaml
+
+    from xray6d import html as H
+
+    rows, plots = [], []
+    for name, path in sorted(calibration.items()):
+        p = Path(path)
+        try:
+            data = yaml.safe_load(p.read_text()) or {}
+        except (OSError, yaml.YAMLError):
+            rows.append((name, str(p), "not readable now", ""))
+            continue
+        if name == "camera" and "rms_px" in data:
+            figs = f"RMS {data['rms_px']:.4f} px over {len(data.get('views_used', []))} views"
+        elif name == "dome" and "residual_mm" in data:
+            figs = (f"residual {data['residual_mm']:.4f} mm RMS, reprojection {data.get('rms_px', float('nan')):.3f} "
+                    f"px; 1-sigma {data.get('std_mm')} mm, {data.get('std_deg')} deg")
+        else:
+            figs = "no residuals recorded (not written by calibrate)"
+        rows.append((name, str(p), figs, ", ".join(v["view"] for v in data.get("per_view", [])
+                                                    if v.get("status") not in (None, "used"))))
+        plot = p.with_name(p.stem + "_residuals.png")
+        if plot.is_file():
+            plots.append(H.plot(plot.read_bytes(), f"{name} residuals"))
+    return H.table(("calibration", "file", "figures", "views left out"), rows) + "".join(plots)
+
+
+def write_html(root: Path, report: dict, per: dict[str, dict], worst: list[str], calibration: dict[str, str]) -> Path:
+    """``report.html``: the counts and every reason a frame was left out, the label-quality histograms (with the
+    error against truth where a simulated session has it), the calibrations' figures, the worst frames' overlays
+    and every frame, worst first, linked to its files. Self-contained: it opens from disk with no network."""
+    from xray6d import html as H
+
+    c = report["counts"]
+    frames = report["frames"]
+    counts = H.table(("", "frames"), [(k.replace("_", " "), v) for k, v in c.items()])
+    reasons: dict[str, int] = {}
+    for r in report["rejected"]:
+        reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+    left_out = (H.table(("reason", "frames"), sorted(reasons.items(), key=lambda kv: -kv[1]))
+                + H.table(("frame", "reason"), [(r["frame"], r["reason"]) for r in report["rejected"]])
+                if report["rejected"] else "<p>None: every frame passed the gates.</p>")
+    labeled = [f for f in frames if f["verdict"] == "labeled"]
+    series = [("board RMS [px]", [f.get("rms_px") for f in labeled]),
+              ("corners used", [f.get("corners_used") for f in labeled]),
+              ("position 1-sigma [mm]", [f.get("sigma_mm") for f in labeled])]
+    if per:
+        series += [("ADD vs truth [mm]", [e["add_mm"] for e in per.values()]),
+                   ("rotation vs truth [deg]", [e["rot_deg"] for e in per.values()])]
+    quality = H.plot(H.histograms(series), "label quality")
+    if "truth_error" in report:
+        t = report["truth_error"]
+        quality += "<p>Against the simulator's truth: " + H.esc(
+            f"ADD median {t['add_mm_median']:.4f} mm, p99 {t['add_mm_p99']:.4f} mm, max {t['add_mm_max']:.4f} mm; "
+            f"keypoints median {t['kp_px_median']:.3f} px") + "</p>"
+
+    def files(frame: str) -> list[tuple[str, str]]:
+        cand = [("image", f"images/{frame}.png"), ("label", f"labels/{frame}.txt"), ("mask", f"mask/{frame}.png"),
+                ("DICOM", f"dicom/{frame}.dcm"), ("overlay", f"overlays/{frame}.png")]
+        return [(t, p) for t, p in cand if (root / p).is_file()]
+
+    def score(f: dict) -> float:
+        return per[f["frame"]]["add_mm"] if f["frame"] in per else float(f.get("rms_px") or 0.0)
+
+    grid = H.tiles((f"overlays/{fr}.png", f"{fr} " + (f"ADD {per[fr]['add_mm']:.3f} mm" if fr in per else ""),
+                    files(fr)) for fr in worst)
+    order = sorted(labeled, key=score, reverse=True)
+    every = H.table(("frame", "ADD vs truth [mm]" if per else "board RMS [px]", "corners used", "files"),
+                    [(f["frame"], score(f), f.get("corners_used", ""), H.links(files(f["frame"]))) for f in order])
+    sections = [("Counts", counts), ("Frames left out, and why", left_out), ("Label quality", quality),
+                ("Calibration", _calibration_section(calibration) if calibration else "<p>not recorded</p>"),
+                ("Worst frames (green: the label; red: the truth, where known)", grid),
+                ("Every labeled frame, worst first", every)]
+    text = H.page(f"{report['object']}: labeled dataset {root.name.removesuffix('.partial')}", sections,
+                  note="Sessions: " + ", ".join(report["sessions"]))
+    return H.write_page(root / "report.html", text)

@@ -22,6 +22,7 @@ from xray6d.labeling.cli import app
 from xray6d.labeling.project import label_session
 from xray6d.dataset.reader import read_dataset
 from xray6d.dataset.writer import outer_meshes
+from tests.browser import local_references, needs_chromium, render, share, tinted
 from tests.calibration.calib_sessions import FIXTURES, PRINTED, acquire, truth_calibration
 
 runner = CliRunner()
@@ -414,3 +415,22 @@ def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
     assert "run the same command again" in err and "Traceback" not in err
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and f"({8 - n} labeled now" in r.stdout, r.stdout + r.stderr
+
+
+@needs_chromium
+def test_report_html_loads_in_a_browser_with_its_table_plots_and_overlays(cube_dataset, tmp_path):
+    page = cube_dataset / "report.html"
+    text = page.read_text()
+    assert "Frames left out, and why" in text and "Label quality" in text and "Calibration" in text
+    refs, missing = local_references(page)
+    assert refs and not missing, missing
+    assert "http://" not in text and "https://" not in text  # nothing from the network
+    console, shot = render(page, tmp_path)
+    assert console == [], console
+    # the overlays' green label boxes and the histograms' blue bars were drawn: the images loaded
+    assert tinted(shot, 1) > 1e-4 and share(shot, (180, 119, 31), 30) > 1e-3
+    # a broken page is caught by the same check
+    bad = tmp_path / "bad.html"
+    bad.write_text(text.replace("</body>", "<script>undefinedFunction();</script></body>"))
+    console, _ = render(bad, tmp_path)
+    assert any("undefinedFunction" in c for c in console)

@@ -21,6 +21,7 @@ from xray6d.model.checkpoint import load_checkpoint
 from xray6d.model.metrics import add
 from xray6d.model.config import TrainConfig
 from xray6d.model.train import train
+from tests.browser import local_references, needs_chromium, render, share, tinted
 
 ROOT = Path(__file__).resolve().parents[2]
 runner = CliRunner()
@@ -470,3 +471,21 @@ def test_eval_and_predict_detect_the_same_frames(tiny_data, tmp_path):
     image = np.full((80, 96), 0.5, np.float32)
     said = overlay(image, [], np.eye(3), [], 0.1)  # the bare frame would be 127 everywhere
     assert said.shape == (80, 96, 3) and (said != 127).any()
+
+
+@needs_chromium
+def test_eval_report_html_shows_the_table_the_histograms_and_the_worst_frames(tiny_data, tmp_path):
+    res = train(_small_opts(tiny_data, tmp_path, name="whole", epochs=1))
+    out = tmp_path / "eval"
+    r = runner.invoke(eval_app, ["--weights", str(res.run_dir / "best.pt"), "--data", str(tiny_data), "--split",
+                                 "train", "--out", str(out), "--conf", "0"])
+    assert r.exit_code == 0, r.output
+    page = out / "report.html"
+    text = page.read_text()
+    assert "The paper&#x27;s table" in text and "ADD(-S) 0.1d [%]" in text and "network alone" in text
+    refs, missing = local_references(page)
+    assert sum(ref.startswith("worst/") for ref in refs) >= 4 and not missing, (refs, missing)
+    console, shot = render(page, tmp_path)
+    assert console == [], console
+    # the worst frames' red truth boxes and the histograms' blue bars are on the screen
+    assert tinted(shot, 2) > 1e-4 and share(shot, (180, 119, 31), 30) > 1e-3
