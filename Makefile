@@ -7,24 +7,33 @@ TORCH ?= torch==2.13.0
 
 .PHONY: test demo bootstrap bench clean
 
+# Quiet unless something fails: pip and the build backend say much that is not an error (an editable install's
+# notice, the machine's index settings), which a newcomer reads as a failed install. All of it goes to
+# .venv/install.log, printed in full when a step fails.
+LOG := $(VENV)/install.log
 $(VENV)/.installed: pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet '$(TORCH)'
-	$(PY) -m pip install --quiet -e '.[dev]'
-	touch $@
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@echo "installing xray6d and its dependencies into $(VENV) (torch first; about a minute on a 2-core machine); log: $(LOG)"
+	@: > $(LOG)
+	@set -f; for step in "--upgrade pip" "$(TORCH)" "-e .[dev]"; do \
+		$(PY) -m pip install --quiet $$step >> $(LOG) 2>&1 || { cat $(LOG); echo "error: pip install $$step failed (log: $(LOG))"; exit 1; }; \
+	done
+	@touch $@
 
 bootstrap: $(VENV)/.installed
 
+# One worker per core, a test file to a worker (its module fixtures are built once); the slowest tests are listed at
+# the end, so that the next slow one shows.
 test: bootstrap
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
 # The whole chain on the simulated lab: calibrate the rig, acquire the cube, label it from the optical view of the
 # board (no truth read), train both stages (whole frame, zoom-in), evaluate, predict; then a summary against the
 # simulator's truth.
 DEMO := demo-output
 demo: bootstrap
-	rm -rf $(DEMO)
+	@if [ -e $(DEMO) ]; then echo "make demo: the previous $(DEMO)/ is replaced (move it away first to keep it)"; fi
+	@rm -rf $(DEMO)
 	$(VENV)/bin/acquire run --plan fixtures/plans/calib_camera.yaml --out $(DEMO)/sessions/calib-camera
 	$(VENV)/bin/calibrate camera $(DEMO)/sessions/calib-camera --out $(DEMO)/calib/camera.yaml
 	$(VENV)/bin/acquire run --plan fixtures/plans/calib_dome.yaml --out $(DEMO)/sessions/calib-dome

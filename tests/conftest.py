@@ -1,8 +1,19 @@
 import json
+import os
 from pathlib import Path
 
 import pytest
 import yaml
+
+# Under pytest-xdist (make test runs one worker per core) each worker computes on one thread: two workers with
+# torch's and OpenCV's default of one thread per core would put four busy threads on two cores. Set before torch
+# is imported, so that the processes the tests start inherit it too.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import cv2
+
+    cv2.setNumThreads(1)  # OpenCV's own pool does not read OMP_NUM_THREADS
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "fixtures"

@@ -448,3 +448,13 @@ def test_a_read_only_out_is_one_line_naming_the_file(env, cli, capsys, monkeypat
     assert code == 2 and len(errors) == 1, (cli, err[-2000:])
     assert "Read-only file system" in errors[0] and "choose another --out" in errors[0]
     assert ".tmp" not in errors[0]  # the file the user asked for, not the temporary
+
+
+def test_a_failed_predict_pose_leaves_no_empty_run_folder(env, capsys):
+    out = env.tmp("predictions")
+    image = str(sorted((env.data / "images").glob("*.png"))[0])
+    k = env.file("K: [[.nan, 0, 48], [0, 1000, 40], [0, 0, 1]]\n")
+    code, _, err = _invoke(_apps()["predict-pose"], [image, "--weights", str(env.weights), "--k", str(k), "--out",
+                                                     str(out)], capsys)
+    assert code == 2 and "finite 3x3" in err
+    assert not out.exists()
