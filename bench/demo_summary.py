@@ -44,15 +44,16 @@ def main(root: str = "demo-output") -> None:
     print(f"label project:    {c['labeled']} frames labeled, {c['rejected']} left out (see report.json); against "
           f"truth ADD median {t['add_mm_median']:.3f} mm, max {t['add_mm_max']:.3f} mm, keypoints median "
           f"{t['kp_px_median']:.2f} px  ({root / 'data'})")
-    print(f"                  QA overlays: {root / 'data' / 'overlays' / 'worst.png'}; YOLOv5-6D: "
+    print(f"                  QA page: {root / 'data' / 'report.html'}; YOLOv5-6D: "
           f"{root / 'data' / 'yolov5_6d.yaml'}; BOP: {root / 'data' / 'bop'}")
     summary = json.loads((root / "model" / "eval" / "metrics.json").read_text())["summary"]
     for name, m in summary.items():
         # eval-pose's summary holds percentages already.
-        print(f"eval-pose (val):  {name}: {m['frames']} frames, {m['metric']} 0.1d {m['add_0.1d']:.1f} %, "
-              f"1 mm {m['add_1mm']:.1f} %, 2D 5 px {m['proj_5px']:.1f} %, mean ADD {m['add_mm_mean']:.1f} mm")
-    print(f"                  {root / 'model' / 'eval'} (metrics.json, frames.csv, errors.png); predictions and "
-          f"overlays: {root / 'model' / 'predict'}")
+        print(f"eval-pose (val):  {name}: {m['frames']} frames, {m['detected']} detected, {m['metric']} 0.1d "
+              f"{m['add_0.1d']:.1f} %, 1 mm {m['add_1mm']:.1f} %, 2D 5 px {m['proj_5px']:.1f} %, mean ADD "
+              f"{m['add_mm_mean']:.1f} mm")
+    print(f"                  QA page: {root / 'model' / 'eval' / 'report.html'}; predictions and overlays: "
+          f"{root / 'model' / 'predict'} (the same frames detected as eval-pose's)")
     print("A few epochs on 48 frames only show the pipeline; bench/RESULTS.md says what training reaches.")
 
 

@@ -136,7 +136,8 @@ def _summary(rows: list[dict], info, hull: np.ndarray) -> dict:
     """:func:`xray6d.model.metrics.summarise` plus the figures modulo the view."""
     s = summarise(rows, info.diameter_mm, info.symmetric, bop_diameter(hull))
     v = np.array([r["add_view_mm"] for r in rows], dtype=float)
-    r = np.array([r["rot_view_deg"] for r in rows], dtype=float)
+    # over the detected frames, as the other error statistics are (a miss has no angle)
+    r = np.array([r["rot_view_deg"] for r in rows if r["detected"]], dtype=float)
     s["add_0.1d_view"] = 100.0 * float(np.mean(v < 0.1 * info.diameter_mm)) if len(v) else 0.0
     s["rot_view_deg_median"] = float(np.median(r)) if len(r) else float("nan")
     return s

@@ -29,9 +29,9 @@ def test_demo_summary_prints_eval_percentages_unscaled(tmp_path):
          "truth_error": {"add_mm_median": 0.02, "add_mm_max": 0.05, "kp_px_median": 0.1}}))
     (tmp_path / "model" / "eval").mkdir(parents=True)
     (tmp_path / "model" / "eval" / "metrics.json").write_text(json.dumps({"summary": {"cube": {
-        "frames": 13, "metric": "ADD", "add_0.1d": 23.077, "add_1mm": 15.385, "proj_5px": 30.769,
+        "frames": 13, "detected": 4, "metric": "ADD", "add_0.1d": 23.077, "add_1mm": 15.385, "proj_5px": 30.769,
         "add_mm_mean": 188.4}}}))
     out = subprocess.run([sys.executable, str(ROOT / "bench" / "demo_summary.py"), str(tmp_path)], cwd=ROOT,
                          capture_output=True, text=True, check=True).stdout
     assert "acquired  cube          1/2 frames ok" in out
-    assert "ADD 0.1d 23.1 %, 1 mm 15.4 %, 2D 5 px 30.8 %, mean ADD 188.4 mm" in out
+    assert "13 frames, 4 detected, ADD 0.1d 23.1 %, 1 mm 15.4 %, 2D 5 px 30.8 %, mean ADD 188.4 mm" in out
