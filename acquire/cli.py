@@ -24,7 +24,7 @@ def _duration(s: float) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
-@app.command()
+@app.command(short_help="Check a plan: frames, order, rig time.")
 @exits_2_on_bad_input
 def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the name of a bundled plan."),
          list_: bool = typer.Option(False, "--list", help="List the bundled plans, labs, objects and boards.")):
@@ -96,7 +96,7 @@ def _progress_printer(stream=None):
     return show
 
 
-@app.command()
+@app.command(short_help="Run a plan into a session folder.")
 @exits_2_on_bad_input
 def run(
     plan_path: Optional[Path] = typer.Option(None, "--plan", help="Plan YAML, or a bundled plan's name (acquire plan "

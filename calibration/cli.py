@@ -69,7 +69,7 @@ def _dump(path: Path, data: dict) -> None:
     write_bytes_atomic(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None).encode())
 
 
-@app.command()
+@app.command(short_help="Camera intrinsics from a plate session.")
 @exits_2_on_bad_input
 def camera(session: Path = typer.Argument(..., help="Session folder of a plate plan (the bundled "
                                                 "calib_camera plan)."),
@@ -147,7 +147,7 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
     typer.echo(f"  residual plot: {plot}")
 
 
-@app.command()
+@app.command(short_help="The camera on the detector, from the dome.")
 @exits_2_on_bad_input
 def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan (the bundled "
                                               "calib_dome plan)."),

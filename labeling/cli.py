@@ -73,7 +73,7 @@ def _kept(out: Path) -> str:
             f"from there")
 
 
-@app.command()
+@app.command(short_help="Label a session into a dataset.")
 @exits_2_on_bad_input
 def project(
     session: Path = typer.Argument(..., help="Session folder written by `acquire run`."),

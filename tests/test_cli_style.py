@@ -70,6 +70,17 @@ def test_help_has_examples_and_describes_every_option(name, cmd):
     assert not re.search(r"(?<![\w/])(fixtures|docs)/[\w./-]+", text), f"{name}: names a repository file"
 
 
+def test_a_groups_list_of_commands_cuts_no_sentence():
+    for name, target in sorted(SCRIPTS.items()):
+        module, fn = target.split(":")
+        for app in [v for v in vars(importlib.import_module(module)).values() if isinstance(v, typer.Typer)]:
+            cmd = typer.main.get_command(app)
+            if hasattr(cmd, "commands"):
+                text = cmd.get_help(cmd.context_class(cmd, info_name=name))
+                listed = text.split("Commands:", 1)[1]
+                assert "..." not in listed, f"{name}: {listed}"
+
+
 def test_data_takes_the_folder_or_its_dataset_yaml():
     for name, cmd in COMMANDS:
         for p in cmd.params:

@@ -34,7 +34,7 @@ def _json(obj) -> bytes:
     return (json.dumps(obj, indent=1) + "\n").encode()
 
 
-@app.command()
+@app.command(short_help="Render simulated frames with their truth.")
 @exits_2_on_bad_input
 def render(
     lab: Path = typer.Option(Path("default.yaml"), help="Lab fixture (C-arm, camera, board, knobs): a file or a "
@@ -106,7 +106,7 @@ def _host_port(text: str, option: str) -> tuple[str, int]:
     return host, int(port)
 
 
-@app.command()
+@app.command(short_help="Serve the simulated rig on the wire.")
 @exits_2_on_bad_input
 def serve(
     port: int = typer.Option(5025, min=0, max=65535, help="TCP port of the line protocol (0: a free one, printed)."),
