@@ -27,9 +27,9 @@ bootstrap: $(VENV)/.installed
 test: bootstrap
 	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
-# The whole chain on the simulated lab: calibrate the rig, acquire the cube, label it from the optical view of the
-# board (no truth read), train both stages (whole frame, zoom-in), evaluate, predict; then a summary against the
-# simulator's truth.
+# The whole chain on the simulated lab: calibrate the rig (camera, its mounting, the board's print), acquire the
+# cube, label it from the optical view of the board (no truth read), train both stages (whole frame, zoom-in),
+# evaluate, predict; then a summary against the simulator's truth.
 DEMO := demo-output
 demo: bootstrap
 	@if [ -e $(DEMO) ]; then echo "make demo: the previous $(DEMO)/ is replaced (move it away first to keep it)"; fi
@@ -38,8 +38,10 @@ demo: bootstrap
 	$(VENV)/bin/calibrate camera $(DEMO)/sessions/calib-camera --out $(DEMO)/calib/camera.yaml
 	$(VENV)/bin/acquire run --plan fixtures/plans/calib_dome.yaml --out $(DEMO)/sessions/calib-dome
 	$(VENV)/bin/calibrate dome $(DEMO)/sessions/calib-dome --camera $(DEMO)/calib/camera.yaml --out $(DEMO)/calib/dome.yaml
+	$(VENV)/bin/acquire run --plan fixtures/plans/calib_board.yaml --out $(DEMO)/sessions/calib-board
+	$(VENV)/bin/calibrate board $(DEMO)/sessions/calib-board --camera $(DEMO)/calib/camera.yaml --out $(DEMO)/calib/board.yaml
 	$(VENV)/bin/acquire run --plan fixtures/plans/demo_cube.yaml --out $(DEMO)/sessions/cube
-	$(VENV)/bin/label project $(DEMO)/sessions/cube --calib $(DEMO)/calib --out $(DEMO)/data --board fixtures/boards/charuco_11x9_25mm_as_printed.yaml
+	$(VENV)/bin/label project $(DEMO)/sessions/cube --calib $(DEMO)/calib --out $(DEMO)/data
 	$(VENV)/bin/train-pose --data $(DEMO)/data/dataset.yaml --cfg n --img 256 --epochs 3 --batch 8 --workers 0 --project $(DEMO)/model/runs --name demo
 	$(VENV)/bin/train-pose --data $(DEMO)/data/dataset.yaml --cfg n --zoom 256 --first $(DEMO)/model/runs/demo/best.pt --epochs 3 --batch 8 --workers 0 --project $(DEMO)/model/runs --name demo-zoom
 	$(VENV)/bin/eval-pose --weights $(DEMO)/model/runs/demo-zoom/best.pt --data $(DEMO)/data --split val --out $(DEMO)/model/eval

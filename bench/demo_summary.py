@@ -25,7 +25,9 @@ def _frames(session: Path) -> tuple[int, int]:
 def main(root: str = "demo-output") -> None:
     root = Path(root)
     print("\n==== xray6d demo: the whole chain on the simulated lab ====")
-    for name in ("calib-camera", "calib-dome", "cube"):
+    for name in ("calib-camera", "calib-dome", "calib-board", "cube"):
+        if not (root / "sessions" / name).is_dir():
+            continue
         ok, n = _frames(root / "sessions" / name)
         extra = " + a CBCT series (ct/)" if (root / "sessions" / name / "ct").is_dir() else ""
         print(f"acquired  {name:13s} {ok}/{n} frames ok{extra}   ({root / 'sessions' / name})")
@@ -39,6 +41,12 @@ def main(root: str = "demo-output") -> None:
     print(f"calibrate dome:   T_det_from_cam {np.linalg.norm(T[:3, 3] - Tt[:3, 3]):.3f} mm and "
           f"{np.degrees(rotation_angle_between(Tt[:3, :3], T[:3, :3])):.4f} deg off truth  "
           f"({root / 'calib' / 'dome.yaml'})")
+    if (root / "calib" / "board.yaml").is_file():
+        board = yaml.safe_load((root / "calib" / "board.yaml").read_text())
+        sx, sy = truth.get("board_print_scale", [1.0, 1.0])
+        print(f"calibrate board:  print scale {board['scale_x']:.5f} x {board['scale_y']:.5f}, "
+              f"{100 * abs(board['scale_x'] - sx):.4f} % and {100 * abs(board['scale_y'] - sy):.4f} % off truth  "
+              f"({root / 'calib' / 'board.yaml'})")
     rep = json.loads((root / "data" / "report.json").read_text())
     c, t = rep["counts"], rep["truth_error"]
     print(f"label project:    {c['labeled']} frames labeled, {c['rejected']} left out (see report.json); against "

@@ -8,8 +8,8 @@ with the ``cube_sides.yaml`` distribution (six sides, rx, ry, rz uniform in +-45
 plan's ranges; ``--frames`` in all) and a screw session with the ``screw_train.yaml`` distribution, and labels both.
 ``frames_per_s``: frames labeled per second of ``label project`` wall time (masks, DICOM copies, BOP and report
 included). ``truth_error``: the label error against ``truth/`` (DESIGN §8). Labeling is run as a lab would: with
-the board as printed and measured (``fixtures/boards/charuco_11x9_25mm_as_printed.yaml``: the simulated print is
-0.2 % large) and the board's shape estimated from the session. ``--budget`` labels the cube session again with
+the board's print measured by ``calibrate board`` (the simulated print is 0.2 % large; only the lab's board file
+goes in) and the board's shape estimated from the session. ``--budget`` labels the cube session again with
 each calibration swapped for truth in turn, with the occluded-corner cut off, with the board file as designed, with
 the board taken as flat, and a noise-free session (flat board printed to scale) with exact calibration, so that each
 term of the error can be read off. Prints one JSON object last.
@@ -36,8 +36,6 @@ from xray6d.hardware.sim.knobs import noiseless_plan  # noqa: E402
 from xray6d.labeling.oracle import truth_calibration  # noqa: E402
 
 FIXTURES = ROOT / "fixtures"
-# The simulated lab's board as printed (0.2 % large) and measured (issue 31 replaces this with a measured print).
-PRINTED = FIXTURES / "boards" / "charuco_11x9_25mm_as_printed.yaml"
 
 
 def uniform_plan(name: str, folder: Path, frames: int, seed: int, lab: Path | None = None) -> Path:
@@ -64,16 +62,18 @@ def calibrate(folder: Path) -> Path:
 
     cam_s = acquire(FIXTURES / "plans" / "calib_camera.yaml", folder / "calib_camera")
     dome_s = acquire(FIXTURES / "plans" / "calib_dome.yaml", folder / "calib_dome")
+    board_s = acquire(FIXTURES / "plans" / "calib_board.yaml", folder / "calib_board")
     out = folder / "calib"
     for args in (["camera", cam_s, "--out", out / "camera.yaml"],
-                 ["dome", dome_s, "--camera", out / "camera.yaml", "--out", out / "dome.yaml"]):
+                 ["dome", dome_s, "--camera", out / "camera.yaml", "--out", out / "dome.yaml"],
+                 ["board", board_s, "--camera", out / "camera.yaml", "--out", out / "board.yaml"]):
         r = CliRunner().invoke(app, [str(a) for a in args])
         if r.exit_code != 0:
             raise RuntimeError(r.output)
     return out
 
 
-def label(session: Path, calib: Path, out: Path, jobs: int, gates: Gates = Gates(), board: Path | None = PRINTED,
+def label(session: Path, calib: Path, out: Path, jobs: int, gates: Gates = Gates(), board: Path | None = None,
           board_shape: bool = True) -> dict:
     t0 = time.perf_counter()
     res = label_session(session, calib, out, jobs=jobs, gates=gates, board=board, board_shape=board_shape)
@@ -123,16 +123,18 @@ def main() -> None:
             budget[name] = label(cube, c, tmp / f"ds-{len(budget)}", args.jobs, g)["truth_error"]
             print(json.dumps({name: budget[name]}), flush=True)
         c = truth_calibration(cube, tmp / "c-b")
-        for name, kw in {"board_file_as_designed (print 0.2 % large; truth calibration)": {"board": None},
-                         "board_taken_flat (bulge up to 0.5 mm; truth calibration)": {"board_shape": False}}.items():
-            budget[name] = label(cube, c, tmp / f"ds-{len(budget)}", args.jobs, **kw)["truth_error"]
+        unmeasured = truth_calibration(cube, tmp / "c-u")
+        (unmeasured / "board.yaml").unlink()  # the lab's board file as it is
+        for name, (cal, kw) in {
+                "board_file_as_designed (print 0.2 % large; truth calibration)": (unmeasured, {}),
+                "board_taken_flat (bulge up to 0.5 mm; truth calibration)": (c, {"board_shape": False})}.items():
+            budget[name] = label(cube, cal, tmp / f"ds-{len(budget)}", args.jobs, **kw)["truth_error"]
             print(json.dumps({name: budget[name]}), flush=True)
         quiet = acquire(uniform_plan("cube_sides", tmp / "nlp", args.frames, 11,
                                      lab=noiseless_plan("calib_camera", tmp / "nl").parent / "lab.yaml"),
                         tmp / "cube-quiet")
         name = "noise_free_session (truth calibration)"
-        budget[name] = label(quiet, truth_calibration(quiet, tmp / "c-q"), tmp / "ds-q", args.jobs,
-                             board=None)["truth_error"]
+        budget[name] = label(quiet, truth_calibration(quiet, tmp / "c-q"), tmp / "ds-q", args.jobs)["truth_error"]
         print(json.dumps({name: budget[name]}), flush=True)
         result["budget"] = budget
     print(json.dumps(result))

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from functools import cached_property
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Optional
 
 import cv2
 import numpy as np
@@ -34,6 +34,12 @@ class BoardSpec(Strict):
     squares_y: int = Field(ge=3, le=64)
     square_mm: float = Field(gt=0, le=500)
     marker_mm: float = Field(gt=0, le=500)
+    #: The print's scale along the board's x and y (physical mm per mm of the file): a printer stretches each axis
+    #: by 0.1-0.5 %, one more than the other. 1 in a board file; ``calibrate board`` measures them.
+    scale_x: float = Field(1.0, gt=0.9, lt=1.1)
+    scale_y: float = Field(1.0, gt=0.9, lt=1.1)
+    #: where a measured board's scales come from (``calibrate board``: the session, views, 1-sigma, RMS)
+    measured: Optional[dict] = None
 
     @field_validator("dictionary")
     @classmethod
@@ -68,8 +74,8 @@ class BoardSpec(Strict):
 
     @property
     def size_mm(self) -> tuple[float, float]:
-        """(width, height) of the chessboard area in mm."""
-        return self.squares_x * self.square_mm, self.squares_y * self.square_mm
+        """(width, height) of the chessboard area in mm, as printed (:attr:`scale_x`, :attr:`scale_y`)."""
+        return self.squares_x * self.square_mm * self.scale_x, self.squares_y * self.square_mm * self.scale_y
 
     @cached_property
     def cv_board(self) -> cv2.aruco.CharucoBoard:
@@ -78,15 +84,18 @@ class BoardSpec(Strict):
 
     @cached_property
     def corners_board(self) -> np.ndarray:
-        """Inner chessboard corners (N, 3) in the ``board`` frame (mm, z = 0), indexed by ChArUco corner id."""
-        return np.asarray(self.cv_board.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+        """Inner chessboard corners (N, 3) in the ``board`` frame (mm, z = 0, as printed: scaled by
+        :attr:`scale_x` and :attr:`scale_y`), indexed by ChArUco corner id."""
+        P = np.asarray(self.cv_board.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+        return P * np.array([self.scale_x, self.scale_y, 1.0])
 
     def render(self, px_per_mm: float) -> np.ndarray:
-        """The board as printed: uint8 (H, W) with pixel ``(i, j)`` covering board mm ``[j, j+1) / px_per_mm`` in x.
+        """The board's file as it is sent to the printer: uint8 (H, W) with pixel ``(i, j)`` covering file mm
+        ``[j, j+1) / px_per_mm`` in x (the print's own scale is not applied).
 
-        Board mm ``X`` maps to image column ``X * px_per_mm - 0.5`` (pixel centres at integers).
+        File mm ``X`` maps to image column ``X * px_per_mm - 0.5`` (pixel centres at integers).
         """
-        w_mm, h_mm = self.size_mm
+        w_mm, h_mm = self.squares_x * self.square_mm, self.squares_y * self.square_mm
         size = (int(round(w_mm * px_per_mm)), int(round(h_mm * px_per_mm)))
         if abs(size[0] - w_mm * px_per_mm) > 1e-6 or abs(size[1] - h_mm * px_per_mm) > 1e-6:
             raise ValueError(f"px_per_mm={px_per_mm} does not give a whole number of pixels for {w_mm}x{h_mm} mm")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import typer
@@ -224,6 +225,81 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
     typer.echo(f"{out}: {len(used)} of {len(res.views) + len(unreadable)} views, {res.cylinders} cylinders; residual "
                f"{res.residual_mm:.4f} mm RMS ({res.rms_px:.3f} px); 1-sigma {np.round(res.std_mm, 4).tolist()} mm, "
                f"{np.round(res.std_deg, 5).tolist()} deg")
+
+
+@app.command(short_help="The board's print scale, from table moves.")
+@exits_2_on_bad_input
+def board(session: Path = typer.Argument(..., help="Session folder of a board plan (the bundled calib_board plan: "
+                                             "the C-arm still, the table moved about)."),
+          camera_file: Path = typer.Option(..., "--camera", help="camera.yaml from calibrate camera."),
+          out: Path = typer.Option(..., "--out", help="board.yaml to write: the board file with its measured "
+                                                      "scale_x and scale_y; put it in the calibration folder, where "
+                                                      "label project --calib finds it."),
+          board_file: Optional[Path] = typer.Option(None, "--board", help="The board file the print was made from "
+                                                    "(a file or a bundled board's name); default: the lab's.")):
+    """The print scale of the board along its x and y, measured from the session's table moves.
+
+    The table's read-back says how far it carried the board; the camera, still on the C-arm's detector, sees how
+    far the corners moved. A print at the wrong scale would move by the wrong amount, so the fit of the scales
+    (with the board's pose and the table's axes) to every view measures them to about 0.01 %, each with its
+    1-sigma. A steel rule reads a print to ~0.1 %.
+
+    Examples:
+
+        acquire run --plan calib_board.yaml --out sessions/calib-board
+
+        calibrate board sessions/calib-board --camera calib/camera.yaml --out calib/board.yaml
+    """
+    from xray6d.calibration.board_print import BoardView, fit_print_scale, measured_board
+    from xray6d.calibration.charuco import load_board
+    from xray6d.calibration.detect import charuco_corners, charuco_detector
+    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.results import load_camera
+    from xray6d.resources import resolve
+
+    plan, records = _session(session)
+    cam = load_camera(camera_file)
+    spec = load_board(resolve(board_file, "boards", "--board")) if board_file is not None \
+        else load_lab(plan["lab"]).board
+    if plan.get("grid") is not None:
+        moving = [a for a in ("rx", "ry", "rz", "sid") if len({_first(r, a) for r in records}) > 1]
+        if moving:
+            raise ConfigError(session / "plan.yaml", "grid", f"the C-arm moved ({', '.join(moving)} vary): the "
+                              "camera on its detector must stay still while the table moves the board "
+                              "(the bundled calib_board plan)")
+    detector = charuco_detector(spec, cam.K, cam.dist)
+    views = []
+    t0 = time.monotonic()
+    for n, r in enumerate(records):
+        path = session / r["files"]["optical"]
+        img, why = read_gray(path)
+        if img is None:
+            error_line(why, "view left out")
+            continue
+        if (img.shape[1], img.shape[0]) != cam.image_size:
+            raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
+                              f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
+        uv, ids = charuco_corners(detector, img)
+        rb = r["readback"]
+        views.append(BoardView(r["frame"], uv, ids, np.array([rb["tx"], rb["ty"], rb["tz"]], float)))
+        _progress(n + 1, len(records), t0, "views")
+    try:
+        fit = fit_print_scale(views, spec, cam)
+    except ValueError as exc:
+        raise ConfigError(session, "views", str(exc)) from None
+    out.parent.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(out)  # what a killed run left
+    _dump(out, measured_board(spec, fit, str(session)))
+    (sx, sy), (ex, ey) = fit.scale, fit.std
+    typer.echo(f"{out}: print scale x {sx:.5f} +- {ex:.5f}, y {sy:.5f} +- {ey:.5f} ({100 * (sx - 1):+.3f} %, "
+               f"{100 * (sy - 1):+.3f} %); {len(fit.views)} views, {fit.corners} corners, RMS {fit.rms_px:.3f} px; "
+               f"table travel {fit.travel_mm[0]:.0f} x {fit.travel_mm[1]:.0f} mm")
+
+
+def _first(record: dict, axis: str):
+    """The commanded value of ``axis`` in a frame record, rounded as the plan's grid gives it."""
+    v = record.get("commanded", {}).get(axis)
+    return None if v is None else round(float(v), 6)
 
 
 def main() -> None:

@@ -77,13 +77,14 @@ def _kept(out: Path) -> str:
 @exits_2_on_bad_input
 def project(
     session: Path = typer.Argument(..., help="Session folder written by `acquire run`."),
-    calib: Path = typer.Option(..., "--calib", help="Folder with camera.yaml and dome.yaml from `calibrate`."),
+    calib: Path = typer.Option(..., "--calib", help="Folder with camera.yaml and dome.yaml from `calibrate`, and "
+                               "board.yaml from `calibrate board` where the print was measured."),
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (built in OUT.partial/, then renamed). "
                              "Re-running on it labels only what is missing."),
     test: Optional[Path] = typer.Option(None, "--test", help="A second session whose frames become the test split."),
     board: Optional[Path] = typer.Option(None, "--board", help="Board YAML (or a bundled board's name) to use instead "
-                                         "of the lab's: the square size measured on the print, which absorbs the "
-                                         "printer's scale."),
+                                         "of CALIB/board.yaml (the print's scale as calibrate board measured it) "
+                                         "or, without one, the lab's board file as it is (said as a warning)."),
     seed: int = typer.Option(0, help="Seed of the train/val split."),
     val: float = typer.Option(0.3, help="Fraction of frames in the val split (the paper's 70/30)."),
     jobs: int = typer.Option(0, help="Worker processes (0: one per CPU core)."),
@@ -148,6 +149,15 @@ def project(
                    f"in {res.out / 'report.json'} (\"rejected\")")
     for line in filter(None, partial):
         typer.echo(f"  {line}")
+    b = rep.get("board", {})
+    if b.get("source") == "nominal, unmeasured":
+        error_line(f"the board's print scale is unmeasured: {res.out} is labeled with the lab's board file as it is. "
+                   "A print is 0.1-0.5 % off its file, and the labels' depth as much (0.7 mm on the bundled lab); "
+                   f"measure it with calibrate board (it writes {calib / 'board.yaml'}, which --calib then uses)",
+                   "warning")
+    else:
+        typer.echo(f"  board: {b.get('source')} ({b.get('file')}), print scale {b['scale'][0]:.5f} x "
+                   f"{b['scale'][1]:.5f}")
     if "truth_error" in rep:
         t = rep["truth_error"]
         typer.echo(f"  against truth: ADD median {t['add_mm_median']:.4f} mm, p99 {t['add_mm_p99']:.4f} mm, "

@@ -72,9 +72,10 @@ def dataset_from_session(session: str | Path, out: str | Path, val_fraction: flo
 
 def truth_calibration(session: str | Path, folder: str | Path, camera_from: Path | None = None,
                       dome_from: Path | None = None) -> Path:
-    """``camera.yaml`` and ``dome.yaml`` written into ``folder`` from a simulated session's ``truth/rig.json``, or
-    copied from the folders ``camera_from`` / ``dome_from`` (to swap one calibration for truth at a time): the
-    calibrations a ``label project`` of the session would use if calibration made no error. Returns ``folder``."""
+    """``camera.yaml``, ``dome.yaml`` and ``board.yaml`` (the print's true scale) written into ``folder`` from a
+    simulated session's ``truth/rig.json``, or the first two copied from the folders ``camera_from`` /
+    ``dome_from`` (to swap one calibration for truth at a time): the calibrations a ``label project`` of the session
+    would use if calibration made no error. Returns ``folder``."""
     import shutil
 
     import yaml
@@ -87,6 +88,13 @@ def truth_calibration(session: str | Path, folder: str | Path, camera_from: Path
     (folder / "camera.yaml").write_text(yaml.safe_dump(cam))
     (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
                                                        "rms_px": 0.0}))
+    plan = yaml.safe_load((session / "plan.yaml").read_text())
+    from xray6d.calibration.lab import load_lab
+
+    board = load_lab(plan["lab"]).board.model_dump()
+    sx, sy = rig.get("board_print_scale", [1.0, 1.0])
+    board.update(scale_x=sx, scale_y=sy, measured={"by": "the simulator's truth"})
+    (folder / "board.yaml").write_text(yaml.safe_dump(board))
     if camera_from is not None:
         shutil.copy(Path(camera_from) / "camera.yaml", folder / "camera.yaml")
     if dome_from is not None:

@@ -118,7 +118,7 @@ def session_geometry(reader: SessionReader, board: BoardSpec | None = None) -> S
                               f"{lab.board.dictionary}; --board is the lab's board as measured on the print")
         # The plan places the instrument by the print (its centre, offsets along it): where the print is larger,
         # so is the distance from the board's origin.
-        ratio = board.square_mm / lab.board.square_mm
+        ratio = np.array([board.square_mm * board.scale_x, board.square_mm * board.scale_y]) / lab.board.square_mm
         for T in poses:
             T[:2, 3] *= ratio
     return SessionGeometry(reader.folder, board or lab.board, plan.object_path, plan.instrument, tuple(poses),
@@ -165,7 +165,8 @@ _worker_cache: dict = {}
 
 def _prepared(job: FrameJob) -> _Prepared:
     # Keyed by content, not identity: each chunk of frames arrives in a worker as a fresh unpickled job.
-    key = (str(job.geo.folder), job.calib.digest, job.geo.board.square_mm, job.shape)
+    key = (str(job.geo.folder), job.calib.digest, job.geo.board.square_mm, job.geo.board.scale_x,
+           job.geo.board.scale_y, job.shape)
     if key not in _worker_cache:
         _worker_cache.clear()
         import trimesh
@@ -276,6 +277,9 @@ class LabelResult:
     new: int = 0
     elapsed_s: float = 0.0
     shapes: dict = field(default_factory=dict)  # per session folder: the board shape record of labeling.json
+    #: where the board's print scale came from: ``source`` ``measured`` (CALIB/board.yaml, from calibrate board),
+    #: ``given`` (--board) or ``nominal, unmeasured`` (the lab's file as it is), with ``file`` and ``scale``
+    board: dict = field(default_factory=dict)
 
 
 def _journal_append(path: Path, rec: dict) -> None:
@@ -287,7 +291,9 @@ def _journal_append(path: Path, rec: dict) -> None:
 
 def _inputs(sessions: list[SessionGeometry], calib: Calibration, gates: Gates, seed: int, val: float) -> dict:
     return {"sessions": [{"folder": str(g.folder.resolve()), "plan_digest": g.plan_digest,
-                          "board_square_mm": g.board.square_mm} for g in sessions],
+                          "board_square_mm": g.board.square_mm,
+                          **({"board_scale": [g.board.scale_x, g.board.scale_y]}
+                             if (g.board.scale_x, g.board.scale_y) != (1.0, 1.0) else {})} for g in sessions],
             "calibration": calib.files | {"digest": calib.digest}, "gates": gates.__dict__ | {},
             "seed": seed, "val_fraction": val}
 
@@ -321,6 +327,7 @@ def changed_inputs(before: dict, now: dict) -> list[str]:
         if x["folder"] == y["folder"] and x["plan_digest"] != y["plan_digest"]:
             out.append(f"{name}: its plan changed since ({x['plan_digest'][:12]} before, {y['plan_digest'][:12]} now)")
         differ("--board (square mm)", x.get("board_square_mm"), y.get("board_square_mm"))
+        differ("--board (print scale x, y)", x.get("board_scale", [1.0, 1.0]), y.get("board_scale", [1.0, 1.0]))
     ca, cb = a.get("calibration", {}), b.get("calibration", {})
     if ca != cb:
         files = [k for k in sorted(set(ca) | set(cb)) if k != "digest" and ca.get(k) != cb.get(k)]
@@ -364,7 +371,15 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     t0 = time.monotonic()
     out = Path(out)
     calib = load_calibration(calib_dir)
-    board_spec = load_board(board) if board is not None else None
+    measured = Path(calib_dir) / "board.yaml"
+    if board is not None:
+        board_spec = load_board(board)
+        board_info = {"source": "given", "file": str(Path(board).resolve())}
+    elif measured.is_file():
+        board_spec = load_board(measured)
+        board_info = {"source": "measured", "file": str(measured.resolve())}
+    else:
+        board_spec, board_info = None, {"source": "nominal, unmeasured"}
     readers = [SessionReader.open(session)] + ([SessionReader.open(test_session)] if test_session else [])
     geos = [session_geometry(r, board_spec) for r in readers]
     if len(geos) == 2 and geos[1].instrument.name != geos[0].instrument.name:
@@ -472,7 +487,10 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     extra = {"source": {"sessions": [str(g.folder.resolve()) for g in geos]},
              "labeling": {"calibration": calib.files, "command": "label project"}}
     write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out)
-    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes)
+    b = geos[0].board
+    board_info = {**board_info, "scale": [b.scale_x, b.scale_y], "square_mm": b.square_mm,
+                  **({"measured": b.measured} if b.measured else {})}
+    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes, board_info)
     from xray6d.labeling.report import write_report
 
     write_report(root, result, readers, geos, splits, calib.files)

@@ -114,6 +114,7 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
                    **{f"split_{k}": len(v) for k, v in splits.items()}},
         "quality": {"board_rms_px_median": float(np.median(rms)) if rms else None,
                     "corners_used_median": float(np.median([r["board"]["corners_used"] for r in ok])) if ok else None},
+        "board": result.board,
         "board_shape": result.shapes,
         "rejected": rejected,
         "acquisition_failed": result.skipped,
@@ -215,6 +216,10 @@ def write_html(root: Path, report: dict, per: dict[str, dict], worst: list[str],
                 ("Calibration", _calibration_section(calibration) if calibration else "<p>not recorded</p>"),
                 ("Worst frames (green: the label; red: the truth, where known)", grid),
                 ("Every labeled frame, worst first", every)]
+    b = report.get("board", {})
+    board_note = (f" Board: {b.get('source', 'not recorded')}"
+                  + (f" ({b['file']})" if b.get("file") else "")
+                  + (f", print scale {b['scale'][0]:.5f} x {b['scale'][1]:.5f}" if b.get("scale") else "") + ".")
     text = H.page(f"{report['object']}: labeled dataset {root.name.removesuffix('.partial')}", sections,
-                  note="Sessions: " + ", ".join(report["sessions"]))
+                  note="Sessions: " + ", ".join(report["sessions"]) + "." + board_note)
     return H.write_page(root / "report.html", text)

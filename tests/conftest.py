@@ -52,6 +52,7 @@ def sessions(tmp_path_factory):
         for name in ("calib_camera", "calib_dome"):
             plan = FIXTURES / "plans" / f"{name}.yaml" if noise == "default" else noiseless_plan(name, root / "nl")
             out[noise, name] = acquire(plan, root / f"{noise}-{name}")
+    out["default", "calib_board"] = acquire(FIXTURES / "plans" / "calib_board.yaml", root / "default-calib_board")
     return root, out
 
 
@@ -75,6 +76,9 @@ def calibrated(sessions):
         dome = root / f"{noise}-cal" / "dome.yaml"
         r = _invoke("dome", s[noise, "calib_dome"], "--camera", cam, "--out", dome)
         assert r.exit_code == 0, r.output
+        if noise == "default":  # the print's scale, which the labeling tests take from here
+            r = _invoke("board", s[noise, "calib_board"], "--camera", cam, "--out", root / f"{noise}-cal" / "board.yaml")
+            assert r.exit_code == 0, r.output
         res[noise] = (yaml.safe_load(cam.read_text()), yaml.safe_load(dome.read_text()),
                       json.loads((s[noise, "calib_dome"] / "truth" / "rig.json").read_text()))
     return res

@@ -44,7 +44,14 @@ class BoardSurface:
 
     @property
     def print_scale(self) -> float:
+        """Along the board's x (physical mm per nominal mm)."""
         return float(self.knobs.print_scale)
+
+    @property
+    def print_scale_xy(self) -> tuple[float, float]:
+        """Along the board's x and y: a printer may stretch one axis more than the other."""
+        sy = self.knobs.print_scale_y
+        return float(self.knobs.print_scale), float(self.knobs.print_scale if sy is None else sy)
 
     @property
     def flat(self) -> bool:
@@ -53,7 +60,8 @@ class BoardSurface:
     @property
     def physical_size_mm(self) -> tuple[float, float]:
         w, h = self.board.size_mm
-        return w * self.print_scale, h * self.print_scale
+        sx, sy = self.print_scale_xy
+        return w * sx, h * sy
 
     def _raw(self, x, y):
         x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
@@ -90,7 +98,7 @@ class BoardSurface:
         board) really lies: placed by the print, so moved with its scale, then lifted by the surface height under its
         origin and tilted with the surface there."""
         T = T_board_from_obj.matrix.copy()
-        T[:2, 3] *= self.print_scale
+        T[:2, 3] *= self.print_scale_xy
         if self.flat:
             return Pose(T, "board", "obj")
         x, y = T[0, 3], T[1, 3]

@@ -52,7 +52,10 @@ class CbctKnobs(Strict):
 class BoardKnobs(Strict):
     """The printed board as it lies in the lab (``hardware/sim/board.py``)."""
 
-    print_scale: float = Field(default=1.0, gt=0.9, lt=1.1, description="physical mm per nominal mm of the print")
+    print_scale: float = Field(default=1.0, gt=0.9, lt=1.1, description="physical mm per nominal mm of the print "
+                               "(along the board's x, and y unless print_scale_y says otherwise)")
+    print_scale_y: float | None = Field(default=None, gt=0.9, lt=1.1, description="the same along the board's y, "
+                                        "where a printer stretches one axis more than the other; None: print_scale")
     flatness_mm: float = Field(default=0.0, ge=0, le=5, description="largest height of the board's bulge, mm")
     flatness_wavelength_mm: float = Field(default=400.0, gt=10, description="length scale of the bulge")
     flatness_seed: int = 0
@@ -87,13 +90,20 @@ def noiseless_plan(name: str, folder: str | Path) -> Path:
     """A copy of the bundled plan ``name`` whose lab (a copy of the default lab, its board at the designed size)
     names knobs with every noise source at zero; written under ``folder``, returns the plan's path. For measuring
     what the toolkit's methods give when the lab itself adds no error."""
+    from xray6d.resources import bundle_root
+
+    return plan_with_knobs(name, folder, load_knobs(bundle_root() / "sim" / "default.yaml").noiseless())
+
+
+def plan_with_knobs(name: str, folder: str | Path, knobs: "SimKnobs") -> Path:
+    """A copy of the bundled plan ``name`` whose lab (a copy of the default lab) names ``knobs``; written under
+    ``folder``, returns the plan's path. For a lab unlike the bundled one (another print, more noise)."""
     import yaml
 
     from xray6d.resources import bundle_root
 
     root, folder = bundle_root(), Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    knobs = load_knobs(root / "sim" / "default.yaml").noiseless()
     (folder / "knobs.yaml").write_text(yaml.safe_dump(knobs.model_dump()))
     lab = yaml.safe_load((root / "lab" / "default.yaml").read_text())
     lab["carm"] = str(root / "carm" / "generic_ceiling.yaml")

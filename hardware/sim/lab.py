@@ -113,6 +113,7 @@ class SimulatedLab:
             "source_isocenter_mm": self.carm.source_isocenter_mm,
             "carm": self.carm.name,
             "board": self.board.name,
+            "board_print_scale": list(self.surface.print_scale_xy),  # physical mm per mm of the file, x and y
         }
 
     def representable_state(self, true: RigState) -> tuple[RigState, XrayProjection]:

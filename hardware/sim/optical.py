@@ -73,7 +73,7 @@ class OpticalRenderer:
         return tex_xy, front
 
     def _surface_lookup(self, T_cam_from_board: Pose, surf: BoardSurface) -> tuple[np.ndarray, np.ndarray]:
-        """Texture coordinates (h, w, 2) where each ray meets the physical board (printed at ``surf.print_scale``,
+        """Texture coordinates (h, w, 2) where each ray meets the physical board (printed at ``surf.print_scale_xy``,
         bulging by ``surf.height``), and whether it meets it in front of the camera. The ray is intersected with the
         plane z = -h at the height found at the previous hit; three rounds converge to ~1e-4 mm for a bulge of
         0.5 mm over the default 400 mm wavelength. float32 throughout: 1e-5 mm at the board's size."""
@@ -91,9 +91,10 @@ class OpticalRenderer:
             x, y = lam * ax - ox, lam * ay - oy
             if not surf.flat:
                 z = -surf.height_lookup(x, y)
-        s = np.float32(BOARD_PX_PER_MM / surf.print_scale)  # physical mm -> nominal mm of the print -> texel
+        # physical mm -> nominal mm of the print (per axis) -> texel
+        sx, sy = (np.float32(BOARD_PX_PER_MM / s) for s in surf.print_scale_xy)
         front = np.isfinite(lam) & (lam > 0)
-        tex_xy = np.stack([x * s - np.float32(0.5), y * s - np.float32(0.5)], -1)
+        tex_xy = np.stack([x * sx - np.float32(0.5), y * sy - np.float32(0.5)], -1)
         tex_xy[~front] = -1e6
         return tex_xy, front
 
@@ -102,7 +103,7 @@ class OpticalRenderer:
         s = BOARD_PX_PER_MM
         A = np.array([[s, 0, -0.5], [0, s, -0.5], [0, 0, 1.0]])  # board mm -> texture pixel (centres at integers)
         surf = self.surface
-        if surf is None or (surf.flat and surf.print_scale == 1.0):
+        if surf is None or (surf.flat and surf.print_scale_xy == (1.0, 1.0)):
             tex_xy, front = self._plane_lookup(T_cam_from_board, A, self.camera.ray_map())
         else:
             tex_xy, front = self._surface_lookup(T_cam_from_board, surf)

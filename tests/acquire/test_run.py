@@ -241,10 +241,10 @@ def test_smoke_over_scpi_against_carm_sim_serve_with_faults(smoke, tmp_path):
     assert "XAImage" in text and [ln for ln in text.splitlines() if "Error" in ln] == []
     # label project works from the session folder alone, whichever backend wrote it
     from xray6d.labeling.project import label_session
-    from tests.calibration.calib_sessions import PRINTED, truth_calibration
+    from tests.calibration.calib_sessions import truth_calibration
 
     res = label_session(tmp_path / "s", truth_calibration(tmp_path / "s", tmp_path / "calib"), tmp_path / "ds",
-                        jobs=1, board=PRINTED)
+                        jobs=1)
     rep = json.loads((res.out / "report.json").read_text())
     assert rep["counts"]["labeled"] == 8 and rep["truth_error"]["add_mm_max"] < 0.2, rep["truth_error"]
 

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from xray6d.calibration.cli import app
 from xray6d.calibration.rotations import rotation_angle_between
-from tests.calibration.calib_sessions import FIXTURES
+from tests.calibration.calib_sessions import FIXTURES, acquire
 
 runner = CliRunner()
 
@@ -248,3 +248,37 @@ def test_a_truncated_view_is_named_and_recorded_and_temporaries_of_a_killed_run_
         assert any(v["view"] == frame and v["status"] == "unreadable" for v in saved["per_view"]), saved["per_view"]
     assert not any(f.exists() for f in stale) and keep.exists()
     assert (out / "camera_residuals.png").stat().st_size > 0
+
+
+@pytest.mark.parametrize("sx, sy, flatness", [(1.001, 1.004, 0.8), (0.997, 1.003, 0.5)])
+def test_the_boards_print_scale_per_axis_from_table_moves(sessions, calibrated, tmp_path, sx, sy, flatness):
+    """A print stretched differently along x and y, on a bulging board: calibrate board measures each scale to
+    0.02 % from the table's read-back, with a 1-sigma that covers its error, never from the simulator's knob."""
+    from xray6d.hardware.sim.knobs import load_knobs, plan_with_knobs
+
+    root, _ = sessions
+    knobs = load_knobs(FIXTURES / "sim" / "default.yaml")
+    knobs = knobs.model_copy(update={"board": knobs.board.model_copy(update={
+        "print_scale": sx, "print_scale_y": sy, "flatness_mm": flatness, "flatness_seed": 3})})
+    session = acquire(plan_with_knobs("calib_board", tmp_path / "lab", knobs), tmp_path / "s")
+    out = tmp_path / "board.yaml"
+    r = _invoke("board", session, "--camera", root / "default-cal" / "camera.yaml", "--out", out)
+    assert r.exit_code == 0, r.output
+    b = yaml.safe_load(out.read_text())
+    for got, true, std in ((b["scale_x"], sx, b["measured"]["std"][0]), (b["scale_y"], sy, b["measured"]["std"][1])):
+        assert abs(got - true) < 2e-4 and abs(got - true) < 4 * std + 2e-5, (got, true, std)
+    assert b["name"] == "charuco-11x9-25mm" and b["square_mm"] == 25.0  # the file's geometry, its print measured
+    assert b["measured"]["views"] >= 50 and "print scale x" in r.output
+
+
+def test_calibrate_board_refuses_a_moving_c_arm_and_too_little_travel(sessions, tmp_path):
+    root, s = sessions
+    cam = root / "default-cal" / "camera.yaml"
+    r = _invoke("board", s["default", "calib_camera"], "--camera", cam, "--out", tmp_path / "b.yaml")
+    assert r.exit_code == 2 and "the C-arm moved" in r.output and not (tmp_path / "b.yaml").exists()
+    session = tmp_path / "few"
+    shutil.copytree(s["default", "calib_board"], session)
+    journal = session / "frames.jsonl"
+    journal.write_text("".join(journal.read_text().splitlines(keepends=True)[:4]))
+    r = _invoke("board", session, "--camera", cam, "--out", tmp_path / "b.yaml")
+    assert r.exit_code == 2 and "at least 6 are needed" in r.output and not (tmp_path / "b.yaml").exists()

@@ -158,13 +158,15 @@ def test_phantom_adds_anatomy_to_the_xray_only(lab, screw):
     assert np.array_equal(plain.optical, with_spine.optical)
 
 
-@pytest.mark.parametrize("scale, flatness", [(1.004, 0.0), (1.002, 0.5)])
-def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, scale, flatness):
-    """The board printed at ``scale`` and bulging by up to ``flatness`` mm: ChArUco corners detected in the
-    rendered frame lie where the physical corners project, not where a flat, to-scale board's would."""
+@pytest.mark.parametrize("scale, scale_y, flatness", [(1.004, None, 0.0), (1.002, None, 0.5), (1.001, 1.005, 0.0)])
+def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, scale, scale_y, flatness):
+    """The board printed at ``scale`` (``scale_y`` along y where the printer stretches one axis) and bulging by up
+    to ``flatness`` mm: ChArUco corners detected in the rendered frame lie where the physical corners project, not
+    where a flat, to-scale board's would."""
     from xray6d.hardware.sim.knobs import BoardKnobs
 
-    knobs = lab.knobs.noiseless().model_copy(update={"board": BoardKnobs(print_scale=scale, flatness_mm=flatness)})
+    knobs = lab.knobs.noiseless().model_copy(update={"board": BoardKnobs(print_scale=scale, print_scale_y=scale_y,
+                                                                         flatness_mm=flatness)})
     bent = SimulatedLab.from_file(FIXTURES / "lab" / "default.yaml", knobs=knobs)
     rng = np.random.default_rng(5)
     state = RigState(rx=25.0, ry=-20.0, rz=10.0, sid=1100.0, fov=300.0, tx=10.0, ty=-5.0, tz=690.0)
@@ -175,7 +177,7 @@ def test_a_printed_bulging_board_is_seen_where_its_corners_physically_are(lab, s
     corners, ids, _, _ = det.detectBoard(img)
     ids = ids.ravel()
     P = bent.board.corners_board[ids].copy()
-    P[:, :2] *= scale
+    P[:, :2] *= (scale, scale if scale_y is None else scale_y)
     P[:, 2] = -bent.surface.height(P[:, 0], P[:, 1])
     err = np.linalg.norm(bent.camera.project_from(T_cb.matrix, P) - corners.reshape(-1, 2), axis=1)
     flat = np.linalg.norm(bent.camera.project_from(T_cb.matrix, bent.board.corners_board[ids])

@@ -23,7 +23,7 @@ from xray6d.labeling.project import label_session
 from xray6d.dataset.reader import read_dataset
 from xray6d.dataset.writer import outer_meshes
 from tests.browser import local_references, needs_chromium, render, share, tinted
-from tests.calibration.calib_sessions import FIXTURES, PRINTED, acquire, truth_calibration
+from tests.calibration.calib_sessions import FIXTURES, acquire, truth_calibration
 
 runner = CliRunner()
 
@@ -64,7 +64,7 @@ def screw_sessions(tmp_path_factory):
 def cube_dataset(cube_session, tmp_path_factory):
     root = tmp_path_factory.mktemp("cube-ds")
     calib = truth_calibration(cube_session, root / "calib")
-    r = _invoke("project", cube_session, "--calib", calib, "--out", root / "ds", "--jobs", 2, "--board", PRINTED)
+    r = _invoke("project", cube_session, "--calib", calib, "--out", root / "ds", "--jobs", 2)
     assert r.exit_code == 0, r.output
     return root / "ds"
 
@@ -96,13 +96,20 @@ def test_cube_labels_match_truth_with_exact_calibration(cube_session, cube_datas
 
 def test_the_print_scale_and_the_board_shape_are_absorbed(cube_session, tmp_path):
     """The simulated board is printed 0.2 % large and bulges by up to 0.5 mm: with the board file as designed every
-    label is off by ~0.7 mm in depth; with the measured one, and the shape estimated from the session's views, the
-    labels are as good as the ChArUco corners allow."""
+    label is off by ~0.7 mm in depth, and the report says the print is unmeasured; with its scale (here the true
+    one), and the shape estimated from the session's views, the labels are as good as the ChArUco corners allow."""
     calib = truth_calibration(cube_session, tmp_path / "calib")
-    nominal = json.loads((label_session(cube_session, calib, tmp_path / "a", jobs=1).out / "report.json").read_text())
-    assert nominal["truth_error"]["add_mm_median"] > 0.4
-    flat = label_session(cube_session, calib, tmp_path / "b", jobs=1, board=PRINTED, board_shape=False)
-    shaped = label_session(cube_session, calib, tmp_path / "c", jobs=1, board=PRINTED)
+    unmeasured = tmp_path / "unmeasured"
+    unmeasured.mkdir()
+    for name in ("camera.yaml", "dome.yaml"):
+        shutil.copy(calib / name, unmeasured / name)
+    nominal = json.loads((label_session(cube_session, unmeasured, tmp_path / "a", jobs=1).out
+                          / "report.json").read_text())
+    assert nominal["truth_error"]["add_mm_median"] > 0.4 and nominal["board"]["source"] == "nominal, unmeasured"
+    r = _invoke("project", cube_session, "--calib", unmeasured, "--out", tmp_path / "a2", "--jobs", 1)
+    assert r.exit_code == 0 and "warning: the board's print scale is unmeasured" in r.output, r.output
+    flat = label_session(cube_session, calib, tmp_path / "b", jobs=1, board_shape=False)
+    shaped = label_session(cube_session, calib, tmp_path / "c", jobs=1)
     e_flat = json.loads((flat.out / "report.json").read_text())["truth_error"]
     rep = json.loads((shaped.out / "report.json").read_text())
     assert rep["board_shape"][str(cube_session.resolve())]["views"] == 8
@@ -114,10 +121,11 @@ def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_pa
     root, _ = sessions
     calib = tmp_path / "calib"
     calib.mkdir()
-    for name in ("camera.yaml", "dome.yaml"):
+    for name in ("camera.yaml", "dome.yaml", "board.yaml"):
         shutil.copy(root / "default-cal" / name, calib / name)
-    res = label_session(cube_session, calib, tmp_path / "ds", jobs=1, board=PRINTED)
+    res = label_session(cube_session, calib, tmp_path / "ds", jobs=1)
     rep = json.loads((res.out / "report.json").read_text())
+    assert rep["board"]["source"] == "measured" and rep["board"]["measured"]["by"] == "calibrate board"
     t = rep["truth_error"]
     # Measured on 300 frames (bench/label.py): 0.034 mm median, 0.12 mm max; 8 frames here, so looser bounds.
     assert t["frames"] == 8 and t["add_mm_median"] < 0.1 and t["add_mm_max"] < 0.3, t
@@ -126,7 +134,7 @@ def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_pa
 def test_screw_and_a_test_session(screw_sessions, screw, tmp_path):
     train, test = screw_sessions
     calib = truth_calibration(train, tmp_path / "calib")
-    res = label_session(train, calib, tmp_path / "ds", test_session=test, jobs=2, board=PRINTED)
+    res = label_session(train, calib, tmp_path / "ds", test_session=test, jobs=2)
     rep = json.loads((res.out / "report.json").read_text())
     assert rep["truth_error"]["add_mm_max"] < 0.1 and rep["counts"]["split_test"] == 4
     # the short test session takes the board's shape from the training session of the same lab
@@ -155,6 +163,8 @@ def test_exports_read_as_the_seed_and_bop_toolkit_read_them(cube_dataset):
     d = cube_dataset
     seed = yaml.safe_load((d / "yolov5_6d.yaml").read_text())
     assert Path(seed["path"]) == d.resolve() and isinstance(seed["mesh"], str) and seed["diam"] == pytest.approx(0.03)
+    # the seed's test.py opens the mesh from its own working folder: it resolves from anywhere
+    assert Path(seed["mesh"]).is_absolute() and Path(seed["mesh"]) == d.resolve() / "models" / "cube.ply"
     for split in ("train", "val"):
         lines = (Path(seed["path"]) / seed[split]).read_text().split()
         assert lines and all(ln.startswith("./images/") and ln.endswith(".png") for ln in lines)
@@ -221,8 +231,7 @@ def test_dicom_copies_are_deidentified_and_valid(cube_session, cube_dataset):
 def test_rerun_rewrites_nothing_and_an_interrupted_run_resumes(cube_session, cube_dataset, tmp_path):
     calib = truth_calibration(cube_session, tmp_path / "calib")
     before = {p: p.stat().st_mtime_ns for p in (cube_dataset / "labels").iterdir()}
-    r = _invoke("project", cube_session, "--calib", cube_dataset.parent / "calib", "--out", cube_dataset, "--jobs", 2,
-                "--board", PRINTED)
+    r = _invoke("project", cube_session, "--calib", cube_dataset.parent / "calib", "--out", cube_dataset, "--jobs", 2)
     assert r.exit_code == 0 and "0 labeled now" in r.output, r.output
     assert before == {p: p.stat().st_mtime_ns for p in (cube_dataset / "labels").iterdir()}
 
@@ -233,9 +242,9 @@ def test_rerun_rewrites_nothing_and_an_interrupted_run_resumes(cube_session, cub
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        label_session(cube_session, calib, out, jobs=1, progress=stop_after_3, board=PRINTED)
+        label_session(cube_session, calib, out, jobs=1, progress=stop_after_3)
     assert not out.exists() and len((tmp_path / "ds.partial" / "labeling.jsonl").read_text().splitlines()) == 3
-    res = label_session(cube_session, calib, out, jobs=1, board=PRINTED)
+    res = label_session(cube_session, calib, out, jobs=1)
     assert res.new == 5 and not (tmp_path / "ds.partial").exists()
     for f in (cube_dataset / "labels").iterdir():
         assert (out / "labels" / f.name).read_text() == f.read_text()
@@ -258,7 +267,7 @@ def test_a_board_partly_covered_labels_or_is_gated(cube_session, tmp_path):
         else:
             img[:, : img.shape[1] - 200] = 60  # almost all of it: too few corners
         cv2.imwrite(str(f), img)
-    res = label_session(session, truth_calibration(session, tmp_path / "c"), tmp_path / "ds", jobs=1, board=PRINTED)
+    res = label_session(session, truth_calibration(session, tmp_path / "c"), tmp_path / "ds", jobs=1)
     rep = json.loads((res.out / "report.json").read_text())
     assert rep["counts"]["labeled"] >= 1 and rep["counts"]["rejected"] >= 1
     # left out for too few corners, or because what is left of the board cannot place the cube well enough
@@ -358,7 +367,7 @@ def test_sigkill_of_label_project_leaves_no_worker_alive(cube_session, tmp_path)
 
     calib = truth_calibration(cube_session, tmp_path / "calib")
     proc = subprocess.Popen([sys.executable, "-m", "xray6d.labeling.cli", "project", str(cube_session), "--calib",
-                             str(calib), "--out", str(tmp_path / "ds"), "--jobs", "2", "--board", str(PRINTED)],
+                             str(calib), "--out", str(tmp_path / "ds"), "--jobs", "2"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers: list[int] = []
     deadline = time.monotonic() + 120
@@ -381,13 +390,13 @@ def test_a_partial_session_is_said_and_a_changed_option_is_named(cube_session, c
     lines = journal.read_text().splitlines(keepends=True)
     journal.write_text("".join(lines[:5]))
     calib = cube_dataset.parent / "calib"
-    r = _invoke("project", session, "--calib", calib, "--out", tmp_path / "ds", "--jobs", 1, "--board", PRINTED)
+    r = _invoke("project", session, "--calib", calib, "--out", tmp_path / "ds", "--jobs", 1)
     assert r.exit_code == 0, r.output
     assert r.output.count("a partial session, 5 of 8 planned frames journaled") == 2  # first on stderr, then last
     assert f"acquire run --resume {session}" in r.output
-    r = _invoke("project", cube_session, "--calib", calib, "--out", cube_dataset, "--seed", 3, "--board", PRINTED)
+    r = _invoke("project", cube_session, "--calib", calib, "--out", cube_dataset, "--seed", 3)
     assert r.exit_code == 2 and "--seed: 0 before, 3 now" in r.output, r.output
-    r = _invoke("project", cube_session, "--calib", calib, "--out", cube_dataset, "--board", PRINTED, "--max-rms", 0.4)
+    r = _invoke("project", cube_session, "--calib", calib, "--out", cube_dataset, "--max-rms", 0.4)
     assert r.exit_code == 2 and "--max-rms: 0.5 before, 0.4 now" in r.output, r.output
 
 
@@ -398,7 +407,7 @@ def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
     calib = truth_calibration(cube_session, tmp_path / "calib")
     out = tmp_path / "ds"
     cmd = [sys.executable, "-m", "xray6d.labeling.cli", "project", str(cube_session), "--calib", str(calib),
-           "--out", str(out), "--jobs", "1", "--board", str(PRINTED)]
+           "--out", str(out), "--jobs", "1"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     journal = tmp_path / "ds.partial" / "labeling.jsonl"
     deadline = time.monotonic() + 120
