@@ -130,11 +130,14 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
         **(extra or {}),
     }
     write_bytes_atomic(root / "dataset.yaml", yaml.safe_dump(meta, sort_keys=False).encode())
-    # The seed's YOLOv5-6D: split entries resolve against `path`, one mesh string, diam in metres.
+    # The seed's YOLOv5-6D: split entries resolve against `path`, one mesh string, diam in metres. Its test.py
+    # opens the mesh from its own working folder, not from `path`: the mesh is absolute, as `path` is.
     first = next(iter(splits.values()))[0]
     w, h = image_size_of(root / "images" / f"{first}.png")
-    seed = {"path": str(Path(final_root or root).resolve()), **{name: f"{name}.txt" for name in splits},
-            "mesh": meshes[0] if len(meshes) == 1 else meshes,
+    final = Path(final_root or root).resolve()
+    seed_meshes = [str(final / m) for m in meshes]
+    seed = {"path": str(final), **{name: f"{name}.txt" for name in splits},
+            "mesh": seed_meshes[0] if len(seed_meshes) == 1 else seed_meshes,
             "diam": float(instruments[0].threshold_diameter_mm) / 1000.0 if len(instruments) == 1
             else [float(i.threshold_diameter_mm) / 1000.0 for i in instruments],
             "names": instruments[0].name if len(instruments) == 1 else [i.name for i in instruments],
