@@ -307,7 +307,8 @@ def test_a_full_server_reclaims_the_slot_of_the_socket_silent_longest_and_memory
     silent longest (beyond reclaim_after_s); one in use is never taken. Garbage does not grow the server."""
     import socket
 
-    with _bare_server(lab, max_connections=3, reclaim_after_s=1.0) as (server, host, port):
+    # 2 s: the first newcomer below comes ~0.2 s after the last command, with margin for a loaded machine
+    with _bare_server(lab, max_connections=3, reclaim_after_s=2.0) as (server, host, port):
         socks = [socket.create_connection((host, port), timeout=5) for _ in range(3)]
         for s in socks:
             assert _ask(s, b"*IDN?\n").startswith(b'"XRAY6D')
@@ -315,7 +316,7 @@ def test_a_full_server_reclaims_the_slot_of_the_socket_silent_longest_and_memory
         fresh = socket.create_connection((host, port), timeout=5)
         assert b"too many connections" in _ask(fresh, b"*IDN?\n")  # none silent long enough yet
         fresh.close()
-        time.sleep(1.1)
+        time.sleep(2.1)
         assert _ask(socks[1], b"*IDN?\n").startswith(b'"XRAY6D')  # in use again: not the one to go
         newcomer = socket.create_connection((host, port), timeout=5)
         assert _ask(newcomer, b"*IDN?\n").startswith(b'"XRAY6D')
