@@ -1,13 +1,16 @@
 #!/usr/bin/env python3
 """Calibration benchmark: ``calibrate camera`` and ``calibrate dome`` on simulated sessions, against truth.
 
-    python bench/calibrate.py [--budget] [--seeds 3]
+    python bench/calibrate.py [--budget] [--seeds 3] [--default-seeds 10]
 
 Acquires ``fixtures/plans/calib_camera.yaml`` and ``calib_dome.yaml`` on the simulator, calibrates, and compares
 with ``truth/rig.json``: ``focal_rel_err`` (worst of fx, fy), ``pp_err_px``, ``rms_px`` (camera), ``dome_mm``,
 ``dome_deg`` (T_det_from_cam translation and rotation error); ``camera_s`` and ``dome_s`` the wall time of each
 calibration (detection included). ``--budget`` repeats both with every noise knob at zero and then with one noise
-source at a time (``--seeds`` runs each), and reports the mean errors per source. Prints one JSON object last.
+source at a time (``--seeds`` runs each), and reports the mean errors per source. ``--default-seeds N`` runs the
+default lab N times (the plans' draws and the noise seeded apart) and reports each error's median, 90th percentile
+and worst over them (``default_seeds``): the targets hold at the 90th percentile, not at one lucky seed. Prints one
+JSON object last.
 """
 
 from __future__ import annotations
@@ -97,11 +100,27 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--budget", action="store_true", help="zero noise, then one noise source at a time")
     ap.add_argument("--seeds", type=int, default=2, help="runs per budget line")
+    ap.add_argument("--default-seeds", type=int, default=1, help="runs of the default lab, seeded apart")
     args = ap.parse_args()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), "unknown")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         result = run_once(tmp / "default", None)
+        result["machine"] = cpu
         print(json.dumps({"default": result}), flush=True)
+        if args.default_seeds > 1:
+            runs = [result] + [run_once(tmp / f"default-{s}", None, s) for s in range(1, args.default_seeds)]
+            for s, r in enumerate(runs):
+                print(json.dumps({f"default seed {s}": {k: round(r[k], 6) for k in ("focal_rel_err", "pp_err_px",
+                                                                                   "dome_mm", "dome_deg")}}),
+                      flush=True)
+            result["default_seeds"] = {}
+            for k in ("focal_rel_err", "pp_err_px", "rms_px", "dome_mm", "dome_deg"):
+                v = np.array([r[k] for r in runs])
+                result["default_seeds"][k] = {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+                                              "max": float(v.max()), "seeds": len(runs)}
+            print(json.dumps({"default_seeds": result["default_seeds"]}), flush=True)
         if args.budget:
             zero = load_knobs(FIXTURES / "sim" / "default.yaml").noiseless().model_dump()
             budget = {}
