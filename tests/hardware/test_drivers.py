@@ -213,8 +213,8 @@ def test_lost_and_duplicated_cstores(lab):
 # ------------------------------------------------------------------------ the server's limits and its per-device state
 
 @contextlib.contextmanager
-def _bare_server(lab, **kw):
-    server = ProtocolServer(SimRig(lab, seed=1, time_scale=0.002), **kw)
+def _bare_server(lab, time_scale: float = 0.002, **kw):
+    server = ProtocolServer(SimRig(lab, seed=1, time_scale=time_scale), **kw)
     host, port = server.serve_tcp()
     try:
         yield server, host, port
@@ -236,7 +236,9 @@ def _ask(sock, line: bytes) -> bytes:
 def test_each_device_has_its_own_error_queue_and_reset(lab):
     import socket
 
-    with _bare_server(lab) as (server, host, port):
+    # Motion at half real speed: the table's move below lasts long enough to be still under way when its MOV? comes
+    # on a loaded machine (at 0.002 it took milliseconds, and the check flaked with two test workers on two cores).
+    with _bare_server(lab, time_scale=0.5) as (server, host, port):
         carm, table = socket.create_connection((host, port)), socket.create_connection((host, port))
         assert _ask(table, b"TABL:MOVE 1,2\n").startswith(b"ERR -109")
         assert _ask(carm, b"CARM:FROB\n").startswith(b"ERR -100")
