@@ -98,9 +98,8 @@ def fit_print_scale(views: list[BoardView], board: BoardSpec, camera: CameraMode
     """Fit the print scales to ``views`` of ``board`` (the file's geometry: its own scales are ignored) seen by
     ``camera``; ``table_sigma_mm``: the table read-back's repeatability. Raises ValueError naming what is missing
     (too few views, too little travel along an axis)."""
-    from xray6d.calibration.charuco import BoardSpec as _B
-
-    nominal = _B(**{**board.model_dump(), "scale_x": 1.0, "scale_y": 1.0, "measured": None})
+    # A new spec, not model_copy: that would carry the cached, scaled corners along.
+    nominal = BoardSpec(**{**board.model_dump(), "scale_x": 1.0, "scale_y": 1.0, "measured": None})
     P_all = nominal.corners_board
     views = [v for v in views if len(v.ids) >= 12]
     if len(views) < MIN_VIEWS:
