@@ -20,7 +20,8 @@ from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progre
 from xray6d.errors import ConfigError
 from xray6d.png import read_gray
 
-app = make_app("Calibrate the detector camera (intrinsics) and its mounting on the detector (dome).", no_args_is_help=True)
+app = make_app("Calibrate the detector camera (intrinsics), its mounting on the detector (dome) and the board's "
+               "print (board).", no_args_is_help=True)
 
 
 @app.callback()

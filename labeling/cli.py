@@ -103,9 +103,11 @@ def project(
     """Label a session: the board pose from each optical frame, the chain to the X-ray frame, keypoints, masks.
 
     First the board's shape (a paper board is not flat) is estimated from all the session's views, then each frame
-    is labeled with it. Writes OUT/: images/, dicom/ (de-identified), mask/, labels/, models/, train/val(/test).txt, dataset.yaml,
-    yolov5_6d.yaml, bop/, report.json (per-frame quality, frames left out and why, the error against truth for
-    simulated sessions) and overlays/. Frames that fail a gate are listed and left out, never labeled wrongly.
+    is labeled with it. Writes OUT/: images/, dicom/ (de-identified), mask/, labels/, models/,
+    train/val(/test).txt, dataset.yaml, yolov5_6d.yaml, bop/, report.json (per-frame quality, frames left out and
+    why, where the board's print scale came from, the error against truth for simulated sessions), report.html (the
+    same as a page to look at) and overlays/. Frames that fail a gate are listed and left out, never labeled
+    wrongly.
 
     Examples:
 

@@ -3,7 +3,7 @@
 A bulge of half a millimetre under the instrument lifts it by as much from where the plan puts it, and no single
 view can tell (a curved board still gives a good PnP fit). Across a session the board lies still while the C-arm
 views it from many angles, so each ChArUco corner's height over the board plane is triangulated from all the views
-that see it, alternating with the views' poses, and a local quadratic interpolates between the heights (and under
+that see it, alternating with the views' poses, and a local polynomial interpolates between the heights (and under
 the instrument, where the corners are hidden). Labeling then uses the corners at their heights for PnP and rests the
 instrument on the surface (``calibration.placement.rest_on_surface``).
 
@@ -24,17 +24,23 @@ from xray6d.calibration.frames import transform_from_rvec
 from xray6d.calibration.placement import rest_on_surface
 from xray6d.calibration.rotations import matrix_to_rodrigues
 
-#: Gaussian width (mm) of the local quadratic fit that interpolates corner heights: a little over a square, so that a
-#: point under the instrument (whose own corners are hidden) takes its height from the ring of corners around it.
+#: Gaussian width (mm) of the local polynomial fit that interpolates corner heights: a little over a square, so that
+#: a point under the instrument (whose own corners are hidden) takes its height from the ring of corners around it.
 SMOOTH_MM = 30.0
+#: Degree of that local fit. A quadratic's slope at the instrument, fitted to the ring of corners around it, is biased
+#: by the surface's odd higher-order terms, and the labels overstated the tilt under the instrument: on 0.8 mm bulges
+#: of 300 mm wavelength, 0.12-0.19 deg of label rotation (median over a session). A quintic brings that to
+#: 0.018-0.053 deg (issue 31 §2, bench/RESULTS.md). Even terms do not move the slope at the centre of a symmetric ring.
+DEGREE = 5
+_TERMS = [(i, n - i) for n in range(DEGREE + 1) for i in range(n, -1, -1)]
 
 
 @dataclass(frozen=True)
 class BoardShape:
     """``z(x, y)`` (mm, board frame) of the physical board: heights ``corner_z`` (N,) triangulated at the corners
     ``corner_xy`` (N, 2) with information weights ``corner_w`` (N,; 0 where never seen), interpolated by a local
-    quadratic fit with Gaussian weights of width ``SMOOTH_MM``. ``views`` and ``corner_rms_mm`` say what it rests
-    on (the latter: corner heights against the interpolated surface)."""
+    polynomial fit (:data:`DEGREE`) with Gaussian weights of width ``SMOOTH_MM``. ``views`` and ``corner_rms_mm``
+    say what it rests on (the latter: corner heights against the interpolated surface)."""
 
     corner_xy: tuple[tuple[float, float], ...]
     corner_z: tuple[float, ...]
@@ -49,7 +55,7 @@ class BoardShape:
         for idx in np.ndindex(x.shape):
             d = xy - [x[idx], y[idx]]
             g = w * np.exp(-0.5 * (d ** 2).sum(1) / SMOOTH_MM ** 2)
-            A = np.c_[np.ones(len(d)), d, d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2]
+            A = np.stack([d[:, 0] ** i * d[:, 1] ** j for i, j in _TERMS], 1)
             sw = np.sqrt(g)
             out[idx] = np.linalg.lstsq(A * sw[:, None], zc * sw, rcond=None)[0][0]
         return out
