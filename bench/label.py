@@ -112,10 +112,11 @@ def main() -> None:
     if args.budget:
         budget = {}
         cases = {
-            "charuco_only (both calibrations from truth)": (truth_calibration(cube, tmp / "c-t"), Gates()),
-            "camera_calibration (dome from truth)": (truth_calibration(cube, tmp / "c-c", camera_from=calib),
-                                                     Gates()),
-            "dome_calibration (camera from truth)": (truth_calibration(cube, tmp / "c-d", dome_from=calib), Gates()),
+            "charuco_only (camera, dome and board from truth)": (truth_calibration(cube, tmp / "c-t"), Gates()),
+            "camera_calibration (dome and board from truth)": (truth_calibration(cube, tmp / "c-c",
+                                                                                 camera_from=calib), Gates()),
+            "dome_calibration (camera and board from truth)": (truth_calibration(cube, tmp / "c-d", dome_from=calib),
+                                                               Gates()),
             "no_occlusion_cut (truth calibration)": (truth_calibration(cube, tmp / "c-o"),
                                                      Gates(occluder_margin_px=-1e9)),
         }

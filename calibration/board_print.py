@@ -182,12 +182,13 @@ def fit_print_scale(views: list[BoardView], board: BoardSpec, camera: CameraMode
                       float(np.sqrt(np.mean(np.sum(px ** 2, axis=1)))), [v.name for v in views], n_px, travel)
 
 
-def measured_board(board: BoardSpec, fit: PrintScale, session: str) -> dict:
+def measured_board(board: BoardSpec, fit: PrintScale, session: str, unreadable: list[dict] | None = None) -> dict:
     """The board file ``calibrate board`` writes: ``board``'s own fields with the measured scales, and where they
-    come from."""
+    come from (with the views that could not be read, where there were any)."""
     data = board.model_dump()
     data.update(scale_x=round(fit.scale[0], 7), scale_y=round(fit.scale[1], 7),
                 measured={"by": "calibrate board", "session": session, "views": len(fit.views),
                           "corners": fit.corners, "std": [round(s, 7) for s in fit.std],
-                          "rms_px": round(fit.rms_px, 4), "travel_mm": [round(t, 1) for t in fit.travel_mm]})
+                          "rms_px": round(fit.rms_px, 4), "travel_mm": [round(t, 1) for t in fit.travel_mm],
+                          **({"unreadable": unreadable} if unreadable else {})})
     return data

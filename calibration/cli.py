@@ -67,6 +67,25 @@ def _progress(done: int, total: int, t0: float, what: str) -> None:
         progress_done()
 
 
+def _camera_views(session: Path, records: list[dict], cam, camera_file: Path, unreadable: list[dict], what: str):
+    """(record, gray image) of each optical view, for a calibration that takes the camera from ``camera_file``:
+    a view that cannot be read is named on stderr and recorded in ``unreadable`` (view, status, file, why); an image
+    of another size than the camera's is an error for the whole session."""
+    t0 = time.monotonic()
+    for n, r in enumerate(records):
+        path = session / r["files"]["optical"]
+        img, why = read_gray(path)
+        if img is None:
+            error_line(why, "view left out")
+            unreadable.append({"view": r["frame"], "status": "unreadable", "file": str(path), "why": why})
+            continue
+        if (img.shape[1], img.shape[0]) != cam.image_size:
+            raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
+                              f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
+        yield r, img
+        _progress(n + 1, len(records), t0, what)
+
+
 def _dump(path: Path, data: dict) -> None:
     write_bytes_atomic(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None).encode())
 
@@ -191,24 +210,13 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
         table = (rb["tx"], rb["ty"], rb["tz"])
     scan_goal = [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")]
     views, unreadable = [], []
-    t0 = time.monotonic()
-    for n, r in enumerate(records):
-        path = session / r["files"]["optical"]
-        img, why = read_gray(path)
-        if img is None:
-            error_line(why, "view left out")
-            unreadable.append({"view": r["frame"], "status": "unreadable", "file": str(path), "why": why})
-            continue
-        if (img.shape[1], img.shape[0]) != cam.image_size:
-            raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
-                              f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
+    for r, img in _camera_views(session, records, cam, camera_file, unreadable, "views"):
         state = dict(r["readback"])
         if [r.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")] == scan_goal:
             # The table was not commanded since the CBCT (the rig does not re-send an unchanged target), so the dome
             # has not moved: a read-back difference here is encoder noise, and using it would shift every view.
             state.update(zip(("tx", "ty", "tz"), table))
         views.append((r["frame"], detect_bright_ends(img), state))
-        _progress(n + 1, len(records), t0, "views")
     res = calibrate_dome(cyl, vol.T_iso_from_patient, np.array(table, float), views, cam, carm,
                          gate_residual_mm=gate_mm, gate_rms_px=gate_px,
                          end_radius_mm=target.spec.cylinder_diameter_mm / 2,
@@ -262,35 +270,24 @@ def board(session: Path = typer.Argument(..., help="Session folder of a board pl
     cam = load_camera(camera_file)
     spec = load_board(resolve(board_file, "boards", "--board")) if board_file is not None \
         else load_lab(plan["lab"]).board
-    if plan.get("grid") is not None:
-        moving = [a for a in ("rx", "ry", "rz", "sid") if len({_first(r, a) for r in records}) > 1]
-        if moving:
-            raise ConfigError(session / "plan.yaml", "grid", f"the C-arm moved ({', '.join(moving)} vary): the "
-                              "camera on its detector must stay still while the table moves the board "
-                              "(the bundled calib_board plan)")
+    moving = [a for a in ("rx", "ry", "rz", "sid") if len({_first(r, a) for r in records}) > 1]
+    if moving:
+        raise ConfigError(session / "plan.yaml", "grid", f"the C-arm moved ({', '.join(moving)} vary): the "
+                          "camera on its detector must stay still while the table moves the board "
+                          "(the bundled calib_board plan)")
     detector = charuco_detector(spec, cam.K, cam.dist)
-    views = []
-    t0 = time.monotonic()
-    for n, r in enumerate(records):
-        path = session / r["files"]["optical"]
-        img, why = read_gray(path)
-        if img is None:
-            error_line(why, "view left out")
-            continue
-        if (img.shape[1], img.shape[0]) != cam.image_size:
-            raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
-                              f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
+    views, unreadable = [], []
+    for r, img in _camera_views(session, records, cam, camera_file, unreadable, "views"):
         uv, ids = charuco_corners(detector, img)
         rb = r["readback"]
         views.append(BoardView(r["frame"], uv, ids, np.array([rb["tx"], rb["ty"], rb["tz"]], float)))
-        _progress(n + 1, len(records), t0, "views")
     try:
         fit = fit_print_scale(views, spec, cam)
     except ValueError as exc:
         raise ConfigError(session, "views", str(exc)) from None
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_temporaries(out)  # what a killed run left
-    _dump(out, measured_board(spec, fit, str(session)))
+    _dump(out, measured_board(spec, fit, str(session), unreadable))
     (sx, sy), (ex, ey) = fit.scale, fit.std
     typer.echo(f"{out}: print scale x {sx:.5f} +- {ex:.5f}, y {sy:.5f} +- {ey:.5f} ({100 * (sx - 1):+.3f} %, "
                f"{100 * (sy - 1):+.3f} %); {len(fit.views)} views, {fit.corners} corners, RMS {fit.rms_px:.3f} px; "

@@ -62,13 +62,13 @@ def _partial_session(folder: Path) -> str | None:
 
 def _kept(out: Path) -> str:
     """What an interrupted ``label project`` left and how it goes on."""
+    from xray6d.acquire.session import read_journal
     from xray6d.labeling.project import JOURNAL
 
     root = out if out.exists() else out.with_name(out.name + ".partial")
-    try:
-        n = sum(1 for line in (root / JOURNAL).read_bytes().splitlines() if line.strip())
-    except FileNotFoundError:
+    if not (root / JOURNAL).is_file():
         return f"nothing was labeled yet; {out} is not written"
+    n = len(read_journal(root / JOURNAL))
     return (f"{n} frame(s) labeled so far are kept in {root}/ ({JOURNAL}); run the same command again to go on "
             f"from there")
 

@@ -221,7 +221,7 @@ def test_disk_bias_is_the_offset_of_the_area_centroid():
 def test_a_truncated_view_is_named_and_recorded_and_temporaries_of_a_killed_run_are_cleaned(sessions, calibrated,
                                                                                             tmp_path):
     """A cut-short optical PNG is one line naming the file (not libpng's anonymous 'Read Error'), and the view is
-    recorded as unreadable in camera.yaml and dome.yaml; what killed runs left beside the outputs (atomic writes'
+    recorded as unreadable in camera.yaml, dome.yaml and board.yaml; what killed runs left beside the outputs (atomic writes'
     temporaries, the plot's too) is gone after the next run."""
     root, s = sessions
     out = tmp_path / "cal"
@@ -234,7 +234,9 @@ def test_a_truncated_view_is_named_and_recorded_and_temporaries_of_a_killed_run_
     keep.write_bytes(b"")
     for name, args, target in (("calib_camera", ("camera",), "camera.yaml"),
                                ("calib_dome", ("dome", "--camera", root / "default-cal" / "camera.yaml"),
-                                "dome.yaml")):
+                                "dome.yaml"),
+                               ("calib_board", ("board", "--camera", root / "default-cal" / "camera.yaml"),
+                                "board.yaml")):
         session = tmp_path / name
         shutil.copytree(s["default", name], session)
         views = sorted((session / "optical").glob("*.png"))
@@ -245,7 +247,8 @@ def test_a_truncated_view_is_named_and_recorded_and_temporaries_of_a_killed_run_
         assert str(cut) in r.output and "truncated PNG" in r.output and "libpng" not in r.output
         saved = yaml.safe_load((out / target).read_text())
         frame = cut.stem
-        assert any(v["view"] == frame and v["status"] == "unreadable" for v in saved["per_view"]), saved["per_view"]
+        listed = saved["measured"]["unreadable"] if name == "calib_board" else saved["per_view"]
+        assert any(v["view"] == frame and v["status"] == "unreadable" for v in listed), listed
     assert not any(f.exists() for f in stale) and keep.exists()
     assert (out / "camera_residuals.png").stat().st_size > 0
 
