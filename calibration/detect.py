@@ -53,18 +53,27 @@ def _blob_detector(image_shape: tuple[int, int], area: tuple[float, float] | Non
     return cv2.SimpleBlobDetector_create(p)
 
 
-def _refine_centres(gray: np.ndarray, centres: np.ndarray, dark: bool) -> np.ndarray:
+def _refine_centres(gray: np.ndarray, centres: np.ndarray, dark: bool, plane: bool | None = None) -> np.ndarray:
     """Intensity-weighted centroids of each blob in a window around its first estimate (blob detector centres are
-    thresholded moments, ~0.05 px off; the weighted centroid of the blurred disc is unbiased up to perspective)."""
+    thresholded moments, ~0.05 px off; the weighted centroid of the blurred disc is unbiased up to perspective).
+
+    ``plane`` (default: ``dark``): the background is a plane through the ring around the blob and the contrast is
+    relative to it, for printed circles on paper under uneven light; otherwise the ring's median, for bright ends
+    whose ring holds the dark foam and the cylinder's own side, which a plane would follow."""
+    plane = dark if plane is None else plane
     img = gray.astype(np.float64)
     out = centres.copy()
     h, w = img.shape
     for k in range(len(centres)):
-        for _ in range(2):
+        # Printed circles: the weights reach 3 px past the edge at least, where a small blurred disk still has
+        # ink, and the window follows the centre four times (a cut-off tail pulls it towards the first estimate).
+        # Bright ends keep the measured window of the dome calibration.
+        for _ in range(4 if plane else 2):
             r = _blob_radius(img, out[k], dark)
             if r is None:
                 break
-            half = int(np.ceil(r * 1.6)) + 2
+            inner = max(r * 1.35, r + 3.0) if plane else r * 1.35
+            half = int(np.ceil(inner + r * 0.25)) + 2
             x0, y0 = int(round(out[k, 0])) - half, int(round(out[k, 1])) - half
             x1, y1 = x0 + 2 * half + 1, y0 + 2 * half + 1
             if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
@@ -72,9 +81,20 @@ def _refine_centres(gray: np.ndarray, centres: np.ndarray, dark: bool) -> np.nda
             win = img[y0:y1, x0:x1]
             yy, xx = np.mgrid[y0:y1, x0:x1]
             ring = np.hypot(xx - out[k, 0], yy - out[k, 1])
-            bg = np.median(win[(ring > r * 1.35) & (ring <= r * 1.6 + 1)])
-            fg = win - bg if not dark else bg - win
-            wgt = np.clip(fg, 0, None) * (ring <= r * 1.35)
+            # The background as a plane through the ring around the blob, and the blob's contrast relative to it:
+            # vignetting and uneven light scale the paper and the ink alike, and a constant background leaves a
+            # gradient inside the window that pulls every centroid towards the brighter side -- radially, from
+            # the image centre, which reads as a focal length ~0.01 % short.
+            sel = (ring > inner) & (ring <= inner + r * 0.25 + 1)
+            if plane:
+                A = np.c_[np.ones(sel.sum()), xx[sel] - out[k, 0], yy[sel] - out[k, 1]]
+                coef = np.linalg.lstsq(A, win[sel], rcond=None)[0]
+                bg = coef[0] + coef[1] * (xx - out[k, 0]) + coef[2] * (yy - out[k, 1])
+                fg = (win - bg if not dark else bg - win) / np.maximum(bg, 1.0)
+            else:
+                bg = np.median(win[sel])
+                fg = win - bg if not dark else bg - win
+            wgt = np.clip(fg, 0, None) * (ring <= inner)
             s = wgt.sum()
             if s <= 0:
                 break
