@@ -14,8 +14,9 @@ is that pose moved by ``R_cam_from_table (p_i - p_0)`` for the read-back table p
 length does not enter: an in-plane motion seen at any focal length measures the same millimetres.
 
 Residuals are the corners' reprojection errors in pixels (through the calibrated camera, distortion included,
-evaluated on undistorted normalised coordinates scaled by the focal length); the 1-sigma of each scale comes from
-the fit's covariance.
+evaluated on undistorted normalised coordinates scaled by the focal length); the scales' covariance (2x2: the two
+errors are correlated, both being read through the same table moves) comes from the fit's, with the pixels
+weighed by their own noise and the read-backs by the table's repeatability.
 """
 
 from __future__ import annotations
@@ -63,6 +64,7 @@ class PrintScale:
     views: list[str]
     corners: int
     travel_mm: tuple[float, float]
+    cov: tuple[tuple[float, float], tuple[float, float]] = ((0.0, 0.0), (0.0, 0.0))  # of (s_x, s_y)
 
 
 #: degrees of the polynomial terms of the board's height: a paper board bulges (up to ~1 mm over hundreds of mm),
@@ -172,14 +174,19 @@ def fit_print_scale(views: list[BoardView], board: BoardSpec, camera: CameraMode
     res = least_squares(residuals, res.x, x_scale="jac", jac_sparsity=sparsity(views))
     r = res.fun
     n_px = sum(len(v.ids) for v in views)
-    # the weights' scale as the pixels show it (their noise may differ from CORNER_SIGMA_PX)
-    dof = max(len(r) - len(res.x), 1)
-    sigma2 = max(float(r @ r) / dof, 1e-12)
+    # The pixels weighed by their noise as the fit shows it (it may differ from CORNER_SIGMA_PX), the read-backs by
+    # the table's stated repeatability: scaling both by the pixels' variance would shrink the read-backs' part,
+    # which is most of the scales' uncertainty.
     J = res.jac.toarray() if hasattr(res.jac, "toarray") else res.jac
-    cov = np.linalg.pinv(J.T @ J) * sigma2
+    dof = max(2 * n_px - len(res.x) + 3 * len(views), 1)
+    s_px = np.sqrt(max(float(r[:2 * n_px] @ r[:2 * n_px]) / dof, 1e-12))
+    J = J.copy()
+    J[:2 * n_px] /= s_px
+    cov = np.linalg.pinv(J.T @ J)
     px = r[:2 * n_px].reshape(-1, 2) * CORNER_SIGMA_PX
     return PrintScale((float(res.x[0]), float(res.x[1])), (float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))),
-                      float(np.sqrt(np.mean(np.sum(px ** 2, axis=1)))), [v.name for v in views], n_px, travel)
+                      float(np.sqrt(np.mean(np.sum(px ** 2, axis=1)))), [v.name for v in views], n_px, travel,
+                      ((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))))
 
 
 def measured_board(board: BoardSpec, fit: PrintScale, session: str, unreadable: list[dict] | None = None) -> dict:
@@ -189,6 +196,7 @@ def measured_board(board: BoardSpec, fit: PrintScale, session: str, unreadable: 
     data.update(scale_x=round(fit.scale[0], 7), scale_y=round(fit.scale[1], 7),
                 measured={"by": "calibrate board", "session": session, "views": len(fit.views),
                           "corners": fit.corners, "std": [round(s, 7) for s in fit.std],
+                          "cov": [[float(f"{v:.6g}") for v in row] for row in fit.cov],
                           "rms_px": round(fit.rms_px, 4), "travel_mm": [round(t, 1) for t in fit.travel_mm],
                           **({"unreadable": unreadable} if unreadable else {})})
     return data

@@ -224,7 +224,10 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
     used = [m.name for m in res.views if m.status == "used"]
     data = {"T_det_from_cam": np.round(res.T_det_from_cam, 9).tolist(), "residual_mm": round(res.residual_mm, 5),
             "rms_px": round(res.rms_px, 5), "std_mm": [round(v, 5) for v in res.std_mm],
-            "std_deg": [round(v, 6) for v in res.std_deg], "cylinders": res.cylinders, "session": str(session),
+            "std_deg": [round(v, 6) for v in res.std_deg],
+            "cov": [[float(f"{v:.6g}") for v in row] for row in res.cov],
+            "d_intrinsics": [[float(f"{v:.6g}") for v in row] for row in res.d_intrinsics], "cylinders": res.cylinders,
+            "session": str(session),
             "camera": str(camera_file), "views_used": used,
             "per_view": res.per_view + [{"view": m.name, "status": m.status, "detections": m.detections}
                                         for m in res.views if m.status != "used"] + unreadable}

@@ -235,32 +235,108 @@ class DomeCalibration:
     views: list[ViewMatch]
     per_view: list[dict]
     cylinders: int
+    #: (6, 6) covariance of (rotation vector rad, translation mm) of ``T_det_from_cam``, parametrised as
+    #: ``make_transform(rodrigues_to_matrix(r), t)`` (:func:`dome_covariance`)
+    cov: np.ndarray | None = None
+    #: (6, 9) derivative of that (r, t) by the camera's fx, fy, cx, cy, k1, k2, p1, p2, k3
+    d_intrinsics: np.ndarray | None = None
 
 
-def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
-                f_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares ``T_det_from_cam`` over all matched views. ``X_views``: each view's cylinder ends in iso (N, 3).
-    Returns (T (4, 4), residuals px, covariance (6, 6) of (rotation vector rad, translation mm))."""
-    Ds = [transform_points(Td, X[v.model]) for v, X, Td in zip(views, X_views, T_det_from_iso_views)]
-    obs = np.vstack([v.obs for v in views])
-    P_det = np.vstack(Ds)
-    # Start from the chordal mean of the per-view solutions.
-    Xs = [Td @ invert_transform(v.T_cam_from_iso) for v, Td in zip(views, T_det_from_iso_views)]
-    U, _, Vt = np.linalg.svd(sum(X[:3, :3] for X in Xs))
-    R0 = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
-    x0 = np.r_[matrix_to_rodrigues(R0), np.mean([X[:3, 3] for X in Xs], axis=0)]
-
+def _fit(P_det: np.ndarray, obs: np.ndarray, x0: np.ndarray, f_px: float):
+    """(x, residuals px (2n,), Jacobian): ``T_det_from_cam`` = (rotation vector, translation) by Levenberg-Marquardt
+    on the reprojection of the cylinder ends ``P_det`` (n, 3) onto ``obs`` (n, 2) normalised coordinates."""
     def resid(x):
         T = invert_transform(make_transform(rodrigues_to_matrix(x[:3]), x[3:]))
         P = P_det @ T[:3, :3].T + T[:3, 3]
         return ((P[:, :2] / P[:, 2:3] - obs) * f_px).ravel()
 
     sol = least_squares(resid, x0, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    r = sol.fun
+    return sol.x, sol.fun, sol.jac
+
+
+def _joint_inputs(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray]):
+    """(ends in det (n, 3), observations (n, 2), view index (n,), cylinder index (n,), start x (6,))."""
+    P_det = np.vstack([transform_points(Td, X[v.model]) for v, X, Td in zip(views, X_views, T_det_from_iso_views)])
+    obs = np.vstack([v.obs for v in views])
+    view_of = np.concatenate([np.full(len(v.model), i) for i, v in enumerate(views)])
+    cyl_of = np.concatenate([v.model for v in views])
+    # Start from the chordal mean of the per-view solutions.
+    Xs = [Td @ invert_transform(v.T_cam_from_iso) for v, Td in zip(views, T_det_from_iso_views)]
+    U, _, Vt = np.linalg.svd(sum(X[:3, :3] for X in Xs))
+    R0 = U @ np.diag([1, 1, np.linalg.det(U @ Vt)]) @ Vt
+    x0 = np.r_[matrix_to_rodrigues(R0), np.mean([X[:3, 3] for X in Xs], axis=0)]
+    return P_det, obs, view_of, cyl_of, x0
+
+
+def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
+                f_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares ``T_det_from_cam`` over all matched views. ``X_views``: each view's cylinder ends in iso (N, 3).
+    Returns (T (4, 4), residuals px, covariance (6, 6) of (rotation vector rad, translation mm)) -- the fit's own
+    covariance, which knows only the pixels' noise (:func:`dome_covariance` adds the rest)."""
+    P_det, obs, _, _, x0 = _joint_inputs(views, X_views, T_det_from_iso_views)
+    x, r, jac = _fit(P_det, obs, x0, f_px)
     dof = max(len(r) - 6, 1)
     s2 = float(r @ r) / dof
-    cov = np.linalg.pinv(sol.jac.T @ sol.jac) * s2
-    return make_transform(rodrigues_to_matrix(sol.x[:3]), sol.x[3:]), r.reshape(-1, 2), cov
+    cov = np.linalg.pinv(jac.T @ jac) * s2
+    return make_transform(rodrigues_to_matrix(x[:3]), x[3:]), r.reshape(-1, 2), cov
+
+
+#: steps for the derivative of the solution by the camera's fx, fy, cx, cy (px), k1, k2 (1), p1, p2 (1), k3 (1)
+_INTRINSIC_STEPS = np.array([0.05, 0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4])
+
+
+def dome_covariance(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
+                    camera: CameraModel, T_det_from_cam: np.ndarray, fit_cov: np.ndarray):
+    """(covariance (6, 6), d x / d intrinsics (6, 9)) of the joint solution x = (rotation vector rad, translation mm)
+    of ``T_det_from_cam``.
+
+    The fit's covariance treats every end's pixel as independent noise. The dome's real errors are shared: each
+    cylinder end's CT position is off by the same amount in every view, and each view's C-arm angles put all of its
+    ends off together. A delete-one jackknife over the views and one over the cylinders measure those two from the
+    data; the covariance is the largest of the fit's and the two jackknifes' (as matrices: the sum of the
+    jackknifes, which both contain the pixel noise too, or the fit's where that is larger).
+
+    The derivative by the camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) lets a label carry the camera's
+    error through the board pose and the dome at once: the dome, solved through the same camera, absorbs much of a
+    focal-length error that the board pose alone would show.
+    """
+    f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+    P_det, obs, view_of, cyl_of, _ = _joint_inputs(views, X_views, T_det_from_iso_views)
+    x = np.r_[matrix_to_rodrigues(T_det_from_cam[:3, :3]), T_det_from_cam[:3, 3]]
+
+    def jackknife(groups: np.ndarray) -> np.ndarray:
+        ids = np.unique(groups)
+        if len(ids) < 4:
+            return np.zeros((6, 6))
+        xs = []
+        for g in ids:
+            keep = groups != g
+            if keep.sum() < 6:
+                continue
+            xs.append(_fit(P_det[keep], obs[keep], x, f)[0])
+        xs = np.array(xs)
+        d = xs - xs.mean(0)
+        return d.T @ d * (len(xs) - 1) / len(xs)
+
+    cov = jackknife(view_of) + jackknife(cyl_of)
+    if np.trace(fit_cov[3:, 3:]) > np.trace(cov[3:, 3:]):
+        cov = fit_cov
+    # The observations as pixels, so that other intrinsics can undistort them again.
+    pix = camera.project(np.c_[obs, np.ones(len(obs))])
+    K0, d0 = camera.K, np.r_[camera.dist, np.zeros(max(0, 5 - camera.dist.size))]
+    D = np.zeros((6, 9))
+    for k, h in enumerate(_INTRINSIC_STEPS):
+        xs = []
+        for sgn in (1, -1):
+            K, dist = K0.copy(), d0.copy()
+            if k < 4:
+                K[(0, 1, 0, 1)[k], (0, 1, 2, 2)[k]] += sgn * h
+            else:
+                dist[k - 4] += sgn * h
+            cam = CameraModel(K, dist, camera.image_size)
+            xs.append(_fit(P_det, cam.undistort_points(pix), x, f)[0])
+        D[:, k] = (xs[0] - xs[1]) / (2 * h)
+    return cov, D
 
 
 def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table_scan: np.ndarray,
@@ -345,6 +421,7 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
         raise CalibrationError(f"joint residual {residual_mm:.3f} mm RMS ({rms:.3f} px) exceeds the gate "
                                f"({gate_residual_mm} mm, {gate_rms_px} px): check camera.yaml, the dome file and "
                                "that the table did not move between the CBCT and the views")
+    cov, d_intr = dome_covariance(used, X_views, Tds, camera, T, cov)
     sd = np.sqrt(np.diag(cov))
     return DomeCalibration(T, rms, residual_mm, tuple(map(float, sd[3:])), tuple(map(float, np.degrees(sd[:3]))),
-                           matches, per_view, len(X_scan))
+                           matches, per_view, len(X_scan), cov, d_intr)

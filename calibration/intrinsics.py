@@ -35,7 +35,8 @@ class ViewRecord:
 @dataclass
 class CameraCalibration:
     """``K`` (3, 3) px, ``dist`` (5,) OpenCV order, ``image_size`` (w, h), ``rms_px`` over the used views,
-    ``std`` one-sigma uncertainties of fx, fy, cx, cy, k1, k2, p1, p2, k3 (calibrateCameraExtended)."""
+    ``std`` one-sigma uncertainties of fx, fy, cx, cy, k1, k2, p1, p2, k3 (calibrateCameraExtended), ``cov`` (9, 9)
+    their covariance in that order (:func:`intrinsics_covariance`), which labeling propagates into each label."""
 
     K: np.ndarray
     dist: np.ndarray
@@ -44,6 +45,7 @@ class CameraCalibration:
     std: dict[str, float]
     views: list[ViewRecord]
     target: str
+    cov: np.ndarray | None = None
     residuals: list[np.ndarray] = field(default_factory=list, repr=False)  # (N, 2) per used view, px
     image_points: list[np.ndarray] = field(default_factory=list, repr=False)
 
@@ -58,6 +60,7 @@ class CameraCalibration:
             "image_size": list(self.image_size),
             "rms_px": round(float(self.rms_px), 5),
             "std": {k: float(f"{v:.4g}") for k, v in self.std.items()},
+            **({"cov": [[float(f"{v:.6g}") for v in row] for row in self.cov]} if self.cov is not None else {}),
             "target": self.target,
             "session": session,
             "views_used": self.views_used,
@@ -137,6 +140,7 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
             keep.pop(worst)
             continue
         break
+    cov = intrinsics_covariance([obj[i] for i in keep], corr, rvecs, tvecs, K, dist)
     residuals = []
     for n, i in enumerate(keep):
         proj, _ = cv2.projectPoints(obj[i], rvecs[n], tvecs[n], K, dist)
@@ -147,7 +151,30 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
     std_in = np.asarray(std_in).reshape(-1)
     std = dict(zip(("fx", "fy", "cx", "cy") + DIST_NAMES, map(float, std_in[:9])))
     return CameraCalibration(K, np.asarray(dist).reshape(-1)[:5], tuple(image_size), float(rms), std, all_views,
-                             target, residuals, [corr[n] for n in range(len(keep))])
+                             target, cov, residuals, [corr[n] for n in range(len(keep))])
+
+
+def intrinsics_covariance(object_points: list[np.ndarray], image_points: list[np.ndarray], rvecs, tvecs,
+                          K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(9, 9) covariance of (fx, fy, cx, cy, k1, k2, p1, p2, k3) at a calibration's solution, every view's pose
+    marginalised out (the Schur complement of the Gauss-Newton normal matrix), with the residual variance as the
+    points' noise. calibrateCameraExtended gives only its diagonal; the correlations (fx with fy, k1 with k2 and
+    k3) are what make a focal-length error and a distortion error partly cancel in a board pose, so a label's
+    error bar needs them. Views (N, 3) mm and (N, 2) px, the views' ``rvecs``/``tvecs`` as OpenCV returns them."""
+    U = np.zeros((9, 9))
+    S = np.zeros((9, 9))
+    sq, n_obs = 0.0, 0
+    for obj, img, rv, tv in zip(object_points, image_points, rvecs, tvecs):
+        uv, J = cv2.projectPoints(np.asarray(obj, np.float64), rv, tv, K, dist)
+        A, B = J[:, :6], J[:, 6:15]  # the view's pose; fx, fy, cx, cy and the five coefficients
+        r = uv.reshape(-1, 2) - np.asarray(img, np.float64).reshape(-1, 2)
+        sq += float(np.sum(r ** 2))
+        n_obs += r.size
+        W = B.T @ A
+        U += B.T @ B
+        S += W @ np.linalg.solve(A.T @ A, W.T)
+    s2 = sq / max(n_obs - 9 - 6 * len(object_points), 1)
+    return np.linalg.pinv(U - S) * s2
 
 
 def plot_residuals(cal: CameraCalibration, path) -> None:

@@ -21,6 +21,8 @@ class CameraFile(Strict):
     image_size: tuple[int, int]
     rms_px: float
     std: dict[str, float] = {}
+    #: (9, 9) covariance of fx, fy, cx, cy, k1, k2, p1, p2, k3 (calibrate camera writes it; older files lack it)
+    cov: list[list[float]] | None = None
     target: str = ""
     session: str | None = None
     views_used: list[str] = []
@@ -33,6 +35,10 @@ class DomeFile(Strict):
     rms_px: float
     std_mm: tuple[float, float, float] | None = None
     std_deg: tuple[float, float, float] | None = None
+    #: (6, 6) covariance of T_det_from_cam's rotation vector (rad) and translation (mm)
+    cov: list[list[float]] | None = None
+    #: (6, 9) derivative of that rotation vector and translation by the camera's fx, fy, cx, cy, k1, k2, p1, p2, k3
+    d_intrinsics: list[list[float]] | None = None
     cylinders: int | None = None
     session: str | None = None
     camera: str | None = None
@@ -58,3 +64,44 @@ def load_camera(path: str | Path) -> CameraModel:
 def load_dome(path: str | Path) -> np.ndarray:
     """``T_det_from_cam`` (4, 4) of a ``dome.yaml``."""
     return np.array(load_model(DomeFile, path).T_det_from_cam, dtype=np.float64)
+
+
+def read_camera_covariance(path: str | Path) -> np.ndarray | None:
+    """(9, 9) covariance of fx, fy, cx, cy, k1, k2, p1, p2, k3 from a ``camera.yaml``: its ``cov``, else the square
+    of its ``std`` (a file from before ``cov`` was written), else None (no uncertainty given: taken as exact)."""
+    spec = load_model(CameraFile, path)
+    if spec.cov is not None:
+        c = np.array(spec.cov, dtype=np.float64)
+        if c.shape != (9, 9) or not np.all(np.isfinite(c)):
+            raise ConfigError(path, "cov", f"must be a finite 9x9 matrix (fx, fy, cx, cy, k1, k2, p1, p2, k3), "
+                              f"got shape {c.shape}")
+        return c
+    names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    if all(k in spec.std for k in names):
+        return np.diag([spec.std[k] ** 2 for k in names])
+    return None
+
+
+def read_dome_covariance(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(covariance (6, 6) of ``T_det_from_cam``'s rotation vector (rad) and translation (mm), its derivative by the
+    camera's intrinsics (6, 9)) from a ``dome.yaml``: its ``cov``, else the square of ``std_deg`` and ``std_mm``,
+    else None (taken as exact); ``d_intrinsics`` or None."""
+    spec = load_model(DomeFile, path)
+    D = None
+    if spec.d_intrinsics is not None:
+        D = np.array(spec.d_intrinsics, dtype=np.float64)
+        if D.shape != (6, 9) or not np.all(np.isfinite(D)):
+            raise ConfigError(path, "d_intrinsics", f"must be a finite 6x9 matrix, got shape {D.shape}")
+    return _dome_cov(spec, path), D
+
+
+def _dome_cov(spec: DomeFile, path) -> np.ndarray | None:
+    if spec.cov is not None:
+        c = np.array(spec.cov, dtype=np.float64)
+        if c.shape != (6, 6) or not np.all(np.isfinite(c)):
+            raise ConfigError(path, "cov", f"must be a finite 6x6 matrix (rotation vector rad, translation mm), "
+                              f"got shape {c.shape}")
+        return c
+    if spec.std_mm is not None and spec.std_deg is not None:
+        return np.diag(np.r_[np.radians(spec.std_deg), spec.std_mm] ** 2)
+    return None

@@ -12,7 +12,7 @@ import yaml
 from typer.testing import CliRunner
 
 from xray6d.calibration.cli import app
-from xray6d.calibration.rotations import rotation_angle_between
+from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
 from tests.calibration.calib_sessions import FIXTURES, acquire
 
 runner = CliRunner()
@@ -41,6 +41,11 @@ def test_camera_calibration_meets_the_targets_at_default_noise(calibrated):
     assert focal < 5e-4 and pp < 0.3 and cam["rms_px"] <= 0.1
     assert cam["image_size"] == truth["camera"]["image_size"] and len(cam["views_used"]) >= 20
     assert set(cam["std"]) >= {"fx", "fy", "cx", "cy", "k1"} and all(v > 0 for v in cam["std"].values())
+    cov = np.array(cam["cov"])  # (9, 9), whose diagonal is the std OpenCV reports
+    names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), [cam["std"][k] for k in names], rtol=2e-3)
+    sd = np.sqrt(np.diag(cov))
+    assert np.allclose(cov, cov.T, rtol=1e-5, atol=0) and np.all(np.linalg.eigvalsh(cov / np.outer(sd, sd)) > -1e-6)
 
 
 def test_camera_calibration_is_tighter_without_noise(calibrated):
@@ -57,6 +62,33 @@ def test_dome_calibration_against_truth(calibrated):
         dt, dr = _dome_errors(dome, truth)
         assert dt < mm and dr < deg, (noise, dt, dr)
         assert dome["residual_mm"] < 0.3 and len(dome["views_used"]) >= 10 and dome["cylinders"] == 10
+
+
+def test_dome_covariance_and_its_answer_to_the_camera(sessions, calibrated, tmp_path):
+    """dome.yaml's covariance (6, 6) is a covariance and its std_mm / std_deg are its diagonal; d_intrinsics says how
+    the result moves with the camera: calibrate dome again with fx and fy 0.5 px larger in camera.yaml, and the
+    result moves as predicted (within 25 %, and by more than it would by chance: the move is >10x the step's
+    rounding)."""
+    root, s = sessions
+    cam, dome, _ = calibrated["default"]
+    cov = np.array(dome["cov"])
+    assert cov.shape == (6, 6) and np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > 0)
+    np.testing.assert_allclose(np.sqrt(np.diag(cov))[3:], dome["std_mm"], rtol=1e-3)
+    np.testing.assert_allclose(np.degrees(np.sqrt(np.diag(cov))[:3]), dome["std_deg"], rtol=1e-3)
+    D = np.array(dome["d_intrinsics"])
+    assert D.shape == (6, 9)
+    K = np.array(cam["K"])
+    K[0, 0] += 0.5
+    K[1, 1] += 0.5
+    (tmp_path / "camera.yaml").write_text(yaml.safe_dump({**cam, "K": K.tolist()}))
+    r = _invoke("dome", s["default", "calib_dome"], "--camera", tmp_path / "camera.yaml", "--out", tmp_path / "d.yaml")
+    assert r.exit_code == 0, r.output
+    T0, T1 = np.array(dome["T_det_from_cam"]), np.array(yaml.safe_load((tmp_path / "d.yaml").read_text())
+                                                        ["T_det_from_cam"])
+    moved = np.r_[matrix_to_rodrigues(T1[:3, :3]) - matrix_to_rodrigues(T0[:3, :3]), T1[:3, 3] - T0[:3, 3]]
+    predicted = D[:, 0] * 0.5 + D[:, 1] * 0.5
+    assert np.linalg.norm(moved[3:]) > 0.02, moved
+    assert np.linalg.norm(moved[3:] - predicted[3:]) < 0.25 * np.linalg.norm(predicted[3:]), (moved, predicted)
 
 
 def test_ct_series_passes_dciodvfy(sessions):
