@@ -6,7 +6,8 @@
         gray/000000.png              the 8-bit X-ray (a hard link to images/F.png where possible)
         mask/000000_000000.png       per instance, 0/255, the whole silhouette
         mask_visib/000000_000000.png per instance, the visible part (X-rays do not occlude: the same as mask)
-        scene_camera.json  scene_gt.json (mm)  scene_gt_info.json
+        scene_camera.json  scene_gt.json (mm)  scene_gt_info.json (with each label's predicted error,
+                                     where labeling gave one: ``pose_sigma``)
     bop/test_targets_bop19.json      the instances of the test split (else of val) to evaluate
     bop/frame_ids.json               {split: {im_id: frame id}} to trace an image back to the session
 
@@ -53,8 +54,10 @@ def _write(path: Path, data: bytes) -> None:
     path.write_bytes(data)
 
 
-def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list, splits: dict[str, list[str]]) -> None:
-    """(Re)build ``root/bop`` from the frames listed in ``splits``; built beside and swapped in."""
+def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list, splits: dict[str, list[str]],
+              gt_info: dict[str, list[dict]] | None = None) -> None:
+    """(Re)build ``root/bop`` from the frames listed in ``splits``; built beside and swapped in. ``gt_info``: more
+    keys per frame and instance for ``scene_gt_info.json`` (labeling's predicted error of each label)."""
     root = Path(root)
     stage = root / "bop.partial"
     shutil.rmtree(stage, ignore_errors=True)
@@ -84,9 +87,11 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
                 _write(scene / "mask" / name, png_bytes(m8, "mask"))
                 _link(scene / "mask" / name, scene / "mask_visib" / name)
                 n, box = int(cv2.countNonZero(m8)), _bbox(m8)
+                extra = (gt_info or {}).get(frame, [])
                 infos[str(im_id)].append({"bbox_obj": box, "bbox_visib": box, "px_count_all": n,
                                           "px_count_valid": n, "px_count_visib": n,
-                                          "visib_fract": 1.0 if n else 0.0})
+                                          "visib_fract": 1.0 if n else 0.0,
+                                          **(extra[gt_id] if gt_id < len(extra) else {})})
             if split == ("test" if "test" in splits else "val"):
                 counts: dict[int, int] = {}
                 for ob in fl.objects:

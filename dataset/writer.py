@@ -98,11 +98,13 @@ def _write_ply_ascii_m(path: Path, mesh_mm) -> None:
 
 
 def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str, list[str]], channels: int = 1,
-                extra: dict | None = None, final_root: Path | None = None) -> None:
+                extra: dict | None = None, final_root: Path | None = None,
+                gt_info: dict[str, list[dict]] | None = None) -> None:
     """Write the once-per-dataset files for the frames already under ``root``: split lists, meshes,
     ``dataset.yaml``, ``yolov5_6d.yaml`` and ``bop/``. ``extra``: more keys for ``dataset.yaml`` (its schema,
     :class:`xray6d.dataset.reader.DatasetYaml`, lists the allowed ones); ``final_root``: where the folder will be once
-    renamed into place (the seed's yaml holds that absolute path)."""
+    renamed into place (the seed's yaml holds that absolute path); ``gt_info``: per frame, more keys for each
+    instance's ``scene_gt_info.json`` entry (:func:`xray6d.dataset.bop.write_bop`)."""
     root = Path(root)
     listed = [f for fs in splits.values() for f in fs]
     missing = [f for f in listed if not (root / "labels" / f"{f}.txt").is_file()]
@@ -116,7 +118,7 @@ def write_index(root: Path, instruments: list[InstrumentModel], splits: dict[str
     for inst, mesh in zip(instruments, outer):
         _write_ply_ascii_m(root / "models" / f"{inst.name}.ply", mesh)
         meshes.append(f"models/{inst.name}.ply")
-    write_bop(root, instruments, outer, splits)
+    write_bop(root, instruments, outer, splits, gt_info)
     meta = {
         "names": [i.name for i in instruments],
         "nc": len(instruments),

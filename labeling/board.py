@@ -7,7 +7,7 @@ plan, and the expected pose (for the plausibility gate) from the C-arm's read-ba
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -16,7 +16,7 @@ from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec
 from xray6d.calibration.detect import charuco_corners, charuco_detector
 from xray6d.calibration.frames import invert_transform, transform_from_rvec, transform_points
-from xray6d.calibration.rotations import matrix_to_rodrigues, rotation_angle_between
+from xray6d.calibration.rotations import rotation_angle_between
 
 
 @dataclass(frozen=True)
@@ -24,8 +24,9 @@ class Gates:
     """What a frame must pass to be labeled. ``min_corners``: ChArUco corners left for the final PnP;
     ``max_rms_px``: their reprojection RMS; ``ransac_px``: the RANSAC inlier threshold; ``occluder_margin_px``:
     corners this close to the instrument's predicted outline are dropped (a translucent cube shifts the corners
-    seen through it by up to ~10 px); ``max_sigma_mm``: the 1-sigma uncertainty of the instrument's position that
-    the board view allows (from the PnP covariance; a small, far or steep board places it worse);
+    seen through it by up to ~10 px); ``max_sigma_mm``: the label's predicted error, mm ADD 1-sigma, with this
+    view's and every calibration's uncertainty propagated (:mod:`xray6d.labeling.uncertainty`; a small, far or
+    steep board places the instrument worse), applied by ``label_frame``;
     ``max_state_mm`` / ``max_state_deg``: how far the board pose may be from the one the C-arm's read-back state
     predicts (a wrong detection, a moved board, a wrong calibration);
     ``distance_mm``: the range of board distances from the camera that is plausible at all."""
@@ -52,7 +53,6 @@ class BoardPose:
     rms_px: float | None = None
     state_dev_mm: float | None = None
     state_dev_deg: float | None = None
-    sigma_mm: list[float] = field(default_factory=list)
     detected: tuple[np.ndarray, np.ndarray] | None = None  # (ids (n,), px (n, 2)): every corner found
     used: tuple[np.ndarray, np.ndarray] | None = None  # the corners the final pose rests on
 
@@ -63,8 +63,6 @@ class BoardPose:
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 6)
-        if self.sigma_mm:
-            out["sigma_mm"] = round(float(max(self.sigma_mm)), 6)
         return out
 
 
@@ -111,26 +109,6 @@ def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float
 
 def _rms(T: np.ndarray, obj: np.ndarray, img: np.ndarray, camera: CameraModel) -> np.ndarray:
     return np.linalg.norm(camera.project_from(T, obj) - img, axis=1)
-
-
-def _position_sigma(T: np.ndarray, obj: np.ndarray, camera: CameraModel, rms_px: float,
-                    point_board: np.ndarray) -> float:
-    """1-sigma uncertainty (mm, root of the covariance trace) of a board-frame point seen through the PnP pose
-    ``T``, from the Gauss-Newton covariance of the pose with the residual RMS as the corner noise: how well this
-    view of the board places the instrument, before any calibration error."""
-    rvec = matrix_to_rodrigues(T[:3, :3])
-    _, J = cv2.projectPoints(obj, rvec, T[:3, 3], camera.K, camera.dist)
-    J = J[:, :6]  # d(u, v) / d(rvec, tvec)
-    cov = np.linalg.pinv(J.T @ J) * max(rms_px, 1e-3) ** 2 * len(obj) * 2 / max(len(obj) * 2 - 6, 1)
-    eps = 1e-6
-    base = transform_points(T, point_board[None])[0]
-    G = np.zeros((3, 6))
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = eps
-        Tk = transform_from_rvec(rvec + d[:3], T[:3, 3] + d[3:])
-        G[:, k] = (transform_points(Tk, point_board[None])[0] - base) / eps
-    return float(np.sqrt(np.trace(G @ cov @ G.T)))
 
 
 def _outline(camera: CameraModel, T_cam_from_obj: np.ndarray, hull_obj: np.ndarray) -> np.ndarray | None:
@@ -190,13 +168,8 @@ def board_pose(gray: np.ndarray | None, detector: BoardDetector, occluders: list
         return res
     res.rms_px = float(np.sqrt(np.mean(_rms(T, obj[keep][inl], img[keep][inl], cam) ** 2)))
     res.T_cam_from_board = T
-    res.sigma_mm = [_position_sigma(T, obj[keep][inl], cam, res.rms_px, T_bo[:3, 3]) for _, T_bo in occluders]
     if res.rms_px > gates.max_rms_px:
         res.status = f"board reprojection RMS {res.rms_px:.3f} px exceeds {gates.max_rms_px} px"
-        return res
-    if res.sigma_mm and max(res.sigma_mm) > gates.max_sigma_mm:
-        res.status = (f"this view of the board places the instrument to {max(res.sigma_mm):.3f} mm (1 sigma), "
-                      f"worse than {gates.max_sigma_mm} mm")
         return res
     dist = float(np.linalg.norm(T[:3, 3]))
     if not gates.distance_mm[0] <= dist <= gates.distance_mm[1] or T[2, 2] <= 0:

@@ -90,8 +90,9 @@ def project(
     jobs: int = typer.Option(0, help="Worker processes (0: one per CPU core)."),
     min_corners: int = typer.Option(20, help="Gate: ChArUco corners left after dropping those near the instrument."),
     max_rms: float = typer.Option(0.5, help="Gate: board reprojection RMS, px."),
-    max_sigma: float = typer.Option(0.1, help="Gate: 1-sigma uncertainty (mm) of the instrument's position that "
-                                    "the board view allows (PnP covariance)."),
+    max_sigma: float = typer.Option(0.1, help="Gate: the label's predicted error (mm ADD, 1-sigma), with this "
+                                    "frame's board view and the calibrations' uncertainties propagated; an "
+                                    "unmeasured board's print is said once instead."),
     max_state_mm: float = typer.Option(20.0, help="Gate: board position vs the C-arm read-back's prediction, mm."),
     max_state_deg: float = typer.Option(3.0, help="Gate: board rotation vs the C-arm read-back's prediction, deg."),
     dicom: bool = typer.Option(True, "--dicom/--no-dicom", help="Write de-identified DICOM copies of the frames "
@@ -160,10 +161,19 @@ def project(
     else:
         typer.echo(f"  board: {b.get('source')} ({b.get('file')}), print scale {b['scale'][0]:.5f} x "
                    f"{b['scale'][1]:.5f}")
+    q = rep.get("quality", {})
+    if "sigma_add_mm_median" in q:
+        typer.echo(f"  predicted error (1 sigma): ADD median {q['sigma_add_mm_median']:.4f} mm, p90 "
+                   f"{q['sigma_add_mm_p90']:.4f} mm; keypoints median {q['sigma_kp_px_median']:.3f} px; by source "
+                   + ", ".join(f"{k} {v:.4f}" for k, v in q["sigma_add_mm_by_source_median"].items()) + " mm")
     if "truth_error" in rep:
         t = rep["truth_error"]
         typer.echo(f"  against truth: ADD median {t['add_mm_median']:.4f} mm, p99 {t['add_mm_p99']:.4f} mm, "
                    f"max {t['add_mm_max']:.4f} mm; keypoints median {t['kp_px_median']:.3f} px")
+        if "within_1_sigma" in t:
+            typer.echo("  truth within the labels' 1 / 2 sigma: " + ", ".join(
+                f"{c} {100 * t['within_1_sigma'][c]:.0f}/{100 * t['within_2_sigma'][c]:.0f} %"
+                for c in t["within_1_sigma"]))
 
 
 # ------------------------------------------------------------------------------------------- sim-oracle

@@ -38,11 +38,12 @@ from xray6d.png import read_gray
 from xray6d.calibration.frames import Pose
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.raster import silhouette
-from xray6d.calibration.results import load_camera, load_dome
+from xray6d.calibration.results import load_camera, load_dome, read_camera_covariance, read_dome_covariance
 from xray6d.calibration.dicomfile import DicomReadError, read_xray_frame
 from xray6d.labeling.board import BoardDetector, Gates, board_pose
 from xray6d.dataset.deid import new_secret
 from xray6d.labeling.shape import BoardShape, estimate_shape
+from xray6d.labeling.uncertainty import PRINT_PRIOR_SIGMA, InputCovariance, Rest, label_sigma
 from xray6d.calibration.xray import project
 from xray6d.dataset.splits import split_frames
 from xray6d.dataset.writer import MASK_DIR, outer_meshes, write_frame, write_index
@@ -58,17 +59,24 @@ class LabelingError(Xray6dError, ValueError):
 
 @dataclass(frozen=True)
 class Calibration:
-    """The lab's calibration: the detector camera and its mounting ``T_det_from_cam`` (4, 4) mm."""
+    """The lab's calibration: the detector camera and its mounting ``T_det_from_cam`` (4, 4) mm, with their
+    covariances where the files give them (``camera_cov`` (9, 9), ``dome_cov`` (6, 6); None: taken as exact)."""
 
     camera: CameraModel
     T_det_from_cam: np.ndarray
     files: dict[str, str]
+    camera_cov: np.ndarray | None = None
+    dome_cov: np.ndarray | None = None
+    dome_d_intrinsics: np.ndarray | None = None  # (6, 9): how the dome's solution moves with the camera's K, dist
 
     @property
     def digest(self) -> str:
         h = hashlib.sha256()
         h.update(np.asarray(self.camera.K).tobytes() + np.asarray(self.camera.dist).tobytes())
         h.update(np.asarray(self.T_det_from_cam).tobytes())
+        # The covariances set each label's error bar and the gate on it.
+        for c in (self.camera_cov, self.dome_cov, self.dome_d_intrinsics):
+            h.update(b"-" if c is None else np.asarray(c).tobytes())
         return h.hexdigest()[:16]
 
 
@@ -81,7 +89,8 @@ def load_calibration(folder: str | Path) -> Calibration:
             raise ConfigError(folder, f"{name}.yaml", f"not found; `calibrate {name}` writes it (the folder must "
                               "hold camera.yaml and dome.yaml)")
     return Calibration(load_camera(paths["camera"]), load_dome(paths["dome"]),
-                       {k: str(v.resolve()) for k, v in paths.items()})
+                       {k: str(v.resolve()) for k, v in paths.items()}, read_camera_covariance(paths["camera"]),
+                       *read_dome_covariance(paths["dome"]))
 
 
 @dataclass(frozen=True)
@@ -146,6 +155,10 @@ class FrameJob:
     prefix: str = ""
     write_dicom: bool = True
     shape: BoardShape | None = None  # the session's board shape (labeling.shape), None: flat
+    #: the print scale's covariance (2, 2) or 1-sigma (x, y), and whether it is the printer prior of an unmeasured
+    #: board
+    board_sigma: tuple = (0.0, 0.0)
+    board_prior: bool = False
 
 
 @dataclass(frozen=True)
@@ -158,6 +171,9 @@ class _Prepared:
     hull: np.ndarray
     corners: np.ndarray | None
     T_board_from_obj: tuple[np.ndarray, ...]
+    #: per placement, the rest on the estimated surface with its uncertainty (labeling.uncertainty.Rest); None: flat
+    rests: tuple | None = None
+    corner_sd: np.ndarray | None = None  # (N,) mm: 1-sigma of each corner's estimated height
 
 
 _worker_cache: dict = {}
@@ -173,11 +189,21 @@ def _prepared(job: FrameJob) -> _Prepared:
 
         hull = np.asarray(trimesh.util.concatenate(outer_meshes(job.geo.instrument)).convex_hull.vertices)
         poses = job.geo.T_board_from_obj
-        corners = None
+        corners = rests = corner_sd = None
         if job.shape is not None:
-            poses = tuple(job.shape.rest(T) for T in poses)
-            corners = job.shape.corners(job.geo.board)
-        _worker_cache[key] = _Prepared(BoardDetector(job.geo.board, job.calib.camera), hull, corners, poses)
+            sh = job.shape
+            sd: dict = {}  # placements that differ only by the side up share their spot on the board
+            for T in poses:
+                spot = (round(float(T[0, 3]), 3), round(float(T[1, 3]), 3))
+                if spot not in sd:
+                    sd[spot] = sh.rest_uncertainty(*spot)
+            rests = tuple(Rest(T, float(sh.z(T[0, 3], T[1, 3])), *sh.slope(T[0, 3], T[1, 3]),
+                               sd[(round(float(T[0, 3]), 3), round(float(T[1, 3]), 3))]) for T in poses)
+            poses = tuple(sh.rest(T) for T in poses)
+            corners = sh.corners(job.geo.board)
+            corner_sd = np.asarray(sh.corner_sd) if len(sh.corner_sd) == len(corners) else None
+        _worker_cache[key] = _Prepared(BoardDetector(job.geo.board, job.calib.camera), hull, corners, poses, rests,
+                                       corner_sd)
     return _worker_cache[key]
 
 
@@ -241,6 +267,22 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     T_src = (xray.T_src_from_det @ Pose(job.calib.T_det_from_cam, "det", "cam")
              @ Pose(bp.T_cam_from_board, "cam", "board") @ Pose(T_board_from_obj, "board", "obj")).matrix
     kp = project(xray.K, T_src, job.geo.instrument.keypoints)
+    board = job.geo.board
+    corners = board.corners_board if prep.corners is None else prep.corners
+    sig = label_sigma(xray.T_src_from_det.matrix, job.calib.T_det_from_cam, bp.T_cam_from_board, T_board_from_obj,
+                      corners[bp.used[0]], bp.used[1], job.calib.camera, bp.rms_px,
+                      InputCovariance(job.calib.camera_cov, job.calib.dome_cov, job.board_sigma, job.board_prior,
+                                      job.calib.dome_d_intrinsics),
+                      (board.scale_x, board.scale_y), xray.K, job.geo.instrument.vertices,
+                      job.geo.instrument.keypoints,
+                      rest=None if prep.rests is None else prep.rests[int(rec["placement"])],
+                      corner_sd=None if prep.corner_sd is None else prep.corner_sd[bp.used[0]])
+    out["sigma"] = sig.record()
+    gated = sig.gated_add_mm(job.board_prior)
+    if gated > job.gates.max_sigma_mm:
+        parts = ", ".join(f"{k} {v:.3f}" for k, v in sig.by_source.items() if not (k == "board" and job.board_prior))
+        return out | {"status": "rejected", "reason": f"the label's predicted error is {gated:.3f} mm ADD (1 sigma; "
+                      f"{parts} mm), over --max-sigma {job.gates.max_sigma_mm} mm"}
     w, h = xray.image_size
     if not (0 <= kp[0, 0] <= w - 1 and 0 <= kp[0, 1] <= h - 1) or T_src[2, 3] <= 0:
         return out | {"status": "rejected", "reason": "the instrument's centre projects outside the X-ray image"}
@@ -401,9 +443,11 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
             secret = (root / SECRET).read_text().strip()
         done = {r["frame"]: r for r in read_journal(root / JOURNAL, repair=True)}
 
+    board_sigma, board_prior = _board_sigma(geos[0].board, board_info)
     todo, skipped = [], []
     for k, (reader, geo) in enumerate(zip(readers, geos)):
-        job = FrameJob(geo, calib, gates, root, secret, "test-" if k == 1 else "", dicom)
+        job = FrameJob(geo, calib, gates, root, secret, "test-" if k == 1 else "", dicom,
+                       board_sigma=board_sigma, board_prior=board_prior)
         for rec in reader.frames:
             fid = job.prefix + rec["frame"]
             if rec["status"] != "ok":
@@ -486,7 +530,12 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
             splits["test"] = test_ids
     extra = {"source": {"sessions": [str(g.folder.resolve()) for g in geos]},
              "labeling": {"calibration": calib.files, "command": "label project"}}
-    write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out)
+    # BOP's scene_gt_info gets each label's error bar: 1-sigma ADD (mm) and keypoints (px), and the covariance of
+    # (rotation vector rad, translation mm) in the camera (X-ray source) frame, row-major.
+    gt_info = {r["frame"]: [{"pose_sigma": {"add_mm": r["sigma"]["add_mm"], "kp_px": r["sigma"]["kp_px"],
+                                            "cov_r_rad_t_mm": [v for row in r["sigma"]["cov"] for v in row]}}]
+               for r in records if r["status"] == "ok" and "sigma" in r}
+    write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out, gt_info=gt_info)
     b = geos[0].board
     board_info = {**board_info, "scale": [b.scale_x, b.scale_y], "square_mm": b.square_mm,
                   **({"measured": b.measured} if b.measured else {})}
@@ -500,6 +549,23 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         (root / SECRET).unlink(missing_ok=True)
         os.replace(root, out)
     return result
+
+
+def _board_sigma(board: BoardSpec, info: dict) -> tuple[tuple[float, float], bool]:
+    """(the print scale's covariance (2, 2) or 1-sigma (x, y), whether it is the printer prior): ``calibrate
+    board``'s measured covariance (or, in an older file, its 1-sigma);
+    for the lab's file as it is, :data:`~xray6d.labeling.uncertainty.PRINT_PRIOR_SIGMA`; a given or measured file
+    without one is taken as exact."""
+    if info.get("source") == "nominal, unmeasured":
+        return (PRINT_PRIOR_SIGMA, PRINT_PRIOR_SIGMA), True
+    measured = board.measured or {}
+    cov = measured.get("cov")
+    if isinstance(cov, list) and np.shape(cov) == (2, 2):
+        return tuple(tuple(float(v) for v in row) for row in cov), False
+    std = measured.get("std")
+    if isinstance(std, (list, tuple)) and len(std) == 2:
+        return (float(std[0]), float(std[1])), False
+    return (0.0, 0.0), False
 
 
 MIN_SHAPE_VIEWS = 8

@@ -18,6 +18,7 @@ import numpy as np
 from xray6d.atomic import write_bytes_atomic
 from xray6d.calibration.pose_error import add, proj_2d, rotation_error_deg
 from xray6d.calibration.xray import project
+from xray6d.labeling.uncertainty import COMPONENTS, pose_delta
 from xray6d.png import png_bytes
 from xray6d.dataset.images import draw_box
 
@@ -52,6 +53,10 @@ def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[
         per[rec["frame"]] = pose_errors(np.array(rec["T_src_from_obj"][0]), true_T[rec["frame"]],
                                         np.array(truth["K_xray"]), geo.instrument.vertices,
                                         geo.instrument.keypoints)
+        if "sigma" in rec:
+            d = pose_delta(np.array(rec["T_src_from_obj"][0]), true_T[rec["frame"]])
+            sd = np.sqrt(np.clip(np.diag(np.array(rec["sigma"]["cov"])), 1e-300, None))
+            per[rec["frame"]]["z"] = (d / sd).tolist()
     if not per:
         return None, {}, {}
     add = np.array([e["add_mm"] for e in per.values()])
@@ -61,6 +66,12 @@ def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[
                "rot_deg_median": float(np.median([e["rot_deg"] for e in per.values()])),
                "trans_mm_median": float(np.median([e["trans_mm"] for e in per.values()])),
                "frames_over_1mm": int((add > 1.0).sum())}
+    Z = np.array([e["z"] for e in per.values() if "z" in e])
+    if len(Z):
+        # How often the truth lies within the label's own error bar; a calibration's error is shared by every
+        # frame of a dataset, so one dataset is one draw of it (bench/label_sigma.py pools many).
+        summary["within_1_sigma"] = {c: round(float((abs(Z[:, k]) <= 1).mean()), 4) for k, c in enumerate(COMPONENTS)}
+        summary["within_2_sigma"] = {c: round(float((abs(Z[:, k]) <= 2).mean()), 4) for k, c in enumerate(COMPONENTS)}
     return summary, per, true_T
 
 
@@ -102,10 +113,14 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
     for r in result.records:
         entry = {"frame": r["frame"], "verdict": "labeled" if r["status"] == "ok" else "rejected"}
         entry.update(r.get("board", {}))
+        if "sigma" in r:
+            entry["sigma"] = {k: v for k, v in r["sigma"].items() if k not in ("cov", "std_by_source")}
         if r["frame"] in per:
-            entry["truth"] = {k: round(v, 6) for k, v in per[r["frame"]].items()}
+            entry["truth"] = {k: (round(v, 6) if k != "z" else [round(x, 4) for x in v])
+                              for k, v in per[r["frame"]].items()}
         frames.append(entry)
     rms = [r["board"]["rms_px"] for r in ok if "rms_px" in r.get("board", {})]
+    sig = [r["sigma"] for r in ok if "sigma" in r]
     report = {
         "sessions": [str(g.folder) for g in geos],
         "object": geos[0].instrument.name,
@@ -113,7 +128,13 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
                    "rejected": len(rejected), "acquisition_failed": len(result.skipped),
                    **{f"split_{k}": len(v) for k, v in splits.items()}},
         "quality": {"board_rms_px_median": float(np.median(rms)) if rms else None,
-                    "corners_used_median": float(np.median([r["board"]["corners_used"] for r in ok])) if ok else None},
+                    "corners_used_median": float(np.median([r["board"]["corners_used"] for r in ok])) if ok else None,
+                    # the labels' predicted error (1-sigma), and each source's part of it
+                    **({"sigma_add_mm_median": float(np.median([g["add_mm"] for g in sig])),
+                        "sigma_add_mm_p90": float(np.percentile([g["add_mm"] for g in sig], 90)),
+                        "sigma_kp_px_median": float(np.median([g["kp_px"] for g in sig])),
+                        "sigma_add_mm_by_source_median": {k: float(np.median([g["by_source"].get(k, 0.0) for g in sig]))
+                                                          for k in sig[0]["by_source"]}} if sig else {})},
         "board": result.board,
         "board_shape": result.shapes,
         "rejected": rejected,
@@ -188,7 +209,7 @@ def write_html(root: Path, report: dict, per: dict[str, dict], worst: list[str],
     labeled = [f for f in frames if f["verdict"] == "labeled"]
     series = [("board RMS [px]", [f.get("rms_px") for f in labeled]),
               ("corners used", [f.get("corners_used") for f in labeled]),
-              ("position 1-sigma [mm]", [f.get("sigma_mm") for f in labeled])]
+              ("predicted error, ADD 1-sigma [mm]", [f.get("sigma", {}).get("add_mm") for f in labeled])]
     if per:
         series += [("ADD vs truth [mm]", [e["add_mm"] for e in per.values()]),
                    ("rotation vs truth [deg]", [e["rot_deg"] for e in per.values()])]
@@ -198,6 +219,16 @@ def write_html(root: Path, report: dict, per: dict[str, dict], worst: list[str],
         quality += "<p>Against the simulator's truth: " + H.esc(
             f"ADD median {t['add_mm_median']:.4f} mm, p99 {t['add_mm_p99']:.4f} mm, max {t['add_mm_max']:.4f} mm; "
             f"keypoints median {t['kp_px_median']:.3f} px") + "</p>"
+        if "within_1_sigma" in t:
+            rows = [(f"{n} sigma of the label's error bar", *(f"{100 * t[key][c]:.0f} %" for c in COMPONENTS))
+                    for n, key in ((1, "within_1_sigma"), (2, "within_2_sigma"))]
+            quality += H.table(("the truth lies within", *COMPONENTS), rows)
+    q = report.get("quality", {})
+    if "sigma_add_mm_median" in q:
+        quality += "<p>" + H.esc(
+            f"Predicted error (1-sigma ADD): median {q['sigma_add_mm_median']:.4f} mm, p90 "
+            f"{q['sigma_add_mm_p90']:.4f} mm; by source (median): "
+            + ", ".join(f"{k} {v:.4f} mm" for k, v in q["sigma_add_mm_by_source_median"].items())) + "</p>"
 
     def files(frame: str) -> list[tuple[str, str]]:
         cand = [("image", f"images/{frame}.png"), ("label", f"labels/{frame}.txt"), ("mask", f"mask/{frame}.png"),
@@ -210,8 +241,10 @@ def write_html(root: Path, report: dict, per: dict[str, dict], worst: list[str],
     grid = H.tiles((f"overlays/{fr}.png", f"{fr} " + (f"ADD {per[fr]['add_mm']:.3f} mm" if fr in per else ""),
                     files(fr)) for fr in worst)
     order = sorted(labeled, key=score, reverse=True)
-    every = H.table(("frame", "ADD vs truth [mm]" if per else "board RMS [px]", "corners used", "files"),
-                    [(f["frame"], score(f), f.get("corners_used", ""), H.links(files(f["frame"]))) for f in order])
+    every = H.table(("frame", "ADD vs truth [mm]" if per else "board RMS [px]", "predicted ADD 1-sigma [mm]",
+                     "keypoints 1-sigma [px]", "corners used", "files"),
+                    [(f["frame"], score(f), f.get("sigma", {}).get("add_mm", ""), f.get("sigma", {}).get("kp_px", ""),
+                      f.get("corners_used", ""), H.links(files(f["frame"]))) for f in order])
     sections = [("Counts", counts), ("Frames left out, and why", left_out), ("Label quality", quality),
                 ("Calibration", _calibration_section(calibration) if calibration else "<p>not recorded</p>"),
                 ("Worst frames (green: the label; red: the truth, where known)", grid),

@@ -47,9 +47,11 @@ class BoardShape:
     corner_w: tuple[float, ...]
     views: int = 0
     corner_rms_mm: float = 0.0
+    corner_sd: tuple[float, ...] = ()  # 1-sigma of each triangulated height, mm (0: never seen; empty: not known)
 
-    def z(self, x, y) -> np.ndarray:
-        xy, zc, w = np.asarray(self.corner_xy), np.asarray(self.corner_z), np.asarray(self.corner_w)
+    def z(self, x, y, weights: np.ndarray | None = None) -> np.ndarray:
+        xy, zc = np.asarray(self.corner_xy), np.asarray(self.corner_z)
+        w = np.asarray(self.corner_w) if weights is None else weights
         x, y = np.broadcast_arrays(np.asarray(x, np.float64), np.asarray(y, np.float64))
         out = np.empty(x.shape)
         for idx in np.ndindex(x.shape):
@@ -60,9 +62,65 @@ class BoardShape:
             out[idx] = np.linalg.lstsq(A * sw[:, None], zc * sw, rcond=None)[0][0]
         return out
 
-    def slope(self, x: float, y: float, eps: float = 0.5) -> tuple[float, float]:
-        return (float(self.z(x + eps, y) - self.z(x - eps, y)) / (2 * eps),
-                float(self.z(x, y + eps) - self.z(x, y - eps)) / (2 * eps))
+    def slope(self, x: float, y: float, eps: float = 0.5, weights: np.ndarray | None = None) -> tuple[float, float]:
+        return (float(self.z(x + eps, y, weights) - self.z(x - eps, y, weights)) / (2 * eps),
+                float(self.z(x, y + eps, weights) - self.z(x, y - eps, weights)) / (2 * eps))
+
+    def _weights(self, x: float, y: float, weights: np.ndarray | None = None, eps: float = 0.5) -> np.ndarray:
+        """(3, N): the surface's height and its two slopes at (x, y) as linear combinations of the corner heights
+        (the local fit is linear in them), computed as :meth:`z` and :meth:`slope` compute them."""
+        xy = np.asarray(self.corner_xy)
+        w = np.asarray(self.corner_w) if weights is None else weights
+
+        def row(px: float, py: float) -> np.ndarray:
+            d = xy - [px, py]
+            sw = np.sqrt(w * np.exp(-0.5 * (d ** 2).sum(1) / SMOOTH_MM ** 2))
+            A = np.stack([d[:, 0] ** i * d[:, 1] ** j for i, j in _TERMS], 1)
+            return np.linalg.pinv(A * sw[:, None])[0] * sw
+
+        return np.stack([row(x, y), (row(x + eps, y) - row(x - eps, y)) / (2 * eps),
+                         (row(x, y + eps) - row(x, y - eps)) / (2 * eps)])
+
+    def rest_uncertainty(self, x: float, y: float, reach_mm: float = 60.0) -> np.ndarray:
+        """(3,) 1-sigma of the surface's height (mm) and its two slopes at (x, y), where the instrument hides the
+        corners (those within ``reach_mm`` never seen): the corner heights' noise (``corner_sd``) carried through
+        the interpolation, plus the interpolation's own error, measured by hiding the same pattern of corners around
+        other points of the board that the session did see. There the surface interpolated over the hole is compared
+        with the one fitted through it, and what the heights' noise explains of the difference is taken off. Zeros
+        when no corner near (x, y) is hidden or the heights' noise is not known."""
+        xy, w = np.asarray(self.corner_xy), np.asarray(self.corner_w)
+        sd = np.asarray(self.corner_sd, np.float64)
+        near = np.hypot(xy[:, 0] - x, xy[:, 1] - y) < reach_mm
+        hole = xy[near & (w == 0)] - [x, y]
+        if not len(hole) or len(sd) != len(xy):
+            return np.zeros(3)
+        zc = np.asarray(self.corner_z, np.float64)
+        L = self._weights(x, y)
+        var = (L ** 2) @ sd ** 2
+        # The other places sit where (x, y) sits in its square, so that the hole falls on corners there as it does
+        # here, and as far inside the seen corners as the fit's reach: near the board's edge the fit extrapolates,
+        # which it does not under an instrument that lies inside the board.
+        offset = np.array([x, y]) - xy[np.argmin(np.hypot(xy[:, 0] - x, xy[:, 1] - y))]
+        lo, hi = xy[w > 0].min(0) + SMOOTH_MM, xy[w > 0].max(0) - SMOOTH_MM
+        cands = [c for c in xy[w > 0] + offset
+                 if np.all(c >= lo - 1e-6) and np.all(c <= hi + 1e-6) and np.hypot(c[0] - x, c[1] - y) >= 1.0]
+        # A spread of 24 places measures the error as well as every one (~40 on an 11x9 board), at half the cost.
+        cands = [cands[i] for i in np.unique(np.linspace(0, len(cands) - 1, min(len(cands), 24)).astype(int))]
+        excess = []
+        for c in cands:
+            dist = np.linalg.norm(xy[None] - (c + hole)[:, None], axis=2)  # (hole corners, board corners)
+            idx = dist.argmin(1)
+            if np.any(dist[np.arange(len(hole)), idx] > 1.0) or np.any(w[idx] == 0):
+                continue
+            cut = w.copy()
+            cut[idx] = 0.0
+            # Over the hole, and through it: both are linear in the same heights, so the noise their difference
+            # carries is known exactly; what is left over is the interpolation's own error.
+            dL = self._weights(*c, weights=cut) - self._weights(*c)
+            excess.append((dL @ zc) ** 2 - (dL ** 2) @ sd ** 2)
+        if len(excess) >= 3:
+            var = var + np.clip(np.mean(excess, axis=0), 0.0, None)
+        return np.sqrt(var)
 
     def corners(self, board: BoardSpec) -> np.ndarray:
         """The board's ChArUco corners (N, 3) mm at their heights (a corner never seen: interpolated)."""
@@ -79,12 +137,13 @@ class BoardShape:
 
     def to_dict(self) -> dict:
         return {"corner_xy": [list(map(float, p)) for p in self.corner_xy], "corner_z": list(map(float, self.corner_z)),
-                "corner_w": list(map(float, self.corner_w)), "views": self.views, "corner_rms_mm": self.corner_rms_mm}
+                "corner_w": list(map(float, self.corner_w)), "views": self.views, "corner_rms_mm": self.corner_rms_mm,
+                "corner_sd": list(map(float, self.corner_sd))}
 
     @classmethod
     def from_dict(cls, d: dict) -> "BoardShape":
         return cls(tuple(map(tuple, d["corner_xy"])), tuple(d["corner_z"]), tuple(d["corner_w"]), d.get("views", 0),
-                   d.get("corner_rms_mm", 0.0))
+                   d.get("corner_rms_mm", 0.0), tuple(d.get("corner_sd", ())))
 
 
 def _project(T: np.ndarray, P: np.ndarray, camera: CameraModel) -> np.ndarray:
@@ -103,11 +162,14 @@ def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board
     info = np.zeros(N)
     for _ in range(iterations):
         num, info = np.zeros(N), np.zeros(N)
+        sq, n_obs = 0.0, 0
         for (ids, uv, _), T in zip(views, Ts):
             X = P[ids]
             u0 = _project(T, X, camera)
             J = (_project(T, X + [0.0, 0.0, 0.01], camera) - u0) / 0.01  # d(uv)/dz per corner
             r = uv - u0
+            sq += float(np.sum(r ** 2))
+            n_obs += r.size
             np.add.at(num, ids, (J * r).sum(1))
             np.add.at(info, ids, (J * J).sum(1))
         seen = info > 0
@@ -126,4 +188,8 @@ def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board
     shape = BoardShape(tuple(map(tuple, P[:, :2])), tuple(map(float, P[:, 2])), tuple(map(float, w)), len(views))
     seen = info > 0
     resid = P[seen, 2] - shape.z(P[seen, 0], P[seen, 1])
-    return BoardShape(shape.corner_xy, shape.corner_z, shape.corner_w, len(views), float(np.sqrt(np.mean(resid ** 2))))
+    # Each height's 1-sigma from its information and the corners' residual noise (px^2 per coordinate).
+    s2 = sq / max(n_obs - N - 6 * len(views), 1)
+    sd = np.where(seen, np.sqrt(s2 / np.where(seen, info, 1.0)), 0.0)
+    return BoardShape(shape.corner_xy, shape.corner_z, shape.corner_w, len(views), float(np.sqrt(np.mean(resid ** 2))),
+                      tuple(map(float, sd)))

@@ -106,6 +106,11 @@ def test_the_print_scale_and_the_board_shape_are_absorbed(cube_session, tmp_path
     nominal = json.loads((label_session(cube_session, unmeasured, tmp_path / "a", jobs=1).out
                           / "report.json").read_text())
     assert nominal["truth_error"]["add_mm_median"] > 0.4 and nominal["board"]["source"] == "nominal, unmeasured"
+    # The labels' error bar says so: an unmeasured print is 0.1-0.5 % off, which it carries as a prior; the gate,
+    # which must tell one frame from another, leaves that shared part out (else every frame would fail it).
+    q = nominal["quality"]
+    assert q["sigma_add_mm_by_source_median"]["board"] > 0.3, q
+    assert 0.2 < nominal["truth_error"]["add_mm_median"] / q["sigma_add_mm_median"] < 3, q
     r = _invoke("project", cube_session, "--calib", unmeasured, "--out", tmp_path / "a2", "--jobs", 1)
     assert r.exit_code == 0 and "warning: the board's print scale is unmeasured" in r.output, r.output
     flat = label_session(cube_session, calib, tmp_path / "b", jobs=1, board_shape=False)
@@ -129,6 +134,20 @@ def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_pa
     t = rep["truth_error"]
     # Measured on 300 frames (bench/label.py): 0.034 mm median, 0.12 mm max; 8 frames here, so looser bounds.
     assert t["frames"] == 8 and t["add_mm_median"] < 0.1 and t["add_mm_max"] < 0.3, t
+    # Every label carries its error bar, with every calibration's part in it; it is of the size of the true error
+    # (bench/label_sigma.py validates the coverage over many seeds; one dataset is one draw of each calibration).
+    q = rep["quality"]
+    assert set(q["sigma_add_mm_by_source_median"]) == {"view", "camera", "board", "shape", "dome"}, q
+    assert 0.25 < t["add_mm_median"] / q["sigma_add_mm_median"] < 4, (t, q)
+    assert set(t["within_1_sigma"]) == {"rx", "ry", "rz", "tx", "ty", "tz"}
+    labeled = [f for f in rep["frames"] if f["verdict"] == "labeled"]
+    assert all(len(f["sigma"]["t_mm"]) == 3 and f["sigma"]["kp_px"] > 0 for f in labeled)
+    info = json.loads((res.out / "bop" / "train" / "000000" / "scene_gt_info.json").read_text())
+    for entries in info.values():
+        cov = np.array(entries[0]["pose_sigma"]["cov_r_rad_t_mm"]).reshape(6, 6)
+        assert np.allclose(cov, cov.T) and np.all(np.linalg.eigvalsh(cov) > -1e-15)
+    page = (res.out / "report.html").read_text()
+    assert "predicted ADD 1-sigma [mm]" in page and "of the label&#x27;s error bar" in page
 
 
 def test_screw_and_a_test_session(screw_sessions, screw, tmp_path):
@@ -139,9 +158,9 @@ def test_screw_and_a_test_session(screw_sessions, screw, tmp_path):
     assert rep["truth_error"]["add_mm_max"] < 0.1 and rep["counts"]["split_test"] == 4
     # the short test session takes the board's shape from the training session of the same lab
     assert rep["board_shape"][str(test.resolve())]["from"] == str(train.resolve())
-    # a frame left out is one whose board view cannot place the screw well enough, and says so
-    assert all("places the instrument" in r["reason"] for r in rep["rejected"])
-    assert all(f["sigma_mm"] <= 0.1 for f in rep["frames"] if f["verdict"] == "labeled")
+    # a frame left out is one whose label's predicted error is over the gate, and says so
+    assert all("predicted error" in r["reason"] for r in rep["rejected"])
+    assert all(f["sigma"]["add_mm"] <= 0.1 for f in rep["frames"] if f["verdict"] == "labeled")
     ds = read_dataset(res.out)
     assert ds.objects[0].symmetric and ds.objects[0].symmetry_axis == (0.0, 0.0, 1.0)
     assert all(f.frame.startswith("test-") for f in ds.splits["test"]) and len(ds.splits["test"]) == 4
@@ -271,7 +290,7 @@ def test_a_board_partly_covered_labels_or_is_gated(cube_session, tmp_path):
     rep = json.loads((res.out / "report.json").read_text())
     assert rep["counts"]["labeled"] >= 1 and rep["counts"]["rejected"] >= 1
     # left out for too few corners, or because what is left of the board cannot place the cube well enough
-    assert all("corners" in r["reason"] or "places the instrument" in r["reason"] for r in rep["rejected"])
+    assert all("corners" in r["reason"] or "predicted error" in r["reason"] for r in rep["rejected"])
     for f in rep["frames"]:
         if f["verdict"] == "labeled":
             assert f["truth"]["add_mm"] < 0.2
@@ -323,6 +342,14 @@ def test_bad_input_exits_2_or_lists_the_frame(cube_session, tmp_path, sessions):
     (empty / "frames.jsonl").write_text("")
     r = _invoke("project", empty, "--calib", calib, "--out", tmp_path / "o6")
     assert r.exit_code == 2 and "no frame with status ok" in r.output and not (tmp_path / "o6.partial").exists()
+
+
+def test_the_gate_on_the_predicted_error_names_it(cube_session, tmp_path):
+    calib = truth_calibration(cube_session, tmp_path / "calib")
+    r = _invoke("project", cube_session, "--calib", calib, "--out", tmp_path / "o", "--max-sigma", 1e-5)
+    assert r.exit_code == 2 and "no frame passed the gates" in r.output, r.output
+    assert "predicted error" in r.output and "over --max-sigma 1e-05 mm" in r.output, r.output
+    assert not (tmp_path / "o").exists() and not (tmp_path / "o.partial").exists()
 
 
 def test_test_session_of_another_object_exits_2(cube_session, screw_sessions, tmp_path):

@@ -1,0 +1,185 @@
+#!/usr/bin/env python3
+"""The labels' error bars against the simulator's truth: does the true error lie within the predicted 1 sigma in
+68 % of frames and within 2 sigma in 95 %?
+
+    .venv/bin/python bench/label_sigma.py --seeds 10 --frames 36     # about 25 minutes on 2 cores
+
+Per lab and seed: the calibration plans and a ``cube_sides`` session (``--frames``, every axis uniform over its
+range) are acquired with the plans' draws and the simulator's noise seeded apart; ``calibrate camera``, ``calibrate
+dome`` and ``calibrate board`` measure the lab, and ``label project`` labels the session with them. Each label's
+error against ``truth/`` is split into the six pose components (rotation vector of R_label R_true^T in deg, and the
+translation in mm, both in the X-ray source frame) and divided by the label's predicted 1-sigma of that component.
+A calibration's error is one draw shared by all frames of a seed, so the coverage is pooled over seeds. A seed
+whose draws put a calibration target out of the X-ray's view (the plan check refuses it) is skipped and named.
+
+Two labs: ``default`` (the bundled one) and ``unlike`` (another camera and mounting, a 9x7 board printed 0.3 %
+small in x and 0.4 % large in y bulging 1 mm, more optical noise and blur, less repeatable C-arm angles, a finer
+CBCT). Prints one line per seed and one JSON object last: per lab, the share within 1 and 2 sigma per component,
+the median ratio of the true ADD to the predicted one, and the predicted ADD per source (median).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from label import uniform_plan  # noqa: E402  (bench/label.py)
+
+from xray6d.acquire.run import acquire_session as acquire  # noqa: E402
+from xray6d.calibration.rotations import matrix_to_rodrigues  # noqa: E402
+from xray6d.errors import ConfigError  # noqa: E402
+from xray6d.hardware.sim.knobs import load_knobs  # noqa: E402
+from xray6d.labeling.project import label_session  # noqa: E402
+from xray6d.labeling.uncertainty import COMPONENTS, pose_delta  # noqa: E402
+
+FIXTURES = ROOT / "fixtures"
+
+
+def _lab(folder: Path, name: str, seed: int) -> Path:
+    """A lab file (and its knobs) under ``folder``: the bundled one, or one unlike it; returns its path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lab = yaml.safe_load((FIXTURES / "lab" / "default.yaml").read_text())
+    lab["carm"] = str(FIXTURES / "carm" / "generic_ceiling.yaml")
+    lab["board"] = str(FIXTURES / "boards" / "charuco_11x9_25mm.yaml")
+    knobs = load_knobs(FIXTURES / "sim" / "default.yaml")
+    if name == "unlike":
+        lab["board"] = str(FIXTURES / "boards" / "charuco_9x7_25mm.yaml")
+        lab["camera"] = {"K": [[1110.0, 0.0, 652.0], [0.0, 1110.0, 498.0], [0.0, 0.0, 1.0]],
+                         "dist": [-0.17, 0.09, -0.0006, 0.0005, -0.01], "image_size": [1280, 1024]}
+        lab["T_det_from_cam"] = {"translation_mm": [9.0, -186.0, -31.0], "rotation_deg": [-149.5, 1.4, 0.9]}
+        # The 9x7 board is 225 x 175 mm: centred on the table origin as the 11x9 one is.
+        lab["T_table_from_board"] = {"translation_mm": [-112.5, 87.5, 0.0], "rotation_deg": [180.0, 0.0, 0.0]}
+        knobs = knobs.model_copy(update={
+            "optical": knobs.optical.model_copy(update={"noise_sigma": 3.0, "blur_sigma_px": 0.8}),
+            "carm": knobs.carm.model_copy(update={"angle_error_deg": 0.08, "encoder_noise_deg": 0.03}),
+            "cbct": knobs.cbct.model_copy(update={"voxel_mm": 0.4, "volume_mm": 128.0}),
+            "board": knobs.board.model_copy(update={"print_scale": 0.997, "print_scale_y": 1.004,
+                                                    "flatness_mm": 1.0, "flatness_wavelength_mm": 300.0})})
+    knobs = knobs.model_copy(update={"board": knobs.board.model_copy(update={"flatness_seed": seed})})
+    (folder / "knobs.yaml").write_text(yaml.safe_dump(knobs.model_dump()))
+    lab["knobs"] = str(folder / "knobs.yaml")
+    (folder / "lab.yaml").write_text(yaml.safe_dump(lab))
+    return folder / "lab.yaml"
+
+
+def _plan(name: str, folder: Path, lab: Path, seed: int) -> Path:
+    plan = yaml.safe_load((FIXTURES / "plans" / f"{name}.yaml").read_text())
+    plan["lab"] = str(lab)
+    plan["object"] = str((FIXTURES / "plans" / plan["object"]).resolve())
+    plan["seed"] = int(plan.get("seed", 0)) + 1000 * seed
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(plan))
+    return path
+
+
+def _calibrate(*args) -> None:
+    from typer.testing import CliRunner
+
+    from xray6d.calibration.cli import app
+
+    r = CliRunner().invoke(app, [str(a) for a in args])
+    if r.exit_code != 0:
+        raise RuntimeError(r.output)
+
+
+def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int) -> dict:
+    """One lab and seed: calibrate, label, and each labeled frame's error in units of its predicted 1-sigma."""
+    lab = _lab(work / "lab", lab_name, seed)
+    sessions = {n: acquire(_plan(n, work, lab, seed), work / n) for n in ("calib_camera", "calib_dome",
+                                                                         "calib_board")}
+    calib = work / "calib"
+    _calibrate("camera", sessions["calib_camera"], "--out", calib / "camera.yaml")
+    _calibrate("dome", sessions["calib_dome"], "--camera", calib / "camera.yaml", "--out", calib / "dome.yaml")
+    _calibrate("board", sessions["calib_board"], "--camera", calib / "camera.yaml", "--out", calib / "board.yaml")
+    cube = acquire(uniform_plan("cube_sides", work / "plans", frames, 11 + 1000 * seed, lab=lab), work / "cube")
+    res = label_session(cube, calib, work / "ds", jobs=jobs)
+    z, err, add_pred, by_source = [], [], [], {}
+    for rec in res.records:
+        if rec["status"] != "ok":
+            continue
+        truth = json.loads((cube / "truth" / f"{rec['session_frame']}.json").read_text())
+        T_true = np.array(truth["T_src_from_obj"][0])
+        d = pose_delta(np.array(rec["T_src_from_obj"][0]), T_true)
+        sd = np.sqrt(np.diag(np.array(rec["sigma"]["cov"])))
+        z.append(d / sd)
+        err.append(np.r_[np.degrees(d[:3]), d[3:]])
+        add_pred.append(rec["sigma"]["add_mm"])
+        for k, v in rec["sigma"]["by_source"].items():
+            by_source.setdefault(k, []).append(v)
+    std_src = {}
+    for rec in res.records:
+        for k, v in rec.get("sigma", {}).get("std_by_source", {}).items():
+            std_src.setdefault(k, []).append(v)
+    # The dome's own error in units of its 1-sigma, per component of (rotation vector, translation).
+    rig = json.loads((cube / "truth" / "rig.json").read_text())
+    dome = yaml.safe_load((calib / "dome.yaml").read_text())
+    T, Tt = np.array(dome["T_det_from_cam"]), np.array(rig["T_det_from_cam"])
+    dd = np.r_[matrix_to_rodrigues(T[:3, :3]) - matrix_to_rodrigues(Tt[:3, :3]), T[:3, 3] - Tt[:3, 3]]
+    dome_z = dd / np.sqrt(np.diag(np.array(dome["cov"])))
+    rep = json.loads((res.out / "report.json").read_text())
+    per = {f["frame"]: f["truth"]["add_mm"] for f in rep["frames"] if "truth" in f}
+    add_true = [per[r["frame"]] for r in res.records if r["status"] == "ok"]
+    return {"z": np.array(z), "err": np.array(err), "add_true": np.array(add_true), "add_pred": np.array(add_pred),
+            "by_source": {k: float(np.median(v)) for k, v in by_source.items()},
+            "rejected": len(res.records) - len(z), "dome_z": dome_z,
+            "std_by_source": {k: np.median(v, axis=0) for k, v in std_src.items()}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--frames", type=int, default=36, help="cube frames per seed")
+    ap.add_argument("--labs", default="default,unlike")
+    ap.add_argument("--jobs", type=int, default=2)
+    a = ap.parse_args()
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), "unknown")
+    out = {"machine": cpu, "cores": os.cpu_count(), "seeds": a.seeds, "frames_per_seed": a.frames}
+    for lab in a.labs.split(","):
+        zs, ratio, sources, refused = [], [], [], []
+        seed = -1
+        while len(zs) < a.seeds and seed < 2 * a.seeds:
+            seed += 1
+            with tempfile.TemporaryDirectory() as d:
+                try:
+                    r = run_seed(Path(d), lab, seed, a.frames, a.jobs)
+                except ConfigError as exc:  # a draw that puts a calibration target out of view: the next seed
+                    print(json.dumps({"lab": lab, "seed": seed, "refused": str(exc)}), flush=True)
+                    refused.append(seed)
+                    continue
+            zs.append(r["z"])
+            ratio.append(r["add_true"] / r["add_pred"])
+            sources.append(r["by_source"])
+            print(json.dumps({"lab": lab, "seed": seed, "frames": len(r["z"]), "rejected": r["rejected"],
+                              "z_mean": np.round(r["z"].mean(0), 2).tolist(),
+                              "within_1": np.round((abs(r["z"]) <= 1).mean(0), 2).tolist(),
+                              "add_true_median": round(float(np.median(r["add_true"])), 4),
+                              "add_pred_median": round(float(np.median(r["add_pred"])), 4),
+                              "by_source": {k: round(v, 4) for k, v in r["by_source"].items()},
+                              "dome_z": np.round(r["dome_z"], 2).tolist(),
+                              "std_by_source": {k: np.round(v, 4).tolist() for k, v in r["std_by_source"].items()},
+                              "err_sd": np.round(np.std(r["err"], 0), 4).tolist(),
+                              "err_mean": np.round(np.mean(r["err"], 0), 4).tolist()}), flush=True)
+        Z = np.vstack(zs)
+        out[lab] = {"frames": len(Z), "seeds": len(zs), "seeds_refused": refused,
+                    "within_1_sigma": {c: round(float((abs(Z[:, k]) <= 1).mean()), 3) for k, c in enumerate(COMPONENTS)},
+                    "within_2_sigma": {c: round(float((abs(Z[:, k]) <= 2).mean()), 3) for k, c in enumerate(COMPONENTS)},
+                    "add_true_over_predicted_median": round(float(np.median(np.concatenate(ratio))), 3),
+                    "predicted_add_mm_by_source": {k: round(float(np.median([s[k] for s in sources if k in s])), 4)
+                                                   for k in sources[0]}}
+        print(json.dumps({lab: out[lab]}), flush=True)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
