@@ -443,8 +443,8 @@ def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
             break
         time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    out_text, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, (proc.returncode, out_text, err)
     n = journal.read_text().count("\n")
     assert 2 <= n < 8 and not out.exists()
     assert f"interrupted: {n} frame(s) labeled so far are kept in {tmp_path / 'ds.partial'}/" in err, err
