@@ -435,15 +435,21 @@ def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
     out = tmp_path / "ds"
     cmd = [sys.executable, "-m", "xray6d.labeling.cli", "project", str(cube_session), "--calib", str(calib),
            "--out", str(out), "--jobs", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     journal = tmp_path / "ds.partial" / "labeling.jsonl"
-    deadline = time.monotonic() + 120
-    while proc.poll() is None and time.monotonic() < deadline:
-        if journal.is_file() and journal.read_text().count("\n") >= 2:
+    # The run is interrupted once 2 frames are journaled. On a loaded machine the test may not get the CPU while
+    # that lasts, and the run finishes first (exit 0, ds/ complete): that run proves nothing, so it is done again.
+    for _ in range(3):
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while proc.poll() is None and time.monotonic() < deadline:
+            if journal.is_file() and journal.read_text().count("\n") >= 2:
+                break
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        out_text, err = proc.communicate(timeout=60)
+        if not (proc.returncode == 0 and out.exists()):
             break
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
-    out_text, err = proc.communicate(timeout=60)
+        shutil.rmtree(out)
     assert proc.returncode == 130, (proc.returncode, out_text, err)
     n = journal.read_text().count("\n")
     assert 2 <= n < 8 and not out.exists()
