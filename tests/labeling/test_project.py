@@ -428,33 +428,45 @@ def test_a_partial_session_is_said_and_a_changed_option_is_named(cube_session, c
 
 
 def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
+    """Ctrl-C in the middle of labeling: exit 130, the frames done are kept and said, and the same command goes on
+    from there. The run is held where it opens one frame's X-ray, a FIFO that nobody writes yet (opening it
+    blocks), so the interrupt lands before the dataset is complete however loaded the machine is (racing a running
+    process, the test lost under CI's load)."""
+    import os
     import signal
     import time
 
-    calib = truth_calibration(cube_session, tmp_path / "calib")
+    session = tmp_path / "s"
+    shutil.copytree(cube_session, session)
+    frames = [json.loads(ln) for ln in (session / "frames.jsonl").read_text().splitlines()]
+    held = session / [r for r in frames if r["status"] == "ok"][2]["files"]["xray"]
+    real = held.read_bytes()
+    held.unlink()
+    os.mkfifo(held)
+    calib = truth_calibration(session, tmp_path / "calib")
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "xray6d.labeling.cli", "project", str(cube_session), "--calib", str(calib),
+    cmd = [sys.executable, "-m", "xray6d.labeling.cli", "project", str(session), "--calib", str(calib),
            "--out", str(out), "--jobs", "1"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     journal = tmp_path / "ds.partial" / "labeling.jsonl"
-    # The run is interrupted once 2 frames are journaled. On a loaded machine the test may not get the CPU while
-    # that lasts, and the run finishes first (exit 0, ds/ complete): that run proves nothing, so it is done again.
-    for _ in range(3):
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 120
-        while proc.poll() is None and time.monotonic() < deadline:
-            if journal.is_file() and journal.read_text().count("\n") >= 2:
-                break
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGINT)
-        out_text, err = proc.communicate(timeout=60)
-        if not (proc.returncode == 0 and out.exists()):
+    # Wait until the journal has stopped growing for a second with frames in it: the run is then held at the FIFO.
+    deadline, last, still = time.monotonic() + 120, -1, time.monotonic()
+    while proc.poll() is None and time.monotonic() < deadline:
+        n = journal.read_text().count("\n") if journal.is_file() else 0
+        if n != last:
+            last, still = n, time.monotonic()
+        elif n >= 1 and time.monotonic() - still > 1.0:
             break
-        shutil.rmtree(out)
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)
+    out_text, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, (proc.returncode, out_text, err)
     n = journal.read_text().count("\n")
-    assert 2 <= n < 8 and not out.exists()
+    assert 1 <= n <= 8 and not out.exists()  # held before the dataset was complete: nothing at --out
     assert f"interrupted: {n} frame(s) labeled so far are kept in {tmp_path / 'ds.partial'}/" in err, err
     assert "run the same command again" in err and "Traceback" not in err
+    held.unlink()
+    held.write_bytes(real)
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and f"({8 - n} labeled now" in r.stdout, r.stdout + r.stderr
 
