@@ -427,48 +427,39 @@ def test_a_partial_session_is_said_and_a_changed_option_is_named(cube_session, c
     assert r.exit_code == 2 and "--max-rms: 0.5 before, 0.4 now" in r.output, r.output
 
 
-def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path):
+def test_ctrl_c_says_what_was_kept_and_how_to_go_on(cube_session, tmp_path, monkeypatch):
     """Ctrl-C in the middle of labeling: exit 130, the frames done are kept and said, and the same command goes on
-    from there. The run is held where it opens one frame's X-ray, a FIFO that nobody writes yet (opening it
-    blocks), so the interrupt lands before the dataset is complete however loaded the machine is (racing a running
-    process, the test lost under CI's load)."""
-    import os
-    import signal
-    import time
+    from there. The interrupt is raised from the progress report after the second frame is journaled, where a
+    Ctrl-C would land between frames: a real SIGINT sent to a subprocess lost its race with the run under the
+    suite's load (the run finished first), while this is the same point every time. (A real signal's delivery is
+    tested by the SIGKILL test above and by acquire's Ctrl-C test.)"""
+    import xray6d.labeling.cli as cli
 
-    session = tmp_path / "s"
-    shutil.copytree(cube_session, session)
-    frames = [json.loads(ln) for ln in (session / "frames.jsonl").read_text().splitlines()]
-    held = session / [r for r in frames if r["status"] == "ok"][2]["files"]["xray"]
-    real = held.read_bytes()
-    held.unlink()
-    os.mkfifo(held)
-    calib = truth_calibration(session, tmp_path / "calib")
+    calib = truth_calibration(cube_session, tmp_path / "calib")
     out = tmp_path / "ds"
-    cmd = [sys.executable, "-m", "xray6d.labeling.cli", "project", str(session), "--calib", str(calib),
-           "--out", str(out), "--jobs", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    real = cli._progress
+
+    def interrupting(t0):
+        show = real(t0)
+
+        def call(done, total, new, phase="label"):
+            show(done, total, new, phase)
+            if phase == "label" and len(new) >= 2:
+                raise KeyboardInterrupt
+
+        return call
+
+    monkeypatch.setattr(cli, "_progress", interrupting)
+    r = _invoke("project", cube_session, "--calib", calib, "--out", out, "--jobs", 1)
+    assert r.exit_code == 130, r.output
     journal = tmp_path / "ds.partial" / "labeling.jsonl"
-    # Wait until the journal has stopped growing for a second with frames in it: the run is then held at the FIFO.
-    deadline, last, still = time.monotonic() + 120, -1, time.monotonic()
-    while proc.poll() is None and time.monotonic() < deadline:
-        n = journal.read_text().count("\n") if journal.is_file() else 0
-        if n != last:
-            last, still = n, time.monotonic()
-        elif n >= 1 and time.monotonic() - still > 1.0:
-            break
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
-    out_text, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, (proc.returncode, out_text, err)
     n = journal.read_text().count("\n")
-    assert 1 <= n <= 8 and not out.exists()  # held before the dataset was complete: nothing at --out
-    assert f"interrupted: {n} frame(s) labeled so far are kept in {tmp_path / 'ds.partial'}/" in err, err
-    assert "run the same command again" in err and "Traceback" not in err
-    held.unlink()
-    held.write_bytes(real)
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and f"({8 - n} labeled now" in r.stdout, r.stdout + r.stderr
+    assert n == 2 and not out.exists()
+    assert f"interrupted: {n} frame(s) labeled so far are kept in {tmp_path / 'ds.partial'}/" in r.output, r.output
+    assert "run the same command again" in r.output and "Traceback" not in r.output
+    monkeypatch.setattr(cli, "_progress", real)
+    r = _invoke("project", cube_session, "--calib", calib, "--out", out, "--jobs", 1)
+    assert r.exit_code == 0 and f"({8 - n} labeled now" in r.output, r.output
 
 
 @needs_chromium
