@@ -40,7 +40,7 @@ from xray6d.calibration.rotations import matrix_to_rodrigues  # noqa: E402
 from xray6d.errors import ConfigError  # noqa: E402
 from xray6d.hardware.sim.knobs import load_knobs  # noqa: E402
 from xray6d.labeling.project import label_session  # noqa: E402
-from xray6d.labeling.uncertainty import COMPONENTS, pose_delta  # noqa: E402
+from xray6d.labeling.uncertainty import COMPONENTS  # noqa: E402
 
 FIXTURES = ROOT / "fixtures"
 
@@ -103,20 +103,18 @@ def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int) -> di
     _calibrate("board", sessions["calib_board"], "--camera", calib / "camera.yaml", "--out", calib / "board.yaml")
     cube = acquire(uniform_plan("cube_sides", work / "plans", frames, 11 + 1000 * seed, lab=lab), work / "cube")
     res = label_session(cube, calib, work / "ds", jobs=jobs)
-    z, err, add_pred, by_source = [], [], [], {}
-    for rec in res.records:
-        if rec["status"] != "ok":
-            continue
-        truth = json.loads((cube / "truth" / f"{rec['session_frame']}.json").read_text())
-        T_true = np.array(truth["T_src_from_obj"][0])
-        d = pose_delta(np.array(rec["T_src_from_obj"][0]), T_true)
-        sd = np.sqrt(np.diag(np.array(rec["sigma"]["cov"])))
-        z.append(d / sd)
-        err.append(np.r_[np.degrees(d[:3]), d[3:]])
-        add_pred.append(rec["sigma"]["add_mm"])
-        for k, v in rec["sigma"]["by_source"].items():
+    # report.json has each labeled frame's error against truth in units of its 1-sigma (truth.z) and the bar itself;
+    # labeling.jsonl each source's 1-sigma per component.
+    rep = json.loads((res.out / "report.json").read_text())
+    frames = [f for f in rep["frames"] if "truth" in f and "sigma" in f]
+    z = np.array([f["truth"]["z"] for f in frames])
+    err = z * np.array([f["sigma"]["r_deg"] + f["sigma"]["t_mm"] for f in frames])
+    add_true = np.array([f["truth"]["add_mm"] for f in frames])
+    add_pred = np.array([f["sigma"]["add_mm"] for f in frames])
+    by_source, std_src = {}, {}
+    for f in frames:
+        for k, v in f["sigma"]["by_source"].items():
             by_source.setdefault(k, []).append(v)
-    std_src = {}
     for rec in res.records:
         for k, v in rec.get("sigma", {}).get("std_by_source", {}).items():
             std_src.setdefault(k, []).append(v)
@@ -126,10 +124,7 @@ def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int) -> di
     T, Tt = np.array(dome["T_det_from_cam"]), np.array(rig["T_det_from_cam"])
     dd = np.r_[matrix_to_rodrigues(T[:3, :3]) - matrix_to_rodrigues(Tt[:3, :3]), T[:3, 3] - Tt[:3, 3]]
     dome_z = dd / np.sqrt(np.diag(np.array(dome["cov"])))
-    rep = json.loads((res.out / "report.json").read_text())
-    per = {f["frame"]: f["truth"]["add_mm"] for f in rep["frames"] if "truth" in f}
-    add_true = [per[r["frame"]] for r in res.records if r["status"] == "ok"]
-    return {"z": np.array(z), "err": np.array(err), "add_true": np.array(add_true), "add_pred": np.array(add_pred),
+    return {"z": z, "err": err, "add_true": add_true, "add_pred": add_pred,
             "by_source": {k: float(np.median(v)) for k, v in by_source.items()},
             "rejected": len(res.records) - len(z), "dome_z": dome_z,
             "std_by_source": {k: np.median(v, axis=0) for k, v in std_src.items()}}

@@ -67,10 +67,9 @@ def _progress(done: int, total: int, t0: float, what: str) -> None:
         progress_done()
 
 
-def _camera_views(session: Path, records: list[dict], cam, camera_file: Path, unreadable: list[dict], what: str):
-    """(record, gray image) of each optical view, for a calibration that takes the camera from ``camera_file``:
-    a view that cannot be read is named on stderr and recorded in ``unreadable`` (view, status, file, why); an image
-    of another size than the camera's is an error for the whole session."""
+def _optical_views(session: Path, records: list[dict], unreadable: list[dict], what: str):
+    """(record, path, gray image) of each optical view that can be read, with progress after each is used; a view
+    that cannot be read is named on stderr and recorded in ``unreadable`` (view, status, file, why)."""
     t0 = time.monotonic()
     for n, r in enumerate(records):
         path = session / r["files"]["optical"]
@@ -79,11 +78,18 @@ def _camera_views(session: Path, records: list[dict], cam, camera_file: Path, un
             error_line(why, "view left out")
             unreadable.append({"view": r["frame"], "status": "unreadable", "file": str(path), "why": why})
             continue
+        yield r, path, img
+        _progress(n + 1, len(records), t0, what)
+
+
+def _camera_views(session: Path, records: list[dict], cam, camera_file: Path, unreadable: list[dict], what: str):
+    """(record, gray image) of each readable optical view (:func:`_optical_views`), for a calibration that takes
+    the camera from ``camera_file``: an image of another size than the camera's is an error for the whole session."""
+    for r, path, img in _optical_views(session, records, unreadable, what):
         if (img.shape[1], img.shape[0]) != cam.image_size:
             raise ConfigError(camera_file, "image_size", f"{list(cam.image_size)}, but {path} is "
                               f"{img.shape[1]}x{img.shape[0]}: this camera.yaml is for another camera or mode")
         yield r, img
-        _progress(n + 1, len(records), t0, what)
 
 
 def _dump(path: Path, data: dict) -> None:
@@ -126,16 +132,9 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
         board = load_lab(plan["lab"]).board
         detect = lambda img: detect_charuco(img, board)  # noqa: E731
         radius, label = None, board.name
-    names, obj, img_pts, rejected = [], [], [], []
+    names, obj, img_pts, rejected, unreadable = [], [], [], [], []
     size = None
-    t0 = time.monotonic()
-    for n, r in enumerate(records):
-        path = session / r["files"]["optical"]
-        img, why = read_gray(path)
-        if img is None:
-            error_line(why, "view left out")
-            rejected.append(ViewRecord(r["frame"], "unreadable"))
-            continue
+    for r, path, img in _optical_views(session, records, unreadable, "views"):
         if size is None:
             size = (img.shape[1], img.shape[0])
         elif size != (img.shape[1], img.shape[0]):
@@ -148,7 +147,7 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
             img_pts.append(d.image_points)
         else:
             rejected.append(ViewRecord(r["frame"], d.status))
-        _progress(n + 1, len(records), t0, "views")
+    rejected += [ViewRecord(u["view"], "unreadable") for u in unreadable]
     cal = calibrate_views(names, obj, img_pts, size, circle_radius_mm=radius, min_views=min_views, target=label,
                           rejected=rejected)
     out.parent.mkdir(parents=True, exist_ok=True)

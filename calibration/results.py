@@ -66,20 +66,29 @@ def load_dome(path: str | Path) -> np.ndarray:
     return np.array(load_model(DomeFile, path).T_det_from_cam, dtype=np.float64)
 
 
+def _matrix(path, field: str, value, shape: tuple[int, int], what: str) -> np.ndarray | None:
+    """A file's matrix ``field`` as a float array of ``shape``, or None where the file has none; anything else
+    (ragged, another shape, not finite) names the file and field."""
+    if value is None:
+        return None
+    try:
+        m = np.array(value, dtype=np.float64)
+    except ValueError:
+        m = np.zeros(0)
+    if m.shape != shape or not np.all(np.isfinite(m)):
+        raise ConfigError(path, field, f"must be a finite {shape[0]}x{shape[1]} matrix{what}, got shape {m.shape}")
+    return m
+
+
 def read_camera_covariance(path: str | Path) -> np.ndarray | None:
     """(9, 9) covariance of fx, fy, cx, cy, k1, k2, p1, p2, k3 from a ``camera.yaml``: its ``cov``, else the square
     of its ``std`` (a file from before ``cov`` was written), else None (no uncertainty given: taken as exact)."""
     spec = load_model(CameraFile, path)
-    if spec.cov is not None:
-        c = np.array(spec.cov, dtype=np.float64)
-        if c.shape != (9, 9) or not np.all(np.isfinite(c)):
-            raise ConfigError(path, "cov", f"must be a finite 9x9 matrix (fx, fy, cx, cy, k1, k2, p1, p2, k3), "
-                              f"got shape {c.shape}")
-        return c
     names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
-    if all(k in spec.std for k in names):
-        return np.diag([spec.std[k] ** 2 for k in names])
-    return None
+    cov = _matrix(path, "cov", spec.cov, (9, 9), f" ({', '.join(names)})")
+    if cov is None and all(k in spec.std for k in names):
+        cov = np.diag([spec.std[k] ** 2 for k in names])
+    return cov
 
 
 def read_dome_covariance(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -87,21 +96,7 @@ def read_dome_covariance(path: str | Path) -> tuple[np.ndarray | None, np.ndarra
     camera's intrinsics (6, 9)) from a ``dome.yaml``: its ``cov``, else the square of ``std_deg`` and ``std_mm``,
     else None (taken as exact); ``d_intrinsics`` or None."""
     spec = load_model(DomeFile, path)
-    D = None
-    if spec.d_intrinsics is not None:
-        D = np.array(spec.d_intrinsics, dtype=np.float64)
-        if D.shape != (6, 9) or not np.all(np.isfinite(D)):
-            raise ConfigError(path, "d_intrinsics", f"must be a finite 6x9 matrix, got shape {D.shape}")
-    return _dome_cov(spec, path), D
-
-
-def _dome_cov(spec: DomeFile, path) -> np.ndarray | None:
-    if spec.cov is not None:
-        c = np.array(spec.cov, dtype=np.float64)
-        if c.shape != (6, 6) or not np.all(np.isfinite(c)):
-            raise ConfigError(path, "cov", f"must be a finite 6x6 matrix (rotation vector rad, translation mm), "
-                              f"got shape {c.shape}")
-        return c
-    if spec.std_mm is not None and spec.std_deg is not None:
-        return np.diag(np.r_[np.radians(spec.std_deg), spec.std_mm] ** 2)
-    return None
+    cov = _matrix(path, "cov", spec.cov, (6, 6), " (rotation vector rad, translation mm)")
+    if cov is None and spec.std_mm is not None and spec.std_deg is not None:
+        cov = np.diag(np.r_[np.radians(spec.std_deg), spec.std_mm] ** 2)
+    return cov, _matrix(path, "d_intrinsics", spec.d_intrinsics, (6, 9), "")

@@ -192,13 +192,10 @@ def _prepared(job: FrameJob) -> _Prepared:
         corners = rests = corner_sd = None
         if job.shape is not None:
             sh = job.shape
-            sd: dict = {}  # placements that differ only by the side up share their spot on the board
-            for T in poses:
-                spot = (round(float(T[0, 3]), 3), round(float(T[1, 3]), 3))
-                if spot not in sd:
-                    sd[spot] = sh.rest_uncertainty(*spot)
-            rests = tuple(Rest(T, float(sh.z(T[0, 3], T[1, 3])), *sh.slope(T[0, 3], T[1, 3]),
-                               sd[(round(float(T[0, 3]), 3), round(float(T[1, 3]), 3))]) for T in poses)
+            spots = [(round(float(T[0, 3]), 3), round(float(T[1, 3]), 3)) for T in poses]
+            # placements that differ only by the side up share their spot on the board, and its uncertainty
+            sd = {spot: sh.rest_uncertainty(*spot) for spot in set(spots)}
+            rests = tuple(Rest(T, float(sh.z(*spot)), *sh.slope(*spot), sd[spot]) for T, spot in zip(poses, spots))
             poses = tuple(sh.rest(T) for T in poses)
             corners = sh.corners(job.geo.board)
             corner_sd = np.asarray(sh.corner_sd) if len(sh.corner_sd) == len(corners) else None

@@ -124,8 +124,9 @@ def pose_delta(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
 
 def _pnp_sensitivities(obj: np.ndarray, img: np.ndarray, camera: CameraModel, T_cam_from_board: np.ndarray,
                        scale: tuple[float, float], rms_px: float):
-    """(pose covariance (6, 6) from the corners' noise, d pose / d intrinsics (6, 9), d pose / d print scale (6, 2)),
-    the pose as OpenCV's (rvec, tvec) of ``T_cam_from_board``."""
+    """(pose covariance (6, 6) from the corners' noise, d pose / d intrinsics (6, 9), d pose / d print scale (6, 2),
+    d pose / d each corner's height (6, N)), the pose as OpenCV's (rvec, tvec) of ``T_cam_from_board``: the
+    implicit-function derivatives of the PnP's minimum, -(Jpᵀ Jp)⁻¹ Jpᵀ d(residuals)/d(input)."""
     rvec = matrix_to_rodrigues(T_cam_from_board[:3, :3])
     tvec = T_cam_from_board[:3, 3]
     # Columns: rvec, tvec, fx, fy, cx, cy, then the coefficients; camera.yaml's covariance holds the first five
@@ -136,22 +137,22 @@ def _pnp_sensitivities(obj: np.ndarray, img: np.ndarray, camera: CameraModel, T_
     N = np.linalg.pinv(Jp.T @ Jp)
     dof = max(Jp.shape[0] - 6, 1)
     cov_view = N * max(rms_px, 1e-3) ** 2 * Jp.shape[0] / dof
+
+    def moved(o: np.ndarray) -> np.ndarray:
+        return cv2.projectPoints(o, rvec, tvec, camera.K, camera.dist)[0].reshape(-1)
+
     # The print scale moves each corner's model point along its axis: x' = x (1 + e / s).
-    Js = np.zeros((Jp.shape[0], 2))
     eps = 1e-6
-    base = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)[0].reshape(-1)
+    base = moved(obj)
+    Js = np.zeros((Jp.shape[0], 2))
     for k in range(2):
         o = obj.copy()
         o[:, k] *= 1 + eps / scale[k]
-        Js[:, k] = (cv2.projectPoints(o, rvec, tvec, camera.K, camera.dist)[0].reshape(-1) - base) / eps
-    return cov_view, -N @ Jp.T @ Jc, -N @ Jp.T @ Js
-
-
-def _pose_jacobian(obj: np.ndarray, camera: CameraModel, T_cam_from_board: np.ndarray) -> np.ndarray:
-    """(2N, 6): d(distorted px) / d(rvec, tvec) of ``T_cam_from_board``."""
-    _, J = cv2.projectPoints(obj, matrix_to_rodrigues(T_cam_from_board[:3, :3]), T_cam_from_board[:3, 3], camera.K,
-                             camera.dist)
-    return J[:, :6]
+        Js[:, k] = (moved(o) - base) / eps
+    # A corner's height moves its own two residuals only.
+    jz = ((moved(obj + [0.0, 0.0, 1e-4]) - base) / 1e-4).reshape(-1, 2)
+    Mz = np.einsum("nij,ni->jn", Jp.reshape(-1, 2, 6), jz)  # (6, N): Jpᵀ d r / d z_n
+    return cov_view, -N @ Jp.T @ Jc, -N @ Jp.T @ Js, -N @ Mz
 
 
 def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_from_board: np.ndarray,
@@ -169,7 +170,7 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
     """
     corners_obj = np.asarray(corners_obj, np.float64).reshape(-1, 3)
     corners_px = np.asarray(corners_px, np.float64).reshape(-1, 2)
-    cov_view, dp_dc, dp_ds = _pnp_sensitivities(corners_obj, corners_px, camera, T_cam_from_board, scale, rms_px)
+    cov_view, dp_dc, dp_ds, dp_dz = _pnp_sensitivities(corners_obj, corners_px, camera, T_cam_from_board, scale, rms_px)
     r_cb, t_cb = matrix_to_rodrigues(T_cam_from_board[:3, :3]), T_cam_from_board[:3, 3]
     r_dc, t_dc = matrix_to_rodrigues(T_det_from_cam[:3, :3]), T_det_from_cam[:3, 3]
 
@@ -216,13 +217,7 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
         covs["board"] = G @ (board if board.ndim == 2 else np.diag(np.square(board))) @ G.T
     shape = np.zeros((6, 6))
     if corner_sd is not None and np.any(corner_sd):
-        # Each corner's height error moves its own two residuals: the PnP's pose answers as to a model error.
-        Jp = _pose_jacobian(corners_obj, camera, T_cam_from_board)
-        base = camera.project_from(T_cam_from_board, corners_obj)
-        jz = (camera.project_from(T_cam_from_board, corners_obj + [0.0, 0.0, 1e-4]) - base) / 1e-4  # (N, 2)
-        M = np.einsum("nij,ni->jn", Jp.reshape(-1, 2, 6), jz)  # (6, N): Jp^T d r / d z_n
-        dp_dz = -np.linalg.pinv(Jp.T @ Jp) @ M
-        G = Gp @ dp_dz
+        G = Gp @ dp_dz  # a corner height's error: the PnP's pose answers as to a model error
         shape += G @ np.diag(np.square(corner_sd)) @ G.T
     if rest is not None and np.any(rest.sd):
         shape += Gq @ np.diag(np.square(rest.sd)) @ Gq.T
