@@ -65,6 +65,74 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     typer.echo(f"  first frame: {first.id} ({state}; deg and mm)")
 
 
+@app.command("camera-plan", short_help="Make a circle-plate plan that covers this lab's camera image.")
+@exits_2_on_bad_input
+def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a bundled lab's name): its camera "
+                                         "(size, focal length, distortion) and mounting, as nominal values."),
+                out: Path = typer.Option(..., "--out", help="Plan YAML to write."),
+                plate: Path = typer.Option(Path("circle_plate.yaml"), "--plate", help="The circle plate (a file or "
+                                           "a bundled target's name)."),
+                sid: Optional[float] = typer.Option(None, help="SID the C-arm rests at (mm); default: the one "
+                                                    "that covers the image best."),
+                tz: Optional[float] = typer.Option(None, help="Table height (mm); default: as --sid."),
+                stand: float = typer.Option(60.0, help="Height of the plate's centre above the board (mm)."),
+                tilt: float = typer.Option(25.0, help="Tilt of the plate from facing the camera (deg)."),
+                margin: Optional[float] = typer.Option(None, help="How far inside the image the whole plate stays "
+                                                       "(px; default 4 % of the short side): room for a nominal "
+                                                       "camera and mounting a little off."),
+                seed: int = typer.Option(11, help="The plan's seed (the simulator's noise).")):
+    """Write a camera-calibration plan made for the lab's camera: the circle plate at nine tilts (one placement
+    each), carried by the table to a grid of image targets that reaches every corner of the image, at the SID and
+    table height that do so in the fewest views. Prints the views and the predicted coverage (through the nominal
+    camera; calibrate camera measures the real one).
+
+    Examples:
+
+        acquire camera-plan --lab my_lab.yaml --out calib_camera.yaml
+
+        acquire run --plan calib_camera.yaml --out sessions/calib-camera
+    """
+    import tempfile
+
+    import yaml
+
+    from xray6d.acquire.camera_plan import best_camera_plan
+    from xray6d.acquire.plan import load_plan
+    from xray6d.atomic import write_bytes_atomic
+    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.targets import CirclePlate, load_target
+    from xray6d.errors import ConfigError
+    from xray6d.resources import resolve
+
+    lab_path = resolve(lab, "labs", "--lab")
+    plate_path = resolve(plate, "targets", "--plate")
+    target = load_target(plate_path)
+    if not isinstance(target, CirclePlate):
+        raise ConfigError(plate_path, "kind", f"{target.name} is not a circle plate")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        made = best_camera_plan(load_lab(lab_path), target, lab_ref=str(lab_path.resolve()),
+                         object_ref=str(plate_path.resolve()), sid_mm=sid, tz_mm=tz, stand_mm=stand, tilt_deg=tilt,
+                         margin_px=margin, seed=seed, name=out.stem)
+    except ValueError as exc:
+        raise ConfigError(lab_path, "camera", str(exc)) from None
+    lines = [f"# Made by acquire camera-plan for {lab_path.name}'s camera "
+             f"({'x'.join(map(str, load_lab(lab_path).camera.image_size))}): {made.views} views; predicted through the "
+             f"nominal camera, plates reach {100 * made.coverage:.0f} % of the image and {made.corners} of its 4 "
+             "corners.", "# Placements, in order: " + "; ".join(made.tilts) + ".",
+             "# Then: calibrate camera SESSION --out camera.yaml"]
+    text = "\n".join(lines) + "\n" + yaml.safe_dump(made.plan, sort_keys=False, default_flow_style=None)
+    # What acquire run will check, checked on a copy first: a plan that fails it is never written.
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        check = Path(tmp) / out.name
+        check.write_text(text)
+        load_plan(check)
+    write_bytes_atomic(out, text.encode())
+    typer.echo(f"{out}: {len(made.plan['placements'])} placements, {made.views} views; through the nominal camera "
+               f"the plate reaches {100 * made.coverage:.0f} % of the image and {made.corners} of its 4 corners"
+               + (f"; {made.clamped} targets beyond the table's range left out" if made.clamped else ""))
+
+
 class _Interrupts:
     """First Ctrl-C: finish the current frame, then stop. Second: stop now (axes are stopped on the way out)."""
 

@@ -71,11 +71,12 @@ def _serpentine(frames: list, shape: tuple[int, ...], samples: int) -> list:
     return sorted(frames, key=key)
 
 
-def order_frames(frames: Sequence, carm: CarmModel, order: str, shape: tuple[int, ...] = (),
+def order_frames(frames: Sequence, carm: CarmModel, order: str, shape: tuple[int, ...] | dict = (),
                  samples: int = 1) -> list:
     """``frames`` (with ``placement``, ``index`` and ``state``) in traversal order for ``order``.
 
-    ``shape``: sizes of the stepped axes, outermost first; ``samples``: visits per grid point (frame index =
+    ``shape``: sizes of the stepped axes (and the number of points, innermost), outermost first, or a dict of them
+    per placement (placements with points of their own); ``samples``: visits per grid point (frame index =
     grid point * samples + visit).
     """
     by_placement: dict[int, list] = {}
@@ -87,7 +88,8 @@ def order_frames(frames: Sequence, carm: CarmModel, order: str, shape: tuple[int
         if order == "nearest":
             out.extend(_nearest(group, w))
         elif order == "serpentine":
-            out.extend(_serpentine(group, shape, samples))
+            out.extend(_serpentine(group, shape[group[0].placement] if isinstance(shape, dict) else shape,
+                                   samples))
         elif order == "lexicographic":
             out.extend(group)
         else:

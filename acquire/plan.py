@@ -28,7 +28,7 @@ from xray6d.calibration.frames import Pose, transform_points
 from xray6d.calibration.instrument import InstrumentModel
 from xray6d.calibration.lab import PoseSpec, load_lab
 from xray6d.calibration.placement import SIDES, resting_on_board
-from xray6d.calibration.targets import Dome, Target, load_scene_object
+from xray6d.calibration.targets import CirclePlate, Dome, Target, load_scene_object
 from xray6d.calibration.xray import project
 from xray6d.hardware.errors import OutOfRange
 from xray6d.hardware.state import AXES, RigState, axis_ranges, check_axes
@@ -87,15 +87,57 @@ class AxisSpec(Strict):
 
 
 class GridSpec(Strict):
-    rx: AxisSpec
-    ry: AxisSpec
-    rz: AxisSpec
-    sid: AxisSpec
-    fov: AxisSpec
-    tx: AxisSpec
-    ty: AxisSpec
-    tz: AxisSpec
+    """Every axis once: as an :class:`AxisSpec`, or in ``points``, a list of states that name the same axes each
+    (``{tx: -120, ty: 40}``): the stepped axes' product is crossed with the points, points innermost. Points are
+    for what a product cannot say, such as table positions that put a target at each corner of a camera's image,
+    which an oblique view maps to no rectangle of the table."""
+
+    rx: AxisSpec | None = None
+    ry: AxisSpec | None = None
+    rz: AxisSpec | None = None
+    sid: AxisSpec | None = None
+    fov: AxisSpec | None = None
+    tx: AxisSpec | None = None
+    ty: AxisSpec | None = None
+    tz: AxisSpec | None = None
+    points: list[dict[str, float]] | None = None
     samples: int = Field(default=1, ge=1, description="visits of every grid point, each with fresh uniform draws")
+
+    @model_validator(mode="after")
+    def _every_axis_once(self) -> "GridSpec":
+        named = list(self.points[0]) if self.points else []
+        if self.points is not None:
+            if not self.points:
+                raise ValueError("points must not be empty")
+            for i, pt in enumerate(self.points):
+                unknown = [a for a in pt if a not in AXES]
+                if unknown:
+                    raise ValueError(f"points.{i} names the axis {unknown[0]!r}; allowed: {', '.join(AXES)}")
+                if set(pt) != set(named):
+                    raise ValueError(f"points.{i} names {sorted(pt)}; every point must name the axes of the "
+                                     f"first, {sorted(named)}")
+                bad = [k for k, v in pt.items() if not np.isfinite(v)]
+                if bad:
+                    raise ValueError(f"points.{i}.{bad[0]} must be finite")
+        both = [a for a in named if getattr(self, a) is not None]
+        if both:
+            raise ValueError(f"{both[0]} is given as an axis and in points; give it once")
+        missing = [a for a in AXES if a not in named and getattr(self, a) is None]
+        if missing:
+            raise ValueError(f"no {', '.join(missing)}: give every axis, as {{values: [...]}}, {{start, stop, step}}, "
+                             "{uniform: [lo, hi]} or in points")
+        return self
+
+    def axis(self, name: str) -> "AxisSpec | None":
+        """The axis spec of ``name``, or None where the points give it."""
+        return getattr(self, name)
+
+    @property
+    def point_axes(self) -> list[str]:
+        return list(self.points[0]) if self.points else []
+
+    def point_count(self) -> int:
+        return len(self.points) if self.points else 1
 
 
 class PlacementSpec(Strict):
@@ -105,6 +147,8 @@ class PlacementSpec(Strict):
     spin_deg: float = 0.0
     offset_mm: tuple[float, float] = (0.0, 0.0)
     T_board_from_obj: PoseSpec | None = None
+    #: this placement's own ``grid.points`` (the same axes): where the table takes this placement only
+    points: list[dict[str, float]] | None = None
 
     @model_validator(mode="after")
     def _one(self) -> "PlacementSpec":
@@ -142,6 +186,27 @@ class PlanSpec(Strict):
     cbct: CbctSpec | None = None
     output: OutputSpec = OutputSpec()
 
+    @model_validator(mode="after")
+    def _placement_points(self) -> "PlanSpec":
+        axes = set(self.grid.point_axes)
+        for i, pl in enumerate(self.placements):
+            if pl.points is None:
+                continue
+            if not axes:
+                raise ValueError(f"placements.{i}.points: the grid has no points; a placement's points replace the "
+                                 "grid's, so give grid.points (naming the same axes) too")
+            if not pl.points:
+                raise ValueError(f"placements.{i}.points must not be empty")
+            for j, pt in enumerate(pl.points):
+                if set(pt) != axes or not all(np.isfinite(v) for v in pt.values()):
+                    raise ValueError(f"placements.{i}.points.{j} names {sorted(pt)}; every point must give finite "
+                                     f"values of the grid's point axes, {sorted(axes)}")
+        return self
+
+    def points_of(self, placement: int) -> list[dict[str, float]] | None:
+        """The points a placement's frames run over: its own, else the grid's (None: the grid has none)."""
+        return self.placements[placement].points or self.grid.points
+
 
 @dataclass(frozen=True)
 class PlannedFrame:
@@ -175,6 +240,9 @@ class Plan:
     def resolved(self) -> dict:
         """The plan with defaults filled in and file references made absolute (``plan.yaml`` of a session)."""
         d = self.spec.model_dump(mode="json")
+        # An axis the points give, and points where there are none, are left out: a plan written before points
+        # existed keeps its digest, so its sessions still resume.
+        d["grid"] = {k: v for k, v in d["grid"].items() if v is not None}
         d["lab"], d["object"] = str(self.lab_path), str(self.object_path)
         return d
 
@@ -193,8 +261,19 @@ class Plan:
 
 def _check_ranges(path: Path, spec: PlanSpec, carm: CarmModel) -> None:
     ranges = axis_ranges(carm)
+    lists = [("grid.points", spec.grid.points or [])]
+    lists += [(f"placements.{k}.points", pl.points) for k, pl in enumerate(spec.placements) if pl.points]
+    for where, pts in lists:
+        for i, pt in enumerate(pts):
+            for axis, v in pt.items():
+                r = ranges[axis]
+                if not r.min <= v <= r.max:
+                    raise ConfigError(path, f"{where}.{i}.{axis}", f"{v:g} is outside the {carm.name} range "
+                                      f"[{r.min:g}, {r.max:g}]")
     for axis in AXES:
-        a: AxisSpec = getattr(spec.grid, axis)
+        a = spec.grid.axis(axis)
+        if a is None:
+            continue
         lo, hi = a.bounds()
         r = ranges[axis]
         for kind, v in (("lowest", lo), ("highest", hi)):
@@ -210,8 +289,9 @@ MAX_FRAMES = 1_000_000
 
 
 def _check_size(path: Path, spec: PlanSpec) -> None:
-    counts = {a: getattr(spec.grid, a).count() for a in AXES}
-    total = float(np.prod([float(c) for c in counts.values()])) * spec.grid.samples * len(spec.placements)
+    counts = {a: spec.grid.axis(a).count() for a in AXES if spec.grid.axis(a) is not None}
+    points = sum(len(spec.points_of(k) or [None]) for k in range(len(spec.placements)))
+    total = float(np.prod([float(c) for c in counts.values()])) * spec.grid.samples * points
     if total > MAX_FRAMES:
         big = max(counts, key=counts.get)
         raise ConfigError(path, "grid", f"{total:.3g} frames ({counts[big]:.3g} points on {big}, samples "
@@ -256,8 +336,11 @@ def in_view(frames, poses, lab) -> np.ndarray:
 
 
 def _check_in_view(path: Path, frames, poses, lab, instrument) -> int:
-    """Refuse a placement that no frame sees; returns how many frames see their object."""
+    """Refuse a placement that no frame sees; returns how many frames see their object. The circle plate is for the
+    optical camera only (``calibrate camera`` reads no X-ray), so it may lie outside the X-ray's view."""
     seen = in_view(frames, poses, lab)
+    if isinstance(instrument, CirclePlate):
+        return int(seen.sum())
     for i in range(len(poses)):
         mine = [k for k, f in enumerate(frames) if f.placement == i]
         if mine and not seen[mine].any():
@@ -268,19 +351,24 @@ def _check_in_view(path: Path, frames, poses, lab, instrument) -> int:
 
 def _frames(spec: PlanSpec) -> list[PlannedFrame]:
     g = spec.grid
-    specs = {a: getattr(g, a) for a in AXES}
-    stepped = [a for a in AXES if specs[a].stepped]
-    uniform = [a for a in AXES if not specs[a].stepped]
-    points = list(itertools.product(*(specs[a].grid() for a in stepped)))
+    specs = {a: g.axis(a) for a in AXES if g.axis(a) is not None}
+    stepped = [a for a in specs if specs[a].stepped]
+    uniform = [a for a in specs if not specs[a].stepped]
     rng = np.random.default_rng(spec.seed)
     frames = []
     for p in range(len(spec.placements)):
+        own = spec.points_of(p)
+        # The points are the innermost "axis" of the product: a frame's index runs over them fastest.
+        points = [(*q, k) for q in itertools.product(*(specs[a].grid() for a in stepped))
+                  for k in range(len(own) if own else 1)]
         n = len(points) * g.samples
         lo = np.array([specs[a].uniform[0] for a in uniform])
         hi = np.array([specs[a].uniform[1] for a in uniform])
         draws = rng.uniform(lo, hi, size=(n, len(uniform))) if uniform else np.zeros((n, 0))
         for i in range(n):
-            values = dict(zip(stepped, map(float, points[i // g.samples]), strict=True))
+            point = points[i // g.samples]
+            values = dict(zip(stepped, map(float, point[:-1]), strict=True))
+            values.update({a: float(v) for a, v in (own[point[-1]] if own else {}).items()})
             values.update(zip(uniform, map(float, draws[i]), strict=True))
             frames.append(PlannedFrame(f"p{p}-{i:05d}", p, i, RigState(**values)))
     return frames
@@ -323,6 +411,9 @@ def load_plan(path: str | Path) -> Plan:
         _check_placement(path, i, poses[-1].matrix, lab.board, instrument)
     frames = _frames(spec)
     seen = _check_in_view(path, frames, poses, lab, instrument)
-    shape = tuple(len(getattr(spec.grid, a).grid()) for a in AXES if getattr(spec.grid, a).stepped)
-    ordered = order_frames(frames, carm, spec.order, shape, spec.grid.samples)
+    shape = tuple(len(spec.grid.axis(a).grid()) for a in AXES
+                  if spec.grid.axis(a) is not None and spec.grid.axis(a).stepped)
+    shapes = {k: shape + ((len(spec.points_of(k)),) if spec.points_of(k) else ())
+              for k in range(len(spec.placements))}
+    ordered = order_frames(frames, carm, spec.order, shapes, spec.grid.samples)
     return Plan(path, spec, lab_path, object_path, carm, instrument, tuple(poses), tuple(ordered), seen)

@@ -26,8 +26,9 @@ def _as_K(K) -> np.ndarray:
 class CameraModel:
     """Pinhole camera with distortion.
 
-    ``K`` (3, 3) in pixels; ``dist`` the OpenCV coefficients ``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``;
-    ``image_size`` ``(width, height)`` in pixels.
+    ``K`` (3, 3) in pixels; ``dist`` the OpenCV coefficients ``(k1, k2, p1, p2[, k3[, k4, k5, k6[, s1, s2, s3,
+    s4[, tau_x, tau_y]]]])``: 4, 5, 8 (rational), 12 (thin prism) or 14 (tilted sensor); ``image_size``
+    ``(width, height)`` in pixels.
     """
 
     K: np.ndarray
@@ -38,13 +39,24 @@ class CameraModel:
     def __post_init__(self):
         object.__setattr__(self, "K", _as_K(self.K))
         d = np.asarray(self.dist, dtype=np.float64).reshape(-1)
-        if d.size not in (0, 4, 5, 8) or not np.all(np.isfinite(d)):
-            raise ValueError(f"dist must hold 0, 4, 5 or 8 finite OpenCV coefficients, got {d.size}")
+        if d.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(d)):
+            raise ValueError(f"dist must hold 0, 4, 5, 8, 12 or 14 finite OpenCV coefficients, got {d.size}")
         object.__setattr__(self, "dist", d if d.size else np.zeros(5))
         w, h = (int(v) for v in self.image_size)
         if w <= 0 or h <= 0:
             raise ValueError(f"image_size must be positive (width, height), got {self.image_size}")
         object.__setattr__(self, "image_size", (w, h))
+
+    @property
+    def dist_full(self) -> np.ndarray:
+        """``dist`` with at least the five standard coefficients (a 4-coefficient model gets k3 = 0): the order a
+        covariance over fx, fy, cx, cy and the coefficients runs in (:func:`..intrinsics.intrinsic_names`)."""
+        return np.r_[self.dist, np.zeros(max(0, 5 - self.dist.size))]
+
+    @property
+    def n_intrinsics(self) -> int:
+        """fx, fy, cx, cy and the coefficients of :attr:`dist_full`: the size of the intrinsics' covariance."""
+        return 4 + self.dist_full.size
 
     def project(self, points_cam) -> np.ndarray:
         """Project points (N, 3) in the ``cam`` frame (mm) to distorted pixels (N, 2)."""

@@ -102,10 +102,15 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
                                                 "calib_camera plan)."),
            out: Path = typer.Option(..., "--out", help="camera.yaml to write; the residual plot goes beside it."),
            target: str = typer.Option("circles", help="circles: the plan's circle plate; charuco: the lab's board."),
+           model: str = typer.Option("standard", help="Lens model: standard (k1 k2 p1 p2 k3), rational (+ k4 k5 "
+                                     "k6: wide lenses), thin-prism (+ s1-s4), tilted (+ the sensor's tilt)."),
            min_views: int = typer.Option(8, min=3, help="Fewest usable views to accept.")):
     """Intrinsics and distortion from the optical views of a session (cv2.calibrateCameraExtended).
 
     Views where the target is not found, comes back flipped, or is an outlier are listed in the result, not used.
+    camera.yaml's coverage says where the image has points and how uncertain the model is across it; where part of
+    the image is not covered (a corner without points, the model extrapolating), one line on stderr says so and
+    what to do: acquire a plate plan made for this camera (acquire camera-plan) and calibrate again.
 
     Examples:
 
@@ -118,8 +123,12 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
     from xray6d.calibration.lab import load_lab
     from xray6d.calibration.targets import CirclePlate, load_target
 
+    from xray6d.calibration.intrinsics import MODELS
+
     if target not in ("circles", "charuco"):
         raise ConfigError(None, "--target", f"{target!r}; allowed: circles, charuco")
+    if model not in MODELS:
+        raise ConfigError(None, "--model", f"{model!r}; allowed: {', '.join(MODELS)}")
     plan, records = _session(session)
     if target == "circles":
         plate = load_target(plan["object"])
@@ -149,7 +158,7 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
             rejected.append(ViewRecord(r["frame"], d.status))
     rejected += [ViewRecord(u["view"], "unreadable") for u in unreadable]
     cal = calibrate_views(names, obj, img_pts, size, circle_radius_mm=radius, min_views=min_views, target=label,
-                          rejected=rejected)
+                          rejected=rejected, model=model)
     out.parent.mkdir(parents=True, exist_ok=True)
     plot = out.with_name(out.stem + "_residuals.png")
     for f in (out, plot):
@@ -164,6 +173,13 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
                f"{cal.std['cx']:.3f} px)")
     if bad:
         typer.echo("  rejected: " + ", ".join(f"{v.name} ({v.status})" for v in bad))
+    c = cal.coverage
+    sig = c.get("sigma_px", {})
+    typer.echo(f"  coverage: points in {100 * c['image']:.0f} % of the image, corners without points: "
+               f"{', '.join(c['corners_uncovered']) or 'none'}; model 1-sigma {sig.get('median', float('nan')):.3f} px "
+               f"median, {sig.get('max', float('nan')):.3f} px at worst")
+    if not c["covered"]:
+        error_line(f"{out}: the calibration does not cover the image: {c['advice']}", "warning")
     typer.echo(f"  residual plot: {plot}")
 
 

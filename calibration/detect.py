@@ -143,6 +143,12 @@ def detect_circle_grid(gray: np.ndarray, plate: CirclePlate, refine: bool = True
                 lo, hi = np.pi / 4 * (0.7 * best) ** 2, np.pi / 4 * (1.45 * best) ** 2
                 found, centres = cv2.findCirclesGrid(gray, plate.pattern_size, flags=flags,
                                                      blobDetector=_blob_detector(gray.shape, (lo, hi)))
+        if not found and max(counts) >= n:
+            # A plate near a wide lens's corner bends its rows more than the grid search's neighbourhood rule
+            # allows; clustering the blobs into the grid first finds half of those (measured on a 1920x1080 lens
+            # with k1 = -0.3), and the handedness and outlier checks below still judge what it returns.
+            found, centres = cv2.findCirclesGrid(gray, plate.pattern_size, flags=flags | cv2.CALIB_CB_CLUSTERING,
+                                                 blobDetector=_blob_detector(gray.shape, (lo, hi)))
     if not found or centres is None or len(centres) != len(plate.object_points):
         return GridDetection("not_found")
     uv = np.asarray(centres, dtype=np.float64).reshape(-1, 2)

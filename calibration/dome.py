@@ -238,7 +238,7 @@ class DomeCalibration:
     #: (6, 6) covariance of (rotation vector rad, translation mm) of ``T_det_from_cam``, parametrised as
     #: ``make_transform(rodrigues_to_matrix(r), t)`` (:func:`dome_covariance`)
     cov: np.ndarray | None = None
-    #: (6, 9) derivative of that (r, t) by the camera's fx, fy, cx, cy, k1, k2, p1, p2, k3
+    #: (6, 4 + n) derivative of that (r, t) by the camera's fx, fy, cx, cy and its n coefficients
     d_intrinsics: np.ndarray | None = None
 
 
@@ -282,12 +282,15 @@ def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_is
 
 
 #: steps for the derivative of the solution by the camera's fx, fy, cx, cy (px), k1, k2 (1), p1, p2 (1), k3 (1)
-_INTRINSIC_STEPS = np.array([0.05, 0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4])
+#: Central-difference steps for fx, fy, cx, cy (px) and each coefficient, in OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6
+#: s1 s2 s3 s4 tau_x tau_y).
+_INTRINSIC_STEPS = np.array([0.05, 0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4, 1e-4,
+                             1e-5, 1e-5, 1e-5, 1e-5, 1e-5, 1e-5])
 
 
 def dome_covariance(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
                     camera: CameraModel, T_det_from_cam: np.ndarray, fit_cov: np.ndarray):
-    """(covariance (6, 6), d x / d intrinsics (6, 9)) of the joint solution x = (rotation vector rad, translation mm)
+    """(covariance (6, 6), d x / d intrinsics (6, 4 + n)) of the joint solution x = (rotation vector rad, translation mm)
     of ``T_det_from_cam``.
 
     The fit's covariance treats every end's pixel as independent noise. The dome's real errors are shared: each
@@ -296,7 +299,7 @@ def dome_covariance(views: list[ViewMatch], X_views: list[np.ndarray], T_det_fro
     data; the covariance is the largest of the fit's and the two jackknifes' (as matrices: the sum of the
     jackknifes, which both contain the pixel noise too, or the fit's where that is larger).
 
-    The derivative by the camera's intrinsics (fx, fy, cx, cy, k1, k2, p1, p2, k3) lets a label carry the camera's
+    The derivative by the camera's intrinsics (fx, fy, cx, cy and its coefficients) lets a label carry the camera's
     error through the board pose and the dome at once: the dome, solved through the same camera, absorbs much of a
     focal-length error that the board pose alone would show.
     """
@@ -323,9 +326,9 @@ def dome_covariance(views: list[ViewMatch], X_views: list[np.ndarray], T_det_fro
         cov = fit_cov
     # The observations as pixels, so that other intrinsics can undistort them again.
     pix = camera.project(np.c_[obs, np.ones(len(obs))])
-    K0, d0 = camera.K, np.r_[camera.dist, np.zeros(max(0, 5 - camera.dist.size))]
-    D = np.zeros((6, 9))
-    for k, h in enumerate(_INTRINSIC_STEPS):
+    K0, d0 = camera.K, camera.dist_full
+    D = np.zeros((6, camera.n_intrinsics))
+    for k, h in enumerate(_INTRINSIC_STEPS[:camera.n_intrinsics]):
         xs = []
         for sgn in (1, -1):
             K, dist = K0.copy(), d0.copy()

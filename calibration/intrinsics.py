@@ -16,6 +16,25 @@ import numpy as np
 from xray6d.errors import Xray6dError
 
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
+#: Every OpenCV coefficient in its order: the standard five, the rational model's k4-k6, the thin prism's s1-s4 and
+#: the tilted sensor's two angles (rad).
+ALL_DIST_NAMES = DIST_NAMES + ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tau_x", "tau_y")
+
+#: ``calibrate camera --model``: (number of coefficients, OpenCV calibration flags). The rational model suits wide
+#: lenses whose distortion a polynomial in r² cannot follow to the corners; thin prism and tilted add a decentred
+#: lens and a sensor not square to the axis. More coefficients need points out to the corners (``coverage``).
+MODELS = {
+    "standard": (5, 0),
+    "rational": (8, cv2.CALIB_RATIONAL_MODEL),
+    "thin-prism": (12, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL),
+    "tilted": (14, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL),
+}
+
+
+def intrinsic_names(n_dist: int) -> tuple[str, ...]:
+    """Names of the intrinsics a covariance runs over for a model of ``n_dist`` coefficients (at least the five
+    standard ones: a 4-coefficient model is carried with k3 = 0)."""
+    return ("fx", "fy", "cx", "cy") + ALL_DIST_NAMES[:max(5, n_dist)]
 
 
 class CalibrationError(Xray6dError, ValueError):
@@ -34,9 +53,10 @@ class ViewRecord:
 
 @dataclass
 class CameraCalibration:
-    """``K`` (3, 3) px, ``dist`` (5,) OpenCV order, ``image_size`` (w, h), ``rms_px`` over the used views,
-    ``std`` one-sigma uncertainties of fx, fy, cx, cy, k1, k2, p1, p2, k3 (calibrateCameraExtended), ``cov`` (9, 9)
-    their covariance in that order (:func:`intrinsics_covariance`), which labeling propagates into each label."""
+    """``K`` (3, 3) px, ``dist`` (n,) OpenCV order (n = 5, 8, 12 or 14 by ``model``), ``image_size`` (w, h),
+    ``rms_px`` over the used views, ``std`` one-sigma uncertainties of fx, fy, cx, cy and the coefficients
+    (calibrateCameraExtended), ``cov`` (4 + n, 4 + n) their covariance in that order (:func:`intrinsics_covariance`),
+    which labeling propagates into each label; ``coverage`` where the points are (:mod:`.coverage`)."""
 
     K: np.ndarray
     dist: np.ndarray
@@ -46,6 +66,8 @@ class CameraCalibration:
     views: list[ViewRecord]
     target: str
     cov: np.ndarray | None = None
+    model: str = "standard"
+    coverage: dict = field(default_factory=dict)
     residuals: list[np.ndarray] = field(default_factory=list, repr=False)  # (N, 2) per used view, px
     image_points: list[np.ndarray] = field(default_factory=list, repr=False)
 
@@ -59,8 +81,10 @@ class CameraCalibration:
             "dist": [round(float(v), 9) for v in self.dist],
             "image_size": list(self.image_size),
             "rms_px": round(float(self.rms_px), 5),
+            "model": self.model,
             "std": {k: float(f"{v:.4g}") for k, v in self.std.items()},
             **({"cov": [[float(f"{v:.6g}") for v in row] for row in self.cov]} if self.cov is not None else {}),
+            **({"coverage": self.coverage} if self.coverage else {}),
             "target": self.target,
             "session": session,
             "views_used": self.views_used,
@@ -105,17 +129,22 @@ def disk_bias(centres: np.ndarray, normals: np.ndarray | None, radius_mm: float,
 def calibrate_views(names: list[str], object_points: list[np.ndarray], image_points: list[np.ndarray],
                     image_size: tuple[int, int], *, circle_radius_mm: float | None = None, min_views: int = 8,
                     outlier_factor: float = 3.0, outlier_floor_px: float = 0.3, target: str = "",
-                    rejected: list[ViewRecord] = ()) -> CameraCalibration:
+                    rejected: list[ViewRecord] = (), model: str = "standard") -> CameraCalibration:
     """Calibrate from per-view correspondences (object (N, 3) mm, image (N, 2) px).
 
     Views whose RMS exceeds ``outlier_factor`` x the median (and ``outlier_floor_px``) are dropped one at a time,
     worst first, and the calibration repeated. ``circle_radius_mm``: correct the circles' perspective bias.
+    ``model``: a key of :data:`MODELS`.
     """
+    from xray6d.calibration.coverage import coverage_report
+
+    if model not in MODELS:
+        raise CalibrationError(f"camera model {model!r} unknown; allowed: {', '.join(MODELS)}")
+    n_dist, flags = MODELS[model]
     views = list(rejected)
     keep = list(range(len(names)))
     obs = [np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]
     obj = [np.asarray(p, np.float64).reshape(-1, 3) for p in object_points]
-    flags = 0
     while True:
         if len(keep) < min_views:
             found = len(names)
@@ -126,9 +155,17 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
         for it in range(3 if circle_radius_mm else 1):
             o32 = [obj[i].astype(np.float32) for i in keep]
             i32 = [c.astype(np.float32) for c in corr]
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+            guess, use = (None, None), flags
+            if flags:
+                # The rational model's numerator and denominator trade against each other: started from nothing
+                # it stopped at 7x the standard model's RMS, 5 px off in cx, on a lens the standard model fits.
+                # Started from the standard model's solution it refines it.
+                _, K0, d0, *_ = cv2.calibrateCamera(o32, i32, tuple(image_size), None, None, criteria=crit)
+                guess = (K0, np.r_[np.asarray(d0).reshape(-1)[:5], np.zeros(n_dist - 5)])
+                use = flags | cv2.CALIB_USE_INTRINSIC_GUESS
             rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
-                o32, i32, tuple(image_size), None, None, flags=flags,
-                criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+                o32, i32, tuple(image_size), *guess, flags=use, criteria=crit)
             if circle_radius_mm and it < 2:
                 corr = [obs[i] - disk_bias(obj[i], None, circle_radius_mm, rvecs[n], tvecs[n], K, dist)
                         for n, i in enumerate(keep)]
@@ -140,6 +177,8 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
             keep.pop(worst)
             continue
         break
+    dist = np.asarray(dist, np.float64).reshape(-1)[:n_dist]
+    _check_radial(dist, K, image_size, model)
     cov = intrinsics_covariance([obj[i] for i in keep], corr, rvecs, tvecs, K, dist)
     residuals = []
     for n, i in enumerate(keep):
@@ -149,31 +188,68 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
     order = {nm: k for k, nm in enumerate(names)}
     all_views = sorted(used + views, key=lambda v: order.get(v.name, -1))
     std_in = np.asarray(std_in).reshape(-1)
-    std = dict(zip(("fx", "fy", "cx", "cy") + DIST_NAMES, map(float, std_in[:9])))
-    return CameraCalibration(K, np.asarray(dist).reshape(-1)[:5], tuple(image_size), float(rms), std, all_views,
-                             target, cov, residuals, [corr[n] for n in range(len(keep))])
+    names = intrinsic_names(n_dist)
+    std = dict(zip(names, map(float, std_in[:len(names)])))
+    points = [corr[n] for n in range(len(keep))]
+    coverage = coverage_report([obs[i] for i in keep], tuple(image_size), K, dist, cov)
+    return CameraCalibration(K, dist, tuple(image_size), float(rms), std, all_views, target, cov, model, coverage,
+                             residuals, points)
+
+
+def _check_radial(dist: np.ndarray, K: np.ndarray, image_size: tuple[int, int], model: str) -> None:
+    """Refuse a model whose radial mapping folds or has a pole inside the image: r_d = r (1 + k1 r² + k2 r⁴ + k3 r⁶)
+    / (1 + k4 r² + k5 r⁴ + k6 r⁶) must grow with r out to the image's corners. A rational model fitted to a lens
+    the standard one describes has been seen to put its denominator's zero inside the image (k1 = -1.85 over k4 =
+    -1.73): its residuals are as small, but the corners are pixels off and every later use of it is unstable."""
+    d = np.r_[dist, np.zeros(8)]
+    k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
+    w, h = image_size
+    # The corners' distorted radius in normalised coordinates; the undistorted radius that maps there is what the
+    # mapping must reach without folding (a barrel lens's is the larger).
+    corner = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
+    rd_corner = float(np.max(np.linalg.norm((corner - K[:2, 2]) / np.diag(K)[:2], axis=1)))
+    r = np.linspace(0.0, 3.0 * rd_corner, 1200)
+    r2 = r * r
+    num = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+    den = 1 + k4 * r2 + k5 * r2 ** 2 + k6 * r2 ** 3
+    rd = r * num / np.where(np.abs(den) < 1e-9, 1e-9, den)
+    bad = (den < 0.2) | (np.diff(rd, prepend=-1.0) <= 0)
+    reach = np.flatnonzero(rd >= rd_corner)
+    end = int(reach[0]) if reach.size else len(r) - 1
+    first_bad = np.flatnonzero(bad[:end + 1])
+    if first_bad.size or not reach.size:
+        i = int(first_bad[0]) if first_bad.size else end
+        why = (f"its denominator falls to {den[i]:.2f}" if den[i] < 0.2 else "its radial mapping folds back")
+        raise CalibrationError(f"the {model} lens model fitted here is degenerate: {why} at r = {r[i]:.2f} "
+                               f"(normalised), before it reaches the image's corners (r = {rd_corner:.2f} distorted); "
+                               "the points do not pin its coefficients down: "
+                               + ("" if model == "standard" else "use --model standard, or ")
+                               + "acquire a plan that reaches the image's corners (acquire camera-plan)")
 
 
 def intrinsics_covariance(object_points: list[np.ndarray], image_points: list[np.ndarray], rvecs, tvecs,
                           K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(9, 9) covariance of (fx, fy, cx, cy, k1, k2, p1, p2, k3) at a calibration's solution, every view's pose
+    """(4 + n, 4 + n) covariance of (fx, fy, cx, cy and the n coefficients of ``dist``) at a calibration's
+    solution, every view's pose
     marginalised out (the Schur complement of the Gauss-Newton normal matrix), with the residual variance as the
     points' noise. calibrateCameraExtended gives only its diagonal; the correlations (fx with fy, k1 with k2 and
     k3) are what make a focal-length error and a distortion error partly cancel in a board pose, so a label's
     error bar needs them. Views (N, 3) mm and (N, 2) px, the views' ``rvecs``/``tvecs`` as OpenCV returns them."""
-    U = np.zeros((9, 9))
-    S = np.zeros((9, 9))
+    dist = np.asarray(dist, np.float64).reshape(-1)
+    n = 4 + dist.size
+    U = np.zeros((n, n))
+    S = np.zeros((n, n))
     sq, n_obs = 0.0, 0
     for obj, img, rv, tv in zip(object_points, image_points, rvecs, tvecs):
         uv, J = cv2.projectPoints(np.asarray(obj, np.float64), rv, tv, K, dist)
-        A, B = J[:, :6], J[:, 6:15]  # the view's pose; fx, fy, cx, cy and the five coefficients
+        A, B = J[:, :6], J[:, 6:6 + n]  # the view's pose; fx, fy, cx, cy and the coefficients
         r = uv.reshape(-1, 2) - np.asarray(img, np.float64).reshape(-1, 2)
         sq += float(np.sum(r ** 2))
         n_obs += r.size
         W = B.T @ A
         U += B.T @ B
         S += W @ np.linalg.solve(A.T @ A, W.T)
-    s2 = sq / max(n_obs - 9 - 6 * len(object_points), 1)
+    s2 = sq / max(n_obs - n - 6 * len(object_points), 1)
     return np.linalg.pinv(U - S) * s2
 
 

@@ -20,9 +20,14 @@ class CameraFile(Strict):
     dist: list[float]
     image_size: tuple[int, int]
     rms_px: float
+    #: calibrate camera --model: standard (5 coefficients), rational (8), thin-prism (12), tilted (14)
+    model: str = "standard"
     std: dict[str, float] = {}
-    #: (9, 9) covariance of fx, fy, cx, cy, k1, k2, p1, p2, k3 (calibrate camera writes it; older files lack it)
+    #: (4 + n, 4 + n) covariance of fx, fy, cx, cy and the n >= 5 coefficients (calibrate camera writes it; older
+    #: files lack it)
     cov: list[list[float]] | None = None
+    #: where the calibration has points, and the model's predicted uncertainty across the image
+    coverage: dict | None = None
     target: str = ""
     session: str | None = None
     views_used: list[str] = []
@@ -37,7 +42,7 @@ class DomeFile(Strict):
     std_deg: tuple[float, float, float] | None = None
     #: (6, 6) covariance of T_det_from_cam's rotation vector (rad) and translation (mm)
     cov: list[list[float]] | None = None
-    #: (6, 9) derivative of that rotation vector and translation by the camera's fx, fy, cx, cy, k1, k2, p1, p2, k3
+    #: (6, 4 + n) derivative of that rotation vector and translation by the camera's fx, fy, cx, cy and coefficients
     d_intrinsics: list[list[float]] | None = None
     cylinders: int | None = None
     session: str | None = None
@@ -81,11 +86,14 @@ def _matrix(path, field: str, value, shape: tuple[int, int], what: str) -> np.nd
 
 
 def read_camera_covariance(path: str | Path) -> np.ndarray | None:
-    """(9, 9) covariance of fx, fy, cx, cy, k1, k2, p1, p2, k3 from a ``camera.yaml``: its ``cov``, else the square
-    of its ``std`` (a file from before ``cov`` was written), else None (no uncertainty given: taken as exact)."""
+    """(4 + n, 4 + n) covariance of fx, fy, cx, cy and the n >= 5 coefficients from a ``camera.yaml``: its ``cov``,
+    else the square of its ``std`` (a file from before ``cov`` was written), else None (no uncertainty given: taken
+    as exact)."""
+    from xray6d.calibration.intrinsics import intrinsic_names
+
     spec = load_model(CameraFile, path)
-    names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
-    cov = _matrix(path, "cov", spec.cov, (9, 9), f" ({', '.join(names)})")
+    names = intrinsic_names(len(spec.dist))
+    cov = _matrix(path, "cov", spec.cov, (len(names), len(names)), f" ({', '.join(names)})")
     if cov is None and all(k in spec.std for k in names):
         cov = np.diag([spec.std[k] ** 2 for k in names])
     return cov
@@ -93,10 +101,14 @@ def read_camera_covariance(path: str | Path) -> np.ndarray | None:
 
 def read_dome_covariance(path: str | Path) -> tuple[np.ndarray | None, np.ndarray | None]:
     """(covariance (6, 6) of ``T_det_from_cam``'s rotation vector (rad) and translation (mm), its derivative by the
-    camera's intrinsics (6, 9)) from a ``dome.yaml``: its ``cov``, else the square of ``std_deg`` and ``std_mm``,
+    camera's intrinsics (6, 4 + n)) from a ``dome.yaml``: its ``cov``, else the square of ``std_deg`` and ``std_mm``,
     else None (taken as exact); ``d_intrinsics`` or None."""
     spec = load_model(DomeFile, path)
     cov = _matrix(path, "cov", spec.cov, (6, 6), " (rotation vector rad, translation mm)")
     if cov is None and spec.std_mm is not None and spec.std_deg is not None:
         cov = np.diag(np.r_[np.radians(spec.std_deg), spec.std_mm] ** 2)
-    return cov, _matrix(path, "d_intrinsics", spec.d_intrinsics, (6, 9), "")
+    n = len(spec.d_intrinsics[0]) if spec.d_intrinsics and isinstance(spec.d_intrinsics[0], list) else 9
+    if n not in (9, 12, 16, 18):
+        raise ConfigError(path, "d_intrinsics", f"must have 9, 12, 16 or 18 columns (fx, fy, cx, cy and a camera "
+                          f"model's coefficients), got {n}")
+    return cov, _matrix(path, "d_intrinsics", spec.d_intrinsics, (6, n), "")

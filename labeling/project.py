@@ -60,14 +60,14 @@ class LabelingError(Xray6dError, ValueError):
 @dataclass(frozen=True)
 class Calibration:
     """The lab's calibration: the detector camera and its mounting ``T_det_from_cam`` (4, 4) mm, with their
-    covariances where the files give them (``camera_cov`` (9, 9), ``dome_cov`` (6, 6); None: taken as exact)."""
+    covariances where the files give them (``camera_cov`` (4 + n, 4 + n), ``dome_cov`` (6, 6); None: taken as exact)."""
 
     camera: CameraModel
     T_det_from_cam: np.ndarray
     files: dict[str, str]
     camera_cov: np.ndarray | None = None
     dome_cov: np.ndarray | None = None
-    dome_d_intrinsics: np.ndarray | None = None  # (6, 9): how the dome's solution moves with the camera's K, dist
+    dome_d_intrinsics: np.ndarray | None = None  # (6, 4 + n): how the dome's solution moves with the camera's K, dist
 
     @property
     def digest(self) -> str:
@@ -88,9 +88,14 @@ def load_calibration(folder: str | Path) -> Calibration:
         if not p.is_file():
             raise ConfigError(folder, f"{name}.yaml", f"not found; `calibrate {name}` writes it (the folder must "
                               "hold camera.yaml and dome.yaml)")
-    return Calibration(load_camera(paths["camera"]), load_dome(paths["dome"]),
-                       {k: str(v.resolve()) for k, v in paths.items()}, read_camera_covariance(paths["camera"]),
-                       *read_dome_covariance(paths["dome"]))
+    camera = load_camera(paths["camera"])
+    dome_cov, d_intrinsics = read_dome_covariance(paths["dome"])
+    if d_intrinsics is not None and d_intrinsics.shape[1] != camera.n_intrinsics:
+        raise ConfigError(paths["dome"], "d_intrinsics", f"runs over {d_intrinsics.shape[1]} intrinsics, but "
+                          f"camera.yaml's model has {camera.n_intrinsics}: this dome.yaml was calibrated through "
+                          "another camera.yaml; run calibrate dome again with this one")
+    return Calibration(camera, load_dome(paths["dome"]), {k: str(v.resolve()) for k, v in paths.items()},
+                       read_camera_covariance(paths["camera"]), dome_cov, d_intrinsics)
 
 
 @dataclass(frozen=True)

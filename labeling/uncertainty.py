@@ -6,7 +6,7 @@ A label is the chain ``T_src_from_obj = T_src_from_det · T_det_from_cam · T_ca
 
 - ``view``: the ChArUco corners of this frame, as noisy as the final PnP's residual says, through the Gauss-Newton
   covariance of the board pose;
-- ``camera``: ``camera.yaml``'s intrinsics covariance (9, 9), through the board pose that the same corners give
+- ``camera``: ``camera.yaml``'s intrinsics covariance (4 + n, 4 + n), through the board pose that the same corners give
   with other intrinsics (the implicit-function derivative of the PnP's minimum) and through the dome's result,
   which was solved through the same camera (``dome.yaml``'s ``d_intrinsics``);
 - ``board``: the print scale's 1-sigma per axis (``board.yaml``), through the board's corner model in the PnP and
@@ -43,7 +43,8 @@ COMPONENTS = ("rx", "ry", "rz", "tx", "ty", "tz")
 
 @dataclass(frozen=True)
 class InputCovariance:
-    """What the lab measured, with its uncertainty: ``camera`` (9, 9) over fx, fy, cx, cy, k1, k2, p1, p2, k3;
+    """What the lab measured, with its uncertainty: ``camera`` (4 + n, 4 + n) over fx, fy, cx, cy and the
+    model's n coefficients (n >= 5, :func:`xray6d.calibration.intrinsics.intrinsic_names`);
     ``dome`` (6, 6) over ``T_det_from_cam``'s rotation vector (rad) and translation (mm); ``board`` the print scale's
     (s_x, s_y) covariance (2, 2), or their 1-sigma (2,) taken as independent. None or zeros: taken as exact.
     ``board_prior``: the board's 1-sigma is the printer prior (:data:`PRINT_PRIOR_SIGMA`), not a measurement. A
@@ -54,7 +55,7 @@ class InputCovariance:
     dome: np.ndarray | None = None
     board: tuple = (0.0, 0.0)
     board_prior: bool = False
-    #: (6, 9): how the dome's (r, t) moves with the camera's intrinsics (calibrate dome solves through that camera)
+    #: (6, 4 + n): how the dome's (r, t) moves with the camera's intrinsics (calibrate dome solves through that camera)
     dome_d_intrinsics: np.ndarray | None = None
 
 
@@ -124,16 +125,15 @@ def pose_delta(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
 
 def _pnp_sensitivities(obj: np.ndarray, img: np.ndarray, camera: CameraModel, T_cam_from_board: np.ndarray,
                        scale: tuple[float, float], rms_px: float):
-    """(pose covariance (6, 6) from the corners' noise, d pose / d intrinsics (6, 9), d pose / d print scale (6, 2),
+    """(pose covariance (6, 6) from the corners' noise, d pose / d intrinsics (6, 4 + n), d pose / d print scale (6, 2),
     d pose / d each corner's height (6, N)), the pose as OpenCV's (rvec, tvec) of ``T_cam_from_board``: the
     implicit-function derivatives of the PnP's minimum, -(Jpᵀ Jp)⁻¹ Jpᵀ d(residuals)/d(input)."""
     rvec = matrix_to_rodrigues(T_cam_from_board[:3, :3])
     tvec = T_cam_from_board[:3, 3]
-    # Columns: rvec, tvec, fx, fy, cx, cy, then the coefficients; camera.yaml's covariance holds the first five
-    # (a 4-coefficient model gets k3 = 0, a rational model's k4-k6 are taken as exact).
-    dist = np.r_[camera.dist, np.zeros(max(0, 5 - camera.dist.size))]
-    _, J = cv2.projectPoints(obj, rvec, tvec, camera.K, dist)
-    Jp, Jc = J[:, :6], J[:, 6:15]
+    # Columns: rvec, tvec, fx, fy, cx, cy, then every coefficient, as camera.yaml's covariance runs (a
+    # 4-coefficient model gets k3 = 0).
+    _, J = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist_full)
+    Jp, Jc = J[:, :6], J[:, 6:6 + camera.n_intrinsics]
     N = np.linalg.pinv(Jp.T @ Jp)
     dof = max(Jp.shape[0] - 6, 1)
     cov_view = N * max(rms_px, 1e-3) ** 2 * Jp.shape[0] / dof
