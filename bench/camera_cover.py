@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Camera calibration over the whole image: how far the calibrated model is from the true lens, pixel by pixel.
 
-    .venv/bin/python bench/camera_cover.py --seeds 3            # about 6 minutes on 2 cores
+    .venv/bin/python bench/camera_cover.py --seeds 2            # about 5 minutes a seed on 2 cores
 
 Per lab, plan and seed: the plate session is acquired on the simulator, ``calibrate camera`` measures it, and the
 calibrated model is compared with the lab's true camera at every 8th pixel of the image: each true pixel's ray is
@@ -115,7 +115,7 @@ def run(work: Path, lab_name: str, plan_kind: str, model: str, seed: int) -> dic
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--labs", default="default,wide")
     ap.add_argument("--plans", default="bundled,generated")
     ap.add_argument("--models", default="standard,rational")
