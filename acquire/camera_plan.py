@@ -8,7 +8,8 @@ values a lab has before any calibration:
 - the C-arm rests at one state; the plate stands ``stand_mm`` above the board where the camera's optical axis meets
   that height, its long side along the image's long side;
 - each placement is one tilt of the plate about its centre, relative to facing the camera: level, then ``tilt_deg``
-  towards eight directions (the operator places the plate once per tilt);
+  towards ``directions`` directions in the image (four: the diagonals, each towards a corner), the operator placing the plate
+  once per tilt;
 - the table carries it to a grid of image targets, corners and edges included: for each target the table offset
   that puts the plate's centre on the target's ray. A target at the border is pulled in until the whole plate, at
   that tilt, lies ``margin_px`` inside the image (the margin absorbs a nominal camera and mounting a few percent and
@@ -61,7 +62,8 @@ def _footprint(camera: CameraModel, T_cam_from_obj: np.ndarray, plate: CirclePla
 
 
 def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, sid_mm: float = 1115.0,
-                tz_mm: float = 700.0, stand_mm: float = 60.0, tilt_deg: float = 25.0, targets: tuple[int, int] | None
+                tz_mm: float = 700.0, stand_mm: float = 60.0, tilt_deg: float = 25.0, directions: int = 4,
+                targets: tuple[int, int] | None
                 = None, margin_px: float | None = None, max_obliquity_deg: float = 50.0, seed: int = 11,
                 name: str = "calib_camera") -> CameraPlan:
     """The plan for ``lab``'s camera (its ``camera`` block: size, focal length and distortion as nominal) on its
@@ -88,7 +90,10 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
     # Level: facing the camera, the plate's long side (its y, across the rows) along the image's long side.
     R_cam_from_plate0 = euler_to_matrix(np.radians([0.0, 0.0, -90.0 if w >= h else 0.0]), "xyz")
     tilts = [np.eye(3)]
-    for phi in np.radians(np.arange(0, 360, 45)):
+    # With four directions, the diagonals: each leans towards one corner of the image.
+    step = 360.0 / directions
+    start = 45.0 if directions == 4 else 0.0
+    for phi in np.radians(start + step * np.arange(directions)):
         tilts.append(_axis_angle(np.array([-np.sin(phi), np.cos(phi), 0.0]), np.radians(tilt_deg)))
     # Table offsets move the board along the iso frame's x and y (the C-arm at rest angles).
     A = T_cam_from_iso[:3, :3][:, :2]
@@ -162,7 +167,7 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
         R_board_from_plate = R_board_from_cam @ R_cam_from_plate
         t_board = centre_board - R_board_from_plate @ centre_obj
         euler = np.degrees(matrix_to_euler(R_board_from_plate, "xyz"))
-        tilt = "level" if k == 0 else f"{tilt_deg:g} deg towards {45 * (k - 1)} deg"
+        tilt = "level" if k == 0 else f"{tilt_deg:g} deg towards {start + step * (k - 1):g} deg"
         placements.append({"T_board_from_obj": {"translation_mm": [round(float(v), 3) for v in t_board],
                                                 "rotation_deg": [round(float(v), 4) for v in euler]},
                            "points": points})

@@ -51,8 +51,9 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     p = load_plan(path)
     n = len(p.frames)
     typer.echo(f"{path}: plan '{p.spec.name}' is valid")
-    typer.echo(f"  frames:     {n} ({len(p.spec.placements)} placement(s) of {p.instrument.name} x "
-               f"{n // len(p.spec.placements)} states)")
+    per = [sum(1 for f in p.frames if f.placement == k) for k in range(len(p.spec.placements))]
+    states = f"{per[0]} states" if len(set(per)) == 1 else f"{', '.join(map(str, per))} states"
+    typer.echo(f"  frames:     {n} ({len(p.spec.placements)} placement(s) of {p.instrument.name} x {states})")
     typer.echo(f"  order:      {p.spec.order} within each placement; placements in plan order")
     est, lex = estimate_s(p.carm, p.frames), estimate_s(p.carm, p.lexicographic())
     typer.echo(f"  estimated:  {_duration(est)} of motion and settling ({p.carm.name} axis speeds, "
@@ -63,6 +64,15 @@ def plan(path: Optional[Path] = typer.Argument(None, help="Plan YAML, or the nam
     # Rounded as a person reads them (0.01 deg, 0.01 mm); the plan keeps full precision.
     state = ", ".join(f"{k} {v:.2f}" for k, v in first.state.to_dict().items())
     typer.echo(f"  first frame: {first.id} ({state}; deg and mm)")
+
+
+def _ref(path: Path, out: Path) -> str:
+    """How a written plan names ``path``: relative to the plan's folder where that stays short (a lab's own files
+    beside it, or the bundled fixtures from the bundled plans), else absolute."""
+    import os
+
+    rel = os.path.relpath(path.resolve(), out.parent.resolve())
+    return rel if rel.count("..") <= 2 else str(path.resolve())
 
 
 @app.command("camera-plan", short_help="Make a circle-plate plan that covers this lab's camera image.")
@@ -77,12 +87,14 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
                 tz: Optional[float] = typer.Option(None, help="Table height (mm); default: as --sid."),
                 stand: float = typer.Option(60.0, help="Height of the plate's centre above the board (mm)."),
                 tilt: float = typer.Option(25.0, help="Tilt of the plate from facing the camera (deg)."),
+                directions: int = typer.Option(4, min=1, max=16, help="Tilts besides level: 4 (towards the image's "
+                                               "corners) or more; one placement of the plate each."),
                 margin: Optional[float] = typer.Option(None, help="How far inside the image the whole plate stays "
                                                        "(px; default 4 % of the short side): room for a nominal "
                                                        "camera and mounting a little off."),
                 seed: int = typer.Option(11, help="The plan's seed (the simulator's noise).")):
-    """Write a camera-calibration plan made for the lab's camera: the circle plate at nine tilts (one placement
-    each), carried by the table to a grid of image targets that reaches every corner of the image, at the SID and
+    """Write a camera-calibration plan made for the lab's camera: the circle plate level and at --directions
+    tilts (one placement each), carried by the table to a grid of image targets that reaches every corner of the image, at the SID and
     table height that do so in the fewest views. Prints the views and the predicted coverage (through the nominal
     camera; calibrate camera measures the real one).
 
@@ -111,9 +123,9 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
         raise ConfigError(plate_path, "kind", f"{target.name} is not a circle plate")
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
-        made = best_camera_plan(load_lab(lab_path), target, lab_ref=str(lab_path.resolve()),
-                         object_ref=str(plate_path.resolve()), sid_mm=sid, tz_mm=tz, stand_mm=stand, tilt_deg=tilt,
-                         margin_px=margin, seed=seed, name=out.stem)
+        made = best_camera_plan(load_lab(lab_path), target, lab_ref=_ref(lab_path, out),
+                         object_ref=_ref(plate_path, out), sid_mm=sid, tz_mm=tz, stand_mm=stand, tilt_deg=tilt,
+                         directions=directions, margin_px=margin, seed=seed, name=out.stem)
     except ValueError as exc:
         raise ConfigError(lab_path, "camera", str(exc)) from None
     lines = [f"# Made by acquire camera-plan for {lab_path.name}'s camera "
@@ -125,7 +137,8 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
     # What acquire run will check, checked on a copy first: a plan that fails it is never written.
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
         check = Path(tmp) / out.name
-        check.write_text(text)
+        check.write_text(yaml.safe_dump({**made.plan, "lab": str(lab_path.resolve()),
+                                         "object": str(plate_path.resolve())}, sort_keys=False))
         load_plan(check)
     write_bytes_atomic(out, text.encode())
     typer.echo(f"{out}: {len(made.plan['placements'])} placements, {made.views} views; through the nominal camera "

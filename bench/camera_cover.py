@@ -12,8 +12,9 @@ the width by 10 % of the height), and what ``calibrate camera`` itself wrote in 
 (the share of the image with points, the corners without, the predicted 1-sigma displacement).
 
 Labs: ``default`` (the bundled 1280x1024 camera) and ``wide`` (a 1920x1080 camera, 88 deg across, k1 = -0.3, on the
-same mounting). Plans: ``bundled`` (``fixtures/plans/calib_camera.yaml`` with only the lab changed, as a lab would
-adapt it) and ``generated`` (``acquire camera-plan`` for that lab). Models: ``calibrate camera --model``. Prints one
+same mounting). Plans: ``hand`` (``bench/plans/calib_camera_hand.yaml``, the hand-laid plan that was bundled before,
+with only the lab changed, as a lab would adapt it) and ``generated`` (``acquire camera-plan`` for that lab; for the
+default lab, what ``fixtures/plans/calib_camera.yaml`` now is, with the seed varied). Models: ``calibrate camera --model``. Prints one
 line per run and one JSON object last, with the median and worst over seeds.
 """
 
@@ -57,8 +58,8 @@ def make_lab(folder: Path, name: str) -> Path:
     return path
 
 
-def bundled_plan(folder: Path, lab: Path, seed: int) -> Path:
-    plan = yaml.safe_load((FIXTURES / "plans" / "calib_camera.yaml").read_text())
+def hand_plan(folder: Path, lab: Path, seed: int) -> Path:
+    plan = yaml.safe_load((ROOT / "bench" / "plans" / "calib_camera_hand.yaml").read_text())
     plan["lab"] = str(lab)
     plan["object"] = str((FIXTURES / "plans" / plan["object"]).resolve())
     plan["seed"] = int(plan.get("seed", 0)) + 1000 * seed
@@ -93,7 +94,7 @@ def corner_max(d: np.ndarray) -> float:
 def run(work: Path, lab_name: str, plan_kind: str, model: str, seed: int) -> dict:
     lab = make_lab(work / "lab", lab_name)
     truth = load_lab(lab).camera
-    plan = (bundled_plan if plan_kind == "bundled" else generated_plan)(work, lab, seed)
+    plan = (hand_plan if plan_kind == "hand" else generated_plan)(work, lab, seed)
     session = work / f"s-{lab_name}-{plan_kind}-{seed}"
     if not session.exists():
         acquire(plan, session)
@@ -117,7 +118,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--labs", default="default,wide")
-    ap.add_argument("--plans", default="bundled,generated")
+    ap.add_argument("--plans", default="hand,generated")
     ap.add_argument("--models", default="standard,rational")
     a = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()

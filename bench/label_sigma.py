@@ -12,7 +12,8 @@ translation in mm, both in the X-ray source frame) and divided by the label's pr
 A calibration's error is one draw shared by all frames of a seed, so the coverage is pooled over seeds. A seed
 whose draws put a calibration target out of the X-ray's view (the plan check refuses it) is skipped and named.
 
-Two labs: ``default`` (the bundled one) and ``unlike`` (another camera and mounting, a 9x7 board printed 0.3 %
+Labs: ``wide`` (the bundled one with a 1920x1080 camera, 88 deg across, k1 = -0.3), ``default`` (the bundled one)
+and ``unlike`` (another camera and mounting, a 9x7 board printed 0.3 %
 small in x and 0.4 % large in y bulging 1 mm, more optical noise and blur, less repeatable C-arm angles, a finer
 CBCT). Prints one line per seed and one JSON object last: per lab, the share within 1 and 2 sigma per component,
 the median ratio of the true ADD to the predicted one, and the predicted ADD per source (median).
@@ -43,6 +44,8 @@ from xray6d.labeling.project import label_session  # noqa: E402
 from xray6d.labeling.uncertainty import COMPONENTS  # noqa: E402
 
 FIXTURES = ROOT / "fixtures"
+#: --camera-plan: "generated" (acquire camera-plan for each lab's camera) or "hand" (the hand-laid plan bundled before)
+CAMERA_PLAN = "generated"
 
 
 def _lab(folder: Path, name: str, seed: int) -> Path:
@@ -65,6 +68,10 @@ def _lab(folder: Path, name: str, seed: int) -> Path:
             "cbct": knobs.cbct.model_copy(update={"voxel_mm": 0.4, "volume_mm": 128.0}),
             "board": knobs.board.model_copy(update={"print_scale": 0.997, "print_scale_y": 1.004,
                                                     "flatness_mm": 1.0, "flatness_wavelength_mm": 300.0})})
+    if name == "wide":
+        # The bundled lab with a 1920x1080 camera, 88 deg across and k1 = -0.3 (bench/camera_cover.py's).
+        lab["camera"] = {"K": [[1000.0, 0.0, 962.5], [0.0, 1000.0, 538.1], [0.0, 0.0, 1.0]],
+                         "dist": [-0.3, 0.12, 0.0005, -0.0004, -0.02], "image_size": [1920, 1080]}
     knobs = knobs.model_copy(update={"board": knobs.board.model_copy(update={"flatness_seed": seed})})
     (folder / "knobs.yaml").write_text(yaml.safe_dump(knobs.model_dump()))
     lab["knobs"] = str(folder / "knobs.yaml")
@@ -73,7 +80,22 @@ def _lab(folder: Path, name: str, seed: int) -> Path:
 
 
 def _plan(name: str, folder: Path, lab: Path, seed: int) -> Path:
-    plan = yaml.safe_load((FIXTURES / "plans" / f"{name}.yaml").read_text())
+    if name == "calib_camera" and CAMERA_PLAN == "generated":
+        # The plate plan is made for each lab's own camera, as a lab does (acquire camera-plan): the bundled one
+        # reaches the bundled camera's corners only.
+        from xray6d.acquire.camera_plan import best_camera_plan
+        from xray6d.calibration.lab import load_lab
+        from xray6d.calibration.targets import load_target
+
+        plate = FIXTURES / "targets" / "circle_plate.yaml"
+        made = best_camera_plan(load_lab(lab), load_target(plate), lab_ref=str(lab), object_ref=str(plate),
+                                seed=11 + 1000 * seed)
+        path = folder / f"{name}.yaml"
+        path.write_text(yaml.safe_dump(made.plan))
+        return path
+    source = ROOT / "bench" / "plans" / "calib_camera_hand.yaml" if name == "calib_camera" else \
+        FIXTURES / "plans" / f"{name}.yaml"
+    plan = yaml.safe_load(source.read_text())
     plan["lab"] = str(lab)
     plan["object"] = str((FIXTURES / "plans" / plan["object"]).resolve())
     plan["seed"] = int(plan.get("seed", 0)) + 1000 * seed
@@ -136,7 +158,11 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=36, help="cube frames per seed")
     ap.add_argument("--labs", default="default,unlike")
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--camera-plan", choices=("generated", "hand"), default="generated",
+                    help="the plate plan: made for each lab's camera, or the hand-laid one bundled before")
     a = ap.parse_args()
+    global CAMERA_PLAN
+    CAMERA_PLAN = a.camera_plan
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown")
     out = {"machine": cpu, "cores": os.cpu_count(), "seeds": a.seeds, "frames_per_seed": a.frames}
@@ -159,6 +185,7 @@ def main() -> None:
                               "z_mean": np.round(r["z"].mean(0), 2).tolist(),
                               "within_1": np.round((abs(r["z"]) <= 1).mean(0), 2).tolist(),
                               "add_true_median": round(float(np.median(r["add_true"])), 4),
+                              "add_true_p99": round(float(np.percentile(r["add_true"], 99)), 4),
                               "add_pred_median": round(float(np.median(r["add_pred"])), 4),
                               "by_source": {k: round(v, 4) for k, v in r["by_source"].items()},
                               "dome_z": np.round(r["dome_z"], 2).tolist(),

@@ -148,7 +148,7 @@ def test_correspondences_are_found_without_order(seed):
 
 def test_too_few_views_exits_2_and_writes_nothing(sessions, tmp_path):
     _, s = sessions
-    r = _invoke("camera", s["default", "calib_camera"], "--out", tmp_path / "camera.yaml", "--min-views", "40")
+    r = _invoke("camera", s["default", "calib_camera"], "--out", tmp_path / "camera.yaml", "--min-views", "60")
     assert r.exit_code == 2 and "usable views" in r.output and not any(tmp_path.iterdir())
 
 
@@ -306,10 +306,10 @@ def test_the_boards_print_scale_per_axis_from_table_moves(sessions, calibrated, 
     assert b["measured"]["views"] >= 50 and "print scale x" in r.output
 
 
-def test_calibrate_board_refuses_a_moving_c_arm_and_too_little_travel(sessions, tmp_path):
+def test_calibrate_board_refuses_a_moving_c_arm_and_too_little_travel(sessions, calibrated, tmp_path):
     root, s = sessions
     cam = root / "default-cal" / "camera.yaml"
-    r = _invoke("board", s["default", "calib_camera"], "--camera", cam, "--out", tmp_path / "b.yaml")
+    r = _invoke("board", s["default", "calib_dome"], "--camera", cam, "--out", tmp_path / "b.yaml")
     assert r.exit_code == 2 and "the C-arm moved" in r.output and not (tmp_path / "b.yaml").exists()
     session = tmp_path / "few"
     shutil.copytree(s["default", "calib_board"], session)
