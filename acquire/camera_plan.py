@@ -8,8 +8,8 @@ values a lab has before any calibration:
 - the C-arm rests at one state; the plate stands ``stand_mm`` above the board where the camera's optical axis meets
   that height, its long side along the image's long side;
 - each placement is one tilt of the plate about its centre, relative to facing the camera: level, then ``tilt_deg``
-  towards ``directions`` directions in the image (four: the diagonals, each towards a corner), the operator placing the plate
-  once per tilt;
+  towards ``directions`` directions in the image (four: the diagonals, each towards a corner), the operator
+  placing the plate once per tilt;
 - the table carries it to a grid of image targets, corners and edges included: for each target the table offset
   that puts the plate's centre on the target's ray. A target at the border is pulled in until the whole plate, at
   that tilt, lies ``margin_px`` inside the image (the margin absorbs a nominal camera and mounting a few percent and
@@ -24,9 +24,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.coverage import cell_grid, cells_for, corner_regions
 from xray6d.calibration.lab import Lab
 from xray6d.calibration.rotations import euler_to_matrix, matrix_to_euler
 from xray6d.calibration.targets import CirclePlate
@@ -36,10 +38,9 @@ from xray6d.hardware.state import RigState, axis_ranges
 @dataclass(frozen=True)
 class CameraPlan:
     """The generated plan (``plan``, a dict ready for YAML; ``tilts`` names each placement's tilt) and what it
-    predicts through the nominal camera:
-    ``views``, ``coverage`` (share of the image's 32x18 cells that a plate footprint reaches), ``corners`` (of the
-    four corner regions, each 10 % x 10 % of the image, how many are reached) and ``clamped`` (targets the table's
-    range could not reach)."""
+    predicts through the nominal camera: ``views``, ``coverage`` (share of the image's cells, as ``camera.yaml``
+    counts them, that a plate footprint reaches), ``corners`` (of the four corner regions, each 10 % x 10 % of the
+    image, how many are reached) and ``clamped`` (targets the table's range could not reach)."""
 
     plan: dict
     tilts: list[str]
@@ -199,18 +200,15 @@ def _pose(R_cam_from_plate: np.ndarray, centre_cam: np.ndarray, centre_obj: np.n
     return T
 
 
-def _coverage(footprints: list[np.ndarray], size: tuple[int, int], cells: tuple[int, int] = (32, 18)):
-    """(share of the image's cells inside some footprint's convex hull, corner regions reached of 4)."""
-    import cv2
-
+def _coverage(footprints: list[np.ndarray], size: tuple[int, int]):
+    """(share of the image's cells (:func:`cells_for`) inside some footprint's convex hull, corner regions reached
+    of 4)."""
     w, h = size
     mask = np.zeros((h, w), np.uint8)
     for fp in footprints:
         hull = cv2.convexHull(fp.astype(np.float32)).astype(np.int32)
         cv2.fillConvexPoly(mask, hull, 1)
-    from xray6d.calibration.coverage import cell_grid, corner_regions
-
-    cov = cell_grid(mask, cells)
+    cov = cell_grid(mask, cells_for(size))
     corners = sum(bool(mask[r].any()) for r in corner_regions(size))
     return float(cov.mean()), corners
 

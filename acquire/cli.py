@@ -94,9 +94,9 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
                                                        "camera and mounting a little off."),
                 seed: int = typer.Option(11, help="The plan's seed (the simulator's noise).")):
     """Write a camera-calibration plan made for the lab's camera: the circle plate level and at --directions
-    tilts (one placement each), carried by the table to a grid of image targets that reaches every corner of the image, at the SID and
-    table height that do so in the fewest views. Prints the views and the predicted coverage (through the nominal
-    camera; calibrate camera measures the real one).
+    tilts (one placement each), carried by the table to a grid of image targets that reaches every corner of the
+    image, at the SID and table height that do so in the fewest views. Prints the views and the predicted coverage
+    (through the nominal camera; calibrate camera measures the real one).
 
     Examples:
 

@@ -14,8 +14,8 @@ the width by 10 % of the height), and what ``calibrate camera`` itself wrote in 
 Labs: ``default`` (the bundled 1280x1024 camera) and ``wide`` (a 1920x1080 camera, 88 deg across, k1 = -0.3, on the
 same mounting). Plans: ``hand`` (``bench/plans/calib_camera_hand.yaml``, the hand-laid plan that was bundled before,
 with only the lab changed, as a lab would adapt it) and ``generated`` (``acquire camera-plan`` for that lab; for the
-default lab, what ``fixtures/plans/calib_camera.yaml`` now is, with the seed varied). Models: ``calibrate camera --model``. Prints one
-line per run and one JSON object last, with the median and worst over seeds.
+default lab, what ``fixtures/plans/calib_camera.yaml`` now is, with the seed varied). Models: ``calibrate camera
+--model``. Prints one line per run and one JSON object last, with the median and worst over seeds.
 """
 
 from __future__ import annotations
@@ -141,10 +141,12 @@ def main() -> None:
         summary.setdefault(key, []).append(row)
     out = {"cpu": cpu, "seeds": a.seeds, "runs": {}}
     for key, rs in summary.items():
-        out["runs"][key] = {k: {"median": float(np.median([r[k] for r in rs])), "worst": float(np.max([r[k] for r in rs]))}
+        out["runs"][key] = {k: {"median": float(np.median([r[k] for r in rs])),
+                                "worst": float(np.max([r[k] for r in rs]))}
                             for k in ("max_px", "p99_px", "over_0.5", "corner_max_px")}
         out["runs"][key]["coverage_median"] = float(np.median([r["coverage"] or 0 for r in rs]))
-    out["refused"] = [f"{r['lab']}/{r['plan']}/{r['model']}/seed {r['seed']}: {r['error']}" for r in rows if "error" in r]
+    out["refused"] = [f"{r['lab']}/{r['plan']}/{r['model']}/seed {r['seed']}: {r['error']}"
+                      for r in rows if "error" in r]
     print(json.dumps(out, indent=1))
 
 

@@ -290,8 +290,8 @@ _INTRINSIC_STEPS = np.array([0.05, 0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-
 
 def dome_covariance(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_iso_views: list[np.ndarray],
                     camera: CameraModel, T_det_from_cam: np.ndarray, fit_cov: np.ndarray):
-    """(covariance (6, 6), d x / d intrinsics (6, 4 + n)) of the joint solution x = (rotation vector rad, translation mm)
-    of ``T_det_from_cam``.
+    """(covariance (6, 6), d x / d intrinsics (6, 4 + n)) of the joint solution x = (rotation vector rad,
+    translation mm) of ``T_det_from_cam``.
 
     The fit's covariance treats every end's pixel as independent noise. The dome's real errors are shared: each
     cylinder end's CT position is off by the same amount in every view, and each view's C-arm angles put all of its

@@ -197,8 +197,8 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
 
 
 def _check_radial(dist: np.ndarray, K: np.ndarray, image_size: tuple[int, int], model: str) -> None:
-    """Refuse a model whose radial mapping folds or has a pole inside the image: r_d = r (1 + k1 r² + k2 r⁴ + k3 r⁶)
-    / (1 + k4 r² + k5 r⁴ + k6 r⁶) must grow with r out to the image's corners. A rational model fitted to a lens
+    """Refuse a model whose radial mapping folds or has a pole inside the image: r_d = r (1 + k1 r² + k2 r⁴ +
+    k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶) must grow with r out to the image's corners. A rational model fitted to a lens
     the standard one describes has been seen to put its denominator's zero inside the image (k1 = -1.85 over k4 =
     -1.73): its residuals are as small, but the corners are pixels off and every later use of it is unstable."""
     d = np.r_[dist, np.zeros(8)]
@@ -254,18 +254,30 @@ def intrinsics_covariance(object_points: list[np.ndarray], image_points: list[np
 
 
 def plot_residuals(cal: CameraCalibration, path) -> None:
-    """Residual plot (PNG): residual vectors over the image (x 200), and each view's RMS."""
+    """Residual plot (PNG): the model's predicted 1-sigma displacement over the image (the colour; where it is
+    high the model extrapolates: no points there) under the residual vectors (x 200), and each view's RMS."""
     from matplotlib.figure import Figure  # not pyplot: the caller's backend stays as it is
+
+    from xray6d.calibration.coverage import predicted_sigma
 
     fig = Figure(figsize=(13, 5))
     ax, bx = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.4, 1]})
     w, h = cal.image_size
+    if cal.cov is not None:
+        step = 16
+        uv, s = predicted_sigma(cal.K, cal.dist, cal.cov, cal.image_size, step)
+        grid = s.reshape(len(np.unique(uv[:, 1])), -1)
+        im = ax.imshow(grid, extent=(0, w, h, 0), cmap="magma_r", vmin=0, vmax=max(0.1, float(grid.max())),
+                       interpolation="nearest", alpha=0.7)
+        fig.colorbar(im, ax=ax, fraction=0.035, pad=0.02, label="model 1-sigma (px)")
     for uv, r in zip(cal.image_points, cal.residuals):
         ax.quiver(uv[:, 0], uv[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=1 / 200, width=0.002)
     ax.set_xlim(0, w)
     ax.set_ylim(h, 0)
     ax.set_aspect("equal")
-    ax.set_title(f"residuals x 200 (RMS {cal.rms_px:.3f} px, {len(cal.residuals)} views)")
+    uncovered = cal.coverage.get("corners_uncovered") if cal.coverage else None
+    ax.set_title(f"residuals x 200 (RMS {cal.rms_px:.3f} px, {len(cal.residuals)} views)"
+                 + (f"; no points: {', '.join(uncovered)}" if uncovered else ""), fontsize=9)
     names = [v.name for v in cal.views if v.rms_px is not None]
     rms = [v.rms_px for v in cal.views if v.rms_px is not None]
     colours = ["tab:blue" if v.status == "used" else "tab:red" for v in cal.views if v.rms_px is not None]

@@ -94,8 +94,8 @@ def _nominal_lab(tmp_path, lab_path, focal_scale=1.0, dist=None, tilt_deg=0.0):
 @pytest.mark.parametrize("camera", ["default", "wide"])
 def test_a_plan_made_from_a_nominal_camera_reaches_every_corner_of_the_true_image(tmp_path, camera):
     """The plan is made from a lab file whose camera is 2 % off in focal length, with a datasheet's distortion (every
-    coefficient 20 % off), and mounted 1 deg off; projected through the true camera and mounting, every view's plate lies wholly inside the image
-    and each of the four corner regions holds some plate."""
+    coefficient 20 % off), and mounted 1 deg off; projected through the true camera and mounting, 95 % of the
+    views' plates lie wholly inside the image and each of the four corner regions holds some plate."""
     lab_path = FIXTURES / "lab" / "default.yaml"
     if camera == "wide":
         lab = yaml.safe_load(lab_path.read_text())
