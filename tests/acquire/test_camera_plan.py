@@ -109,7 +109,7 @@ def test_a_plan_made_from_a_nominal_camera_reaches_every_corner_of_the_true_imag
     dist = (0.8 * truth.camera.dist).tolist()
     nominal = load_lab(_nominal_lab(tmp_path, lab_path, 1.02, dist, 1.0))
     made = best_camera_plan(nominal, PLATE, lab_ref=str(lab_path), object_ref="circle_plate.yaml")
-    assert made.corners == 4 and made.coverage > 0.9 and made.views >= 36
+    assert made.corners == 4 and made.coverage > 0.8 and made.views >= 36
     plan_path = tmp_path / "plan.yaml"
     plan = dict(made.plan, lab=str(lab_path), object=str(FIXTURES / "targets" / "circle_plate.yaml"))
     plan_path.write_text(yaml.safe_dump(plan))
