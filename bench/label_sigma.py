@@ -68,6 +68,10 @@ def _lab(folder: Path, name: str, seed: int) -> Path:
             "cbct": knobs.cbct.model_copy(update={"voxel_mm": 0.4, "volume_mm": 128.0}),
             "board": knobs.board.model_copy(update={"print_scale": 0.997, "print_scale_y": 1.004,
                                                     "flatness_mm": 1.0, "flatness_wavelength_mm": 300.0})})
+    if name == "fisheye":
+        # The bundled lab with a 105 deg fisheye (cv2.fisheye's model), calibrated with --model fisheye.
+        lab["camera"] = {"K": [[700.0, 0.0, 641.3], [0.0, 700.0, 509.2], [0.0, 0.0, 1.0]],
+                         "dist": [0.03, -0.012, 0.002, -0.0004], "image_size": [1280, 1024], "lens": "fisheye"}
     if name == "wide":
         # The bundled lab with a 1920x1080 camera, 88 deg across and k1 = -0.3 (bench/camera_cover.py's).
         lab["camera"] = {"K": [[1000.0, 0.0, 962.5], [0.0, 1000.0, 538.1], [0.0, 0.0, 1.0]],
@@ -120,7 +124,8 @@ def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int) -> di
     sessions = {n: acquire(_plan(n, work, lab, seed), work / n) for n in ("calib_camera", "calib_dome",
                                                                          "calib_board")}
     calib = work / "calib"
-    _calibrate("camera", sessions["calib_camera"], "--out", calib / "camera.yaml")
+    _calibrate("camera", sessions["calib_camera"], "--out", calib / "camera.yaml",
+               *(("--model", "fisheye") if lab_name == "fisheye" else ()))
     _calibrate("dome", sessions["calib_dome"], "--camera", calib / "camera.yaml", "--out", calib / "dome.yaml")
     _calibrate("board", sessions["calib_board"], "--camera", calib / "camera.yaml", "--out", calib / "board.yaml")
     cube = acquire(uniform_plan("cube_sides", work / "plans", frames, 11 + 1000 * seed, lab=lab), work / "cube")

@@ -114,8 +114,8 @@ def fit_print_scale(views: list[BoardView], board: BoardSpec, camera: CameraMode
     # Start: PnP of each view with the file's board, the table's axes from how the board's origin moved.
     poses = []
     for v, P in zip(views, xy_file):
-        ok, rvec, tvec = cv2.solvePnP(np.c_[P, np.zeros(len(P))], v.uv.reshape(-1, 1, 2), camera.K, camera.dist,
-                                      flags=cv2.SOLVEPNP_IPPE)
+        ok, rvec, tvec = cv2.solvePnP(np.c_[P, np.zeros(len(P))], camera.pnp_points(v.uv).reshape(-1, 1, 2),
+                                      *camera.pnp_K_dist, flags=cv2.SOLVEPNP_IPPE)
         if not ok:
             raise ValueError(f"view {v.name}: the board's pose could not be solved")
         poses.append((rodrigues_to_matrix(rvec.ravel()), tvec.ravel()))

@@ -103,7 +103,8 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
            out: Path = typer.Option(..., "--out", help="camera.yaml to write; the residual plot goes beside it."),
            target: str = typer.Option("circles", help="circles: the plan's circle plate; charuco: the lab's board."),
            model: str = typer.Option("standard", help="Lens model: standard (k1 k2 p1 p2 k3), rational (+ k4 k5 "
-                                     "k6: wide lenses), thin-prism (+ s1-s4), tilted (+ the sensor's tilt)."),
+                                     "k6: wide lenses), thin-prism (+ s1-s4), tilted (+ the sensor's tilt), "
+                                     "fisheye (cv2.fisheye's k1-k4: lenses near 180 deg)."),
            min_views: int = typer.Option(8, min=3, help="Fewest usable views to accept.")):
     """Intrinsics and distortion from the optical views of a session (cv2.calibrateCameraExtended).
 
@@ -293,7 +294,7 @@ def board(session: Path = typer.Argument(..., help="Session folder of a board pl
         raise ConfigError(session / "plan.yaml", "grid", f"the C-arm moved ({', '.join(moving)} vary): the "
                           "camera on its detector must stay still while the table moves the board "
                           "(the bundled calib_board plan)")
-    detector = charuco_detector(spec, cam.K, cam.dist)
+    detector = charuco_detector(spec, cam.K, cam.detector_dist)
     views, unreadable = [], []
     for r, img in _camera_views(session, records, cam, camera_file, unreadable, "views"):
         uv, ids = charuco_corners(detector, img)

@@ -15,8 +15,9 @@ measures, both from what the calibration itself has (no truth):
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from xray6d.calibration.camera import CameraModel, project_with_jacobian
 
 CORNERS = ("top-left", "top-right", "bottom-left", "bottom-right")
 
@@ -52,25 +53,25 @@ def corner_regions(size: tuple[int, int]) -> list[tuple[slice, slice]]:
 
 
 def predicted_sigma(K: np.ndarray, dist: np.ndarray, cov: np.ndarray, size: tuple[int, int],
-                    step: int = 16) -> tuple[np.ndarray, np.ndarray]:
+                    step: int = 16, lens: str = "pinhole") -> tuple[np.ndarray, np.ndarray]:
     """(pixels (M, 2), 1-sigma displacement (M,) px) at every ``step``-th pixel of the image: how far, at one
     sigma of the intrinsics' covariance ``cov`` ((4 + n, 4 + n) over fx, fy, cx, cy and the n coefficients of
     ``dist``), the model may put that pixel's ray."""
     w, h = size
     u, v = np.meshgrid(np.arange(0, w, step, dtype=np.float64), np.arange(0, h, step, dtype=np.float64))
     uv = np.stack([u.ravel(), v.ravel()], 1)
-    dist = np.asarray(dist, np.float64).reshape(-1)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist, None, None, None, crit).reshape(-1, 2)
-    _, J = cv2.projectPoints(np.c_[xy, np.ones(len(xy))], np.zeros(3), np.zeros(3), K, dist)
+    camera = CameraModel(K, dist, size, lens)
+    xy = camera.undistort_points(uv)
+    _, _, Jc = project_with_jacobian(np.c_[xy, np.ones(len(xy))], np.zeros(3), np.zeros(3), K, camera.dist_full,
+                                      lens)
     n = cov.shape[0]
-    Jc = J[:, 6:6 + n].reshape(-1, 2, n)
+    Jc = Jc[:, :n].reshape(-1, 2, n)
     var = np.einsum("mij,jk,mik->m", Jc, cov, Jc)
     return uv, np.sqrt(np.maximum(var, 0.0))
 
 
 def coverage_report(image_points: list[np.ndarray], size: tuple[int, int], K: np.ndarray, dist: np.ndarray,
-                    cov: np.ndarray | None) -> dict:
+                    cov: np.ndarray | None, lens: str = "pinhole") -> dict:
     """``camera.yaml``'s ``coverage``: ``image`` (share of cells with a used point), ``cells`` [across, down],
     ``corners_uncovered`` (names from :data:`CORNERS`), ``sigma_px`` (``median``, ``p99``, ``max`` of the predicted
     1-sigma displacement and ``at``, the pixel of the max), ``covered`` (False when any limit above is broken) and
@@ -87,7 +88,7 @@ def coverage_report(image_points: list[np.ndarray], size: tuple[int, int], K: np
     out = {"image": round(share, 4), "cells": list(cells), "corners_uncovered": uncovered}
     sig_max = 0.0
     if cov is not None:
-        uv, s = predicted_sigma(K, dist, cov, size)
+        uv, s = predicted_sigma(K, dist, cov, size, lens=lens)
         i = int(np.argmax(s))
         sig_max = float(s[i])
         out["sigma_px"] = {"median": round(float(np.median(s)), 4), "p99": round(float(np.percentile(s, 99)), 4),

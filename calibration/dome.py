@@ -336,7 +336,7 @@ def dome_covariance(views: list[ViewMatch], X_views: list[np.ndarray], T_det_fro
                 K[(0, 1, 0, 1)[k], (0, 1, 2, 2)[k]] += sgn * h
             else:
                 dist[k - 4] += sgn * h
-            cam = CameraModel(K, dist, camera.image_size)
+            cam = CameraModel(K, dist, camera.image_size, camera.lens)
             xs.append(_fit(P_det, cam.undistort_points(pix), x, f)[0])
         D[:, k] = (xs[0] - xs[1]) / (2 * h)
     return cov, D
@@ -398,7 +398,7 @@ def calibrate_dome(cyl_patient: Cylinders, T_iso_from_patient: np.ndarray, table
                 Tci = T_cam_from_det @ Td
                 apex, axes = X[m.model], N_iso[m.model]
                 bias = disk_bias(apex - sag * axes, axes, end_radius_mm, matrix_to_rodrigues(Tci[:3, :3]), Tci[:3, 3],
-                                 camera.K, camera.dist, apex=apex)
+                                 camera.K, camera.dist, apex=apex, lens=camera.lens)
                 m.obs = camera.undistort_points(raw[m.name][m.detection_index] - bias)
             T, res, cov = solve_joint(used, X_views, Tds, f)
     rms = float(np.sqrt(np.mean(np.sum(res ** 2, 1))))

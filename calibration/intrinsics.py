@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from xray6d.calibration.camera import project_points, project_with_jacobian
 from xray6d.errors import Xray6dError
 
 DIST_NAMES = ("k1", "k2", "p1", "p2", "k3")
@@ -28,12 +29,22 @@ MODELS = {
     "rational": (8, cv2.CALIB_RATIONAL_MODEL),
     "thin-prism": (12, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL),
     "tilted": (14, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL),
+    # cv2.fisheye: k1-k4 of the angle polynomial; for lenses wider than a polynomial in r can follow.
+    "fisheye": (4, cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW),
 }
+FISHEYE_NAMES = ("k1", "k2", "k3", "k4")
 
 
-def intrinsic_names(n_dist: int) -> tuple[str, ...]:
+def lens_of(model: str) -> str:
+    """The :class:`CameraModel` lens a calibration model is: ``fisheye`` for it, ``pinhole`` for the rest."""
+    return "fisheye" if model == "fisheye" else "pinhole"
+
+
+def intrinsic_names(n_dist: int, lens: str = "pinhole") -> tuple[str, ...]:
     """Names of the intrinsics a covariance runs over for a model of ``n_dist`` coefficients (at least the five
-    standard ones: a 4-coefficient model is carried with k3 = 0)."""
+    standard ones: a 4-coefficient pinhole model is carried with k3 = 0; a fisheye's are its four)."""
+    if lens == "fisheye":
+        return ("fx", "fy", "cx", "cy") + FISHEYE_NAMES
     return ("fx", "fy", "cx", "cy") + ALL_DIST_NAMES[:max(5, n_dist)]
 
 
@@ -94,7 +105,7 @@ class CameraCalibration:
 
 
 def disk_bias(centres: np.ndarray, normals: np.ndarray | None, radius_mm: float, rvec, tvec, K, dist,
-              apex: np.ndarray | None = None, samples: int = 96) -> np.ndarray:
+              apex: np.ndarray | None = None, samples: int = 96, lens: str = "pinhole") -> np.ndarray:
     """(N, 2) px: where the area centroid of each projected disk lies relative to the projection of a reference
     point (its centre, or ``apex`` (N, 3)) -- the perspective and distortion bias of a detected blob centre.
 
@@ -114,8 +125,7 @@ def disk_bias(centres: np.ndarray, normals: np.ndarray | None, radius_mm: float,
     ring = radius_mm * (np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * v[:, None])
     pts = (centres[:, None, :] + ring).reshape(-1, 3)
     ref = centres if apex is None else np.asarray(apex, np.float64).reshape(-1, 3)
-    uv, _ = cv2.projectPoints(np.vstack([pts, ref]), rvec, tvec, K, dist)
-    uv = uv.reshape(-1, 2)
+    uv = project_points(np.vstack([pts, ref]), rvec, tvec, K, dist, lens)
     rim = uv[: len(pts)].reshape(len(centres), samples, 2)
     x, y = rim[..., 0], rim[..., 1]
     xn, yn = np.roll(x, -1, 1), np.roll(y, -1, 1)
@@ -141,6 +151,7 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
     if model not in MODELS:
         raise CalibrationError(f"camera model {model!r} unknown; allowed: {', '.join(MODELS)}")
     n_dist, flags = MODELS[model]
+    lens = lens_of(model)
     views = list(rejected)
     keep = list(range(len(names)))
     obs = [np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]
@@ -157,17 +168,21 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
             i32 = [c.astype(np.float32) for c in corr]
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
             guess, use = (None, None), flags
-            if flags:
+            if flags and lens == "pinhole":
                 # The rational model's numerator and denominator trade against each other: started from nothing
                 # it stopped at 7x the standard model's RMS, 5 px off in cx, on a lens the standard model fits.
                 # Started from the standard model's solution it refines it.
                 _, K0, d0, *_ = cv2.calibrateCamera(o32, i32, tuple(image_size), None, None, criteria=crit)
                 guess = (K0, np.r_[np.asarray(d0).reshape(-1)[:5], np.zeros(n_dist - 5)])
                 use = flags | cv2.CALIB_USE_INTRINSIC_GUESS
-            rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
-                o32, i32, tuple(image_size), *guess, flags=use, criteria=crit)
+            if lens == "fisheye":
+                rms, K, dist, rvecs, tvecs, per_view = _calibrate_fisheye([obj[i] for i in keep], corr,
+                                                                           tuple(image_size), flags, crit)
+            else:
+                rms, K, dist, rvecs, tvecs, _, _, per_view = cv2.calibrateCameraExtended(
+                    o32, i32, tuple(image_size), *guess, flags=use, criteria=crit)
             if circle_radius_mm and it < 2:
-                corr = [obs[i] - disk_bias(obj[i], None, circle_radius_mm, rvecs[n], tvecs[n], K, dist)
+                corr = [obs[i] - disk_bias(obj[i], None, circle_radius_mm, rvecs[n], tvecs[n], K, dist, lens=lens)
                         for n, i in enumerate(keep)]
         per_view = np.asarray(per_view).reshape(-1)
         med = float(np.median(per_view))
@@ -179,21 +194,34 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
         break
     dist = np.asarray(dist, np.float64).reshape(-1)[:n_dist]
     _check_radial(dist, K, image_size, model)
-    cov = intrinsics_covariance([obj[i] for i in keep], corr, rvecs, tvecs, K, dist)
-    residuals = []
-    for n, i in enumerate(keep):
-        proj, _ = cv2.projectPoints(obj[i], rvecs[n], tvecs[n], K, dist)
-        residuals.append(corr[n] - proj.reshape(-1, 2))
+    cov = intrinsics_covariance([obj[i] for i in keep], corr, rvecs, tvecs, K, dist, lens)
+    residuals = [corr[n] - project_points(obj[i], rvecs[n], tvecs[n], K, dist, lens) for n, i in enumerate(keep)]
     used = [ViewRecord(names[i], "used", float(per_view[n]), len(obs[i])) for n, i in enumerate(keep)]
     order = {nm: k for k, nm in enumerate(names)}
     all_views = sorted(used + views, key=lambda v: order.get(v.name, -1))
-    std_in = np.asarray(std_in).reshape(-1)
-    names = intrinsic_names(n_dist)
-    std = dict(zip(names, map(float, std_in[:len(names)])))
+    # The covariance's diagonal is calibrateCameraExtended's std (to 1e-3, tested); cv2.fisheye gives none.
+    names = intrinsic_names(n_dist, lens)
+    std = dict(zip(names, map(float, np.sqrt(np.diag(cov)))))
     points = [corr[n] for n in range(len(keep))]
-    coverage = coverage_report([obs[i] for i in keep], tuple(image_size), K, dist, cov)
+    coverage = coverage_report([obs[i] for i in keep], tuple(image_size), K, dist, cov, lens)
     return CameraCalibration(K, dist, tuple(image_size), float(rms), std, all_views, target, cov, model, coverage,
                              residuals, points)
+
+
+def _calibrate_fisheye(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int], flags: int, crit):
+    """(rms px, K, dist (4,), rvecs, tvecs, per-view RMS px) from ``cv2.fisheye.calibrate``, which gives no
+    per-view errors: they are computed here as calibrateCameraExtended's are."""
+    o = [np.asarray(p, np.float64).reshape(-1, 1, 3) for p in obj]
+    i = [np.asarray(p, np.float64).reshape(-1, 1, 2) for p in img]
+    try:
+        rms, K, dist, rvecs, tvecs = cv2.fisheye.calibrate(o, i, size, None, None, flags=flags, criteria=crit)
+    except cv2.error as exc:
+        raise CalibrationError(f"the fisheye calibration did not converge ({str(exc).strip().splitlines()[-1]}): "
+                               "add views spread over the image, tilted") from None
+    dist = np.asarray(dist, np.float64).reshape(-1)
+    per_view = [float(np.sqrt(np.mean(np.sum((np.asarray(p, np.float64).reshape(-1, 2) - project_points(
+        q, r, t, K, dist, "fisheye")) ** 2, axis=1)))) for p, q, r, t in zip(img, obj, rvecs, tvecs)]
+    return float(rms), K, dist, rvecs, tvecs, np.array(per_view)
 
 
 def _check_radial(dist: np.ndarray, K: np.ndarray, image_size: tuple[int, int], model: str) -> None:
@@ -201,9 +229,12 @@ def _check_radial(dist: np.ndarray, K: np.ndarray, image_size: tuple[int, int], 
     k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶) must grow with r out to the image's corners. A rational model fitted to a lens
     the standard one describes has been seen to put its denominator's zero inside the image (k1 = -1.85 over k4 =
     -1.73): its residuals are as small, but the corners are pixels off and every later use of it is unstable."""
+    w, h = image_size
+    if model == "fisheye":
+        _check_fisheye(dist, K, (w, h))
+        return
     d = np.r_[dist, np.zeros(8)]
     k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
-    w, h = image_size
     # The corners' distorted radius in normalised coordinates; the undistorted radius that maps there is what the
     # mapping must reach without folding (a barrel lens's is the larger).
     corner = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
@@ -227,8 +258,30 @@ def _check_radial(dist: np.ndarray, K: np.ndarray, image_size: tuple[int, int], 
                                + "acquire a plan that reaches the image's corners (acquire camera-plan)")
 
 
+def _check_fisheye(dist: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> None:
+    """The fisheye's θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸) must grow with θ until it reaches the image's
+    corners (θ < 90 deg)."""
+    w, h = size
+    corner = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
+    td_corner = float(np.max(np.linalg.norm((corner - K[:2, 2]) / np.diag(K)[:2], axis=1)))
+    t = np.linspace(0.0, np.pi / 2, 1200)
+    t2 = t * t
+    k1, k2, k3, k4 = np.r_[dist, np.zeros(4)][:4]
+    td = t * (1 + k1 * t2 + k2 * t2 ** 2 + k3 * t2 ** 3 + k4 * t2 ** 4)
+    reach = np.flatnonzero(td >= td_corner)
+    end = int(reach[0]) if reach.size else len(t) - 1
+    fold = np.flatnonzero(np.diff(td[:end + 1]) <= 0)
+    if fold.size or not reach.size:
+        i = int(fold[0]) if fold.size else end
+        raise CalibrationError(f"the fisheye lens model fitted here is degenerate: its angle mapping "
+                               f"{'folds back' if fold.size else 'never reaches the corners'} at "
+                               f"{np.degrees(t[i]):.0f} deg, before the image's corners; the points do not pin its "
+                               "coefficients down: acquire a plan that reaches the image's corners (acquire "
+                               "camera-plan)")
+
+
 def intrinsics_covariance(object_points: list[np.ndarray], image_points: list[np.ndarray], rvecs, tvecs,
-                          K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+                          K: np.ndarray, dist: np.ndarray, lens: str = "pinhole") -> np.ndarray:
     """(4 + n, 4 + n) covariance of (fx, fy, cx, cy and the n coefficients of ``dist``) at a calibration's
     solution, every view's pose
     marginalised out (the Schur complement of the Gauss-Newton normal matrix), with the residual variance as the
@@ -241,9 +294,9 @@ def intrinsics_covariance(object_points: list[np.ndarray], image_points: list[np
     S = np.zeros((n, n))
     sq, n_obs = 0.0, 0
     for obj, img, rv, tv in zip(object_points, image_points, rvecs, tvecs):
-        uv, J = cv2.projectPoints(np.asarray(obj, np.float64), rv, tv, K, dist)
-        A, B = J[:, :6], J[:, 6:6 + n]  # the view's pose; fx, fy, cx, cy and the coefficients
-        r = uv.reshape(-1, 2) - np.asarray(img, np.float64).reshape(-1, 2)
+        # The view's pose; fx, fy, cx, cy and the coefficients.
+        uv, A, B = project_with_jacobian(np.asarray(obj, np.float64), rv, tv, K, dist, lens)
+        r = uv - np.asarray(img, np.float64).reshape(-1, 2)
         sq += float(np.sum(r ** 2))
         n_obs += r.size
         W = B.T @ A
@@ -265,7 +318,7 @@ def plot_residuals(cal: CameraCalibration, path) -> None:
     w, h = cal.image_size
     if cal.cov is not None:
         step = 16
-        uv, s = predicted_sigma(cal.K, cal.dist, cal.cov, cal.image_size, step)
+        uv, s = predicted_sigma(cal.K, cal.dist, cal.cov, cal.image_size, step, lens_of(cal.model))
         grid = s.reshape(len(np.unique(uv[:, 1])), -1)
         im = ax.imshow(grid, extent=(0, w, h, 0), cmap="magma_r", vmin=0, vmax=max(0.1, float(grid.max())),
                        interpolation="nearest", alpha=0.7)

@@ -53,9 +53,11 @@ class CameraSpec(Strict):
     K: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
     dist: list[float] = Field(default_factory=lambda: [0.0] * 5)
     image_size: tuple[int, int]
+    #: pinhole (OpenCV's standard family) or fisheye (cv2.fisheye; dist its k1-k4)
+    lens: str = "pinhole"
 
     def to_model(self) -> CameraModel:
-        return CameraModel(np.array(self.K), np.array(self.dist), self.image_size)
+        return CameraModel(np.array(self.K), np.array(self.dist), self.image_size, self.lens)
 
 
 class LabSpec(Strict):

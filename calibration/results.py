@@ -20,7 +20,8 @@ class CameraFile(Strict):
     dist: list[float]
     image_size: tuple[int, int]
     rms_px: float
-    #: calibrate camera --model: standard (5 coefficients), rational (8), thin-prism (12), tilted (14)
+    #: calibrate camera --model: standard (5 coefficients), rational (8), thin-prism (12), tilted (14), fisheye (4,
+    #: cv2.fisheye's k1-k4)
     model: str = "standard"
     std: dict[str, float] = {}
     #: (4 + n, 4 + n) covariance of fx, fy, cx, cy and the n >= 5 coefficients (calibrate camera writes it; older
@@ -59,9 +60,13 @@ class DomeFile(Strict):
 
 def load_camera(path: str | Path) -> CameraModel:
     """The camera model of a ``camera.yaml``."""
+    from xray6d.calibration.intrinsics import MODELS, lens_of
+
     spec = load_model(CameraFile, path)
+    if spec.model not in MODELS:
+        raise ConfigError(path, "model", f"{spec.model!r} unknown; allowed: {', '.join(MODELS)}")
     try:
-        return CameraModel(np.array(spec.K), np.array(spec.dist), spec.image_size)
+        return CameraModel(np.array(spec.K), np.array(spec.dist), spec.image_size, lens_of(spec.model))
     except ValueError as exc:
         raise ConfigError(path, "K", str(exc)) from None
 
@@ -89,10 +94,10 @@ def read_camera_covariance(path: str | Path) -> np.ndarray | None:
     """(4 + n, 4 + n) covariance of fx, fy, cx, cy and the n >= 5 coefficients from a ``camera.yaml``: its ``cov``,
     else the square of its ``std`` (a file from before ``cov`` was written), else None (no uncertainty given: taken
     as exact)."""
-    from xray6d.calibration.intrinsics import intrinsic_names
+    from xray6d.calibration.intrinsics import intrinsic_names, lens_of
 
     spec = load_model(CameraFile, path)
-    names = intrinsic_names(len(spec.dist))
+    names = intrinsic_names(len(spec.dist), lens_of(spec.model))
     cov = _matrix(path, "cov", spec.cov, (len(names), len(names)), f" ({', '.join(names)})")
     if cov is None and all(k in spec.std for k in names):
         cov = np.diag([spec.std[k] ** 2 for k in names])
@@ -108,7 +113,7 @@ def read_dome_covariance(path: str | Path) -> tuple[np.ndarray | None, np.ndarra
     if cov is None and spec.std_mm is not None and spec.std_deg is not None:
         cov = np.diag(np.r_[np.radians(spec.std_deg), spec.std_mm] ** 2)
     n = len(spec.d_intrinsics[0]) if spec.d_intrinsics and isinstance(spec.d_intrinsics[0], list) else 9
-    if n not in (9, 12, 16, 18):
-        raise ConfigError(path, "d_intrinsics", f"must have 9, 12, 16 or 18 columns (fx, fy, cx, cy and a camera "
+    if n not in (8, 9, 12, 16, 18):
+        raise ConfigError(path, "d_intrinsics", f"must have 8, 9, 12, 16 or 18 columns (fx, fy, cx, cy and a camera "
                           f"model's coefficients), got {n}")
     return cov, _matrix(path, "d_intrinsics", spec.d_intrinsics, (6, n), "")

@@ -72,7 +72,7 @@ class BoardDetector:
     def __init__(self, board: BoardSpec, camera: CameraModel):
         self.board = board
         self.camera = camera
-        self._detector = charuco_detector(board, camera.K, camera.dist)
+        self._detector = charuco_detector(board, camera.K, camera.detector_dist)
 
     def corners(self, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(image points (N, 2) distorted px, corner ids (N,)); empty arrays when the board is not found."""
@@ -86,19 +86,22 @@ def _pnp(obj: np.ndarray, img: np.ndarray, camera: CameraModel, ransac_px: float
     clean view, measured with OpenCV 5.1); AP3P does not, and SQPNP is exact once the inliers are known. The second
     cut removes what RANSAC's pixel threshold lets through: corners refined a pixel or two off beside the instrument
     or in the far, foreshortened rows of a steep view."""
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, camera.K, camera.dist, iterationsCount=200,
+    # A fisheye's pixels go to OpenCV's pinhole solvers as a distortion-free pinhole of the same K would see them.
+    img = camera.pnp_points(img)
+    K, dist = camera.pnp_K_dist
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, dist, iterationsCount=200,
                                              reprojectionError=ransac_px, confidence=0.999,
                                              flags=cv2.SOLVEPNP_AP3P)
     if not ok or inl is None or len(inl) < 6:
         return None, None
     inl = inl.ravel()
-    ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
+    ok, rvec, tvec = cv2.solvePnP(obj[inl], img[inl], K, dist, flags=cv2.SOLVEPNP_SQPNP)
     if not ok:
         return None, None
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     for _ in range(3):
-        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], camera.K, camera.dist, rvec, tvec, crit)
-        r = np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)[0].reshape(-1, 2) - img, axis=1)
+        rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, dist, rvec, tvec, crit)
+        r = np.linalg.norm(cv2.projectPoints(obj, rvec, tvec, K, dist)[0].reshape(-1, 2) - img, axis=1)
         cut = max(floor_px, 4 * 1.4826 * float(np.median(r[inl])))
         keep = np.flatnonzero(r < cut)
         if len(keep) < 6 or np.array_equal(keep, inl):

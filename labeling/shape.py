@@ -147,8 +147,9 @@ class BoardShape:
 
 
 def _project(T: np.ndarray, P: np.ndarray, camera: CameraModel) -> np.ndarray:
-    rvec = matrix_to_rodrigues(T[:3, :3])
-    return cv2.projectPoints(P, rvec, T[:3, 3], camera.K, camera.dist)[0].reshape(-1, 2)
+    """Pixels as :meth:`CameraModel.pnp_points` has them (a fisheye's as a pinhole of its K would see them)."""
+    K, dist = camera.pnp_K_dist
+    return cv2.projectPoints(P, matrix_to_rodrigues(T[:3, :3]), T[:3, 3], K, dist)[0].reshape(-1, 2)
 
 
 def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board: BoardSpec, camera: CameraModel,
@@ -158,6 +159,8 @@ def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board
     P = board.corners_board.copy()
     N = len(P)
     Ts = [np.asarray(T, np.float64).copy() for _, _, T in views]
+    views = [(ids, camera.pnp_points(uv), T) for ids, uv, T in views]
+    K, dist = camera.pnp_K_dist
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
     info = np.zeros(N)
     for _ in range(iterations):
@@ -181,8 +184,7 @@ def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board
         P[:, 2] -= np.c_[np.ones(N), P[:, 0], P[:, 1]] @ plane
         for k, ((ids, uv, _), T) in enumerate(zip(views, Ts)):
             rvec = matrix_to_rodrigues(T[:3, :3]).reshape(3, 1)
-            rvec, tvec = cv2.solvePnPRefineLM(P[ids], uv, camera.K, camera.dist, rvec, T[:3, 3].reshape(3, 1).copy(),
-                                              crit)
+            rvec, tvec = cv2.solvePnPRefineLM(P[ids], uv, K, dist, rvec, T[:3, 3].reshape(3, 1).copy(), crit)
             Ts[k] = transform_from_rvec(rvec, tvec)
     w = info / info.max()
     shape = BoardShape(tuple(map(tuple, P[:, :2])), tuple(map(float, P[:, 2])), tuple(map(float, w)), len(views))

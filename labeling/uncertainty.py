@@ -27,10 +27,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
-from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.camera import CameraModel, project_points, project_with_jacobian
 from xray6d.calibration.frames import make_transform, transform_from_rvec
 from xray6d.calibration.placement import rest_on_surface
 from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
@@ -132,14 +131,13 @@ def _pnp_sensitivities(obj: np.ndarray, img: np.ndarray, camera: CameraModel, T_
     tvec = T_cam_from_board[:3, 3]
     # Columns: rvec, tvec, fx, fy, cx, cy, then every coefficient, as camera.yaml's covariance runs (a
     # 4-coefficient model gets k3 = 0).
-    _, J = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist_full)
-    Jp, Jc = J[:, :6], J[:, 6:6 + camera.n_intrinsics]
+    _, Jp, Jc = project_with_jacobian(obj, rvec, tvec, camera.K, camera.dist_full, camera.lens)
     N = np.linalg.pinv(Jp.T @ Jp)
     dof = max(Jp.shape[0] - 6, 1)
     cov_view = N * max(rms_px, 1e-3) ** 2 * Jp.shape[0] / dof
 
     def moved(o: np.ndarray) -> np.ndarray:
-        return cv2.projectPoints(o, rvec, tvec, camera.K, camera.dist)[0].reshape(-1)
+        return project_points(o, rvec, tvec, camera.K, camera.dist, camera.lens).reshape(-1)
 
     # The print scale moves each corner's model point along its axis: x' = x (1 + e / s).
     eps = 1e-6

@@ -5,7 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
-from xray6d.calibration.camera import CameraModel
+from xray6d.calibration.camera import CameraModel, project_points
 from xray6d.calibration.coverage import coverage_report, predicted_sigma
 from xray6d.calibration.intrinsics import CalibrationError, _check_radial, calibrate_views
 from xray6d.calibration.rotations import rodrigues_to_matrix, matrix_to_rodrigues
@@ -15,7 +15,7 @@ K = np.array([[1050.0, 0, 641.3], [0, 1050.0, 509.2], [0, 0, 1]])
 GRID = np.array([[x, y, 0.0] for x in range(0, 160, 10) for y in range(0, 120, 10)], np.float64)
 
 
-def _views(dist, rng, reach: float, n: int = 24, noise: float = 0.05):
+def _views(dist, rng, reach: float, n: int = 24, noise: float = 0.05, lens: str = "pinhole", K=K):
     """Views of GRID at 450-550 mm, tilted up to 30 deg, their centres on a 6 x 5 lattice spanning ``reach`` of
     the image's half-size about its centre (1: the lattice's outer centres on the borders and corners), ``n`` in
     all (the lattice repeated with fresh tilts); points off the image are dropped."""
@@ -29,9 +29,10 @@ def _views(dist, rng, reach: float, n: int = 24, noise: float = 0.05):
         R = rodrigues_to_matrix(np.radians(rng.uniform(-30, 30, 3)) * [1, 1, 0.3])
         z = rng.uniform(450, 550)
         target = np.array([SIZE[0] / 2, SIZE[1] / 2]) * (1 + reach * np.array([a, b]))
-        ray = np.linalg.solve(K, [*target, 1.0])
+        ray = (np.linalg.solve(K, [*target, 1.0]) if lens == "pinhole" else
+               np.r_[CameraModel(K, dist, SIZE, lens).undistort_points(target[None])[0], 1.0])
         t = ray * z - R @ centre
-        uv = cv2.projectPoints(GRID, matrix_to_rodrigues(R), t, K, np.asarray(dist, float))[0].reshape(-1, 2)
+        uv = project_points(GRID, matrix_to_rodrigues(R), t, K, np.asarray(dist, float), lens)
         keep = (uv[:, 0] >= 2) & (uv[:, 0] < SIZE[0] - 2) & (uv[:, 1] >= 2) & (uv[:, 1] < SIZE[1] - 2)
         if keep.sum() < 30:
             continue
@@ -40,12 +41,12 @@ def _views(dist, rng, reach: float, n: int = 24, noise: float = 0.05):
     return obj, img
 
 
-def _displacement(cal_K, cal_dist, dist_true, step=16):
-    truth = CameraModel(K, dist_true, SIZE)
+def _displacement(cal_K, cal_dist, dist_true, step=16, lens="pinhole", K_true=K):
+    truth = CameraModel(K_true, dist_true, SIZE, lens)
     u, v = np.meshgrid(np.arange(0, SIZE[0], step, dtype=float), np.arange(0, SIZE[1], step, dtype=float))
     uv = np.stack([u.ravel(), v.ravel()], 1)
     xy = truth.undistort_points(uv)
-    back = CameraModel(cal_K, cal_dist, SIZE).project(np.c_[xy, np.ones(len(xy))])
+    back = CameraModel(cal_K, cal_dist, SIZE, lens).project(np.c_[xy, np.ones(len(xy))])
     return np.linalg.norm(back - uv, axis=1)
 
 
@@ -57,19 +58,27 @@ STANDARD = [-0.12, 0.05, 0.0004, -0.0003, -0.01]
     ("rational", [-0.2, 0.06, 0.0004, -0.0003, -0.01, 0.08, 0.01, 0.0]),
     ("thin-prism", [-0.12, 0.05, 0.0004, -0.0003, -0.01, 0, 0, 0, 0.002, -0.0004, -0.0015, 0.0003]),
     ("tilted", [-0.2, 0.06, 0.0004, -0.0003, -0.01, 0.08, 0.01, 0, 0, 0, 0, 0, 0.004, -0.003]),
+    ("fisheye", [0.03, -0.012, 0.002, -0.0004]),
 ])
 def test_each_lens_model_recovers_its_own_lens_over_the_whole_image(model, dist):
-    """Views out to the image's borders: the model of the lens's own kind fits it to the noise (RMS within 20 % of
-    0.02 px), is off nowhere by more than 3x its own predicted 1-sigma, and says the image's corners are covered."""
+    """Views out to the image's borders: the model of the lens's own kind fits it to the noise, is off nowhere in
+    the image by more than 3x its own predicted 1-sigma, and (pinhole lenses) says the image's corners are
+    covered."""
     rng = np.random.default_rng(3)
-    obj, img = _views(dist, rng, reach=1.0, n=30, noise=0.02)
+    lens = "fisheye" if model == "fisheye" else "pinhole"
+    # A fisheye: 105 deg across the image's width.
+    K_true = np.array([[700.0, 0, 641.3], [0, 700.0, 509.2], [0, 0, 1]]) if lens == "fisheye" else K
+    obj, img = _views(dist, rng, reach=1.0, n=30, noise=0.02, lens=lens, K=K_true)
     cal = calibrate_views([f"v{i}" for i in range(len(obj))], obj, img, SIZE, model=model)
     assert cal.dist.size == len(dist) and cal.cov.shape == (4 + len(dist),) * 2
-    d = _displacement(cal.K, cal.dist, dist)
-    _, sigma = predicted_sigma(cal.K, cal.dist, cal.cov, SIZE)
+    d = _displacement(cal.K, cal.dist, dist, lens=lens, K_true=K_true)
+    _, sigma = predicted_sigma(cal.K, cal.dist, cal.cov, SIZE, lens=lens)
     assert d.max() < 3 * sigma.max(), f"{model}: up to {d.max():.3f} px off ({sigma.max():.3f})"
     assert cal.rms_px == pytest.approx(0.02 * np.sqrt(2), rel=0.2)  # OpenCV: the RMS of the 2-D residual
-    assert not cal.coverage["corners_uncovered"] and cal.coverage["image"] > 0.85
+    if lens == "pinhole":
+        # (These synthetic views reach a 105 deg fisheye's edges but not its corners; there the bound above holds
+        # with the model's own, larger, predicted uncertainty.)
+        assert not cal.coverage["corners_uncovered"] and cal.coverage["image"] > 0.85
     assert cal.to_dict()["model"] == model
 
 
@@ -116,3 +125,26 @@ def test_coverage_of_points_everywhere_is_whole():
     pts = [np.stack([u.ravel(), v.ravel()], 1)]
     c = coverage_report(pts, SIZE, K, np.array(STANDARD), None)
     assert c["image"] == 1.0 and c["corners_uncovered"] == [] and c["covered"] and "advice" not in c
+
+
+def test_a_fisheye_camera_yaml_round_trips_and_its_pinhole_equivalent_pixels_are_the_rays(tmp_path):
+    """camera.yaml of a fisheye calibration loads as a fisheye; OpenCV's pinhole solvers, given its
+    :meth:`pnp_points` and :attr:`pnp_K_dist`, see each ray where a distortion-free pinhole of the same K would."""
+    import yaml
+
+    from xray6d.calibration.results import load_camera, read_camera_covariance
+
+    rng = np.random.default_rng(7)
+    K_f = np.array([[700.0, 0, 641.3], [0, 700.0, 509.2], [0, 0, 1]])
+    dist = [0.03, -0.012, 0.002, -0.0004]
+    obj, img = _views(dist, rng, reach=0.9, n=20, noise=0.02, lens="fisheye", K=K_f)
+    cal = calibrate_views([f"v{i}" for i in range(len(obj))], obj, img, SIZE, model="fisheye")
+    path = tmp_path / "camera.yaml"
+    path.write_text(yaml.safe_dump(cal.to_dict()))
+    cam = load_camera(path)
+    assert cam.lens == "fisheye" and cam.dist.size == 4 and read_camera_covariance(path).shape == (8, 8)
+    P = np.c_[rng.uniform(-300, 300, (50, 2)), rng.uniform(200, 400, 50)]
+    uv = cam.project(P)
+    K, d = cam.pnp_K_dist
+    ideal = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, d)[0].reshape(-1, 2)
+    np.testing.assert_allclose(cam.pnp_points(uv), ideal, atol=1e-6)

@@ -49,22 +49,31 @@ def _pnp(obj, img, K, dist, T0):
     return transform_from_rvec(rvec, tvec)
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_first_order_error_bars_match_monte_carlo(seed):
+K_FISH = np.array([[700.0, 0, 641.3], [0, 700.0, 509.2], [0, 0, 1]])
+DIST_FISH = np.array([0.03, -0.012, 0.002, -0.0004])
+
+
+@pytest.mark.parametrize("seed, lens", [(0, "pinhole"), (1, "pinhole"), (2, "pinhole"), (0, "fisheye"),
+                                        (1, "fisheye")])
+def test_first_order_error_bars_match_monte_carlo(seed, lens):
     """Every source at once: the corners' noise, the camera's intrinsics (with the dome solved through the same
     camera), the print scale and the dome. Per pose component the label's spread over 400 draws matches the
-    predicted 1-sigma within 15 %, and so do the ADD and keypoint 1-sigma."""
+    predicted 1-sigma within 15 %, and so do the ADD and keypoint 1-sigma; on a pinhole camera and on a fisheye,
+    whose board poses are solved through its pinhole-equivalent pixels."""
     T_cb, T_dc, T_sd, T_bo, Kx = _scene(seed)
     rng = np.random.default_rng(100 + seed)
-    cam = CameraModel(K_CAM, DIST, (1280, 1024))
+    K0, dist0 = (K_CAM, DIST) if lens == "pinhole" else (K_FISH, DIST_FISH)
+    cam = CameraModel(K0, dist0, (1280, 1024), lens)
     obj = BOARD.corners_board
     sigma_px = 0.12
-    sd_c = np.array([0.4, 0.4, 0.5, 0.5, 2e-3, 8e-3, 5e-5, 5e-5, 1e-2])
-    corr = np.eye(9)
+    n = cam.n_intrinsics
+    sd_c = (np.array([0.4, 0.4, 0.5, 0.5, 2e-3, 8e-3, 5e-5, 5e-5, 1e-2]) if lens == "pinhole" else
+            np.array([0.4, 0.4, 0.5, 0.5, 2e-3, 4e-3, 2e-3, 5e-4]))
+    corr = np.eye(n)
     corr[0, 1] = corr[1, 0] = 0.95  # fx with fy, as a real calibration has them
     corr[4, 5] = corr[5, 4] = -0.9
     cov_c = corr * np.outer(sd_c, sd_c)
-    D = rng.normal(0, 1e-4, (6, 9))  # the dome's answer to the camera's error
+    D = rng.normal(0, 1e-4, (6, n))  # the dome's answer to the camera's error
     D[3:, :4] = rng.normal(0, 0.05, (3, 4))
     cov_d = np.diag(np.r_[np.radians([0.004, 0.006, 0.003]) ** 2, np.array([0.02, 0.03, 0.015]) ** 2])
     sd_s = (1e-4, 2e-4)
@@ -75,17 +84,17 @@ def test_first_order_error_bars_match_monte_carlo(seed):
     r_dc = matrix_to_rodrigues(T_dc[:3, :3])
     deltas, disp, kp = [], [], []
     for _ in range(400):
-        e_c = rng.multivariate_normal(np.zeros(9), cov_c)
+        e_c = rng.multivariate_normal(np.zeros(n), cov_c)
         e_d = rng.multivariate_normal(np.zeros(6), cov_d)
         e_s = rng.normal(0, sd_s)
         # The truth: a camera off by e_c, a print off by e_s; the label assumes the calibrated values.
-        true_cam = CameraModel(K_CAM + np.array([[e_c[0], 0, e_c[2]], [0, e_c[1], e_c[3]], [0, 0, 0]]), DIST + e_c[4:],
-                               (1280, 1024))
+        true_cam = CameraModel(K0 + np.array([[e_c[0], 0, e_c[2]], [0, e_c[1], e_c[3]], [0, 0, 0]]), dist0 + e_c[4:],
+                               (1280, 1024), lens)
         true_obj = obj * np.r_[1 + e_s[0], 1 + e_s[1], 1.0]
         T_bo_true = T_bo.copy()
         T_bo_true[:2, 3] *= 1 + e_s
         img = true_cam.project_from(T_cb, true_obj) + rng.normal(0, sigma_px, img0.shape)
-        T_label_cb = _pnp(obj, img, cam.K, cam.dist, T_cb)
+        T_label_cb = _pnp(obj, cam.pnp_points(img), *cam.pnp_K_dist, T_cb)
         x_dc = np.r_[r_dc, T_dc[:3, 3]] + e_d - D @ e_c  # the dome calibrated through the same wrong camera
         T_label_dc = make_transform(rodrigues_to_matrix(x_dc[:3]), x_dc[3:])
         T_label = T_sd @ T_label_dc @ T_label_cb @ T_bo
