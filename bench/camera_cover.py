@@ -11,8 +11,8 @@ image, the share of the image displaced more than 0.5 px, the maximum inside the
 the width by 10 % of the height), and what ``calibrate camera`` itself wrote in ``camera.yaml``'s ``coverage``
 (the share of the image with points, the corners without, the predicted 1-sigma displacement).
 
-Labs: ``default`` (the bundled 1280x1024 camera) and ``wide`` (a 1920x1080 camera, 88 deg across, k1 = -0.3, on the
-same mounting). Plans: ``hand`` (``bench/plans/calib_camera_hand.yaml``, the hand-laid plan that was bundled before,
+Labs: ``default`` (the bundled 1280x1024 camera), ``wide`` (a 1920x1080 camera, 88 deg across, k1 = -0.3, on the
+same mounting) and ``fisheye`` (1280x1024 through a 105 deg fisheye). Plans: ``hand`` (``bench/plans/calib_camera_hand.yaml``, the hand-laid plan that was bundled before,
 with only the lab changed, as a lab would adapt it) and ``generated`` (``acquire camera-plan`` for that lab; for the
 default lab, what ``fixtures/plans/calib_camera.yaml`` now is, with the seed varied). Models: ``calibrate camera
 --model``. Prints one line per run and one JSON object last, with the median and worst over seeds.
@@ -44,6 +44,9 @@ BIN = Path(sys.executable).parent
 #: 1920x1080 with an 88 deg horizontal field and strong barrel distortion.
 WIDE_CAMERA = {"K": [[1000.0, 0.0, 962.5], [0.0, 1000.0, 538.1], [0.0, 0.0, 1.0]],
                "dist": [-0.3, 0.12, 0.0005, -0.0004, -0.02], "image_size": [1920, 1080]}
+#: 1280x1024 through a fisheye (cv2.fisheye's model), 105 deg across.
+FISHEYE_CAMERA = {"K": [[700.0, 0.0, 641.3], [0.0, 700.0, 509.2], [0.0, 0.0, 1.0]],
+                  "dist": [0.03, -0.012, 0.002, -0.0004], "image_size": [1280, 1024], "lens": "fisheye"}
 
 
 def make_lab(folder: Path, name: str) -> Path:
@@ -53,6 +56,8 @@ def make_lab(folder: Path, name: str) -> Path:
         lab[key] = str((FIXTURES / "lab" / lab[key]).resolve())
     if name == "wide":
         lab["camera"] = WIDE_CAMERA
+    if name == "fisheye":
+        lab["camera"] = FISHEYE_CAMERA
     path = folder / f"{name}.yaml"
     path.write_text(yaml.safe_dump(lab))
     return path
@@ -117,9 +122,9 @@ def run(work: Path, lab_name: str, plan_kind: str, model: str, seed: int) -> dic
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=2)
-    ap.add_argument("--labs", default="default,wide")
+    ap.add_argument("--labs", default="default,wide,fisheye")
     ap.add_argument("--plans", default="hand,generated")
-    ap.add_argument("--models", default="standard,rational")
+    ap.add_argument("--models", default="standard,rational,fisheye")
     a = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "?")

@@ -108,12 +108,18 @@ def _plan(name: str, folder: Path, lab: Path, seed: int) -> Path:
     return path
 
 
+class CalibrationRefused(Exception):
+    """``calibrate`` exited 2: it refused the session (named in the message)."""
+
+
 def _calibrate(*args) -> None:
     from typer.testing import CliRunner
 
     from xray6d.calibration.cli import app
 
     r = CliRunner().invoke(app, [str(a) for a in args])
+    if r.exit_code == 2:
+        raise CalibrationRefused(f"calibrate {args[0]}: {r.output.strip().splitlines()[-1]}")
     if r.exit_code != 0:
         raise RuntimeError(r.output)
 
@@ -179,7 +185,9 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as d:
                 try:
                     r = run_seed(Path(d), lab, seed, a.frames, a.jobs)
-                except ConfigError as exc:  # a draw that puts a calibration target out of view: the next seed
+                except (ConfigError, CalibrationRefused) as exc:
+                    # A draw that puts a calibration target out of view, or a calibration the toolkit refuses
+                    # (a lens fit that folds before the corners): the next seed.
                     print(json.dumps({"lab": lab, "seed": seed, "refused": str(exc)}), flush=True)
                     refused.append(seed)
                     continue

@@ -84,7 +84,7 @@ def truth_calibration(session: str | Path, folder: str | Path, camera_from: Path
     rig = json.loads((session / "truth" / "rig.json").read_text())
     folder.mkdir(parents=True, exist_ok=True)
     cam = {"K": rig["camera"]["K"], "dist": rig["camera"]["dist"], "image_size": rig["camera"]["image_size"],
-           "rms_px": 0.0}
+           "rms_px": 0.0, **({"model": "fisheye"} if rig["camera"].get("lens") == "fisheye" else {})}
     (folder / "camera.yaml").write_text(yaml.safe_dump(cam))
     (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
                                                        "rms_px": 0.0}))
