@@ -214,18 +214,23 @@ def _coverage(footprints: list[np.ndarray], size: tuple[int, int]):
 
 
 def best_camera_plan(lab: Lab, plate: CirclePlate, *, sid_mm: float | None = None, tz_mm: float | None = None,
-                     min_views: int = 36, max_fill: float = 0.5, **kwargs) -> CameraPlan:
+                     min_views: int = 36, max_fill: float = 0.5, on_candidate=None, **kwargs) -> CameraPlan:
     """:func:`camera_plan` at the SID and table height (each fixed where given) that serve the camera best: the
     level plate no larger than ``max_fill`` of the image, all four corners reached, then the most of the image, then
     the fewest views of at least ``min_views``. Closer to the camera the plate fills more of the image, so fewer
     views reach more; too close and a tilted plate's near circles image twice the size of its far ones (the blob
-    detector then misses it, and a real lens is out of focus), and too few views remain to pin the focal length."""
+    detector then misses it, and a real lens is out of focus), and too few views remain to pin the focal length.
+    ``on_candidate(done, total)`` is called after each (SID, height) tried."""
     ranges = axis_ranges(lab.carm)
     sids = [sid_mm] if sid_mm is not None else list(np.linspace(ranges["sid"].min, ranges["sid"].max, 8))
     tzs = [tz_mm] if tz_mm is not None else list(np.linspace(ranges["tz"].min, ranges["tz"].max, 5))
     best, best_key, last_error = None, None, None
+    done = 0
     for sid in sids:
         for tz in tzs:
+            done += 1
+            if on_candidate is not None:
+                on_candidate(done, len(sids) * len(tzs))
             try:
                 made = camera_plan(lab, plate, sid_mm=float(round(sid)), tz_mm=float(round(tz)), **kwargs)
             except ValueError as exc:

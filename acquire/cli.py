@@ -124,10 +124,13 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
         made = best_camera_plan(load_lab(lab_path), target, lab_ref=_ref(lab_path, out),
-                         object_ref=_ref(plate_path, out), sid_mm=sid, tz_mm=tz, stand_mm=stand, tilt_deg=tilt,
-                         directions=directions, margin_px=margin, seed=seed, name=out.stem)
+                                object_ref=_ref(plate_path, out), sid_mm=sid, tz_mm=tz, stand_mm=stand,
+                                tilt_deg=tilt, directions=directions, margin_px=margin, seed=seed, name=out.stem,
+                                on_candidate=lambda k, n: progress(f"  SID and table height: {k}/{n} tried"))
     except ValueError as exc:
         raise ConfigError(lab_path, "camera", str(exc)) from None
+    finally:
+        progress_done()
     lines = [f"# Made by acquire camera-plan for {lab_path.name}'s camera "
              f"({'x'.join(map(str, load_lab(lab_path).camera.image_size))}): {made.views} views; predicted through the "
              f"nominal camera, plates reach {100 * made.coverage:.0f} % of the image and {made.corners} of its 4 "

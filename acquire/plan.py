@@ -243,6 +243,7 @@ class Plan:
         # An axis the points give, and points where there are none, are left out: a plan written before points
         # existed keeps its digest, so its sessions still resume.
         d["grid"] = {k: v for k, v in d["grid"].items() if v is not None}
+        d["placements"] = [{k: v for k, v in p.items() if not (k == "points" and v is None)} for p in d["placements"]]
         d["lab"], d["object"] = str(self.lab_path), str(self.object_path)
         return d
 

@@ -42,7 +42,8 @@ def test_grid_points_are_crossed_with_the_stepped_axes_and_a_placement_may_have_
     assert len(q.frames) == 12 + 4
     assert {(f.state.tx, f.state.ty) for f in q.frames if f.placement == 1} == {(12, 7)}
     # A plan without points keeps its digest: sessions written before points existed still resume.
-    assert "points" not in load_plan(_plan(tmp_path, SMOKE)).resolved()["grid"]
+    old = load_plan(_plan(tmp_path, SMOKE)).resolved()
+    assert "points" not in old["grid"] and not any("points" in p for p in old["placements"])
 
 
 @pytest.mark.parametrize("edit, field, words", [
@@ -140,4 +141,5 @@ def test_camera_plan_writes_a_valid_plan_and_refuses_a_lab_that_sees_no_plate(tm
     r = subprocess.run([sys.executable, "-m", "xray6d.acquire.cli", "camera-plan", "--lab", str(bad), "--out",
                         str(out2)], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and not out2.exists()
-    assert len(r.stderr.strip().splitlines()) == 1 and "nominal_lab.yaml" in r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]  # after the progress line
+    assert len(errors) == 1 and "nominal_lab.yaml" in errors[0]
