@@ -200,8 +200,7 @@ def calibrate_views(names: list[str], object_points: list[np.ndarray], image_poi
     order = {nm: k for k, nm in enumerate(names)}
     all_views = sorted(used + views, key=lambda v: order.get(v.name, -1))
     # The covariance's diagonal is calibrateCameraExtended's std (to 1e-3, tested); cv2.fisheye gives none.
-    names = intrinsic_names(n_dist, lens)
-    std = dict(zip(names, map(float, np.sqrt(np.diag(cov)))))
+    std = dict(zip(intrinsic_names(n_dist, lens), map(float, np.sqrt(np.diag(cov)))))
     points = [corr[n] for n in range(len(keep))]
     coverage = coverage_report([obs[i] for i in keep], tuple(image_size), K, dist, cov, lens)
     return CameraCalibration(K, dist, tuple(image_size), float(rms), std, all_views, target, cov, model, coverage,
