@@ -29,8 +29,9 @@ import numpy as np
 
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.coverage import cell_grid, cells_for, corner_regions
+from xray6d.calibration.frames import make_transform, transform_points
 from xray6d.calibration.lab import Lab
-from xray6d.calibration.rotations import euler_to_matrix, matrix_to_euler
+from xray6d.calibration.rotations import euler_to_matrix, matrix_to_euler, rodrigues_to_matrix
 from xray6d.calibration.targets import CirclePlate
 from xray6d.hardware.state import RigState, axis_ranges
 
@@ -48,7 +49,7 @@ class CameraPlan:
     coverage: float
     corners: int
     clamped: int
-    fill: float = 0.0  # the level plate's extent at the image centre, as a share of the image's width or height
+    fill: float  # the level plate's extent at the image centre, as a share of the image's width or height
 
 
 def _footprint(camera: CameraModel, T_cam_from_obj: np.ndarray, plate: CirclePlate) -> np.ndarray | None:
@@ -56,7 +57,7 @@ def _footprint(camera: CameraModel, T_cam_from_obj: np.ndarray, plate: CirclePla
     r = plate.spec.diameter_mm / 2
     a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
     rim = (plate.object_points[:, None, :] + r * np.stack([np.cos(a), np.sin(a), 0 * a], 1)[None]).reshape(-1, 3)
-    p = rim @ T_cam_from_obj[:3, :3].T + T_cam_from_obj[:3, 3]
+    p = transform_points(T_cam_from_obj, rim)
     if np.any(p[:, 2] <= 1.0):
         return None
     return camera.project(p)
@@ -64,9 +65,8 @@ def _footprint(camera: CameraModel, T_cam_from_obj: np.ndarray, plate: CirclePla
 
 def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, sid_mm: float = 1115.0,
                 tz_mm: float = 700.0, stand_mm: float = 60.0, tilt_deg: float = 25.0, directions: int = 4,
-                targets: tuple[int, int] | None
-                = None, margin_px: float | None = None, max_obliquity_deg: float = 50.0, seed: int = 11,
-                name: str = "calib_camera") -> CameraPlan:
+                targets: tuple[int, int] | None = None, margin_px: float | None = None,
+                max_obliquity_deg: float = 50.0, seed: int = 11, name: str = "calib_camera") -> CameraPlan:
     """The plan for ``lab``'s camera (its ``camera`` block: size, focal length and distortion as nominal) on its
     mounting. ``targets`` (nx, ny): image targets across and down (default: enough that neighbouring footprints
     overlap); ``margin_px`` default 4 % of the image's short side. Units: mm, degrees, pixels."""
@@ -95,7 +95,7 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
     step = 360.0 / directions
     start = 45.0 if directions == 4 else 0.0
     for phi in np.radians(start + step * np.arange(directions)):
-        tilts.append(_axis_angle(np.array([-np.sin(phi), np.cos(phi), 0.0]), np.radians(tilt_deg)))
+        tilts.append(rodrigues_to_matrix(np.radians(tilt_deg) * np.array([-np.sin(phi), np.cos(phi), 0.0])))
     # Table offsets move the board along the iso frame's x and y (the C-arm at rest angles).
     A = T_cam_from_iso[:3, :3][:, :2]
     c0 = T_cam_from_board0[:3, :3] @ centre_board + T_cam_from_board0[:3, 3]
@@ -108,7 +108,11 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
         t = lam_t[1:]
         return t, c0 + A @ t
 
-    level_fp = _footprint(cam, _pose(R_cam_from_plate0, c0, centre_obj), plate)
+    def pose(R_cam_from_plate: np.ndarray, centre_cam: np.ndarray) -> np.ndarray:
+        """T_cam_from_obj of the plate turned by ``R_cam_from_plate`` about its centre, which lies at ``centre_cam``."""
+        return make_transform(R_cam_from_plate, centre_cam - R_cam_from_plate @ centre_obj)
+
+    level_fp = _footprint(cam, pose(R_cam_from_plate0, c0), plate)
     if level_fp is None:
         raise ValueError("the plate at the camera's optical axis is behind the camera: check the lab's mounting")
     fw, fh = np.ptp(level_fp, axis=0)
@@ -119,10 +123,11 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
         nx, ny = targets
     gx = np.linspace(0.0, 1.0, nx)
     gy = np.linspace(0.0, 1.0, ny)
+    far = np.array([w, h]) - 1 - margin
     placements, tilt_names, views, footprints, clamped = [], [], 0, [], 0
     for k, R_tilt in enumerate(tilts):
         R_cam_from_plate = R_tilt @ R_cam_from_plate0
-        points = []
+        points, seen = [], set()
         for fy in gy:
             for fx in gx:
                 # Start at the target (the border itself at the ends) and pull in until the plate lies inside.
@@ -130,13 +135,12 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
                 ok = False
                 for _ in range(40):
                     t, c = table_for(target)
-                    fp = _footprint(cam, _pose(R_cam_from_plate, c, centre_obj), plate)
+                    fp = _footprint(cam, pose(R_cam_from_plate, c), plate)
                     if fp is None:
                         break
                     lo, hi = fp.min(0), fp.max(0)
                     # Inside: pull in where the plate overflows. At the border: also push out to the margin, so
                     # that a plate that shrank on its way in (farther from the camera) still reaches the edge.
-                    far = np.array([w, h]) - 1 - margin
                     shift = np.maximum(margin - lo, 0) - np.maximum(hi - far, 0)
                     for a, f in enumerate((fx, fy)):
                         if f == 0.0:
@@ -159,8 +163,9 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
                     clamped += 1
                     continue
                 key = (round(tx, 1), round(ty, 1))
-                if key in {(p["tx"], p["ty"]) for p in points}:
+                if key in seen:
                     continue
+                seen.add(key)
                 points.append({"tx": key[0], "ty": key[1]})
                 footprints.append(fp)
         if not points:
@@ -185,19 +190,6 @@ def camera_plan(lab: Lab, plate: CirclePlate, *, lab_ref: str, object_ref: str, 
             "seed": int(seed), "order": "nearest"}
     fill = float(max(fw / w, fh / h))
     return CameraPlan(plan, tilt_names, views, coverage, corners, clamped, fill)
-
-
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
-
-
-def _pose(R_cam_from_plate: np.ndarray, centre_cam: np.ndarray, centre_obj: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R_cam_from_plate
-    T[:3, 3] = centre_cam - R_cam_from_plate @ centre_obj
-    return T
 
 
 def _coverage(footprints: list[np.ndarray], size: tuple[int, int]):

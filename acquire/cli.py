@@ -122,8 +122,9 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
     if not isinstance(target, CirclePlate):
         raise ConfigError(plate_path, "kind", f"{target.name} is not a circle plate")
     out.parent.mkdir(parents=True, exist_ok=True)
+    lab_model = load_lab(lab_path)
     try:
-        made = best_camera_plan(load_lab(lab_path), target, lab_ref=_ref(lab_path, out),
+        made = best_camera_plan(lab_model, target, lab_ref=_ref(lab_path, out),
                                 object_ref=_ref(plate_path, out), sid_mm=sid, tz_mm=tz, stand_mm=stand,
                                 tilt_deg=tilt, directions=directions, margin_px=margin, seed=seed, name=out.stem,
                                 on_candidate=lambda k, n: progress(f"  SID and table height: {k}/{n} tried"))
@@ -132,7 +133,7 @@ def camera_plan(lab: Path = typer.Option(..., "--lab", help="The lab file (or a 
     finally:
         progress_done()
     lines = [f"# Made by acquire camera-plan for {lab_path.name}'s camera "
-             f"({'x'.join(map(str, load_lab(lab_path).camera.image_size))}): {made.views} views; predicted through the "
+             f"({'x'.join(map(str, lab_model.camera.image_size))}): {made.views} views; predicted through the "
              f"nominal camera, plates reach {100 * made.coverage:.0f} % of the image and {made.corners} of its 4 "
              "corners.", "# Placements, in order: " + "; ".join(made.tilts) + ".",
              "# Then: calibrate camera SESSION --out camera.yaml"]

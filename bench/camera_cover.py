@@ -12,10 +12,13 @@ the width by 10 % of the height), and what ``calibrate camera`` itself wrote in 
 (the share of the image with points, the corners without, the predicted 1-sigma displacement).
 
 Labs: ``default`` (the bundled 1280x1024 camera), ``wide`` (a 1920x1080 camera, 88 deg across, k1 = -0.3, on the
-same mounting) and ``fisheye`` (1280x1024 through a 105 deg fisheye). Plans: ``hand`` (``bench/plans/calib_camera_hand.yaml``, the hand-laid plan that was bundled before,
-with only the lab changed, as a lab would adapt it) and ``generated`` (``acquire camera-plan`` for that lab; for the
-default lab, what ``fixtures/plans/calib_camera.yaml`` now is, with the seed varied). Models: ``calibrate camera
---model``. Prints one line per run and one JSON object last, with the median and worst over seeds.
+same mounting) and ``fisheye`` (1280x1024 through a 105 deg fisheye). Plans: ``hand``
+(``bench/plans/calib_camera_hand.yaml``, the hand-laid plan that was bundled before, with only the lab changed, as a
+lab would adapt it) and ``generated`` (``acquire camera-plan`` for that lab; the bundled
+``fixtures/plans/calib_camera.yaml`` is that command's plan for the default lab file). The generated plan is made
+from a nominal lab file, not the simulator's truth: focal length 2 % off, distortion 20 % off, mounting 1 deg off, as
+a datasheet and a drawing give them (:func:`nominal_lab`). Models: ``calibrate camera --model``. Prints one line per
+run and one JSON object last, with the median and worst over seeds.
 """
 
 from __future__ import annotations
@@ -73,10 +76,30 @@ def hand_plan(folder: Path, lab: Path, seed: int) -> Path:
     return path
 
 
+def nominal_lab(lab: Path, folder: Path) -> Path:
+    """The lab file a lab has before calibrating, beside the simulator's truth ``lab``: its camera's focal length 2 %
+    off and its distortion 20 % off (a datasheet's), its mounting 1 deg off (a drawing's). Plans are made from it;
+    sessions are acquired in the true lab."""
+    d = yaml.safe_load(lab.read_text())
+    K = np.array(d["camera"]["K"], float)
+    K[:2, :2] *= 1.02
+    d["camera"] = {**d["camera"], "K": K.tolist(), "dist": [0.8 * v for v in d["camera"]["dist"]]}
+    rot = list(d["T_det_from_cam"]["rotation_deg"])
+    d["T_det_from_cam"] = {**d["T_det_from_cam"], "rotation_deg": [rot[0] + 1.0, *rot[1:]]}
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"nominal_{lab.name}"
+    path.write_text(yaml.safe_dump(d))
+    return path
+
+
 def generated_plan(folder: Path, lab: Path, seed: int) -> Path:
+    """``acquire camera-plan`` made from the lab's nominal file (:func:`nominal_lab`), run in the true ``lab``."""
     path = folder / "calib_camera_generated.yaml"
-    subprocess.run([str(BIN / "acquire"), "camera-plan", "--lab", str(lab), "--out", str(path),
+    subprocess.run([str(BIN / "acquire"), "camera-plan", "--lab", str(nominal_lab(lab, folder)), "--out", str(path),
                     "--seed", str(11 + 1000 * seed)], check=True, capture_output=True, text=True)
+    plan = yaml.safe_load(path.read_text())
+    plan["lab"] = str(lab)
+    path.write_text(yaml.safe_dump(plan, sort_keys=False))
     return path
 
 

@@ -34,6 +34,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from camera_cover import FISHEYE_CAMERA, WIDE_CAMERA, nominal_lab  # noqa: E402  (bench/camera_cover.py)
 from label import uniform_plan  # noqa: E402  (bench/label.py)
 
 from xray6d.acquire.run import acquire_session as acquire  # noqa: E402
@@ -44,8 +45,6 @@ from xray6d.labeling.project import label_session  # noqa: E402
 from xray6d.labeling.uncertainty import COMPONENTS  # noqa: E402
 
 FIXTURES = ROOT / "fixtures"
-#: --camera-plan: "generated" (acquire camera-plan for each lab's camera) or "hand" (the hand-laid plan bundled before)
-CAMERA_PLAN = "generated"
 
 
 def _lab(folder: Path, name: str, seed: int) -> Path:
@@ -70,12 +69,10 @@ def _lab(folder: Path, name: str, seed: int) -> Path:
                                                     "flatness_mm": 1.0, "flatness_wavelength_mm": 300.0})})
     if name == "fisheye":
         # The bundled lab with a 105 deg fisheye (cv2.fisheye's model), calibrated with --model fisheye.
-        lab["camera"] = {"K": [[700.0, 0.0, 641.3], [0.0, 700.0, 509.2], [0.0, 0.0, 1.0]],
-                         "dist": [0.03, -0.012, 0.002, -0.0004], "image_size": [1280, 1024], "lens": "fisheye"}
+        lab["camera"] = FISHEYE_CAMERA
     if name == "wide":
         # The bundled lab with a 1920x1080 camera, 88 deg across and k1 = -0.3 (bench/camera_cover.py's).
-        lab["camera"] = {"K": [[1000.0, 0.0, 962.5], [0.0, 1000.0, 538.1], [0.0, 0.0, 1.0]],
-                         "dist": [-0.3, 0.12, 0.0005, -0.0004, -0.02], "image_size": [1920, 1080]}
+        lab["camera"] = WIDE_CAMERA
     knobs = knobs.model_copy(update={"board": knobs.board.model_copy(update={"flatness_seed": seed})})
     (folder / "knobs.yaml").write_text(yaml.safe_dump(knobs.model_dump()))
     lab["knobs"] = str(folder / "knobs.yaml")
@@ -83,8 +80,10 @@ def _lab(folder: Path, name: str, seed: int) -> Path:
     return folder / "lab.yaml"
 
 
-def _plan(name: str, folder: Path, lab: Path, seed: int) -> Path:
-    if name == "calib_camera" and CAMERA_PLAN == "generated":
+def _plan(name: str, folder: Path, lab: Path, seed: int, camera_plan: str = "generated") -> Path:
+    """A plan for ``lab``; the plate plan ``generated`` for its camera (acquire camera-plan) or ``hand``, the
+    hand-laid one bundled before."""
+    if name == "calib_camera" and camera_plan == "generated":
         # The plate plan is made for each lab's own camera, as a lab does (acquire camera-plan): the bundled one
         # reaches the bundled camera's corners only.
         from xray6d.acquire.camera_plan import best_camera_plan
@@ -92,8 +91,9 @@ def _plan(name: str, folder: Path, lab: Path, seed: int) -> Path:
         from xray6d.calibration.targets import load_target
 
         plate = FIXTURES / "targets" / "circle_plate.yaml"
-        made = best_camera_plan(load_lab(lab), load_target(plate), lab_ref=str(lab), object_ref=str(plate),
-                                seed=11 + 1000 * seed)
+        # From the lab's nominal file (focal 2 %, distortion 20 %, mounting 1 deg off), run in the true lab.
+        made = best_camera_plan(load_lab(nominal_lab(lab, folder)), load_target(plate), lab_ref=str(lab),
+                                object_ref=str(plate), seed=11 + 1000 * seed)
         path = folder / f"{name}.yaml"
         path.write_text(yaml.safe_dump(made.plan))
         return path
@@ -124,11 +124,11 @@ def _calibrate(*args) -> None:
         raise RuntimeError(r.output)
 
 
-def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int) -> dict:
+def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camera_plan: str = "generated") -> dict:
     """One lab and seed: calibrate, label, and each labeled frame's error in units of its predicted 1-sigma."""
     lab = _lab(work / "lab", lab_name, seed)
-    sessions = {n: acquire(_plan(n, work, lab, seed), work / n) for n in ("calib_camera", "calib_dome",
-                                                                         "calib_board")}
+    sessions = {n: acquire(_plan(n, work, lab, seed, camera_plan), work / n)
+                for n in ("calib_camera", "calib_dome", "calib_board")}
     calib = work / "calib"
     _calibrate("camera", sessions["calib_camera"], "--out", calib / "camera.yaml",
                *(("--model", "fisheye") if lab_name == "fisheye" else ()))
@@ -172,8 +172,6 @@ def main() -> None:
     ap.add_argument("--camera-plan", choices=("generated", "hand"), default="generated",
                     help="the plate plan: made for each lab's camera, or the hand-laid one bundled before")
     a = ap.parse_args()
-    global CAMERA_PLAN
-    CAMERA_PLAN = a.camera_plan
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown")
     out = {"machine": cpu, "cores": os.cpu_count(), "seeds": a.seeds, "frames_per_seed": a.frames}
@@ -184,7 +182,7 @@ def main() -> None:
             seed += 1
             with tempfile.TemporaryDirectory() as d:
                 try:
-                    r = run_seed(Path(d), lab, seed, a.frames, a.jobs)
+                    r = run_seed(Path(d), lab, seed, a.frames, a.jobs, a.camera_plan)
                 except (ConfigError, CalibrationRefused) as exc:
                     # A draw that puts a calibration target out of view, or a calibration the toolkit refuses
                     # (a lens fit that folds before the corners): the next seed.

@@ -31,14 +31,17 @@ def _as_K(K) -> np.ndarray:
 LENSES = ("pinhole", "fisheye")
 
 
+def _inputs(P, rvec, tvec, dist):
+    """OpenCV's projection inputs: (N, 3) points, (3, 1) pose vectors and the flat coefficients. The vectors are
+    copies: cv2.fisheye asserts contiguous ones, and a pose's translation is often a column slice."""
+    return (np.asarray(P, np.float64).reshape(-1, 3), np.array(rvec, np.float64).reshape(3, 1),
+            np.array(tvec, np.float64).reshape(3, 1), np.asarray(dist, np.float64).reshape(-1))
+
+
 def project_with_jacobian(P: np.ndarray, rvec, tvec, K: np.ndarray, dist: np.ndarray, lens: str = "pinhole"):
     """(pixels (N, 2), d uv / d (rvec, tvec) (2N, 6), d uv / d (fx, fy, cx, cy, coefficients) (2N, 4 + n)) of
     points ``P`` (N, 3) mm through the pose (``rvec``, ``tvec``) and the camera (``K``, ``dist`` (n,), ``lens``)."""
-    P = np.asarray(P, np.float64).reshape(-1, 3)
-    dist = np.asarray(dist, np.float64).reshape(-1)
-    # Copies: cv2.fisheye asserts contiguous vectors, and a pose's translation is often a column slice.
-    rvec = np.array(rvec, np.float64).reshape(3, 1)
-    tvec = np.array(tvec, np.float64).reshape(3, 1)
+    P, rvec, tvec, dist = _inputs(P, rvec, tvec, dist)
     if lens == "fisheye":
         # cv2.fisheye's Jacobian columns: fx, fy, cx, cy, k1-k4, rvec, tvec, skew.
         uv, J = cv2.fisheye.projectPoints(P.reshape(-1, 1, 3), rvec, tvec, K, dist[:4])
@@ -49,14 +52,10 @@ def project_with_jacobian(P: np.ndarray, rvec, tvec, K: np.ndarray, dist: np.nda
 
 def project_points(P: np.ndarray, rvec, tvec, K: np.ndarray, dist: np.ndarray, lens: str = "pinhole") -> np.ndarray:
     """Pixels (N, 2) of points ``P`` (N, 3) mm through a pose and a camera (as :func:`project_with_jacobian`)."""
-    P = np.asarray(P, np.float64).reshape(-1, 3)
-    # Copies: cv2.fisheye asserts contiguous vectors, and a pose's translation is often a column slice.
-    rvec = np.array(rvec, np.float64).reshape(3, 1)
-    tvec = np.array(tvec, np.float64).reshape(3, 1)
+    P, rvec, tvec, dist = _inputs(P, rvec, tvec, dist)
     if lens == "fisheye":
-        return cv2.fisheye.projectPoints(P.reshape(-1, 1, 3), rvec, tvec, K,
-                                         np.asarray(dist, np.float64).reshape(-1)[:4])[0].reshape(-1, 2)
-    return cv2.projectPoints(P, rvec, tvec, K, np.asarray(dist, np.float64))[0].reshape(-1, 2)
+        return cv2.fisheye.projectPoints(P.reshape(-1, 1, 3), rvec, tvec, K, dist[:4])[0].reshape(-1, 2)
+    return cv2.projectPoints(P, rvec, tvec, K, dist)[0].reshape(-1, 2)
 
 
 @dataclass(frozen=True)

@@ -223,60 +223,60 @@ def _calibrate_fisheye(obj: list[np.ndarray], img: list[np.ndarray], size: tuple
     return float(rms), K, dist, rvecs, tvecs, np.array(per_view)
 
 
+def _corner_radius(K: np.ndarray, size: tuple[int, int]) -> float:
+    """The farthest image corner's distance from the principal point, in focal lengths (distorted, normalised)."""
+    w, h = size
+    corner = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
+    return float(np.max(np.linalg.norm((corner - K[:2, 2]) / np.diag(K)[:2], axis=1)))
+
+
+def _first_failure(mapped: np.ndarray, bad: np.ndarray, target: float) -> int | None:
+    """Index of the first sample where a lens's monotonic mapping goes wrong (``bad`` there, or ``mapped`` stops
+    growing) before it reaches ``target``; its last sample when it never reaches it; None when it does, cleanly."""
+    fold = np.diff(mapped, prepend=-np.inf) <= 0
+    reach = np.flatnonzero(mapped >= target)
+    end = int(reach[0]) if reach.size else len(mapped) - 1
+    hit = np.flatnonzero((bad | fold)[:end + 1])
+    if hit.size:
+        return int(hit[0])
+    return None if reach.size else end
+
+
 def _check_radial(dist: np.ndarray, K: np.ndarray, image_size: tuple[int, int], model: str) -> None:
     """Refuse a model whose radial mapping folds or has a pole inside the image: r_d = r (1 + k1 r² + k2 r⁴ +
-    k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶) must grow with r out to the image's corners. A rational model fitted to a lens
-    the standard one describes has been seen to put its denominator's zero inside the image (k1 = -1.85 over k4 =
-    -1.73): its residuals are as small, but the corners are pixels off and every later use of it is unstable."""
-    w, h = image_size
+    k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶) must grow with r out to the image's corners (a fisheye's θ_d = θ (1 + k1 θ²
+    + k2 θ⁴ + k3 θ⁶ + k4 θ⁸) with θ, below 90 deg). A rational model fitted to a lens the standard one describes has
+    been seen to put its denominator's zero inside the image (k1 = -1.85 over k4 = -1.73): its residuals are as
+    small, but the corners are pixels off and every later use of it is unstable."""
+    rd_corner = _corner_radius(K, image_size)
+    advice = ("the points do not pin its coefficients down: "
+              + ("" if model in ("standard", "fisheye") else "use --model standard, or ")
+              + "acquire a plan that reaches the image's corners (acquire camera-plan)")
     if model == "fisheye":
-        _check_fisheye(dist, K, (w, h))
+        t = np.linspace(0.0, np.pi / 2, 1200)
+        t2 = t * t
+        k1, k2, k3, k4 = np.r_[dist, np.zeros(4)][:4]
+        td = t * (1 + k1 * t2 + k2 * t2 ** 2 + k3 * t2 ** 3 + k4 * t2 ** 4)
+        i = _first_failure(td, np.zeros(len(t), bool), rd_corner)
+        if i is not None:
+            how = "folds back" if i and td[i] <= td[i - 1] else "never reaches the corners"
+            raise CalibrationError(f"the fisheye lens model fitted here is degenerate: its angle mapping {how} at "
+                                   f"{np.degrees(t[i]):.0f} deg, before the image's corners; {advice}")
         return
-    d = np.r_[dist, np.zeros(8)]
-    k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
-    # The corners' distorted radius in normalised coordinates; the undistorted radius that maps there is what the
-    # mapping must reach without folding (a barrel lens's is the larger).
-    corner = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
-    rd_corner = float(np.max(np.linalg.norm((corner - K[:2, 2]) / np.diag(K)[:2], axis=1)))
+    k1, k2, p1, p2, k3, k4, k5, k6 = np.r_[dist, np.zeros(8)][:8]
+    # The undistorted radius that maps to the corners' distorted one is what the mapping must reach without folding
+    # (a barrel lens's is the larger).
     r = np.linspace(0.0, 3.0 * rd_corner, 1200)
     r2 = r * r
     num = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
     den = 1 + k4 * r2 + k5 * r2 ** 2 + k6 * r2 ** 3
     rd = r * num / np.where(np.abs(den) < 1e-9, 1e-9, den)
-    bad = (den < 0.2) | (np.diff(rd, prepend=-1.0) <= 0)
-    reach = np.flatnonzero(rd >= rd_corner)
-    end = int(reach[0]) if reach.size else len(r) - 1
-    first_bad = np.flatnonzero(bad[:end + 1])
-    if first_bad.size or not reach.size:
-        i = int(first_bad[0]) if first_bad.size else end
-        why = (f"its denominator falls to {den[i]:.2f}" if den[i] < 0.2 else "its radial mapping folds back")
+    i = _first_failure(rd, den < 0.2, rd_corner)
+    if i is not None:
+        why = f"its denominator falls to {den[i]:.2f}" if den[i] < 0.2 else "its radial mapping folds back"
         raise CalibrationError(f"the {model} lens model fitted here is degenerate: {why} at r = {r[i]:.2f} "
                                f"(normalised), before it reaches the image's corners (r = {rd_corner:.2f} distorted); "
-                               "the points do not pin its coefficients down: "
-                               + ("" if model == "standard" else "use --model standard, or ")
-                               + "acquire a plan that reaches the image's corners (acquire camera-plan)")
-
-
-def _check_fisheye(dist: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> None:
-    """The fisheye's θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸) must grow with θ until it reaches the image's
-    corners (θ < 90 deg)."""
-    w, h = size
-    corner = np.array([[0, 0], [w, 0], [0, h], [w, h]], float)
-    td_corner = float(np.max(np.linalg.norm((corner - K[:2, 2]) / np.diag(K)[:2], axis=1)))
-    t = np.linspace(0.0, np.pi / 2, 1200)
-    t2 = t * t
-    k1, k2, k3, k4 = np.r_[dist, np.zeros(4)][:4]
-    td = t * (1 + k1 * t2 + k2 * t2 ** 2 + k3 * t2 ** 3 + k4 * t2 ** 4)
-    reach = np.flatnonzero(td >= td_corner)
-    end = int(reach[0]) if reach.size else len(t) - 1
-    fold = np.flatnonzero(np.diff(td[:end + 1]) <= 0)
-    if fold.size or not reach.size:
-        i = int(fold[0]) if fold.size else end
-        raise CalibrationError(f"the fisheye lens model fitted here is degenerate: its angle mapping "
-                               f"{'folds back' if fold.size else 'never reaches the corners'} at "
-                               f"{np.degrees(t[i]):.0f} deg, before the image's corners; the points do not pin its "
-                               "coefficients down: acquire a plan that reaches the image's corners (acquire "
-                               "camera-plan)")
+                               + advice)
 
 
 def intrinsics_covariance(object_points: list[np.ndarray], image_points: list[np.ndarray], rvecs, tvecs,

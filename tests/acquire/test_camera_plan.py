@@ -13,7 +13,7 @@ from xray6d.calibration.coverage import CORNERS, corner_regions
 from xray6d.calibration.lab import load_lab
 from xray6d.calibration.targets import load_target
 from xray6d.errors import ConfigError
-from xray6d.hardware.state import RigState
+from xray6d.hardware.sim.lab import SimulatedLab
 from tests.conftest import FIXTURES, ROOT
 
 PLANS = FIXTURES / "plans"
@@ -63,17 +63,16 @@ def test_each_points_error_names_its_field(tmp_path, edit, field, words):
     assert e.value.field == field or field in str(e.value)
 
 
-def _true_footprints(plan_path, lab):
-    """Each planned view's plate rims projected through ``lab``'s camera and mounting (the truth here)."""
+def _true_footprints(plan_path, lab_path):
+    """Each planned view's plate rims where the simulator of ``lab_path`` images them: its own chain from the
+    commanded state to the camera (the truth here, not the planner's)."""
     p = load_plan(plan_path)
-    carm = lab.carm
+    sim = SimulatedLab.from_file(lab_path)
     out = []
     for f in p.frames:
-        s = f.state
-        T = (lab.T_det_from_cam.inverse().matrix @ carm.T_det_from_iso(s).matrix
-             @ carm.T_iso_from_table(s.tx, s.ty, s.tz).matrix @ lab.T_table_from_board.matrix
-             @ p.board_poses[f.placement].matrix)
-        out.append(_footprint(lab.camera, T, PLATE))
+        true, xray = sim.representable_state(f.state)
+        _, T_cam_from_board = sim.poses(true, xray)
+        out.append(_footprint(sim.camera, T_cam_from_board.matrix @ p.board_poses[f.placement].matrix, PLATE))
     return out
 
 
@@ -114,7 +113,7 @@ def test_a_plan_made_from_a_nominal_camera_reaches_every_corner_of_the_true_imag
     plan_path = tmp_path / "plan.yaml"
     plan = dict(made.plan, lab=str(lab_path), object=str(FIXTURES / "targets" / "circle_plate.yaml"))
     plan_path.write_text(yaml.safe_dump(plan))
-    fps = _true_footprints(plan_path, truth)
+    fps = _true_footprints(plan_path, lab_path)
     w, h = truth.camera.image_size
     inside = [fp is not None and fp.min() >= 0 and fp[:, 0].max() < w and fp[:, 1].max() < h for fp in fps]
     assert np.mean(inside) >= 0.95, f"{sum(inside)} of {len(fps)} views wholly inside"

@@ -118,6 +118,11 @@ def test_a_rational_model_whose_denominator_vanishes_in_the_image_is_refused():
     # A wide lens's strong barrel is no fold: 1920x1080 at f 1000, k1 -0.3.
     _check_radial(np.array([-0.3, 0.12, 0.0005, -0.0004, -0.02]), np.array([[1000.0, 0, 962.5], [0, 1000, 538.1],
                                                                            [0, 0, 1]]), (1920, 1080), "standard")
+    # A fisheye: theta (1 - 0.3 theta^2) peaks at 61 deg, before the corners of a 105 deg image (67 deg).
+    K_f = np.array([[700.0, 0, 641.3], [0, 700.0, 509.2], [0, 0, 1]])
+    with pytest.raises(CalibrationError, match="angle mapping folds back at 61 deg"):
+        _check_radial(np.array([-0.3, 0.0, 0.0, 0.0]), K_f, SIZE, "fisheye")
+    _check_radial(np.array([0.03, -0.012, 0.002, -0.0004]), K_f, SIZE, "fisheye")
 
 
 def test_coverage_of_points_everywhere_is_whole():
