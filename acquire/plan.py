@@ -331,8 +331,9 @@ def in_view(frames, poses, lab) -> np.ndarray:
         p_src = transform_points(views[key], p_iso)
         if p_src[2] <= 0:
             continue
-        u, v = project(carm.xray_projection(st.sid, st.fov).K, None, p_src)[0]
-        out[k] = 0 <= u < carm.image_size_px[0] and 0 <= v < carm.image_size_px[1]
+        xray = carm.xray_projection(st.sid, st.fov)
+        u, v = project(xray.K, None, p_src)[0]
+        out[k] = 0 <= u < xray.image_size[0] and 0 <= v < xray.image_size[1]
     return out
 
 

@@ -94,6 +94,11 @@ class CarmModel(Strict):
     rotation_order: str = "xyz"
     image_size_px: tuple[int, int] = (960, 742)
     principal_offset_px: tuple[float, float] = (0.0, 0.0)
+    #: a flat panel read at its native pitch, ``(row, col)`` mm at the detector, square or not: the FOV then selects
+    #: the centred part of the panel that is read out (the image shrinks with it) instead of spreading over
+    #: ``image_size_px``, which is then the whole panel. None: the image keeps ``image_size_px`` at every FOV, and
+    #: the FOV sets a square spacing (DESIGN §3).
+    pixel_pitch_mm: tuple[float, float] | None = None
     sid_mm: Range
     fov_diagonal_mm: Range
     axes: CarmAxes
@@ -109,11 +114,35 @@ class CarmModel(Strict):
                              f"({self.source_isocenter_mm}): the detector would sit below the isocentre")
         if min(self.image_size_px) <= 0 or self.fov_diagonal_mm.min <= 0:
             raise ValueError("image_size_px and fov_diagonal_mm must be positive")
+        if self.pixel_pitch_mm is not None:
+            if not all(0.01 <= v <= 5.0 for v in self.pixel_pitch_mm):
+                raise ValueError(f"pixel_pitch_mm {list(self.pixel_pitch_mm)}: allowed 0.01 to 5 mm per axis (row, col)")
+            panel = self.panel_diagonal_mm
+            if self.fov_diagonal_mm.max > panel + 0.5:
+                raise ValueError(f"fov_diagonal_mm.max ({self.fov_diagonal_mm.max:g}) exceeds the panel's diagonal "
+                                 f"({panel:.1f} mm = image_size_px at pixel_pitch_mm); allowed up to {panel:.1f}")
         return self
 
+    @property
+    def panel_diagonal_mm(self) -> float:
+        """The whole panel's diagonal at the detector (mm): ``image_size_px`` at ``pixel_pitch_mm``."""
+        (w, h), (pr, pc) = self.image_size_px, self.pixel_pitch_mm or (0.0, 0.0)
+        return float(np.hypot(w * pc, h * pr))
+
     def xray_projection(self, sid_mm: float, fov_diagonal_mm: float) -> XrayProjection:
-        """The projection model at a given SID and FOV (square pixels, FOV spread over the fixed image size)."""
-        return XrayProjection.from_fov(sid_mm, fov_diagonal_mm, self.image_size_px, self.principal_offset_px)
+        """The projection model at a given SID and FOV diagonal (mm).
+
+        Without ``pixel_pitch_mm``: square pixels, the FOV spread over the fixed ``image_size_px``. With it: the
+        panel's pitch, and the centred region of the panel whose diagonal is the FOV, its pixel counts rounded to
+        even so that the principal point stays on the panel's centre.
+        """
+        if self.pixel_pitch_mm is None:
+            return XrayProjection.from_fov(sid_mm, fov_diagonal_mm, self.image_size_px, self.principal_offset_px)
+        w, h = self.image_size_px
+        share = min(float(fov_diagonal_mm) / self.panel_diagonal_mm, 1.0)
+        size = tuple(max(2, int(round(n * share / 2.0)) * 2) if n * share < n - 1 else n for n in (w, h))
+        centre = ((size[0] - 1) / 2.0 + self.principal_offset_px[0], (size[1] - 1) / 2.0 + self.principal_offset_px[1])
+        return XrayProjection(float(sid_mm), tuple(float(v) for v in self.pixel_pitch_mm), centre, size)
 
     def R_iso_from_src(self, rx_deg: float, ry_deg: float, rz_deg: float) -> np.ndarray:
         angles = {"x": rx_deg, "y": ry_deg, "z": rz_deg}

@@ -39,12 +39,19 @@ class XrayProjection:
 
     ``sid_mm``: source-image distance; ``pixel_spacing_mm``: ``(row, col)`` spacing at the detector (DICOM order);
     ``principal_point_px``: ``(u0, v0)``; ``image_size``: ``(width, height)`` pixels.
+
+    ``source_offset_mm``: where the focal spot really is against where those put it, in the detector's axes (x along
+    columns, y along rows, z along the central ray towards the detector), as a flexing C-arm moves it
+    (``calibrate xray`` measures it per pose). The detector and its pixels stay: the principal point moves by the
+    offset's lateral part, the SID shortens by its axial part, and ``src`` moves with the focal spot (its axes stay
+    the detector's), so ``K`` and ``T_src_from_det`` both include it. Zero: the header's geometry.
     """
 
     sid_mm: float
     pixel_spacing_mm: tuple[float, float]
     principal_point_px: tuple[float, float]
     image_size: tuple[int, int]
+    source_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self):
         if not (np.isfinite(self.sid_mm) and self.sid_mm > 0):
@@ -56,6 +63,11 @@ class XrayProjection:
         object.__setattr__(self, "principal_point_px", tuple(float(v) for v in self.principal_point_px))
         object.__setattr__(self, "image_size", tuple(int(v) for v in self.image_size))
         object.__setattr__(self, "sid_mm", float(self.sid_mm))
+        off = tuple(float(v) for v in self.source_offset_mm)
+        if len(off) != 3 or not all(np.isfinite(off)) or not abs(off[2]) < 0.5 * self.sid_mm:
+            raise ValueError(f"source_offset_mm must be three finite values (mm) well inside the SID, got "
+                             f"{self.source_offset_mm}")
+        object.__setattr__(self, "source_offset_mm", off)
 
     @classmethod
     def from_fov(
@@ -77,7 +89,9 @@ class XrayProjection:
         """(3, 3) intrinsics in pixels."""
         ps_row, ps_col = self.pixel_spacing_mm
         u0, v0 = self.principal_point_px
-        return np.array([[self.sid_mm / ps_col, 0.0, u0], [0.0, self.sid_mm / ps_row, v0], [0.0, 0.0, 1.0]])
+        dx, dy, dz = self.source_offset_mm
+        f = self.sid_mm - dz
+        return np.array([[f / ps_col, 0.0, u0 + dx / ps_col], [0.0, f / ps_row, v0 + dy / ps_row], [0.0, 0.0, 1.0]])
 
     @property
     def fov_diagonal_mm(self) -> float:
@@ -86,7 +100,11 @@ class XrayProjection:
 
     @property
     def T_src_from_det(self) -> Pose:
-        return T_src_from_det(self.sid_mm)
+        """The detector seen from the focal spot: the SID along the central ray, less the source offset."""
+        if not any(self.source_offset_mm):
+            return T_src_from_det(self.sid_mm)
+        dx, dy, dz = self.source_offset_mm
+        return Pose(make_transform(np.eye(3), [-dx, -dy, self.sid_mm - dz]), "src", "det")
 
     def project(self, points_src) -> np.ndarray:
         """Points (N, 3) in ``src`` (mm, z > 0) to pixels (N, 2) (:func:`project`)."""

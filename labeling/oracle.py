@@ -53,12 +53,12 @@ def dataset_from_session(session: str | Path, out: str | Path, val_fraction: flo
                 truth = json.loads(reader.path(rec, "truth").read_text())
                 frame = read_xray_frame(reader.path(rec, "xray"))
                 xray = frame.xray
-                if not np.allclose(xray.K, truth["K_xray"], rtol=1e-9, atol=1e-9):
-                    raise ConfigError(f"{rec['frame']}: the DICOM header's K differs from the truth K")
+                # The truth's K, not the header's: they differ where the simulated C-arm flexes (carm.flex_mm).
+                K = np.array(truth["K_xray"])
                 placed = [(0, np.array(T)) for T in truth["T_src_from_obj"]]
                 name = ("test-" if k else "") + rec["frame"]
-                writer.add(name, frame.stored, xray.K, xray.pixel_spacing_mm, placed,
-                           instance_mask([instrument], placed, xray.K, xray.image_size),
+                writer.add(name, frame.stored, K, xray.pixel_spacing_mm, placed,
+                           instance_mask([instrument], placed, K, xray.image_size),
                            bits_stored=frame.bits_stored, dicom=frame.dataset)
                 names[k].append(name)
                 n += 1

@@ -14,6 +14,22 @@ from xray6d.hardware.sim.knobs import SimKnobs
 from xray6d.hardware.state import RigState, axis_ranges, check_in_range
 
 
+def source_offset_mm(model: CarmModel, knobs: SimKnobs, state: RigState) -> np.ndarray:
+    """(3,) mm: where the focal spot really is against where the C-arm model puts it, in the detector's axes (x along
+    columns, y along rows, z along the central ray towards the detector), at a true state. Gravity's pull across the
+    arm changes as it turns: ``flex_mm * (g - g_rest)`` with ``g`` gravity's unit vector in the detector's axes, plus
+    ``flex_harmonic_mm * (sin 2ry, sin 2rx, 0)``. Zero at rest, smooth in the angles, blind to rz (a turn about the
+    vertical does not change how gravity pulls); what published C-arm calibrations see is this size, a few mm."""
+    c = knobs.carm
+    if not any(c.flex_mm) and c.flex_harmonic_mm == 0:
+        return np.zeros(3)
+    R = model.R_iso_from_src(state.rx, state.ry, state.rz)
+    g = R.T @ np.array([0.0, 0.0, -1.0])
+    rx, ry = np.radians([state.rx, state.ry])
+    return (np.asarray(c.flex_mm, float) * (g - np.array([0.0, 0.0, -1.0]))
+            + c.flex_harmonic_mm * np.array([np.sin(2 * ry), np.sin(2 * rx), 0.0]))
+
+
 def positioning_error(knobs: SimKnobs, axes: tuple[str, ...], rng: np.random.Generator) -> np.ndarray:
     """(len(axes),) where a move to a target ends up off it: angles by ``carm.angle_error_deg``, the table by
     ``table.position_error_mm``; SID and FOV exactly (one draw per axis, zero-scaled for those)."""

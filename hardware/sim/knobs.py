@@ -12,6 +12,13 @@ from xray6d.config import Strict, load_model
 class CarmKnobs(Strict):
     angle_error_deg: float = Field(default=0.05, ge=0)
     encoder_noise_deg: float = Field(default=0.02, ge=0)
+    #: Flex (hardware/sim/kinematics.py, source_offset_mm): how far the focal spot moves against the detector, in
+    #: the detector's axes (x along columns, y along rows, z along the central ray; mm), per unit of gravity across
+    #: each axis relative to the rest pose -- the sag at a 90 deg tilt. The detector, and the camera on it, follow
+    #: the C-arm model; only the source moves against them. 0: a rigid C-arm.
+    flex_mm: tuple[float, float, float] = Field(default=(0.0, 0.0, 0.0))
+    #: a second harmonic of the angles on the lateral offsets (mm): the arm's stiffness is not the same at every angle
+    flex_harmonic_mm: float = 0.0
 
 
 class TableKnobs(Strict):

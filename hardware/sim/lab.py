@@ -21,7 +21,7 @@ from xray6d.calibration.lab import load_lab
 from xray6d.calibration.targets import CirclePlate, Dome, Target
 from xray6d.calibration.xray import XrayProjection
 from xray6d.hardware.sim.dicom import representable
-from xray6d.hardware.sim.kinematics import realise
+from xray6d.hardware.sim.kinematics import realise, source_offset_mm
 from xray6d.hardware.state import RigState
 from xray6d.hardware.sim.board import BoardSurface
 from xray6d.hardware.sim.knobs import SimKnobs, load_knobs
@@ -50,17 +50,19 @@ def dome_bodies(dome: Dome) -> list[Body]:
 class SimFrame:
     optical: np.ndarray  # (h, w) uint8
     xray_pixels: np.ndarray  # (rows, cols) uint16, 12 bits stored
-    xray: XrayProjection  # the projection model of this exposure (DICOM-representable)
+    xray: XrayProjection  # the projection model the DICOM header states (DICOM-representable)
     commanded: RigState
     true: RigState
     reported: RigState
     T_src_from_board: Pose
     T_cam_from_board: Pose
     T_src_from_obj: tuple[Pose, ...]  # one per placement
+    #: the projection the exposure really made: ``xray`` unless the C-arm flexes (``carm.flex_mm``)
+    xray_true: XrayProjection | None = None
 
     def truth(self) -> dict:
         """The per-frame truth record of DESIGN §5 (``truth/<frame>.json``)."""
-        return truth_record(self.xray, self.commanded, self.true, self.reported, self.T_src_from_board,
+        return truth_record(self.xray_true or self.xray, self.commanded, self.true, self.reported, self.T_src_from_board,
                             self.T_cam_from_board, self.T_src_from_obj)
 
 
@@ -122,12 +124,19 @@ class SimulatedLab:
         xray = representable(self.carm.xray_projection(true.sid, true.fov))
         return replace(true, sid=xray.sid_mm, fov=xray.fov_diagonal_mm), xray
 
+    def true_projection(self, true: RigState, xray: XrayProjection) -> XrayProjection:
+        """The projection an exposure really makes at a true state whose header states ``xray``: the focal spot
+        off by :func:`source_offset_mm` against the detector (``XrayProjection.source_offset_mm``)."""
+        d = source_offset_mm(self.carm, self.knobs, true)
+        return replace(xray, source_offset_mm=tuple(d)) if d.any() else xray
+
     def poses(self, true: RigState, xray: XrayProjection) -> tuple[Pose, Pose]:
         """(``T_src_from_board``, ``T_cam_from_board``) at a DICOM-representable true state
-        (:meth:`representable_state`)."""
-        T_src_from_board = self.carm.T_src_from_table(true) @ self.T_table_from_board
-        T_cam_from_src = self.T_det_from_cam.inverse() @ xray.T_src_from_det.inverse()
-        return T_src_from_board, T_cam_from_src @ T_src_from_board
+        (:meth:`representable_state`). The detector, and the camera on it, go where the C-arm model puts them; ``src``
+        is where the focal spot really is (:meth:`true_projection`)."""
+        T_det_from_board = xray.T_src_from_det.inverse() @ self.carm.T_src_from_table(true) @ self.T_table_from_board
+        return (self.true_projection(true, xray).T_src_from_det @ T_det_from_board,
+                self.T_det_from_cam.inverse() @ T_det_from_board)
 
     def physical(self, pl: Placement) -> Pose:
         """Where a placement really lies on the printed, bulging board (``hardware/sim/board.py``)."""
@@ -172,7 +181,7 @@ class SimulatedLab:
         if phantom is not None:
             T_src_from_phantom = T_src_from_board @ phantom
             bodies.extend((T_src_from_phantom, b) for b in spine_phantom())
-        return render_xray(bodies, xray, self.knobs.xray, rng), tuple(per_placement)
+        return render_xray(bodies, self.true_projection(true, xray), self.knobs.xray, rng), tuple(per_placement)
 
     def frame(self, commanded: RigState, placements: list[Placement], rng: np.random.Generator,
               phantom: Pose | None = None) -> SimFrame:
@@ -187,4 +196,4 @@ class SimulatedLab:
         optical = self.optical_at(true, xray, placements, rng)
         pixels, T_src_from_obj = self.xray_at(true, xray, placements, rng, phantom)
         return SimFrame(optical, pixels, xray, commanded, true, reported, T_src_from_board, T_cam_from_board,
-                        T_src_from_obj)
+                        T_src_from_obj, self.true_projection(true, xray))
