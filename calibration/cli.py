@@ -1,7 +1,8 @@
-"""``calibrate``: camera intrinsics and the camera-to-detector transform from calibration sessions (DESIGN §7, §10).
+"""``calibrate``: camera intrinsics, the camera-to-detector transform, the board's print and the X-ray's projection
+per C-arm pose from calibration sessions (DESIGN §7, §10).
 
-Both commands read a session folder as ``acquire run`` writes it (plan.yaml, frames.jsonl, optical/, ct/) and write
-one YAML result; nothing is written when the input or the result fails a check (exit 2, one line).
+Every command reads a session folder as ``acquire run`` writes it (plan.yaml, frames.jsonl, optical/, xray/, ct/)
+and writes one YAML result; nothing is written when the input or the result fails a check (exit 2, one line).
 """
 
 from __future__ import annotations
@@ -20,13 +21,14 @@ from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progre
 from xray6d.errors import ConfigError
 from xray6d.png import read_gray
 
-app = make_app("Calibrate the detector camera (intrinsics), its mounting on the detector (dome) and the board's "
-               "print (board).", no_args_is_help=True)
+app = make_app("Calibrate the detector camera (intrinsics), its mounting on the detector (dome), the board's "
+               "print (board) and the X-ray's projection per C-arm pose (xray).", no_args_is_help=True)
 
 
 @app.callback()
 def _root() -> None:
-    """Calibrate the detector camera (intrinsics) and its mounting on the detector (dome)."""
+    """Calibrate the detector camera (intrinsics), its mounting on the detector (dome), the board's print (board)
+    and the X-ray's projection per C-arm pose (xray)."""
 
 
 def _session(folder: Path) -> tuple[dict, list[dict]]:
@@ -219,20 +221,10 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
         raise ConfigError(session, "ct/", "no CBCT series in this session; run a plan with a cbct: section")
     vol = read_ct_series(ct_folder)
     cyl = segment_cylinders(vol, target.spec)
-    table = vol.table_mm
-    scan = json.loads((ct_folder / "cbct.json").read_text())
-    if table is None:
-        rb = scan["readback"]
-        table = (rb["tx"], rb["ty"], rb["tz"])
-    scan_goal = [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")]
+    table, scan_goal = _scan_table(vol, ct_folder)
     views, unreadable = [], []
     for r, img in _camera_views(session, records, cam, camera_file, unreadable, "views"):
-        state = dict(r["readback"])
-        if [r.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")] == scan_goal:
-            # The table was not commanded since the CBCT (the rig does not re-send an unchanged target), so the dome
-            # has not moved: a read-back difference here is encoder noise, and using it would shift every view.
-            state.update(zip(("tx", "ty", "tz"), table))
-        views.append((r["frame"], detect_bright_ends(img), state))
+        views.append((r["frame"], detect_bright_ends(img), _view_state(r, table, scan_goal)))
     res = calibrate_dome(cyl, vol.T_iso_from_patient, np.array(table, float), views, cam, carm,
                          gate_residual_mm=gate_mm, gate_rms_px=gate_px,
                          end_radius_mm=target.spec.cylinder_diameter_mm / 2,
@@ -253,6 +245,123 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
     typer.echo(f"{out}: {len(used)} of {len(res.views) + len(unreadable)} views, {res.cylinders} cylinders; residual "
                f"{res.residual_mm:.4f} mm RMS ({res.rms_px:.3f} px); 1-sigma {np.round(res.std_mm, 4).tolist()} mm, "
                f"{np.round(res.std_deg, 5).tolist()} deg")
+
+
+@app.command(short_help="The X-ray projection per C-arm pose (flex), from the dome.")
+@exits_2_on_bad_input
+def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan with X-ray exposures over the "
+                                              "angles to be labeled (the bundled calib_xray plan)."),
+         out: Path = typer.Option(..., "--out", help="xray.yaml to write; put it in the calibration folder, where "
+                                                     "label project --calib finds it."),
+         gate_px: float = typer.Option(0.6, help="Leave out a view whose cylinders' RMS residual exceeds this (px)."),
+         axial_sigma: float = typer.Option(0.5, "--axial-sigma", min=0.01, help="Prior 1-sigma (mm) of the focal "
+                                           "spot's offset along the beam, which the dome barely measures; the "
+                                           "labels' error bars carry it."),
+         min_views: int = typer.Option(6, min=3, help="Fewest measured views to accept.")):
+    """Where the focal spot really is at each C-arm pose, against the detector, from the dome's X-ray views.
+
+    A C-arm flexes as it turns: the focal spot moves by millimetres against the detector, so the header's SID,
+    spacing and principal point project pixels off. Each X-ray view of the dome (its cylinders found in the
+    session's CBCT, carried into the view through the C-arm model) measures the source's lateral offset to a few
+    hundredths of a mm; the views make a table over the angles rx and ry that label project interpolates. The
+    axial offset (a shorter or longer SID) changes the dome's magnification too little to measure well (the dome
+    is 110 mm across at ~700 mm from the source): it is fitted with the prior --axial-sigma, and each label's
+    error bar carries what remains of it.
+
+    Examples:
+
+        acquire run --plan calib_xray.yaml --out sessions/calib-xray
+
+        calibrate xray sessions/calib-xray --out calib/xray.yaml
+    """
+    from xray6d.calibration.ct import read_ct_series
+    from xray6d.calibration.dicomfile import DicomReadError, read_xray_frame
+    from xray6d.calibration.dome import segment_cylinders
+    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.targets import Dome, load_target
+    from xray6d.calibration.xray_flex import XrayTable, calibrate_views
+    from xray6d.errors import DicomGeometryError
+
+    plan, records = _session(session)
+    target = load_target(plan["object"])
+    if not isinstance(target, Dome):
+        raise ConfigError(session / "plan.yaml", "object", f"{target.name} is not a calibration dome")
+    carm = load_lab(plan["lab"]).carm
+    ct_folder = session / "ct"
+    if not (ct_folder / "cbct.json").is_file():
+        raise ConfigError(session, "ct/", "no CBCT series in this session; run a plan with a cbct: section")
+    vol = read_ct_series(ct_folder)
+    cyl = segment_cylinders(vol, target.spec)
+    table, scan_goal = _scan_table(vol, ct_folder)
+    views, unreadable = [], []
+    for r in records:
+        if "xray" not in r.get("files", {}):
+            continue
+        path = session / r["files"]["xray"]
+        try:
+            frame = read_xray_frame(path)
+        except (DicomGeometryError, DicomReadError) as exc:
+            error_line(str(exc), "view left out")
+            unreadable.append({"view": r["frame"], "status": "unreadable", "file": str(path), "why": str(exc)})
+            continue
+        views.append((r["frame"], _view_state(r, table, scan_goal), frame.xray, frame.stored))
+    if not views:
+        raise ConfigError(session / "frames.jsonl", "files.xray", "no X-ray frame in this session: the plan must "
+                          "expose at every pose (the bundled calib_xray plan does)")
+    t0 = time.monotonic()
+    done, left = calibrate_views(cyl, vol.T_iso_from_patient, np.array(table, float), views, carm,
+                                 target.spec.cylinder_diameter_mm / 2,
+                                 progress=lambda d, n: _progress(d, n, t0, "X-ray views"), axial_prior_mm=axial_sigma)
+    for v in [v for v in done if v.rms_px > gate_px]:
+        done.remove(v)
+        left.append({"view": v.view, "status": "left out", "why": f"cylinders' RMS {v.rms_px:.3f} px over "
+                     f"--gate-px {gate_px}"})
+    if len(done) < min_views:
+        why = "; ".join(f"{d['view']}: {d.get('why', d['status'])}" for d in left[:4])
+        raise ConfigError(session, "xray/", f"only {len(done)} of {len(views)} X-ray views measured (--min-views "
+                          f"{min_views}){': ' + why if why else ''}")
+    records_out = [v.record() for v in done]
+    tab = XrayTable.from_views(records_out, str(out))
+    off = np.array([v.offset_mm for v in done])
+    sd = np.array([np.sqrt(np.diag(v.cov_mm2))[:2] for v in done])  # the lateral part's
+    data = {"kind": "source offset per C-arm pose",
+            "frame": "detector axes: x along columns, y along rows, z along the central ray towards the detector; mm",
+            "axial": f"fitted with the prior N(0, {axial_sigma:g} mm): the dome's magnification barely changes with it",
+            "interpolation": "linear over (rx, ry) on the Delaunay triangulation of the poses; none outside them",
+            "range_deg": tab.range_deg, "session": str(session),
+            "summary": {"views": len(done), "offset_mm_max": round(float(np.linalg.norm(off[:, :2], axis=1).max()), 4),
+                        "sigma_mm_median": round(float(np.median(sd)), 5),
+                        "rms_px_median": round(float(np.median([v.rms_px for v in done])), 4),
+                        "header_rms_px_median": round(float(np.median([v.header_rms_px for v in done])), 3)},
+            "views": records_out, "left_out": left + unreadable}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    remove_temporaries(out)
+    _dump(out, data)
+    s = data["summary"]
+    typer.echo(f"{out}: {len(done)} of {len(views) + len(unreadable)} views over rx {tab.range_deg['rx'][0]:.0f} to "
+               f"{tab.range_deg['rx'][1]:.0f}, ry {tab.range_deg['ry'][0]:.0f} to {tab.range_deg['ry'][1]:.0f} deg; source offset up to {s['offset_mm_max']:.2f} mm (1-sigma median "
+               f"{s['sigma_mm_median']:.3f} mm); cylinders {s['rms_px_median']:.3f} px RMS, "
+               f"{s['header_rms_px_median']:.2f} px with the header's geometry")
+
+
+def _scan_table(vol, ct_folder: Path) -> tuple[tuple, list]:
+    """(the table position at the CBCT (mm), the table position commanded for it) of a dome session."""
+    scan = json.loads((ct_folder / "cbct.json").read_text())
+    table = vol.table_mm
+    if table is None:
+        rb = scan["readback"]
+        table = (rb["tx"], rb["ty"], rb["tz"])
+    return table, [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")]
+
+
+def _view_state(record: dict, table, scan_goal: list) -> dict:
+    """A dome view's reported state, its table put back at the CBCT's where it was not commanded since: the rig
+    does not re-send an unchanged target, so the dome has not moved, and a read-back difference is encoder noise
+    that would shift the whole view."""
+    state = dict(record["readback"])
+    if [record.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")] == scan_goal:
+        state.update(zip(("tx", "ty", "tz"), table))
+    return state
 
 
 @app.command(short_help="The board's print scale, from table moves.")
