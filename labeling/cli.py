@@ -161,6 +161,13 @@ def project(
     else:
         typer.echo(f"  board: {b.get('source')} ({b.get('file')}), print scale {b['scale'][0]:.5f} x "
                    f"{b['scale'][1]:.5f}")
+    x = rep.get("xray", {})
+    if x.get("source") == "measured":
+        typer.echo(f"  X-ray geometry: measured per pose ({x.get('file')}), rx {x['range_deg']['rx'][0]:.0f} to "
+                   f"{x['range_deg']['rx'][1]:.0f}, ry {x['range_deg']['ry'][0]:.0f} to {x['range_deg']['ry'][1]:.0f} deg")
+    else:
+        typer.echo(f"  X-ray geometry: each frame's header (no {calib / 'xray.yaml'}; a C-arm that flexes projects "
+                   "pixels off it: calibrate xray measures it)")
     q = rep.get("quality", {})
     if "sigma_add_mm_median" in q:
         typer.echo(f"  predicted error (1 sigma): ADD median {q['sigma_add_mm_median']:.4f} mm, p90 "

@@ -45,6 +45,7 @@ from xray6d.dataset.deid import new_secret
 from xray6d.labeling.shape import BoardShape, estimate_shape
 from xray6d.labeling.uncertainty import PRINT_PRIOR_SIGMA, InputCovariance, Rest, label_sigma
 from xray6d.calibration.xray import project
+from xray6d.calibration.xray_flex import XrayTable, load_xray_table
 from xray6d.dataset.splits import split_frames
 from xray6d.dataset.writer import MASK_DIR, outer_meshes, write_frame, write_index
 
@@ -68,12 +69,16 @@ class Calibration:
     camera_cov: np.ndarray | None = None
     dome_cov: np.ndarray | None = None
     dome_d_intrinsics: np.ndarray | None = None  # (6, 4 + n): how the dome's solution moves with the camera's K, dist
+    #: the focal spot's offset per C-arm pose (``xray.yaml``, :mod:`xray6d.calibration.xray_flex`); None: the header's
+    xray: XrayTable | None = None
 
     @property
     def digest(self) -> str:
         h = hashlib.sha256()
         h.update(np.asarray(self.camera.K).tobytes() + np.asarray(self.camera.dist).tobytes())
         h.update(np.asarray(self.T_det_from_cam).tobytes())
+        if self.xray is not None:
+            h.update(self.xray.nodes.tobytes() + self.xray.offsets.tobytes() + self.xray.covs.tobytes())
         # The covariances set each label's error bar and the gate on it.
         for c in (self.camera_cov, self.dome_cov, self.dome_d_intrinsics):
             h.update(b"-" if c is None else np.asarray(c).tobytes())
@@ -81,7 +86,8 @@ class Calibration:
 
 
 def load_calibration(folder: str | Path) -> Calibration:
-    """``camera.yaml`` and ``dome.yaml`` of a calibration folder, as ``calibrate`` writes them."""
+    """``camera.yaml`` and ``dome.yaml`` of a calibration folder, as ``calibrate`` writes them, and ``xray.yaml``
+    where the folder has one."""
     folder = Path(folder)
     paths = {"camera": folder / "camera.yaml", "dome": folder / "dome.yaml"}
     for name, p in paths.items():
@@ -94,8 +100,12 @@ def load_calibration(folder: str | Path) -> Calibration:
         raise ConfigError(paths["dome"], "d_intrinsics", f"runs over {d_intrinsics.shape[1]} intrinsics, but "
                           f"camera.yaml's model has {camera.n_intrinsics}: this dome.yaml was calibrated through "
                           "another camera.yaml; run calibrate dome again with this one")
+    xray = None
+    if (folder / "xray.yaml").is_file():
+        paths["xray"] = folder / "xray.yaml"
+        xray = load_xray_table(paths["xray"])
     return Calibration(camera, load_dome(paths["dome"]), {k: str(v.resolve()) for k, v in paths.items()},
-                       read_camera_covariance(paths["camera"]), dome_cov, d_intrinsics)
+                       read_camera_covariance(paths["camera"]), dome_cov, d_intrinsics, xray)
 
 
 @dataclass(frozen=True)
@@ -259,6 +269,18 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     xray, ds = xframe.xray, xframe.dataset
     T_board_from_obj = prep.T_board_from_obj[int(rec["placement"])]
     state = rec.get("readback") or rec.get("commanded")
+    xray_cov = None
+    if job.calib.xray is not None:
+        # The focal spot where xray.yaml measured it at this pose, not where the header's geometry puts it.
+        at = None if state is None else job.calib.xray.offset(float(state["rx"]), float(state["ry"]))
+        if at is None:
+            where = "" if state is None else f" (rx {float(state['rx']):.1f}, ry {float(state['ry']):.1f} deg)"
+            r = job.calib.xray.range_deg
+            return out | {"status": "rejected", "reason": f"the C-arm's angles{where} lie outside the poses "
+                          f"xray.yaml measured (rx {r['rx'][0]:.0f} to {r['rx'][1]:.0f}, ry {r['ry'][0]:.0f} to "
+                          f"{r['ry'][1]:.0f} deg); calibrate xray over them, or label without xray.yaml"}
+        xray = replace(xray, source_offset_mm=tuple(float(v) for v in at[0]))
+        xray_cov = at[1]
     expected = None if state is None else expected_T_cam_from_board(job.geo, job.calib.T_det_from_cam, state)
     bp = board_pose(gray, prep.detector, [(prep.hull, T_board_from_obj)], job.gates, expected,
                     corners_board=prep.corners, detected=detected)
@@ -274,7 +296,7 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     sig = label_sigma(xray.T_src_from_det.matrix, job.calib.T_det_from_cam, bp.T_cam_from_board, T_board_from_obj,
                       corners[bp.used[0]], bp.used[1], job.calib.camera, bp.rms_px,
                       InputCovariance(job.calib.camera_cov, job.calib.dome_cov, job.board_sigma, job.board_prior,
-                                      job.calib.dome_d_intrinsics),
+                                      job.calib.dome_d_intrinsics, xray_cov),
                       (board.scale_x, board.scale_y), xray.K, job.geo.instrument.vertices,
                       job.geo.instrument.keypoints,
                       rest=None if prep.rests is None else prep.rests[int(rec["placement"])],
@@ -282,7 +304,8 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     out["sigma"] = sig.record()
     gated = sig.gated_add_mm(job.board_prior)
     if gated > job.gates.max_sigma_mm:
-        parts = ", ".join(f"{k} {v:.3f}" for k, v in sig.by_source.items() if not (k == "board" and job.board_prior))
+        parts = ", ".join(f"{k} {v:.3f}" for k, v in sig.by_source.items()
+                          if k != "xray" and not (k == "board" and job.board_prior))
         return out | {"status": "rejected", "reason": f"the label's predicted error is {gated:.3f} mm ADD (1 sigma; "
                       f"{parts} mm), over --max-sigma {job.gates.max_sigma_mm} mm"}
     w, h = xray.image_size
@@ -324,6 +347,9 @@ class LabelResult:
     #: where the board's print scale came from: ``source`` ``measured`` (CALIB/board.yaml, from calibrate board),
     #: ``given`` (--board) or ``nominal, unmeasured`` (the lab's file as it is), with ``file`` and ``scale``
     board: dict = field(default_factory=dict)
+    #: where the X-ray's geometry came from: ``source`` ``measured`` (CALIB/xray.yaml, from calibrate xray, with
+    #: ``file``) or ``header`` (each frame's DICOM header as it is)
+    xray: dict = field(default_factory=dict)
 
 
 def _journal_append(path: Path, rec: dict) -> None:
@@ -541,7 +567,9 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
     b = geos[0].board
     board_info = {**board_info, "scale": [b.scale_x, b.scale_y], "square_mm": b.square_mm,
                   **({"measured": b.measured} if b.measured else {})}
-    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes, board_info)
+    xray_info = {"source": "measured", "file": calib.files["xray"], "range_deg": calib.xray.range_deg} \
+        if calib.xray is not None else {"source": "header"}
+    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes, board_info, xray_info)
     from xray6d.labeling.report import write_report
 
     write_report(root, result, readers, geos, splits, calib.files)

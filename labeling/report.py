@@ -26,10 +26,13 @@ WORST = 16
 
 
 def pose_errors(T_label: np.ndarray, T_true: np.ndarray, K: np.ndarray, points_mm: np.ndarray,
-                keypoints_mm: np.ndarray) -> dict:
+                keypoints_mm: np.ndarray, K_label: np.ndarray | None = None) -> dict:
     """Errors of a label against truth: ADD (mean distance of the model points, mm), mean keypoint distance (px),
-    rotation (deg) and translation (mm, at the obj origin)."""
-    return {"add_mm": add(points_mm, T_true, T_label), "kp_px": proj_2d(keypoints_mm, K, T_true, T_label),
+    rotation (deg) and translation (mm, at the obj origin). ``K`` (3, 3) is the true projection; ``K_label`` the
+    label's where it differs (a C-arm that flexes), so that the keypoints compare where each puts them."""
+    kp = proj_2d(keypoints_mm, K, T_true, T_label) if K_label is None else float(np.linalg.norm(
+        project(K, T_true, keypoints_mm) - project(K_label, T_label, keypoints_mm), axis=1).mean())
+    return {"add_mm": add(points_mm, T_true, T_label), "kp_px": kp,
             "rot_deg": rotation_error_deg(T_true[:3, :3], T_label[:3, :3]),
             "trans_mm": float(np.linalg.norm(T_label[:3, 3] - T_true[:3, 3]))}
 
@@ -52,7 +55,7 @@ def truth_errors(records: list[dict], readers, geos) -> tuple[dict | None, dict[
         true_T[rec["frame"]] = np.array(truth["T_src_from_obj"][0])
         per[rec["frame"]] = pose_errors(np.array(rec["T_src_from_obj"][0]), true_T[rec["frame"]],
                                         np.array(truth["K_xray"]), geo.instrument.vertices,
-                                        geo.instrument.keypoints)
+                                        geo.instrument.keypoints, np.array(rec["K"]) if "K" in rec else None)
         if "sigma" in rec:
             d = pose_delta(np.array(rec["T_src_from_obj"][0]), true_T[rec["frame"]])
             sd = np.sqrt(np.clip(np.diag(np.array(rec["sigma"]["cov"])), 1e-300, None))
@@ -136,6 +139,7 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
                         "sigma_add_mm_by_source_median": {k: float(np.median([g["by_source"].get(k, 0.0) for g in sig]))
                                                           for k in sig[0]["by_source"]}} if sig else {})},
         "board": result.board,
+        "xray": result.xray,
         "board_shape": result.shapes,
         "rejected": rejected,
         "acquisition_failed": result.skipped,

@@ -14,10 +14,13 @@ A label is the chain ``T_src_from_obj = T_src_from_det · T_det_from_cam · T_ca
 - ``shape``: the board's estimated shape (:mod:`xray6d.labeling.shape`): each corner's height, through the PnP, and
   the surface's height and slope under the instrument, where its own corners are hidden (measured by hiding the same
   pattern elsewhere on the board), through the instrument's rest;
-- ``dome``: ``dome.yaml``'s covariance of ``T_det_from_cam`` (6, 6).
+- ``dome``: ``dome.yaml``'s covariance of ``T_det_from_cam`` (6, 6);
+- ``xray``: where ``xray.yaml`` gives the focal spot's offset at the frame's pose, its covariance (3, 3) mm²: the
+  source moves, so the label's translation moves against it, and the keypoints by ``(1 - SID / z)`` of it (the
+  principal point moves with the source, the magnification undoes part of it).
 
-The X-ray projection (SID, spacing, principal point from the header) is taken as exact, as labeling uses it; so is
-the instrument's seat on the board (the plan's placement).
+The header's SID and spacing are taken as exact, and so is its principal point where no ``xray.yaml`` is used; so
+is the instrument's seat on the board (the plan's placement).
 
 Pose errors are expressed as ``delta = (r, t)``: the rotation vector of ``R_label · R_trueᵀ`` (rad, src frame) and
 ``t_label - t_true`` (mm, src frame, at the ``obj`` origin), so ``cov`` is (6, 6) in that order.
@@ -36,7 +39,7 @@ from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matri
 
 #: the 1-sigma of an unmeasured print's scale per axis: printers are off by 0.1-0.5 %
 PRINT_PRIOR_SIGMA = 0.003
-SOURCES = ("view", "camera", "board", "shape", "dome")
+SOURCES = ("view", "camera", "board", "shape", "dome", "xray")
 COMPONENTS = ("rx", "ry", "rz", "tx", "ty", "tz")
 
 
@@ -56,6 +59,8 @@ class InputCovariance:
     board_prior: bool = False
     #: (6, 4 + n): how the dome's (r, t) moves with the camera's intrinsics (calibrate dome solves through that camera)
     dome_d_intrinsics: np.ndarray | None = None
+    #: (3, 3) mm²: the covariance of the focal spot's offset at this frame's pose (xray.yaml), None: no xray.yaml
+    xray: np.ndarray | None = None
 
 
 def _std(cov: np.ndarray) -> np.ndarray:
@@ -94,11 +99,13 @@ class LabelSigma:
         return _std(self.cov)
 
     def gated_add_mm(self, board_prior: bool) -> float:
-        """``add_mm`` without an unmeasured board's prior: the same for every frame, so it cannot tell a frame from
-        another, and ``label project`` says it once instead."""
-        if not board_prior:
+        """``add_mm`` without what is the same for every frame, so that it cannot tell a frame from another: an
+        unmeasured board's prior, which ``label project`` says once instead, and the X-ray's source offset
+        (xray.yaml), whose error bar is mostly the axial prior of the whole C-arm."""
+        skip = {"xray", "board"} if board_prior else {"xray"}
+        if not skip & set(self.by_source):
             return self.add_mm
-        return float(np.sqrt(sum(v ** 2 for k, v in self.by_source.items() if k != "board")))
+        return float(np.sqrt(sum(v ** 2 for k, v in self.by_source.items() if k not in skip)))
 
     def record(self) -> dict:
         sd = self.std
@@ -223,6 +230,10 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
         covs["shape"] = shape
     if inputs.dome is not None:
         covs["dome"] = Gd @ np.asarray(inputs.dome) @ Gd.T
+    if inputs.xray is not None and np.any(inputs.xray):
+        G = np.zeros((6, 3))
+        G[3:] = -np.eye(3)  # src keeps the detector's axes: only the translation moves
+        covs["xray"] = G @ np.asarray(inputs.xray) @ G.T
     cov = sum(covs.values())
 
     # The mesh's points and the keypoints, displaced by delta: d = t + r x (R x_i).
@@ -254,5 +265,13 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
     Jpi[:, 0, 0], Jpi[:, 0, 2] = fx / z, -fx * P[:, 0] / z ** 2
     Jpi[:, 1, 1], Jpi[:, 1, 2] = fy / z, -fy * P[:, 1] / z ** 2
     Jk = np.einsum("nij,njk->nik", Jpi, point_jac(keypoints_obj))
-    kp = float(np.sqrt(max(float(np.sum(cov * np.einsum("nij,nik->jk", Jk, Jk))) / len(Jk), 0.0)))
+    # The source's offset moves K's principal point with it: for it, a keypoint moves by (1/ps - f/z) per mm.
+    cov_pose = cov - covs.get("xray", 0.0)
+    kp2 = float(np.sum(cov_pose * np.einsum("nij,nik->jk", Jk, Jk))) / len(Jk)
+    if "xray" in covs:
+        sid = float(T_src_from_det[2, 3])
+        Jx = np.zeros((len(P), 2, 3))
+        Jx[:, 0, 0], Jx[:, 1, 1] = fx / sid - fx / z, fy / sid - fy / z
+        kp2 += float(np.sum(np.asarray(inputs.xray) * np.einsum("nij,nik->jk", Jx, Jx))) / len(Jx)
+    kp = float(np.sqrt(max(kp2, 0.0)))
     return LabelSigma(cov, add_of(cov), kp, {k: add_of(c) for k, c in covs.items()}, covs)
