@@ -254,8 +254,8 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
          out: Path = typer.Option(..., "--out", help="xray.yaml to write; put it in the calibration folder, where "
                                                      "label project --calib finds it."),
          gate_px: float = typer.Option(0.6, help="Leave out a view whose cylinders' RMS residual exceeds this (px)."),
-         axial_sigma: float = typer.Option(0.5, "--axial-sigma", min=0.01, help="Prior 1-sigma (mm) of the focal "
-                                           "spot's offset along the beam, which the dome barely measures; the "
+         axial_sigma: float = typer.Option(0.5, "--axial-sigma", min=0.01, help="1-sigma (mm) assumed for the "
+                                           "focal spot's offset along the beam, which the dome cannot measure; the "
                                            "labels' error bars carry it."),
          min_views: int = typer.Option(6, min=3, help="Fewest measured views to accept.")):
     """Where the focal spot really is at each C-arm pose, against the detector, from the dome's X-ray views.
@@ -264,9 +264,10 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
     spacing and principal point project pixels off. Each X-ray view of the dome (its cylinders found in the
     session's CBCT, carried into the view through the C-arm model) measures the source's lateral offset to a few
     hundredths of a mm; the views make a table over the angles rx and ry that label project interpolates. The
-    axial offset (a shorter or longer SID) changes the dome's magnification too little to measure well (the dome
-    is 110 mm across at ~700 mm from the source): it is fitted with the prior --axial-sigma, and each label's
-    error bar carries what remains of it.
+    axial offset (a shorter or longer SID) changes the dome's magnification too little to measure (the dome is
+    110 mm across at ~700 mm from the source): it stays the header's, and each label's error bar carries
+    --axial-sigma for it. Where the header's geometry fits the dome as well as the measured one, the C-arm does not
+    flex measurably, and a line says that label project is better off without xray.yaml.
 
     Examples:
 
@@ -326,7 +327,8 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
     sd = np.array([np.sqrt(np.diag(v.cov_mm2))[:2] for v in done])  # the lateral part's
     data = {"kind": "source offset per C-arm pose",
             "frame": "detector axes: x along columns, y along rows, z along the central ray towards the detector; mm",
-            "axial": f"fitted with the prior N(0, {axial_sigma:g} mm): the dome's magnification barely changes with it",
+            "axial": f"not measured (the dome's magnification barely changes with it): 0, the header's SID, with "
+                     f"a 1-sigma of {axial_sigma:g} mm",
             "interpolation": "linear over (rx, ry) on the Delaunay triangulation of the poses; none outside them",
             "range_deg": tab.range_deg, "session": str(session),
             "summary": {"views": len(done), "offset_mm_max": round(float(np.linalg.norm(off[:, :2], axis=1).max()), 4),
@@ -338,6 +340,11 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
     remove_temporaries(out)
     _dump(out, data)
     s = data["summary"]
+    if s["header_rms_px_median"] < 1.5 * s["rms_px_median"]:
+        error_line(f"the header's geometry fits the dome about as well as the measured one ({s['header_rms_px_median']:.2f}"
+                   f" against {s['rms_px_median']:.2f} px RMS): this C-arm does not flex measurably, and labels "
+                   f"would take on the measurement's noise ({s['sigma_mm_median']:.3f} mm); keep {out} out of "
+                   "label project's --calib folder", "warning")
     typer.echo(f"{out}: {len(done)} of {len(views) + len(unreadable)} views over rx {tab.range_deg['rx'][0]:.0f} to "
                f"{tab.range_deg['rx'][1]:.0f}, ry {tab.range_deg['ry'][0]:.0f} to {tab.range_deg['ry'][1]:.0f} deg; source offset up to {s['offset_mm_max']:.2f} mm (1-sigma median "
                f"{s['sigma_mm_median']:.3f} mm); cylinders {s['rms_px_median']:.3f} px RMS, "

@@ -65,18 +65,19 @@ def rodrigues_to_matrix(rvec) -> np.ndarray:
     return cv2.Rodrigues(r)[0]
 
 
-#: Below this angle (rad) OpenCV's matrix -> rvec is not used: its small-angle branch returns zero for every
-#: rotation under about 1e-5 rad (the round-trip property test found it).
+#: Within this angle (rad) of 0 or pi OpenCV's matrix -> rvec is not used: its small-angle branch returns zero for
+#: every rotation under about 1e-5 rad, and within ~1e-5 of pi its vector is ~1e-5 off (the round-trip property test
+#: found both).
 _SMALL_ANGLE = 1e-3
 
 
 def matrix_to_rodrigues(R: np.ndarray) -> np.ndarray:
     """(3, 3) rotation matrix to its Rodrigues vector (3,), angle in [0, pi].
 
-    OpenCV's, as PnP and projectPoints take it back, except for rotations under :data:`_SMALL_ANGLE`, where the
-    quaternion path is exact and OpenCV's is not."""
+    OpenCV's, as PnP and projectPoints take it back, except for rotations within :data:`_SMALL_ANGLE` of 0 or of
+    pi, where the quaternion path is exact and OpenCV's is not (near pi it loses ~1e-5 of the matrix)."""
     R = np.ascontiguousarray(_check_matrix(R))
-    if (np.trace(R) - 1.0) / 2.0 > np.cos(_SMALL_ANGLE):
+    if abs(np.trace(R) - 1.0) / 2.0 > np.cos(_SMALL_ANGLE):
         return Rotation.from_matrix(R).as_rotvec()
     return cv2.Rodrigues(R)[0].reshape(3)
 

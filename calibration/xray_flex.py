@@ -8,10 +8,10 @@ Per X-ray view of a dome session:
 
 1. the dome's cylinders come from the session's CBCT (:func:`xray6d.calibration.dome.segment_cylinders`), carried
    into the view as ``calibrate dome`` carries them: through the C-arm model at the reported angles and SID to the
-   detector, which flex does not move (the camera on it says so: ``dome.yaml``'s fit over every angle). The dome
-   sits at the isocentre, so the angles' read-back noise (0.02 deg) moves it by hundredths of a mm. Its pose from
-   the camera instead (the ends matched in each optical frame) was 0.3-0.9 mm off along the camera's tilt,
-   measured on the simulator, and is not used;
+   detector, which goes where the C-arm model puts it (only the source moves against it). The dome sits at the
+   isocentre, so the angles' read-back noise (0.02 deg) moves it by hundredths of a mm. Its pose from the camera
+   instead (the ends matched in each optical frame) was 0.3-0.9 mm off along the camera's tilt, measured on the
+   simulator, and is not used;
 2. each cylinder's projected centroid is measured in the X-ray: the stored values are linear in the line integral
    (MONOCHROME2, ``S = white + c ln I``), so the first moment of the background-subtracted values over the
    cylinder's footprint is the centroid of its line integral, whatever the detector's gain;
@@ -19,8 +19,8 @@ Per X-ray view of a dome session:
    cylinder's volume seen from the source, weighted by ``(SID / z)^2`` as a line-integral image weights it (not
    the projection of its centre, which differs by ~0.05 px). Its lateral part the cylinders measure to a few
    hundredths of a mm; its axial part (a longer or shorter SID) changes a 110 mm dome's magnification at ~700 mm
-   too little (~1 mm per view), so it is fitted with a prior, :data:`AXIAL_PRIOR_MM`, and the covariance carries
-   what remains into each label's error bar.
+   too little (~1 mm per view), so it stays the header's, and the covariance carries a prior 1-sigma for it,
+   :data:`AXIAL_PRIOR_MM`, into each label's error bar.
 
 The views make a table over the angles (:class:`XrayTable`) that ``label project`` interpolates where
 ``CALIB/xray.yaml`` is present.
@@ -46,8 +46,8 @@ from xray6d.errors import ConfigError
 #: header puts it (a few mm of flex is ~10 px), the narrow last ones keep neighbours and noise out
 PASSES_PX = (14.0, 8.0, 5.0, 5.0)
 RING_PX = 6  # width of the background ring around a footprint
-#: the prior 1-sigma of the axial offset (mm): what a lab assumes of its C-arm's SID along the beam before measuring.
-#: Flex bends the arm across the beam more than along it; a stated SID is rarely more than a few tenths of a mm off.
+#: the 1-sigma assumed for the axial offset (mm), which the dome cannot measure: an assumption, not a measurement,
+#: carried into every label's error bar (``calibrate xray --axial-sigma`` for a lab that knows its C-arm better)
 AXIAL_PRIOR_MM = 0.5
 #: a cylinder whose centroid lies further than this, and 3x the view's median, from the fit is left out (px)
 OUTLIER_PX = 0.4
@@ -98,7 +98,7 @@ def predicted_centroids(xray: XrayProjection, volume_det: np.ndarray) -> np.ndar
     return (uv * w).sum(1) / w.sum(1)
 
 
-def _footprints(xray: XrayProjection, rims_det: np.ndarray, pad_px: float, shape: tuple[int, int]) -> list:
+def footprint_masks(xray: XrayProjection, rims_det: np.ndarray, pad_px: float, shape: tuple[int, int]) -> list:
     """Per cylinder, the dilated silhouette as a boolean (h, w) mask, or None where it leaves the image."""
     h, w = shape
     P = transform_points(xray.T_src_from_det.matrix, rims_det.reshape(-1, 3))
@@ -120,8 +120,8 @@ def _footprints(xray: XrayProjection, rims_det: np.ndarray, pad_px: float, shape
 
 def measure_centroids(stored: np.ndarray, masks: list) -> tuple[np.ndarray, np.ndarray]:
     """((C, 2) px centroids, (C,) bool valid) of the cylinders' line integrals in ``stored`` (h, w), each over its
-    footprint mask: a plane fitted to a ring around the footprint (other footprints excluded) is the background,
-    and the centroid is the first moment of the background less the stored values. A footprint that touches
+    footprint mask: a quadratic surface fitted to a ring around the footprint (other footprints excluded) is the
+    background, and the centroid is the first moment of the background less the stored values. A footprint that touches
     another, leaves the image or holds no signal is not valid."""
     img = stored.astype(np.float64)
     C = len(masks)
@@ -185,13 +185,13 @@ class ViewFlex:
 def fit_view(name: str, state: dict, xray: XrayProjection, stored: np.ndarray, samples_det: CylinderSamples,
              min_cylinders: int = 5, axial_prior_mm: float = AXIAL_PRIOR_MM) -> ViewFlex | str:
     """The source offset of one X-ray view, its cylinders' samples given in the detector frame (mm); a string
-    saying why not where fewer than ``min_cylinders`` could be measured. The lateral part from the cylinders
-    alone, the axial one with the prior ``N(0, axial_prior_mm^2)``."""
+    saying why not where fewer than ``min_cylinders`` could be measured. The lateral part from the cylinders;
+    the axial one is not measured: 0, the header's SID, with the 1-sigma ``axial_prior_mm``."""
     offset = np.zeros(3)
     obs = valid = None
     for pad in PASSES_PX:
         xr = replace(xray, source_offset_mm=tuple(offset))
-        obs, valid = measure_centroids(stored, _footprints(xr, samples_det.rims, pad, stored.shape))
+        obs, valid = measure_centroids(stored, footprint_masks(xr, samples_det.rims, pad, stored.shape))
         if valid.sum() < min_cylinders:
             return f"{int(valid.sum())} cylinders measurable in the X-ray (at least {min_cylinders} needed)"
         sol = _solve(xray, samples_det.volume[valid], obs[valid], offset)
@@ -209,22 +209,16 @@ def fit_view(name: str, state: dict, xray: XrayProjection, stored: np.ndarray, s
         offset = sol.x
         res = sol.fun.reshape(-1, 2)
     n = int(valid.sum())
-    sigma_px = float(np.sqrt(max(float((sol.fun ** 2).sum()) / max(2 * n - 2, 1), 1e-6)))
-    # The axial part changes the magnification of a dome this size too little to measure on its own (~1 mm per
-    # view): it is fitted with the prior N(0, axial_prior_mm^2), so that the result and its covariance say what the
-    # view adds to what the lab knows, and the labels' error bar carries the rest.
-    vol, o = samples_det.volume[valid], obs[valid]
-
-    def resid(x):
-        r = predicted_centroids(replace(xray, source_offset_mm=tuple(x)), vol) - o
-        return np.r_[r.ravel(), sigma_px * x[2] / axial_prior_mm]
-
-    full = least_squares(resid, sol.x, method="lm", x_scale=1.0, diff_step=1e-6)
-    cov = np.linalg.pinv(full.jac.T @ full.jac) * sigma_px ** 2
-    res = full.fun[:-1].reshape(-1, 2)
-    header = predicted_centroids(xray, vol) - o
-    return ViewFlex(name, float(state["rx"]), float(state["ry"]), float(state["rz"]), float(xray.sid_mm), full.x,
-                    cov, float(np.sqrt(np.mean(np.sum(res ** 2, 1)))), n,
+    s2 = max(float((sol.fun ** 2).sum()) / max(2 * n - 2, 1), 1e-6)
+    # The axial part changes the magnification of a dome this size too little to measure (~1 mm per view): fitted
+    # with a prior it came out a few tenths of a mm off on a rigid C-arm, so it stays the header's, 0, and only its
+    # prior 1-sigma goes into the covariance, for the labels' error bars to carry.
+    cov = np.zeros((3, 3))
+    cov[:2, :2] = np.linalg.pinv(sol.jac.T @ sol.jac) * s2
+    cov[2, 2] = axial_prior_mm ** 2
+    header = predicted_centroids(xray, samples_det.volume[valid]) - obs[valid]
+    return ViewFlex(name, float(state["rx"]), float(state["ry"]), float(state["rz"]), float(xray.sid_mm),
+                    np.r_[sol.x[:2], 0.0], cov, float(np.sqrt(np.mean(np.sum(res ** 2, 1)))), n,
                     float(np.sqrt(np.mean(np.sum(header ** 2, 1)))))
 
 
@@ -271,7 +265,7 @@ def calibrate_views(cyl: Cylinders, T_iso_from_patient: np.ndarray, table_scan: 
 class XrayTable:
     """``xray.yaml``'s table of source offsets over the C-arm's angles rx, ry (deg), interpolated linearly on the
     Delaunay triangulation of its nodes (views at the same angles, whatever their rz and SID, are one node, their
-    offsets averaged by inverse variance). Gravity bends the arm by how it is tilted, and rz turns about the
+    lateral offsets averaged by inverse variance; the axial part's assumed variance is shared, not averaged down). Gravity bends the arm by how it is tilted, and rz turns about the
     vertical, so the table runs over rx and ry alone."""
 
     nodes: np.ndarray  # (N, 2) rx, ry deg
@@ -291,9 +285,14 @@ class XrayTable:
                 groups.append([v])
         nodes, offs, covs = [], [], []
         for g in groups:
-            W = [np.linalg.inv(np.asarray(v["cov_mm2"], float) + np.eye(3) * 1e-8) for v in g]
-            C = np.linalg.inv(sum(W))
-            offs.append(C @ sum(w @ np.asarray(v["offset_mm"], float) for w, v in zip(W, g)))
+            # The lateral part is each view's own measurement: averaged by inverse variance. The axial part's
+            # variance is an assumption shared by every view, which no number of views shrinks.
+            W = [np.linalg.inv(np.asarray(v["cov_mm2"], float)[:2, :2] + np.eye(2) * 1e-12) for v in g]
+            C = np.zeros((3, 3))
+            C[:2, :2] = np.linalg.inv(sum(W))
+            C[2, 2] = float(np.mean([np.asarray(v["cov_mm2"], float)[2, 2] for v in g]))
+            lateral = C[:2, :2] @ sum(w @ np.asarray(v["offset_mm"], float)[:2] for w, v in zip(W, g))
+            offs.append(np.r_[lateral, np.mean([float(v["offset_mm"][2]) for v in g])])
             covs.append(C)
             nodes.append([np.mean([v["rx"] for v in g]), np.mean([v["ry"] for v in g])])
         if len(nodes) < 3:
@@ -329,7 +328,9 @@ class XrayTable:
         b = T[:2] @ (q - T[2])
         w = np.r_[b, 1.0 - b.sum()]
         idx = tri.simplices[s]
-        return w @ self.offsets[idx], np.einsum("i,ijk->jk", w ** 2, self.covs[idx])
+        cov = np.einsum("i,ijk->jk", w ** 2, self.covs[idx])  # the nodes' lateral errors are independent
+        cov[2, 2] = float(w @ np.sqrt(self.covs[idx, 2, 2])) ** 2  # the axial assumption is one for all
+        return w @ self.offsets[idx], cov
 
 
 _TRI_CACHE: dict = {}

@@ -213,7 +213,12 @@ CASES = {
     "calibrate dome without its camera file": ("calibrate", lambda e: ["dome", str(e.session), "--camera",
                                                                       str(e.root / "no.yaml"), "--out",
                                                                       str(e.tmp("d.yaml"))], "not found"),
+    "calibrate xray from a cube session": ("calibrate", lambda e: ["xray", str(e.session), "--out",
+                                                                  str(e.tmp("x.yaml"))], "allowed: circle_plate, dome"),
     # -- label project
+    "label with an xray.yaml calibrate did not write": ("label", lambda e: [
+        "project", str(e.session), "--calib", str(_calib_with(e, "xray.yaml", "views: [{rx: 0}]\n")), "--out",
+        str(e.tmp("o"))], "views.0"),
     "label without calibration files": ("label", lambda e: ["project", str(e.session), "--calib",
                                                             str(e.tmp("d").parent), "--out", str(e.tmp("o"))],
                                         "camera.yaml"),
@@ -360,6 +365,14 @@ CASES = {
 def _truncate(p: Path) -> None:
     data = p.read_bytes()
     p.write_bytes(data[: len(data) // 2])
+
+
+def _calib_with(env, name: str, text: str) -> Path:
+    """A copy of the valid calibration folder with ``name`` written into it."""
+    d = env.tmp("calib")
+    shutil.copytree(env.calib, d)
+    (d / name).write_text(text)
+    return d
 
 
 def _spoiled_session(env, spoil) -> Path:
