@@ -215,6 +215,18 @@ def fit_view(name: str, state: dict, xray: XrayProjection, stored: np.ndarray, s
     # prior 1-sigma goes into the covariance, for the labels' error bars to carry.
     cov = np.zeros((3, 3))
     cov[:2, :2] = np.linalg.pinv(sol.jac.T @ sol.jac) * s2
+    # The larger of that and a delete-one jackknife over the cylinders: an error in one cylinder's CT geometry
+    # moves its centroid the same way in every pass, which the residuals alone take for noise (measured on the
+    # simulator: truth within the fit's own 1-sigma in 39-50 % of views, 50-61 % with the jackknife).
+    keep = np.flatnonzero(valid)
+    theta = []
+    for k in range(len(keep)):
+        m = np.delete(keep, k)
+        theta.append(_solve(xray, samples_det.volume[m], obs[m], sol.x).x[:2])
+    theta = np.array(theta)
+    jack = (len(theta) - 1) / len(theta) * (theta - theta.mean(0)).T @ (theta - theta.mean(0))
+    if np.trace(jack) > np.trace(cov[:2, :2]):
+        cov[:2, :2] = jack
     cov[2, 2] = axial_prior_mm ** 2
     header = predicted_centroids(xray, samples_det.volume[valid]) - obs[valid]
     return ViewFlex(name, float(state["rx"]), float(state["ry"]), float(state["rz"]), float(xray.sid_mm),
@@ -263,8 +275,8 @@ def calibrate_views(cyl: Cylinders, T_iso_from_patient: np.ndarray, table_scan: 
 
 @dataclass(frozen=True)
 class XrayTable:
-    """``xray.yaml``'s table of source offsets over the C-arm's angles rx, ry (deg), interpolated linearly on the
-    Delaunay triangulation of its nodes (views at the same angles, whatever their rz and SID, are one node, their
+    """``xray.yaml``'s table of source offsets over the C-arm's angles rx, ry (deg), interpolated linearly (the
+    offsets and the square roots of their covariances alike) on the Delaunay triangulation of its nodes (views at the same angles, whatever their rz and SID, are one node, their
     lateral offsets averaged by inverse variance; the axial part's assumed variance is shared, not averaged down). Gravity bends the arm by how it is tilted, and rz turns about the
     vertical, so the table runs over rx and ry alone."""
 
@@ -285,13 +297,12 @@ class XrayTable:
                 groups.append([v])
         nodes, offs, covs = [], [], []
         for g in groups:
-            # The lateral part is each view's own measurement: averaged by inverse variance. The axial part's
-            # variance is an assumption shared by every view, which no number of views shrinks.
+            # The lateral offsets are averaged by inverse variance; their error is mostly the dome's geometry,
+            # shared by every view, and the axial variance an assumption shared too: no number of views shrinks
+            # either, so the node keeps its views' mean covariance.
             W = [np.linalg.inv(np.asarray(v["cov_mm2"], float)[:2, :2] + np.eye(2) * 1e-12) for v in g]
-            C = np.zeros((3, 3))
-            C[:2, :2] = np.linalg.inv(sum(W))
-            C[2, 2] = float(np.mean([np.asarray(v["cov_mm2"], float)[2, 2] for v in g]))
-            lateral = C[:2, :2] @ sum(w @ np.asarray(v["offset_mm"], float)[:2] for w, v in zip(W, g))
+            C = np.mean([np.asarray(v["cov_mm2"], float) for v in g], axis=0)
+            lateral = np.linalg.inv(sum(W)) @ sum(w @ np.asarray(v["offset_mm"], float)[:2] for w, v in zip(W, g))
             offs.append(np.r_[lateral, np.mean([float(v["offset_mm"][2]) for v in g])])
             covs.append(C)
             nodes.append([np.mean([v["rx"] for v in g]), np.mean([v["ry"] for v in g])])
@@ -328,9 +339,18 @@ class XrayTable:
         b = T[:2] @ (q - T[2])
         w = np.r_[b, 1.0 - b.sum()]
         idx = tri.simplices[s]
-        cov = np.einsum("i,ijk->jk", w ** 2, self.covs[idx])  # the nodes' lateral errors are independent
-        cov[2, 2] = float(w @ np.sqrt(self.covs[idx, 2, 2])) ** 2  # the axial assumption is one for all
-        return w @ self.offsets[idx], cov
+        # The nodes' errors are taken as one error, not as independent ones that average down between them: the
+        # axial part is one assumption for all, and the lateral part is mostly the dome's own geometry (its
+        # cylinders as the CT found them), the same in every view. Measured on the simulator, independent errors
+        # put the labels' lateral truth within 1 sigma in 30-60 % of frames.
+        S = np.einsum("i,ijk->jk", w, np.array([_sqrtm(C) for C in self.covs[idx]]))
+        return w @ self.offsets[idx], S @ S.T
+
+
+def _sqrtm(C: np.ndarray) -> np.ndarray:
+    """The symmetric square root of a covariance (3, 3)."""
+    vals, vecs = np.linalg.eigh(C)
+    return (vecs * np.sqrt(np.clip(vals, 0.0, None))) @ vecs.T
 
 
 _TRI_CACHE: dict = {}

@@ -272,13 +272,16 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
     xray_cov = None
     if job.calib.xray is not None:
         # The focal spot where xray.yaml measured it at this pose, not where the header's geometry puts it.
-        at = None if state is None else job.calib.xray.offset(float(state["rx"]), float(state["ry"]))
+        if state is None:
+            return out | {"status": "rejected", "reason": "the frame has no C-arm angles (no readback or commanded "
+                          "state in frames.jsonl), which xray.yaml's table needs"}
+        at = job.calib.xray.offset(float(state["rx"]), float(state["ry"]))
         if at is None:
-            where = "" if state is None else f" (rx {float(state['rx']):.1f}, ry {float(state['ry']):.1f} deg)"
             r = job.calib.xray.range_deg
-            return out | {"status": "rejected", "reason": f"the C-arm's angles{where} lie outside the poses "
-                          f"xray.yaml measured (rx {r['rx'][0]:.0f} to {r['rx'][1]:.0f}, ry {r['ry'][0]:.0f} to "
-                          f"{r['ry'][1]:.0f} deg); calibrate xray over them, or label without xray.yaml"}
+            return out | {"status": "rejected", "reason": f"the C-arm's angles (rx {float(state['rx']):.1f}, ry "
+                          f"{float(state['ry']):.1f} deg) lie outside the poses xray.yaml measured (rx "
+                          f"{r['rx'][0]:.0f} to {r['rx'][1]:.0f}, ry {r['ry'][0]:.0f} to {r['ry'][1]:.0f} deg); "
+                          "calibrate xray over them, or label without xray.yaml"}
         xray = replace(xray, source_offset_mm=tuple(float(v) for v in at[0]))
         xray_cov = at[1]
     expected = None if state is None else expected_T_cam_from_board(job.geo, job.calib.T_det_from_cam, state)

@@ -177,8 +177,8 @@ def test_the_table_interpolates_linearly_inside_and_refuses_outside():
     for rx, ry in rng.uniform(-40, 40, (20, 2)):
         off, cov = tab.offset(rx, ry)
         np.testing.assert_allclose(off, f(rx, ry), atol=1e-9)
-        assert 0.0 < cov[0, 0] <= 0.02 ** 2 + 1e-15  # the nodes' own errors average down between them
-        assert np.isclose(cov[2, 2], 0.02 ** 2)  # an assumption shared by all nodes does not
+        # the nodes' errors are one error (the dome's geometry, the axial assumption): they do not average down
+        np.testing.assert_allclose(cov, np.eye(3) * 0.02 ** 2, atol=1e-12)
     assert tab.offset(40.5, 0.0) is not None  # within a degree of the measured poses
     assert tab.offset(45.0, 0.0) is None and tab.offset(0.0, -60.0) is None
 
