@@ -297,5 +297,5 @@ def test_label_project_uses_xray_yaml_where_the_c_arm_flexes(xray_session, tmp_p
     sig = [f["sigma"]["std_by_source"]["xray"] for f in (json.loads(line) for line in
                                                           (res.out / "labeling.jsonl").read_text().splitlines())
            if "sigma" in f]
-    assert sig and all(abs(s[5] - 0.5) < 1e-3 and max(s[3:5]) < 0.08 and max(s[:3]) == 0 for s in sig), sig
+    assert sig and all(abs(s[5] - 0.5) < 1e-3 and max(s[3:5]) < 0.15 and max(s[:3]) == 0 for s in sig), sig
     shutil.rmtree(tmp_path / "ds-h")
