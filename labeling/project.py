@@ -5,8 +5,9 @@ Per frame (:func:`label_frame`, run in a process pool): the board pose from the 
 
     T_src_from_obj = T_src_from_det(SID) · T_det_from_cam · T_cam_from_board · T_board_from_obj
 
-with SID, pixel spacing and principal point from that frame's DICOM, ``T_det_from_cam`` from ``dome.yaml`` and
-``T_board_from_obj`` from the session's plan; then the 9 projected keypoints, the true silhouette (the mesh
+with SID, pixel spacing and principal point from that frame's DICOM (and, where the calibration folder has an
+``xray.yaml``, the focal spot's offset measured at the frame's C-arm angles: ``XrayProjection.source_offset_mm``),
+``T_det_from_cam`` from ``dome.yaml`` and ``T_board_from_obj`` from the session's plan; then the 9 projected keypoints, the true silhouette (the mesh
 rasterised in the X-ray frame) and the frame's files. Nothing reads ``truth/``: :mod:`xray6d.labeling.report` compares
 with it afterwards, where a simulated session has it.
 

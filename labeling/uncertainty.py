@@ -265,13 +265,16 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
     Jpi[:, 0, 0], Jpi[:, 0, 2] = fx / z, -fx * P[:, 0] / z ** 2
     Jpi[:, 1, 1], Jpi[:, 1, 2] = fy / z, -fy * P[:, 1] / z ** 2
     Jk = np.einsum("nij,njk->nik", Jpi, point_jac(keypoints_obj))
-    # The source's offset moves K's principal point with it: for it, a keypoint moves by (1/ps - f/z) per mm.
+    # The source's offset moves K with it: its lateral part the principal point (a keypoint moves by 1/ps - f/z per
+    # mm), its axial part the focal length (by f (x/z) (1/z - 1/SID) per mm).
     cov_pose = cov - covs.get("xray", 0.0)
     kp2 = float(np.sum(cov_pose * np.einsum("nij,nik->jk", Jk, Jk))) / len(Jk)
     if "xray" in covs:
         sid = float(T_src_from_det[2, 3])
         Jx = np.zeros((len(P), 2, 3))
         Jx[:, 0, 0], Jx[:, 1, 1] = fx / sid - fx / z, fy / sid - fy / z
+        Jx[:, 0, 2] = fx * P[:, 0] / z * (1.0 / z - 1.0 / sid)
+        Jx[:, 1, 2] = fy * P[:, 1] / z * (1.0 / z - 1.0 / sid)
         kp2 += float(np.sum(np.asarray(inputs.xray) * np.einsum("nij,nik->jk", Jx, Jx))) / len(Jx)
     kp = float(np.sqrt(max(kp2, 0.0)))
     return LabelSigma(cov, add_of(cov), kp, {k: add_of(c) for k, c in covs.items()}, covs)
