@@ -26,14 +26,22 @@ FRAMES = ("obj", "board", "table", "iso", "src", "det", "cam")
 def check_transform(T) -> np.ndarray:
     """Return ``T`` as a (4, 4) float64 rigid transform; raise ``ValueError`` if it is not one."""
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError(f"expected a finite (4, 4) transform, got shape {T.shape}")
     R = T[:3, :3]
-    if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R.T @ R, np.eye(3), atol=1e-6):
+    # np.allclose's tests (its defaults for the last row, atol=1e-6 for orthonormality) without its overhead:
+    # every Pose is checked, some twenty a labeled frame.
+    if (np.abs(T[3] - _LAST_ROW) > _ROW_TOL).any() or (np.abs(R.T @ R - _EYE3) > _ORTHO_TOL).any():
         raise ValueError("not a rigid transform: rotation block is not orthonormal or last row is not [0 0 0 1]")
-    if np.linalg.det(R) < 0:
+    if np.dot(R[0], np.cross(R[1], R[2])) < 0:
         raise ValueError("not a rigid transform: rotation block is a reflection (det < 0)")
     return T
+
+
+_LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
+_EYE3 = np.eye(3)
+_ROW_TOL = 1e-8 + 1e-5 * _LAST_ROW  # np.allclose: |a - b| <= atol + rtol |b|
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE3
 
 
 def make_transform(R, t) -> np.ndarray:
