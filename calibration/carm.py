@@ -116,7 +116,8 @@ class CarmModel(Strict):
             raise ValueError("image_size_px and fov_diagonal_mm must be positive")
         if self.pixel_pitch_mm is not None:
             if not all(0.01 <= v <= 5.0 for v in self.pixel_pitch_mm):
-                raise ValueError(f"pixel_pitch_mm {list(self.pixel_pitch_mm)}: allowed 0.01 to 5 mm per axis (row, col)")
+                raise ValueError(f"pixel_pitch_mm {list(self.pixel_pitch_mm)}: allowed 0.01 to 5 mm per axis "
+                                 "(row, col)")
             panel = self.panel_diagonal_mm
             if self.fov_diagonal_mm.max > panel + 0.5:
                 raise ValueError(f"fov_diagonal_mm.max ({self.fov_diagonal_mm.max:g}) exceeds the panel's diagonal "

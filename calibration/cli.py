@@ -341,12 +341,13 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
     _dump(out, data)
     s = data["summary"]
     if s["header_rms_px_median"] < 1.5 * s["rms_px_median"]:
-        error_line(f"the header's geometry fits the dome about as well as the measured one ({s['header_rms_px_median']:.2f}"
-                   f" against {s['rms_px_median']:.2f} px RMS): this C-arm does not flex measurably, and labels "
-                   f"would take on the measurement's noise ({s['sigma_mm_median']:.3f} mm); keep {out} out of "
-                   "label project's --calib folder", "warning")
-    typer.echo(f"{out}: {len(done)} of {len(views) + len(unreadable)} views over rx {tab.range_deg['rx'][0]:.0f} to "
-               f"{tab.range_deg['rx'][1]:.0f}, ry {tab.range_deg['ry'][0]:.0f} to {tab.range_deg['ry'][1]:.0f} deg; source offset up to {s['offset_mm_max']:.2f} mm (1-sigma median "
+        error_line(f"the header's geometry fits the dome about as well as the measured one "
+                   f"({s['header_rms_px_median']:.2f} against {s['rms_px_median']:.2f} px RMS): this C-arm does not "
+                   f"flex measurably, and labels would take on the measurement's noise ({s['sigma_mm_median']:.3f} "
+                   f"mm); keep {out} out of label project's --calib folder", "warning")
+    (rx0, rx1), (ry0, ry1) = tab.range_deg["rx"], tab.range_deg["ry"]
+    typer.echo(f"{out}: {len(done)} of {len(views) + len(unreadable)} views over rx {rx0:.0f} to {rx1:.0f}, ry "
+               f"{ry0:.0f} to {ry1:.0f} deg; source offset up to {s['offset_mm_max']:.2f} mm (1-sigma median "
                f"{s['sigma_mm_median']:.3f} mm); cylinders {s['rms_px_median']:.3f} px RMS, "
                f"{s['header_rms_px_median']:.2f} px with the header's geometry")
 

@@ -275,10 +275,11 @@ def calibrate_views(cyl: Cylinders, T_iso_from_patient: np.ndarray, table_scan: 
 
 @dataclass(frozen=True)
 class XrayTable:
-    """``xray.yaml``'s table of source offsets over the C-arm's angles rx, ry (deg), interpolated linearly (the
-    offsets and the square roots of their covariances alike) on the Delaunay triangulation of its nodes (views at the same angles, whatever their rz and SID, are one node, their
-    lateral offsets averaged by inverse variance; the axial part's assumed variance is shared, not averaged down). Gravity bends the arm by how it is tilted, and rz turns about the
-    vertical, so the table runs over rx and ry alone."""
+    """``xray.yaml``'s table of source offsets over the C-arm's angles rx, ry (deg), interpolated linearly on the
+    Delaunay triangulation of its nodes, the offsets and the square roots of their covariances alike. Views at the
+    same angles, whatever their rz and SID, are one node: their lateral offsets averaged by inverse variance, their
+    covariances not averaged down. Gravity bends the arm by how it is tilted, and rz turns about the vertical, so
+    the table runs over rx and ry alone."""
 
     nodes: np.ndarray  # (N, 2) rx, ry deg
     offsets: np.ndarray  # (N, 3) mm

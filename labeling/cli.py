@@ -163,8 +163,9 @@ def project(
                    f"{b['scale'][1]:.5f}")
     x = rep.get("xray", {})
     if x.get("source") == "measured":
-        typer.echo(f"  X-ray geometry: measured per pose ({x.get('file')}), rx {x['range_deg']['rx'][0]:.0f} to "
-                   f"{x['range_deg']['rx'][1]:.0f}, ry {x['range_deg']['ry'][0]:.0f} to {x['range_deg']['ry'][1]:.0f} deg")
+        (rx0, rx1), (ry0, ry1) = x["range_deg"]["rx"], x["range_deg"]["ry"]
+        typer.echo(f"  X-ray geometry: measured per pose ({x.get('file')}), rx {rx0:.0f} to {rx1:.0f}, ry {ry0:.0f} "
+                   f"to {ry1:.0f} deg")
     else:
         typer.echo(f"  X-ray geometry: each frame's header (no {calib / 'xray.yaml'}; a C-arm that flexes projects "
                    "pixels off it: calibrate xray measures it)")

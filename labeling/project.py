@@ -7,9 +7,9 @@ Per frame (:func:`label_frame`, run in a process pool): the board pose from the 
 
 with SID, pixel spacing and principal point from that frame's DICOM (and, where the calibration folder has an
 ``xray.yaml``, the focal spot's offset measured at the frame's C-arm angles: ``XrayProjection.source_offset_mm``),
-``T_det_from_cam`` from ``dome.yaml`` and ``T_board_from_obj`` from the session's plan; then the 9 projected keypoints, the true silhouette (the mesh
-rasterised in the X-ray frame) and the frame's files. Nothing reads ``truth/``: :mod:`xray6d.labeling.report` compares
-with it afterwards, where a simulated session has it.
+``T_det_from_cam`` from ``dome.yaml`` and ``T_board_from_obj`` from the session's plan; then the 9 projected
+keypoints, the true silhouette (the mesh rasterised in the X-ray frame) and the frame's files. Nothing reads
+``truth/``: :mod:`xray6d.labeling.report` compares with it afterwards, where a simulated session has it.
 
 The dataset folder is built in ``<out>.partial/`` and renamed when complete; a journal (``labeling.jsonl``) records
 every frame done or left out, so an interrupted run continues where it stopped, and a re-run over a finished

@@ -1,6 +1,7 @@
 """Self-contained HTML pages (``report.html`` of a dataset and of an evaluation): one file that opens from disk in
-any browser, with no network and no server. Plots are embedded as PNG data URIs or inline SVG; the per-frame images are linked
-by their paths relative to the page, so that the page stays small and each tile opens the frame's own files.
+any browser, with no network and no server. Plots are embedded as PNG data URIs or inline SVG; the per-frame images
+are linked by their paths relative to the page, so that the page stays small and each tile opens the frame's own
+files.
 
 It lives in the top package because labeling and the model both write such a page, and neither may import the
 other (DESIGN §1).

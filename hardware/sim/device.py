@@ -263,7 +263,8 @@ class SimRig:
                               when=_dt.datetime.now())
         T_src_from_board, T_cam_from_board = self.lab.poses(true, xray)
         commanded = RigState(*self.target("carm"), *self.target("table"))
-        truth = truth_record(self.lab.true_projection(true, xray), commanded, true, reported, T_src_from_board, T_cam_from_board, T_src_from_obj,
+        truth = truth_record(self.lab.true_projection(true, xray), commanded, true, reported, T_src_from_board,
+                             T_cam_from_board, T_src_from_obj,
                              sop_instance_uid=str(ds.SOPInstanceUID),
                              objects=[pl.instrument.name for pl in placements],
                              T_board_from_obj=[self.lab.physical(pl).matrix.tolist() for pl in placements],

@@ -62,8 +62,8 @@ class SimFrame:
 
     def truth(self) -> dict:
         """The per-frame truth record of DESIGN §5 (``truth/<frame>.json``)."""
-        return truth_record(self.xray_true or self.xray, self.commanded, self.true, self.reported, self.T_src_from_board,
-                            self.T_cam_from_board, self.T_src_from_obj)
+        return truth_record(self.xray_true or self.xray, self.commanded, self.true, self.reported,
+                            self.T_src_from_board, self.T_cam_from_board, self.T_src_from_obj)
 
 
 def truth_record(xray: XrayProjection, commanded: RigState, true: RigState, reported: RigState,
