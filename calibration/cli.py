@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -203,29 +204,18 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
 
         calibrate dome sessions/calib-dome --camera calib/camera.yaml --out calib/dome.yaml
     """
-    from xray6d.calibration.ct import read_ct_series
     from xray6d.calibration.detect import detect_bright_ends
-    from xray6d.calibration.dome import calibrate_dome, segment_cylinders
-    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.dome import calibrate_dome
     from xray6d.calibration.results import load_camera
-    from xray6d.calibration.targets import Dome, load_target
 
     plan, records = _session(session)
     cam = load_camera(camera_file)
-    target = load_target(plan["object"])
-    if not isinstance(target, Dome):
-        raise ConfigError(session / "plan.yaml", "object", f"{target.name} is not a calibration dome")
-    carm = load_lab(plan["lab"]).carm
-    ct_folder = session / "ct"
-    if not (ct_folder / "cbct.json").is_file():
-        raise ConfigError(session, "ct/", "no CBCT series in this session; run a plan with a cbct: section")
-    vol = read_ct_series(ct_folder)
-    cyl = segment_cylinders(vol, target.spec)
-    table, scan_goal = _scan_table(vol, ct_folder)
+    d = _dome_session(session, plan)
+    target, vol, cyl, table = d.target, d.vol, d.cylinders, d.table
     views, unreadable = [], []
     for r, img in _camera_views(session, records, cam, camera_file, unreadable, "views"):
-        views.append((r["frame"], detect_bright_ends(img), _view_state(r, table, scan_goal)))
-    res = calibrate_dome(cyl, vol.T_iso_from_patient, np.array(table, float), views, cam, carm,
+        views.append((r["frame"], detect_bright_ends(img), d.view_state(r)))
+    res = calibrate_dome(cyl, vol.T_iso_from_patient, np.array(table, float), views, cam, d.carm,
                          gate_residual_mm=gate_mm, gate_rms_px=gate_px,
                          end_radius_mm=target.spec.cylinder_diameter_mm / 2,
                          sphere_radius_mm=target.spec.sphere_radius_mm)
@@ -275,25 +265,12 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
 
         calibrate xray sessions/calib-xray --out calib/xray.yaml
     """
-    from xray6d.calibration.ct import read_ct_series
     from xray6d.calibration.dicomfile import DicomReadError, read_xray_frame
-    from xray6d.calibration.dome import segment_cylinders
-    from xray6d.calibration.lab import load_lab
-    from xray6d.calibration.targets import Dome, load_target
     from xray6d.calibration.xray_flex import XrayTable, calibrate_views
     from xray6d.errors import DicomGeometryError
 
     plan, records = _session(session)
-    target = load_target(plan["object"])
-    if not isinstance(target, Dome):
-        raise ConfigError(session / "plan.yaml", "object", f"{target.name} is not a calibration dome")
-    carm = load_lab(plan["lab"]).carm
-    ct_folder = session / "ct"
-    if not (ct_folder / "cbct.json").is_file():
-        raise ConfigError(session, "ct/", "no CBCT series in this session; run a plan with a cbct: section")
-    vol = read_ct_series(ct_folder)
-    cyl = segment_cylinders(vol, target.spec)
-    table, scan_goal = _scan_table(vol, ct_folder)
+    d = _dome_session(session, plan)
     views, unreadable = [], []
     for r in records:
         if "xray" not in r.get("files", {}):
@@ -305,13 +282,13 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
             error_line(str(exc), "view left out")
             unreadable.append({"view": r["frame"], "status": "unreadable", "file": str(path), "why": str(exc)})
             continue
-        views.append((r["frame"], _view_state(r, table, scan_goal), frame.xray, frame.stored))
+        views.append((r["frame"], d.view_state(r), frame.xray, frame.stored))
     if not views:
         raise ConfigError(session / "frames.jsonl", "files.xray", "no X-ray frame in this session: the plan must "
                           "expose at every pose (the bundled calib_xray plan does)")
     t0 = time.monotonic()
-    done, left = calibrate_views(cyl, vol.T_iso_from_patient, np.array(table, float), views, carm,
-                                 target.spec.cylinder_diameter_mm / 2,
+    done, left = calibrate_views(d.cylinders, d.vol.T_iso_from_patient, np.array(d.table, float), views, d.carm,
+                                 d.target.spec.cylinder_diameter_mm / 2,
                                  progress=lambda d, n: _progress(d, n, t0, "X-ray views"), axial_prior_mm=axial_sigma)
     for v in [v for v in done if v.rms_px > gate_px]:
         done.remove(v)
@@ -352,24 +329,50 @@ def xray(session: Path = typer.Argument(..., help="Session folder of a dome plan
                f"{s['header_rms_px_median']:.2f} px with the header's geometry")
 
 
-def _scan_table(vol, ct_folder: Path) -> tuple[tuple, list]:
-    """(the table position at the CBCT (mm), the table position commanded for it) of a dome session."""
+@dataclass(frozen=True)
+class _DomeSession:
+    """What ``calibrate dome`` and ``calibrate xray`` read of a dome session: the dome, the lab's C-arm model, the
+    CBCT and the cylinders found in it, the table position at the scan (mm) and the one commanded for it."""
+
+    target: object
+    carm: object
+    vol: object
+    cylinders: object
+    table: tuple
+    scan_goal: list
+
+    def view_state(self, record: dict) -> dict:
+        """A view's reported state, its table put back at the CBCT's where it was not commanded since: the rig
+        does not re-send an unchanged target, so the dome has not moved, and a read-back difference is encoder
+        noise that would shift the whole view."""
+        state = dict(record["readback"])
+        if [record.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")] == self.scan_goal:
+            state.update(zip(("tx", "ty", "tz"), self.table))
+        return state
+
+
+def _dome_session(session: Path, plan: dict) -> _DomeSession:
+    """:class:`_DomeSession` of ``session``; exit 2 where its object is no dome or it has no CBCT."""
+    from xray6d.calibration.ct import read_ct_series
+    from xray6d.calibration.dome import segment_cylinders
+    from xray6d.calibration.lab import load_lab
+    from xray6d.calibration.targets import Dome, load_target
+
+    target = load_target(plan["object"])
+    if not isinstance(target, Dome):
+        raise ConfigError(session / "plan.yaml", "object", f"{target.name} is not a calibration dome")
+    carm = load_lab(plan["lab"]).carm
+    ct_folder = session / "ct"
+    if not (ct_folder / "cbct.json").is_file():
+        raise ConfigError(session, "ct/", "no CBCT series in this session; run a plan with a cbct: section")
+    vol = read_ct_series(ct_folder)
     scan = json.loads((ct_folder / "cbct.json").read_text())
     table = vol.table_mm
     if table is None:
         rb = scan["readback"]
         table = (rb["tx"], rb["ty"], rb["tz"])
-    return table, [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")]
-
-
-def _view_state(record: dict, table, scan_goal: list) -> dict:
-    """A dome view's reported state, its table put back at the CBCT's where it was not commanded since: the rig
-    does not re-send an unchanged target, so the dome has not moved, and a read-back difference is encoder noise
-    that would shift the whole view."""
-    state = dict(record["readback"])
-    if [record.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")] == scan_goal:
-        state.update(zip(("tx", "ty", "tz"), table))
-    return state
+    return _DomeSession(target, carm, vol, segment_cylinders(vol, target.spec), tuple(table),
+                        [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")])
 
 
 @app.command(short_help="The board's print scale, from table moves.")

@@ -281,7 +281,6 @@ def solve_joint(views: list[ViewMatch], X_views: list[np.ndarray], T_det_from_is
     return make_transform(rodrigues_to_matrix(x[:3]), x[3:]), r.reshape(-1, 2), cov
 
 
-#: steps for the derivative of the solution by the camera's fx, fy, cx, cy (px), k1, k2 (1), p1, p2 (1), k3 (1)
 #: Central-difference steps for fx, fy, cx, cy (px) and each coefficient, in OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6
 #: s1 s2 s3 s4 tau_x tau_y; a fisheye's k1-k4 take the first four).
 _INTRINSIC_STEPS = np.array([0.05, 0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-5, 1e-5, 1e-4, 1e-4, 1e-4, 1e-4,

@@ -29,6 +29,7 @@ The views make a table over the angles (:class:`XrayTable`) that ``label project
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 
 import cv2
@@ -312,6 +313,10 @@ class XrayTable:
                               "are needed to interpolate (the bundled calib_xray plan has 49)")
         return cls(np.array(nodes), np.array(offs), np.array(covs), str(path))
 
+    @cached_property
+    def _triangulation(self) -> Delaunay:
+        return Delaunay(self.nodes)
+
     @property
     def range_deg(self) -> dict:
         return {"rx": [float(self.nodes[:, 0].min()), float(self.nodes[:, 0].max())],
@@ -320,7 +325,7 @@ class XrayTable:
     def offset(self, rx: float, ry: float, tolerance_deg: float = 1.0) -> tuple[np.ndarray, np.ndarray] | None:
         """(offset (3,) mm, covariance (3, 3) mm²) at the angles (deg), or None outside the calibrated poses'
         hull by more than ``tolerance_deg`` (an extrapolated flex is a guess, not a measurement)."""
-        tri = _delaunay(self.nodes.tobytes(), self.nodes.shape)
+        tri = self._triangulation
         q = np.array([rx, ry], float)
         s = int(tri.find_simplex(q))
         if s < 0:
@@ -352,16 +357,6 @@ def _sqrtm(C: np.ndarray) -> np.ndarray:
     """The symmetric square root of a covariance (3, 3)."""
     vals, vecs = np.linalg.eigh(C)
     return (vecs * np.sqrt(np.clip(vals, 0.0, None))) @ vecs.T
-
-
-_TRI_CACHE: dict = {}
-
-
-def _delaunay(key: bytes, shape: tuple) -> Delaunay:
-    if key not in _TRI_CACHE:
-        _TRI_CACHE.clear()
-        _TRI_CACHE[key] = Delaunay(np.frombuffer(key).reshape(shape))
-    return _TRI_CACHE[key]
 
 
 def _closest_in_triangle(p: np.ndarray, tri: np.ndarray) -> np.ndarray:

@@ -267,7 +267,7 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
     Jk = np.einsum("nij,njk->nik", Jpi, point_jac(keypoints_obj))
     # The source's offset moves K with it: its lateral part the principal point (a keypoint moves by 1/ps - f/z per
     # mm), its axial part the focal length (by f (x/z) (1/z - 1/SID) per mm).
-    cov_pose = cov - covs.get("xray", 0.0)
+    cov_pose = sum(c for k, c in covs.items() if k != "xray")
     kp2 = float(np.sum(cov_pose * np.einsum("nij,nik->jk", Jk, Jk))) / len(Jk)
     if "xray" in covs:
         sid = float(T_src_from_det[2, 3])

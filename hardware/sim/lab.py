@@ -58,11 +58,11 @@ class SimFrame:
     T_cam_from_board: Pose
     T_src_from_obj: tuple[Pose, ...]  # one per placement
     #: the projection the exposure really made: ``xray`` unless the C-arm flexes (``carm.flex_mm``)
-    xray_true: XrayProjection | None = None
+    xray_true: XrayProjection
 
     def truth(self) -> dict:
         """The per-frame truth record of DESIGN §5 (``truth/<frame>.json``)."""
-        return truth_record(self.xray_true or self.xray, self.commanded, self.true, self.reported,
+        return truth_record(self.xray_true, self.commanded, self.true, self.reported,
                             self.T_src_from_board, self.T_cam_from_board, self.T_src_from_obj)
 
 
