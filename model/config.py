@@ -91,6 +91,10 @@ class Hyper(Strict):
     zoom_true: float = Field(0.33, ge=0, le=1, description="zoom-in stage: weight w of the true pose's keypoint "
                              "loss beside (1 - w) times the smallest over the poses the whole frame cannot tell "
                              "apart")
+    # The zoom-in stage of a class with fiducials also predicts where they are (its extra points); their set loss
+    # is added to the keypoint loss with this weight (model.loss.PoseLoss).
+    fiducial: float = Field(1.0, ge=0, description="zoom-in stage: weight of the fiducials' set loss beside the "
+                                                   "keypoint loss")
     aug: Augment = Field(default_factory=Augment, description="augmentation ranges")
 
 
@@ -121,6 +125,8 @@ class TrainConfig(Strict):
                                            "around the objects, against their true pose; needs first; 0: the "
                                            "whole-frame stage")
     zoom_context: float = Field(1.5, ge=1, le=4, description="zoom-in window side over the keypoints' extent")
+    zoom_fiducials: bool = Field(True, description="with zoom: the stage also predicts where a class's fiducials "
+                                 "are (its balls), and the pose is chosen among those its body allows by them")
     first: Optional[str] = Field(None, description="with zoom: best.pt of the whole-frame stage, which the zoom-in "
                                                    "stage runs after; the run's checkpoints hold both")
     save_period_s: float = Field(0.0, ge=0, description="last.pt and results.png at most this often (s); 0, the "

@@ -66,8 +66,9 @@ def read_backgrounds(folder: str | Path, channels: int, limit: int = 500) -> lis
 class Sample:
     """One prepared image: ``image`` (C, H, W) float32, ``K`` (3, 3) of that image, ``targets`` (M, G, 9, 2) pixels
     (per object the keypoints of each pose the view cannot tell apart, :func:`xray6d.model.geometry.view_poses`,
-    padded to G by repeating the first), ``classes`` (M,), and the affine ``A`` (3, 3) from the source image to this
-    one."""
+    padded to G by repeating the first), ``classes`` (M,), the affine ``A`` (3, 3) from the source image to this
+    one, and ``fiducials`` (M, E, 2) pixels: the true projections of each object's fiducials (NaN past a class's
+    count; E = 0 unless asked for)."""
 
     image: np.ndarray
     K: np.ndarray
@@ -75,6 +76,7 @@ class Sample:
     classes: np.ndarray
     A: np.ndarray
     frame: str
+    fiducials: np.ndarray | None = None
 
     @property
     def keypoints(self) -> np.ndarray:
@@ -280,7 +282,7 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
             rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
             image: np.ndarray | None = None, crop_from: int | None = None,
             objects: tuple | None = None, stage: str = "whole", groups: int = 1,
-            zoom: tuple[int, float] | None = None, hyp: dict | None = None) -> Sample:
+            zoom: tuple[int, float] | None = None, hyp: dict | None = None, fiducials: int = 0) -> Sample:
     """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h).
 
     ``objects``: the dataset's classes (:class:`xray6d.calibration.instrument.ObjectModel`) for targets over the
@@ -289,6 +291,8 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
     ``zoom`` (size, context): instead of the frame, the zoom-in stage's window around one of its objects
     (:func:`xray6d.model.geometry.zoom_matrix`), jittered in training by ``hyp``'s ``zoom_shift`` and
     ``zoom_scale`` and turned by the augmentation's ``degrees``; ``size`` is then that square.
+
+    ``fiducials`` E: also the true projections of each object's fiducials (``objects`` needed), E a row.
 
     ``crop_from``: instead of the whole frame, a ``size`` window around an object of the frame letterboxed to
     ``crop_from`` (its long side): the pixel scale inference uses at input size ``crop_from``, on a fraction of the
@@ -338,12 +342,21 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
                 raise ValueError(f"class {objects[o.class_id].name} has {len(v)} view poses, {groups} allowed")
             tg[j] = np.concatenate([v, np.repeat(v[:1], groups - len(v), axis=0)])
     tg = apply_affine_2d(A, tg.reshape(-1, 2)).reshape(-1, groups, 9, 2)
+    fid = np.full((len(tg), fiducials, 2), np.nan)
+    if fiducials and objects is not None:
+        from xray6d.calibration.xray import project
+
+        for j, o in enumerate(frame.objects):
+            f = objects[o.class_id].fiducials
+            if f is not None:
+                n = min(len(f.centres_mm), fiducials)
+                fid[j, :n] = apply_affine_2d(A, project(frame.K, o.T_src_from_obj, f.centres_mm[:n]))
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, tg[:, 0], xray, rng)
     # A target whose centroid left the image cannot be assigned to a cell; drop it.
     inside = np.all((tg[:, 0, 0] >= 0) & (tg[:, 0, 0] <= np.array(size) - 1), axis=1) if len(tg) else []
-    tg, cls = tg[inside], cls[inside]
-    return Sample(to_chw(out), A @ frame.K, tg, cls, A, frame.frame)
+    tg, cls, fid = tg[inside], cls[inside], fid[inside]
+    return Sample(to_chw(out), A @ frame.K, tg, cls, A, frame.frame, fid)
 
 
 class PoseDataset(torch.utils.data.Dataset):
@@ -352,15 +365,17 @@ class PoseDataset(torch.utils.data.Dataset):
     Inputs are ``img`` x ``img`` (training), or ``size`` (w, h) for the rectangular inputs of evaluation; with
     ``crop`` > 0, ``crop`` x ``crop`` windows around the objects at the scale of input size ``img``
     (:func:`prepare`); with ``zoom`` (size, context), the zoom-in stage's windows. ``objects``: targets over the
-    poses the view of ``stage`` cannot tell apart (:func:`prepare`); each row of targets then holds G of them.
+    poses the view of ``stage`` cannot tell apart (:func:`prepare`); each row of targets then holds G of them, and
+    with ``fiducials`` E the projections of E fiducials after them (:class:`xray6d.model.loss.PoseLoss`).
     """
 
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
                  cache: bool = False, size: tuple[int, int] | None = None, crop: int = 0,
                  objects: tuple | None = None, stage: str = "whole", zoom: tuple[int, float] | None = None,
-                 hyp: dict | None = None):
+                 hyp: dict | None = None, fiducials: int = 0):
         self.frames = frames
+        self.fiducials = int(fiducials)
         self.objects, self.stage, self.zoom, self.hyp = objects, stage, zoom, hyp
         self.groups = 1 if objects is None else target_count(objects, stage)
         self.channels = channels
@@ -384,15 +399,17 @@ class PoseDataset(torch.utils.data.Dataset):
                 self._cache[i] = read_image(self.frames[i].image_path, self.channels)
             image = self._cache[i]
         s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image,
-                    self.crop_from, self.objects, self.stage, self.groups, self.zoom, self.hyp)
-        t = np.zeros((len(s.classes), 2 + 18 * self.groups), np.float32)
+                    self.crop_from, self.objects, self.stage, self.groups, self.zoom, self.hyp, self.fiducials)
+        n, g = len(s.classes), 18 * self.groups
+        t = np.zeros((n, 2 + g + 2 * self.fiducials), np.float32)
         t[:, 1] = s.classes
-        t[:, 2:] = s.targets.reshape(len(s.classes), 18 * self.groups)
+        t[:, 2:2 + g] = s.targets.reshape(n, g)
+        t[:, 2 + g:] = s.fiducials.reshape(n, 2 * self.fiducials)
         return torch.from_numpy(s.image), torch.from_numpy(t), torch.from_numpy(s.K), i
 
 
 def collate(batch):
-    """Stack images and K; concatenate targets (T, 2 + 18 G) with their image index in column 0."""
+    """Stack images and K; concatenate targets (T, 2 + 18 G + 2 E) with their image index in column 0."""
     imgs, targets, Ks, idx = zip(*batch)
     for j, t in enumerate(targets):
         t[:, 0] = j

@@ -10,12 +10,14 @@ evaluation needs no special case.
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import numpy as np
 
 from xray6d.calibration.xray import pixel_rays
 from xray6d.calibration.frames import transform_from_rvec
-from xray6d.calibration.rotations import rodrigues_to_matrix
+from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
 
 
 def rect_size(size: tuple[int, int], img: int) -> tuple[int, int]:
@@ -77,6 +79,81 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, K: np.ndarray) -> np
     if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
         return None
     return T
+
+
+def refine_pnp(points_3d: np.ndarray, points_2d: np.ndarray, K: np.ndarray, T0: np.ndarray) -> np.ndarray | None:
+    """:func:`solve_pnp`'s Levenberg-Marquardt step alone, started from ``T0`` (4, 4): for correspondences whose
+    pose is already near, where EPnP's start could fall into the other side of a shallow minimum. Same arguments
+    and result."""
+    K = np.asarray(K, dtype=np.float64)
+    obj = np.ascontiguousarray(points_3d, dtype=np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(points_2d, dtype=np.float64).reshape(-1, 2)
+    if not np.all(np.isfinite(img)) or len(obj) < 4:
+        return None
+    f = float(np.sqrt(abs(np.linalg.det(K[:2, :2]))))
+    img = np.ascontiguousarray(f * pixel_rays(K, img)[:, :2])
+    R0 = np.asarray(T0, dtype=np.float64)[:3, :3]
+    rvec0 = np.ascontiguousarray(matrix_to_rodrigues(R0), np.float64).reshape(3, 1)
+    tvec0 = np.ascontiguousarray(T0[:3, 3], dtype=np.float64).reshape(3, 1)
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, np.diag([f, f, 1.0]), None, rvec0, tvec0)
+    T = transform_from_rvec(rvec, tvec)
+    if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
+        return None
+    return T
+
+
+def pair_points(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
+    """The pairing of the points ``a`` (N, 2) with ``b`` (N, 2) of least total distance (px): ``col`` (N,), b's
+    index for each of a's, and the mean distance of those pairs."""
+    from scipy.optimize import linear_sum_assignment
+
+    d = np.linalg.norm(a[:, None] - b[None], axis=2)
+    row, col = linear_sum_assignment(d)
+    return col[np.argsort(row)], float(d[row, col].mean())
+
+
+def fiducial_pose(T_src_from_obj: np.ndarray, K: np.ndarray, obj, keypoints_px: np.ndarray,
+                  fiducials_px: np.ndarray) -> tuple[np.ndarray, float]:
+    """The pose the network's own fiducial points choose, and its mean fiducial distance (px).
+
+    ``T_src_from_obj`` (4, 4) is the pose of the box keypoints ``keypoints_px`` (9, 2), which only determine it up
+    to the poses the body and the depth mirror allow (:func:`view_poses` without fiducials: 48 for the cube).
+    ``fiducials_px`` (E, 2), in no order, are where the network sees ``obj``'s fiducials; the candidate whose
+    fiducials project nearest them as a set wins. Its pose is then re-solved (:func:`refine_pnp`) on each fiducial
+    point paired with its ball and, where the winner is a rotation of the body from the keypoints' own pose (not
+    its mirror in depth, whose keypoints differ from the winner's by the perspective, the cue to depth), on each
+    box keypoint paired with the winner's nearest projected keypoint. All pixels under ``K`` (3, 3), the input's.
+    A class without fiducials returns the pose as it is (distance NaN)."""
+    from xray6d.calibration.xray import project
+
+    T = np.asarray(T_src_from_obj, dtype=np.float64)
+    fid = obj.fiducials
+    pts = np.asarray(fiducials_px, dtype=np.float64).reshape(-1, 2)
+    if fid is None or len(pts) == 0 or not np.all(np.isfinite(pts)):
+        return T, float("nan")
+    n = min(len(pts), len(fid.centres_mm))
+    balls, pts = fid.centres_mm[:n], pts[:n]
+    cands = view_poses(T, obj, mirror=True, fiducials=False)
+    rotations = len(view_poses(T, obj, mirror=False, fiducials=False))  # the first ones; their mirrors follow
+    # All candidates at once: this runs on every frame of predict-pose (48 loops of pairing cost 3.5 ms).
+    src = np.einsum("gij,nj->gni", cands[:, :3, :3], balls) + cands[:, None, :3, 3]
+    proj = project(K, None, src.reshape(-1, 3)).reshape(len(cands), n, 2)
+    d = np.linalg.norm(pts[None, :, None] - proj[:, None], axis=3)  # (G, predicted, ball)
+    if n <= 6:
+        perms = np.array(list(itertools.permutations(range(n))))
+        costs = d[:, np.arange(n)[None], perms].mean(2).min(1)
+    else:
+        costs = np.array([pair_points(pts, p)[1] for p in proj])
+    g = int(np.argmin(costs))
+    best = cands[g]
+    col, cost = pair_points(pts, project(K, best, balls))
+    obj_pts, img_pts = balls[col], pts
+    if g < rotations:
+        kp = np.asarray(keypoints_px, dtype=np.float64).reshape(-1, 2)
+        kcol, _ = pair_points(kp, project(K, best, obj.keypoints_mm))
+        obj_pts, img_pts = np.vstack([obj.keypoints_mm[kcol], obj_pts]), np.vstack([kp, img_pts])
+    refined = refine_pnp(obj_pts, img_pts, K, best)
+    return (best if refined is None else refined), cost
 
 
 def canonical_pose(T_src_from_obj: np.ndarray, axis) -> np.ndarray:

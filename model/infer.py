@@ -17,7 +17,7 @@ from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import ObjectModel
 from xray6d.model.data import resample, to_chw
 from xray6d.model.fiducials import Reading, resolve
-from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, solve_pnp
+from xray6d.model.geometry import apply_affine_2d, fiducial_pose, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
 from xray6d.model.config import CONF_THRES, ENGINES, FIDUCIAL_MODES, REGISTER_MODES  # noqa: F401 - re-exported
 from xray6d.model.network import decode_all, fuse_conv_bn
@@ -104,8 +104,10 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
 
     ``zoom`` (:class:`xray6d.model.zoom.ZoomStage`), with the source ``image``: the second pass on a window around
     each detection; its keypoints and their PnP under the window's K replace the first stage's where it finds a
-    pose whose confidence stands for a smaller error in source pixels (:meth:`ZoomStage.replaces`). The result is
-    the network's pose (``T_network``), which the refinements below start from.
+    pose whose confidence stands for a smaller error in source pixels (:meth:`ZoomStage.replaces`); where the stage
+    also predicts a class's fiducials, they choose the pose among those its body allows, whichever stage's box
+    keypoints were kept (:func:`xray6d.model.geometry.fiducial_pose`). The result is the network's pose
+    (``T_network``), which the refinements below start from.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -136,10 +138,15 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
                 zconf = z.confidence
                 # Both confidences estimate the keypoints' error as a share of their input's diagonal: the one
                 # with the smaller error in source pixels wins. An untrained zoom-in leaves the first stage's pose.
-                T2 = solve_pnp(obj.keypoints_mm, z.keypoints_px, z.A @ K_src) \
-                    if zoom.replaces(score, image.shape, z) else None
+                K_win = z.A @ K_src
+                T2 = solve_pnp(obj.keypoints_mm, z.keypoints_px, K_win) if zoom.replaces(score, image.shape, z) \
+                    else None
                 if T2 is not None:
                     T, pts_src = T2, apply_affine_2d(np.linalg.inv(z.A), z.keypoints_px)
+                if T is not None and z.fiducials_px is not None and obj.fiducials is not None:
+                    # The box keypoints (the zoom-in's where kept, else the first stage's in the window) leave the
+                    # body's symmetric poses open; the zoom-in's own fiducial points choose among them.
+                    T, _ = fiducial_pose(T, K_win, obj, apply_affine_2d(z.A, pts_src), z.fiducials_px)
         T_net = None if T is None else T.copy()
         fid = obj.fiducials
         reading = None

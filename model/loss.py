@@ -1,15 +1,19 @@
 """The YOLOv5-6D training objective (DESIGN §9, paper § Training Objective) and the anchors it assigns against.
 
-Targets are (T, 2 + 18 G) rows ``image index, class, G x 9 x (x, y)`` keypoints in input pixels: the keypoints of
-each of the G poses the image cannot tell apart (:func:`xray6d.model.geometry.view_poses`; G = 1 for an object the
-view determines). Each target goes to every scale and anchor whose size matches the first keypoints' extent within
-``anchor_t`` (ratio either way), at the cell that holds its centroid and the two neighbours nearest to it (the
-decoded centroid reaches half a cell out).
+Targets are (T, 2 + 18 G + 2 E) rows ``image index, class, G x 9 x (x, y)`` keypoints in input pixels: the keypoints
+of each of the G poses the image cannot tell apart (:func:`xray6d.model.geometry.view_poses`; G = 1 for an object
+the view determines), then for a network with ``E`` extra points (the zoom-in stage's, :attr:`NetConfig.extra_kp`)
+the true projections of the object's E fiducials, NaN where its class has fewer. Each target goes to every scale and
+anchor whose size matches the first keypoints' extent within ``anchor_t`` (ratio either way), at the cell that holds
+its centroid and the two neighbours nearest to it (the decoded centroid reaches half a cell out).
 
 Per assignment:
 - keypoint loss: L1 between decoded and target keypoints in grid units of the scale, the smallest over the G (the
   minimum over admissible assignments: the prediction is pulled to the nearest pose the image allows, never to the
   midpoint of two);
+- fiducial loss (E > 0): L1 between the E decoded extra points and the fiducials' projections as a set, the smallest
+  over the E! ways to pair them: the balls look alike, and which is which follows from the pose the loss would
+  have the network find, so a fixed order would again ask for a discontinuous map;
 - confidence target: ``c = (exp(α (1 - D / d_T)) - 1) / (exp(α) - 1)`` for ``D < d_T``, else 0, with ``D`` the mean
   L1 distance of the 9 decoded points from the target (grid units, detached) and ``d_T = β sqrt(W² + H²)`` of the
   scale's grid. The paper writes ``exp(α(1 - D/d_T))``, which is ``e^α`` at a perfect prediction; the normalisation
@@ -20,6 +24,7 @@ The confidence BCE runs over every cell and anchor, weighted per scale.
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -60,12 +65,19 @@ class PoseLoss:
     ``hyp``: ``kp``, ``obj``, ``cls`` weights, ``alpha``, ``beta``, ``anchor_t``. ``first_weight`` w: the keypoint
     term is ``(1 - w) min_g L1_g + w L1_0``, the first target weighed beside the smallest (the zoom-in stage's true
     pose beside the whole frame's set, :func:`xray6d.model.data.stage_keypoints`); 0 for the whole frame.
+    ``hyp["fiducial"]`` weighs the fiducial term against the keypoint term, for a network with extra points.
     """
 
     def __init__(self, model: nn.Module, hyp: dict, first_weight: float = 0.0):
         det = model.module.detect if hasattr(model, "module") else model.detect
         self.anchors = det.anchors  # (3, na, 2) grid units
         self.nc = det.nc
+        self.nk = int(getattr(det, "num_kp", NUM_KP))
+        self.extra = self.nk - NUM_KP
+        if self.extra > 7:
+            raise ValueError(f"{self.extra} fiducials; the set loss pairs at most 7 (7! = 5040 pairings)")
+        # (P, E): every pairing of the E predicted points with the E fiducials
+        self.perms = torch.tensor(list(itertools.permutations(range(self.extra))), dtype=torch.long)
         self.hyp = hyp
         self.first_weight = float(first_weight)
         self.bce = nn.BCEWithLogitsLoss()
@@ -76,15 +88,32 @@ class PoseLoss:
         c = (torch.exp(alpha * (1 - dist / d_t)) - 1) / (math.exp(alpha) - 1)
         return torch.where(dist < d_t, c, torch.zeros_like(c))
 
+    def fiducial_l1(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """Mean over rows of the set L1 (grid units) between ``pred`` and ``target`` (n, E, 2): the smallest over the
+        pairings :attr:`perms` of the mean |pred_k - target_perm(k)|. Rows with a NaN target (a class with fewer
+        fiducials, or none) are left out."""
+        ok = torch.isfinite(target).all(2).all(1)
+        if not bool(ok.any()):
+            return pred.sum() * 0.0
+        p, t = pred[ok], target[ok]
+        cost = (p[:, :, None] - t[:, None]).abs().mean(-1)  # (n, E pred, E target)
+        perms = self.perms.to(cost.device)
+        k = torch.arange(self.extra, device=cost.device)
+        paired = cost[:, k[None].expand(len(perms), -1), perms]  # (n, P, E)
+        return paired.mean(-1).min(1).values.mean()
+
     def assign(self, raw: list[torch.Tensor], targets: torch.Tensor):
-        """Per scale: (image, anchor, gy, gx) indices and the targets' keypoints (n, G, 9, 2) in grid units, classes."""
+        """Per scale: (image, anchor, gy, gx) indices, the targets' keypoints (n, G, 9, 2) and fiducials (n, E, 2) in
+        grid units, classes."""
         out = []
+        cols = targets.shape[1] - 2 - 2 * self.extra
         for i, r in enumerate(raw):
             _, na, ny, nx, _ = r.shape
             if len(targets) == 0:
                 out.append(None)
                 continue
-            kp = targets[:, 2:].reshape(len(targets), -1, NUM_KP, 2) / STRIDES[i]  # (T, G, 9, 2)
+            kp = targets[:, 2:2 + cols].reshape(len(targets), -1, NUM_KP, 2) / STRIDES[i]  # (T, G, 9, 2)
+            fid = targets[:, 2 + cols:].reshape(len(targets), self.extra, 2) / STRIDES[i]  # (T, E, 2)
             ext = (kp[:, 0].amax(1) - kp[:, 0].amin(1)).clamp(min=1e-3)  # (T, 2)
             ratio = ext[None] / self.anchors[i][:, None]  # (na, T, 2)
             match = torch.max(ratio, 1 / ratio).amax(2) < self.hyp["anchor_t"]  # (na, T)
@@ -114,7 +143,7 @@ class PoseLoss:
             a_all, t_all = torch.cat(keep_a), torch.cat(keep_t)
             gx, gy = g[:, 0].clamp(0, nx - 1), g[:, 1].clamp(0, ny - 1)
             b = targets[t_all, 0].long()
-            out.append((b, a_all, gy, gx, kp[t_all], targets[t_all, 1].long()))
+            out.append((b, a_all, gy, gx, kp[t_all], targets[t_all, 1].long(), fid[t_all]))
         return out
 
     def __call__(self, raw: list[torch.Tensor], targets: torch.Tensor):
@@ -122,15 +151,19 @@ class PoseLoss:
         lkp = torch.zeros((), device=dev)
         lobj = torch.zeros((), device=dev)
         lcls = torch.zeros((), device=dev)
+        lfid = torch.zeros((), device=dev)
         for i, (r, asg) in enumerate(zip(raw, self.assign(raw, targets))):
             _, na, ny, nx, _ = r.shape
             tobj = torch.zeros(r.shape[:4], device=dev, dtype=r.dtype)
             if asg is not None:
-                b, a, gy, gx, tkp, tcls = asg
+                b, a, gy, gx, tkp, tcls, tfid = asg
                 ps = r[b, a, gy, gx]  # (n, no)
-                t = ps[:, :2 * NUM_KP].view(-1, NUM_KP, 2)
+                t = ps[:, :2 * self.nk].view(-1, self.nk, 2)
                 cell = torch.stack((gx, gy), 1).to(t.dtype)[:, None]
-                pkp = decode_keypoints(t, cell, self.anchors[i][a][:, None])
+                pall = decode_keypoints(t, cell, self.anchors[i][a][:, None])
+                pkp = pall[:, :NUM_KP]
+                if self.extra:
+                    lfid = lfid + self.fiducial_l1(pall[:, NUM_KP:], tfid)
                 l1 = (pkp[:, None] - tkp).abs().mean((2, 3))  # (n, G)
                 best = l1.detach().argmin(1)
                 w = self.first_weight
@@ -139,10 +172,12 @@ class PoseLoss:
                 dist = (pkp.detach() - near).abs().sum(-1).mean(-1)
                 tobj[b, a, gy, gx] = self.confidence_target(dist, (nx, ny)).to(tobj.dtype)
                 if self.nc > 1:
-                    tc = torch.zeros_like(ps[:, 2 * NUM_KP + 1:])
+                    tc = torch.zeros_like(ps[:, 2 * self.nk + 1:])
                     tc[torch.arange(len(tcls)), tcls] = 1.0
-                    lcls = lcls + self.bce(ps[:, 2 * NUM_KP + 1:], tc)
-            lobj = lobj + BALANCE[i] * self.bce(r[..., 2 * NUM_KP], tobj)
+                    lcls = lcls + self.bce(ps[:, 2 * self.nk + 1:], tc)
+            lobj = lobj + BALANCE[i] * self.bce(r[..., 2 * self.nk], tobj)
+        # The fiducial term joins the keypoint part: it is the keypoints' loss of the points that break the symmetry.
+        lkp = lkp + float(self.hyp.get("fiducial", 1.0)) * lfid
         lkp, lobj, lcls = lkp * self.hyp["kp"], lobj * self.hyp["obj"], lcls * self.hyp["cls"]
         bs = raw[0].shape[0]
         return (lkp + lobj + lcls) * bs, torch.stack((lkp, lobj, lcls)).detach()

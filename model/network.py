@@ -1,12 +1,14 @@
 """The YOLOv5-6D network (DESIGN §9, paper Fig. 2): CSP backbone (C3, SPPF), a BiFPN-style neck, and a keypoint head
 at strides 8, 16 and 32 with three anchors each.
 
-Per anchor and cell the head predicts ``2 * 9`` keypoint values, a confidence and ``nc`` class scores. Decoding, in
-grid units of that scale (cell ``(gx, gy)``, anchor ``(aw, ah)`` in cells):
+Per anchor and cell the head predicts ``2 * 9`` keypoint values (the box's centroid and corners; ``2 * (9 + E)``
+with ``E`` extra points, the fiducials of the zoom-in stage, :attr:`NetConfig.extra_kp`), a confidence and ``nc``
+class scores. Decoding, in grid units of that scale (cell ``(gx, gy)``, anchor ``(aw, ah)`` in cells):
 
 - centroid ``2 σ(t) - 0.5 + g``: can reach half a cell beyond its own, so neighbouring cells can be trained on it;
-- corner ``i``: ``g + 0.5 + t_i * a``: offsets scale with the anchor, so one output range serves small and large
-  objects (anchors come from the dataset's keypoint extents, :func:`xray6d.model.loss.dataset_anchors`).
+- corner ``i`` (and each extra point): ``g + 0.5 + t_i * a``: offsets scale with the anchor, so one output range
+  serves small and large objects (anchors come from the dataset's keypoint extents,
+  :func:`xray6d.model.loss.dataset_anchors`).
 
 Input is (B, C, H, W) float in [0, 1] with C = 1 (X-ray) or 3 (RGB), H and W multiples of 32.
 """
@@ -87,30 +89,38 @@ class SPPF(nn.Module):
 
 @dataclass(frozen=True)
 class NetConfig:
-    """What defines a network: variant, input channels, classes, anchors ``(3 scales, 3, 2)`` in pixels."""
+    """What defines a network: variant, input channels, classes, anchors ``(3 scales, 3, 2)`` in pixels, and
+    ``extra_kp``: points predicted after the 9 box keypoints (the zoom-in stage's fiducials; 0 elsewhere)."""
 
     variant: str
     channels: int
     nc: int
     anchors: tuple
+    extra_kp: int = 0
+
+    @property
+    def num_kp(self) -> int:
+        return NUM_KP + self.extra_kp
 
     def to_dict(self) -> dict:
         return {"variant": self.variant, "channels": self.channels, "nc": self.nc,
-                "anchors": [[list(map(float, a)) for a in s] for s in self.anchors]}
+                "anchors": [[list(map(float, a)) for a in s] for s in self.anchors], "extra_kp": self.extra_kp}
 
     @classmethod
     def from_dict(cls, d: dict) -> "NetConfig":
         return cls(d["variant"], int(d["channels"]), int(d["nc"]), tuple(tuple(tuple(a) for a in s)
-                                                                         for s in d["anchors"]))
+                                                                         for s in d["anchors"]),
+                   int(d.get("extra_kp", 0)))
 
 
 class Detect(nn.Module):
     """The keypoint head: one 1x1 convolution per scale."""
 
-    def __init__(self, nc: int, anchors, chs: tuple[int, int, int]):
+    def __init__(self, nc: int, anchors, chs: tuple[int, int, int], num_kp: int = NUM_KP):
         super().__init__()
         self.nc = nc
-        self.no = 2 * NUM_KP + 1 + nc
+        self.num_kp = int(num_kp)
+        self.no = 2 * self.num_kp + 1 + nc
         self.na = len(anchors[0])
         self.register_buffer("stride", torch.tensor(STRIDES, dtype=torch.float32), persistent=False)
         # anchors in grid units of their scale
@@ -124,8 +134,8 @@ class Detect(nn.Module):
         # false positives -- YOLOv5's prior; keypoint offsets start at zero.
         for conv, s in zip(self.m, STRIDES):
             b = conv.bias.view(self.na, -1).detach().clone()
-            b[:, 2 * NUM_KP] = math.log(8 / (640 / s) ** 2)
-            b[:, 2 * NUM_KP + 1:] = math.log(0.6 / max(self.nc - 0.99, 1.0))
+            b[:, 2 * self.num_kp] = math.log(8 / (640 / s) ** 2)
+            b[:, 2 * self.num_kp + 1:] = math.log(0.6 / max(self.nc - 0.99, 1.0))
             conv.bias = nn.Parameter(b.view(-1))
 
     def forward(self, feats: list[torch.Tensor]) -> list[torch.Tensor]:
@@ -143,24 +153,26 @@ class Detect(nn.Module):
         return out
 
 
-def decode_scale(raw: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Decode one scale's raw output (B, na, ny, nx, no) with anchors (na, 2) in grid units.
+def decode_scale(raw: torch.Tensor, anchors: torch.Tensor,
+                 num_kp: int = NUM_KP) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Decode one scale's raw output (B, na, ny, nx, no) with anchors (na, 2) in grid units, ``num_kp`` points a
+    prediction (:attr:`NetConfig.num_kp`).
 
-    Returns keypoints (B, na, ny, nx, 9, 2) in grid units, confidence logits (B, na, ny, nx) and class logits
+    Returns keypoints (B, na, ny, nx, num_kp, 2) in grid units, confidence logits (B, na, ny, nx) and class logits
     (B, na, ny, nx, nc).
     """
     b, na, ny, nx, _ = raw.shape
     gy, gx = torch.meshgrid(torch.arange(ny, device=raw.device, dtype=raw.dtype),
                             torch.arange(nx, device=raw.device, dtype=raw.dtype), indexing="ij")
     g = torch.stack((gx, gy), -1).view(1, 1, ny, nx, 1, 2)
-    t = raw[..., :2 * NUM_KP].view(b, na, ny, nx, NUM_KP, 2)
+    t = raw[..., :2 * num_kp].reshape(b, na, ny, nx, num_kp, 2)
     kp = decode_keypoints(t, g, anchors.view(1, na, 1, 1, 1, 2))
-    return kp, raw[..., 2 * NUM_KP], raw[..., 2 * NUM_KP + 1:]
+    return kp, raw[..., 2 * num_kp], raw[..., 2 * num_kp + 1:]
 
 
 def decode_keypoints(t: torch.Tensor, cell: torch.Tensor, anchor: torch.Tensor) -> torch.Tensor:
-    """Raw keypoint outputs (..., 9, 2) to grid units, given each row's cell (x, y) and anchor (w, h) in grid units,
-    both broadcastable to (..., 1, 2)."""
+    """Raw keypoint outputs (..., 9 [+ E], 2) to grid units, given each row's cell (x, y) and anchor (w, h) in grid
+    units, both broadcastable to (..., 1, 2)."""
     centre = 2 * torch.sigmoid(t[..., :1, :]) - 0.5 + cell
     corners = cell + 0.5 + t[..., 1:, :] * anchor
     return torch.cat((centre, corners), -2)
@@ -200,7 +212,7 @@ class YoloPose(nn.Module):
         self.down4 = Conv(c4, c4, 3, 2)
         self.bu5 = C3(c4 + c4, c5, n(3), shortcut=False)  # out P5
         self.up = nn.Upsample(scale_factor=2, mode="nearest")
-        self.detect = Detect(cfg.nc, cfg.anchors, (c3, c4, c5))
+        self.detect = Detect(cfg.nc, cfg.anchors, (c3, c4, c5), cfg.num_kp)
 
     def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
         p3 = self.b2(self.b1(self.stem(x)))
@@ -216,18 +228,18 @@ class YoloPose(nn.Module):
 
     @torch.no_grad()
     def predict(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Decoded predictions over all scales: keypoints (B, N, 9, 2) in input pixels, confidence (B, N) and
+        """Decoded predictions over all scales: keypoints (B, N, 9 [+ E], 2) in input pixels, confidence (B, N) and
         class probabilities (B, N, nc), N = 3 * sum(ny * nx)."""
-        return decode_all(self(x), self.detect.anchors)
+        return decode_all(self(x), self.detect.anchors, self.cfg.num_kp)
 
 
-def decode_all(raw: list[torch.Tensor], anchors: torch.Tensor):
+def decode_all(raw: list[torch.Tensor], anchors: torch.Tensor, num_kp: int = NUM_KP):
     """:meth:`YoloPose.predict` on raw outputs (shared with the ONNX graph, which ends at the raw outputs)."""
     kps, confs, clss = [], [], []
     for i, r in enumerate(raw):
-        kp, conf, cls = decode_scale(r, anchors[i])
+        kp, conf, cls = decode_scale(r, anchors[i], num_kp)
         b = r.shape[0]
-        kps.append(kp.reshape(b, -1, NUM_KP, 2) * STRIDES[i])
+        kps.append(kp.reshape(b, -1, num_kp, 2) * STRIDES[i])
         confs.append(torch.sigmoid(conf).reshape(b, -1))
         clss.append(torch.sigmoid(cls).reshape(b, -1, cls.shape[-1]))
     return torch.cat(kps, 1), torch.cat(confs, 1), torch.cat(clss, 1)

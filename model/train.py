@@ -98,6 +98,29 @@ def recalibrate_bn(model: nn.Module, frames, channels: int, img: int, images: in
     model.train(was_training)
 
 
+def fiducial_count(objects) -> int:
+    """E: the most fiducials any class of ``objects`` has (0 where none has any)."""
+    return max((len(o.fiducials.centres_mm) for o in objects if o.fiducials is not None), default=0)
+
+
+def head_into(first: dict, own: dict, detect) -> dict:
+    """The first stage's weights ``first`` for a network whose state is ``own``, with the keypoint head of another
+    output count (the zoom-in stage's extra points, :attr:`NetConfig.extra_kp`): each anchor's 9 box keypoints,
+    confidence and classes copied to their places, the extra points' outputs left as initialised."""
+    out = dict(first)
+    nk, nc, na = detect.num_kp, detect.nc, detect.na
+    for k, v in first.items():
+        if not k.startswith("detect.m.") or k not in own or own[k].shape == v.shape:
+            continue
+        mine = own[k].clone().view(na, 2 * nk + 1 + nc, *own[k].shape[1:])
+        theirs = v.view(na, -1, *v.shape[1:])
+        k0 = (theirs.shape[1] - 1 - nc) // 2
+        mine[:, :2 * k0] = theirs[:, :2 * k0]
+        mine[:, 2 * nk:] = theirs[:, 2 * k0:]
+        out[k] = mine.view(own[k].shape)
+    return out
+
+
 def next_run_dir(project: Path, name: str, exist_ok: bool) -> Path:
     d = project / name
     if exist_ok or not d.exists():
@@ -203,8 +226,9 @@ class Trainer:
         torch.manual_seed(opts.seed + self.rank)
 
         if ckpt is None:
+            extra = fiducial_count(ds.objects) if self.zoom and opts.zoom_fiducials else 0
             self.net = NetConfig(opts.cfg, ds.channels, len(ds.objects),
-                                 anchors_for(self.train_frames, opts.img, opts.seed, self.zoom))
+                                 anchors_for(self.train_frames, opts.img, opts.seed, self.zoom), extra)
             self.run_dir = next_run_dir(project, opts.name, opts.exist_ok)
         else:
             self.net = NetConfig.from_dict(ckpt["zoom"]["net"] if opts.zoom else ckpt["net"])
@@ -216,7 +240,7 @@ class Trainer:
             # which it already reads, are most of what it has to learn (from scratch it spends its budget there).
             # Its anchors are its windows' own.
             state = {k: v for k, v in self.first["model"].items() if not k.endswith("anchors")}
-            model.load_state_dict(state, strict=False)
+            model.load_state_dict(head_into(state, model.state_dict(), model.detect), strict=False)
         self._setup_optimiser(model, ckpt)
         self._setup_data()
         self.train_model = self.model
@@ -270,7 +294,8 @@ class Trainer:
                                    opts.hyp.aug.model_dump(), backgrounds, opts.seed, cache=opts.cache,
                                    crop=opts.crop,
                                    objects=None if opts.symmetric_targets == "as-labeled" else ds.objects,
-                                   stage="zoom" if self.zoom else "whole", zoom=self.zoom, hyp=self.hyp)
+                                   stage="zoom" if self.zoom else "whole", zoom=self.zoom, hyp=self.hyp,
+                                   fiducials=self.net.extra_kp)
         self.per_rank = max(opts.batch // self.world, 1)
         self.shuffle = torch.Generator()
         self.sampler = torch.utils.data.distributed.DistributedSampler(
@@ -369,7 +394,7 @@ class Trainer:
         if not hasattr(self, "_first_model"):
             self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
         stage = ZoomStage(module_forward(self.ema.ema, self.device), self.ema.ema.detect.anchors.detach().cpu(),
-                          *self.zoom, self.hyp["alpha"], self.hyp["beta"])
+                          *self.zoom, self.hyp["alpha"], self.hyp["beta"], self.net.num_kp)
         _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.per_rank,
                               self.device, shown, bop=False, zoom=stage, first_cache=self._first_cache)
         return summary, overall_fitness(summary)

@@ -23,7 +23,7 @@ import torch
 from xray6d.model.config import HYP
 from xray6d.model.data import resample, to_chw
 from xray6d.model.geometry import zoom_matrix
-from xray6d.model.network import decode_all
+from xray6d.model.network import NUM_KP, decode_all
 
 #: The default window: 256 px square, 1.5 times the detection's larger keypoint extent (the box's corners span the
 #: object, so a quarter of its size is left on each side for the first stage's error).
@@ -33,12 +33,14 @@ ZOOM_CONTEXT = 1.5
 
 @dataclass
 class ZoomResult:
-    """What the zoom-in found: ``keypoints_px`` (9, 2) in the window, its ``confidence``, and ``A`` (3, 3) from the
-    source image to the window."""
+    """What the zoom-in found: ``keypoints_px`` (9, 2) in the window, its ``confidence``, ``A`` (3, 3) from the
+    source image to the window, and ``fiducials_px`` (E, 2) in the window, where the stage predicts them (in no
+    order: which ball is which follows from the pose they choose, :func:`xray6d.model.geometry.fiducial_pose`)."""
 
     keypoints_px: np.ndarray
     confidence: float
     A: np.ndarray
+    fiducials_px: np.ndarray | None = None
 
 
 def predicted_error_px(confidence: float, alpha: float, beta: float, diagonal_px: float) -> float:
@@ -55,9 +57,10 @@ class ZoomStage:
     float32 -> raw per-scale outputs), the best prediction of ``class_id`` in it."""
 
     def __init__(self, forward, anchors: torch.Tensor, img: int = ZOOM_IMG, context: float = ZOOM_CONTEXT,
-                 alpha: float = HYP["alpha"], beta: float = HYP["beta"]):
+                 alpha: float = HYP["alpha"], beta: float = HYP["beta"], num_kp: int = NUM_KP):
         self.forward, self.anchors, self.img, self.context = forward, anchors, int(img), float(context)
         self.alpha, self.beta = float(alpha), float(beta)
+        self.num_kp = int(num_kp)
 
     def replaces(self, first_confidence: float, source_shape: tuple, z: "ZoomResult") -> bool:
         """Whether the zoom-in's keypoints are the better estimate: the error its confidence stands for, in source
@@ -76,11 +79,12 @@ class ZoomStage:
         if not np.all(np.isfinite(kp_src)):
             return None
         x, A = self.window(image, kp_src)
-        kp, conf, cls = decode_all(self.forward(x[None]), self.anchors)
+        kp, conf, cls = decode_all(self.forward(x[None]), self.anchors, self.num_kp)
         kp, conf, cls = kp[0].numpy(), conf[0].numpy(), cls[0].numpy()
         score = conf * cls[:, class_id] if cls.shape[-1] > 1 else conf
         j = int(np.argmax(score))
-        return ZoomResult(kp[j].astype(np.float64), float(score[j]), A)
+        pts = kp[j].astype(np.float64)
+        return ZoomResult(pts[:NUM_KP], float(score[j]), A, pts[NUM_KP:] if self.num_kp > NUM_KP else None)
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False) -> "ZoomStage | None":
@@ -98,7 +102,7 @@ class ZoomStage:
             model = model.to(memory_format=torch.channels_last)
         hyp = {**HYP, **(ckpt.get("hyp") or {})}
         return cls(module_forward(model, device, fast), model.detect.anchors.detach().cpu(), z["img"], z["context"],
-                   hyp["alpha"], hyp["beta"])
+                   hyp["alpha"], hyp["beta"], model.cfg.num_kp)
 
 
 def module_forward(model: torch.nn.Module, device: torch.device | str = "cpu", channels_last: bool = False):

@@ -356,6 +356,56 @@ def test_cube_targets_hold_every_view_pose_whichever_member_was_labeled(tmp_path
     assert seen > 5
 
 
+def test_zoom_fiducial_targets_are_the_true_balls_under_the_windows_K(tmp_path, cube):
+    """The zoom-in stage's extra targets: the true projections of the cube's balls under the window's K, whichever
+    member of the body's 24 was labeled, jittered, turned and sheared; NaN past the class's count."""
+    obj = _cube_class(cube)
+    rng = np.random.default_rng(8)
+    aug = {**DEFAULT_AUG, "background": 0.0, "occlusion": 0.0}
+    for k in range(10):
+        fr, img = _frame(tmp_path, cube, rng, 960, 742, (600, 800))
+        z = prepare(fr, 1, (256, 256), aug, np.random.default_rng(k), image=img, objects=(obj,), stage="zoom",
+                    zoom=(256, 1.5), groups=49, hyp={"zoom_shift": 0.06, "zoom_scale": 0.19}, fiducials=6)
+        assert z.fiducials.shape == (1, 6, 2) and np.isnan(z.fiducials[0, 5]).all()
+        np.testing.assert_allclose(z.fiducials[0, :5], project(z.K, fr.objects[0].T_src_from_obj,
+                                                              obj.fiducials.centres_mm), atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fiducial_points_choose_the_true_pose_among_the_48_whichever_the_box_keypoints_gave(cube, seed):
+    """Box keypoints of any of the 48 view poses and the balls' projections in a shuffled order give back the true
+    pose exactly (several K, seeds); with a pixel of noise on every point, the true member still (within 8 degrees,
+    4 % of depth). A class without fiducials keeps the pose it is given."""
+    from xray6d.calibration.pose_error import rotation_error_deg
+    from xray6d.model.geometry import fiducial_pose, view_poses
+
+    obj = _cube_class(cube)
+    rng = np.random.default_rng(seed)
+    for _ in range(6):
+        T = _pose(rng, (600, 800))
+        K = _K(rng, 256, 256) * np.array([[0.5], [0.5], [1]])  # a window's scale: the cube ~200 px across
+        P = view_poses(T, obj)
+        g = int(rng.integers(len(P)))
+        balls = project(K, T, obj.fiducials.centres_mm)[rng.permutation(len(obj.fiducials.centres_mm))]
+        got, cost = fiducial_pose(P[g], K, obj, project(K, P[g], obj.keypoints_mm), balls)
+        assert cost < 1e-6
+        np.testing.assert_allclose(got, T, atol=1e-6)
+        noisy, _ = fiducial_pose(P[g], K, obj, project(K, P[g], obj.keypoints_mm) + rng.normal(0, 1, (9, 2)),
+                                 balls + rng.normal(0, 1, balls.shape))
+        # the body's other rotations are 90 degrees or more off
+        assert rotation_error_deg(T[:3, :3], noisy[:3, :3]) < 8.0
+        assert abs(noisy[2, 3] / T[2, 3] - 1) < 0.04  # depth shows only as a change of scale
+    bare = replace_fiducials(obj)
+    kept, cost = fiducial_pose(P[g], K, bare, project(K, P[g], obj.keypoints_mm), balls)
+    assert np.isnan(cost) and np.array_equal(kept, P[g])
+
+
+def replace_fiducials(obj):
+    from dataclasses import replace
+
+    return replace(obj, fiducials=None)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31), st.floats(0.0, 1e-3))
 def test_view_rotation_error_is_the_smallest_angle_over_the_poses(seed, tiny):

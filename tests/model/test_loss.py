@@ -101,3 +101,61 @@ def test_a_true_target_weighed_beside_the_set_settles_on_a_member_where_the_imag
     # w = 1 is the L1 against the first target alone
     torch.testing.assert_close(PoseLoss(model, HYP, first_weight=1.0)(raw, _targets([y, x, y]))[1][0],
                                base(raw, _targets([y]))[1][0])
+
+
+def test_fiducial_points_are_scored_as_a_set_and_pulled_onto_distinct_balls():
+    """A zoom-in network with 5 extra points: their loss is the same whatever order the balls' targets come in, is
+    the smallest over the 120 pairings, skips a class without fiducials (NaN), and descent puts one point on each
+    ball, not every point on their mean."""
+    torch.manual_seed(0)
+    model = YoloPose(NetConfig("n", 1, 1, (((12, 12), (20, 20), (30, 30)),) * 3, extra_kp=5)).train()
+    raw = model(torch.rand(1, 1, 96, 96))
+    rng = np.random.default_rng(3)
+    kp = np.vstack([[48, 48], rng.uniform(36, 60, (8, 2))])
+    balls = rng.uniform(38, 58, (5, 2))
+
+    def targets(b):
+        t = np.zeros((1, 2 + 18 + 10), np.float32)
+        t[0, 2:20] = kp.reshape(-1)
+        t[0, 20:] = np.asarray(b, np.float32).reshape(-1)
+        return torch.from_numpy(t)
+
+    loss = PoseLoss(model, {**HYP, "obj": 0.0, "cls": 0.0})
+    _, a = loss(raw, targets(balls))
+    _, b = loss(raw, targets(balls[::-1]))
+    _, none = loss(raw, targets(np.full((5, 2), np.nan)))
+    _, off = loss(raw, targets(balls + 5.0))
+    torch.testing.assert_close(a, b)
+    assert none[0] < a[0] < off[0]
+    pred = torch.tensor(balls[[2, 0, 4, 1, 3]], dtype=torch.float32)[None] / 8
+    assert float(loss.fiducial_l1(pred, torch.tensor(balls, dtype=torch.float32)[None] / 8)) < 1e-6
+    end = _descend(loss, raw, targets(balls), steps=400)
+    from xray6d.model.network import decode_all
+
+    pts, conf, _ = decode_all(end, model.detect.anchors.detach(), 14)
+    # the assigned cells' predictions: those nearest the centroid keypoint
+    j = torch.linalg.norm(pts[0, :, 0] - torch.tensor([48.0, 48.0]), dim=1).argmin()
+    got = pts[0, j, 9:].detach().numpy()
+    nearest = np.linalg.norm(got[:, None] - balls[None], axis=2)
+    assert nearest.min(1).max() < 1.0 and len(set(nearest.argmin(1))) == 5, nearest
+
+
+def test_a_zoom_head_with_extra_points_starts_from_the_first_stages_head():
+    """The zoom-in stage's network, its head widened for the fiducials, loaded with the whole-frame stage's weights
+    (model.train.head_into) predicts the same box keypoints, confidence and classes as that stage."""
+    from xray6d.model.network import decode_all
+    from xray6d.model.train import head_into
+
+    anchors = (((12, 12), (20, 20), (30, 30)),) * 3
+    torch.manual_seed(1)
+    first = YoloPose(NetConfig("n", 1, 2, anchors)).eval()
+    zoom = YoloPose(NetConfig("n", 1, 2, anchors, extra_kp=5)).eval()
+    zoom.load_state_dict(head_into(first.state_dict(), zoom.state_dict(), zoom.detect))
+    x = torch.rand(1, 1, 64, 96)
+    with torch.no_grad():
+        k1, c1, s1 = decode_all(first(x), first.detect.anchors)
+        k2, c2, s2 = decode_all(zoom(x), zoom.detect.anchors, 14)
+    assert k2.shape[-2] == 14
+    torch.testing.assert_close(k2[..., :9, :], k1)
+    torch.testing.assert_close(c2, c1)
+    torch.testing.assert_close(s2, s1)

@@ -383,6 +383,7 @@ def test_two_stages_train_save_in_one_checkpoint_and_run_alike_in_eval_and_predi
     ck = load_checkpoint(res2.run_dir / "last.pt")
     first = load_checkpoint(res1.run_dir / "best.pt")
     assert ck["zoom"]["img"] == 64 and ck["zoom"]["context"] == 1.5 and ck["img"] == first["img"]
+    assert ck["zoom"]["net"]["extra_kp"] == 5 and first["net"]["extra_kp"] == 0  # the cube's five balls
     assert all(torch.equal(ck["model"][k], first["model"][k]) for k in first["model"])
     assert not all(torch.equal(ck["zoom"]["model"][k], ck["model"].get(k, torch.zeros(0)))
                    for k in ck["zoom"]["model"])
@@ -416,6 +417,7 @@ def test_two_stages_train_save_in_one_checkpoint_and_run_alike_in_eval_and_predi
         assert a.zoom_confidence is not None and b.zoom_confidence is None
         z = both.zoom(image, b.keypoints_px, 0)  # the second pass, on the window around the first's keypoints
         assert z.confidence == pytest.approx(a.zoom_confidence) and not np.allclose(z.keypoints_px, b.keypoints_px)
+        assert z.keypoints_px.shape == (9, 2) and z.fiducials_px.shape == (5, 2)
         det = rec["detections"][0]
         np.testing.assert_allclose(det["keypoints_px"], a.keypoints_px, atol=0.05)
         assert det["zoom_confidence"] == pytest.approx(a.zoom_confidence, abs=1e-3)
