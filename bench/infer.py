@@ -27,7 +27,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from xray6d.calibration.instrument import load_instrument  # noqa: E402
+from xray6d.calibration.instrument import load_instrument, object_model  # noqa: E402
 from xray6d.model.checkpoint import FORMAT  # noqa: E402
 from xray6d.model.geometry import rect_size  # noqa: E402
 from xray6d.model.infer import PoseEstimator, export_onnx  # noqa: E402
@@ -36,11 +36,13 @@ from xray6d.model.network import NetConfig, YoloPose, count_parameters  # noqa: 
 ANCHORS = (((40, 40), (60, 50), (50, 70)), ((80, 80), (110, 90), (90, 120)), ((150, 150), (200, 180), (260, 260)))
 
 
-def calibrated_checkpoint(channels: int, img: int, seed: int = 0, variant: str = "s", zoom: int = 0) -> dict:
+def calibrated_checkpoint(channels: int, img: int, seed: int = 0, variant: str = "s", zoom: int = 0,
+                          extra_kp: int = 0) -> dict:
     """Random weights of ``variant`` at input ``img`` with BatchNorm statistics from a few passes (timing only);
-    with ``zoom``, a zoom-in stage of the same variant on ``zoom`` x ``zoom`` windows under ``zoom``."""
+    with ``zoom``, a zoom-in stage of the same variant on ``zoom`` x ``zoom`` windows under ``zoom``, predicting the
+    cube's five balls as training makes it (so its decoding chooses among the 48 by them)."""
     torch.manual_seed(seed)
-    model = YoloPose(NetConfig(variant, channels, 1, ANCHORS))
+    model = YoloPose(NetConfig(variant, channels, 1, ANCHORS, extra_kp))
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
             m.reset_running_stats()
@@ -53,11 +55,9 @@ def calibrated_checkpoint(channels: int, img: int, seed: int = 0, variant: str =
     model.eval()
     cube = load_instrument(ROOT / "fixtures/objects/cube.yaml")
     out = {"format": FORMAT, "net": model.cfg.to_dict(), "model": model.state_dict(), "img": img,
-           "objects": [{"name": "cube", "diameter_mm": 30.0, "keypoints_mm": cube.keypoints.tolist(),
-                        "symmetric": False, "symmetry_axis": None}],
-           "epoch": 0, "best_fitness": 0.0, "opts": {}, "hyp": {}}
+           "objects": [object_model(cube).record()], "epoch": 0, "best_fitness": 0.0, "opts": {}, "hyp": {}}
     if zoom:
-        z = calibrated_checkpoint(channels, zoom, seed + 1, variant)
+        z = calibrated_checkpoint(channels, zoom, seed + 1, variant, extra_kp=len(cube.fiducials_mm))
         out["zoom"] = {"net": z["net"], "model": z["model"], "img": zoom, "context": 1.5}
     return out
 
