@@ -11,7 +11,8 @@ cube 600-800 mm from the source), or, with ``--plan``, acquires the plan's distr
 ``samples`` set to ``--frames``) and labels it from the truth, with ``--test-plan`` as the test split. It measures
 images/s at the run's settings, sets the epoch counts that fill the budget, trains with the paper's augmentation
 (backgrounds rendered by the simulator) the whole-frame stage (``--first-share`` of the budget) and then the
-zoom-in stage (``--zoom``; 0 trains the whole-frame stage alone), and evaluates best.pt: the network alone (both
+zoom-in stage (``--zoom``; 0 trains the whole-frame stage alone), stopped after the epoch past which another would
+overrun the budget (unless ``--zoom-epochs`` fixes its count), and evaluates best.pt: the network alone (both
 stages, no refinement: ``val_add_01d_net``, ``val_add_1mm_net``, ``val_rot_deg_net``, the median rotation error
 modulo what the view cannot tell apart) beside the refined pipeline (fiducials read, meshes registered:
 ``val_add_01d``, ``val_add_1mm``). Prints one JSON object on its last line.
@@ -115,11 +116,20 @@ def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6,
     return n / (time.perf_counter() - t0)
 
 
-def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict):
+class BudgetSpent(Exception):
+    """Raised after an epoch when another would end past the budget; the epoch's checkpoints are already written."""
+
+
+def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict, deadline: float | None = None):
     """on_epoch for train(): the learning curve [stage, epoch, wall s, val ADD 0.1d %, rot modulo view (median)]
-    and a line on stderr."""
+    and a line on stderr. With ``deadline`` (a ``time.perf_counter()`` value), :class:`BudgetSpent` once the next
+    epoch, as long as the last one, would end after it: the probe's epoch count can overrun (a 60-minute run planned
+    60 zoom-in epochs that would have taken 70 minutes)."""
+    previous = [time.perf_counter()]
 
     def on_epoch(row):
+        now = time.perf_counter()
+        took, previous[0] = now - previous[0], now
         last.update(row)
         curve.append([stage, row["epoch"] + 1, round(time.perf_counter() - t0), round(row["add_0.1d"], 2),
                       round(row["rot_view_deg_median"], 2)])
@@ -128,6 +138,9 @@ def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict):
               f"kp {row['kp_px_mean']:.2f} px  centre {row['centre_px_mean']:.2f} px  t {row['trans_mm_mean']:.2f} mm  "
               f"R {row['rot_view_deg_median']:.2f} deg median modulo the view  {time.perf_counter() - t0:.0f} s",
               file=sys.stderr, flush=True)
+        if deadline is not None and row["epoch"] + 1 < epochs and now + took > deadline:
+            raise BudgetSpent(f"{stage} stage stopped after epoch {row['epoch'] + 1} of {epochs}: the next would "
+                              f"end {now + took - deadline:.0f} s past the budget")
 
     return on_epoch
 
@@ -197,9 +210,18 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         # long as the whole frame's: a third of it, as first assumed, planned 79 epochs of 35 s for 34 minutes.
         zoom_val_s = val_s
         zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + zoom_val_s)), 1)
-        res = train(TrainConfig(img=a.img, epochs=zoom_epochs, name="budget-zoom", zoom=a.zoom, first=str(best),
-                                **common), on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last))
-        best = res.run_dir / "best.pt"
+        zoom_opts = TrainConfig(img=a.img, epochs=zoom_epochs, name="budget-zoom", zoom=a.zoom, first=str(best),
+                                **common)
+        try:
+            res = train(zoom_opts, on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last,
+                                                       None if a.zoom_epochs else t + a.budget_min * 60))
+            best = res.run_dir / "best.pt"
+        except BudgetSpent as stop:
+            print(stop, file=sys.stderr, flush=True)
+            out["budget_stopped"] = str(stop)
+            # the run folder train() numbered: the newest of that name
+            runs = sorted((work / "runs").glob("budget-zoom*"), key=lambda p: p.stat().st_mtime)
+            best = runs[-1] / "best.pt"
     wall = time.perf_counter() - t
     ds = read_dataset(data)
     name = ds.objects[0].name
