@@ -41,7 +41,7 @@ from xray6d.model.checkpoint import build_model, load_checkpoint  # noqa: E402
 from xray6d.model.loss import PoseLoss  # noqa: E402
 from xray6d.model.network import NetConfig, YoloPose  # noqa: E402
 from xray6d.model.config import HYP, TrainConfig  # noqa: E402
-from xray6d.model.train import anchors_for, train  # noqa: E402
+from xray6d.model.train import anchors_for, next_run_dir, train  # noqa: E402
 from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset, render_backgrounds  # noqa: E402
 from xray6d.labeling.oracle import dataset_from_session  # noqa: E402
 from xray6d.config import read_yaml  # noqa: E402
@@ -210,18 +210,17 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         # long as the whole frame's: a third of it, as first assumed, planned 79 epochs of 35 s for 34 minutes.
         zoom_val_s = val_s
         zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + zoom_val_s)), 1)
-        zoom_opts = TrainConfig(img=a.img, epochs=zoom_epochs, name="budget-zoom", zoom=a.zoom, first=str(best),
-                                **common)
+        # Named here, so that a run stopped at the budget (no TrainResult) still says where its checkpoints are.
+        zoom_dir = next_run_dir(work / "runs", "budget-zoom", False)
         try:
-            res = train(zoom_opts, on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last,
-                                                       None if a.zoom_epochs else t + a.budget_min * 60))
-            best = res.run_dir / "best.pt"
+            train(TrainConfig(img=a.img, epochs=zoom_epochs, name=zoom_dir.name, exist_ok=True, zoom=a.zoom,
+                              first=str(best), **common),
+                  on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last,
+                                      None if a.zoom_epochs else t + a.budget_min * 60))
         except BudgetSpent as stop:
             print(stop, file=sys.stderr, flush=True)
             out["budget_stopped"] = str(stop)
-            # the run folder train() numbered: the newest of that name
-            runs = sorted((work / "runs").glob("budget-zoom*"), key=lambda p: p.stat().st_mtime)
-            best = runs[-1] / "best.pt"
+        best = zoom_dir / "best.pt"
     wall = time.perf_counter() - t
     ds = read_dataset(data)
     name = ds.objects[0].name

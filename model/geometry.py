@@ -61,20 +61,31 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, K: np.ndarray) -> np
     EPnP for the start (the 9 box keypoints are not coplanar), then Levenberg-Marquardt refinement. Returns None
     when no finite pose with the object in front of the source comes out.
     """
+    pinhole = _virtual_pinhole(points_3d, points_2d, K)
+    if pinhole is None:
+        return None
+    obj, img, U = pinhole
+    ok, rvec, tvec = cv2.solvePnP(obj, img, U, None, flags=cv2.SOLVEPNP_EPNP)
+    if not ok:
+        return None
+    return _in_front(*cv2.solvePnPRefineLM(obj, img, U, None, rvec, tvec))
+
+
+def _virtual_pinhole(points_3d, points_2d, K):
+    """(object points (N, 3), image points (N, 2), camera matrix (3, 3)) for OpenCV's PnP, or None where a pixel is
+    not finite. OpenCV's camera model has no skew and no in-plane rotation, so PnP runs on the rays K^-1 x drawn by
+    a virtual pinhole of the same scale: exact for any affine K (rotated, sheared, even mirrored images)."""
     K = np.asarray(K, dtype=np.float64)
     obj = np.ascontiguousarray(points_3d, dtype=np.float64).reshape(-1, 3)
     img = np.ascontiguousarray(points_2d, dtype=np.float64).reshape(-1, 2)
     if not np.all(np.isfinite(img)):
         return None
-    # OpenCV's camera model has no skew and no in-plane rotation, so PnP runs on the rays K^-1 x drawn by a
-    # virtual pinhole of the same scale: exact for any affine K (rotated, sheared, even mirrored images).
     f = float(np.sqrt(abs(np.linalg.det(K[:2, :2]))))
-    img = np.ascontiguousarray(f * pixel_rays(K, img)[:, :2])
-    U = np.diag([f, f, 1.0])
-    ok, rvec, tvec = cv2.solvePnP(obj, img, U, None, flags=cv2.SOLVEPNP_EPNP)
-    if not ok:
-        return None
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, U, None, rvec, tvec)
+    return obj, np.ascontiguousarray(f * pixel_rays(K, img)[:, :2]), np.diag([f, f, 1.0])
+
+
+def _in_front(rvec, tvec) -> np.ndarray | None:
+    """The pose (4, 4) of an OpenCV solution, or None where it is not finite or not in front of the source."""
     T = transform_from_rvec(rvec, tvec)
     if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
         return None
@@ -85,21 +96,13 @@ def refine_pnp(points_3d: np.ndarray, points_2d: np.ndarray, K: np.ndarray, T0: 
     """:func:`solve_pnp`'s Levenberg-Marquardt step alone, started from ``T0`` (4, 4): for correspondences whose
     pose is already near, where EPnP's start could fall into the other side of a shallow minimum. Same arguments
     and result."""
-    K = np.asarray(K, dtype=np.float64)
-    obj = np.ascontiguousarray(points_3d, dtype=np.float64).reshape(-1, 3)
-    img = np.ascontiguousarray(points_2d, dtype=np.float64).reshape(-1, 2)
-    if not np.all(np.isfinite(img)) or len(obj) < 4:
+    pinhole = _virtual_pinhole(points_3d, points_2d, K)
+    if pinhole is None or len(pinhole[0]) < 4:
         return None
-    f = float(np.sqrt(abs(np.linalg.det(K[:2, :2]))))
-    img = np.ascontiguousarray(f * pixel_rays(K, img)[:, :2])
-    R0 = np.asarray(T0, dtype=np.float64)[:3, :3]
-    rvec0 = np.ascontiguousarray(matrix_to_rodrigues(R0), np.float64).reshape(3, 1)
-    tvec0 = np.ascontiguousarray(T0[:3, 3], dtype=np.float64).reshape(3, 1)
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, np.diag([f, f, 1.0]), None, rvec0, tvec0)
-    T = transform_from_rvec(rvec, tvec)
-    if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
-        return None
-    return T
+    T0 = np.asarray(T0, dtype=np.float64)
+    rvec0 = np.ascontiguousarray(matrix_to_rodrigues(T0[:3, :3]), np.float64).reshape(3, 1)
+    tvec0 = np.ascontiguousarray(T0[:3, 3]).reshape(3, 1)
+    return _in_front(*cv2.solvePnPRefineLM(*pinhole, None, rvec0, tvec0))
 
 
 def pair_points(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, float]:
@@ -146,7 +149,7 @@ def fiducial_pose(T_src_from_obj: np.ndarray, K: np.ndarray, obj, keypoints_px: 
         costs = np.array([pair_points(pts, p)[1] for p in proj])
     g = int(np.argmin(costs))
     best = cands[g]
-    col, cost = pair_points(pts, project(K, best, balls))
+    col, cost = pair_points(pts, proj[g])
     obj_pts, img_pts = balls[col], pts
     if g < rotations:
         kp = np.asarray(keypoints_px, dtype=np.float64).reshape(-1, 2)
