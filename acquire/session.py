@@ -27,6 +27,7 @@ import yaml
 from pydicom.dataset import Dataset
 
 from xray6d.atomic import atomic_open, write_bytes_atomic
+from xray6d.config import yaml_load
 from xray6d.errors import ConfigError, Xray6dError
 
 JOURNAL = "frames.jsonl"
@@ -309,7 +310,7 @@ class SessionReader:
             if not (folder / name).is_file():
                 raise SessionError(f"{folder}: not a session folder (no {name})")
         try:
-            plan = yaml.safe_load((folder / "plan.yaml").read_text())
+            plan = yaml_load((folder / "plan.yaml").read_text())
         except yaml.YAMLError as exc:
             raise ConfigError(folder / "plan.yaml", "<yaml>", f"not valid YAML: {exc}") from None
         meta = _read_meta(folder / "session.json")

@@ -19,6 +19,7 @@ import yaml
 
 from xray6d.atomic import atomic_open, remove_temporaries, write_bytes_atomic
 from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progress, progress_done, run_app
+from xray6d.config import yaml_load
 from xray6d.errors import ConfigError
 from xray6d.png import read_gray
 
@@ -40,7 +41,7 @@ def _session(folder: Path) -> tuple[dict, list[dict]]:
         if not (folder / name).is_file():
             raise ConfigError(folder, name, "not a session folder (run acquire run first)")
     try:
-        plan = yaml.safe_load((folder / "plan.yaml").read_text())
+        plan = yaml_load((folder / "plan.yaml").read_text())
         lines = (folder / "frames.jsonl").read_text().splitlines()
     except (UnicodeDecodeError, yaml.YAMLError):
         raise ConfigError(folder, "plan.yaml/frames.jsonl", "not a session written by acquire run") from None

@@ -41,6 +41,7 @@ from xray6d.calibration.carm import CarmModel
 from xray6d.calibration.dome import Cylinders
 from xray6d.calibration.frames import transform_points
 from xray6d.calibration.xray import XrayProjection, project
+from xray6d.config import yaml_load
 from xray6d.errors import ConfigError
 
 #: the footprint margins of the centroid measurement's passes, px: a wide first pass finds a cylinder however far the
@@ -378,7 +379,7 @@ def load_xray_table(path: str | Path) -> XrayTable:
 
     path = Path(path)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml_load(path.read_text())
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
         raise ConfigError(path, "<file>", f"not readable as YAML ({exc.__class__.__name__})") from None
     if not isinstance(data, dict) or not isinstance(data.get("views"), list):

@@ -20,6 +20,7 @@ from xray6d.acquire.session import SessionReader
 from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import load_instrument
 from xray6d.calibration.dicomfile import read_xray_frame
+from xray6d.config import yaml_load
 from xray6d.dataset.splits import split_frames
 from xray6d.dataset.writer import DatasetWriter, instance_mask
 
@@ -88,7 +89,7 @@ def truth_calibration(session: str | Path, folder: str | Path, camera_from: Path
     (folder / "camera.yaml").write_text(yaml.safe_dump(cam))
     (folder / "dome.yaml").write_text(yaml.safe_dump({"T_det_from_cam": rig["T_det_from_cam"], "residual_mm": 0.0,
                                                        "rms_px": 0.0}))
-    plan = yaml.safe_load((session / "plan.yaml").read_text())
+    plan = yaml_load((session / "plan.yaml").read_text())
     from xray6d.calibration.lab import load_lab
 
     board = load_lab(plan["lab"]).board.model_dump()

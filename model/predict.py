@@ -15,6 +15,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from xray6d.atomic import write_bytes_atomic
+from xray6d.config import yaml_load
 from xray6d.errors import ConfigError, Xray6dError
 from xray6d.calibration.xray import project
 from xray6d.dataset.images import draw_box
@@ -42,10 +43,8 @@ def k_for_image(path: Path, k_file: Path | None) -> np.ndarray:
     if not src.is_file():
         raise ConfigError(path, "K", f"an image needs its intrinsics: pass --k FILE or put {src.name} beside it "
                           "holding {\"K\": [[fx, 0, u0], [0, fy, v0], [0, 0, 1]]}")
-    import yaml
-
     try:
-        K = np.array(yaml.safe_load(src.read_text())["K"], dtype=np.float64)
+        K = np.array(yaml_load(src.read_text())["K"], dtype=np.float64)
     except Exception as exc:  # YAML/JSON syntax, missing key, ragged lists
         raise ConfigError(src, "K", f"cannot be read as a 3x3 matrix: {exc}") from None
     if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:

@@ -16,6 +16,16 @@ from xray6d.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
 
+# libyaml's parser where PyYAML was built with it (the wheels are): the same documents (the constructors and
+# resolvers are PyYAML's own Python either way), read 8x faster. A labeling run reads the plan, the lab, the
+# instrument and three calibrations, 0.5 s of its start with the pure-Python parser.
+_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+def yaml_load(text: str | bytes) -> Any:
+    """``yaml.safe_load`` with libyaml's parser where it is available; raises ``yaml.YAMLError`` as it does."""
+    return yaml.load(text, Loader=_LOADER)
+
 
 class Strict(BaseModel):
     """Base for data-file schemas: unknown keys are errors, not silent no-ops, and NaN or infinite numbers are
@@ -38,7 +48,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigError(path, "<file>", f"cannot read: {exc.strerror}") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else "<yaml>"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from xray6d.config import Strict, load_model
+from xray6d.config import Strict, load_model, yaml_load
 
 
 class CarmKnobs(Strict):
@@ -112,12 +112,12 @@ def plan_with_knobs(name: str, folder: str | Path, knobs: "SimKnobs") -> Path:
     root, folder = bundle_root(), Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "knobs.yaml").write_text(yaml.safe_dump(knobs.model_dump()))
-    lab = yaml.safe_load((root / "lab" / "default.yaml").read_text())
+    lab = yaml_load((root / "lab" / "default.yaml").read_text())
     lab["carm"] = str(root / "carm" / "generic_ceiling.yaml")
     lab["board"] = str(root / "boards" / "charuco_11x9_25mm.yaml")
     lab["knobs"] = str(folder / "knobs.yaml")
     (folder / "lab.yaml").write_text(yaml.safe_dump(lab))
-    plan = yaml.safe_load((root / "plans" / f"{name}.yaml").read_text())
+    plan = yaml_load((root / "plans" / f"{name}.yaml").read_text())
     plan["lab"] = str(folder / "lab.yaml")
     plan["object"] = str((root / "plans" / plan["object"]).resolve())
     (folder / f"{name}.yaml").write_text(yaml.safe_dump(plan))
