@@ -102,6 +102,19 @@ class Part:
     #: attenuation added along a ray per mm inside this part: its own minus that of the material it replaces
     mu_effective_per_mm: float = 0.0
 
+    def __reduce__(self):
+        # A Trimesh pickles its caches with it (normals, adjacency: 6.4 MB for the screw, against 1.3 MB of
+        # vertices and faces), and labeling sends the instrument to its workers with every chunk of frames.
+        return (_part, (self.name, self.material, self.mu_per_mm, np.asarray(self.mesh.vertices),
+                        np.asarray(self.mesh.faces), self.displaces, self.mu_effective_per_mm))
+
+
+def _part(name: str, material: str, mu_per_mm: float, vertices: np.ndarray, faces: np.ndarray,
+          displaces: str | None, mu_effective_per_mm: float) -> Part:
+    """A :class:`Part` back from its pickle: the mesh as it was (``process=False`` keeps every vertex and face)."""
+    return Part(name, material, mu_per_mm, trimesh.Trimesh(vertices, faces, process=False), displaces,
+                mu_effective_per_mm)
+
 
 @dataclass(frozen=True)
 class InstrumentModel:

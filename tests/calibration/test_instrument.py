@@ -106,3 +106,27 @@ def test_fiducials_must_name_a_part_beside_the_body(tmp_path):
     bad.write_text(src.replace("fiducials: markers", "fiducials: balls"))
     with pytest.raises(ConfigError, match="fiducials names unknown part 'balls'; parts: \\['body', 'markers'\\]"):
         load_instrument(bad)
+
+
+@pytest.mark.parametrize("name", ["cube", "screw"])
+def test_an_instrument_pickled_to_a_worker_is_the_same_instrument(name, request):
+    # Labeling sends the instrument to its worker processes; the mesh goes as its vertices and faces only.
+    import pickle
+
+    from xray6d.calibration.raster import silhouette
+    from xray6d.calibration.frames import make_transform
+
+    inst = request.getfixturevalue(name)
+    back = pickle.loads(pickle.dumps(inst))
+    for a, b in zip(inst.parts, back.parts, strict=True):
+        assert (a.name, a.material, a.mu_per_mm, a.displaces, a.mu_effective_per_mm) == \
+            (b.name, b.material, b.mu_per_mm, b.displaces, b.mu_effective_per_mm)
+        assert np.array_equal(a.mesh.vertices, b.mesh.vertices) and np.array_equal(a.mesh.faces, b.mesh.faces)
+        assert b.mesh.is_watertight and np.isclose(a.mesh.volume, b.mesh.volume)
+    assert back.diameter_mm == inst.diameter_mm and np.array_equal(back.keypoints, inst.keypoints)
+    if inst.fiducials is not None:
+        assert np.allclose(back.fiducials_mm, inst.fiducials_mm)
+    K = np.array([[2000.0, 0, 480], [0, 2000.0, 371], [0, 0, 1]])
+    T = make_transform(np.eye(3), [3.0, -2.0, 700.0])
+    masks = [silhouette([p.mesh for p in m.parts if p.displaces is None], T, K, (960, 742)) for m in (inst, back)]
+    assert masks[0].any() and np.array_equal(*masks)
