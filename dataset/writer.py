@@ -62,7 +62,7 @@ def instance_mask(instruments: list[InstrumentModel], placed: list[tuple[int, np
 def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_spacing_mm: tuple[float, float],
                 objects: list[tuple[int, np.ndarray]], instruments: list[InstrumentModel],
                 mask: np.ndarray | None = None, *, bits_stored: int = 12, dicom=None,
-                secret: str | None = None, in_place_dicom: bool = False) -> None:
+                secret: str | None = None, in_place_dicom: bool = False, writer=None) -> None:
     """Write one frame's files under ``root`` (module docstring), each atomically; the label file last, so a frame
     whose label exists has all its files.
 
@@ -71,23 +71,26 @@ def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_
     ``T_src_from_obj`` (4, 4) mm) pairs; ``mask``: (h, w) uint8, 0 background and ``k + 1`` on object ``k``;
     ``dicom``: a pydicom Dataset of the source frame, written de-identified with ``secret`` (see
     :func:`xray6d.dataset.deid.deidentify`; ``in_place_dicom``: de-identify that Dataset itself rather than a copy).
+    ``writer``: a :class:`~xray6d.atomic.BackgroundWriter` to hand the files to, in the same order; the frame is
+    written only once its ``wait()`` has returned. None writes each before returning.
     """
     root = Path(root)
+    put = write_bytes_atomic if writer is None else writer.write
     h, w = image.shape[:2]
     img8 = xray_to_8bit(image, bits_stored) if image.dtype != np.uint8 else image
-    write_bytes_atomic(root / "images" / f"{frame}.png", png_bytes(img8))
+    put(root / "images" / f"{frame}.png", png_bytes(img8))
     if mask is not None:
-        write_bytes_atomic(root / MASK_DIR / f"{frame}.png", png_bytes(mask.astype(np.uint8), "mask"))
+        put(root / MASK_DIR / f"{frame}.png", png_bytes(mask.astype(np.uint8), "mask"))
     if dicom is not None:
         from pydicom.filebase import DicomBytesIO
 
         ds = deidentify(dicom, secret or new_secret(), in_place=in_place_dicom)
         buf = DicomBytesIO()
         ds.save_as(buf, enforce_file_format=True)
-        write_bytes_atomic(root / "dicom" / f"{frame}.dcm", buf.getvalue())
+        put(root / "dicom" / f"{frame}.dcm", buf.getvalue())
     sensor = (w * pixel_spacing_mm[1], h * pixel_spacing_mm[0])
     lines = [format_label(c, K, T, instruments[c].keypoints, (w, h), sensor) for c, T in objects]
-    write_bytes_atomic(root / "labels" / f"{frame}.txt", ("\n".join(lines) + "\n").encode())
+    put(root / "labels" / f"{frame}.txt", ("\n".join(lines) + "\n").encode())
 
 
 def _write_ply_ascii_m(path: Path, mesh_mm) -> None:

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from xray6d.acquire.session import SessionReader, read_journal
-from xray6d.atomic import write_bytes_atomic
+from xray6d.atomic import BackgroundWriter, write_bytes_atomic
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import BoardSpec, load_board
 from xray6d.errors import ConfigError, DicomGeometryError, Xray6dError
@@ -250,10 +250,13 @@ def observe_frame(job: FrameJob, rec: dict) -> dict:
     return out
 
 
-def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray] | None = None,
+                writer: BackgroundWriter | None = None) -> dict:
     """Label one journal record of the session; returns the dataset journal's record for it (``status`` ``ok`` with
     ``T_src_from_obj`` and quality figures, or ``rejected`` with the ``reason``). Writes the frame's files when ok.
-    ``detected``: the frame's ChArUco corners (ids, px) from :func:`observe_frame`, so they are not found twice."""
+    ``detected``: the frame's ChArUco corners (ids, px) from :func:`observe_frame`, so they are not found twice.
+    ``writer``: hand the files to it (written once its ``wait()`` returns) instead of writing them before
+    returning."""
     frame = job.prefix + rec["frame"]
     out = {"frame": frame, "session_frame": rec["frame"], "session": str(job.geo.folder)}
     prep = _prepared(job)
@@ -320,7 +323,7 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
         return out | {"status": "rejected", "reason": "the instrument's silhouette misses the X-ray image"}
     write_frame(job.root, frame, xframe.stored, xray.K, xray.pixel_spacing_mm, [(0, T_src)], [job.geo.instrument],
                 mask, bits_stored=xframe.bits_stored, dicom=ds if job.write_dicom else None,
-                secret=job.secret, in_place_dicom=True)
+                secret=job.secret, in_place_dicom=True, writer=writer)
     return out | {"status": "ok", "T_src_from_obj": [np.round(T_src, 12).tolist()], "K": xray.K.tolist(),
                   "kp_px": np.round(kp, 4).tolist(), "mask_px": int(mask.sum())}
 
@@ -329,13 +332,21 @@ def _worker_observe(args):
     return observe_frame(*args)
 
 
-def _worker_run(args):
-    job, rec, detected = args
+def _label_chunk(items: list) -> list[dict]:
+    """Label a few frames ([job, rec, detected] each); their records come back once all their files are durable.
+    The files are written by a thread while the next frame is labeled, so that waiting on the disk costs no CPU."""
+    writer = BackgroundWriter()
+    out = []
     try:
-        return label_frame(job, rec, detected)
-    except Xray6dError as exc:
-        return {"frame": job.prefix + rec["frame"], "session_frame": rec["frame"], "status": "rejected",
-                "reason": str(exc)}
+        for job, rec, detected in items:
+            try:
+                out.append(label_frame(job, rec, detected, writer))
+            except Xray6dError as exc:
+                out.append({"frame": job.prefix + rec["frame"], "session_frame": rec["frame"], "status": "rejected",
+                            "reason": str(exc)})
+    finally:
+        writer.close()
+    return out
 
 
 # --------------------------------------------------------------------------------------------------- the session
@@ -538,12 +549,15 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         total, new = len(done) + len(todo), []
         if progress:
             progress(len(done), total, new, "label")
-        for rec in run(_worker_run, todo):
-            _journal_append(root / JOURNAL, rec)
-            done[rec["frame"]] = rec
-            new.append(rec)
-            if progress:
-                progress(len(done), total, new, "label")
+        size = max(1, min(8, len(todo) // (4 * jobs)))
+        chunks = [todo[i:i + size] for i in range(0, len(todo), size)]
+        for chunk in (pool.map if pool is not None else map)(_label_chunk, chunks):
+            for rec in chunk:
+                _journal_append(root / JOURNAL, rec)
+                done[rec["frame"]] = rec
+                new.append(rec)
+                if progress:
+                    progress(len(done), total, new, "label")
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)

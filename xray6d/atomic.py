@@ -67,3 +67,45 @@ def remove_temporaries(path: str | Path) -> int:
         n += 1
     return n
 
+
+
+class BackgroundWriter:
+    """:func:`write_bytes_atomic` done in order by one thread, so that the wait for each fsync (about a quarter of
+    labeling a frame on a VM's disk) overlaps the caller's work on the next frame. :meth:`wait` returns once every
+    file submitted so far is durable, re-raising the first write's error; until then none may be reported as
+    written. The files keep their order: a frame's last file appears after the others."""
+
+    def __init__(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="xray6d-write")
+        self._pending: list = []
+        self._failed = False
+
+    def write(self, path: str | Path, data: bytes) -> None:
+        self._pending.append(self._pool.submit(self._write, Path(path), data))
+
+    def _write(self, path: Path, data: bytes) -> None:
+        # After a failed write the later files are not written: a frame's label file must never outlive its image.
+        if self._failed:
+            raise OSError(f"{path}: not written, an earlier file failed")
+        try:
+            write_bytes_atomic(path, data)
+        except BaseException:
+            self._failed = True
+            raise
+
+    def wait(self) -> None:
+        pending, self._pending = self._pending, []
+        error = None
+        for fut in pending:  # all of them, so that none is still writing when an error is raised
+            exc = fut.exception()
+            error = error or exc
+        if error is not None:
+            raise error
+
+    def close(self) -> None:
+        try:
+            self.wait()
+        finally:
+            self._pool.shutdown()
