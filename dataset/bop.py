@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -45,6 +46,21 @@ def _bbox(mask: np.ndarray) -> list[int]:
     return [-1, -1, -1, -1] if w == 0 else [int(x), int(y), int(w), int(h)]
 
 
+def _instance_masks(path: Path, count: int, scene: Path, im_id: int) -> list[tuple[int, list[int]]]:
+    """Write ``mask/`` and ``mask_visib/`` of the ``count`` instances of one image from the dataset's mask
+    ``path`` (0 background, k + 1 on instance k; an empty mask where it is missing); returns (pixel count, bbox)
+    of each."""
+    full = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+    out = []
+    for gt_id in range(count):
+        m8 = (full == gt_id + 1).astype(np.uint8) * 255 if full is not None else np.zeros((1, 1), np.uint8)
+        name = f"{im_id:06d}_{gt_id:06d}.png"
+        _write(scene / "mask" / name, png_bytes(m8, "mask"))
+        _link(scene / "mask" / name, scene / "mask_visib" / name)
+        out.append((int(cv2.countNonZero(m8)), _bbox(m8)))
+    return out
+
+
 def _dumps(obj) -> bytes:
     return json.dumps(obj, indent=1).encode()
 
@@ -62,45 +78,43 @@ def write_bop(root: Path, instruments: list[InstrumentModel], outer_meshes: list
     stage = root / "bop.partial"
     shutil.rmtree(stage, ignore_errors=True)
     frame_ids, targets, first_K = {}, [], None
-    for split, frames in splits.items():
-        scene = stage / split / SCENE
-        for sub in ("gray", "mask", "mask_visib"):
-            (scene / sub).mkdir(parents=True)
-        cams, gts, infos = {}, {}, {}
-        frame_ids[split] = {}
-        for im_id, frame in enumerate(frames):
-            frame_ids[split][str(im_id)] = frame
-            img = root / "images" / f"{frame}.png"
-            _link(img, scene / "gray" / f"{im_id:06d}.png")
-            rows = parse_label_file(root / "labels" / f"{frame}.txt", len(instruments))
-            fl = frame_from_rows(frame, img, rows.reshape(-1, LABEL_COLUMNS), None)
-            first_K = fl.K if first_K is None else first_K
-            mpath = root / "mask" / f"{frame}.png"
-            full = cv2.imread(str(mpath), cv2.IMREAD_UNCHANGED) if mpath.is_file() else None
-            cams[str(im_id)] = {"cam_K": fl.K.ravel().tolist(), "depth_scale": 1.0}
-            gts[str(im_id)], infos[str(im_id)] = [], []
-            for gt_id, ob in enumerate(fl.objects):
-                gts[str(im_id)].append({"obj_id": ob.class_id + 1, "cam_R_m2c": ob.T_src_from_obj[:3, :3].ravel().tolist(),
-                                        "cam_t_m2c": ob.T_src_from_obj[:3, 3].tolist()})
-                m8 = (full == gt_id + 1).astype(np.uint8) * 255 if full is not None else np.zeros((1, 1), np.uint8)
-                name = f"{im_id:06d}_{gt_id:06d}.png"
-                _write(scene / "mask" / name, png_bytes(m8, "mask"))
-                _link(scene / "mask" / name, scene / "mask_visib" / name)
-                n, box = int(cv2.countNonZero(m8)), _bbox(m8)
+    # The masks are most of an export's time (read, split per instance, encode: 2 ms a frame); OpenCV and numpy
+    # let go of the GIL for them, so threads share them over the cores.
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        for split, frames in splits.items():
+            scene = stage / split / SCENE
+            for sub in ("gray", "mask", "mask_visib"):
+                (scene / sub).mkdir(parents=True)
+            cams, gts, infos = {}, {}, {}
+            frame_ids[split] = {}
+            masks = {}
+            for im_id, frame in enumerate(frames):
+                frame_ids[split][str(im_id)] = frame
+                img = root / "images" / f"{frame}.png"
+                _link(img, scene / "gray" / f"{im_id:06d}.png")
+                rows = parse_label_file(root / "labels" / f"{frame}.txt", len(instruments))
+                fl = frame_from_rows(frame, img, rows.reshape(-1, LABEL_COLUMNS), None)
+                first_K = fl.K if first_K is None else first_K
+                masks[im_id] = pool.submit(_instance_masks, root / "mask" / f"{frame}.png", len(fl.objects), scene,
+                                           im_id)
+                cams[str(im_id)] = {"cam_K": fl.K.ravel().tolist(), "depth_scale": 1.0}
+                gts[str(im_id)] = [{"obj_id": ob.class_id + 1, "cam_R_m2c": ob.T_src_from_obj[:3, :3].ravel().tolist(),
+                                    "cam_t_m2c": ob.T_src_from_obj[:3, 3].tolist()} for ob in fl.objects]
+                if split == ("test" if "test" in splits else "val"):
+                    counts: dict[int, int] = {}
+                    for ob in fl.objects:
+                        counts[ob.class_id + 1] = counts.get(ob.class_id + 1, 0) + 1
+                    targets += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": int(SCENE)}
+                                for o, c in sorted(counts.items())]
+            for im_id, frame in enumerate(frames):
                 extra = (gt_info or {}).get(frame, [])
-                infos[str(im_id)].append({"bbox_obj": box, "bbox_visib": box, "px_count_all": n,
-                                          "px_count_valid": n, "px_count_visib": n,
-                                          "visib_fract": 1.0 if n else 0.0,
-                                          **(extra[gt_id] if gt_id < len(extra) else {})})
-            if split == ("test" if "test" in splits else "val"):
-                counts: dict[int, int] = {}
-                for ob in fl.objects:
-                    counts[ob.class_id + 1] = counts.get(ob.class_id + 1, 0) + 1
-                targets += [{"im_id": im_id, "inst_count": c, "obj_id": o, "scene_id": int(SCENE)}
-                            for o, c in sorted(counts.items())]
-        _write(scene / "scene_camera.json", _dumps(cams))
-        _write(scene / "scene_gt.json", _dumps(gts))
-        _write(scene / "scene_gt_info.json", _dumps(infos))
+                infos[str(im_id)] = [{"bbox_obj": box, "bbox_visib": box, "px_count_all": n, "px_count_valid": n,
+                                      "px_count_visib": n, "visib_fract": 1.0 if n else 0.0,
+                                      **(extra[gt_id] if gt_id < len(extra) else {})}
+                                     for gt_id, (n, box) in enumerate(masks[im_id].result())]
+            _write(scene / "scene_camera.json", _dumps(cams))
+            _write(scene / "scene_gt.json", _dumps(gts))
+            _write(scene / "scene_gt_info.json", _dumps(infos))
     from xray6d.dataset.reader import image_size_of
 
     w, h = image_size_of(root / "images" / f"{next(iter(splits.values()))[0]}.png")

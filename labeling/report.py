@@ -10,6 +10,8 @@ the reason, and -- only where a simulated session has ``truth/`` -- the label er
 from __future__ import annotations
 
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -18,6 +20,7 @@ import numpy as np
 from xray6d.atomic import write_bytes_atomic
 from xray6d.calibration.pose_error import add, proj_2d, rotation_error_deg
 from xray6d.calibration.xray import project
+from xray6d.config import yaml_load
 from xray6d.labeling.uncertainty import COMPONENTS, pose_delta
 from xray6d.png import png_bytes
 from xray6d.dataset.images import draw_box
@@ -153,9 +156,16 @@ def write_report(root: Path, result, readers, geos, splits: dict[str, list[str]]
     worst = sorted(ok, key=key, reverse=True)[:WORST]
     kp3 = geos[0].instrument.keypoints
     tiles = []
-    for r in worst:
+
+    def draw(r: dict) -> np.ndarray:
         img = overlay(root, r, kp3, true_T.get(r["frame"]))
         write_bytes_atomic(root / "overlays" / f"{r['frame']}.png", png_bytes(img))
+        return img
+
+    # Decoding, drawing and encoding a frame take 25 ms, in OpenCV without the GIL: threads share them.
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        drawn = list(pool.map(draw, worst))
+    for r, img in zip(worst, drawn):
         label = f"{r['frame']} " + (f"ADD {per[r['frame']]['add_mm']:.3f} mm" if r["frame"] in per
                                     else f"rms {r.get('board', {}).get('rms_px', 0):.3f} px")
         tiles.append((label, img))
@@ -176,7 +186,7 @@ def _calibration_section(calibration: dict[str, str]) -> str:
     for name, path in sorted(calibration.items()):
         p = Path(path)
         try:
-            data = yaml.safe_load(p.read_text()) or {}
+            data = yaml_load(p.read_text()) or {}
         except (OSError, yaml.YAMLError):
             rows.append((name, str(p), "not readable now", ""))
             continue
