@@ -171,7 +171,7 @@ class CbctSpec(Strict):
 
 
 class OutputSpec(Strict):
-    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs (Sub filter, Huffman coding: xray6d.png)")
+    png_compression: int = Field(default=1, ge=0, le=9, description="zlib level of the optical PNGs (Up filter, run-length matches: xray6d.png)")
 
 
 class PlanSpec(Strict):

@@ -76,7 +76,7 @@ def run_plan(plan: Plan, session: SessionWriter, backend: Backend, *, limit: int
         record = {"commanded": plan.cbct_state.to_dict(), "readback": readback.to_dict(),
                   "series_uid": str(series[0].SeriesInstanceUID), "slices": len(series)}
         session.write_ct(series, record, scene.cbct_truth() if scene.has_truth else None)
-    encode = png_params("image", plan.spec.output.png_compression)
+    encode = png_params("camera", plan.spec.output.png_compression)
     t0 = time.monotonic()
     in_a_row = 0
     for n, frame in enumerate(todo):

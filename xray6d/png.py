@@ -1,8 +1,8 @@
 """PNG encoding with settings chosen for what the image holds, and camera frames read with errors that name the file.
 
 It lives in the top package for the reason ``atomic.py`` does: every package writes PNGs (sessions, datasets,
-plots) and reads camera frames, and this is the package all may import (DESIGN §1). Noisy frames decode faster with these settings too: a
-1280x1024 camera frame in 11 ms instead of 15 ms, which labeling pays once per frame.
+plots) and reads camera frames, and this is the package all may import (DESIGN §1). The settings are chosen for
+decoding as much as for encoding: labeling decodes every camera frame, training every X-ray.
 """
 
 from __future__ import annotations
@@ -10,23 +10,30 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-# Settings by content, measured on 960x742 X-ray frames: noisy X-rays compress best and fastest with the Sub filter
-# and Huffman coding only (127 KB in 4.9 ms; zlib level 1 with adaptive filters: 183 KB in 10 ms); masks, mostly
-# zeros, with no filter and ordinary deflate (5 KB in 1.0 ms; adaptive filters: 3.9 ms).
-_PNG = {"image": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-                  cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY],
-        "mask": [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
+# Settings by content, measured on the simulator's frames (`bench/RESULTS.md`, "label project speed"): zlib level 1
+# with run-length matches only, after the filter that suits the image. Camera frames (1280x1024) with the Up filter:
+# 682 KB, encoded in 18.9 ms and decoded in 8.9 ms, where Sub with Huffman coding alone took 18.3 / 10.7 ms for the
+# same size, and labeling decodes every frame. X-rays (960x742, 8-bit) with the Sub filter: 122 KB in 6.2 ms, decoded
+# in 4.4 ms (Huffman alone: 127 KB, 7.1 / 4.4 ms; adaptive filters with ordinary deflate: 183 KB in 10 ms). Masks,
+# mostly zeros, with no filter: 1 KB in 1.1 ms (ordinary deflate: 3.7 KB, the same time). ``image`` is anything else
+# (plots, overlays): the X-ray's settings.
+_RLE = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
+_PNG = {"camera": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP],
+        "xray": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
+        "image": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
+        "mask": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
 
 
 def png_params(kind: str = "image", level: int = 1) -> list[int]:
-    """cv2.imencode parameters for ``kind`` (``image``: camera or X-ray frames; ``mask``) at zlib ``level``."""
+    """cv2.imencode parameters for ``kind`` (``camera``, ``xray``, ``mask`` or ``image``) at zlib ``level``."""
     p = list(_PNG[kind])
     p[1] = int(level)
     return p
 
 
 def png_bytes(img: np.ndarray, kind: str = "image", level: int = 1) -> bytes:
-    """PNG file bytes of ``img``; ``kind`` ``image`` or ``mask`` picks the encoder settings."""
+    """PNG file bytes of ``img``; ``kind`` (``camera``, ``xray``, ``mask`` or ``image``) picks the encoder
+    settings."""
     ok, buf = cv2.imencode(".png", img, png_params(kind, level))
     if not ok:
         raise ValueError("PNG encoding failed")

@@ -199,7 +199,7 @@ class ProtocolServer:
         return P.encode_values(len(exps), exps[-1].uid if exps else "")
 
     def _grab(self, args) -> bytes:
-        return P.encode_block(png_bytes(self.sim.grab()))
+        return P.encode_block(png_bytes(self.sim.grab(), "camera"))
 
     def _truth(self, args) -> bytes:
         """``SIM:TRUTH?`` the last exposure, or ``SIM:TRUTH? "<uid>"`` a given one: JSON in a block."""
