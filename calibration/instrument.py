@@ -154,9 +154,10 @@ class InstrumentModel:
     def diameter_mm(self) -> float:
         """Largest distance between two points of the model (BOP's definition), from its convex hull."""
         if "diameter" not in self._cache:
+            from scipy.spatial.distance import pdist
+
             hull = trimesh.convex.convex_hull(self.vertices).vertices
-            d = np.sqrt(((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)).max()
-            self._cache["diameter"] = float(d)
+            self._cache["diameter"] = float(pdist(hull).max())  # the screw's 1366 hull points: 4 ms, not 85
         return self._cache["diameter"]
 
     @property
