@@ -68,7 +68,6 @@ def remove_temporaries(path: str | Path) -> int:
     return n
 
 
-
 class BackgroundWriter:
     """:func:`write_bytes_atomic` done in order by one thread, so that the wait for each fsync (about a quarter of
     labeling a frame on a VM's disk) overlaps the caller's work on the next frame. :meth:`wait` returns once every
