@@ -222,6 +222,14 @@ class SimRig:
         with self._expose_lock:
             return self._expose()
 
+    def last_exposure(self) -> tuple[int, str]:
+        """(exposures fired so far, the last one's SOP Instance UID or ""), counted once an exposure under way has
+        fired. A C-arm takes its exposure commands one at a time, so a driver that gave up waiting on one and asks
+        from a new connection learns whether it fired, rather than a count from before it (and fires twice)."""
+        with self._expose_lock:
+            exps = self.exposures
+            return len(exps), exps[-1].uid if exps else ""
+
     def cbct(self) -> list[Dataset]:
         """A cone-beam CT of the calibration domes on the table at the current state: the slices' datasets; its truth
         (``truth/cbct.json``) is kept in :attr:`last_cbct_truth`. Refused while any axis moves."""

@@ -115,7 +115,7 @@ class ProtocolServer:
             ("CARM:STOP", False): lambda a: self._ok(sim.stop("carm")),
             ("TABL:STOP", False): lambda a: self._ok(sim.stop("table")),
             ("XRAY:EXP", True): self._expose,
-            ("XRAY:COUN", True): lambda a: P.encode_values(len(sim.exposures)),
+            ("XRAY:COUN", True): lambda a: P.encode_values(sim.last_exposure()[0]),
             ("XRAY:LAST", True): self._last,
             ("XRAY:CBCT", True): self._cbct,
             ("XRAY:CBCT:LAST", True): self._cbct_last,
@@ -195,8 +195,7 @@ class ProtocolServer:
         return P.encode_block(json.dumps(self.sim.last_cbct_truth).encode())
 
     def _last(self, args) -> bytes:
-        exps = self.sim.exposures
-        return P.encode_values(len(exps), exps[-1].uid if exps else "")
+        return P.encode_values(*self.sim.last_exposure())
 
     def _grab(self, args) -> bytes:
         return P.encode_block(png_bytes(self.sim.grab(), "camera"))

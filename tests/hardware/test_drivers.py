@@ -176,6 +176,19 @@ def test_lost_exposure_replies_do_not_expose_twice(lab):
         assert server.faults.counts["timeout"] == 1
 
 
+def test_an_exposure_slower_than_the_link_is_not_fired_twice(lab):
+    # The driver gives up on XRAY:EXP? after the link's 0.5 s, reconnects and reads XRAY:LAST?. The exposure is still
+    # under way on the old connection: the count must wait for it, or the driver sees no new exposure and fires again.
+    with served(lab) as (server, sim, scp, rig):
+        slow = sim._expose
+        sim._expose = lambda: (time.sleep(1.2), slow())[1]
+        rig.move_to(STATES[0])
+        cap = rig.capture()
+        # A second XRAY:EXP? would wait behind the first and fire after it: counted where the device receives it.
+        assert server.headers_received["XRAY:EXP?"] == 1
+        assert len(sim.exposures) == 1 and cap.uid == sim.exposures[0].uid
+
+
 def test_an_exposure_that_cannot_be_accounted_for_is_not_repeated(lab):
     spec = FaultSpec(rates={"disconnect": 1.0}, only=["xray:exp?", "XRAY:LAST?"])
     with served(lab, spec) as (server, sim, scp, rig):
