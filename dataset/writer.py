@@ -78,7 +78,7 @@ def write_frame(root: Path, frame: str, image: np.ndarray, K: np.ndarray, pixel_
     put = write_bytes_atomic if writer is None else writer.write
     h, w = image.shape[:2]
     img8 = xray_to_8bit(image, bits_stored) if image.dtype != np.uint8 else image
-    put(root / "images" / f"{frame}.png", png_bytes(img8, "xray" if img8.ndim == 2 else "image"))
+    put(root / "images" / f"{frame}.png", png_bytes(img8))
     if mask is not None:
         put(root / MASK_DIR / f"{frame}.png", png_bytes(mask.astype(np.uint8), "mask"))
     if dicom is not None:

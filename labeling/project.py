@@ -332,6 +332,11 @@ def _worker_observe(args):
     return observe_frame(*args)
 
 
+def _chunk_size(frames: int, jobs: int) -> int:
+    """Frames a worker takes at a time: up to 8 (a chunk carries one pickled job), at least 4 chunks a worker."""
+    return max(1, min(8, frames // (4 * jobs)))
+
+
 def _label_chunk(items: list) -> list[dict]:
     """Label a few frames ([job, rec, detected] each); their records come back once all their files are durable.
     The files are written by a thread while the next frame is labeled, so that waiting on the disk costs no CPU."""
@@ -516,7 +521,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         if pool is None:
             yield from map(fn, items)
         else:
-            yield from pool.map(fn, items, chunksize=max(1, min(8, len(items) // (4 * jobs))))
+            yield from pool.map(fn, items, chunksize=_chunk_size(len(items), jobs))
 
     try:
         # First pass, once per session: the board's shape from all its views, kept with the inputs.
@@ -549,7 +554,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         total, new = len(done) + len(todo), []
         if progress:
             progress(len(done), total, new, "label")
-        size = max(1, min(8, len(todo) // (4 * jobs)))
+        size = _chunk_size(len(todo), jobs)
         chunks = [todo[i:i + size] for i in range(0, len(todo), size)]
         for chunk in (pool.map if pool is not None else map)(_label_chunk, chunks):
             for rec in chunk:

@@ -13,26 +13,25 @@ import numpy as np
 # Settings by content, measured on the simulator's frames (`bench/RESULTS.md`, "label project speed"): zlib level 1
 # with run-length matches only, after the filter that suits the image. Camera frames (1280x1024) with the Up filter:
 # 682 KB, encoded in 18.9 ms and decoded in 8.9 ms, where Sub with Huffman coding alone took 18.3 / 10.7 ms for the
-# same size, and labeling decodes every frame. X-rays (960x742, 8-bit) with the Sub filter: 122 KB in 6.2 ms, decoded
-# in 4.4 ms (Huffman alone: 127 KB, 7.1 / 4.4 ms; adaptive filters with ordinary deflate: 183 KB in 10 ms). Masks,
-# mostly zeros, with no filter: 1 KB in 1.1 ms (ordinary deflate: 3.7 KB, the same time). ``image`` is anything else
-# (plots, overlays): the X-ray's settings.
+# same size, and labeling decodes every frame. ``image``, X-rays (960x742, 8-bit) and anything else (overlays,
+# plots), with the Sub filter: an X-ray in 122 KB, encoded in 6.2 ms and decoded in 4.4 ms (Huffman alone: 127 KB,
+# 7.1 / 4.4 ms; adaptive filters with ordinary deflate: 183 KB in 10 ms). Masks, mostly zeros, with no filter: 1 KB
+# in 1.1 ms (ordinary deflate: 3.7 KB, the same time).
 _RLE = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 _PNG = {"camera": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP],
-        "xray": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
         "image": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB],
         "mask": _RLE + [cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]}
 
 
 def png_params(kind: str = "image", level: int = 1) -> list[int]:
-    """cv2.imencode parameters for ``kind`` (``camera``, ``xray``, ``mask`` or ``image``) at zlib ``level``."""
+    """cv2.imencode parameters for ``kind`` (``camera``, ``image`` or ``mask``) at zlib ``level``."""
     p = list(_PNG[kind])
     p[1] = int(level)
     return p
 
 
 def png_bytes(img: np.ndarray, kind: str = "image", level: int = 1) -> bytes:
-    """PNG file bytes of ``img``; ``kind`` (``camera``, ``xray``, ``mask`` or ``image``) picks the encoder
+    """PNG file bytes of ``img``; ``kind`` (``camera``, ``image`` or ``mask``) picks the encoder
     settings."""
     ok, buf = cv2.imencode(".png", img, png_params(kind, level))
     if not ok:
