@@ -288,7 +288,7 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: 
 
 
 def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, refine: bool = True,
-            iterations: int = 3, body: Mesh | None = None) -> Reading:
+            iterations: int = 3, body: Mesh | None = None, blobs: np.ndarray | None = None) -> Reading:
     """The pose among ``T S`` (``S`` in ``fid.body_symmetries``, and their mirrors in depth where the body is
     point-symmetric: :func:`xray6d.model.geometry.view_poses`) whose fiducial centres fit dark blobs of their size in
     ``image`` best and, with ``refine``, that pose re-solved by PnP on the matched blob centres.
@@ -304,6 +304,10 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     Where no pose fits four balls, with ``refine`` and the ``body`` mesh (``obj``, mm), the pose comes from three
     balls and the body's shadow (:func:`_from_body`) where that explains the image better than the candidate
     chosen. With no blob found ``T`` comes back unchanged (``matched`` 0).
+
+    ``blobs`` (N, 2) source px, strongest first: centres found otherwise (the point network's,
+    :mod:`xray6d.model.points`), used instead of reading the image's dark blobs; ``image`` then gives only its size
+    (and the body's shadow, where ``body`` is given).
     """
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(T, dtype=np.float64)
@@ -328,8 +332,10 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
     spread = float(np.ptp(proj[0], axis=0).max())
     lo = np.floor(proj.reshape(-1, 2).min(axis=0) - 3 * d_px - 0.5 * spread).astype(int)
     hi = np.ceil(proj.reshape(-1, 2).max(axis=0) + 3 * d_px + 0.5 * spread).astype(int)
-    blobs = dark_blobs(image, (max(0, lo[0]), max(0, lo[1]), min(w, hi[0]), min(h, hi[1])), d_px,
-                       len(fid.centres_mm))
+    if blobs is None:
+        blobs = dark_blobs(image, (max(0, lo[0]), max(0, lo[1]), min(w, hi[0]), min(h, hi[1])), d_px,
+                           len(fid.centres_mm))
+    blobs = np.asarray(blobs, dtype=np.float64).reshape(-1, 2)
     if not len(blobs):
         return Reading(T, 0, float("inf"), 0, False)
     blobs = blobs[:4 * len(fid.centres_mm)]
