@@ -28,8 +28,8 @@ test: bootstrap
 	$(PY) -m pytest -q -n auto --dist loadfile --durations=15
 
 # The whole chain on the simulated lab: calibrate the rig (camera, its mounting, the board's print), acquire the
-# cube, label it from the optical view of the board (no truth read), train both stages (whole frame, zoom-in),
-# evaluate, predict; then a summary against the simulator's truth.
+# cube, label it from the optical view of the board (no truth read), train both stages (whole frame, then the point
+# stage that finds the cube's balls), evaluate, predict; then a summary against the simulator's truth.
 DEMO := demo-output
 demo: bootstrap
 	@if [ -e $(DEMO) ]; then echo "make demo: the previous $(DEMO)/ is replaced (move it away first to keep it)"; fi
@@ -43,9 +43,9 @@ demo: bootstrap
 	$(VENV)/bin/acquire run --plan fixtures/plans/demo_cube.yaml --out $(DEMO)/sessions/cube
 	$(VENV)/bin/label project $(DEMO)/sessions/cube --calib $(DEMO)/calib --out $(DEMO)/data
 	$(VENV)/bin/train-pose --data $(DEMO)/data/dataset.yaml --cfg n --img 256 --epochs 3 --batch 8 --workers 0 --project $(DEMO)/model/runs --name demo
-	$(VENV)/bin/train-pose --data $(DEMO)/data/dataset.yaml --cfg n --zoom 256 --first $(DEMO)/model/runs/demo/best.pt --epochs 3 --batch 8 --workers 0 --project $(DEMO)/model/runs --name demo-zoom
-	$(VENV)/bin/eval-pose --weights $(DEMO)/model/runs/demo-zoom/best.pt --data $(DEMO)/data --split val --out $(DEMO)/model/eval
-	$(VENV)/bin/predict-pose $(DEMO)/data/dicom --weights $(DEMO)/model/runs/demo-zoom/best.pt --out $(DEMO)/model/predict
+	$(VENV)/bin/train-pose --data $(DEMO)/data/dataset.yaml --points 256 --first $(DEMO)/model/runs/demo/best.pt --epochs 3 --batch 8 --workers 0 --project $(DEMO)/model/runs --name demo-points
+	$(VENV)/bin/eval-pose --weights $(DEMO)/model/runs/demo-points/best.pt --data $(DEMO)/data --split val --out $(DEMO)/model/eval
+	$(VENV)/bin/predict-pose $(DEMO)/data/dicom --weights $(DEMO)/model/runs/demo-points/best.pt --out $(DEMO)/model/predict
 	$(PY) bench/demo_summary.py $(DEMO)
 
 bench: bootstrap

@@ -39,12 +39,12 @@ CHAIN = [
     ("label project", ["label", "project", "sessions/cube", "--calib", "calib", "--out", "data"]),
     ("train-pose whole frame", ["train-pose", "--data", "data", "--cfg", "n", "--img", "256", "--epochs", "3",
                                 "--batch", "8", "--workers", "0", "--project", "runs", "--name", "demo"]),
-    ("train-pose zoom-in", ["train-pose", "--data", "data", "--cfg", "n", "--zoom", "256", "--first",
-                            "runs/demo/best.pt", "--epochs", "3", "--batch", "8", "--workers", "0", "--project",
-                            "runs", "--name", "demo-zoom"]),
-    ("eval-pose", ["eval-pose", "--weights", "runs/demo-zoom/best.pt", "--data", "data", "--split", "val", "--out",
+    ("train-pose point stage", ["train-pose", "--data", "data", "--points", "256", "--first", "runs/demo/best.pt",
+                                "--epochs", "3", "--batch", "8", "--workers", "0", "--project", "runs", "--name",
+                                "demo-points"]),
+    ("eval-pose", ["eval-pose", "--weights", "runs/demo-points/best.pt", "--data", "data", "--split", "val", "--out",
                    "eval"]),
-    ("predict-pose", ["predict-pose", "data/dicom", "--weights", "runs/demo-zoom/best.pt", "--out", "predict"]),
+    ("predict-pose", ["predict-pose", "data/dicom", "--weights", "runs/demo-points/best.pt", "--out", "predict"]),
 ]
 
 

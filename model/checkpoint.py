@@ -10,6 +10,8 @@ code in a file is ever run:
   ``fiducials``: None or ``centres_mm`` (M, 3), ``diameter_mm``, ``body_symmetries`` (S, 3, 3) (absent in older
   checkpoints);
 - ``epoch``, ``best_fitness``, ``opts``, ``hyp``, ``summary`` (the validation table);
+- where trained, ``zoom`` (:mod:`xray6d.model.zoom`) and ``points`` (:mod:`xray6d.model.points`): the later
+  stages, each with its ``net``, ``model``, ``img`` and ``context``;
 - in ``last.pt`` also ``train``: raw weights, optimiser, EMA update count, AMP scaler, for ``--resume``.
 """
 
@@ -53,6 +55,10 @@ def load_checkpoint(path: str | Path) -> dict:
         raise ConfigError(path, "weights", f"checkpoint lacks {', '.join(missing)}; it is damaged or not from "
                           "train-pose")
     build_model(ckpt, path)  # weights that do not fit their network fail here, one line, not at first use
+    if ckpt.get("points"):
+        from xray6d.model.points import build_points
+
+        build_points(ckpt["points"], path)
     return ckpt
 
 

@@ -67,8 +67,10 @@ def train_pose(
                                                            "alpha, beta, ...; aug: {degrees, scale, ...}); wins "
                                                            "over --config."),
     zoom: Optional[int] = typer.Option(None, "--zoom", help=_h("zoom", " (e.g. 256)")),
-    first: Optional[Path] = typer.Option(None, "--first", help="With --zoom: best.pt of the whole-frame run; "
-                                                               "the zoom-in run's best.pt then holds both stages."),
+    points: Optional[int] = typer.Option(None, "--points", help=_h("points", " (e.g. 256)")),
+    first: Optional[Path] = typer.Option(None, "--first", help="With --zoom or --points: best.pt of the run it "
+                                                               "follows; this run's best.pt then holds every "
+                                                               "stage."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue a run from its last.pt (or run folder)."),
 ):
     """Train YOLOv5-6D. Writes results.csv, results.png, opts.yaml, best.pt (by ADD(-S) 0.1d on val) and last.pt.
@@ -76,7 +78,9 @@ def train_pose(
     Two stages, as predict-pose runs them. The whole-frame stage (the default) learns what the letterboxed frame
     shows: the poses its view cannot tell apart (symmetries, a body whose fiducials are too small to read, the
     mirror in depth), and is chosen by ADD 0.1d modulo them. The zoom-in stage (--zoom 256 --first RUN/best.pt)
-    learns the true pose on windows around the object at about native scale; its best.pt runs both stages.
+    learns the true pose on windows around the object at about native scale; its best.pt runs both stages. The
+    point stage (--points 256 --first RUN/best.pt), for a class with fiducials, finds them in such windows to a
+    fraction of a pixel, and the pose is solved on them: the network's pose, to the cube's balls' precision.
 
     Every option and hyper-parameter has a default (--write-config FILE writes them all, with what they mean);
     --config FILE takes any subset back, and options given here win over it.
@@ -87,6 +91,8 @@ def train_pose(
         train-pose --data data/cube --cfg n --img 384 --epochs 50
 
         train-pose --data data/cube --cfg n --zoom 256 --first runs/train-pose/exp/best.pt --epochs 50
+
+        train-pose --data data/cube --points 256 --first runs/train-pose/exp/best.pt --epochs 20
 
         train-pose --resume runs/train-pose/exp
     """
@@ -102,7 +108,8 @@ def train_pose(
                         batch=batch, device=device, name=name, project=None if project is None else str(project),
                         workers=workers, seed=seed, augment=augment,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
-                        crop=crop, precision=precision, zoom=zoom, first=None if first is None else str(first))
+                        crop=crop, precision=precision, zoom=zoom, points=points,
+                        first=None if first is None else str(first))
     t0 = time.monotonic()
 
     from xray6d.model.precision import cpu_isa
@@ -119,8 +126,9 @@ def train_pose(
             progress(f"epoch {i['epoch'] + 1}/{i['epochs']} validation {_bar(i['batch'], i['batches'])} "
                      f"{i['batch']}/{i['batches']} frames  {time.monotonic() - t0:.0f}s")
             return
-        progress(f"epoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} "
-                 f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}  "
+        losses = (f"focal {i['loss_focal']:.4f}  offset {i['loss_offset']:.4f}" if "loss_focal" in i else
+                  f"kp {i['loss_kp']:.4f}  obj {i['loss_obj']:.4f}  cls {i['loss_cls']:.4f}")
+        progress(f"epoch {i['epoch'] + 1}/{i['epochs']} {_bar(i['batch'], i['batches'])} {losses}  "
                  f"lr {i['lr']:.2e}  {time.monotonic() - t0:.0f}s")
 
     def on_epoch(r):
@@ -128,6 +136,9 @@ def train_pose(
             f"  val ADD(-S) 0.1d {r['add_0.1d']:.1f}%  0.05d {r['add_0.05d']:.1f}%  1mm {r['add_1mm']:.1f}%  "
             f"t {r['trans_mm_mean']:.2f} mm  R {r['rot_deg_mean']:.2f} deg  modulo the view: "
             f"0.1d {r['add_0.1d_view']:.1f}%  R {r['rot_view_deg_median']:.2f} deg (median)")
+        if "points_found_1px" in r and np.isfinite(r["points_px_median"]):
+            val += (f"  points: {r['points_found_1px']:.1f}% found within 1 px, {r['points_px_median']:.3f} px "
+                    f"(median), {r['points_stray']:.2f} stray a window")
         progress_done()
         typer.echo(f"  {r['imgs_per_s']:.1f} img/s{val}", err=True)
 

@@ -93,6 +93,9 @@ class Hyper(Strict):
                              "apart")
     # The zoom-in stage of a class with fiducials also predicts where they are (its extra points); their set loss
     # is added to the keypoint loss with this weight (model.loss.PoseLoss).
+    # The point stage is a small U-Net trained from scratch (model.points): Adam at twice YOLO's rate found the
+    # cube's balls to 0.09 window px in 6 minutes of this CPU (bench/RESULTS.md).
+    points_lr0: float = Field(2e-3, gt=0, le=1, description="point stage: initial learning rate (Adam)")
     fiducial: float = Field(1.0, ge=0, description="zoom-in stage: weight of the fiducials' set loss beside the "
                                                    "keypoint loss")
     aug: Augment = Field(default_factory=Augment, description="augmentation ranges")
@@ -124,7 +127,12 @@ class TrainConfig(Strict):
     zoom: int = Field(0, ge=0, description="train the zoom-in stage (model.zoom) on windows of zoom x zoom pixels "
                                            "around the objects, against their true pose; needs first; 0: the "
                                            "whole-frame stage")
-    zoom_context: float = Field(1.5, ge=1, le=4, description="zoom-in window side over the keypoints' extent")
+    zoom_context: float = Field(1.5, ge=1, le=4, description="zoom-in (and point-stage) window side over the "
+                                                            "keypoints' extent")
+    points: int = Field(0, ge=0, description="train the point stage (model.points): a network that finds each "
+                                             "class's fiducials in windows of points x points pixels around the "
+                                             "objects; needs first (a whole-frame or zoom-in run's best.pt); 0: "
+                                             "not this stage")
     zoom_fiducials: bool = Field(True, description="with zoom: the stage also predicts where a class's fiducials "
                                  "are (its balls), and the pose is chosen among those its body allows by them")
     first: Optional[str] = Field(None, description="with zoom: best.pt of the whole-frame stage, which the zoom-in "
@@ -135,7 +143,7 @@ class TrainConfig(Strict):
     exist_ok: bool = Field(False, description="reuse the run folder of this name instead of numbering")
     hyp: Hyper = Field(default_factory=Hyper, description="hyper-parameters")
 
-    @field_validator("img", "crop", "zoom")
+    @field_validator("img", "crop", "zoom", "points")
     @classmethod
     def _stride(cls, v: int) -> int:
         if v % 32:

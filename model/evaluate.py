@@ -15,6 +15,7 @@ from xray6d.model.data import STAGES, PoseDataset, collate, read_image
 from xray6d.model.geometry import rect_size, view_poses, view_rotation_error_deg
 from xray6d.model.infer import CONF_THRES, PoseEstimator, detections, preprocess
 from xray6d.model.metrics import add, bop_diameter, extreme_points, fitness, frame_errors, summarise
+from xray6d.model.points import PointStage
 from xray6d.model.zoom import ZoomStage
 from xray6d.model.network import decode_all
 from xray6d.model.register import Mesh
@@ -24,13 +25,15 @@ from xray6d.model.register import Mesh
 def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames: list[FrameLabel], img: int,
              batch: int = 8, device: str | torch.device = "cpu", progress=None, bop: bool = True,
              fiducials: str = "off", registration: str = "off", zoom: ZoomStage | None | bool = True,
-             first_cache: dict | None = None, conf_thres: float = CONF_THRES) -> tuple[list[dict], dict]:
+             first_cache: dict | None = None, conf_thres: float = CONF_THRES,
+             points: PointStage | None | bool = True) -> tuple[list[dict], dict]:
     """Per-frame rows (frame, class, confidence, errors, poses) and the summary per class name.
 
     ``model``: the whole-frame network (eager, on ``device``), or a :class:`xray6d.model.infer.PoseEstimator` to
     measure the engine it runs (``eval-pose --engine``); its own refinement modes are not used, these arguments are.
     ``zoom``: the zoom-in stage (:class:`xray6d.model.zoom.ZoomStage`) that runs after it, True for the
-    estimator's own (where its checkpoint has one), None or False for the whole-frame stage alone.
+    estimator's own (where its checkpoint has one), None or False for the whole-frame stage alone. ``points``
+    likewise: the point stage (:class:`xray6d.model.points.PointStage`) after them, or the estimator's own.
 
     ``bop``: also BOP's MSSD and MSPD per frame and their average recalls (``ar_mssd``, ``ar_mspd``); training's
     per-epoch validation leaves them out (a screw's 360 symmetries cost ~50 ms a frame). ``fiducials`` and
@@ -54,9 +57,11 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
     """
     if isinstance(model, PoseEstimator):
         zoom = model.zoom if zoom is True else (zoom or None)
+        points = model.points if points is True else (points or None)
         stage_one = _estimator_stage(frames, model, ds.channels)
     else:
         zoom = None if zoom is True else (zoom or None)
+        points = None if points is True else (points or None)
         model.eval()
         det = model.module.detect if hasattr(model, "module") else model.detect
         anchors = det.anchors.detach().cpu()
@@ -68,10 +73,10 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
     net_rows: list[dict] = []
     refined = fiducials != "off" or registration == "on"
     objects = ds.objects
-    stage = "whole" if zoom is None else "zoom"
+    stage = "whole" if zoom is None and points is None else "zoom"
     syms = [o.symmetry.rotations() for o in objects]
     hulls = [extreme_points(o.points_mm) for o in objects]
-    read = zoom is not None or (ds.channels == 1 and (
+    read = zoom is not None or points is not None or (ds.channels == 1 and (
         (fiducials != "off" and any(o.fiducials is not None for o in objects))
         or (registration == "on" and any(Mesh.of(o) is not None for o in objects))))
     done = 0
@@ -83,7 +88,7 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
             if image is None and read:
                 image = read_image(fr.image_path, ds.channels)
             scored = {d.class_id: d for d in detections(kp, conf, cls, K, A, objects, 0.0, image, fiducials,
-                                                        registration, zoom)}
+                                                        registration, zoom, points)}
             for o in fr.objects:
                 info = objects[o.class_id]
                 best = scored.get(o.class_id)

@@ -15,6 +15,7 @@ import torch
 
 from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import ObjectModel
+from xray6d.calibration.xray import project
 from xray6d.model.data import resample, to_chw
 from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, fiducial_pose, letterbox_matrix, rect_size, solve_pnp
@@ -42,6 +43,9 @@ class Detection:
     T_network: np.ndarray | None = None
     #: the zoom-in stage's confidence in its window, None where it did not run
     zoom_confidence: float | None = None
+    #: for a class with fiducials, where the point stage ran: the pose solved on its points
+    #: (:class:`xray6d.model.fiducials.Reading`; ``matched`` of them explained), None where it did not run
+    points: Reading | None = None
 
 
 @dataclass
@@ -97,7 +101,7 @@ def select(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, conf_thres: float 
 
 def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.ndarray, A: np.ndarray,
                objects: list[ObjectModel], conf_thres: float = 0.0, image: np.ndarray | None = None,
-               mode: str = "off", registration: str = "off", zoom=None) -> list[Detection]:
+               mode: str = "off", registration: str = "off", zoom=None, points=None) -> list[Detection]:
     """The one post-processing path from decoded network outputs to poses, for ``predict-pose`` and ``eval-pose``
     alike: the best prediction per class above ``conf_thres`` (:func:`select`), PnP of its keypoints with the input's
     K (``K_input`` = A K), and the keypoints mapped back to the source image through ``A`` (3, 3).
@@ -108,6 +112,12 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     also predicts a class's fiducials, they choose the pose among those its body allows, whichever stage's box
     keypoints were kept (:func:`xray6d.model.geometry.fiducial_pose`). The result is the network's pose
     (``T_network``), which the refinements below start from.
+
+    ``points`` (:class:`xray6d.model.points.PointStage`), with the source X-ray ``image``: for a class with
+    fiducials, the point network's fiducial centres in a window around the kept keypoints, and the pose among
+    those the body allows whose fiducials they explain, re-solved on them (:func:`xray6d.model.fiducials.resolve`
+    given the points instead of the image's blobs). It replaces the pose where it explains 3 or more of them; it
+    is still the network's pose.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -147,8 +157,17 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
                     # The box keypoints (the zoom-in's where kept, else the first stage's in the window) leave the
                     # body's symmetric poses open; the zoom-in's own fiducial points choose among them.
                     T, _ = fiducial_pose(T, K_win, obj, apply_affine_2d(z.A, pts_src), z.fiducials_px)
-        T_net = None if T is None else T.copy()
         fid = obj.fiducials
+        from_points = None
+        if points is not None and fid is not None and image is not None and image.ndim == 2 and T is not None:
+            found = points(image, pts_src, c)
+            if found is not None and len(found.points_px):
+                from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px)
+                if from_points.matched >= 3:
+                    # The box keypoints reported are the pose's: the first stages' are pixels off.
+                    T = from_points.T_src_from_obj
+                    pts_src = project(K_src, T, obj.keypoints_mm)
+        T_net = None if T is None else T.copy()
         reading = None
         if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
             reading = resolve(image, K_src, T, fid, refine=mode == "refine", body=Mesh.of(obj))
@@ -160,7 +179,7 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
                 reg = register(image, K_src, T, mesh)
                 if reg.accepted:
                     T = reg.T_src_from_obj
-        out.append(Detection(c, obj.name, score, pts_src, T, reading, reg, T_net, zconf))
+        out.append(Detection(c, obj.name, score, pts_src, T, reading, reg, T_net, zconf, from_points))
     return out
 
 
@@ -190,7 +209,7 @@ class PoseEstimator:
 
     def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
                  threads: int | None = None, fiducials: str = "off", registration: str = "off",
-                 zoom: bool = True):
+                 zoom: bool = True, points: bool = True):
         self.ckpt = ckpt
         self.img = int(ckpt["img"])
         #: the classes (:class:`xray6d.calibration.instrument.ObjectModel`); checkpoints from before registration
@@ -216,6 +235,11 @@ class PoseEstimator:
         #: the zoom-in stage where the checkpoint has one (and ``zoom``); it runs eager or fused as ``engine``
         self.zoom = ZoomStage.from_checkpoint(ckpt, self.device, fast=engine in ("fast", "bf16", "onnxruntime")) \
             if zoom else None
+        from xray6d.model.points import PointStage
+
+        #: the point stage where the checkpoint has one (and ``points``), eager or fused as ``engine``
+        self.points = PointStage.from_checkpoint(ckpt, self.device, fast=engine in ("fast", "bf16", "onnxruntime")) \
+            if points else None
         self.timing = Timing()
         if engine in ("fast", "bf16"):
             fuse_conv_bn(self.model)
@@ -273,7 +297,7 @@ class PoseEstimator:
         kp, conf, cls = self.decode(raw)
         t3 = time.perf_counter()
         dets = detections(kp[0], conf[0], cls[0], A @ np.asarray(K, dtype=np.float64), A, self.objects, conf_thres,
-                          image, self.fiducial_mode, self.registration, self.zoom)
+                          image, self.fiducial_mode, self.registration, self.zoom, self.points)
         t4 = time.perf_counter()
         self.timing = Timing((t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3, (t4 - t3) * 1e3)
         return dets

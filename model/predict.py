@@ -104,6 +104,13 @@ def _fiducial_record(reading) -> dict:
                           "residual_px": reading.residual_px if np.isfinite(reading.residual_px) else None}}
 
 
+def _points_record(reading) -> dict:
+    if reading is None:
+        return {}
+    return {"points": {"matched": reading.matched, "solved": reading.refined,
+                       "residual_px": reading.residual_px if np.isfinite(reading.residual_px) else None}}
+
+
 def _registration_record(reg) -> dict:
     if reg is None:
         return {}
@@ -114,7 +121,8 @@ def _registration_record(reg) -> dict:
 def frame_record(fr: InputFrame, dets: list, engine: str, timing: dict) -> dict:
     """``<frame>.json`` (docs/formats.md, "predict-pose"): the frame, its K, the engine and per detection the
     class, confidence, keypoints (9, 2 px), ``T_src_from_obj`` (4, 4 mm, null when PnP failed), the zoom-in
-    stage's confidence where it ran, and what the refinements found."""
+    stage's confidence where it ran, what the point stage's points gave (``points``: how many fiducials they
+    explained, their residual, whether the pose was solved on them), and what the refinements found."""
     return {"source": str(fr.source), "frame": fr.frame + 1, "frames": fr.frames,
             "image_size": [fr.image.shape[1], fr.image.shape[0]], "K": fr.K.tolist(), "engine": engine,
             "timing_ms": timing,
@@ -123,7 +131,8 @@ def frame_record(fr: InputFrame, dets: list, engine: str, timing: dict) -> dict:
                             "T_src_from_obj": None if d.T_src_from_obj is None or
                             not np.isfinite(d.T_src_from_obj).all() else d.T_src_from_obj.tolist(),
                             **({"zoom_confidence": d.zoom_confidence} if d.zoom_confidence is not None else {}),
-                            **_fiducial_record(d.fiducials), **_registration_record(d.registration)}
+                            **_points_record(d.points), **_fiducial_record(d.fiducials),
+                            **_registration_record(d.registration)}
                            for d in dets if np.isfinite(d.keypoints_px).all()]}
 
 

@@ -195,7 +195,8 @@ class Trainer:
                 self.first = {k: first[k] for k in ("net", "model", "img", "objects")}
                 opts = opts.model_copy(update={"first": str(Path(opts.first).resolve())})
         elif opts.first is not None:
-            raise ConfigError(None, "--first", "is given without --zoom; it is the zoom-in stage's first stage")
+            raise ConfigError(None, "--first", "is given without --zoom or --points; it is the first stage of "
+                              "the zoom-in or the point stage")
         parse_device(opts.device)
         project = Path(opts.project)
         if project.exists() and not project.is_dir():
@@ -472,9 +473,25 @@ class Trainer:
 def train(opts: TrainConfig, on_batch=None, on_epoch=None, resume: str | Path | None = None) -> TrainResult:
     """Train one run (:class:`Trainer`); ``on_batch(info)`` and ``on_epoch(row)`` receive progress dicts.
 
-    ``resume``: a ``last.pt`` (or its run folder) to continue; its configuration wins over ``opts``.
+    ``resume``: a ``last.pt`` (or its run folder) to continue; its configuration wins over ``opts``. With
+    ``opts.points`` the run trains the point stage (:class:`xray6d.model.train_points.PointTrainer`).
     """
+    if _is_point_run(opts, resume):
+        from xray6d.model.train_points import PointTrainer
+
+        return PointTrainer(opts, on_batch, on_epoch, resume).run()
     return Trainer(opts, on_batch, on_epoch, resume).run()
+
+
+def _is_point_run(opts: TrainConfig, resume: str | Path | None) -> bool:
+    """Whether this run trains the point stage (``--points``, or a point run's last.pt to resume)."""
+    if resume is not None:
+        rp = Path(resume)
+        return bool(load_checkpoint(rp / "last.pt" if rp.is_dir() else rp).get("opts", {}).get("points"))
+    if opts.points and opts.zoom:
+        raise ConfigError(None, "--points", "and --zoom train different stages; train one, then give its best.pt "
+                          "to the other as --first")
+    return bool(opts.points)
 
 
 def _truncate_results(path: Path, last_epoch: int) -> None:

@@ -1,0 +1,251 @@
+"""The point stage: a second network of the bundled module that finds an instrument's fiducials in a window at
+about the source's own pixel scale, as heatmaps, to a fraction of a pixel; the pose is then solved on them.
+
+Why a second network. The box keypoints that YOLOv5-6D regresses from one grid cell reached 16 px in the zoom-in
+window after an hour of this CPU (bench/RESULTS.md), where the cube's true pose needs a fraction of a pixel: its
+depth shows only as scale, 0.1 d moving a keypoint by 0.3 px. Dense heatmaps with a sub-cell offset (CenterNet's
+head) learn a steel ball's centre to a tenth of a pixel in minutes, because each output pixel answers only for
+what it sees, and the balls look alike, so one map holds all of a class's balls: no order, hence no symmetry for
+the network to resolve. Which ball is which follows from the geometry: each pose the body cannot tell apart
+(:func:`xray6d.model.geometry.view_poses`) projects the balls, and the one that brings them onto the points wins,
+re-solved on them (:func:`xray6d.model.fiducials.resolve` with the points in place of the image's blobs). No pixel
+of the X-ray is read by anything but a network: this is the network's pose, not a refinement.
+
+The network (:class:`PointNet`) is a small U-Net: four strided levels (1/2 to 1/16), skips, and at 1/2 of the
+window ``3 M`` outputs for ``M`` maps, one per class: a peak logit and the sub-pixel offset (dx, dy) of the point
+from that output pixel's centre, in output pixels. Targets (:func:`point_targets`): a Gaussian of :data:`SIGMA`
+output pixels at each point, 1 at its nearest output pixel, the offset at the 3 x 3 pixels around it. Loss
+(:func:`point_loss`): CenterNet's penalty-reduced focal loss on the logits plus L1 on the offsets.
+
+A checkpoint with the stage holds it under ``points``: ``net`` (:class:`PointConfig`), ``model`` (EMA weights),
+``img`` (the window's side, px) and ``context`` (the window over the box keypoints' extent); the stages it runs
+after (``net``, ``model``, ``img`` and, where trained, ``zoom``) stay as they were, so one ``best.pt`` runs all.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from xray6d.model.data import resample, to_chw
+from xray6d.model.geometry import apply_affine_2d, zoom_matrix
+from xray6d.model.network import Conv
+
+#: The default window: 256 px, 1.5 times the first stage's box keypoints' extent (as the zoom-in's).
+POINTS_IMG = 256
+POINTS_CONTEXT = 1.5
+#: output pixels per window pixel: the maps are at half the window's resolution
+STRIDE = 2
+#: the targets' Gaussian, output pixels
+SIGMA = 1.0
+#: a peak counts as a point above this probability; at most :data:`TOP` a map
+THRESHOLD = 0.2
+TOP = 12
+
+
+@dataclass(frozen=True)
+class PointConfig:
+    """What defines a :class:`PointNet`: input ``channels``, ``maps`` (one per class) and ``width`` (channels of the
+    first level; the others 2, 4 and 8 times it)."""
+
+    channels: int
+    maps: int
+    width: int = 16
+
+    def to_dict(self) -> dict:
+        return {"channels": self.channels, "maps": self.maps, "width": self.width}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PointConfig":
+        return cls(int(d["channels"]), int(d["maps"]), int(d.get("width", 16)))
+
+
+class PointNet(nn.Module):
+    """(B, C, H, W) float in [0, 1], H and W multiples of 16 -> (B, 3 M, H / 2, W / 2): per map a peak logit, then
+    the offset (dx, dy) in output pixels."""
+
+    def __init__(self, cfg: PointConfig):
+        super().__init__()
+        self.cfg = cfg
+        w = cfg.width
+        self.e0 = nn.Sequential(Conv(cfg.channels, w, 3, 2), Conv(w, w, 3))  # 1/2
+        self.e1 = nn.Sequential(Conv(w, 2 * w, 3, 2), Conv(2 * w, 2 * w, 3))  # 1/4
+        self.e2 = nn.Sequential(Conv(2 * w, 4 * w, 3, 2), Conv(4 * w, 4 * w, 3))  # 1/8
+        self.e3 = nn.Sequential(Conv(4 * w, 8 * w, 3, 2), Conv(8 * w, 8 * w, 3), Conv(8 * w, 8 * w, 3))  # 1/16
+        self.d2 = Conv(8 * w + 4 * w, 4 * w, 3)
+        self.d1 = Conv(4 * w + 2 * w, 2 * w, 3)
+        self.d0 = nn.Sequential(Conv(2 * w + w, w, 3), Conv(w, w, 3))
+        self.out = nn.Conv2d(w, 3 * cfg.maps, 1)
+        with torch.no_grad():
+            # Few pixels hold a point: start every one at p = 0.01 (CenterNet's prior), offsets at zero.
+            self.out.bias.zero_()
+            self.out.bias[0::3].fill_(-4.6)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = self.e0(x)
+        b = self.e1(a)
+        c = self.e2(b)
+        d = self.e3(c)
+        u = self.d2(torch.cat((F.interpolate(d, scale_factor=2.0), c), 1))
+        u = self.d1(torch.cat((F.interpolate(u, scale_factor=2.0), b), 1))
+        u = self.d0(torch.cat((F.interpolate(u, scale_factor=2.0), a), 1))
+        with torch.autocast(x.device.type, enabled=False):
+            # fp32 under autocast: the offsets are a fraction of a pixel
+            return self.out(u.float())
+
+
+def build_points(rec: dict, path=None) -> PointNet:
+    """The point network of a checkpoint's ``points`` entry with its weights, in eval mode; weights that do not
+    fit are a :class:`xray6d.errors.ConfigError` naming the first that does not."""
+    from xray6d.errors import ConfigError
+
+    try:
+        model = PointNet(PointConfig.from_dict(rec["net"]))
+    except Exception as exc:  # noqa: BLE001 - a damaged section fails in many ways
+        raise ConfigError(path, "weights: points.net", f"does not describe a point network ({type(exc).__name__})"
+                          ) from None
+    own, given = model.state_dict(), rec.get("model") if isinstance(rec.get("model"), dict) else {}
+    bad = [k for k in own if k not in given or tuple(getattr(given[k], "shape", ())) != tuple(own[k].shape)]
+    bad += [k for k in given if k not in own]
+    if bad:
+        raise ConfigError(path, "weights: points.model", f"do not fit the network it names ({len(bad)} tensors; "
+                          f"first: {bad[0]})")
+    model.load_state_dict(given)
+    return model.eval()
+
+
+def point_targets(points: torch.Tensor, images: torch.Tensor, maps: torch.Tensor, shape: tuple[int, int, int, int],
+                  stride: int = STRIDE, sigma: float = SIGMA) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Targets of one batch: ``points`` (T, E, 2) window px (NaN rows skipped) of target rows whose image index is
+    ``images`` (T,) and map ``maps`` (T,); ``shape`` (B, M, h, w) of the maps. Returns the heatmap (B, M, h, w) in
+    [0, 1], the offsets (B, M, 2, h, w) and their mask (B, M, h, w): the 3 x 3 output pixels around each point."""
+    B, M, h, w = shape
+    heat = torch.zeros(shape)
+    offset = torch.zeros(B, M, 2, h, w)
+    mask = torch.zeros(shape)
+    pts = points.detach().cpu().double().reshape(len(points), -1, 2)
+    r = int(math.ceil(3 * sigma))
+    for row in range(len(pts)):
+        b, m = int(images[row]), int(maps[row])
+        for p in pts[row]:
+            if not bool(torch.isfinite(p).all()):
+                continue
+            g = (p + 0.5) / stride - 0.5  # output-pixel coordinates (pixel centres at integers)
+            cx, cy = int(round(float(g[0]))), int(round(float(g[1])))
+            if not (0 <= cx < w and 0 <= cy < h):
+                continue
+            x0, x1, y0, y1 = max(cx - r, 0), min(cx + r + 1, w), max(cy - r, 0), min(cy + r + 1, h)
+            yy, xx = torch.meshgrid(torch.arange(y0, y1, dtype=torch.float64), torch.arange(x0, x1,
+                                                                                          dtype=torch.float64),
+                                    indexing="ij")
+            gauss = torch.exp(-((xx - g[0]) ** 2 + (yy - g[1]) ** 2) / (2 * sigma ** 2)).float()
+            heat[b, m, y0:y1, x0:x1] = torch.maximum(heat[b, m, y0:y1, x0:x1], gauss)
+            heat[b, m, cy, cx] = 1.0
+            for y in range(max(cy - 1, 0), min(cy + 2, h)):
+                for x in range(max(cx - 1, 0), min(cx + 2, w)):
+                    offset[b, m, 0, y, x] = float(g[0]) - x
+                    offset[b, m, 1, y, x] = float(g[1]) - y
+                    mask[b, m, y, x] = 1.0
+    return heat, offset, mask
+
+
+def point_loss(out: torch.Tensor, heat: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor,
+               offset_weight: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """(total, parts (2,) = focal, offset): CenterNet's focal loss (alpha 2, beta 4) on the peak logits, summed and
+    divided by the number of points, plus ``offset_weight`` times the mean L1 of the offsets under ``mask``."""
+    B, _, h, w = out.shape
+    o = out.view(B, -1, 3, h, w)
+    p = torch.sigmoid(o[:, :, 0]).clamp(1e-4, 1 - 1e-4)
+    pos = heat.ge(1.0).to(p.dtype)
+    n = pos.sum().clamp(min=1.0)
+    focal = -(torch.log(p) * (1 - p) ** 2 * pos).sum() / n - (
+        torch.log(1 - p) * p ** 2 * (1 - heat) ** 4 * (1 - pos)).sum() / n
+    m = mask[:, :, None]
+    off = ((o[:, :, 1:] - offset).abs() * m).sum() / (2 * m.sum()).clamp(min=1.0)
+    total = focal + offset_weight * off
+    return total, torch.stack((focal, off)).detach()
+
+
+def decode_points(out: torch.Tensor, stride: int = STRIDE, threshold: float = THRESHOLD, top: int = TOP
+                  ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+    """Per image, per map: (points (N, 2) window px, scores (N,)), strongest first: the local maxima of the peak
+    probability over 3 x 3 above ``threshold``, at most ``top``, each moved by its offset."""
+    B, _, h, w = out.shape
+    o = out.detach().float().cpu().view(B, -1, 3, h, w)
+    p = torch.sigmoid(o[:, :, 0])
+    peak = (p == F.max_pool2d(p, 3, 1, 1)) & (p > threshold)
+    res = []
+    for b in range(B):
+        per = []
+        for m in range(o.shape[1]):
+            ys, xs = torch.nonzero(peak[b, m], as_tuple=True)
+            s = p[b, m, ys, xs]
+            order = torch.argsort(-s)[:top]
+            ys, xs, s = ys[order], xs[order], s[order]
+            g = torch.stack((xs + o[b, m, 1, ys, xs], ys + o[b, m, 2, ys, xs]), 1).double()
+            per.append((((g + 0.5) * stride - 0.5).numpy().reshape(-1, 2), s.numpy()))
+        res.append(per)
+    return res
+
+
+@dataclass
+class PointResult:
+    """What the point stage found in one window: ``points_px`` (N, 2) in the source image, their ``scores`` (N,)
+    and ``A`` (3, 3) from the source image to the window."""
+
+    points_px: np.ndarray
+    scores: np.ndarray
+    A: np.ndarray
+
+
+class PointStage:
+    """``stage(image, kp_src, class_id) -> PointResult | None``: the window around ``kp_src`` (9, 2), a box's
+    keypoints in the source ``image`` (h, w[, 3]) float32, and the points of ``class_id``'s map found in it."""
+
+    def __init__(self, model: PointNet, img: int = POINTS_IMG, context: float = POINTS_CONTEXT,
+                 device: torch.device | str = "cpu", channels_last: bool = False):
+        self.model, self.img, self.context = model, int(img), float(context)
+        self.device, self.channels_last = torch.device(device), channels_last
+
+    def window(self, image: np.ndarray, kp_src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """((C, img, img) float32, A (3, 3)): the window's input and its map from the source image."""
+        A = zoom_matrix(kp_src, self.img, self.context)
+        return to_chw(resample(image, A, (self.img, self.img))), A
+
+    @torch.inference_mode()
+    def forward(self, x: np.ndarray) -> torch.Tensor:
+        t = torch.from_numpy(x).to(self.device)
+        if self.channels_last:
+            t = t.contiguous(memory_format=torch.channels_last)
+        was = self.model.training
+        self.model.eval()
+        out = self.model(t).float().cpu()
+        self.model.train(was)
+        return out
+
+    def __call__(self, image: np.ndarray, kp_src: np.ndarray, class_id: int) -> PointResult | None:
+        if not np.all(np.isfinite(kp_src)) or class_id >= self.model.cfg.maps:
+            return None
+        x, A = self.window(image, kp_src)
+        pts, scores = decode_points(self.forward(x[None]))[0][class_id]
+        return PointResult(apply_affine_2d(np.linalg.inv(A), pts), scores, A)
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False
+                        ) -> "PointStage | None":
+        """The stage a checkpoint holds under ``points``, or None. ``fast``: Conv+BN fused, channels-last."""
+        rec = ckpt.get("points")
+        if not rec:
+            return None
+        from xray6d.model.network import fuse_conv_bn
+
+        model = build_points(rec).to(device)
+        if fast:
+            fuse_conv_bn(model)
+            model = model.to(memory_format=torch.channels_last)
+        return cls(model, rec["img"], rec["context"], device, fast)
