@@ -149,6 +149,10 @@ def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path) -> 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--weights", type=Path, default=None, help="also time a trained checkpoint end to end, every "
+                    "stage it holds (a point stage's decoding depends on what it finds, so random weights would "
+                    "not show its cost): e2e_weights_ms, e2e_fps_960_weights")
+    ap.add_argument("--weights-only", action="store_true", help="with --weights: time only that checkpoint")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -156,6 +160,17 @@ def main(argv=None) -> int:
                  "cpu_isa": cpu_isa()}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
+        if a.weights is not None:
+            from xray6d.model.checkpoint import load_checkpoint
+
+            ck = load_checkpoint(a.weights)
+            out["weights"] = str(a.weights)
+            out["weights_stages"] = ["whole"] + [k for k in ("zoom", "points") if ck.get(k)]
+            out["e2e_weights_ms"] = end_to_end(ck, {}, "fast", a.repeats, tmp)
+            out["e2e_fps_960_weights"] = round(1e3 / out["e2e_weights_ms"]["total"], 2)
+            if a.weights_only:
+                print(json.dumps(out))
+                return 0
         r640 = bench_size(3, (640, 480), a.repeats, tmp)
         r960 = bench_size(1, (960, 742), a.repeats, tmp)
         for key, r in (("640", r640), ("960", r960)):

@@ -10,12 +10,13 @@ The budget run renders a cube dataset at the C-arm geometry of the paper (960x74
 cube 600-800 mm from the source), or, with ``--plan``, acquires the plan's distribution in the simulator (its
 ``samples`` set to ``--frames``) and labels it from the truth, with ``--test-plan`` as the test split. It measures
 images/s at the run's settings, sets the epoch counts that fill the budget, trains with the paper's augmentation
-(backgrounds rendered by the simulator) the whole-frame stage (``--first-share`` of the budget) and then the
-zoom-in stage (``--zoom``; 0 trains the whole-frame stage alone), stopped after the epoch past which another would
-overrun the budget (unless ``--zoom-epochs`` fixes its count), and evaluates best.pt: the network alone (both
-stages, no refinement: ``val_add_01d_net``, ``val_add_1mm_net``, ``val_rot_deg_net``, the median rotation error
-modulo what the view cannot tell apart) beside the refined pipeline (fiducials read, meshes registered:
-``val_add_01d``, ``val_add_1mm``). Prints one JSON object on its last line.
+(backgrounds rendered by the simulator) the whole-frame stage (``--first-share`` of the budget) and then the second
+stage on ``--zoom`` px windows (``--second``: the point network for a class with fiducials, the zoom-in for one
+without; ``--zoom 0`` trains the whole-frame stage alone), stopped after the epoch past which another would overrun
+the budget (unless ``--zoom-epochs`` fixes its count), and evaluates best.pt: the network alone (both stages, no
+refinement: ``val_add_01d_net``, ``val_add_1mm_net``, ``val_rot_deg_net``, the median rotation error modulo what the
+view cannot tell apart) beside the refined pipeline (fiducials read, meshes registered: ``val_add_01d``,
+``val_add_1mm``). Prints one JSON object on its last line.
 """
 
 from __future__ import annotations
@@ -145,6 +146,58 @@ def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict, dead
     return on_epoch
 
 
+def _point_row(t0: float, epochs: int, curve: list, last: dict, deadline: float | None = None):
+    """on_epoch for a point-stage run: as :func:`_epoch_row`, with the points' own figures on the line."""
+    previous = [time.perf_counter()]
+
+    def on_epoch(row):
+        now = time.perf_counter()
+        took, previous[0] = now - previous[0], now
+        last.update(row)
+        curve.append(["points", row["epoch"] + 1, round(now - t0), round(row["add_0.1d"], 2),
+                      round(row["rot_view_deg_median"], 3)])
+        print(f"points epoch {row['epoch'] + 1}/{epochs}  focal {row['loss_focal']:.4f}  offset "
+              f"{row['loss_offset']:.4f}  found {row['points_found_1px']:.1f} % within 1 px, "
+              f"{row['points_px_median']:.3f} px median  ADD 0.1d {row['add_0.1d']:.1f} %  1 mm {row['add_1mm']:.1f} %"
+              f"  R {row['rot_view_deg_median']:.3f} deg median  {now - t0:.0f} s", file=sys.stderr, flush=True)
+        if deadline is not None and row["epoch"] + 1 < epochs and now + took > deadline:
+            raise BudgetSpent(f"point stage stopped after epoch {row['epoch'] + 1} of {epochs}: the next would "
+                              f"end {now + took - deadline:.0f} s past the budget")
+
+    return on_epoch
+
+
+def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> float:
+    """Training images/s of the point stage (forward, targets, backward) on augmented windows."""
+    from xray6d.model.points import PointConfig, PointNet, point_loss, point_targets
+    from xray6d.model.train import fiducial_count
+
+    ds = read_dataset(data)
+    frames = ds.split("train")
+    e = fiducial_count(ds.objects)
+    data_ = PoseDataset(frames, ds.channels, window, True, objects=ds.objects, stage="zoom", zoom=(window, 1.5),
+                        hyp=HYP, fiducials=e)
+    model = PointNet(PointConfig(ds.channels, len(ds.objects)))
+    opt = torch.optim.Adam(model.parameters(), 1e-3)
+    loader = torch.utils.data.DataLoader(data_, batch_size=batch, shuffle=True, collate_fn=collate)
+    t, n, step = time.perf_counter(), 0, 0
+    while step < steps:
+        for imgs, tg, _, _ in loader:
+            if step == 2:  # the first steps allocate and warm caches
+                t, n = time.perf_counter(), 0
+            pts = tg[:, 2 + 18 * data_.groups:].reshape(len(tg), e, 2)
+            heat, off, mask = point_targets(pts, tg[:, 0].long(), tg[:, 1].long(),
+                                            (len(imgs), len(ds.objects), window // 2, window // 2))
+            loss, _ = point_loss(model(imgs), heat, off, mask)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            n, step = n + len(imgs), step + 1
+            if step >= steps:
+                break
+    return n / (time.perf_counter() - t)
+
+
 def first_stage_errors(ckpt_path: Path, ds, frames, context: float) -> dict:
     """How far the whole-frame stage puts the zoom-in window from where the truth would: the centroid's offset as a
     fraction of the window's side and the log ratio of the keypoints' extent (90th percentiles of the absolute
@@ -183,6 +236,10 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
     tv = time.perf_counter()
     evaluate(probe, ds0, ds0.split("val"), a.img, bop=False)
     val_s = (time.perf_counter() - tv) * 1.5
+    # The second stage: the point network for a class with fiducials (it finds them to a tenth of a pixel, where
+    # the zoom-in's keypoints stayed 16 px off in an hour), the zoom-in for one without.
+    second = a.second if a.second != "auto" else ("points" if ds0.objects[0].fiducials is not None else "zoom")
+    out["second_stage"] = second if a.zoom else None
     share = a.first_share if a.zoom else 1.0
     epochs = a.epochs or max(int(a.budget_min * 60 * share / (n_train / ips + val_s)), 1)
     out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
@@ -200,7 +257,23 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
     best = res.run_dir / "best.pt"
     out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
     zoom_epochs = 0
-    if a.zoom:
+    if a.zoom and second == "points":
+        zips = point_images_per_s(data / "dataset.yaml", a.zoom, a.batch)
+        out[f"train_imgs_per_s_points{a.zoom}"] = round(zips, 2)
+        left = a.budget_min * 60 - (time.perf_counter() - t)
+        # Its validation: the cached first stage, a window and the pose per frame, and the points in windows on
+        # the truth; about half the whole frame's (measured: 9 s for 180 frames).
+        zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + 0.5 * val_s)), 1)
+        points_dir = next_run_dir(work / "runs", "budget-points", False)
+        try:
+            train(TrainConfig(img=a.img, epochs=zoom_epochs, name=points_dir.name, exist_ok=True, points=a.zoom,
+                              first=str(best), **common),
+                  on_epoch=_point_row(t, zoom_epochs, curve, last, None if a.zoom_epochs else t + a.budget_min * 60))
+        except BudgetSpent as stop:
+            print(stop, file=sys.stderr, flush=True)
+            out["budget_stopped"] = str(stop)
+        best = points_dir / "best.pt"
+    elif a.zoom:
         out.update(first_stage_errors(best, ds0, ds0.split("val"), 1.5))
         zoom = (a.zoom, 1.5)
         zips = images_per_s(data / "dataset.yaml", "n", a.img, a.batch, zoom=zoom)
@@ -225,15 +298,16 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
     ds = read_dataset(data)
     name = ds.objects[0].name
     ckpt = load_checkpoint(best)
+    from xray6d.model.points import PointStage
     from xray6d.model.zoom import ZoomStage
 
-    model, zstage = build_model(ckpt), ZoomStage.from_checkpoint(ckpt)
+    model, zstage, pstage = build_model(ckpt), ZoomStage.from_checkpoint(ckpt), PointStage.from_checkpoint(ckpt)
     refined_by = "fiducials" if ds.objects[0].fiducials_mm is not None else (
         "registration" if Mesh.of(ds.objects[0]) is not None else None)
     splits = [("val", ds.split("val"))] + ([("test", ds.split("test"))] if ds.splits.get("test") else [])
     for split, frames in splits:
         # The network alone (both stages), as predict-pose runs by default; then --refine beside it.
-        _, net = evaluate(model, ds, frames, a.img, zoom=zstage)
+        _, net = evaluate(model, ds, frames, a.img, zoom=zstage, points=pstage)
         n = net[name]
         out.update({f"{split}_add_01d_net": round(n["add_0.1d"], 2), f"{split}_add_1mm_net": round(n["add_1mm"], 2),
                     f"{split}_add_005d_net": round(n["add_0.05d"], 2),
@@ -241,7 +315,8 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
                     f"{split}_rot_deg_net": round(n["rot_view_deg_median"], 3),
                     f"{split}_kp_px_net": round(n["kp_px_mean"], 2)})
         if refined_by:
-            _, ref = evaluate(model, ds, frames, a.img, zoom=zstage, fiducials="refine", registration="on", bop=False)
+            _, ref = evaluate(model, ds, frames, a.img, zoom=zstage, points=pstage, fiducials="refine",
+                              registration="on", bop=False)
             r = ref[name]
             out.update({f"{split}_add_01d": round(r["add_0.1d"], 2), f"{split}_add_1mm": round(r["add_1mm"], 2),
                         f"{split}_rot_deg": round(r["rot_view_deg_median"], 3)})
@@ -250,7 +325,7 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         out[f"budget_{split}"] = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in n.items()}
     out.update({"object": name, "metric": net[name]["metric"], "plan": a.plan, "test_plan": a.test_plan,
                 "refined_by": refined_by, "minutes": round(wall / 60, 1), "imgs_per_s": ips,
-                "settings": {"variant": "n", "img": a.img, "crop": a.crop, "zoom": a.zoom, "batch": a.batch,
+                "settings": {"variant": "n", "img": a.img, "crop": a.crop, "zoom": a.zoom, "second": second, "batch": a.batch,
                              "frames": a.frames, "epochs": epochs, "zoom_epochs": zoom_epochs,
                              "augment": not a.no_augment,
                              "sid_mm": a.sid or (None if a.plan else list(geo.sid_mm)),
@@ -294,10 +369,13 @@ def main(argv=None) -> int:
                     "X-ray (hyp aug.clutter, model.data.clutter): clutter that is not the phantom test's")
     ap.add_argument("--epochs", type=int, default=None, help="epochs of the budget run instead of the probe's "
                     "count, e.g. the count an idle machine's probe gave when this one is shared")
-    ap.add_argument("--zoom", type=int, default=256, help="window size of the zoom-in stage; 0: the whole-frame "
-                    "stage alone")
+    ap.add_argument("--zoom", type=int, default=256, help="window size of the second stage (--second); 0: the "
+                    "whole-frame stage alone")
+    ap.add_argument("--second", choices=("auto", "zoom", "points"), default="auto",
+                    help="the stage after the whole frame, on --zoom windows: the point network (model.points) "
+                    "or the zoom-in (model.zoom); auto: points for a class with fiducials, else the zoom-in")
     ap.add_argument("--first-share", type=float, default=0.35, help="share of the budget for the whole-frame stage")
-    ap.add_argument("--zoom-epochs", type=int, default=None, help="epochs of the zoom-in stage instead of the "
+    ap.add_argument("--zoom-epochs", type=int, default=None, help="epochs of the second stage instead of the "
                     "probe's count")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)

@@ -246,7 +246,8 @@ def eval_pose(
                                                              "(predict-pose --export onnx or onnx-int8)."),
 ):
     """The paper's X-ray results table for one split, a per-frame CSV and error plots: the network alone (both
-    stages, where the checkpoint has the zoom-in), and with --refine the refined figures beside it.
+    stages, where the checkpoint has the zoom-in or the point stage), and with --refine the refined figures beside
+    it.
 
     Each frame is read and predicted as predict-pose does (its DICOM where the dataset has one, the same engine
     and --conf): the frames it counts as detected are those predict-pose writes a detection for.
@@ -379,8 +380,9 @@ def predict_pose(
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
 
-    The pose is the network's: the whole-frame stage, then the zoom-in stage where the checkpoint has one
-    (train-pose --zoom). --refine adds the classical refinements (fiducials, registration).
+    The pose is the network's: the whole-frame stage, then the zoom-in stage (train-pose --zoom) and the point
+    stage (train-pose --points: the fiducials found by a network, the pose solved on them) where the checkpoint has
+    them. --refine adds the classical refinements (fiducials read in the image, registration).
 
     In a folder, a file that cannot be read is listed and skipped, and the command exits 1 at the end.
 

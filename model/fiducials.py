@@ -186,6 +186,14 @@ def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float 
     return np.column_stack([m.real, m.imag])
 
 
+def _aligned_score(proj: np.ndarray, blobs: np.ndarray, tol: float) -> float:
+    """How well centres (M, 2), aligned by :func:`_align`, explain the blobs: those within ``tol`` of one, less
+    their mean distance as a fraction of ``tol`` (less than one centre's worth)."""
+    d = np.linalg.norm(proj[:, None] - blobs[None], axis=-1).min(axis=1)
+    inl = d < tol
+    return float(inl.sum() - d[inl].sum() / (tol * (inl.sum() + 1)))
+
+
 def _overlap(points: np.ndarray, d_px: float) -> bool:
     """Whether projected centres (n, 2) claiming one blob are balls that overlap in projection (n > 1, spread
     within the ball's ``d_px``): attenuation adds along a ray, so the darkness-weighted centroid of two equal balls
@@ -288,7 +296,8 @@ def _fit(K: np.ndarray, T: np.ndarray, obj: np.ndarray, img: np.ndarray, start: 
 
 
 def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, refine: bool = True,
-            iterations: int = 3, body: Mesh | None = None, blobs: np.ndarray | None = None) -> Reading:
+            iterations: int = 3, body: Mesh | None = None, blobs: np.ndarray | None = None,
+            precision_px: float | None = None) -> Reading:
     """The pose among ``T S`` (``S`` in ``fid.body_symmetries``, and their mirrors in depth where the body is
     point-symmetric: :func:`xray6d.model.geometry.view_poses`) whose fiducial centres fit dark blobs of their size in
     ``image`` best and, with ``refine``, that pose re-solved by PnP on the matched blob centres.
@@ -307,8 +316,12 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
 
     ``blobs`` (N, 2) source px, strongest first: centres found otherwise (the point network's,
     :mod:`xray6d.model.points`), used instead of reading the image's dark blobs; ``image`` then gives only its size
-    (and the body's shadow, where ``body`` is given).
+    (and the body's shadow, where ``body`` is given). ``precision_px``: how precise those centres are (source px),
+    which sets the fits that end the search (:data:`DECISIVE_PX`) and that need no check against it
+    (:data:`SETTLED_PX`), both set for the image's blobs (0.05 px); a fit to 1.5 times ``precision_px`` ends it.
     """
+    decisive = DECISIVE_PX if precision_px is None else max(DECISIVE_PX, 1.5 * precision_px)
+    settled = SETTLED_PX if precision_px is None else max(SETTLED_PX, 1.5 * precision_px)
     K = np.asarray(K, dtype=np.float64)
     T = np.asarray(T, dtype=np.float64)
     if not T[2, 3] > 0:
@@ -350,12 +363,28 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         residual = float(d[close].mean()) if close.any() else float("inf")
         return (int(close.sum()) - 0.5 * int((seen & ~close).sum()), -residual), int(close.sum()), residual
 
+    if precision_px is not None:
+        # Centres from a network are the balls and nothing else, and precise: solving the pose from them alone is
+        # one search (8 ms), where fitting the candidates from a first stage whose rotation is ~30 deg off (beyond
+        # the fits' trust region) tried all 48 and then searched anyway (52 ms a frame on the validation frames).
+        found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
+        if found is not None:
+            score, matched, residual = judge(project(K, found, fid.centres_mm), True)
+            if score[0] >= 4 and residual < settled:
+                k = int(np.argmax([np.trace(found[:3, :3].T @ c[:3, :3]) for c in cands]))
+                return Reading(found if refine else cands[k], k, residual, matched, refine)
+    # Fitting costs a PnP a pass and a candidate: they are tried in the order their aligned centres explain the
+    # blobs, so that the true one, which ends the loop once it fits decisively, mostly comes first (48 fitted in
+    # turn took 52 ms a frame on the point network's centres).
+    aligned = [_align(proj[k], blobs, 2 * gate) for k in range(len(cands))]
+    order = sorted(range(len(cands)), key=lambda k: -_aligned_score(aligned[k], blobs, 2 * gate))
     best = None
-    for k, c in enumerate(cands):
+    for k in order:
+        c = cands[k]
         # The network's error also turns the pattern out of the image plane, which no similarity undoes: the first
         # match is loose, the later ones, from a fitted pose, tight. Three pairs fit exactly and may bring the rest
         # within the next, tight match; a pose counts as fitted only on four or more.
-        pose, p, fitted = c, _align(proj[k], blobs, 2 * gate), False
+        pose, p, fitted = c, aligned[k], False
         for it in range(iterations):
             obj, img = _pairs(p, blobs, 2 * gate if it == 0 else gate, fid.centres_mm, d_px)
             if len(obj) < 3:
@@ -372,12 +401,12 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
         score, matched, residual = judge(p, fitted)
         if best is None or score > best[0]:
             best = (score, k, pose, fitted, matched, residual)
-        if fitted and matched == len(fid.centres_mm) and residual < DECISIVE_PX:
+        if fitted and matched == len(fid.centres_mm) and residual < decisive:
             break
     score, k, pose, fitted, matched, residual = best
     # Under near-orthographic viewing a pose mirrored in depth fits the balls to about a pixel; the true one fits
     # them to the blobs' own precision (0.05 px median), so anything looser is checked against the search.
-    if not (fitted and score[0] >= 4 and residual < SETTLED_PX):
+    if not (fitted and score[0] >= 4 and residual < settled):
         found = _search(K, blobs, fid.centres_mm, T, d_px, gate)
         if found is not None:
             judged = judge(project(K, found, fid.centres_mm), True)
@@ -392,7 +421,7 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
             return Reading(pose, k, found[2], 3, True, outline=True)
     if not refine or not fitted:
         return Reading(cands[k], k, residual, matched, False)
-    if residual >= SETTLED_PX:
+    if residual >= settled:
         pose = _without_worst(K, pose, blobs, fid.centres_mm, d_px, gate)
     return Reading(pose, k, residual, matched, True)
 

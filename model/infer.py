@@ -162,7 +162,8 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
         if points is not None and fid is not None and image is not None and image.ndim == 2 and T is not None:
             found = points(image, pts_src, c)
             if found is not None and len(found.points_px):
-                from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px)
+                from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px,
+                                      precision_px=found.precision_px)
                 if from_points.matched >= 3:
                     # The box keypoints reported are the pose's: the first stages' are pixels off.
                     T = from_points.T_src_from_obj
@@ -203,7 +204,8 @@ class PoseEstimator:
     fp32), ``bf16`` (``fast`` under bf16 autocast: for CPUs with AMX or AVX512-BF16), ``onnxruntime`` (``onnx`` =
     path of an exported model), or ``auto``: ``bf16`` where the CPU multiplies bf16 natively, else ``fast``.
     :attr:`engine` says which one runs the whole-frame stage; the zoom-in stage of a checkpoint that has one
-    (:mod:`xray6d.model.zoom`; ``zoom`` False skips it) runs eager for ``torch``, fused otherwise. Decoding,
+    (:mod:`xray6d.model.zoom`; ``zoom`` False skips it) runs eager for ``torch``, fused otherwise, and so does its
+    point stage (:mod:`xray6d.model.points`; ``points`` False skips it). Decoding,
     selection and PnP are fp32 whatever the engine. ``fiducials`` and ``registration``: the optional refinements
     (:func:`detections`), off by default: the network's pose is what comes out."""
 

@@ -43,6 +43,10 @@ POINTS_CONTEXT = 1.5
 STRIDE = 2
 #: the targets' Gaussian, output pixels
 SIGMA = 1.0
+#: how precise a trained point stage's points are, window px: their p90 distance from the truth over the
+#: validation windows of the 60-minute cube run (0.10-0.12 over its last epochs, bench/RESULTS.md); the pose's fit
+#: on them is judged against it (:func:`xray6d.model.fiducials.resolve`, ``precision_px``)
+PRECISION_PX = 0.12
 #: a peak counts as a point above this probability; at most :data:`TOP` a map
 THRESHOLD = 0.2
 TOP = 12
@@ -201,6 +205,11 @@ class PointResult:
     points_px: np.ndarray
     scores: np.ndarray
     A: np.ndarray
+
+    @property
+    def precision_px(self) -> float:
+        """:data:`PRECISION_PX` in source pixels."""
+        return PRECISION_PX / math.sqrt(abs(float(np.linalg.det(self.A[:2, :2]))))
 
 
 class PointStage:

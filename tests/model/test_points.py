@@ -128,10 +128,12 @@ def _angle_deg(Ra, Rb):
     return float(np.degrees(Rotation.from_matrix(Ra.T @ Rb).magnitude()))
 
 
+@pytest.mark.parametrize("precision", [None, 0.18])
 @pytest.mark.parametrize("seed", range(6))
-def test_the_pose_on_the_points_is_the_true_one_among_the_48(tiny_data, seed):
+def test_the_pose_on_the_points_is_the_true_one_among_the_48(tiny_data, seed, precision):
     """Points at the balls' projections (shuffled, with 0.05 px of noise), from any of the 48 poses a
-    whole-frame network predicts, 15 degrees and 5 mm off: the true pose, to what the noise allows."""
+    whole-frame network predicts, 15 degrees and 5 mm off: the true pose, to what the noise allows, whether the
+    candidates are fitted first (the image's blobs) or the balls searched first (a network's points)."""
     o = read_dataset(tiny_data).objects[0]
     rng = np.random.default_rng(seed)
     f = rng.uniform(2500, 5000)
@@ -145,7 +147,7 @@ def test_the_pose_on_the_points_is_the_true_one_among_the_48(tiny_data, seed):
     start[:3, 3] += rng.normal(size=3) * 5 / np.sqrt(3)
     pts = project(K, T, o.fiducials.centres_mm) + rng.normal(0, 0.05, (5, 2))
     got = resolve(np.zeros((1000, 1000), np.float32), K, start, o.fiducials, refine=True,
-                  blobs=pts[rng.permutation(5)])
+                  blobs=pts[rng.permutation(5)], precision_px=precision)
     assert got.refined and got.matched == 5
     assert _angle_deg(got.T_src_from_obj[:3, :3], T[:3, :3]) < 0.5
     assert add(o.points_mm, T, got.T_src_from_obj) < 0.02 * o.diameter_mm
