@@ -114,9 +114,9 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     (``T_network``), which the refinements below start from.
 
     ``points`` (:class:`xray6d.model.points.PointStage`), with the source X-ray ``image``: for a class with
-    fiducials, the point network's fiducial centres in a window around the kept keypoints, and the pose among
-    those the body allows whose fiducials they explain, re-solved on them (:func:`xray6d.model.fiducials.resolve`
-    given the points instead of the image's blobs). It replaces the pose where it explains 3 or more of them; it
+    fiducials, the point network's fiducial centres in a window around the kept keypoints, and the pose they give
+    (:func:`xray6d.model.fiducials.resolve` given the points, with their precision, instead of the image's blobs:
+    P3P on them first, else the pose among those the body allows whose fiducials they explain, re-solved on them). It replaces the pose where it explains 3 or more of them; it
     is still the network's pose.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.

@@ -6,9 +6,10 @@ window after an hour of this CPU (bench/RESULTS.md), where the cube's true pose 
 depth shows only as scale, 0.1 d moving a keypoint by 0.3 px. Dense heatmaps with a sub-cell offset (CenterNet's
 head) learn a steel ball's centre to a tenth of a pixel in minutes, because each output pixel answers only for
 what it sees, and the balls look alike, so one map holds all of a class's balls: no order, hence no symmetry for
-the network to resolve. Which ball is which follows from the geometry: each pose the body cannot tell apart
-(:func:`xray6d.model.geometry.view_poses`) projects the balls, and the one that brings them onto the points wins,
-re-solved on them (:func:`xray6d.model.fiducials.resolve` with the points in place of the image's blobs). No pixel
+the network to resolve. Which ball is which follows from the geometry (:func:`xray6d.model.fiducials.resolve` with
+the points in place of the image's blobs): the pose P3P finds on three points that explains them all, or else the
+pose among those the body cannot tell apart (:func:`xray6d.model.geometry.view_poses`) whose balls the points fit
+best, re-solved on them. No pixel
 of the X-ray is read by anything but a network: this is the network's pose, not a refinement.
 
 The network (:class:`PointNet`) is a small U-Net: four strided levels (1/2 to 1/16), skips, and at 1/2 of the
