@@ -186,14 +186,6 @@ def _align(proj: np.ndarray, blobs: np.ndarray, tol: float, max_turn_deg: float 
     return np.column_stack([m.real, m.imag])
 
 
-def _aligned_score(proj: np.ndarray, blobs: np.ndarray, tol: float) -> float:
-    """How well centres (M, 2), aligned by :func:`_align`, explain the blobs: those within ``tol`` of one, less
-    their mean distance as a fraction of ``tol`` (less than one centre's worth)."""
-    d = np.linalg.norm(proj[:, None] - blobs[None], axis=-1).min(axis=1)
-    inl = d < tol
-    return float(inl.sum() - d[inl].sum() / (tol * (inl.sum() + 1)))
-
-
 def _overlap(points: np.ndarray, d_px: float) -> bool:
     """Whether projected centres (n, 2) claiming one blob are balls that overlap in projection (n > 1, spread
     within the ball's ``d_px``): attenuation adds along a ray, so the darkness-weighted centroid of two equal balls
@@ -373,18 +365,12 @@ def resolve(image: np.ndarray, K: np.ndarray, T: np.ndarray, fid: Fiducials, ref
             if score[0] >= 4 and residual < settled:
                 k = int(np.argmax([np.trace(found[:3, :3].T @ c[:3, :3]) for c in cands]))
                 return Reading(found if refine else cands[k], k, residual, matched, refine)
-    # Fitting costs a PnP a pass and a candidate: they are tried in the order their aligned centres explain the
-    # blobs, so that the true one, which ends the loop once it fits decisively, mostly comes first (48 fitted in
-    # turn took 52 ms a frame on the point network's centres).
-    aligned = [_align(proj[k], blobs, 2 * gate) for k in range(len(cands))]
-    order = sorted(range(len(cands)), key=lambda k: -_aligned_score(aligned[k], blobs, 2 * gate))
     best = None
-    for k in order:
-        c = cands[k]
+    for k, c in enumerate(cands):
         # The network's error also turns the pattern out of the image plane, which no similarity undoes: the first
         # match is loose, the later ones, from a fitted pose, tight. Three pairs fit exactly and may bring the rest
         # within the next, tight match; a pose counts as fitted only on four or more.
-        pose, p, fitted = c, aligned[k], False
+        pose, p, fitted = c, _align(proj[k], blobs, 2 * gate), False
         for it in range(iterations):
             obj, img = _pairs(p, blobs, 2 * gate if it == 0 else gate, fid.centres_mm, d_px)
             if len(obj) < 3:
