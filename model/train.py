@@ -12,8 +12,6 @@ import csv
 import math
 import os
 import time
-from copy import deepcopy
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,34 +31,8 @@ from xray6d.model.infer import parse_device
 from xray6d.model.precision import autocast, cpu_isa, resolve as resolve_precision
 from xray6d.model.loss import PoseLoss, dataset_anchors
 from xray6d.model.network import NetConfig, YoloPose
-
-@dataclass
-class TrainResult:
-    run_dir: Path
-    best_fitness: float
-    last_summary: dict
-
-
-class ModelEMA:
-    """Exponential moving average of the weights, decay ramped up over the first updates (YOLOv5's)."""
-
-    def __init__(self, model: nn.Module, decay: float, tau: float, updates: int = 0):
-        self.ema = deepcopy(model).eval()
-        self.decay, self.tau, self.updates = decay, tau, updates
-        for p in self.ema.parameters():
-            p.requires_grad_(False)
-
-    @torch.no_grad()
-    def update(self, model: nn.Module) -> None:
-        self.updates += 1
-        d = self.decay * (1 - math.exp(-self.updates / self.tau))
-        msd = model.state_dict()
-        for k, v in self.ema.state_dict().items():
-            if v.dtype.is_floating_point:
-                v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
-            else:
-                v.copy_(msd[k])
-
+from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count,  # noqa: F401 - used
+                                   lr_factor, next_run_dir)  # and re-exported: callers import them from here
 
 def anchors_for(frames, img: int, seed: int = 0, zoom: tuple[int, float] | None = None) -> tuple:
     """:func:`xray6d.model.loss.dataset_anchors` from the frames' keypoint extents at the training input size
@@ -98,11 +70,6 @@ def recalibrate_bn(model: nn.Module, frames, channels: int, img: int, images: in
     model.train(was_training)
 
 
-def fiducial_count(objects) -> int:
-    """E: the most fiducials any class of ``objects`` has (0 where none has any)."""
-    return max((len(o.fiducials.centres_mm) for o in objects if o.fiducials is not None), default=0)
-
-
 def head_into(first: dict, own: dict, detect) -> dict:
     """The first stage's weights ``first`` for a network whose state is ``own``, with the keypoint head of another
     output count (the zoom-in stage's extra points, :attr:`NetConfig.extra_kp`): each anchor's 9 box keypoints,
@@ -121,25 +88,10 @@ def head_into(first: dict, own: dict, detect) -> dict:
     return out
 
 
-def next_run_dir(project: Path, name: str, exist_ok: bool) -> Path:
-    d = project / name
-    if exist_ok or not d.exists():
-        return d
-    k = 2
-    while (project / f"{name}{k}").exists():
-        k += 1
-    return project / f"{name}{k}"
-
-
 def _dist():
     """(rank, world size, local rank) under torchrun, else (0, 1, 0)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     return int(os.environ.get("RANK", "0")), world, int(os.environ.get("LOCAL_RANK", "0"))
-
-
-def lr_factor(epoch_float: float, epochs: int, lrf: float) -> float:
-    """Cosine from 1 to ``lrf`` over the run."""
-    return ((1 - math.cos(epoch_float * math.pi / epochs)) / 2) * (lrf - 1) + 1
 
 
 CSV_FIELDS = ["epoch", "lr", "loss_kp", "loss_obj", "loss_cls", "imgs_per_s", "add_0.1d", "add_0.05d", "add_0.02d",
@@ -507,16 +459,6 @@ def _truncate_results(path: Path, last_epoch: int) -> None:
     w.writeheader()
     w.writerows(rows)
     write_bytes_atomic(path, buf.getvalue().encode())
-
-
-def _cpu_state(model: nn.Module) -> dict:
-    return {k: v.detach().float().cpu().clone() if v.dtype.is_floating_point else v.detach().cpu().clone()
-            for k, v in model.state_dict().items()}
-
-
-def _plain(summary: dict) -> dict:
-    return {k: {kk: (float(vv) if isinstance(vv, (float, np.floating, int)) else vv) for kk, vv in v.items()}
-            for k, v in summary.items()}
 
 
 def plot_results(csv_path: Path, out: Path) -> None:

@@ -34,7 +34,7 @@ from xray6d.model.evaluate import evaluate, overall_fitness
 from xray6d.model.infer import object_records, parse_device
 from xray6d.model.points import PointConfig, PointNet, PointStage, decode_points, point_loss, point_targets
 from xray6d.model.precision import cpu_isa
-from xray6d.model.train import ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count, lr_factor, next_run_dir
+from xray6d.model.trainkit import ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count, lr_factor, next_run_dir
 
 #: the first checkpoint's stages a point run carries over
 STAGE_KEYS = ("net", "model", "img", "zoom")
