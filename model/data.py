@@ -255,6 +255,13 @@ def to_chw(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img[None] if img.ndim == 2 else img.transpose(2, 0, 1), np.float32)
 
 
+def zoom_window(image: np.ndarray, kp_src: np.ndarray, img: int, context: float) -> tuple[np.ndarray, np.ndarray]:
+    """((C, img, img) float32, A (3, 3)): a second stage's window around the keypoints ``kp_src`` (9, 2) of the
+    source ``image`` (:func:`xray6d.model.geometry.zoom_matrix`), and its map from the source image."""
+    A = zoom_matrix(kp_src, img, context)
+    return to_chw(resample(image, A, (img, img))), A
+
+
 #: Fraction of training crops placed anywhere in the frame rather than around an object: the network must also see
 #: what a whole frame holds besides the object (empty detector, table, letterbox padding) to reject it there.
 CROP_ANYWHERE = 0.3

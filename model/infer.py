@@ -21,7 +21,7 @@ from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, fiducial_pose, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
 from xray6d.model.config import CONF_THRES, ENGINES, FIDUCIAL_MODES, REGISTER_MODES  # noqa: F401 - re-exported
-from xray6d.model.network import decode_all, fuse_conv_bn
+from xray6d.model.network import decode_all, fast_inference, fuse_conv_bn
 from xray6d.model.register import Mesh, Registration, register
 
 
@@ -116,8 +116,8 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     ``points`` (:class:`xray6d.model.points.PointStage`), with the source X-ray ``image``: for a class with
     fiducials, the point network's fiducial centres in a window around the kept keypoints, and the pose they give
     (:func:`xray6d.model.fiducials.resolve` given the points, with their precision, instead of the image's blobs:
-    P3P on them first, else the pose among those the body allows whose fiducials they explain, re-solved on them). It replaces the pose where it explains 3 or more of them; it
-    is still the network's pose.
+    P3P on them first, else the pose among those the body allows whose fiducials they explain, re-solved on them).
+    It replaces the pose where it explains 3 or more of them; it is still the network's pose.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -244,8 +244,7 @@ class PoseEstimator:
             if points else None
         self.timing = Timing()
         if engine in ("fast", "bf16"):
-            fuse_conv_bn(self.model)
-            self.model = self.model.to(memory_format=torch.channels_last)
+            self.model = fast_inference(self.model)
         elif engine == "onnxruntime":
             import onnxruntime as ort
 

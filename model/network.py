@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -259,6 +260,30 @@ def fuse_conv_bn(model: nn.Module) -> nn.Module:
             m.conv = fused
             m.bn = nn.Identity()
     return model
+
+
+def fast_inference(model: nn.Module) -> nn.Module:
+    """``model`` (eval mode) as the ``fast`` engine runs it, in place: Conv+BN fused, channels-last."""
+    return fuse_conv_bn(model).to(memory_format=torch.channels_last)
+
+
+def module_forward(model: torch.nn.Module, device: torch.device | str = "cpu", channels_last: bool = False):
+    """A forward function, (B, C, H, W) float32 array -> the network's raw outputs in fp32 on the CPU (a list per
+    scale for YOLOv5-6D, one tensor for the point network), evaluated in eval mode whatever mode ``model`` is in:
+    for :class:`xray6d.model.zoom.ZoomStage` and :class:`xray6d.model.points.PointStage`."""
+
+    @torch.inference_mode()
+    def forward(x: np.ndarray):
+        t = torch.from_numpy(x).to(device)
+        if channels_last:
+            t = t.contiguous(memory_format=torch.channels_last)
+        was = model.training
+        model.eval()
+        out = model(t)
+        model.train(was)
+        return out.float().cpu() if isinstance(out, torch.Tensor) else [r.float().cpu() for r in out]
+
+    return forward
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -33,9 +33,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xray6d.model.data import resample, to_chw
-from xray6d.model.geometry import apply_affine_2d, zoom_matrix
-from xray6d.model.network import Conv
+from xray6d.model.geometry import apply_affine_2d
+from xray6d.model.data import zoom_window
+from xray6d.model.network import Conv, module_forward
 
 #: The default window: 256 px, 1.5 times the first stage's box keypoints' extent (as the zoom-in's).
 POINTS_IMG = 256
@@ -220,28 +220,12 @@ class PointStage:
     def __init__(self, model: PointNet, img: int = POINTS_IMG, context: float = POINTS_CONTEXT,
                  device: torch.device | str = "cpu", channels_last: bool = False):
         self.model, self.img, self.context = model, int(img), float(context)
-        self.device, self.channels_last = torch.device(device), channels_last
-
-    def window(self, image: np.ndarray, kp_src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """((C, img, img) float32, A (3, 3)): the window's input and its map from the source image."""
-        A = zoom_matrix(kp_src, self.img, self.context)
-        return to_chw(resample(image, A, (self.img, self.img))), A
-
-    @torch.inference_mode()
-    def forward(self, x: np.ndarray) -> torch.Tensor:
-        t = torch.from_numpy(x).to(self.device)
-        if self.channels_last:
-            t = t.contiguous(memory_format=torch.channels_last)
-        was = self.model.training
-        self.model.eval()
-        out = self.model(t).float().cpu()
-        self.model.train(was)
-        return out
+        self.forward = module_forward(model, device, channels_last)
 
     def __call__(self, image: np.ndarray, kp_src: np.ndarray, class_id: int) -> PointResult | None:
         if not np.all(np.isfinite(kp_src)) or class_id >= self.model.cfg.maps:
             return None
-        x, A = self.window(image, kp_src)
+        x, A = zoom_window(image, kp_src, self.img, self.context)
         pts, scores = decode_points(self.forward(x[None]))[0][class_id]
         return PointResult(apply_affine_2d(np.linalg.inv(A), pts), scores, A)
 
@@ -252,10 +236,7 @@ class PointStage:
         rec = ckpt.get("points")
         if not rec:
             return None
-        from xray6d.model.network import fuse_conv_bn
+        from xray6d.model.network import fast_inference
 
         model = build_points(rec).to(device)
-        if fast:
-            fuse_conv_bn(model)
-            model = model.to(memory_format=torch.channels_last)
-        return cls(model, rec["img"], rec["context"], device, fast)
+        return cls(fast_inference(model) if fast else model, rec["img"], rec["context"], device, fast)

@@ -8,7 +8,6 @@ ADD(-S) at 0.1d on the validation split) and ``last.pt`` (with the optimiser sta
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 import time
@@ -31,8 +30,9 @@ from xray6d.model.infer import parse_device
 from xray6d.model.precision import autocast, cpu_isa, resolve as resolve_precision
 from xray6d.model.loss import PoseLoss, dataset_anchors
 from xray6d.model.network import NetConfig, YoloPose
-from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count,  # noqa: F401 - used
-                                   lr_factor, next_run_dir)  # and re-exported: callers import them from here
+# Used here and re-exported: callers import these from model.train.
+from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, append_result,  # noqa: F401
+                                   fiducial_count, lr_factor, next_run_dir, plot_curves, truncate_results)
 
 def anchors_for(frames, img: int, seed: int = 0, zoom: tuple[int, float] | None = None) -> tuple:
     """:func:`xray6d.model.loss.dataset_anchors` from the frames' keypoint extents at the training input size
@@ -124,7 +124,7 @@ class Trainer:
                 raise ConfigError(rp, "weights", "holds no training state; resume from last.pt")
             opts = TrainConfig.model_validate(ckpt["opts"])
             self.run_dir = rp.parent
-            _truncate_results(self.run_dir / "results.csv", int(ckpt["epoch"]))
+            truncate_results(self.run_dir / "results.csv", int(ckpt["epoch"]), CSV_FIELDS)
         else:
             if opts.data is None:
                 raise ConfigError(None, "--data", "is missing: give D/dataset.yaml (or data: in --config)")
@@ -342,7 +342,8 @@ class Trainer:
                                   shown, bop=False)
             return summary, overall_fitness(summary, "add_0.1d_view")
         from xray6d.model.checkpoint import build_model
-        from xray6d.model.zoom import ZoomStage, module_forward
+        from xray6d.model.network import module_forward
+        from xray6d.model.zoom import ZoomStage
 
         if not hasattr(self, "_first_model"):
             self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
@@ -358,14 +359,7 @@ class Trainer:
         row = {"epoch": epoch, "lr": self.optimizer.param_groups[1]["lr"], "loss_kp": float(mloss[0]),
                "loss_obj": float(mloss[1]), "loss_cls": float(mloss[2]), "imgs_per_s": imgs_per_s,
                **{k: s0.get(k, float("nan")) for k in CSV_FIELDS[6:-1]}, "fitness": fit}
-        new = not self.csv_path.exists()
-        with open(self.csv_path, "a", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=CSV_FIELDS)
-            if new:
-                w.writeheader()
-            w.writerow(row)
-            fh.flush()
-            os.fsync(fh.fileno())
+        append_result(self.csv_path, CSV_FIELDS, row)
         return row
 
     def save(self, epoch: int, summary: dict, fit: float) -> None:
@@ -446,42 +440,8 @@ def _is_point_run(opts: TrainConfig, resume: str | Path | None) -> bool:
     return bool(opts.points)
 
 
-def _truncate_results(path: Path, last_epoch: int) -> None:
-    """Drop rows of epochs after the checkpoint: last.pt is written at most once a period, results.csv every epoch."""
-    if not path.exists():
-        return
-    with open(path, newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if int(r["epoch"]) <= last_epoch]
-    import io
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
-    w.writeheader()
-    w.writerows(rows)
-    write_bytes_atomic(path, buf.getvalue().encode())
-
-
 def plot_results(csv_path: Path, out: Path) -> None:
     """Losses and validation metrics per epoch as one PNG."""
-    # A Figure of its own, not pyplot: no backend is switched in the caller's process (a notebook keeps its own).
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import MaxNLocator
-
-    with open(csv_path) as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        return
-    ep = [int(r["epoch"]) + 1 for r in rows]  # counted from 1, as the console counts them
-    keys = ["loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d", "add_1mm",
-            "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean", "add_0.1d_view", "rot_view_deg_median"]
-    fig = Figure(figsize=(22, 6))
-    axes = fig.subplots(2, 7)
-    for ax, k in zip(axes.ravel(), keys):
-        ax.plot(ep, [float(r.get(k) or "nan") for r in rows], marker=".")
-        ax.set_title(k)
-        ax.set_xlabel("epoch")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    fig.tight_layout()
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=80)
-    tmp.replace(out)
+    plot_curves(csv_path, out, ["loss_kp", "loss_obj", "loss_cls", "lr", "add_0.1d", "add_0.05d", "add_0.02d",
+                                "add_1mm", "trans_mm_mean", "rot_deg_mean", "kp_px_mean", "centre_px_mean",
+                                "add_0.1d_view", "rot_view_deg_median"], 7)

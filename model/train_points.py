@@ -14,8 +14,6 @@ The run folder holds what a YOLOv5-6D run's does (``opts.yaml``, ``results.csv``
 
 from __future__ import annotations
 
-import csv
-import os
 import time
 from pathlib import Path
 
@@ -34,7 +32,8 @@ from xray6d.model.evaluate import evaluate, overall_fitness
 from xray6d.model.infer import object_records, parse_device
 from xray6d.model.points import PointConfig, PointNet, PointStage, decode_points, point_loss, point_targets
 from xray6d.model.precision import cpu_isa
-from xray6d.model.trainkit import ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count, lr_factor, next_run_dir
+from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count, lr_factor,
+                                   next_run_dir, plot_curves, truncate_results, append_result)
 
 #: the first checkpoint's stages a point run carries over
 STAGE_KEYS = ("net", "model", "img", "zoom")
@@ -59,7 +58,7 @@ class PointTrainer:
                 raise ConfigError(rp, "weights", "holds no point-stage training state; resume from its last.pt")
             opts = TrainConfig.model_validate(ckpt["opts"])
             self.run_dir = rp.parent
-            _truncate(self.run_dir / "results.csv", int(ckpt["epoch"]))
+            truncate_results(self.run_dir / "results.csv", int(ckpt["epoch"]), POINT_FIELDS)
             self.first = {k: ckpt[k] for k in STAGE_KEYS if k in ckpt}
         else:
             if opts.data is None:
@@ -78,7 +77,7 @@ class PointTrainer:
         self.device = parse_device(opts.device)
         torch.manual_seed(opts.seed)
         self.ds = ds = read_dataset(opts.data)
-        names = [o["name"] for o in (ckpt or first)["objects"]]
+        names = [o["name"] for o in (ckpt if ckpt is not None else first)["objects"]]
         if names != [o.name for o in ds.objects]:
             raise ConfigError(opts.first, "--first", f"was trained on classes {names}, this dataset has "
                               f"{[o.name for o in ds.objects]}")
@@ -204,14 +203,7 @@ class PointTrainer:
                "loss_offset": float(mloss[1]), "imgs_per_s": ips,
                **{k: pts.get(k, float("nan")) for k in POINT_FIELDS[5:9]},
                **{k: s0.get(k, float("nan")) for k in POINT_FIELDS[9:-1]}, "fitness": fit}
-        new = not self.csv_path.exists()
-        with open(self.csv_path, "a", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=POINT_FIELDS)
-            if new:
-                w.writeheader()
-            w.writerow(row)
-            fh.flush()
-            os.fsync(fh.fileno())
+        append_result(self.csv_path, POINT_FIELDS, row)
         return row
 
     def save(self, epoch: int, summary: dict, fit: float) -> None:
@@ -242,38 +234,7 @@ class PointTrainer:
         return TrainResult(self.run_dir, self.best, summary)
 
 
-def _truncate(path: Path, last_epoch: int) -> None:
-    """Drop rows of epochs after the checkpoint's (a run killed between its row and its last.pt)."""
-    if not path.exists():
-        return
-    with open(path, newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if int(r["epoch"]) <= last_epoch]
-    import io
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=POINT_FIELDS)
-    w.writeheader()
-    w.writerows(rows)
-    write_bytes_atomic(path, buf.getvalue().encode())
-
-
 def plot(csv_path: Path, out: Path) -> None:
     """The point run's losses and validation figures per epoch as one PNG."""
-    from matplotlib.figure import Figure
-
-    with open(csv_path) as fh:
-        rows = list(csv.DictReader(fh))
-    if not rows:
-        return
-    ep = [int(r["epoch"]) + 1 for r in rows]
-    keys = ["loss_focal", "loss_offset", "points_found_1px", "points_px_median", "add_0.1d", "add_1mm",
-            "rot_deg_mean", "trans_mm_mean"]
-    fig = Figure(figsize=(16, 6))
-    for ax, k in zip(fig.subplots(2, 4).ravel(), keys):
-        ax.plot(ep, [float(r.get(k) or "nan") for r in rows], marker=".")
-        ax.set_title(k)
-        ax.set_xlabel("epoch")
-    fig.tight_layout()
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=80)
-    tmp.replace(out)
+    plot_curves(csv_path, out, ["loss_focal", "loss_offset", "points_found_1px", "points_px_median", "add_0.1d",
+                                "add_1mm", "rot_deg_mean", "trans_mm_mean"], 4)

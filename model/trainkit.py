@@ -1,10 +1,13 @@
 """What the trainers of the bundled networks share (:mod:`xray6d.model.train`'s YOLOv5-6D stages and
 :mod:`xray6d.model.train_points`' point stage): the result of a run, EMA weights, the run folder's name, the
-learning-rate schedule, the checkpoint's plain state."""
+learning-rate schedule, the checkpoint's plain state, and results.csv's truncation and plot."""
 
 from __future__ import annotations
 
+import csv
+import io
 import math
+import os
 from copy import deepcopy
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+from xray6d.atomic import write_bytes_atomic
 
 
 @dataclass
@@ -70,3 +75,54 @@ def _cpu_state(model: nn.Module) -> dict:
 def _plain(summary: dict) -> dict:
     return {k: {kk: (float(vv) if isinstance(vv, (float, np.floating, int)) else vv) for kk, vv in v.items()}
             for k, v in summary.items()}
+
+
+def append_result(path: Path, fields: list[str], row: dict) -> None:
+    """Append one epoch's ``row`` to results.csv (columns ``fields``; the header when the file is new), fsynced: a
+    killed run keeps every finished epoch."""
+    new = not path.exists()
+    with open(path, "a", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        if new:
+            w.writeheader()
+        w.writerow(row)
+        fh.flush()
+        os.fsync(fh.fileno())
+
+
+def truncate_results(path: Path, last_epoch: int, fields: list[str]) -> None:
+    """Drop the rows of ``path`` (results.csv, columns ``fields``) of epochs after ``last_epoch``, the checkpoint's:
+    last.pt may be written less often than results.csv, and a run killed between them resumes from last.pt."""
+    if not path.exists():
+        return
+    with open(path, newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if int(r["epoch"]) <= last_epoch]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields)
+    w.writeheader()
+    w.writerows(rows)
+    write_bytes_atomic(path, buf.getvalue().encode())
+
+
+def plot_curves(csv_path: Path, out: Path, keys: list[str], columns: int) -> None:
+    """The columns ``keys`` of results.csv per epoch as one PNG of ``columns`` plots a row."""
+    # A Figure of its own, not pyplot: no backend is switched in the caller's process (a notebook keeps its own).
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    with open(csv_path) as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return
+    ep = [int(r["epoch"]) + 1 for r in rows]  # counted from 1, as the console counts them
+    nrows = -(-len(keys) // columns)
+    fig = Figure(figsize=(22 * columns / 7, 3 * nrows))
+    for ax, k in zip(fig.subplots(nrows, columns, squeeze=False).ravel(), keys):
+        ax.plot(ep, [float(r.get(k) or "nan") for r in rows], marker=".")
+        ax.set_title(k)
+        ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    fig.tight_layout()
+    tmp = out.with_name(f".{out.name}.tmp.png")
+    fig.savefig(tmp, dpi=80)
+    tmp.replace(out)

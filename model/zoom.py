@@ -21,9 +21,8 @@ import numpy as np
 import torch
 
 from xray6d.model.config import HYP
-from xray6d.model.data import resample, to_chw
-from xray6d.model.geometry import zoom_matrix
-from xray6d.model.network import NUM_KP, decode_all
+from xray6d.model.data import zoom_window
+from xray6d.model.network import NUM_KP, decode_all, module_forward
 
 #: The default window: 256 px square, 1.5 times the detection's larger keypoint extent (the box's corners span the
 #: object, so a quarter of its size is left on each side for the first stage's error).
@@ -72,8 +71,7 @@ class ZoomStage:
 
     def window(self, image: np.ndarray, kp_src: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """((C, img, img) float32, A (3, 3)): the window's input and its map from the source image."""
-        A = zoom_matrix(kp_src, self.img, self.context)
-        return to_chw(resample(image, A, (self.img, self.img))), A
+        return zoom_window(image, kp_src, self.img, self.context)
 
     def __call__(self, image: np.ndarray, kp_src: np.ndarray, class_id: int) -> ZoomResult | None:
         if not np.all(np.isfinite(kp_src)):
@@ -94,29 +92,11 @@ class ZoomStage:
         if not z:
             return None
         from xray6d.model.checkpoint import build_model
-        from xray6d.model.network import fuse_conv_bn
+        from xray6d.model.network import fast_inference
 
         model = build_model(z).to(device)
         if fast:
-            fuse_conv_bn(model)
-            model = model.to(memory_format=torch.channels_last)
+            model = fast_inference(model)
         hyp = {**HYP, **(ckpt.get("hyp") or {})}
         return cls(module_forward(model, device, fast), model.detect.anchors.detach().cpu(), z["img"], z["context"],
                    hyp["alpha"], hyp["beta"], model.cfg.num_kp)
-
-
-def module_forward(model: torch.nn.Module, device: torch.device | str = "cpu", channels_last: bool = False):
-    """A forward function for :class:`ZoomStage` from an eval-mode network."""
-
-    @torch.inference_mode()
-    def forward(x: np.ndarray) -> list[torch.Tensor]:
-        t = torch.from_numpy(x).to(device)
-        if channels_last:
-            t = t.contiguous(memory_format=torch.channels_last)
-        was = model.training
-        model.eval()
-        out = [r.float().cpu() for r in model(t)]
-        model.train(was)
-        return out
-
-    return forward
