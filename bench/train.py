@@ -11,9 +11,9 @@ cube 600-800 mm from the source), or, with ``--plan``, acquires the plan's distr
 ``samples`` set to ``--frames``) and labels it from the truth, with ``--test-plan`` as the test split. It measures
 images/s at the run's settings, sets the epoch counts that fill the budget, trains with the paper's augmentation
 (backgrounds rendered by the simulator) the whole-frame stage (``--first-share`` of the budget) and then the second
-stage on ``--zoom`` px windows (``--second``: the point network for a class with fiducials, the zoom-in for one
-without; ``--zoom 0`` trains the whole-frame stage alone), stopped after the epoch past which another would overrun
-the budget (unless ``--zoom-epochs`` fixes its count), and evaluates best.pt: the network alone (both stages, no
+stage on ``--zoom`` px windows (``--second``: the point network for a class with fiducials or a screw's axis, the
+zoom-in for one without; ``--zoom 0`` trains the whole-frame stage alone, ``--first`` reuses one), stopped after
+the epoch past which another would overrun the budget (unless ``--zoom-epochs`` fixes its count), and evaluates best.pt: the network alone (both stages, no
 refinement: ``val_add_01d_net``, ``val_add_1mm_net``, ``val_rot_deg_net``, the median rotation error modulo what the
 view cannot tell apart) beside the refined pipeline (fiducials read, meshes registered: ``val_add_01d``,
 ``val_add_1mm``). Prints one JSON object on its last line.
@@ -169,15 +169,16 @@ def _point_row(t0: float, epochs: int, curve: list, last: dict, deadline: float 
 
 def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> float:
     """Training images/s of the point stage (forward, targets, backward) on augmented windows."""
-    from xray6d.model.points import PointConfig, PointNet, point_loss, point_targets
-    from xray6d.model.train import fiducial_count
+    from xray6d.model.points import (PointConfig, PointNet, point_layout, point_loss, point_slots, point_targets,
+                                     slot_maps)
 
     ds = read_dataset(data)
     frames = ds.split("train")
-    e = fiducial_count(ds.objects)
+    e, layout = point_slots(ds.objects), point_layout(ds.objects)
+    maps = sum(n for _, n in layout)
     data_ = PoseDataset(frames, ds.channels, window, True, objects=ds.objects, stage="zoom", zoom=(window, 1.5),
-                        hyp=HYP, fiducials=e)
-    model = PointNet(PointConfig(ds.channels, len(ds.objects)))
+                        hyp=HYP, fiducials=e, axis=True)
+    model = PointNet(PointConfig(ds.channels, maps))
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     loader = torch.utils.data.DataLoader(data_, batch_size=batch, shuffle=True, collate_fn=collate)
     t, n, step = time.perf_counter(), 0, 0
@@ -186,8 +187,8 @@ def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> f
             if step == 2:  # the first steps allocate and warm caches
                 t, n = time.perf_counter(), 0
             pts = tg[:, 2 + 18 * data_.groups:].reshape(len(tg), e, 2)
-            heat, off, mask = point_targets(pts, tg[:, 0].long(), tg[:, 1].long(),
-                                            (len(imgs), len(ds.objects), window // 2, window // 2))
+            per = torch.from_numpy(slot_maps(layout, tg[:, 1].long().numpy(), e))
+            heat, off, mask = point_targets(pts, tg[:, 0].long(), per, (len(imgs), maps, window // 2, window // 2))
             loss, _ = point_loss(model(imgs), heat, off, mask)
             opt.zero_grad()
             loss.backward()
@@ -237,8 +238,10 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
     evaluate(probe, ds0, ds0.split("val"), a.img, bop=False)
     val_s = (time.perf_counter() - tv) * 1.5
     # The second stage: the point network for a class with fiducials (it finds them to a tenth of a pixel, where
-    # the zoom-in's keypoints stayed 16 px off in an hour), the zoom-in for one without.
-    second = a.second if a.second != "auto" else ("points" if ds0.objects[0].fiducials is not None else "zoom")
+    # the zoom-in's keypoints stayed 16 px off in an hour) or a screw (its ends and widths), the zoom-in else.
+    from xray6d.model.points import point_slots
+
+    second = a.second if a.second != "auto" else ("points" if point_slots(ds0.objects[:1]) else "zoom")
     out["second_stage"] = second if a.zoom else None
     share = a.first_share if a.zoom else 1.0
     epochs = a.epochs or max(int(a.budget_min * 60 * share / (n_train / ips + val_s)), 1)
@@ -252,10 +255,17 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
     t = time.perf_counter()
     curve: list = []
     last: dict = {}
-    res = train(TrainConfig(img=a.img, epochs=epochs, name="budget", crop=a.crop, **common),
-                on_epoch=_epoch_row(t, "whole", epochs, curve, last))
-    best = res.run_dir / "best.pt"
-    out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
+    if a.first:
+        # A whole-frame stage trained before on this dataset: its share of the budget counts as spent.
+        best = Path(a.first)
+        t -= a.budget_min * 60 * share
+        out["first_minutes"] = None
+        out["first"] = str(best.resolve())
+    else:
+        res = train(TrainConfig(img=a.img, epochs=epochs, name="budget", crop=a.crop, **common),
+                    on_epoch=_epoch_row(t, "whole", epochs, curve, last))
+        best = res.run_dir / "best.pt"
+        out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
     zoom_epochs = 0
     if a.zoom and second == "points":
         zips = point_images_per_s(data / "dataset.yaml", a.zoom, a.batch)
@@ -373,7 +383,11 @@ def main(argv=None) -> int:
                     "whole-frame stage alone")
     ap.add_argument("--second", choices=("auto", "zoom", "points"), default="auto",
                     help="the stage after the whole frame, on --zoom windows: the point network (model.points) "
-                    "or the zoom-in (model.zoom); auto: points for a class with fiducials, else the zoom-in")
+                    "or the zoom-in (model.zoom); auto: points for a class with fiducials or a screw's axis, else "
+                    "the zoom-in")
+    ap.add_argument("--first", type=Path, default=None,
+                    help="a whole-frame best.pt trained on this --out's dataset (a run of --zoom 0): train only the "
+                         "second stage, in the budget's share after --first-share")
     ap.add_argument("--first-share", type=float, default=0.35, help="share of the budget for the whole-frame stage")
     ap.add_argument("--zoom-epochs", type=int, default=None, help="epochs of the second stage instead of the "
                     "probe's count")
@@ -388,7 +402,11 @@ def main(argv=None) -> int:
         frames = a.frames if a.budget_min > 0 else 24
         ranges = {k: tuple(v) for k, v in (("sid_mm", a.sid), ("fov_mm", a.fov)) if v is not None}
         geo = SimGeometry(max_rotation_deg=a.max_rotation, **ranges)
-        if a.plan:
+        reuse = a.first is not None and (work / "plan-sim" / "dataset.yaml").is_file()
+        if reuse:
+            # --first was trained on this folder's dataset: the same frames, not a new draw.
+            data = work / "plan-sim"
+        elif a.plan:
             train_s = acquire_sim(plan_variant(a.plan, work / "plan-train.yaml", frames, a.sid, a.fov),
                                   work / "session-train")
             test_s = None
@@ -402,7 +420,7 @@ def main(argv=None) -> int:
         else:
             data = make_sim_dataset(work / "cube-sim", [ROOT / "fixtures/objects/cube.yaml"], frames, geo, seed=0)
         out["render_s_per_frame"] = round((time.perf_counter() - t) / frames, 3)
-        for variant, img, batch in (("s", 640, 8), ("n", 640, 8)):
+        for variant, img, batch in (() if reuse else (("s", 640, 8), ("n", 640, 8))):
             out[f"train_imgs_per_s_{variant}_{img}"] = round(images_per_s(data / "dataset.yaml", variant, img,
                                                                           batch), 2)
         key = f"train_imgs_per_s_n_{a.img}" + (f"_crop{a.crop}" if a.crop else "")

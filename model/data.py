@@ -19,6 +19,7 @@ import torch
 
 from xray6d.errors import ConfigError
 from xray6d.dataset.labels import FrameLabel
+from xray6d.model.axis import POINTS as AXIS_POINTS, axis_profile
 from xray6d.model.config import DEFAULT_AUG  # the paper's ranges, with their meaning: model.config.Augment
 from xray6d.model.geometry import apply_affine_2d, letterbox_matrix, rect_size, view_keypoints, warp, zoom_matrix
 
@@ -289,7 +290,8 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
             rng: np.random.Generator | None = None, backgrounds: list[np.ndarray] | None = None,
             image: np.ndarray | None = None, crop_from: int | None = None,
             objects: tuple | None = None, stage: str = "whole", groups: int = 1,
-            zoom: tuple[int, float] | None = None, hyp: dict | None = None, fiducials: int = 0) -> Sample:
+            zoom: tuple[int, float] | None = None, hyp: dict | None = None, fiducials: int = 0,
+            axis: bool = False) -> Sample:
     """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h).
 
     ``objects``: the dataset's classes (:class:`xray6d.calibration.instrument.ObjectModel`) for targets over the
@@ -299,7 +301,9 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
     (:func:`xray6d.model.geometry.zoom_matrix`), jittered in training by ``hyp``'s ``zoom_shift`` and
     ``zoom_scale`` and turned by the augmentation's ``degrees``; ``size`` is then that square.
 
-    ``fiducials`` E: also the true projections of each object's fiducials (``objects`` needed), E a row.
+    ``fiducials`` E: also the true projections of each object's fiducials (``objects`` needed), E a row; with
+    ``axis``, for a class with a symmetry axis and no fiducials, the six points of its view that the point stage
+    finds instead (:meth:`xray6d.model.axis.AxisProfile.view_points`).
 
     ``crop_from``: instead of the whole frame, a ``size`` window around an object of the frame letterboxed to
     ``crop_from`` (its long side): the pixel scale inference uses at input size ``crop_from``, on a fraction of the
@@ -355,9 +359,12 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
 
         for j, o in enumerate(frame.objects):
             f = objects[o.class_id].fiducials
+            prof = axis_profile(objects[o.class_id]) if axis and f is None else None
             if f is not None:
                 n = min(len(f.centres_mm), fiducials)
                 fid[j, :n] = apply_affine_2d(A, project(frame.K, o.T_src_from_obj, f.centres_mm[:n]))
+            elif prof is not None and fiducials >= AXIS_POINTS:
+                fid[j, :AXIS_POINTS] = apply_affine_2d(A, prof.view_points(frame.K, o.T_src_from_obj))
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, tg[:, 0], xray, rng)
     # A target whose centroid left the image cannot be assigned to a cell; drop it.
@@ -373,16 +380,17 @@ class PoseDataset(torch.utils.data.Dataset):
     ``crop`` > 0, ``crop`` x ``crop`` windows around the objects at the scale of input size ``img``
     (:func:`prepare`); with ``zoom`` (size, context), the zoom-in stage's windows. ``objects``: targets over the
     poses the view of ``stage`` cannot tell apart (:func:`prepare`); each row of targets then holds G of them, and
-    with ``fiducials`` E the projections of E fiducials after them (:class:`xray6d.model.loss.PoseLoss`).
+    with ``fiducials`` E the projections of E fiducials after them (:class:`xray6d.model.loss.PoseLoss`); ``axis``:
+    those of the point stage's six points for a class of revolution (:func:`prepare`).
     """
 
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
                  cache: bool = False, size: tuple[int, int] | None = None, crop: int = 0,
                  objects: tuple | None = None, stage: str = "whole", zoom: tuple[int, float] | None = None,
-                 hyp: dict | None = None, fiducials: int = 0):
+                 hyp: dict | None = None, fiducials: int = 0, axis: bool = False):
         self.frames = frames
-        self.fiducials = int(fiducials)
+        self.fiducials, self.axis = int(fiducials), bool(axis)
         self.objects, self.stage, self.zoom, self.hyp = objects, stage, zoom, hyp
         self.groups = 1 if objects is None else target_count(objects, stage)
         self.channels = channels
@@ -406,7 +414,8 @@ class PoseDataset(torch.utils.data.Dataset):
                 self._cache[i] = read_image(self.frames[i].image_path, self.channels)
             image = self._cache[i]
         s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image,
-                    self.crop_from, self.objects, self.stage, self.groups, self.zoom, self.hyp, self.fiducials)
+                    self.crop_from, self.objects, self.stage, self.groups, self.zoom, self.hyp, self.fiducials,
+                    self.axis)
         n, g = len(s.classes), 18 * self.groups
         t = np.zeros((n, 2 + g + 2 * self.fiducials), np.float32)
         t[:, 1] = s.classes

@@ -17,6 +17,7 @@ from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import ObjectModel
 from xray6d.calibration.xray import project
 from xray6d.model.data import resample, to_chw
+from xray6d.model.axis import solve_axis
 from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, fiducial_pose, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
@@ -43,8 +44,9 @@ class Detection:
     T_network: np.ndarray | None = None
     #: the zoom-in stage's confidence in its window, None where it did not run
     zoom_confidence: float | None = None
-    #: for a class with fiducials, where the point stage ran: the pose solved on its points
-    #: (:class:`xray6d.model.fiducials.Reading`; ``matched`` of them explained), None where it did not run
+    #: where the point stage ran, the pose solved on its points (:class:`xray6d.model.fiducials.Reading`; ``matched``
+    #: of them explained; for a class of revolution, :func:`xray6d.model.axis.solve_axis`'s fit, ``member`` its depth
+    #: root), None where it did not run
     points: Reading | None = None
 
 
@@ -117,7 +119,9 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     fiducials, the point network's fiducial centres in a window around the kept keypoints, and the pose they give
     (:func:`xray6d.model.fiducials.resolve` given the points, with their precision, instead of the image's blobs:
     P3P on them first, else the pose among those the body allows whose fiducials they explain, re-solved on them).
-    It replaces the pose where it explains 3 or more of them; it is still the network's pose.
+    It replaces the pose where it explains 3 or more of them. For a class of revolution (a screw) its ends and
+    widths, and the axis they give (:func:`xray6d.model.axis.solve_axis`), which replaces the pose where the head's
+    width and an end were found. Either is still the network's pose.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -159,14 +163,21 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
                     T, _ = fiducial_pose(T, K_win, obj, apply_affine_2d(z.A, pts_src), z.fiducials_px)
         fid = obj.fiducials
         from_points = None
-        if points is not None and fid is not None and image is not None and image.ndim == 2 and T is not None:
-            found = points(image, pts_src, c)
-            if found is not None and len(found.points_px):
+        if points is not None and image is not None and image.ndim == 2 and T is not None:
+            prof = points.axes.get(c) if fid is None else None
+            found = points(image, pts_src, c) if fid is not None or prof is not None else None
+            if found is not None and fid is not None and len(found.points_px):
                 from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px,
                                       precision_px=found.precision_px)
                 if from_points.matched >= 3:
                     # The box keypoints reported are the pose's: the first stages' are pixels off.
                     T = from_points.T_src_from_obj
+                    pts_src = project(K_src, T, obj.keypoints_mm)
+            elif found is not None and prof is not None:
+                fit = solve_axis(K_src, prof, found.maps, T)
+                if fit is not None:
+                    from_points = Reading(fit.T_src_from_obj, fit.root, fit.residual_px, fit.matched, True)
+                    T = fit.T_src_from_obj
                     pts_src = project(K_src, T, obj.keypoints_mm)
         T_net = None if T is None else T.copy()
         reading = None

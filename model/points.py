@@ -26,13 +26,14 @@ after (``net``, ``model``, ``img`` and, where trained, ``zoom``) stay as they we
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as AXIS_POINTS, AxisProfile, axis_profile
 from xray6d.model.geometry import apply_affine_2d
 from xray6d.model.data import zoom_window
 from xray6d.model.network import Conv, module_forward
@@ -53,10 +54,40 @@ THRESHOLD = 0.2
 TOP = 12
 
 
+def point_layout(objects) -> list[tuple[int, int]]:
+    """Per class of ``objects`` (:class:`xray6d.calibration.instrument.ObjectModel`), its maps as (first, count): one
+    for a class with fiducials (its balls look alike), :data:`xray6d.model.axis.MAPS` for one of revolution (a
+    screw: :mod:`xray6d.model.axis`), none for any other."""
+    out, first = [], 0
+    for o in objects:
+        n = 1 if o.fiducials is not None else AXIS_MAPS if axis_profile(o) is not None else 0
+        out.append((first, n))
+        first += n
+    return out
+
+
+def point_slots(objects) -> int:
+    """E: the most points a target row of ``objects`` holds (a class's fiducials, or the six of a screw's view)."""
+    return max([len(o.fiducials.centres_mm) if o.fiducials is not None else
+                AXIS_POINTS if axis_profile(o) is not None else 0 for o in objects], default=0)
+
+
+def slot_maps(layout: list[tuple[int, int]], classes: np.ndarray, slots: int) -> np.ndarray:
+    """(T, E) the map each target point of rows of ``classes`` (T,) belongs to (-1: no map)."""
+    out = np.full((len(classes), slots), -1, dtype=np.int64)
+    for row, c in enumerate(np.asarray(classes, dtype=np.int64)):
+        first, n = layout[c]
+        if n == 1:
+            out[row] = first
+        elif n == AXIS_MAPS:
+            out[row, :AXIS_POINTS] = first + np.asarray(AXIS_KINDS)
+    return out
+
+
 @dataclass(frozen=True)
 class PointConfig:
-    """What defines a :class:`PointNet`: input ``channels``, ``maps`` (one per class) and ``width`` (channels of the
-    first level; the others 2, 4 and 8 times it)."""
+    """What defines a :class:`PointNet`: input ``channels``, ``maps`` (:func:`point_layout`: one for a class with
+    fiducials, four for a screw) and ``width`` (channels of the first level; the others 2, 4 and 8 times it)."""
 
     channels: int
     maps: int
@@ -121,24 +152,41 @@ def build_points(rec: dict, path=None) -> PointNet:
         raise ConfigError(path, "weights: points.model", f"do not fit the network it names ({len(bad)} tensors; "
                           f"first: {bad[0]})")
     model.load_state_dict(given)
+    layout = rec.get("layout")
+    if layout is not None:
+        try:
+            fits = sum(int(n) for _, n in layout) == model.cfg.maps
+        except (TypeError, ValueError):
+            fits = False
+        if not fits:
+            raise ConfigError(path, "weights: points.layout", f"does not split the network's {model.cfg.maps} maps "
+                              "among the classes: (first map, count) per class")
+    for c, a in (rec.get("axes") or {}).items():
+        try:
+            AxisProfile.from_record(a)
+        except (KeyError, TypeError, ValueError):
+            raise ConfigError(path, f"weights: points.axes.{c}", "is not an axis profile (axis, head_s, tip_s, "
+                              "rim_s, rim_r, shaft_s, shaft_r)") from None
     return model.eval()
 
 
 def point_targets(points: torch.Tensor, images: torch.Tensor, maps: torch.Tensor, shape: tuple[int, int, int, int],
                   stride: int = STRIDE, sigma: float = SIGMA) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Targets of one batch: ``points`` (T, E, 2) window px (NaN rows skipped) of target rows whose image index is
-    ``images`` (T,) and map ``maps`` (T,); ``shape`` (B, M, h, w) of the maps. Returns the heatmap (B, M, h, w) in
-    [0, 1], the offsets (B, M, 2, h, w) and their mask (B, M, h, w): the 3 x 3 output pixels around each point."""
+    ``images`` (T,) and map ``maps`` (T,), or (T, E) a map per point (-1: none); ``shape`` (B, M, h, w) of the
+    maps. Returns the heatmap (B, M, h, w) in [0, 1], the offsets (B, M, 2, h, w) and their mask (B, M, h, w):
+    the 3 x 3 output pixels around each point."""
     B, M, h, w = shape
     heat = torch.zeros(shape)
     offset = torch.zeros(B, M, 2, h, w)
     mask = torch.zeros(shape)
     pts = points.detach().cpu().double().reshape(len(points), -1, 2)
+    per = torch.as_tensor(maps).long().reshape(len(pts), -1).expand(len(pts), pts.shape[1])
     r = int(math.ceil(3 * sigma))
     for row in range(len(pts)):
-        b, m = int(images[row]), int(maps[row])
-        for p in pts[row]:
-            if not bool(torch.isfinite(p).all()):
+        b = int(images[row])
+        for p, m in zip(pts[row], per[row].tolist()):
+            if m < 0 or not bool(torch.isfinite(p).all()):
                 continue
             g = (p + 0.5) / stride - 0.5  # output-pixel coordinates (pixel centres at integers)
             cx, cy = int(round(float(g[0]))), int(round(float(g[1])))
@@ -200,12 +248,14 @@ def decode_points(out: torch.Tensor, stride: int = STRIDE, threshold: float = TH
 
 @dataclass
 class PointResult:
-    """What the point stage found in one window: ``points_px`` (N, 2) in the source image, their ``scores`` (N,)
-    and ``A`` (3, 3) from the source image to the window."""
+    """What the point stage found in one window: ``points_px`` (N, 2) in the source image and their ``scores``
+    (N,) of the class's first map, ``maps`` the same per map of the class (a screw's four kinds:
+    :data:`xray6d.model.axis.KINDS`), and ``A`` (3, 3) from the source image to the window."""
 
     points_px: np.ndarray
     scores: np.ndarray
     A: np.ndarray
+    maps: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)
 
     @property
     def precision_px(self) -> float:
@@ -213,21 +263,34 @@ class PointResult:
         return PRECISION_PX / math.sqrt(abs(float(np.linalg.det(self.A[:2, :2]))))
 
 
+def default_layout(maps: int) -> list[tuple[int, int]]:
+    """The layout of a checkpoint from before screws had maps: one per class."""
+    return [(c, 1) for c in range(maps)]
+
+
 class PointStage:
     """``stage(image, kp_src, class_id) -> PointResult | None``: the window around ``kp_src`` (9, 2), a box's
-    keypoints in the source ``image`` (h, w[, 3]) float32, and the points of ``class_id``'s map found in it."""
+    keypoints in the source ``image`` (h, w[, 3]) float32, and the points of ``class_id``'s maps found in it.
+    ``layout``: per class (first map, count) (:func:`point_layout`); ``axes``: per class of revolution its
+    :class:`xray6d.model.axis.AxisProfile`."""
 
     def __init__(self, model: PointNet, img: int = POINTS_IMG, context: float = POINTS_CONTEXT,
-                 device: torch.device | str = "cpu", channels_last: bool = False):
+                 device: torch.device | str = "cpu", channels_last: bool = False,
+                 layout: list[tuple[int, int]] | None = None, axes: dict[int, AxisProfile] | None = None):
         self.model, self.img, self.context = model, int(img), float(context)
+        self.layout = layout if layout is not None else default_layout(model.cfg.maps)
+        self.axes = dict(axes or {})
         self.forward = module_forward(model, device, channels_last)
 
     def __call__(self, image: np.ndarray, kp_src: np.ndarray, class_id: int) -> PointResult | None:
-        if not np.all(np.isfinite(kp_src)) or class_id >= self.model.cfg.maps:
+        if not np.all(np.isfinite(kp_src)) or class_id >= len(self.layout) or not self.layout[class_id][1]:
             return None
+        first, n = self.layout[class_id]
         x, A = zoom_window(image, kp_src, self.img, self.context)
-        pts, scores = decode_points(self.forward(x[None]))[0][class_id]
-        return PointResult(apply_affine_2d(np.linalg.inv(A), pts), scores, A)
+        dec = decode_points(self.forward(x[None]))[0]
+        A_inv = np.linalg.inv(A)
+        maps = [(apply_affine_2d(A_inv, pts), scores) for pts, scores in dec[first:first + n]]
+        return PointResult(maps[0][0], maps[0][1], A, maps)
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False
@@ -239,4 +302,6 @@ class PointStage:
         from xray6d.model.network import fast_inference
 
         model = build_points(rec).to(device)
-        return cls(fast_inference(model) if fast else model, rec["img"], rec["context"], device, fast)
+        layout = [tuple(int(x) for x in pair) for pair in rec["layout"]] if rec.get("layout") else None
+        axes = {int(c): AxisProfile.from_record(a) for c, a in (rec.get("axes") or {}).items()}
+        return cls(fast_inference(model) if fast else model, rec["img"], rec["context"], device, fast, layout, axes)

@@ -2,7 +2,8 @@
 
 The stage runs after the checkpoint it is given (whole frame, and zoom-in where that has one), which stays fixed:
 windows of ``--points`` px around each object, jittered as a first stage errs (``hyp.zoom_shift``,
-``zoom_scale``) and augmented as the other stages are, with the true fiducials' projections as targets. Adam,
+``zoom_scale``) and augmented as the other stages are, with the true fiducials' projections as targets (a
+screw's: the six points of its view, :mod:`xray6d.model.axis`). Adam,
 warm-up-free cosine schedule, EMA weights. Each epoch is validated as ``predict-pose`` runs the whole model (the
 network alone, every stage), and the points themselves are scored in windows on the truth: found within 1 px,
 their distance, stray peaks. ``best.pt`` is chosen by ADD(-S) 0.1d.
@@ -30,10 +31,12 @@ from xray6d.model.config import TrainConfig
 from xray6d.model.data import PoseDataset, collate, read_backgrounds
 from xray6d.model.evaluate import evaluate, overall_fitness
 from xray6d.model.infer import object_records, parse_device
-from xray6d.model.points import PointConfig, PointNet, PointStage, decode_points, point_loss, point_targets
+from xray6d.model.axis import axis_profile
+from xray6d.model.points import (PointConfig, PointNet, PointStage, decode_points, point_layout, point_loss,
+                                  point_slots, point_targets, slot_maps)
 from xray6d.model.precision import cpu_isa
-from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, fiducial_count, lr_factor,
-                                   next_run_dir, plot_curves, truncate_results, append_result)
+from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, lr_factor, next_run_dir,
+                                   plot_curves, truncate_results, append_result)
 
 #: the first checkpoint's stages a point run carries over
 STAGE_KEYS = ("net", "model", "img", "zoom")
@@ -81,14 +84,16 @@ class PointTrainer:
         if names != [o.name for o in ds.objects]:
             raise ConfigError(opts.first, "--first", f"was trained on classes {names}, this dataset has "
                               f"{[o.name for o in ds.objects]}")
-        self.fiducials = fiducial_count(ds.objects)
-        if not self.fiducials:
-            raise ConfigError(opts.data, "objects", "no class has fiducials; the point stage finds fiducials "
-                              "(a calibration cube's balls)")
+        self.layout = point_layout(ds.objects)
+        self.slots = point_slots(ds.objects)
+        if not self.slots:
+            raise ConfigError(opts.data, "objects", "no class has fiducials or a symmetry axis along its length; the "
+                              "point stage finds a calibration cube's balls or a screw's ends and widths")
+        self.axes = {c: axis_profile(o) for c, o in enumerate(ds.objects) if axis_profile(o) is not None}
         self.window = (opts.points, opts.zoom_context)
         self.train_frames, self.val_frames = ds.split("train"), ds.splits.get("val") or []
-        self.cfg = PointConfig.from_dict(ckpt["points"]["net"]) if ckpt else PointConfig(ds.channels,
-                                                                                         len(ds.objects))
+        self.cfg = PointConfig.from_dict(ckpt["points"]["net"]) if ckpt else PointConfig(
+            ds.channels, sum(n for _, n in self.layout))
         model = PointNet(self.cfg).to(self.device)
         if ckpt is not None:
             model.load_state_dict(ckpt["train"]["model"])
@@ -106,10 +111,10 @@ class PointTrainer:
         backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
         self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment, opts.hyp.aug.model_dump(),
                                    backgrounds, opts.seed, cache=opts.cache, objects=ds.objects, stage="zoom",
-                                   zoom=self.window, hyp=self.hyp, fiducials=self.fiducials)
+                                   zoom=self.window, hyp=self.hyp, fiducials=self.slots, axis=True)
         self.val_windows = PoseDataset(self.val_frames, ds.channels, opts.img, cache=opts.cache,
                                        objects=ds.objects, stage="zoom", zoom=self.window, hyp=self.hyp,
-                                       fiducials=self.fiducials) if self.val_frames else None
+                                       fiducials=self.slots, axis=True) if self.val_frames else None
         self.shuffle = torch.Generator()
         self.loader = torch.utils.data.DataLoader(self.dataset, batch_size=opts.batch, shuffle=True,
                                                   num_workers=opts.workers, collate_fn=collate, generator=self.shuffle)
@@ -123,9 +128,10 @@ class PointTrainer:
     def targets(self, t: torch.Tensor, n: int, size: int):
         """Heatmap, offsets and mask for a batch of ``n`` windows from the dataset's target rows."""
         g = self.dataset.groups
-        pts = t[:, 2 + 18 * g:].reshape(len(t), self.fiducials, 2)
+        pts = t[:, 2 + 18 * g:].reshape(len(t), self.slots, 2)
+        maps = torch.from_numpy(slot_maps(self.layout, t[:, 1].long().numpy(), self.slots))
         h = size // 2
-        return point_targets(pts, t[:, 0].long(), t[:, 1].long(), (n, self.cfg.maps, h, h))
+        return point_targets(pts, t[:, 0].long(), maps, (n, self.cfg.maps, h, h))
 
     def train_epoch(self, epoch: int) -> tuple[torch.Tensor, float]:
         self.model.train()
@@ -155,9 +161,9 @@ class PointTrainer:
 
     @torch.no_grad()
     def point_errors(self) -> dict:
-        """The EMA network's points in validation windows placed on the truth: the share of the fiducials in
-        view found within 1 px (window px), the distance of those found (median, p90) and the peaks near no
-        fiducial, per window."""
+        """The EMA network's points in validation windows placed on the truth: the share of the points in view
+        found within 1 px (window px) on their own map, the distance of those found (median, p90) and the peaks
+        near no point of their map, per window."""
         if self.val_windows is None:
             return {}
         model, g = self.ema.ema.eval(), self.val_windows.groups
@@ -165,18 +171,27 @@ class PointTrainer:
         for imgs, t, _, _ in torch.utils.data.DataLoader(self.val_windows, batch_size=self.opts.batch,
                                                          collate_fn=collate):
             dec = decode_points(model(imgs.to(self.device)))
-            truth = t[:, 2 + 18 * g:].reshape(len(t), self.fiducials, 2).numpy()
+            truth = t[:, 2 + 18 * g:].reshape(len(t), self.slots, 2).numpy()
+            per = slot_maps(self.layout, t[:, 1].long().numpy(), self.slots)
             for row in range(len(t)):
-                pts, _ = dec[int(t[row, 0])][int(t[row, 1])]
-                tr = truth[row][np.isfinite(truth[row]).all(1)]
-                tr = tr[((tr >= 0) & (tr < imgs.shape[-1])).all(1)]
-                if not len(tr):
+                hits, n_true, n_stray = [], 0, 0
+                for m in np.unique(per[row][per[row] >= 0]):
+                    pts, _ = dec[int(t[row, 0])][int(m)]
+                    tr = truth[row][(per[row] == m) & np.isfinite(truth[row]).all(1)]
+                    tr = tr[((tr >= 0) & (tr < imgs.shape[-1])).all(1)]
+                    if not len(tr):
+                        continue
+                    d = np.linalg.norm(tr[:, None] - pts[None], axis=2) if len(pts) else np.full((len(tr), 1),
+                                                                                                 np.inf)
+                    hits += list(d.min(1))
+                    n_true += len(tr)
+                    n_stray += int((d.min(0) > 2.0).sum()) if len(pts) else 0
+                if not n_true:
                     continue
-                d = np.linalg.norm(tr[:, None] - pts[None], axis=2) if len(pts) else np.full((len(tr), 1), np.inf)
-                best = d.min(1)
+                best = np.asarray(hits)
                 found.append(float((best < 1.0).mean()))
                 near += list(best[best < 1.0])
-                stray.append(int((d.min(0) > 2.0).sum()) if len(pts) else 0)
+                stray.append(n_stray)
         return {"points_found_1px": 100.0 * float(np.mean(found)) if found else 0.0,
                 "points_px_median": float(np.median(near)) if near else float("nan"),
                 "points_px_p90": float(np.percentile(near, 90)) if near else float("nan"),
@@ -192,7 +207,7 @@ class PointTrainer:
         if not hasattr(self, "_first_model"):
             self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
             self._zoom = ZoomStage.from_checkpoint({**self.first, "hyp": self.hyp}, self.device)
-        stage = PointStage(self.ema.ema, *self.window, self.device)
+        stage = PointStage(self.ema.ema, *self.window, self.device, layout=self.layout, axes=self.axes)
         _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.opts.batch,
                               self.device, bop=False, zoom=self._zoom, first_cache=self._first_cache, points=stage)
         return summary, self.point_errors(), overall_fitness(summary)
@@ -212,7 +227,8 @@ class PointTrainer:
             self.best = fit
         state = {"format": FORMAT, **self.first,
                  "points": {"net": self.cfg.to_dict(), "model": _cpu_state(self.ema.ema), "img": self.window[0],
-                            "context": self.window[1]},
+                            "context": self.window[1], "layout": [list(p) for p in self.layout],
+                            "axes": {str(c): a.record() for c, a in self.axes.items()}},
                  "objects": object_records(self.ds.objects), "epoch": epoch, "best_fitness": self.best,
                  "opts": self.opts.model_dump(), "hyp": self.hyp, "summary": _plain(summary)}
         save_checkpoint(self.run_dir / "last.pt", {**state, "train": {

@@ -1,0 +1,290 @@
+"""The pose of an instrument with a continuous symmetry axis (a bone screw) from points its X-ray determines.
+
+A screw turned about its own axis looks the same, so its pose for ADD-S is the axis: five numbers. Points fixed on
+the body exist only on the axis (its two ends), and ends alone cannot give the depth: a tilt towards the ray
+shortens the projection as a greater distance does. What fixes the depth is a width, the one length of a body of
+revolution that no tilt changes: the head's widest section seen across the ray is ``2 r f / z`` wide. For the 34 mm
+screw 0.1 d of depth is 0.5 % of its distance from the source, 0.2-0.8 px of the head's width in a point-stage
+window, which the point network's sub-pixel peaks resolve (the cube's balls: 0.06 px median).
+
+So the point stage (:mod:`xray6d.model.points`) finds six points per screw, in four maps (:data:`KINDS`):
+
+- the head's end and the tip on the axis (one map each: they look different);
+- the two silhouette points of the head's widest section, ``C +- r e`` with ``e`` the unit vector across both the
+  axis and the ray to the section's centre ``C`` (one map, the pair unordered: which is "+" is the turn about the
+  axis, which no view shows);
+- the same pair across the threaded shaft near the tip (one map).
+
+These are defined by the view as well as the body, yet the truth gives them exactly (:meth:`AxisProfile.view_points`),
+and they are what the image shows: the contour of a surface of revolution at a section where its radius is
+greatest lies across the ray there.
+
+The pose follows by geometry (:func:`solve_axis`): the head's width gives the depth of its section, the tip's ray
+crosses the sphere of the axis' length around it twice, and those two roots are the X-ray's depth mirror (the tip
+nearer the source than the head, or farther). Each root is fitted to all six points by least squares, and the
+shaft's width, whose scale differs between them by the axis' depth extent over the distance (~4 %), chooses. The
+turn about the axis is the first stage's, which ADD-S does not see.
+
+Units: ``obj`` mm, the source frame ``src`` (source at the origin), ``K`` (3, 3) pixels of the image the points are in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from xray6d.calibration.rotations import rodrigues_to_matrix
+from xray6d.calibration.xray import project
+
+#: the points per instrument and the map each is found in: head end, tip, the head's pair, the shaft's pair
+KINDS = (0, 1, 2, 2, 3, 3)
+POINTS = len(KINDS)
+MAPS = 4
+#: the stations along the axis, as shares of its length from the tip: the shaft's pair's section is where the thread
+#: is whole, away from the tip's cone and the head
+SHAFT_AT = 0.2
+#: the band of the axis' length at each end whose widest vertex tells the head from the tip
+END_BAND = 0.15
+#: a rim point's residual along the axis' image counts this much: the edge it lies on is straight there, so the
+#: network places it along the edge far less well than across it
+ALONG_WEIGHT = 0.2
+
+
+@dataclass(frozen=True)
+class AxisProfile:
+    """An instrument of revolution along ``axis`` (3,) unit in ``obj`` through its origin, pointing to the head:
+    the axis' stations (mm along it) of the head's end ``head_s``, the tip ``tip_s``, the head's widest section
+    ``rim_s`` (radius ``rim_r``) and the shaft's section ``shaft_s`` (radius ``shaft_r``)."""
+
+    axis: tuple[float, float, float]
+    head_s: float
+    tip_s: float
+    rim_s: float
+    rim_r: float
+    shaft_s: float
+    shaft_r: float
+
+    @classmethod
+    def of(cls, points_mm: np.ndarray, axis) -> "AxisProfile | None":
+        """From the mesh's vertices (N, 3) in ``obj`` and the symmetry axis; None where the body is not longer
+        than it is wide (a disc's axis is not what its X-ray shows)."""
+        a = np.asarray(axis, dtype=np.float64)
+        a = a / np.linalg.norm(a)
+        p = np.asarray(points_mm, dtype=np.float64)
+        s = p @ a
+        r = np.linalg.norm(p - s[:, None] * a, axis=1)
+        lo, hi = float(s.min()), float(s.max())
+        length = hi - lo
+        if length <= 2 * float(r.max()):
+            return None
+        if r[s >= hi - END_BAND * length].max() < r[s <= lo + END_BAND * length].max():
+            a, s, lo, hi = -a, -s, -hi, -lo
+        head = s >= (lo + hi) / 2
+        rim_r = float(r[head].max())
+        rim_s = float(np.mean(s[head & (r >= 0.995 * rim_r)]))
+        band = (s >= lo + (SHAFT_AT - 0.1) * length) & (s <= lo + (SHAFT_AT + 0.1) * length)
+        shaft_r = float(r[band].max()) if band.any() else float(r[~head].max())
+        return cls(tuple(float(x) for x in a), hi, lo, rim_s, rim_r, lo + SHAFT_AT * length, shaft_r)
+
+    def record(self) -> dict:
+        return {"axis": list(self.axis), "head_s": self.head_s, "tip_s": self.tip_s, "rim_s": self.rim_s,
+                "rim_r": self.rim_r, "shaft_s": self.shaft_s, "shaft_r": self.shaft_r}
+
+    @classmethod
+    def from_record(cls, d: dict) -> "AxisProfile":
+        return cls(tuple(float(x) for x in d["axis"]), *(float(d[k]) for k in
+                                                          ("head_s", "tip_s", "rim_s", "rim_r", "shaft_s", "shaft_r")))
+
+    def points_on(self, centre: np.ndarray, direction: np.ndarray) -> np.ndarray:
+        """(6, 3) in ``src``: the points of :data:`KINDS` for the axis through the head's widest section's centre
+        ``centre`` (3,) along unit ``direction`` (3,) (towards the head)."""
+        c = np.asarray(centre, dtype=np.float64)
+        v = np.asarray(direction, dtype=np.float64)
+
+        def at(station):
+            return c + (station - self.rim_s) * v
+
+        out = [at(self.head_s), at(self.tip_s)]
+        for station, radius in ((self.rim_s, self.rim_r), (self.shaft_s, self.shaft_r)):
+            q = at(station)
+            e = across(v, q)
+            out += [q + radius * e, q - radius * e]
+        return np.stack(out)
+
+    def pose_points(self, T_src_from_obj: np.ndarray) -> np.ndarray:
+        """(6, 3) in ``src`` for the pose (4, 4)."""
+        R, t = T_src_from_obj[:3, :3], T_src_from_obj[:3, 3]
+        v = R @ np.asarray(self.axis)
+        return self.points_on(R @ (self.rim_s * np.asarray(self.axis)) + t, v)
+
+    def view_points(self, K: np.ndarray, T_src_from_obj: np.ndarray) -> np.ndarray:
+        """(6, 2) pixels: where the points of :data:`KINDS` project for the pose, the point stage's targets."""
+        return project(K, None, self.pose_points(T_src_from_obj))
+
+
+def across(v: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The unit vector across the axis direction ``v`` and the ray to ``q`` (both (3,)); along the view the
+    section's contour is undefined, and any vector across ``v`` serves."""
+    e = np.cross(v, q)
+    n = np.linalg.norm(e)
+    if n < 1e-9 * max(np.linalg.norm(q), 1.0):
+        e = np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0])
+        n = np.linalg.norm(e)
+    return e / n
+
+
+_PROFILES: dict = {}
+
+
+def axis_profile(obj) -> AxisProfile | None:
+    """The :class:`AxisProfile` of a class (:class:`xray6d.calibration.instrument.ObjectModel`) with a continuous
+    symmetry, no fiducials and its mesh's points; None for any other."""
+    axis = obj.symmetry_axis
+    if axis is None or obj.fiducials is not None or obj.points_mm is None or not len(obj.points_mm):
+        return None
+    key = (obj.name, len(obj.points_mm), float(np.sum(obj.points_mm)), tuple(axis))
+    if key not in _PROFILES:
+        _PROFILES[key] = AxisProfile.of(obj.points_mm, axis)
+    return _PROFILES[key]
+
+
+@dataclass(frozen=True)
+class AxisFit:
+    """What :func:`solve_axis` found: the pose (4, 4), the RMS of the points' residuals (px), the
+    points used, which depth root won (0: the tip nearer the source than the head, 1: farther) and the other
+    root's RMS (px), the margin of that choice."""
+
+    T_src_from_obj: np.ndarray
+    residual_px: float
+    matched: int
+    root: int
+    other_px: float
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    return x / np.linalg.norm(x)
+
+
+def _basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    b1 = across(v, np.array([0.0, 0.0, 1.0]) if abs(v[2]) < 0.99 else np.array([1.0, 0.0, 0.0]))
+    return b1, np.cross(v, b1)
+
+
+def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centre: np.ndarray, direction: np.ndarray
+               ) -> np.ndarray:
+    """Pixel residuals of the observed points ``obs`` (per kind: (n, 2) or None) against the fit's: the axis'
+    points in x and y, each pair matched to the fit's either way round, across the axis' image in full and along
+    it by :data:`ALONG_WEIGHT`."""
+    q = project(K, None, prof.points_on(centre, direction))
+    res = []
+    for kind in (0, 1):
+        if obs[kind] is not None:
+            res.append(obs[kind][0] - q[kind])
+    axis_img = q[0] - q[1]
+    n = np.linalg.norm(axis_img)
+    along = axis_img / n if n > 1e-9 else np.array([1.0, 0.0])
+    perp = np.array([-along[1], along[0]])
+    for kind, i in ((2, 2), (3, 4)):
+        if obs[kind] is None:
+            continue
+        p = obs[kind]
+        a, b = q[i], q[i + 1]
+        if np.linalg.norm(p[0] - a) + np.linalg.norm(p[1] - b) > np.linalg.norm(p[0] - b) + np.linalg.norm(p[1] - a):
+            a, b = b, a
+        for d in (p[0] - a, p[1] - b):
+            res.append(np.array([d @ perp, ALONG_WEIGHT * (d @ along)]))
+    return np.concatenate(res)
+
+
+def _pairs(points: np.ndarray, min_px: float) -> np.ndarray | None:
+    """The two strongest peaks (strongest first) at least ``min_px`` apart, or None."""
+    if len(points) < 2:
+        return None
+    first = points[0]
+    rest = points[1:][np.linalg.norm(points[1:] - first, axis=1) >= min_px]
+    return None if not len(rest) else np.stack([first, rest[0]])
+
+
+def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np.ndarray]],
+               T_start: np.ndarray | None = None) -> AxisFit | None:
+    """The pose from the point stage's peaks ``maps`` (per kind of :data:`KINDS`: points (N, 2) px in the image of
+    ``K``, strongest first, and their scores), or None where the head's pair, or both axis ends, are missing.
+
+    ``T_start`` (4, 4): the first stages' pose, whose turn about the axis the result keeps (ADD-S does not see it).
+    """
+    K = np.asarray(K, dtype=np.float64)
+    Kinv = np.linalg.inv(K)
+    obs: list = [None] * MAPS
+    for kind in (0, 1):
+        if len(maps) > kind and len(maps[kind][0]):
+            obs[kind] = np.asarray(maps[kind][0][:1], dtype=np.float64)
+    for kind in (2, 3):
+        if len(maps) > kind:
+            obs[kind] = _pairs(np.asarray(maps[kind][0], dtype=np.float64), 2.0)
+    if obs[2] is None or (obs[0] is None and obs[1] is None):
+        return None
+
+    def ray(p):
+        return Kinv @ np.array([p[0], p[1], 1.0])
+
+    u1, u2 = ray(obs[2][0]), ray(obs[2][1])
+    # The pair lies across the ray at the section's centre: its two rays' angle is the width over the distance.
+    cos = float(u1 @ u2 / (np.linalg.norm(u1) * np.linalg.norm(u2)))
+    dist = prof.rim_r / max(np.sin(0.5 * np.arccos(np.clip(cos, -1.0, 1.0))), 1e-9)
+    centre = dist * _unit(_unit(u1) + _unit(u2))
+    # The other end on its ray at the axis' length from the section: the sphere cuts the ray twice (the mirror).
+    kind, station = (1, prof.tip_s) if obs[1] is not None else (0, prof.head_s)
+    u = _unit(ray(obs[kind][0]))
+    length = abs(station - prof.rim_s)
+    b = float(u @ centre)
+    disc = b * b - (float(centre @ centre) - length ** 2)
+    roots = [b - np.sqrt(max(disc, 0.0)), b + np.sqrt(max(disc, 0.0))]
+    fits = []
+    for z in roots:
+        end = z * u
+        v0 = _unit(centre - end) if kind == 1 else _unit(end - centre)
+        b1, b2 = _basis(v0)
+
+        def unpack(x, v0=v0, b1=b1, b2=b2):
+            return x[:3], rodrigues_to_matrix(x[3] * b1 + x[4] * b2) @ v0
+
+        def fun(x, unpack=unpack):
+            return _residuals(prof, K, obs, *unpack(x))
+
+        x0 = np.concatenate([centre, [0.0, 0.0]])
+        try:
+            sol = least_squares(fun, x0, method="lm", x_scale=np.array([1.0, 1.0, 10.0, 0.01, 0.01]))
+        except ValueError:
+            continue
+        c, v = unpack(sol.x)
+        fits.append((float(np.sum(sol.fun ** 2)), c, v, float(np.sqrt(np.mean(sol.fun ** 2)))))
+    if not fits:
+        return None
+    order = sorted(range(len(fits)), key=lambda i: fits[i][0])
+    _, c, v, rms = fits[order[0]]
+    # which end is nearer the source in the chosen fit: its tip's depth against its head's
+    pts = prof.points_on(c, v)
+    root = int(np.linalg.norm(pts[1]) > np.linalg.norm(pts[0]))
+    R = _turn_onto(T_start[:3, :3] if T_start is not None else np.eye(3), np.asarray(prof.axis), v)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = c - R @ (prof.rim_s * np.asarray(prof.axis))
+    matched = sum(0 if o is None else len(o) for o in obs)
+    other = fits[order[1]][3] if len(fits) > 1 else float("nan")
+    return AxisFit(T, rms, matched, root, other)
+
+
+def _turn_onto(R0: np.ndarray, axis: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``R0`` (3, 3) turned by the least rotation that takes its axis ``R0 @ axis`` onto ``v`` (3,)."""
+    a = R0 @ axis
+    w = np.cross(a, v)
+    s, c = np.linalg.norm(w), float(a @ v)
+    if s < 1e-12:
+        if c > 0:
+            return R0.copy()
+        # half a turn about any axis across a
+        k = across(a, np.array([0.0, 0.0, 1.0]))
+        return (2 * np.outer(k, k) - np.eye(3)) @ R0
+    return rodrigues_to_matrix(w / s * np.arctan2(s, c)) @ R0

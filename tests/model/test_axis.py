@@ -1,0 +1,218 @@
+"""A screw's pose from the points its X-ray determines (model.axis): the profile read from its mesh, targets that
+move continuously with the pose, the pose solved back from them exactly (either depth root, any K), to 0.1d from
+points with a network's noise, inside ``detections``, and a point run on screw frames that writes the maps' layout
+and the axis into its checkpoint."""
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings, strategies as st
+from scipy.spatial.transform import Rotation
+
+from xray6d.calibration.instrument import object_model
+from xray6d.calibration.xray import project
+from xray6d.dataset.reader import read_dataset
+from xray6d.errors import ConfigError
+from xray6d.hardware.sim.oracle import make_sim_dataset
+from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, solve_axis
+from xray6d.model.checkpoint import load_checkpoint, save_checkpoint
+from xray6d.model.config import TrainConfig
+from xray6d.model.infer import PoseEstimator, detections
+from xray6d.model.metrics import add_s, rotation_error_deg
+from xray6d.model.points import PointResult, PointStage, point_layout, point_slots, slot_maps
+from xray6d.model.train import train
+
+from .conftest import ROOT, TINY_GEO
+
+
+@pytest.fixture(scope="module")
+def screw_class(screw):
+    return object_model(screw)
+
+
+def _K(rng):
+    f = rng.uniform(2000, 7000)
+    return np.array([[f, 0, rng.uniform(400, 560)], [0, f * rng.uniform(0.98, 1.02), rng.uniform(300, 440)],
+                     [0, 0, 1.0]])
+
+
+def _pose(rng, tilt_deg=(5.0, 60.0), head_far=None):
+    """A screw pose whose axis makes ``tilt_deg`` with the ray to it, the head farther from the source (or
+    nearer; random where None), any turn about the axis, 600-800 mm from the source."""
+    t = np.array([rng.uniform(-40, 40), rng.uniform(-40, 40), rng.uniform(600, 800)])
+    ray = t / np.linalg.norm(t)
+    side = np.cross(ray, rng.normal(size=3))
+    side /= np.linalg.norm(side)
+    tilt = np.radians(rng.uniform(*tilt_deg))
+    v = np.cos(tilt) * ray + np.sin(tilt) * side
+    far = rng.random() < 0.5 if head_far is None else head_far
+    v = v if far else -v  # obj +z (the head) along v
+    R = Rotation.align_vectors([v], [[0.0, 0.0, 1.0]])[0].as_matrix()
+    R = R @ Rotation.from_euler("z", rng.uniform(-180, 180), degrees=True).as_matrix()
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def _maps(points, rng):
+    """The points as the point stage gives them: per kind, the pairs in either order."""
+    out = []
+    for k in range(MAPS):
+        p = points[[i for i, kind in enumerate(KINDS) if kind == k]]
+        out.append((p[rng.permutation(len(p))], np.ones(len(p))))
+    return out
+
+
+def test_the_screws_profile_is_read_from_its_mesh_either_way_up(screw_class):
+    prof = axis_profile(screw_class)
+    assert prof.axis == (0.0, 0.0, 1.0)
+    assert prof.head_s == pytest.approx(17.15, abs=1e-3) and prof.tip_s == pytest.approx(-17.15, abs=1e-3)
+    assert prof.rim_r == pytest.approx(3.44, abs=1e-3) and 13.5 < prof.rim_s < 15.5  # the head: 6.88 mm across
+    assert prof.shaft_r == pytest.approx(1.75, abs=0.01) and prof.shaft_s == pytest.approx(-10.29, abs=0.01)
+    flipped = AxisProfile.of(screw_class.points_mm * [1, 1, -1], (0.0, 0.0, 1.0))
+    assert flipped.axis == (0.0, 0.0, -1.0) and flipped.rim_r == prof.rim_r
+    assert flipped.head_s == pytest.approx(prof.head_s) and flipped.rim_s == pytest.approx(prof.rim_s)
+    disc = trimesh.creation.cylinder(radius=10.0, height=3.0).vertices
+    assert AxisProfile.of(disc, (0.0, 0.0, 1.0)) is None
+    assert AxisProfile.from_record(prof.record()) == prof
+
+
+def test_the_layout_gives_a_screw_four_maps_after_a_cubes_one(screw_class, cube):
+    cube_class = object_model(cube)
+    layout = point_layout([cube_class, screw_class])
+    assert layout == [(0, 1), (1, MAPS)] and point_slots([cube_class, screw_class]) == 6
+    assert slot_maps(layout, np.array([1, 0]), 6).tolist() == [[1, 2, 3, 3, 4, 4], [0, 0, 0, 0, 0, 0]]
+    no_mesh = type(screw_class)(screw_class.name, screw_class.diameter_mm, None, screw_class.keypoints_mm,
+                                screw_class.symmetry)
+    assert point_layout([no_mesh]) == [(0, 0)] and point_slots([no_mesh]) == 0
+
+
+def test_the_view_points_move_continuously_with_the_pose(screw_class):
+    """A sweep of 0.25 degree steps from 40 degrees off the ray to 40 degrees the other way: each map's points,
+    as the set its heatmap shows, step by what the turn moves the body and never jump; nor where the axis
+    passes the ray, where the head's pair changes which of its points is which."""
+    prof = axis_profile(screw_class)
+    K = np.array([[4000.0, 0, 480], [0, 4000.0, 371], [0, 0, 1]])
+    steps = []
+    for a in np.arange(-40.0, 40.0, 0.25) + 0.125:
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("x", a, degrees=True).as_matrix()
+        T[:3, 3] = [0.0, 0.0, 700.0]
+        steps.append(prof.view_points(K, T))
+    jumps = []
+    for p, q in zip(steps, steps[1:]):
+        d = np.abs(p[:2] - q[:2]).max()
+        for i in (2, 4):  # a pair is a set: either way round
+            d = max(d, min(np.abs(p[i:i + 2] - q[i:i + 2]).max(), np.abs(p[i:i + 2] - q[i:i + 2][::-1]).max()))
+        jumps.append(d)
+    # 0.25 deg turns a point 17 mm from the centre by 0.075 mm: ~0.5 px at 5.7 px/mm
+    assert max(jumps) < 0.6
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), head_far=st.booleans())
+def test_the_pose_comes_back_exactly_from_exact_points(screw_class, seed, head_far):
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(seed)
+    K, T = _K(rng), _pose(rng, head_far=head_far)
+    start = T.copy()
+    start[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.15).as_matrix() @ T[:3, :3]
+    fit = solve_axis(K, prof, _maps(prof.view_points(K, T), rng), start)
+    assert fit is not None and fit.matched == 6 and fit.residual_px < 1e-3
+    assert fit.root == int(not head_far)  # 1: the tip farther from the source than the head
+    np.testing.assert_allclose(prof.pose_points(fit.T_src_from_obj), prof.pose_points(T), atol=1e-6)
+    # the axis is exact; the thread's helix makes a turn about it cost up to ~0.05 mm of ADD-S
+    assert add_s(screw_class.points_mm, T, fit.T_src_from_obj) < 0.1
+    # the turn about the axis is the start's: the least rotation that puts its axis on the fit's
+    assert rotation_error_deg(fit.T_src_from_obj[:3, :3], start[:3, :3]) <= rotation_error_deg(
+        T[:3, :3], start[:3, :3]) + 1e-6
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_points_with_a_networks_noise_give_the_pose_to_a_tenth_of_the_diameter(screw_class, seed):
+    """0.05 px of noise, a point network's precision in source pixels where its window is 2-3 times finer than
+    the source: all within 0.1d, and the depth root right."""
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(100 + seed)
+    good = 0
+    for _ in range(25):
+        K, T = _K(rng), _pose(rng)
+        pts = prof.view_points(K, T) + rng.normal(0, 0.05, (6, 2))
+        fit = solve_axis(K, prof, _maps(pts, rng), T)
+        good += add_s(screw_class.points_mm, T, fit.T_src_from_obj) < 0.1 * screw_class.diameter_mm
+    assert good == 25
+
+
+def test_without_the_heads_width_or_either_end_there_is_no_pose(screw_class):
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(3)
+    K, T = _K(rng), _pose(rng)
+    maps = _maps(prof.view_points(K, T), rng)
+    empty = (np.zeros((0, 2)), np.zeros(0))
+    assert solve_axis(K, prof, [maps[0], maps[1], empty, maps[3]], T) is None
+    assert solve_axis(K, prof, [maps[0], maps[1], (maps[2][0][:1], maps[2][1][:1]), maps[3]], T) is None
+    assert solve_axis(K, prof, [empty, empty, maps[2], maps[3]], T) is None
+    one_end = solve_axis(K, prof, [empty, maps[1], maps[2], maps[3]], T)
+    assert one_end is not None and add_s(screw_class.points_mm, T, one_end.T_src_from_obj) < 0.1
+
+
+class _TrueScrewPoints(PointStage):
+    """A point stage that finds the screw's six points where the truth puts them."""
+
+    def __init__(self, K, T, prof):
+        self.pts, self.axes = prof.view_points(K, T), {0: prof}
+        self.rng = np.random.default_rng(0)
+
+    def __call__(self, image, kp_src, class_id):
+        maps = _maps(self.pts, self.rng)
+        return PointResult(maps[0][0], maps[0][1], np.eye(3), maps)
+
+
+def test_detections_take_the_screws_pose_on_its_points(screw_class):
+    rng = np.random.default_rng(5)
+    K, T = _K(rng), _pose(rng)
+    wrong = T.copy()
+    wrong[:3, 3] *= 1.04  # the whole frame's depth, 4 % off
+    kp = project(K, wrong, screw_class.keypoints_mm)[None]
+    image = np.ones((742, 960), np.float32)
+    prof = axis_profile(screw_class)
+    d = detections(kp, np.array([0.9]), np.ones((1, 1)), K, np.eye(3), [screw_class], 0.0, image,
+                   points=_TrueScrewPoints(K, T, prof))[0]
+    assert d.points is not None and d.points.matched == 6 and d.points.refined
+    np.testing.assert_allclose(prof.pose_points(d.T_src_from_obj), prof.pose_points(T), atol=1e-6)
+    assert add_s(screw_class.points_mm, T, d.T_src_from_obj) < 0.1 and np.allclose(d.T_network, d.T_src_from_obj)
+    np.testing.assert_allclose(d.keypoints_px, project(K, d.T_src_from_obj, screw_class.keypoints_mm), atol=1e-6)
+    plain = detections(kp, np.array([0.9]), np.ones((1, 1)), K, np.eye(3), [screw_class], 0.0, image)[0]
+    assert plain.points is None and add_s(screw_class.points_mm, T, plain.T_src_from_obj) > 20
+
+
+def test_a_point_run_on_screw_frames_keeps_the_maps_layout_and_axis_in_its_checkpoint(tmp_path):
+    data = make_sim_dataset(tmp_path / "screw", [ROOT / "fixtures/objects/screw.yaml"], 6, TINY_GEO, seed=4,
+                            val_fraction=0.34)
+
+    def opts(**kw):
+        return TrainConfig(**{"data": str(data / "dataset.yaml"), "cfg": "n", "img": 96, "epochs": 1, "batch": 2,
+                              "workers": 0, "project": str(tmp_path), **kw})
+
+    first = train(opts(name="whole")).run_dir / "best.pt"
+    run = train(opts(name="pts", points=64, first=str(first))).run_dir
+    ck = load_checkpoint(run / "last.pt")
+    prof = axis_profile(read_dataset(data).objects[0])
+    assert ck["points"]["net"]["maps"] == MAPS and ck["points"]["layout"] == [[0, MAPS]]
+    assert AxisProfile.from_record(ck["points"]["axes"]["0"]) == prof
+    est = PoseEstimator(ck, "torch")
+    assert est.points.layout == [(0, MAPS)] and est.points.axes == {0: prof}
+    fr = read_dataset(data).split("val")[0]
+    from xray6d.model.data import read_image
+
+    found = est.points(read_image(fr.image_path, 1), fr.objects[0].keypoints_px, 0)
+    assert len(found.maps) == MAPS and all(p.shape[1:] == (2,) for p, _ in found.maps)
+
+    damaged = {**ck, "points": {**ck["points"], "layout": [[0, 3]]}}
+    save_checkpoint(tmp_path / "bad.pt", damaged)
+    with pytest.raises(ConfigError, match="points.layout"):
+        load_checkpoint(tmp_path / "bad.pt")
+    damaged = {**ck, "points": {**ck["points"], "axes": {"0": {"axis": [0, 0, 1]}}}}
+    save_checkpoint(tmp_path / "bad2.pt", damaged)
+    with pytest.raises(ConfigError, match="points.axes.0"):
+        load_checkpoint(tmp_path / "bad2.pt")
