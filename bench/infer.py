@@ -116,17 +116,21 @@ def bench_size(channels: int, size: tuple[int, int], repeats: int, tmp: Path) ->
             "onnx": {"onnxruntime": onnx, "int8": onnx_int8}}
 
 
-def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path) -> dict:
+def end_to_end(ckpt: dict, onnx: dict, engine: str, repeats: int, tmp: Path, views: int = 12) -> dict:
     """DICOM file on disk to pose as predict-pose reads it (calibration.dicomfile: header, K, pixels in one read),
-    then preprocess, forward, filter, PnP (with the zoom-in stage where ``ckpt`` has one: its window, forward and
-    PnP count in ``pnp``)."""
+    then preprocess, forward, filter, PnP (with the zoom-in and point stages where ``ckpt`` has them: their windows,
+    forwards and solving count in ``pnp``; a screw's pose in ``views`` windows). The frame shows the checkpoint's
+    classes where the fixtures have them (a screw's point stage finds nothing on a cube's frame), else the cube."""
     from xray6d.calibration.dicomfile import xray_frames
     from xray6d.hardware.sim.oracle import SimGeometry, make_sim_dataset
 
-    ds_dir = make_sim_dataset(tmp / f"e2e-{engine}", [ROOT / "fixtures/objects/cube.yaml"], 1, SimGeometry(), seed=0,
+    shown = [ROOT / "fixtures/objects" / f"{o['name']}.yaml" for o in ckpt["objects"]]
+    shown = [p for p in shown if p.is_file()] or [ROOT / "fixtures/objects/cube.yaml"]
+    ds_dir = make_sim_dataset(tmp / f"e2e-{engine}-{len(list(tmp.iterdir()))}", shown, 1, SimGeometry(), seed=0,
                               val_fraction=0, dicom=True)
     path = next((ds_dir / "dicom").iterdir())
-    est = PoseEstimator(ckpt, "onnxruntime" if engine == "int8" else engine, onnx=onnx.get(engine), threads=2)
+    est = PoseEstimator(ckpt, "onnxruntime" if engine == "int8" else engine, onnx=onnx.get(engine), threads=2,
+                        views=views)
     parts: dict[str, list[float]] = {k: [] for k in ("read", "preprocess", "forward", "filter", "pnp", "total")}
     for k in range(repeats + 3):
         t0 = time.perf_counter()
@@ -153,6 +157,8 @@ def main(argv=None) -> int:
                     "stage it holds (a point stage's decoding depends on what it finds, so random weights would "
                     "not show its cost): e2e_weights_ms, e2e_fps_960_weights")
     ap.add_argument("--weights-only", action="store_true", help="with --weights: time only that checkpoint")
+    ap.add_argument("--views", type=int, default=12, help="with --weights: the windows a screw's pose is solved in "
+                    "(predict-pose --views)")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
@@ -166,7 +172,8 @@ def main(argv=None) -> int:
             ck = load_checkpoint(a.weights)
             out["weights"] = str(a.weights)
             out["weights_stages"] = ["whole"] + [k for k in ("zoom", "points") if ck.get(k)]
-            out["e2e_weights_ms"] = end_to_end(ck, {}, "fast", a.repeats, tmp)
+            out["views"] = a.views
+            out["e2e_weights_ms"] = end_to_end(ck, {}, "fast", a.repeats, tmp, a.views)
             out["e2e_fps_960_weights"] = round(1e3 / out["e2e_weights_ms"]["total"], 2)
             if a.weights_only:
                 print(json.dumps(out))

@@ -154,13 +154,14 @@ def axis_profile(obj) -> AxisProfile | None:
 class AxisFit:
     """What :func:`solve_axis` found: the pose (4, 4), the RMS of the points' residuals (px), the
     points used, which depth root won (0: the tip nearer the source than the head, 1: farther) and the other
-    root's RMS (px), the margin of that choice."""
+    root's RMS (px), the margin of that choice, with its pose (4, 4; None where its fit failed)."""
 
     T_src_from_obj: np.ndarray
     residual_px: float
     matched: int
     root: int
     other_px: float
+    T_other: np.ndarray | None = None
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -198,13 +199,44 @@ def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centre: np.ndarray, 
     return np.concatenate(res)
 
 
-def _pairs(points: np.ndarray, min_px: float) -> np.ndarray | None:
-    """The two strongest peaks (strongest first) at least ``min_px`` apart, or None."""
-    if len(points) < 2:
+#: A pair's candidates: its map's strongest peaks.
+PAIR_CANDIDATES = 6
+#: A pair is at least this share of the width the axis' image allows: a section of radius r is 2 r f / z across at
+#: any tilt, the axis' image at most L f / z long, so a pair under 2 r / L of it is two peaks on one edge. The slack
+#: is the points' own error and the perspective along the axis.
+PAIR_SLACK = 0.75
+#: Below this length (px) the axis' image gives no line the pair can be told to straddle: the view along the axis.
+LINE_MIN_PX = 8.0
+
+
+def _pairs(points: np.ndarray, scores: np.ndarray, radius: float, length: float, ends: list) -> np.ndarray | None:
+    """The two points of a pair map (``points`` (N, 2) px, ``scores`` (N,), strongest first) that are a section's
+    silhouette pair of ``radius`` (mm) on an axis ``length`` (mm) long, given the axis' observed ``ends`` (head
+    end, tip; each (1, 2) or None), strongest first; None where no two are.
+
+    Two peaks on one edge are the pair's error that costs most (a pair 2 px wide puts the screw at 20 times its
+    distance), so where both ends are seen a pair is at least :data:`PAIR_SLACK` of the width the axis' image
+    allows and, where that image is a line, one point on either side of it."""
+    pts = np.asarray(points, dtype=np.float64)[:PAIR_CANDIDATES]
+    sc = np.asarray(scores, dtype=np.float64)[:PAIR_CANDIDATES]
+    if len(pts) < 2:
         return None
-    first = points[0]
-    rest = points[1:][np.linalg.norm(points[1:] - first, axis=1) >= min_px]
-    return None if not len(rest) else np.stack([first, rest[0]])
+    min_px, side = 2.0, None
+    if ends[0] is not None and ends[1] is not None:
+        axis_img = ends[0][0] - ends[1][0]
+        n = float(np.linalg.norm(axis_img))
+        min_px = max(min_px, PAIR_SLACK * 2 * radius / length * n)
+        if n >= LINE_MIN_PX:
+            normal = np.array([-axis_img[1], axis_img[0]]) / n
+            side = (pts - ends[1][0]) @ normal
+    best, best_score = None, -np.inf
+    for i in range(len(pts)):
+        for j in range(i + 1, len(pts)):
+            if np.linalg.norm(pts[i] - pts[j]) < min_px or (side is not None and side[i] * side[j] >= 0):
+                continue
+            if sc[i] + sc[j] > best_score:
+                best, best_score = np.stack([pts[i], pts[j]]), sc[i] + sc[j]
+    return best
 
 
 def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np.ndarray]],
@@ -220,9 +252,10 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
     for kind in (0, 1):
         if len(maps) > kind and len(maps[kind][0]):
             obs[kind] = np.asarray(maps[kind][0][:1], dtype=np.float64)
-    for kind in (2, 3):
+    length = prof.head_s - prof.tip_s
+    for kind, radius in ((2, prof.rim_r), (3, prof.shaft_r)):
         if len(maps) > kind:
-            obs[kind] = _pairs(np.asarray(maps[kind][0], dtype=np.float64), 2.0)
+            obs[kind] = _pairs(maps[kind][0], maps[kind][1], radius, length, obs)
     if obs[2] is None or (obs[0] is None and obs[1] is None):
         return None
 
@@ -267,13 +300,19 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
     # which end is nearer the source in the chosen fit: its tip's depth against its head's
     pts = prof.points_on(c, v)
     root = int(np.linalg.norm(pts[1]) > np.linalg.norm(pts[0]))
-    R = _turn_onto(T_start[:3, :3] if T_start is not None else np.eye(3), np.asarray(prof.axis), v)
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = c - R @ (prof.rim_s * np.asarray(prof.axis))
+    R0 = T_start[:3, :3] if T_start is not None else np.eye(3)
+
+    def pose(c, v):
+        T = np.eye(4)
+        T[:3, :3] = _turn_onto(R0, np.asarray(prof.axis), v)
+        T[:3, 3] = c - T[:3, :3] @ (prof.rim_s * np.asarray(prof.axis))
+        return T
+
     matched = sum(0 if o is None else len(o) for o in obs)
-    other = fits[order[1]][3] if len(fits) > 1 else float("nan")
-    return AxisFit(T, rms, matched, root, other)
+    if len(fits) > 1:
+        _, c2, v2, other = fits[order[1]]
+        return AxisFit(pose(c, v), rms, matched, root, other, pose(c2, v2))
+    return AxisFit(pose(c, v), rms, matched, root, float("nan"))
 
 
 def _turn_onto(R0: np.ndarray, axis: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -288,3 +327,40 @@ def _turn_onto(R0: np.ndarray, axis: np.ndarray, v: np.ndarray) -> np.ndarray:
         k = across(a, np.array([0.0, 0.0, 1.0]))
         return (2 * np.outer(k, k) - np.eye(3)) @ R0
     return rodrigues_to_matrix(w / s * np.arctan2(s, c)) @ R0
+
+
+#: Fits of one screw from several windows agree where their head sections' distances from the source are within
+#: this share of each other and their axes within :data:`AGREE_DEG`: a fit on a wrong pair is metres off, one on the
+#: other depth root tens of degrees.
+AGREE_DEPTH = 0.02
+AGREE_DEG = 10.0
+
+
+def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None = None) -> AxisFit | None:
+    """One pose from fits of the same object in several windows (:func:`solve_axis` each): the mean head section
+    centre and axis of the largest group that agrees (:data:`AGREE_DEPTH`, :data:`AGREE_DEG`; ties to the lower
+    residuals), turned about the axis as ``T_start``. The residual, root and mirror are the group's best fit's;
+    ``matched`` counts the group's points. None for no fits.
+
+    Why several windows: the point network's error at a width's edge changes with where the window puts it on the
+    output grid and how it turns it (trained over all turns), far more than it repeats, and 0.1d of the screw's
+    depth is 0.5 % of its head's width."""
+    if not fits:
+        return None
+    axis = np.asarray(prof.axis)
+    centres = np.array([f.T_src_from_obj[:3, :3] @ (prof.rim_s * axis) + f.T_src_from_obj[:3, 3] for f in fits])
+    dirs = np.array([f.T_src_from_obj[:3, :3] @ axis for f in fits])
+    dist = np.linalg.norm(centres, axis=1)
+    agree = (np.abs(dist[:, None] / dist[None, :] - 1) < AGREE_DEPTH) & \
+        (dirs @ dirs.T > np.cos(np.radians(AGREE_DEG)))
+    rms = np.array([f.residual_px for f in fits])
+    lead = min(range(len(fits)), key=lambda i: (-int(agree[i].sum()), float(rms[agree[i]].sum())))
+    group = np.flatnonzero(agree[lead])
+    best = fits[group[np.argmin(rms[group])]]
+    c = centres[group].mean(axis=0)
+    v = _unit(dirs[group].mean(axis=0))
+    T = np.eye(4)
+    T[:3, :3] = _turn_onto(T_start[:3, :3] if T_start is not None else best.T_src_from_obj[:3, :3], axis, v)
+    T[:3, 3] = c - T[:3, :3] @ (prof.rim_s * axis)
+    return AxisFit(T, best.residual_px, int(sum(fits[i].matched for i in group)), best.root, best.other_px,
+                   best.T_other)

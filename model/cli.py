@@ -198,6 +198,18 @@ ENGINE_HELP = ("The network's engine: auto (bf16 on CPUs with AMX or AVX512-BF16
 
 DEVICE_HELP = "cpu, cuda or cuda:N: where the network runs (decoding and PnP stay on the CPU)."
 
+VIEWS_HELP = ("A screw's pose (a class of revolution) is solved in this many windows of the point stage, turned "
+              "over a full turn at two scales, and brought to one: 1 for one window (faster, less precise), else an "
+              "even count. Default 12.")
+
+
+def _check_views(views: int) -> None:
+    from xray6d.errors import ConfigError
+
+    if views != 1 and (views < 2 or views % 2):
+        raise ConfigError(None, "--views", f"is {views}; allowed: 1 or an even count (default 12)")
+
+
 REFINE_HELP = ("Refine the network's pose by the classical steps: read a cube's fiducials (--fiducials refine) and "
                "register a mesh (--register on). Off by default: the pose is the network's, both stages.")
 
@@ -239,6 +251,7 @@ def eval_pose(
     refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
     fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
     register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
+    views: int = typer.Option(12, "--views", help=VIEWS_HELP),
     conf: float = typer.Option(CONF_THRES, "--conf", min=0.0, max=1.0, help=CONF_HELP),
     engine: str = typer.Option("auto", "--engine", help=ENGINE_HELP + " An int8 export (--onnx) measures what "
                                                                       "int8 costs."),
@@ -265,6 +278,7 @@ def eval_pose(
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
     fiducials, register = _refinement(refine, fiducials, register)
+    _check_views(views)
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     if engine == "onnxruntime" and onnx is None:
@@ -287,7 +301,7 @@ def eval_pose(
         raise ConfigError(data, "names", f"are {names} but the model was trained on "
                           f"{[o['name'] for o in ckpt['objects']]}")
     # Through PoseEstimator, as predict-pose runs it: one engine, one reading of each frame, one threshold.
-    model, zoom = PoseEstimator(ckpt, engine, device, onnx), True
+    model, zoom = PoseEstimator(ckpt, engine, device, onnx, views=views), True
 
     def show(i, n):
         progress(f"{_bar(i, n)} {i}/{n}")
@@ -298,7 +312,7 @@ def eval_pose(
     out = out or next_run_dir(Path("runs/eval-pose"), split, False)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"weights": str(weights), "data": str(data), "split": split, "fiducials": fiducials,
-            "register": register, "engine": model.engine, "conf": conf,
+            "register": register, "views": views, "engine": model.engine, "conf": conf,
             "onnx": None if onnx is None else str(onnx), "summary": summary}
     (out / "metrics.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
@@ -376,6 +390,7 @@ def predict_pose(
     refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
     fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
     register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
+    views: int = typer.Option(12, "--views", help=VIEWS_HELP),
 ):
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
@@ -403,6 +418,7 @@ def predict_pose(
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     fiducials, register = _refinement(refine, fiducials, register)
+    _check_views(views)
     spacing = _spacing(pixel_spacing)
     if not np.isfinite(conf):
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")
@@ -438,7 +454,7 @@ def predict_pose(
         return
     if engine == "onnxruntime" and onnx is None:
         raise ConfigError(None, "--onnx", "engine onnxruntime needs an ONNX model: --onnx FILE or --export onnx")
-    est = PoseEstimator(ckpt, engine, device, onnx, fiducials=fiducials, registration=register)
+    est = PoseEstimator(ckpt, engine, device, onnx, fiducials=fiducials, registration=register, views=views)
     root = source if source.is_dir() else source.parent
     res = predict_files(est, files, root, out, read, conf, skip_unreadable=source.is_dir(),
                         on_skip=lambda msg: error_line(msg, "skipped"),

@@ -14,7 +14,7 @@ from xray6d.dataset.reader import LabeledDataset
 from xray6d.model.data import STAGES, PoseDataset, collate, read_image
 from xray6d.model.geometry import rect_size, view_poses, view_rotation_error_deg
 from xray6d.model.infer import CONF_THRES, PoseEstimator, detections, preprocess
-from xray6d.model.metrics import add, bop_diameter, extreme_points, fitness, frame_errors, summarise
+from xray6d.model.metrics import add, add_s, bop_diameter, extreme_points, fitness, frame_errors, summarise
 from xray6d.model.points import PointStage
 from xray6d.model.zoom import ZoomStage
 from xray6d.model.network import decode_all
@@ -121,14 +121,16 @@ def evaluate(model: torch.nn.Module | PoseEstimator, ds: LabeledDataset, frames:
 
 
 def _view_errors(info, K: np.ndarray, views: np.ndarray, T: np.ndarray | None, d) -> dict:
-    """Errors modulo the poses ``views`` (G, 4, 4) the view cannot tell apart: ADD to the nearest, the rotation
-    error to the nearest, and the keypoints' mean and centroid distance (source px) to the nearest's."""
+    """Errors modulo the poses ``views`` (G, 4, 4) the view cannot tell apart: ADD to the nearest (ADD-S for a
+    class of revolution, whose views are canonical members at a turn about its axis that no stage is asked for), the
+    rotation error to the nearest, and the keypoints' mean and centroid distance (source px) to the nearest's."""
     inf = float("inf")
     if T is None or d is None:
         return {"add_view_mm": inf, "rot_view_deg": inf, "kp_px": inf, "centre_px": inf}
     from xray6d.calibration.xray import project
 
-    add_view = min(add(info.points_mm, P, T) for P in views)
+    dist_fn = add_s if info.symmetry.continuous_axis is not None else add
+    add_view = min(dist_fn(info.points_mm, P, T) for P in views)
     kp = np.stack([project(K, P, info.keypoints_mm) for P in views])
     dist = np.linalg.norm(kp - d.keypoints_px[None], axis=2)  # (G, 9)
     g = int(np.argmin(dist.mean(1)))

@@ -17,13 +17,17 @@ from xray6d.errors import ConfigError
 from xray6d.calibration.instrument import ObjectModel
 from xray6d.calibration.xray import project
 from xray6d.model.data import resample, to_chw
-from xray6d.model.axis import solve_axis
 from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, fiducial_pose, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
 from xray6d.model.config import CONF_THRES, ENGINES, FIDUCIAL_MODES, REGISTER_MODES  # noqa: F401 - re-exported
 from xray6d.model.network import decode_all, fast_inference, fuse_conv_bn
+from xray6d.model.points import VIEWS
 from xray6d.model.register import Mesh, Registration, register
+
+#: Registration starts from a screw's mirrored depth root too where the points fit it within this factor of the
+#: chosen root's residual: there the points leave the mirror nearly open.
+ROOT_MARGIN = 2.0
 
 
 @dataclass(frozen=True)
@@ -120,8 +124,9 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     (:func:`xray6d.model.fiducials.resolve` given the points, with their precision, instead of the image's blobs:
     P3P on them first, else the pose among those the body allows whose fiducials they explain, re-solved on them).
     It replaces the pose where it explains 3 or more of them. For a class of revolution (a screw) its ends and
-    widths, and the axis they give (:func:`xray6d.model.axis.solve_axis`), which replaces the pose where the head's
-    width and an end were found. Either is still the network's pose.
+    widths, and the axis they give, solved in the stage's views and brought to one
+    (:meth:`xray6d.model.points.PointStage.axis`), which replaces the pose where the head's width and an end were
+    found. Either is still the network's pose.
 
     ``kp`` (N, 9, 2), ``conf`` (N,), ``cls`` (N, nc): one image's decoded predictions in input pixels.
     ``objects``: the classes (:class:`xray6d.calibration.instrument.ObjectModel`), by class index. A class's
@@ -129,7 +134,10 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
     ``mode`` ``choose`` picks the pose among those the body cannot tell apart, ``refine`` also re-solves it on the
     fiducials' centres, ``off`` keeps the network's pose. With ``registration`` ``on`` the pose of a class with a
     closed mesh and no fiducials is refined by registering it to the source image
-    (:func:`xray6d.model.register.register`), and kept where the fit is accepted. A class with fiducials uses its mesh,
+    (:func:`xray6d.model.register.register`), and kept where the fit is accepted; where a screw's points fit the
+    X-ray's other depth root within :data:`ROOT_MARGIN` of the chosen one's residual, that root is registered too,
+    and of the two ends (each fit, or its start where refused) the one its registration left the lower residual
+    is kept. A class with fiducials uses its mesh,
     whatever ``registration`` says, where too few of them are in view to fit (``refine``): the body's shadow
     then chooses among the poses three of them allow.
     """
@@ -162,23 +170,24 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
                     # body's symmetric poses open; the zoom-in's own fiducial points choose among them.
                     T, _ = fiducial_pose(T, K_win, obj, apply_affine_2d(z.A, pts_src), z.fiducials_px)
         fid = obj.fiducials
-        from_points = None
+        from_points = mirror = None
         if points is not None and image is not None and image.ndim == 2 and T is not None:
-            prof = points.axes.get(c) if fid is None else None
-            found = points(image, pts_src, c) if fid is not None or prof is not None else None
-            if found is not None and fid is not None and len(found.points_px):
+            found = points(image, pts_src, c) if fid is not None else None
+            if found is not None and len(found.points_px):
                 from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px,
                                       precision_px=found.precision_px)
                 if from_points.matched >= 3:
                     # The box keypoints reported are the pose's: the first stages' are pixels off.
                     T = from_points.T_src_from_obj
                     pts_src = project(K_src, T, obj.keypoints_mm)
-            elif found is not None and prof is not None:
-                fit = solve_axis(K_src, prof, found.maps, T)
+            elif fid is None:
+                fit = points.axis(image, pts_src, c, K_src, obj.keypoints_mm, T)
                 if fit is not None:
                     from_points = Reading(fit.T_src_from_obj, fit.root, fit.residual_px, fit.matched, True)
                     T = fit.T_src_from_obj
                     pts_src = project(K_src, T, obj.keypoints_mm)
+                    if fit.T_other is not None and fit.other_px < ROOT_MARGIN * fit.residual_px:
+                        mirror = fit.T_other
         T_net = None if T is None else T.copy()
         reading = None
         if fid is not None and image is not None and mode != "off" and T is not None and image.ndim == 2:
@@ -189,7 +198,19 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
             mesh = Mesh.of(obj)
             if mesh is not None:
                 reg = register(image, K_src, T, mesh)
-                if reg.accepted:
+                if mirror is not None:
+                    # The points leave the X-ray's depth mirror nearly open (its fit as good; the root was wrong
+                    # in 12 of the 180 validation frames of the 60-minute run), and registration trusts the start's
+                    # rotation to 30 deg, too little to turn from one root to the other: both are registered, and
+                    # the image decides between where each ended (its fit, or its start where refused), by the
+                    # residual its registration left. (A judge with the blur and background held,
+                    # shadow_residual, preferred the wrong root's fit, and even it to the truth, on 8 of those
+                    # frames.)
+                    other = register(image, K_src, mirror, mesh)
+                    ends = [(reg, reg.T_src_from_obj if reg.accepted else T),
+                            (other, other.T_src_from_obj if other.accepted else mirror)]
+                    reg, T = min(ends, key=lambda e: e[0].residual if e[0].accepted else e[0].residual_before)
+                elif reg.accepted:
                     T = reg.T_src_from_obj
         out.append(Detection(c, obj.name, score, pts_src, T, reading, reg, T_net, zconf, from_points))
     return out
@@ -216,13 +237,14 @@ class PoseEstimator:
     path of an exported model), or ``auto``: ``bf16`` where the CPU multiplies bf16 natively, else ``fast``.
     :attr:`engine` says which one runs the whole-frame stage; the zoom-in stage of a checkpoint that has one
     (:mod:`xray6d.model.zoom`; ``zoom`` False skips it) runs eager for ``torch``, fused otherwise, and so does its
-    point stage (:mod:`xray6d.model.points`; ``points`` False skips it). Decoding,
+    point stage (:mod:`xray6d.model.points`; ``points`` False skips it; a screw's pose is solved in ``views``
+    windows of it, :meth:`xray6d.model.points.PointStage.axis`). Decoding,
     selection and PnP are fp32 whatever the engine. ``fiducials`` and ``registration``: the optional refinements
     (:func:`detections`), off by default: the network's pose is what comes out."""
 
     def __init__(self, ckpt: dict, engine: str = "torch", device: str = "cpu", onnx: str | Path | None = None,
                  threads: int | None = None, fiducials: str = "off", registration: str = "off",
-                 zoom: bool = True, points: bool = True):
+                 zoom: bool = True, points: bool = True, views: int = VIEWS):
         self.ckpt = ckpt
         self.img = int(ckpt["img"])
         #: the classes (:class:`xray6d.calibration.instrument.ObjectModel`); checkpoints from before registration
@@ -251,8 +273,10 @@ class PoseEstimator:
         from xray6d.model.points import PointStage
 
         #: the point stage where the checkpoint has one (and ``points``), eager or fused as ``engine``
-        self.points = PointStage.from_checkpoint(ckpt, self.device, fast=engine in ("fast", "bf16", "onnxruntime")) \
-            if points else None
+        if views != 1 and (views < 2 or views % 2):
+            raise ConfigError(None, "--views", f"is {views}; allowed: 1 or an even count (default {VIEWS})")
+        self.points = PointStage.from_checkpoint(ckpt, self.device, fast=engine in ("fast", "bf16", "onnxruntime"),
+                                                 views=views) if points else None
         self.timing = Timing()
         if engine in ("fast", "bf16"):
             self.model = fast_inference(self.model)

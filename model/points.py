@@ -33,9 +33,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as AXIS_POINTS, AxisProfile, axis_profile
-from xray6d.model.geometry import apply_affine_2d
-from xray6d.model.data import zoom_window
+from xray6d.calibration.xray import project
+from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as AXIS_POINTS, AxisFit, AxisProfile, \
+    axis_profile, consensus, solve_axis
+from xray6d.model.geometry import apply_affine_2d, zoom_matrix
+from xray6d.model.data import resample, to_chw, zoom_window
 from xray6d.model.network import Conv, module_forward
 
 #: The default window: 256 px, 1.5 times the first stage's box keypoints' extent (as the zoom-in's).
@@ -52,6 +54,15 @@ PRECISION_PX = 0.12
 #: a peak counts as a point above this probability; at most :data:`TOP` a map
 THRESHOLD = 0.2
 TOP = 12
+#: Where no axis is found in the window the first stage's keypoints give, windows this many times larger are
+#: tried: a first stage that squashes a screw seen along its axis, or cut by the image's edge, puts its keypoints
+#: within a fraction of its box, and the window then holds only part of it (8 of the 180 validation frames of the
+#: 60-minute screw run, bench/RESULTS.md).
+GROW = (2.0, 4.0)
+#: A class of revolution's pose is solved in this many windows by default (:meth:`PointStage.axis`): turned
+#: evenly over a full turn, each at the two sides of :data:`VIEW_SCALES`, the training's jitter of both.
+VIEWS = 12
+VIEW_SCALES = (0.9, 1.1)
 
 
 def point_layout(objects) -> list[tuple[int, int]]:
@@ -272,12 +283,15 @@ class PointStage:
     """``stage(image, kp_src, class_id) -> PointResult | None``: the window around ``kp_src`` (9, 2), a box's
     keypoints in the source ``image`` (h, w[, 3]) float32, and the points of ``class_id``'s maps found in it.
     ``layout``: per class (first map, count) (:func:`point_layout`); ``axes``: per class of revolution its
-    :class:`xray6d.model.axis.AxisProfile`."""
+    :class:`xray6d.model.axis.AxisProfile`; ``views``: the windows its pose is solved in (:meth:`axis`)."""
 
     def __init__(self, model: PointNet, img: int = POINTS_IMG, context: float = POINTS_CONTEXT,
                  device: torch.device | str = "cpu", channels_last: bool = False,
-                 layout: list[tuple[int, int]] | None = None, axes: dict[int, AxisProfile] | None = None):
+                 layout: list[tuple[int, int]] | None = None, axes: dict[int, AxisProfile] | None = None,
+                 views: int = VIEWS):
         self.model, self.img, self.context = model, int(img), float(context)
+        #: the windows a class of revolution's pose is solved in (:meth:`axis`)
+        self.views = int(views)
         self.layout = layout if layout is not None else default_layout(model.cfg.maps)
         self.axes = dict(axes or {})
         self.forward = module_forward(model, device, channels_last)
@@ -292,9 +306,73 @@ class PointStage:
         maps = [(apply_affine_2d(A_inv, pts), scores) for pts, scores in dec[first:first + n]]
         return PointResult(maps[0][0], maps[0][1], A, maps)
 
+    def maps_in(self, image: np.ndarray, windows: list[np.ndarray], class_id: int
+                ) -> list[list[tuple[np.ndarray, np.ndarray]]]:
+        """``class_id``'s maps (per map: points (N, 2) source px, scores (N,)) in each of ``windows`` (A (3, 3) each,
+        source image -> window) of the source ``image``, the windows run as one batch."""
+        first, n = self.layout[class_id]
+        x = np.stack([to_chw(resample(image, A, (self.img, self.img))) for A in windows])
+        out = []
+        for A, dec in zip(windows, decode_points(self.forward(x))):
+            A_inv = np.linalg.inv(A)
+            out.append([(apply_affine_2d(A_inv, pts) if len(pts) else pts, scores)
+                        for pts, scores in dec[first:first + n]])
+        return out
+
+    def view_windows(self, kp_src: np.ndarray, views: int) -> list[np.ndarray]:
+        """The ``views`` windows (A (3, 3) each) around ``kp_src`` (9, 2): 1, the plain one; an even count, turned
+        evenly over a full turn about its centre, each at the scales :data:`VIEW_SCALES`."""
+        if views == 1:
+            return [zoom_matrix(kp_src, self.img, self.context)]
+        if views < 2 or views % 2:
+            raise ValueError(f"views {views}: 1 or an even count")
+        kp = np.asarray(kp_src, dtype=np.float64)
+        h = (self.img - 1) / 2.0
+        out = []
+        for scale in VIEW_SCALES:
+            A = zoom_matrix(kp[0] + scale * (kp - kp[0]), self.img, self.context)
+            for a in np.radians(np.arange(views // 2) * 720.0 / views):
+                turn = np.array([[np.cos(a), -np.sin(a), h - h * np.cos(a) + h * np.sin(a)],
+                                 [np.sin(a), np.cos(a), h - h * np.sin(a) - h * np.cos(a)], [0, 0, 1.0]])
+                out.append(turn @ A)
+        return out
+
+    def axis(self, image: np.ndarray, kp_src: np.ndarray, class_id: int, K: np.ndarray, keypoints_mm: np.ndarray,
+             T_start: np.ndarray, views: int | None = None) -> AxisFit | None:
+        """A class of revolution's pose from its points (:func:`xray6d.model.axis.solve_axis`), or None.
+
+        First a pose in the window around ``kp_src`` (9, 2) px of the source ``image``, else in the first of the
+        :data:`GROW` times larger ones that gives one. Then the pose in ``views`` windows
+        (:meth:`view_windows`) around the box that pose gives (``keypoints_mm`` (9, 3) in ``obj``, projected with
+        ``K`` (3, 3) of the source), solved in each and brought to one (:func:`xray6d.model.axis.consensus`); the
+        first pose where none solves. ``views`` None: the stage's :attr:`views`.
+
+        Why the box of the first pose: the stage was trained on windows jittered about the true box, and a first
+        stage's box is off by more than that where its depth is (PnP on a thin object's keypoints); the fit's box
+        is not, since its image is the points'. Why several views: one window's width is read to about 0.8 %
+        (median), where 0.1d of the screw's depth is 0.5 %; the views' errors are mostly their own. On the
+        60-minute screw run's validation frames, the network alone: ADD-S 0.1d 58.9 % in the first window,
+        63.3 % with the second, 87.2 % over 12 views (bench/RESULTS.md)."""
+        prof = self.axes.get(class_id)
+        if prof is None or not np.all(np.isfinite(kp_src)):
+            return None
+        kp = np.asarray(kp_src, dtype=np.float64)
+        fit = None
+        for grow in (1.0,) + GROW:
+            found = self(image, kp[0] + grow * (kp - kp[0]), class_id)
+            fit = solve_axis(K, prof, found.maps, T_start) if found is not None else None
+            if fit is not None:
+                break
+        if fit is None:
+            return None
+        box = project(K, fit.T_src_from_obj, keypoints_mm)
+        windows = self.view_windows(box, self.views if views is None else views)
+        fits = [solve_axis(K, prof, maps, T_start) for maps in self.maps_in(image, windows, class_id)]
+        return consensus([f for f in fits if f is not None], prof, T_start) or fit
+
     @classmethod
-    def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False
-                        ) -> "PointStage | None":
+    def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False,
+                        views: int = VIEWS) -> "PointStage | None":
         """The stage a checkpoint holds under ``points``, or None. ``fast``: Conv+BN fused, channels-last."""
         rec = ckpt.get("points")
         if not rec:
@@ -304,4 +382,5 @@ class PointStage:
         model = build_points(rec).to(device)
         layout = [tuple(int(x) for x in pair) for pair in rec["layout"]] if rec.get("layout") else None
         axes = {int(c): AxisProfile.from_record(a) for c, a in (rec.get("axes") or {}).items()}
-        return cls(fast_inference(model) if fast else model, rec["img"], rec["context"], device, fast, layout, axes)
+        return cls(fast_inference(model) if fast else model, rec["img"], rec["context"], device, fast, layout, axes,
+                   views)

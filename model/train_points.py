@@ -207,7 +207,8 @@ class PointTrainer:
         if not hasattr(self, "_first_model"):
             self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
             self._zoom = ZoomStage.from_checkpoint({**self.first, "hyp": self.hyp}, self.device)
-        stage = PointStage(self.ema.ema, *self.window, self.device, layout=self.layout, axes=self.axes)
+        # One view a frame: a screw's twelve would take longer than the epoch's training (eval-pose uses them).
+        stage = PointStage(self.ema.ema, *self.window, self.device, layout=self.layout, axes=self.axes, views=1)
         _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.opts.batch,
                               self.device, bop=False, zoom=self._zoom, first_cache=self._first_cache, points=stage)
         return summary, self.point_errors(), overall_fitness(summary)

@@ -14,12 +14,13 @@ from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import make_sim_dataset
-from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, solve_axis
+from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, consensus, solve_axis
 from xray6d.model.checkpoint import load_checkpoint, save_checkpoint
 from xray6d.model.config import TrainConfig
 from xray6d.model.infer import PoseEstimator, detections
 from xray6d.model.metrics import add_s, rotation_error_deg
-from xray6d.model.points import PointResult, PointStage, point_layout, point_slots, slot_maps
+from xray6d.model.geometry import zoom_matrix
+from xray6d.model.points import VIEW_SCALES, VIEWS, PointResult, PointStage, point_layout, point_slots, slot_maps
 from xray6d.model.train import train
 
 from .conftest import ROOT, TINY_GEO
@@ -143,6 +144,80 @@ def test_points_with_a_networks_noise_give_the_pose_to_a_tenth_of_the_diameter(s
     assert good == 25
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_two_peaks_on_one_edge_are_not_taken_for_a_width(screw_class, seed):
+    """A second peak beside the first on the head's edge, scored above the other edge's: a width of 3 px would put
+    the screw metres away. The pair is the one that straddles the axis' image and is as wide as its length allows."""
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(40 + seed)
+    K, T = _K(rng), _pose(rng, tilt_deg=(30.0, 60.0))
+    pts = prof.view_points(K, T)
+    maps = _maps(pts, rng)
+    along = (pts[0] - pts[1]) / np.linalg.norm(pts[0] - pts[1])
+    for kind, i in ((2, 2), (3, 4)):
+        beside = pts[i] + 3.0 * along  # on the same edge, 3 px along it
+        maps[kind] = (np.stack([pts[i], beside, pts[i + 1]]), np.array([0.9, 0.8, 0.5]))
+    fit = solve_axis(K, prof, maps, T)
+    assert fit is not None and fit.residual_px < 1e-3
+    np.testing.assert_allclose(prof.pose_points(fit.T_src_from_obj), prof.pose_points(T), atol=1e-6)
+    # with no peak on the other edge there is no width, and no pose
+    maps[2] = (maps[2][0][:2], maps[2][1][:2])
+    assert solve_axis(K, prof, maps, T) is None
+
+
+def test_the_views_agree_on_one_pose_nearer_than_their_own(screw_class):
+    """Fits from twelve windows with the point network's error (its width to ~0.7 %), and two that went astray (a pair at 3 times the
+    distance, the other depth root): the pose the agreeing ones give is within 0.1d, nearer than most of them, and
+    the strays leave it."""
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(7)
+    d = screw_class.diameter_mm
+    together, alone = [], []
+    for _ in range(10):
+        K, T = _K(rng), _pose(rng)
+        pts = prof.view_points(K, T)
+        noise = 0.005 * np.linalg.norm(pts[2] - pts[3])  # a width read to ~0.7 %, as one window reads it
+        fits = [solve_axis(K, prof, _maps(pts + rng.normal(0, noise, (6, 2)), rng), T) for _ in range(12)]
+        far = T.copy()
+        far[:3, 3] *= 3.0
+        stray = solve_axis(K, prof, _maps(prof.view_points(K, far), rng), T)
+        mirror = fits[0].T_other
+        fits += [stray, solve_axis(K, prof, _maps(prof.view_points(K, mirror), rng), T)]
+        one = consensus(fits, prof, T)
+        errors = [add_s(screw_class.points_mm, T, f.T_src_from_obj) for f in fits[:12]]
+        assert add_s(screw_class.points_mm, T, one.T_src_from_obj) < 0.1 * d
+        assert add_s(screw_class.points_mm, T, one.T_src_from_obj) < np.median(errors)
+        assert one.matched <= 12 * 6  # the strays are not in it
+        together.append(add_s(screw_class.points_mm, T, one.T_src_from_obj))
+        alone.append(np.median(errors))
+    assert np.mean(together) < 0.5 * np.mean(alone)  # twelve independent errors average to ~0.3 of one
+    assert consensus([], prof, T) is None
+
+
+def test_the_view_windows_turn_and_scale_about_the_box_centre(screw_class, cube):
+    stage = PointStage.__new__(PointStage)
+    stage.img, stage.context = 256, 1.5
+    rng = np.random.default_rng(2)
+    K, T = _K(rng), _pose(rng)
+    kp = project(K, T, screw_class.keypoints_mm)
+    windows = stage.view_windows(kp, VIEWS)
+    assert len(windows) == VIEWS
+    plain = zoom_matrix(kp, 256, 1.5)
+    centre = np.array([kp[0, 0], kp[0, 1], 1.0])
+    turns = []
+    for A in windows:
+        np.testing.assert_allclose(A @ centre, [127.5, 127.5, 1.0], atol=1e-9)  # the box centre stays put
+        L = A[:2, :2] @ np.linalg.inv(plain[:2, :2])
+        scale = np.sqrt(abs(np.linalg.det(L)))
+        assert min(abs(scale - 1 / s) for s in VIEW_SCALES) < 1e-9
+        turns.append(np.degrees(np.arctan2(L[1, 0], L[0, 0])) % 360)
+    step = 720.0 / VIEWS
+    assert sorted(np.round(turns, 6)) == sorted(np.round(np.tile(np.arange(VIEWS // 2) * step, 2), 6))
+    np.testing.assert_allclose(stage.view_windows(kp, 1)[0], plain)
+    with pytest.raises(ValueError, match="views 3"):
+        stage.view_windows(kp, 3)
+
+
 def test_without_the_heads_width_or_either_end_there_is_no_pose(screw_class):
     prof = axis_profile(screw_class)
     rng = np.random.default_rng(3)
@@ -162,10 +237,14 @@ class _TrueScrewPoints(PointStage):
     def __init__(self, K, T, prof):
         self.pts, self.axes = prof.view_points(K, T), {0: prof}
         self.rng = np.random.default_rng(0)
+        self.img, self.context, self.views = 256, 1.5, VIEWS
 
     def __call__(self, image, kp_src, class_id):
         maps = _maps(self.pts, self.rng)
         return PointResult(maps[0][0], maps[0][1], np.eye(3), maps)
+
+    def maps_in(self, image, windows, class_id):
+        return [_maps(self.pts, self.rng) for _ in windows]
 
 
 def test_detections_take_the_screws_pose_on_its_points(screw_class):
@@ -178,7 +257,7 @@ def test_detections_take_the_screws_pose_on_its_points(screw_class):
     prof = axis_profile(screw_class)
     d = detections(kp, np.array([0.9]), np.ones((1, 1)), K, np.eye(3), [screw_class], 0.0, image,
                    points=_TrueScrewPoints(K, T, prof))[0]
-    assert d.points is not None and d.points.matched == 6 and d.points.refined
+    assert d.points is not None and d.points.matched == 6 * VIEWS and d.points.refined
     np.testing.assert_allclose(prof.pose_points(d.T_src_from_obj), prof.pose_points(T), atol=1e-6)
     assert add_s(screw_class.points_mm, T, d.T_src_from_obj) < 0.1 and np.allclose(d.T_network, d.T_src_from_obj)
     np.testing.assert_allclose(d.keypoints_px, project(K, d.T_src_from_obj, screw_class.keypoints_mm), atol=1e-6)

@@ -185,3 +185,49 @@ def test_a_pose_off_the_image_or_behind_the_source_is_left_alone(screw_frames):
         T0[:3, 3] += shift
         reg = register(image, fr.K, T0, Mesh.of(info))
         assert not reg.accepted and np.array_equal(reg.T_src_from_obj, T0)
+
+
+class _MirrorPoints:
+    """A point stage whose fit took the X-ray's other depth root, the right one a close second: what registration
+    must be started from both for."""
+
+    def __init__(self, fit):
+        self.fit, self.axes = fit, {0: None}
+
+    def axis(self, image, kp_src, class_id, K, keypoints_mm, T_start):
+        return self.fit
+
+
+def test_where_the_points_leave_the_depth_mirror_open_both_roots_are_registered(screw_frames):
+    from xray6d.model.axis import AxisFit, axis_profile, solve_axis
+    from xray6d.model.axis import KINDS
+
+    info = screw_frames.objects[0]
+    prof = axis_profile(info)
+
+    def exact(fr):
+        pts = prof.view_points(fr.K, fr.objects[0].T_src_from_obj)
+        return solve_axis(fr.K, prof, [(pts[[i for i, k in enumerate(KINDS) if k == m]], np.ones(2))
+                                       for m in range(4)], fr.objects[0].T_src_from_obj)
+
+    # the frame whose mirror is farthest from the truth (a screw tilted towards the ray)
+    fr = max(screw_frames.split("train") + screw_frames.split("val"),
+             key=lambda f: add_s(info.points_mm, f.objects[0].T_src_from_obj, exact(f).T_other))
+    T, fit = fr.objects[0].T_src_from_obj, exact(fr)
+    mirror = fit.T_other
+    assert add_s(info.points_mm, T, mirror) > 5.0
+    image = read_image(fr.image_path, 1)
+    alone = register(image, fr.K, mirror, Mesh.of(info))
+    # registration trusts the start's rotation to 30 deg: from the mirror it cannot come back
+    assert add_s(info.points_mm, T, alone.T_src_from_obj if alone.accepted else mirror) > 3.43
+    kp = project(fr.K, mirror, info.keypoints_mm)[None]
+    args = (kp, np.ones(1), np.ones((1, 1)), fr.K, np.eye(3), [info])
+    near = _start(T, np.random.default_rng(11), 2.0, 0.5, 0.02)  # the right root, as far off as points put it
+    stage = _MirrorPoints(AxisFit(mirror, 0.30, 6, 1 - fit.root, 0.33, near))
+    d = detections(*args, image=image, registration="on", points=stage)[0]
+    assert np.allclose(d.T_network, mirror)  # the network's pose is the root the points chose
+    assert d.registration.accepted and add_s(info.points_mm, T, d.T_src_from_obj) < 1.0
+    # with a clear margin only the chosen root is registered
+    clear = _MirrorPoints(AxisFit(mirror, 0.30, 6, 1 - fit.root, 3.0, near))
+    d = detections(*args, image=image, registration="on", points=clear)[0]
+    assert add_s(info.points_mm, T, d.T_src_from_obj) > 3.43
