@@ -210,9 +210,10 @@ LINE_MIN_PX = 8.0
 
 
 def _pairs(points: np.ndarray, scores: np.ndarray, radius: float, length: float, ends: list) -> np.ndarray | None:
-    """The two points of a pair map (``points`` (N, 2) px, ``scores`` (N,), strongest first) that are a section's
-    silhouette pair of ``radius`` (mm) on an axis ``length`` (mm) long, given the axis' observed ``ends`` (head
-    end, tip; each (1, 2) or None), strongest first; None where no two are.
+    """The two points (2, 2) of a pair map (``points`` (N, 2) px, ``scores`` (N,), strongest first) that are a
+    section's silhouette pair of ``radius`` (mm) on an axis ``length`` (mm) long, given the axis' observed ``ends``
+    (head end, tip; each (1, 2) or None): of the candidates that qualify, the pair of the highest summed score;
+    None where no two do.
 
     Two peaks on one edge are the pair's error that costs most (a pair 2 px wide puts the screw at 20 times its
     distance), so where both ends are seen a pair is at least :data:`PAIR_SLACK` of the width the axis' image
