@@ -113,11 +113,22 @@ class AxisProfile:
             out += [q + radius * e, q - radius * e]
         return np.stack(out)
 
+    def centre_of(self, T_src_from_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The head's widest section's centre (3,) in ``src`` and the axis' direction (3,) for the pose (4, 4)."""
+        R = T_src_from_obj[:3, :3]
+        return R @ (self.rim_s * np.asarray(self.axis)) + T_src_from_obj[:3, 3], R @ np.asarray(self.axis)
+
+    def pose(self, centre: np.ndarray, direction: np.ndarray, R_turn: np.ndarray) -> np.ndarray:
+        """The pose (4, 4) whose axis runs through ``centre`` (3,) along unit ``direction`` (3,), turned about it as
+        ``R_turn`` (3, 3) is (the least rotation from ``R_turn``'s axis onto ``direction``)."""
+        T = np.eye(4)
+        T[:3, :3] = _turn_onto(R_turn, np.asarray(self.axis), direction)
+        T[:3, 3] = centre - T[:3, :3] @ (self.rim_s * np.asarray(self.axis))
+        return T
+
     def pose_points(self, T_src_from_obj: np.ndarray) -> np.ndarray:
         """(6, 3) in ``src`` for the pose (4, 4)."""
-        R, t = T_src_from_obj[:3, :3], T_src_from_obj[:3, 3]
-        v = R @ np.asarray(self.axis)
-        return self.points_on(R @ (self.rim_s * np.asarray(self.axis)) + t, v)
+        return self.points_on(*self.centre_of(T_src_from_obj))
 
     def view_points(self, K: np.ndarray, T_src_from_obj: np.ndarray) -> np.ndarray:
         """(6, 2) pixels: where the points of :data:`KINDS` project for the pose, the point stage's targets."""
@@ -302,18 +313,11 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
     pts = prof.points_on(c, v)
     root = int(np.linalg.norm(pts[1]) > np.linalg.norm(pts[0]))
     R0 = T_start[:3, :3] if T_start is not None else np.eye(3)
-
-    def pose(c, v):
-        T = np.eye(4)
-        T[:3, :3] = _turn_onto(R0, np.asarray(prof.axis), v)
-        T[:3, 3] = c - T[:3, :3] @ (prof.rim_s * np.asarray(prof.axis))
-        return T
-
     matched = sum(0 if o is None else len(o) for o in obs)
     if len(fits) > 1:
         _, c2, v2, other = fits[order[1]]
-        return AxisFit(pose(c, v), rms, matched, root, other, pose(c2, v2))
-    return AxisFit(pose(c, v), rms, matched, root, float("nan"))
+        return AxisFit(prof.pose(c, v, R0), rms, matched, root, other, prof.pose(c2, v2, R0))
+    return AxisFit(prof.pose(c, v, R0), rms, matched, root, float("nan"))
 
 
 def _turn_onto(R0: np.ndarray, axis: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -348,9 +352,7 @@ def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None
     depth is 0.5 % of its head's width."""
     if not fits:
         return None
-    axis = np.asarray(prof.axis)
-    centres = np.array([f.T_src_from_obj[:3, :3] @ (prof.rim_s * axis) + f.T_src_from_obj[:3, 3] for f in fits])
-    dirs = np.array([f.T_src_from_obj[:3, :3] @ axis for f in fits])
+    centres, dirs = (np.array(x) for x in zip(*(prof.centre_of(f.T_src_from_obj) for f in fits)))
     dist = np.linalg.norm(centres, axis=1)
     agree = (np.abs(dist[:, None] / dist[None, :] - 1) < AGREE_DEPTH) & \
         (dirs @ dirs.T > np.cos(np.radians(AGREE_DEG)))
@@ -360,8 +362,6 @@ def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None
     best = fits[group[np.argmin(rms[group])]]
     c = centres[group].mean(axis=0)
     v = _unit(dirs[group].mean(axis=0))
-    T = np.eye(4)
-    T[:3, :3] = _turn_onto(T_start[:3, :3] if T_start is not None else best.T_src_from_obj[:3, :3], axis, v)
-    T[:3, 3] = c - T[:3, :3] @ (prof.rim_s * axis)
+    T = prof.pose(c, v, (T_start if T_start is not None else best.T_src_from_obj)[:3, :3])
     return AxisFit(T, best.residual_px, int(sum(fits[i].matched for i in group)), best.root, best.other_px,
                    best.T_other)

@@ -12,7 +12,7 @@ import numpy as np
 import typer
 
 from xray6d.cli_errors import error_line, exits_2_on_bad_input, make_app, progress, progress_done, run_app
-from xray6d.model.config import CONF_THRES
+from xray6d.model.config import CONF_THRES, VIEWS, check_views
 
 
 train_app = make_app("Train the YOLOv5-6D pose model on a labeled dataset (DESIGN §8).")
@@ -200,14 +200,7 @@ DEVICE_HELP = "cpu, cuda or cuda:N: where the network runs (decoding and PnP sta
 
 VIEWS_HELP = ("A screw's pose (a class of revolution) is solved in this many windows of the point stage, turned "
               "over a full turn at two scales, and brought to one: 1 for one window (faster, less precise), else an "
-              "even count. Default 12.")
-
-
-def _check_views(views: int) -> None:
-    from xray6d.errors import ConfigError
-
-    if views != 1 and (views < 2 or views % 2):
-        raise ConfigError(None, "--views", f"is {views}; allowed: 1 or an even count (default 12)")
+              f"even count. Default {VIEWS}.")
 
 
 REFINE_HELP = ("Refine the network's pose by the classical steps: read a cube's fiducials (--fiducials refine) and "
@@ -251,7 +244,7 @@ def eval_pose(
     refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
     fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
     register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
-    views: int = typer.Option(12, "--views", help=VIEWS_HELP),
+    views: int = typer.Option(VIEWS, "--views", help=VIEWS_HELP),
     conf: float = typer.Option(CONF_THRES, "--conf", min=0.0, max=1.0, help=CONF_HELP),
     engine: str = typer.Option("auto", "--engine", help=ENGINE_HELP + " An int8 export (--onnx) measures what "
                                                                       "int8 costs."),
@@ -278,7 +271,7 @@ def eval_pose(
     if split not in ("train", "val", "test"):
         raise ConfigError(None, "--split", f"is {split[:40]!r}; allowed: train, val, test")
     fiducials, register = _refinement(refine, fiducials, register)
-    _check_views(views)
+    check_views(views)
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     if engine == "onnxruntime" and onnx is None:
@@ -390,7 +383,7 @@ def predict_pose(
     refine: bool = typer.Option(False, "--refine/--no-refine", help=REFINE_HELP),
     fiducials: Optional[str] = typer.Option(None, "--fiducials", help=FIDUCIALS_HELP),
     register: Optional[str] = typer.Option(None, "--register", help=REGISTER_HELP),
-    views: int = typer.Option(12, "--views", help=VIEWS_HELP),
+    views: int = typer.Option(VIEWS, "--views", help=VIEWS_HELP),
 ):
     """Poses for DICOM frames or images: OUT/<frame>.json (T_src_from_obj in mm, confidence, keypoints) and
     OUT/<frame>.png overlays; a multi-frame file gives <file>_0001, <file>_0002, ...
@@ -418,7 +411,7 @@ def predict_pose(
     if engine not in ENGINES:
         raise ConfigError(None, "--engine", f"is {engine[:40]!r}; allowed: {', '.join(ENGINES)}")
     fiducials, register = _refinement(refine, fiducials, register)
-    _check_views(views)
+    check_views(views)
     spacing = _spacing(pixel_spacing)
     if not np.isfinite(conf):
         raise ConfigError(None, "--conf", "is not a number; allowed: 0 to 1")

@@ -28,6 +28,14 @@ CONF_THRES = 0.1
 ENGINES = ("auto", "torch", "fast", "bf16", "onnxruntime")  # model.infer.PoseEstimator runs them
 FIDUCIAL_MODES = ("refine", "choose", "off")  # model.infer.detections
 REGISTER_MODES = ("on", "off")
+#: the windows a screw's pose is solved in (model.points.PointStage.axis): 1, or an even count (turns x 2 scales)
+VIEWS = 12
+
+
+def check_views(views: int) -> None:
+    """``--views`` as :meth:`xray6d.model.points.PointStage.view_windows` takes it, else a ConfigError."""
+    if views != 1 and (views < 2 or views % 2):
+        raise ConfigError(None, "--views", f"is {views}; allowed: 1 or an even count (default {VIEWS})")
 
 
 VARIANTS = ("n", "s", "m", "l", "x")  # model.network.VARIANTS holds their depth and width multipliers

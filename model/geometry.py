@@ -301,22 +301,24 @@ def canonical_frames(frames: list, objects) -> list:
 
 
 def zoom_matrix(keypoints_px: np.ndarray, size: int, context: float, rng: np.random.Generator | None = None,
-                shift: float = 0.0, scale: float = 0.0, degrees: float = 0.0, shear: float = 0.0) -> np.ndarray:
+                shift: float = 0.0, scale: float = 0.0, degrees: float = 0.0, shear: float = 0.0,
+                turn_deg: float = 0.0) -> np.ndarray:
     """The affine map A (3, 3) from a source image to the ``size`` x ``size`` window of the zoom-in stage: centred on
     the centroid keypoint of ``keypoints_px`` (9, 2) and ``context`` times their larger extent across, as CDPN's and
     GDR-Net's dynamic zoom-in crop. K under the window is ``A K`` exactly.
 
     With ``rng`` (training) the window is jittered as a first stage errs: its centre by up to ``shift`` of its side,
     its side by a factor up to ``exp(±scale)``, and turned by up to ``degrees`` and sheared by up to ``shear``
-    degrees about its centre."""
+    degrees about its centre. ``turn_deg`` turns it about its centre by that much more, jittered or not (the
+    point stage's views, :meth:`xray6d.model.points.PointStage.view_windows`)."""
     kp = np.asarray(keypoints_px, dtype=np.float64).reshape(-1, 2)
     c = kp[0].copy()
     side = context * max(float(np.ptp(kp, axis=0).max()), 1.0)
-    a, sh = 0.0, np.zeros(2)
+    a, sh = np.deg2rad(turn_deg), np.zeros(2)
     if rng is not None:
         c += rng.uniform(-shift, shift, 2) * side
         side *= float(np.exp(rng.uniform(-scale, scale)))
-        a = np.deg2rad(rng.uniform(-degrees, degrees))
+        a += np.deg2rad(rng.uniform(-degrees, degrees))
         sh = np.tan(np.deg2rad(rng.uniform(-shear, shear, 2)))
     r = size / side
     half = (size - 1) / 2.0

@@ -21,8 +21,8 @@ from xray6d.model.fiducials import Reading, resolve
 from xray6d.model.geometry import apply_affine_2d, fiducial_pose, letterbox_matrix, rect_size, solve_pnp
 from xray6d.model.checkpoint import build_model
 from xray6d.model.config import CONF_THRES, ENGINES, FIDUCIAL_MODES, REGISTER_MODES  # noqa: F401 - re-exported
+from xray6d.model.config import VIEWS, check_views
 from xray6d.model.network import decode_all, fast_inference, fuse_conv_bn
-from xray6d.model.points import VIEWS
 from xray6d.model.register import Mesh, Registration, register
 
 #: Registration starts from a screw's mirrored depth root too where the points fit it within this factor of the
@@ -273,8 +273,7 @@ class PoseEstimator:
         from xray6d.model.points import PointStage
 
         #: the point stage where the checkpoint has one (and ``points``), eager or fused as ``engine``
-        if views != 1 and (views < 2 or views % 2):
-            raise ConfigError(None, "--views", f"is {views}; allowed: 1 or an even count (default {VIEWS})")
+        check_views(views)
         self.points = PointStage.from_checkpoint(ckpt, self.device, fast=engine in ("fast", "bf16", "onnxruntime"),
                                                  views=views) if points else None
         self.timing = Timing()

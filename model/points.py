@@ -37,7 +37,8 @@ from xray6d.calibration.xray import project
 from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as AXIS_POINTS, AxisFit, AxisProfile, \
     axis_profile, consensus, solve_axis
 from xray6d.model.geometry import apply_affine_2d, zoom_matrix
-from xray6d.model.data import resample, to_chw, zoom_window
+from xray6d.model.config import VIEWS, check_views
+from xray6d.model.data import resample, to_chw
 from xray6d.model.network import Conv, module_forward
 
 #: The default window: 256 px, 1.5 times the first stage's box keypoints' extent (as the zoom-in's).
@@ -59,9 +60,9 @@ TOP = 12
 #: within a fraction of its box, and the window then holds only part of it (8 of the 180 validation frames of the
 #: 60-minute screw run, bench/RESULTS.md).
 GROW = (2.0, 4.0)
-#: A class of revolution's pose is solved in this many windows by default (:meth:`PointStage.axis`): turned
-#: evenly over a full turn, each at the two sides of :data:`VIEW_SCALES`, the training's jitter of both.
-VIEWS = 12
+#: A class of revolution's pose is solved in :data:`xray6d.model.config.VIEWS` windows by default
+#: (:meth:`PointStage.axis`): turned evenly over a full turn, each at the two sides of VIEW_SCALES, the training's
+#: jitter of both.
 VIEW_SCALES = (0.9, 1.1)
 
 
@@ -299,11 +300,8 @@ class PointStage:
     def __call__(self, image: np.ndarray, kp_src: np.ndarray, class_id: int) -> PointResult | None:
         if not np.all(np.isfinite(kp_src)) or class_id >= len(self.layout) or not self.layout[class_id][1]:
             return None
-        first, n = self.layout[class_id]
-        x, A = zoom_window(image, kp_src, self.img, self.context)
-        dec = decode_points(self.forward(x[None]))[0]
-        A_inv = np.linalg.inv(A)
-        maps = [(apply_affine_2d(A_inv, pts), scores) for pts, scores in dec[first:first + n]]
+        A = zoom_matrix(kp_src, self.img, self.context)
+        maps = self.maps_in(image, [A], class_id)[0]
         return PointResult(maps[0][0], maps[0][1], A, maps)
 
     def maps_in(self, image: np.ndarray, windows: list[np.ndarray], class_id: int
@@ -315,27 +313,18 @@ class PointStage:
         out = []
         for A, dec in zip(windows, decode_points(self.forward(x))):
             A_inv = np.linalg.inv(A)
-            out.append([(apply_affine_2d(A_inv, pts) if len(pts) else pts, scores)
-                        for pts, scores in dec[first:first + n]])
+            out.append([(apply_affine_2d(A_inv, pts), scores) for pts, scores in dec[first:first + n]])
         return out
 
     def view_windows(self, kp_src: np.ndarray, views: int) -> list[np.ndarray]:
         """The ``views`` windows (A (3, 3) each) around ``kp_src`` (9, 2): 1, the plain one; an even count, turned
         evenly over a full turn about its centre, each at the scales :data:`VIEW_SCALES`."""
+        check_views(views)
         if views == 1:
             return [zoom_matrix(kp_src, self.img, self.context)]
-        if views < 2 or views % 2:
-            raise ValueError(f"views {views}: 1 or an even count")
         kp = np.asarray(kp_src, dtype=np.float64)
-        h = (self.img - 1) / 2.0
-        out = []
-        for scale in VIEW_SCALES:
-            A = zoom_matrix(kp[0] + scale * (kp - kp[0]), self.img, self.context)
-            for a in np.radians(np.arange(views // 2) * 720.0 / views):
-                turn = np.array([[np.cos(a), -np.sin(a), h - h * np.cos(a) + h * np.sin(a)],
-                                 [np.sin(a), np.cos(a), h - h * np.sin(a) - h * np.cos(a)], [0, 0, 1.0]])
-                out.append(turn @ A)
-        return out
+        return [zoom_matrix(kp[0] + scale * (kp - kp[0]), self.img, self.context, turn_deg=turn)
+                for scale in VIEW_SCALES for turn in np.arange(views // 2) * 720.0 / views]
 
     def axis(self, image: np.ndarray, kp_src: np.ndarray, class_id: int, K: np.ndarray, keypoints_mm: np.ndarray,
              T_start: np.ndarray, views: int | None = None) -> AxisFit | None:

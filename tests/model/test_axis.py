@@ -166,9 +166,9 @@ def test_two_peaks_on_one_edge_are_not_taken_for_a_width(screw_class, seed):
 
 
 def test_the_views_agree_on_one_pose_nearer_than_their_own(screw_class):
-    """Fits from twelve windows with the point network's error (its width to ~0.7 %), and two that went astray (a pair at 3 times the
-    distance, the other depth root): the pose the agreeing ones give is within 0.1d, nearer than most of them, and
-    the strays leave it."""
+    """Fits from twelve windows with the point network's error (its width to ~0.7 %), and two that went astray (a
+    pair at 3 times the distance, the other depth root): the pose the agreeing ones give is within 0.1d, nearer than
+    most of them, and the strays leave it."""
     prof = axis_profile(screw_class)
     rng = np.random.default_rng(7)
     d = screw_class.diameter_mm
@@ -194,7 +194,7 @@ def test_the_views_agree_on_one_pose_nearer_than_their_own(screw_class):
     assert consensus([], prof, T) is None
 
 
-def test_the_view_windows_turn_and_scale_about_the_box_centre(screw_class, cube):
+def test_the_view_windows_turn_and_scale_about_the_box_centre(screw_class):
     stage = PointStage.__new__(PointStage)
     stage.img, stage.context = 256, 1.5
     rng = np.random.default_rng(2)
@@ -214,7 +214,7 @@ def test_the_view_windows_turn_and_scale_about_the_box_centre(screw_class, cube)
     step = 720.0 / VIEWS
     assert sorted(np.round(turns, 6)) == sorted(np.round(np.tile(np.arange(VIEWS // 2) * step, 2), 6))
     np.testing.assert_allclose(stage.view_windows(kp, 1)[0], plain)
-    with pytest.raises(ValueError, match="views 3"):
+    with pytest.raises(ConfigError, match="is 3; allowed: 1 or an even count"):
         stage.view_windows(kp, 3)
 
 

@@ -192,7 +192,7 @@ class _MirrorPoints:
     must be started from both for."""
 
     def __init__(self, fit):
-        self.fit, self.axes = fit, {0: None}
+        self.fit = fit
 
     def axis(self, image, kp_src, class_id, K, keypoints_mm, T_start):
         return self.fit
