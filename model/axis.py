@@ -50,6 +50,8 @@ END_BAND = 0.15
 #: a rim point's residual along the axis' image counts this much: the edge it lies on is straight there, so the
 #: network places it along the edge far less well than across it
 ALONG_WEIGHT = 0.2
+#: the fit's finite-difference step, relative: least_squares' own for "2-point" (the square root of float64's eps)
+STEP = float(np.sqrt(np.finfo(np.float64).eps))
 
 
 @dataclass(frozen=True)
@@ -165,7 +167,8 @@ def axis_profile(obj) -> AxisProfile | None:
 class AxisFit:
     """What :func:`solve_axis` found: the pose (4, 4), the RMS of the points' residuals (px), the
     points used, which depth root won (0: the tip nearer the source than the head, 1: farther) and the other
-    root's RMS (px), the margin of that choice, with its pose (4, 4; None where its fit failed)."""
+    root's RMS (px), the margin of that choice, with its pose (4, 4; None where its fit failed); ``agreeing``: the
+    windows' fits it was brought to one from (:func:`consensus`), 1 for one window's."""
 
     T_src_from_obj: np.ndarray
     residual_px: float
@@ -173,6 +176,7 @@ class AxisFit:
     root: int
     other_px: float
     T_other: np.ndarray | None = None
+    agreeing: int = 1
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -184,30 +188,62 @@ def _basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return b1, np.cross(v, b1)
 
 
-def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centre: np.ndarray, direction: np.ndarray
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (B, 3) arrays (either may be (3,)): np.cross' axis handling costs more than the
+    product at the sizes of :func:`_residuals`."""
+    a, b = np.broadcast_arrays(a, b)
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    """Row norms (B, 1) of (B, k)."""
+    return np.sqrt(np.sum(x * x, axis=1, keepdims=True))
+
+
+def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centres: np.ndarray, directions: np.ndarray
                ) -> np.ndarray:
-    """Pixel residuals of the observed points ``obs`` (per kind: (n, 2) or None) against the fit's: the axis'
-    points in x and y, each pair matched to the fit's either way round, across the axis' image in full and along
-    it by :data:`ALONG_WEIGHT`."""
-    q = project(K, None, prof.points_on(centre, direction))
+    """Pixel residuals (B, n) of the observed points ``obs`` (per kind: (n, 2) or None) against each of B fits'
+    (``centres`` (B, 3) mm in ``src``, unit ``directions`` (B, 3)): the axis' points in x and y, each pair matched
+    to the fit's either way round, across the axis' image in full and along it by :data:`ALONG_WEIGHT`. Batched
+    so that a Jacobian's columns cost one call (:func:`solve_axis`)."""
+    c = np.asarray(centres, dtype=np.float64)
+    v = np.asarray(directions, dtype=np.float64)
+    K = np.asarray(K, dtype=np.float64)
+
+    def at(station):
+        return c + (station - prof.rim_s) * v
+
+    X = [at(prof.head_s), at(prof.tip_s)]
+    for station, radius in ((prof.rim_s, prof.rim_r), (prof.shaft_s, prof.shaft_r)):
+        q = at(station)
+        e = _cross(v, q)
+        n = _norm(e)
+        if np.any(n < 1e-9 * np.maximum(_norm(q), 1.0)):
+            e = np.stack([across(vi, qi) for vi, qi in zip(v, q)])
+        else:
+            e = e / n
+        X += [q + radius * e, q - radius * e]
+    x = np.stack(X, axis=1) @ K.T  # (B, 6, 3)
+    q = x[..., :2] / x[..., 2:3]
     res = []
     for kind in (0, 1):
         if obs[kind] is not None:
-            res.append(obs[kind][0] - q[kind])
-    axis_img = q[0] - q[1]
-    n = np.linalg.norm(axis_img)
-    along = axis_img / n if n > 1e-9 else np.array([1.0, 0.0])
-    perp = np.array([-along[1], along[0]])
+            res.append(obs[kind][0] - q[:, kind])
+    axis_img = q[:, 0] - q[:, 1]
+    n = _norm(axis_img)
+    along = np.where(n > 1e-9, axis_img / np.maximum(n, 1e-300), np.array([1.0, 0.0]))
+    perp = np.stack([-along[:, 1], along[:, 0]], axis=1)
     for kind, i in ((2, 2), (3, 4)):
         if obs[kind] is None:
             continue
         p = obs[kind]
-        a, b = q[i], q[i + 1]
-        if np.linalg.norm(p[0] - a) + np.linalg.norm(p[1] - b) > np.linalg.norm(p[0] - b) + np.linalg.norm(p[1] - a):
-            a, b = b, a
+        a, b = q[:, i], q[:, i + 1]
+        swap = _norm(p[0] - a) + _norm(p[1] - b) > _norm(p[0] - b) + _norm(p[1] - a)
+        a, b = np.where(swap, b, a), np.where(swap, a, b)
         for d in (p[0] - a, p[1] - b):
-            res.append(np.array([d @ perp, ALONG_WEIGHT * (d @ along)]))
-    return np.concatenate(res)
+            res.append(np.stack([(d * perp).sum(axis=1), ALONG_WEIGHT * (d * along).sum(axis=1)], axis=1))
+    return np.concatenate(res, axis=1)
 
 
 #: A pair's candidates: its map's strongest peaks.
@@ -293,17 +329,27 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
         b1, b2 = _basis(v0)
 
         def unpack(x, v0=v0, b1=b1, b2=b2):
-            return x[:3], rodrigues_to_matrix(x[3] * b1 + x[4] * b2) @ v0
+            # v0 turned by the rotation vector w = x3 b1 + x4 b2, across v0 (Rodrigues with k . v0 = 0), per row
+            x = np.atleast_2d(x)
+            w = x[:, 3:4] * b1 + x[:, 4:5] * b2
+            theta = _norm(w)
+            return x[:, :3], np.cos(theta) * v0 + np.sinc(theta / np.pi) * _cross(w, v0)
 
         def fun(x, unpack=unpack):
-            return _residuals(prof, K, obs, *unpack(x))
+            return _residuals(prof, K, obs, *unpack(x))[0]
+
+        def jac(x, unpack=unpack):
+            # forward differences, as least_squares' own "2-point" steps them, all columns in one call
+            h = STEP * np.maximum(1.0, np.abs(x))
+            f = _residuals(prof, K, obs, *unpack(np.vstack([x, x + np.diag(h)])))
+            return ((f[1:] - f[0]) / h[:, None]).T
 
         x0 = np.concatenate([centre, [0.0, 0.0]])
         try:
-            sol = least_squares(fun, x0, method="lm", x_scale=np.array([1.0, 1.0, 10.0, 0.01, 0.01]))
+            sol = least_squares(fun, x0, jac=jac, method="lm", x_scale=np.array([1.0, 1.0, 10.0, 0.01, 0.01]))
         except ValueError:
             continue
-        c, v = unpack(sol.x)
+        c, v = (a[0] for a in unpack(sol.x))
         fits.append((float(np.sum(sol.fun ** 2)), c, v, float(np.sqrt(np.mean(sol.fun ** 2)))))
     if not fits:
         return None
@@ -341,6 +387,30 @@ AGREE_DEPTH = 0.02
 AGREE_DEG = 10.0
 
 
+def _agreement(fits: list[AxisFit], prof: AxisProfile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The fits' head section centres (n, 3) mm and axes (n, 3) in ``src``, and which agree (n, n) bool
+    (:data:`AGREE_DEPTH`, :data:`AGREE_DEG`)."""
+    centres, dirs = (np.array(x) for x in zip(*(prof.centre_of(f.T_src_from_obj) for f in fits)))
+    dist = np.linalg.norm(centres, axis=1)
+    agree = (np.abs(dist[:, None] / dist[None, :] - 1) < AGREE_DEPTH) & \
+        (dirs @ dirs.T > np.cos(np.radians(AGREE_DEG)))
+    return centres, dirs, agree
+
+
+def distinct(fits: list[AxisFit], prof: AxisProfile) -> list[AxisFit]:
+    """``fits`` of one object, lowest residual first, less each that agrees (:func:`consensus`' test) with one
+    kept before it: the poses they tell apart."""
+    if not fits:
+        return []
+    order = sorted(range(len(fits)), key=lambda i: fits[i].residual_px)
+    agree = _agreement(fits, prof)[2]
+    kept: list[int] = []
+    for i in order:
+        if not any(agree[i, k] for k in kept):
+            kept.append(i)
+    return [fits[i] for i in kept]
+
+
 def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None = None) -> AxisFit | None:
     """One pose from fits of the same object in several windows (:func:`solve_axis` each): the mean head section
     centre and axis of the largest group that agrees (:data:`AGREE_DEPTH`, :data:`AGREE_DEG`; ties to the lower
@@ -352,10 +422,7 @@ def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None
     depth is 0.5 % of its head's width."""
     if not fits:
         return None
-    centres, dirs = (np.array(x) for x in zip(*(prof.centre_of(f.T_src_from_obj) for f in fits)))
-    dist = np.linalg.norm(centres, axis=1)
-    agree = (np.abs(dist[:, None] / dist[None, :] - 1) < AGREE_DEPTH) & \
-        (dirs @ dirs.T > np.cos(np.radians(AGREE_DEG)))
+    centres, dirs, agree = _agreement(fits, prof)
     rms = np.array([f.residual_px for f in fits])
     lead = min(range(len(fits)), key=lambda i: (-int(agree[i].sum()), float(rms[agree[i]].sum())))
     group = np.flatnonzero(agree[lead])
@@ -364,4 +431,4 @@ def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None
     v = _unit(dirs[group].mean(axis=0))
     T = prof.pose(c, v, (T_start if T_start is not None else best.T_src_from_obj)[:3, :3])
     return AxisFit(T, best.residual_px, int(sum(fits[i].matched for i in group)), best.root, best.other_px,
-                   best.T_other)
+                   best.T_other, len(group))

@@ -35,7 +35,7 @@ from torch import nn
 
 from xray6d.calibration.xray import project
 from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as AXIS_POINTS, AxisFit, AxisProfile, \
-    axis_profile, consensus, solve_axis
+    axis_profile, consensus, distinct, solve_axis
 from xray6d.model.geometry import apply_affine_2d, zoom_matrix
 from xray6d.model.config import VIEWS, check_views
 from xray6d.model.data import resample, to_chw
@@ -55,15 +55,18 @@ PRECISION_PX = 0.12
 #: a peak counts as a point above this probability; at most :data:`TOP` a map
 THRESHOLD = 0.2
 TOP = 12
-#: Where no axis is found in the window the first stage's keypoints give, windows this many times larger are
-#: tried: a first stage that squashes a screw seen along its axis, or cut by the image's edge, puts its keypoints
-#: within a fraction of its box, and the window then holds only part of it (8 of the 180 validation frames of the
-#: 60-minute screw run, bench/RESULTS.md).
+#: Beside the window the first stage's keypoints give, windows this many times larger are read for a class of
+#: revolution's first poses (:meth:`PointStage.axis`): a first stage that squashes a screw seen along its axis, or
+#: cut by the image's edge, puts its keypoints within a fraction of its box, and the window then holds only part
+#: of it (in 117 of the 180 validation frames of the 60-minute screw run the larger windows give another pose).
 GROW = (2.0, 4.0)
 #: A class of revolution's pose is solved in :data:`xray6d.model.config.VIEWS` windows by default
 #: (:meth:`PointStage.axis`): turned evenly over a full turn, each at the two sides of VIEW_SCALES, the training's
 #: jitter of both.
 VIEW_SCALES = (0.9, 1.1)
+#: Where the first windows leave several starts, each one's probe: this many of its views' turns, evenly spread, at
+#: each scale (4 of 12 windows by default).
+PROBE_TURNS = 2
 
 
 def point_layout(objects) -> list[tuple[int, int]]:
@@ -330,34 +333,54 @@ class PointStage:
              T_start: np.ndarray, views: int | None = None) -> AxisFit | None:
         """A class of revolution's pose from its points (:func:`xray6d.model.axis.solve_axis`), or None.
 
-        First a pose in the window around ``kp_src`` (9, 2) px of the source ``image``, else in the first of the
-        :data:`GROW` times larger ones that gives one. Then the pose in ``views`` windows
-        (:meth:`view_windows`) around the box that pose gives (``keypoints_mm`` (9, 3) in ``obj``, projected with
-        ``K`` (3, 3) of the source), solved in each and brought to one (:func:`xray6d.model.axis.consensus`); the
-        first pose where none solves. ``views`` None: the stage's :attr:`views`.
+        First the poses in the window around ``kp_src`` (9, 2) px of the source ``image`` and in the :data:`GROW`
+        times larger ones, run as one batch; those that disagree (:func:`xray6d.model.axis.distinct`) are the
+        starts. Each start's box (``keypoints_mm`` (9, 3) in ``obj``, projected with ``K`` (3, 3) of the source)
+        gives ``views`` windows (:meth:`view_windows`), whose fits are brought to one
+        (:func:`xray6d.model.axis.consensus`). Where the starts are several, a quarter of each one's views
+        (:data:`PROBE_TURNS` turns at both scales) is read first, and only the start whose probe agrees most goes
+        on to the rest of its views. With one view, the start of the lowest residual. ``views`` None: the stage's
+        :attr:`views`.
 
-        Why the box of the first pose: the stage was trained on windows jittered about the true box, and a first
-        stage's box is off by more than that where its depth is (PnP on a thin object's keypoints); the fit's box
-        is not, since its image is the points'. Why several views: one window's width is read to about 0.8 %
-        (median), where 0.1d of the screw's depth is 0.5 %; the views' errors are mostly their own. On the
-        60-minute screw run's validation frames, the network alone: ADD-S 0.1d 58.9 % in the first window,
-        63.3 % with the second, 87.2 % over 12 views (bench/RESULTS.md)."""
+        Why the starts' boxes: the stage was trained on windows jittered about the true box, and a first stage's
+        box is off by more than that where its depth is (PnP on a thin object's keypoints); the fit's box is not,
+        since its image is the points'. Why several starts: a first stage that squashes a screw seen along its
+        axis leaves a window that holds only part of it, and the part may still give a pose, metres off, with a
+        residual as low as the true one's; the views around a wrong pose agree less. Why several views: one
+        window's width is read to about 0.8 % (median), where 0.1d of the screw's depth is 0.5 %; the views' errors
+        are mostly their own. On the 60-minute screw run, the network alone, ADD-S 0.1d val / phantom test: 58.9 %
+        val in the first window; 87.2 / 80.5 % over 12 views around the first window's pose; 89.4 / 83.5 % from
+        the starts (bench/RESULTS.md)."""
         prof = self.axes.get(class_id)
         if prof is None or not np.all(np.isfinite(kp_src)):
             return None
+        views = self.views if views is None else views
+        check_views(views)
         kp = np.asarray(kp_src, dtype=np.float64)
-        fit = None
-        for grow in (1.0,) + GROW:
-            found = self(image, kp[0] + grow * (kp - kp[0]), class_id)
-            fit = solve_axis(K, prof, found.maps, T_start) if found is not None else None
-            if fit is not None:
-                break
-        if fit is None:
+        first = [zoom_matrix(kp[0] + grow * (kp - kp[0]), self.img, self.context) for grow in (1.0,) + GROW]
+        starts = distinct([f for f in (solve_axis(K, prof, maps, T_start)
+                                       for maps in self.maps_in(image, first, class_id)) if f is not None], prof)
+        if not starts:
             return None
-        box = project(K, fit.T_src_from_obj, keypoints_mm)
-        windows = self.view_windows(box, self.views if views is None else views)
-        fits = [solve_axis(K, prof, maps, T_start) for maps in self.maps_in(image, windows, class_id)]
-        return consensus([f for f in fits if f is not None], prof, T_start) or fit
+
+        def solved(windows):
+            return [f for f in (solve_axis(K, prof, maps, T_start) for maps in self.maps_in(image, windows, class_id))
+                    if f is not None]
+
+        turns = views // 2
+        probe = sorted({scale * turns + turn * turns // PROBE_TURNS for scale in range(len(VIEW_SCALES))
+                        for turn in range(PROBE_TURNS)}) if turns >= PROBE_TURNS and len(starts) > 1 else []
+        chosen = None
+        for start in starts if probe else starts[:1]:
+            windows = self.view_windows(project(K, start.T_src_from_obj, keypoints_mm), views)
+            fits = solved([windows[i] for i in probe]) if probe else []
+            c = consensus(fits, prof, T_start)
+            key = (-(c.agreeing if c else 0), c.residual_px if c else np.inf)
+            if chosen is None or key < chosen[0]:
+                chosen = (key, start, windows, fits)
+        _, start, windows, fits = chosen
+        fits = fits + solved([w for i, w in enumerate(windows) if i not in probe])
+        return consensus(fits, prof, T_start) or start
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict, device: torch.device | str = "cpu", fast: bool = False,

@@ -14,7 +14,7 @@ from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import make_sim_dataset
-from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, consensus, solve_axis
+from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, consensus, distinct, solve_axis
 from xray6d.model.checkpoint import load_checkpoint, save_checkpoint
 from xray6d.model.config import TrainConfig
 from xray6d.model.infer import PoseEstimator, detections
@@ -194,6 +194,22 @@ def test_the_views_agree_on_one_pose_nearer_than_their_own(screw_class):
     assert consensus([], prof, T) is None
 
 
+def test_distinct_keeps_one_fit_of_each_pose_lowest_residual_first(screw_class):
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(11)
+    K, T = _K(rng), _pose(rng, tilt_deg=(30.0, 60.0))
+    pts = prof.view_points(K, T)
+    exact = solve_axis(K, prof, _maps(pts, rng), T)
+    noisy = solve_axis(K, prof, _maps(pts + rng.normal(0, 0.3, (6, 2)), rng), T)
+    far = T.copy()
+    far[:3, 3] *= 3.0
+    stray = solve_axis(K, prof, _maps(prof.view_points(K, far) + rng.normal(0, 0.5, (6, 2)), rng), T)
+    mirror = solve_axis(K, prof, _maps(prof.view_points(K, exact.T_other) + rng.normal(0, 0.3, (6, 2)), rng), T)
+    kept = distinct([stray, noisy, mirror, exact], prof)
+    assert len(kept) == 3 and kept[0] is exact and any(k is stray for k in kept) and any(k is mirror for k in kept)
+    assert distinct([], prof) == []
+
+
 def test_the_view_windows_turn_and_scale_about_the_box_centre(screw_class):
     stage = PointStage.__new__(PointStage)
     stage.img, stage.context = 256, 1.5
@@ -245,6 +261,55 @@ class _TrueScrewPoints(PointStage):
 
     def maps_in(self, image, windows, class_id):
         return [_maps(self.pts, self.rng) for _ in windows]
+
+
+class _PartialScrewPoints(_TrueScrewPoints):
+    """A point stage that sees the screw only in a window that holds its whole box: a smaller one reads the part
+    it holds as a screw three times farther off, exactly in the first window and scattered (5 % of the width) in
+    every other, as a window that cuts the screw reads it; a whole one reads the truth to 0.5 % of the width."""
+
+    def __init__(self, K, T, prof, box_px):
+        super().__init__(K, T, prof)
+        far = T.copy()
+        far[:3, 3] *= 3.0
+        self.far, self.box_px, self.calls = prof.view_points(K, far), box_px, 0
+        self.width = np.linalg.norm(self.pts[2] - self.pts[3])
+
+    def maps_in(self, image, windows, class_id):
+        out = []
+        for A in windows:
+            seen_px = self.img / np.sqrt(abs(np.linalg.det(A[:2, :2])))  # the window's side in source px
+            if seen_px >= self.box_px:
+                out.append(_maps(self.pts + self.rng.normal(0, 0.005 * self.width, (6, 2)), self.rng))
+            else:
+                noise = 0.0 if self.calls == 0 else 0.05 * self.width
+                out.append(_maps(self.far + self.rng.normal(0, noise, (6, 2)), self.rng))
+            self.calls += 1
+        return out
+
+
+def test_a_window_that_cuts_the_screw_loses_to_the_views_that_agree(screw_class):
+    """A first stage that squashes the box (to 0.4 of its size) leaves a first window that holds part of the screw
+    and reads it, exactly, three times farther off, where the two times larger window reads the truth with noise:
+    the lowest residual is the wrong start, and the views around each start choose the true one."""
+    prof = axis_profile(screw_class)
+    d = screw_class.diameter_mm
+    for seed in range(4):
+        rng = np.random.default_rng(20 + seed)
+        K, T = _K(rng), _pose(rng, tilt_deg=(30.0, 60.0))
+        kp = project(K, T, screw_class.keypoints_mm)
+        box_px = float(np.max(kp.max(axis=0) - kp.min(axis=0)))
+        squashed = kp[0] + 0.4 * (kp - kp[0])
+        stage = _PartialScrewPoints(K, T, prof, box_px)
+        first = stage.maps_in(None, [zoom_matrix(squashed[0] + g * (squashed - squashed[0]), 256, 1.5)
+                                     for g in (1.0, 2.0, 4.0)], 0)
+        fits = [f for f in (solve_axis(K, prof, m, T) for m in first) if f is not None]
+        stage.calls = 0
+        lowest = min(fits, key=lambda f: f.residual_px)
+        assert add_s(screw_class.points_mm, T, lowest.T_src_from_obj) > 1.5 * np.linalg.norm(T[:3, 3])
+        fit = stage.axis(None, squashed, 0, K, screw_class.keypoints_mm, T)
+        assert add_s(screw_class.points_mm, T, fit.T_src_from_obj) < 0.1 * d
+        assert fit.agreeing > VIEWS // 2  # the whole windows, not the cut ones
 
 
 def test_detections_take_the_screws_pose_on_its_points(screw_class):
