@@ -368,6 +368,7 @@ class PointStage:
                     if f is not None]
 
         turns = views // 2
+        # view_windows lists each scale's turns in order: the probe is PROBE_TURNS of them, evenly spread, per scale
         probe = sorted({scale * turns + turn * turns // PROBE_TURNS for scale in range(len(VIEW_SCALES))
                         for turn in range(PROBE_TURNS)}) if turns >= PROBE_TURNS and len(starts) > 1 else []
         chosen = None
