@@ -16,7 +16,7 @@ import numpy as np
 from pydicom.dataset import Dataset
 
 from xray6d.hardware.devices import Camera, Carm, Table, XrayImages
-from xray6d.hardware.errors import MotionTimeout, ReadbackMismatch
+from xray6d.hardware.errors import ImageNotReceived, MotionTimeout, ReadbackMismatch
 from xray6d.hardware.state import CARM_AXES, TABLE_AXES, RigState, check_in_range, travel_time_s
 
 
@@ -50,18 +50,21 @@ class Rig:
             real hardware; 0 for a simulator that already includes settling in its motion).
         timeout_margin: motion may take this many times the speed-limited travel time, plus ``timeout_floor_s``.
         image_timeout_s: how long an exposure's image may take to arrive.
+        cbct_timeout_s: how long a CBCT sweep's whole series may take to arrive, from the sweep's command: a real
+            sweep and its reconstruction come before the first slice, and a few hundred slices follow.
         poll_s: interval of the motion status polls.
     """
 
     def __init__(self, carm: Carm, table: Table, images: XrayImages, camera: Camera, *, settle_s: float | None = None,
                  tolerance: Tolerance = Tolerance(), timeout_margin: float = 2.0, timeout_floor_s: float = 10.0,
-                 image_timeout_s: float = 10.0, poll_s: float = 0.01, sleep: Callable[[float], None] = time.sleep):
+                 image_timeout_s: float = 10.0, cbct_timeout_s: float = 120.0, poll_s: float = 0.01,
+                 sleep: Callable[[float], None] = time.sleep):
         self.carm, self.table, self.images, self.camera = carm, table, images, camera
         self.model = carm.model
         self.settle_s = self.model.settle_s if settle_s is None else settle_s
         self.tolerance = tolerance
         self.timeout_margin, self.timeout_floor_s = timeout_margin, timeout_floor_s
-        self.image_timeout_s = image_timeout_s
+        self.image_timeout_s, self.cbct_timeout_s = image_timeout_s, cbct_timeout_s
         self.poll_s = poll_s
         self._sleep = sleep
         # The last target each group was sent and reached. A group whose target has not changed is not commanded
@@ -123,7 +126,17 @@ class Rig:
     def scan_cbct(self) -> list[Dataset]:
         """A cone-beam CT sweep at the current (resting) state: the slices as the modality delivered them."""
         uids = self.carm.cbct()
-        return [self.images.wait_for(uid, self.image_timeout_s) for uid in uids]
+        # One deadline for the series, not one exposure's per slice: a slice whose C-STORE was retried (the
+        # modality's network timeout is about an exposure's) is late by that much, and is still on its way.
+        deadline = time.monotonic() + self.cbct_timeout_s
+        out = []
+        for i, uid in enumerate(uids):
+            try:
+                out.append(self.images.wait_for(uid, max(deadline - time.monotonic(), 0.0)))
+            except ImageNotReceived as exc:
+                raise ImageNotReceived(f"CBCT series: {len(uids) - i} of its {len(uids)} slices not received within "
+                                       f"{self.cbct_timeout_s:g} s of the sweep ({exc})") from exc
+        return out
 
     def stop(self) -> None:
         """Stop both devices; a failure to stop one does not keep the other moving."""

@@ -63,3 +63,47 @@ def test_videocapture_camera_reads_an_image_sequence(tmp_path, lab):
 def test_videocapture_camera_that_cannot_open(tmp_path):
     with pytest.raises(CameraError, match="cannot be opened"):
         VideoCaptureCamera(str(tmp_path / "missing_%03d.png"))
+
+
+class _LateSlices:
+    """Image delivery whose CBCT slices arrive ``at`` seconds after the sweep's command, as a modality's
+    reconstruction and a retried C-STORE make them."""
+
+    def __init__(self, at):
+        self.at, self.t0 = dict(at), None
+
+    def wait_for(self, uid, timeout_s):
+        from pydicom.dataset import Dataset
+
+        left = self.t0 + self.at[uid] - time.monotonic()
+        if left > timeout_s:
+            time.sleep(timeout_s)
+            raise ImageNotReceived(f"no image with SOP Instance UID {uid} within {timeout_s:g} s")
+        time.sleep(max(left, 0.0))
+        ds = Dataset()
+        ds.SOPInstanceUID = uid
+        return ds
+
+
+class _SweepingCarm:
+    def __init__(self, uids, images):
+        self.uids, self.images = uids, images
+        self.model = type("Model", (), {"settle_s": 0.0})()
+
+    def cbct(self):
+        self.images.t0 = time.monotonic()
+        return list(self.uids)
+
+
+def test_a_cbct_series_has_one_deadline_not_one_exposures_per_slice():
+    from xray6d.hardware.rig import Rig
+
+    uids = ["1.2.3.1", "1.2.3.2", "1.2.3.3"]
+    images = _LateSlices({"1.2.3.1": 0.3, "1.2.3.2": 0.32, "1.2.3.3": 0.34})
+    rig = Rig(_SweepingCarm(uids, images), None, images, None, settle_s=0.0, image_timeout_s=0.1,
+              cbct_timeout_s=2.0)
+    # the first slice comes three exposures' timeouts after the sweep, and the series is still whole
+    assert [ds.SOPInstanceUID for ds in rig.scan_cbct()] == uids
+    rig.cbct_timeout_s = 0.2
+    with pytest.raises(ImageNotReceived, match=r"CBCT series: 3 of its 3 slices not received within 0.2 s"):
+        rig.scan_cbct()
