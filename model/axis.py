@@ -101,9 +101,11 @@ class AxisProfile:
 
     def points_on(self, centre: np.ndarray, direction: np.ndarray) -> np.ndarray:
         """(6, 3) in ``src``: the points of :data:`KINDS` for the axis through the head's widest section's centre
-        ``centre`` (3,) along unit ``direction`` (3,) (towards the head)."""
+        ``centre`` (3,) along unit ``direction`` (3,) (towards the head); (B, 6, 3) for B axes, (B, 3) each."""
         c = np.asarray(centre, dtype=np.float64)
         v = np.asarray(direction, dtype=np.float64)
+        one = c.ndim == 1
+        c, v = np.atleast_2d(c), np.atleast_2d(v)
 
         def at(station):
             return c + (station - self.rim_s) * v
@@ -111,9 +113,14 @@ class AxisProfile:
         out = [at(self.head_s), at(self.tip_s)]
         for station, radius in ((self.rim_s, self.rim_r), (self.shaft_s, self.shaft_r)):
             q = at(station)
-            e = across(v, q)
+            e = _cross(v, q)
+            n = _norm(e)
+            # along the view (rare) across's fallback, row by row; else its plain normal, for all rows at once
+            e = np.stack([across(vi, qi) for vi, qi in zip(v, q)]) \
+                if np.any(n < 1e-9 * np.maximum(_norm(q), 1.0)) else e / n
             out += [q + radius * e, q - radius * e]
-        return np.stack(out)
+        pts = np.stack(out, axis=1)
+        return pts[0] if one else pts
 
     def centre_of(self, T_src_from_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The head's widest section's centre (3,) in ``src`` and the axis' direction (3,) for the pose (4, 4)."""
@@ -207,24 +214,7 @@ def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centres: np.ndarray,
     (``centres`` (B, 3) mm in ``src``, unit ``directions`` (B, 3)): the axis' points in x and y, each pair matched
     to the fit's either way round, across the axis' image in full and along it by :data:`ALONG_WEIGHT`. Batched
     so that a Jacobian's columns cost one call (:func:`solve_axis`)."""
-    c = np.asarray(centres, dtype=np.float64)
-    v = np.asarray(directions, dtype=np.float64)
-    K = np.asarray(K, dtype=np.float64)
-
-    def at(station):
-        return c + (station - prof.rim_s) * v
-
-    X = [at(prof.head_s), at(prof.tip_s)]
-    for station, radius in ((prof.rim_s, prof.rim_r), (prof.shaft_s, prof.shaft_r)):
-        q = at(station)
-        e = _cross(v, q)
-        n = _norm(e)
-        if np.any(n < 1e-9 * np.maximum(_norm(q), 1.0)):
-            e = np.stack([across(vi, qi) for vi, qi in zip(v, q)])
-        else:
-            e = e / n
-        X += [q + radius * e, q - radius * e]
-    x = np.stack(X, axis=1) @ K.T  # (B, 6, 3)
+    x = prof.points_on(np.atleast_2d(centres), np.atleast_2d(directions)) @ np.asarray(K, dtype=np.float64).T
     q = x[..., :2] / x[..., 2:3]
     res = []
     for kind in (0, 1):
