@@ -172,15 +172,16 @@ def detections(kp: np.ndarray, conf: np.ndarray, cls: np.ndarray, K_input: np.nd
         fid = obj.fiducials
         from_points = mirror = None
         if points is not None and image is not None and image.ndim == 2 and T is not None:
-            found = points(image, pts_src, c) if fid is not None else None
-            if found is not None and len(found.points_px):
-                from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px,
-                                      precision_px=found.precision_px)
-                if from_points.matched >= 3:
-                    # The box keypoints reported are the pose's: the first stages' are pixels off.
-                    T = from_points.T_src_from_obj
-                    pts_src = project(K_src, T, obj.keypoints_mm)
-            elif fid is None:
+            if fid is not None:
+                found = points(image, pts_src, c)
+                if found is not None and len(found.points_px):
+                    from_points = resolve(image, K_src, T, fid, refine=True, blobs=found.points_px,
+                                          precision_px=found.precision_px)
+                    if from_points.matched >= 3:
+                        # The box keypoints reported are the pose's: the first stages' are pixels off.
+                        T = from_points.T_src_from_obj
+                        pts_src = project(K_src, T, obj.keypoints_mm)
+            else:
                 fit = points.axis(image, pts_src, c, K_src, obj.keypoints_mm, T)
                 if fit is not None:
                     from_points = Reading(fit.T_src_from_obj, fit.root, fit.residual_px, fit.matched, True)

@@ -356,16 +356,16 @@ class PointStage:
             return None
         views = self.views if views is None else views
         check_views(views)
-        kp = np.asarray(kp_src, dtype=np.float64)
-        first = [zoom_matrix(kp[0] + grow * (kp - kp[0]), self.img, self.context) for grow in (1.0,) + GROW]
-        starts = distinct([f for f in (solve_axis(K, prof, maps, T_start)
-                                       for maps in self.maps_in(image, first, class_id)) if f is not None], prof)
-        if not starts:
-            return None
 
         def solved(windows):
             return [f for f in (solve_axis(K, prof, maps, T_start) for maps in self.maps_in(image, windows, class_id))
                     if f is not None]
+
+        kp = np.asarray(kp_src, dtype=np.float64)
+        starts = distinct(solved([zoom_matrix(kp[0] + grow * (kp - kp[0]), self.img, self.context)
+                                  for grow in (1.0,) + GROW]), prof)
+        if not starts:
+            return None
 
         turns = views // 2
         # view_windows lists each scale's turns in order: the probe is PROBE_TURNS of them, evenly spread, per scale
