@@ -34,6 +34,12 @@ where no fit's shadow is an object that is there, the network's own depth goes t
 A fit that turns the starting rotation by more than :data:`AGAIN_DEG` starts a second registration: its depth
 search was made at a rotation that far off.
 
+The time goes to drawing the mesh (the screw's 36k faces, ~10 ms a drawing): the Jacobians are forward differences,
+a drawing per pose parameter. Cheaper ones did not pay: the mesh with its vertices merged to 1.5 px took ten
+validation frames' median ADD-S from 0.17 to 1.3 mm (the thread is what shows the depth); the depth search sampled
+in 2x2 blocks lost two of the phantom frames of ``tests/model/phantom_frames``; Broyden updates between drawn
+Jacobians in the last stage saved 15 % and doubled a phantom fit's error (0.65 to 1.19 mm).
+
 Units: poses ``T_src_from_obj`` (4, 4) mm, ``K`` (3, 3) pixels of the source image, meshes in mm in ``obj``.
 """
 
@@ -60,6 +66,10 @@ FLOOR = 1.0 / 255
 #: 15-20 deg off finish (on the phantom test, 4 more frames within 0.1d than 15 gave; it stops sooner where it
 #: converges).
 STAGES = ((2.0, False, 12), (0.0, True, 40))
+#: Least squares stops where a step changes the cost by less than FTOL of it or the parameters by less than XTOL
+#: (relative): scipy's 1e-8 let fits spend their last iterations on gains of 1e-5 over tens of steps and moves
+#: of hundredths of a pixel (10 of the validation set's fits: the same poses, 9 % sooner).
+FTOL, XTOL = 1e-5, 1e-4
 #: Bounds of the parameters (:class:`_Problem`): the pose is free, sigma within 1/4..4 x sigma0.
 LOWER = np.array([-np.inf] * 6 + [-5 * np.log(4)])
 UPPER = -LOWER
@@ -204,13 +214,17 @@ class _Problem:
         self.basis = np.stack([np.ones_like(xs), xs, ys, xs * xs, xs * ys, ys * ys], 1)
         self.free = self.image.ravel() > FLOOR
         self.image_free = self.image.ravel()[self.free]
+        # The basis' part of the linear fit's normal equations, the same at every evaluation.
+        self.basis_free = self.basis[self.free]
+        self.gram = self.basis_free.T @ self.basis_free
         self.extra = 0.0
         self.data = self.image
         self.evaluations = 0
         self.fixed = np.zeros(2)
         self.background: np.ndarray | None = None  # (h*w,) held fixed under the model's shadow, or None
-        self.target_free = self.image_free  # what the linear fit explains: the free pixels less any held background
+        self.set_target(self.image_free)
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # (x, residual) of the last evaluation
+        self._drawn: tuple[np.ndarray, np.ndarray] | None = None  # (pose, transmission (h, w)) last drawn
 
     def rebase(self, T: np.ndarray) -> None:
         """Parameters from now on relative to ``T`` (4, 4); the region stays."""
@@ -239,7 +253,8 @@ class _Problem:
         vertebra's edge, a process) is carried across it from its sides, where a quadratic over the whole region
         would leave it in the residual and pull the pose towards it. Two poses judged on the shadows of both see
         the same background, with neither's object in it."""
-        self.background, self.target_free = None, self.image_free
+        self.background = None
+        self.set_target(self.image_free)
         shadow = np.zeros(self.shape, np.uint8)
         for T in poses:
             shadow |= (self.path_lengths(T) > 0).astype(np.uint8)
@@ -251,7 +266,12 @@ class _Problem:
         # as it is, 0.011 scaled), so it is scaled there and back.
         filled = cv2.inpaint((255 * self.image).astype(np.float32), shadow, INPAINT_PX, cv2.INPAINT_TELEA)
         self.background = filled.astype(np.float64).ravel() / 255
-        self.target_free = self.image_free - self.background[self.free]
+        self.set_target(self.image_free - self.background[self.free])
+
+    def set_target(self, target_free: np.ndarray) -> None:
+        """What the linear fit explains, (n_free,): the free pixels less any held background."""
+        self.target_free = target_free
+        self.basis_target = self.basis_free.T @ target_free
 
     def path_lengths(self, T: np.ndarray) -> np.ndarray:
         """Path lengths (h, w) mm through the mesh at pose ``T`` (4, 4) over the region; 0 off the object."""
@@ -265,11 +285,13 @@ class _Problem:
 
     def attenuation(self, x: np.ndarray) -> np.ndarray:
         """-ln of the blurred transmission (h, w) under parameters ``x``."""
-        L = self.path_lengths(self.pose(x))
+        T = self.pose(x)
         self.evaluations += 1
+        # The Jacobian's blur column draws the pose of the evaluation before it: the transmission is kept.
+        if self._drawn is None or not np.array_equal(self._drawn[0], T):
+            self._drawn = (T, np.exp(-self.k0 * self.path_lengths(T)))
         sigma = self.sigma0 * np.exp(x[6] / 5)
-        k = self.k0
-        trans = cv2.GaussianBlur(np.exp(-k * L), (0, 0), sigma)
+        trans = cv2.GaussianBlur(self._drawn[1], (0, 0), sigma)
         return -np.log(np.maximum(trans, 1e-12))
 
     def model(self, x: np.ndarray) -> np.ndarray:
@@ -280,12 +302,18 @@ class _Problem:
         """:meth:`model` from the attenuation (h, w) of a pose."""
         P = attenuation.ravel()
         # The linear fit needs unsaturated pixels, where m is not clipped; normal equations (7 unknowns) are 10x
-        # faster than an SVD of the region and well conditioned with the basis centred and scaled.
-        A = np.concatenate([-P[:, None], self.basis], 1)
-        Af = A[self.free]
-        coef = np.linalg.solve(Af.T @ Af + 1e-9 * np.eye(A.shape[1]), Af.T @ self.target_free)
+        # faster than an SVD of the region and well conditioned with the basis centred and scaled. Only the
+        # shadow's row and column change between evaluations.
+        Pf = P[self.free]
+        n = self.gram.shape[0] + 1
+        G = np.empty((n, n))
+        G[1:, 1:] = self.gram
+        G[0, 0] = Pf @ Pf
+        G[0, 1:] = G[1:, 0] = -(Pf @ self.basis_free)
+        rhs = np.r_[-(Pf @ self.target_free), self.basis_target]
+        coef = np.linalg.solve(G + 1e-9 * np.eye(n), rhs)
         self.contrast, self.peak = float(coef[0]), float(P.max())
-        m = A @ coef
+        m = self.basis @ coef[1:] - coef[0] * P
         if self.background is not None:
             m = m + self.background
         m = np.maximum(m, 0.0).reshape(self.shape)
@@ -372,7 +400,7 @@ def _fit(prob: _Problem, x: np.ndarray, stage: int, f_scale: float) -> np.ndarra
     prob.fixed = x[n:].copy()
     fit = least_squares(lambda v: prob.residual(prob.full(v)), x[:n],
                         jac=lambda v: prob.jacobian(prob.full(v), len(v)), method="trf", loss="soft_l1",
-                        f_scale=f_scale, max_nfev=nfev, bounds=(LOWER[:n], UPPER[:n]))
+                        f_scale=f_scale, max_nfev=nfev, bounds=(LOWER[:n], UPPER[:n]), ftol=FTOL, xtol=XTOL)
     return prob.full(fit.x)
 
 

@@ -231,3 +231,29 @@ def test_where_the_points_leave_the_depth_mirror_open_both_roots_are_registered(
     clear = _MirrorPoints(AxisFit(mirror, 0.30, 6, 1 - fit.root, 3.0, near))
     d = detections(*args, image=image, registration="on", points=clear)[0]
     assert add_s(info.points_mm, T, d.T_src_from_obj) > 3.43
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_linear_fit_is_the_least_squares_of_the_free_pixels(screw_frames, seed):
+    """The image model solves contrast and background from normal equations kept between evaluations; they must
+    give what a least-squares solve of the region's free pixels gives, with and without a held background."""
+    info = screw_frames.objects[0]
+    fr = screw_frames.split("test")[0]  # over the phantom: saturated pixels and anatomy behind the screw
+    rng = np.random.default_rng(seed)
+    T = _start(fr.objects[0].T_src_from_obj, rng, 3.0, 0.5, 0.03)
+    prob = _Problem(read_image(fr.image_path, 1), fr.K, T, Mesh.of(info), 1.0, 0.7)
+    assert 0 < prob.free.sum() < prob.free.size  # the phantom frame has pixels at the floor
+    for held in (False, True):
+        if held:
+            prob.hold_background([T])
+            assert prob.background is not None
+        P = prob.attenuation(rng.normal(size=7) * 0.5).ravel()
+        m = prob.image_model(P.reshape(prob.shape))
+        A = np.concatenate([-P[:, None], prob.basis], 1)[prob.free]
+        target = prob.image.ravel()[prob.free] - (0 if prob.background is None else prob.background[prob.free])
+        coef = np.linalg.lstsq(A, target, rcond=None)[0]
+        assert prob.contrast == pytest.approx(coef[0], rel=1e-6, abs=1e-9)
+        want = np.concatenate([-P[:, None], prob.basis], 1) @ coef
+        if prob.background is not None:
+            want = want + prob.background
+        np.testing.assert_allclose(m, np.maximum(want, 0), atol=1e-7)
