@@ -70,7 +70,9 @@ def test_run_folder_and_weights_only_checkpoints(overfit_run):
 def test_predict_dicom_folder_against_truth_and_onnx(overfit_run, overfit_data, tmp_path):
     weights = str(overfit_run / "best.pt")
     out = tmp_path / "pred"
-    r = runner.invoke(predict_app, [str(overfit_data / "dicom"), "--weights", weights, "--out", str(out)])
+    # Eager fp32 named: auto is bf16 on CPUs that multiply it natively, and the comparison below is fp32's.
+    r = runner.invoke(predict_app, [str(overfit_data / "dicom"), "--weights", weights, "--out", str(out),
+                                    "--engine", "torch"])
     assert r.exit_code == 0, r.output
     ds = read_dataset(overfit_data)
     pts = ds.objects[0].points_mm
@@ -78,6 +80,7 @@ def test_predict_dicom_folder_against_truth_and_onnx(overfit_run, overfit_data, 
     poses = {}
     for frame, T_gt in truth.items():
         rec = json.loads((out / f"{frame}.json").read_text())
+        assert rec["engine"] == "torch"
         det = rec["detections"][0]
         T = np.array(det["T_src_from_obj"])
         poses[frame] = T
