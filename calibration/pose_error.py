@@ -21,11 +21,21 @@ def add(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
     return float(np.linalg.norm(transform_points(T_gt, points) - transform_points(T_pred, points), axis=1).mean())
 
 
+#: Points per leaf of ADD-S's tree. Far from a screw's dense, thin shell of 18k vertices a query visits many
+#: leaves; larger ones cost fewer visits. Training's validation of the screw's whole-frame stage (180 frames,
+#: 12-24): 25.2 s with 16 (scipy's default), 20.7 with 64, 14.0 with 64 on both cores (35.0 s before, with the tree
+#: on the predicted pose's points in the source frame, where the screw's axis is not along one of the tree's).
+ADD_S_LEAFSIZE = 64
+
+
 def add_s(points: np.ndarray, T_gt: np.ndarray, T_pred: np.ndarray) -> float:
     """Mean over the ground-truth-posed points of the distance to the nearest predicted-posed point (mm): the true
-    nearest neighbour over all points (cKDTree), not over a subsample."""
-    pred = transform_points(T_pred, points)
-    d, _ = cKDTree(pred).query(transform_points(T_gt, points), k=1)
+    nearest neighbour over all points (cKDTree), not over a subsample.
+
+    Measured in ``obj`` with the ground-truth-posed points carried into the prediction's frame, which a rigid
+    motion leaves the distances of; the query runs on every core, as nothing else does while a metric is taken."""
+    q = transform_points(np.linalg.solve(T_pred, T_gt), points)
+    d, _ = cKDTree(points, leafsize=ADD_S_LEAFSIZE).query(q, k=1, workers=-1)
     return float(d.mean())
 
 

@@ -64,6 +64,23 @@ def test_add_s_is_a_true_nearest_neighbour():
     assert add_s(pts, _T(), T_pred) == pytest.approx(brute, rel=1e-12)
 
 
+@pytest.mark.parametrize("deg, mm", [(0.3, 0.2), (5.0, 5.0), (30.0, 50.0), (170.0, 300.0)])
+def test_add_s_on_the_screw_is_the_brute_force_mean(screw, deg, mm):
+    """The screw's dense shell, from a near pose to one far off, where the tree is searched longest: the mean of
+    the nearest distances, each found by brute force."""
+    rng = np.random.default_rng(int(deg))
+    pts = screw.vertices[::3]
+    T_gt = _T(Rotation.random(random_state=rng).as_matrix(), (10, -20, 800))
+    axis = rng.normal(size=3)
+    turn = Rotation.from_rotvec(np.deg2rad(deg) * axis / np.linalg.norm(axis)).as_matrix()
+    T_pred = _T(turn @ T_gt[:3, :3], T_gt[:3, 3] + mm * rng.normal(size=3) / np.sqrt(3))
+    gt = pts @ T_gt[:3, :3].T + T_gt[:3, 3]
+    pred = pts @ T_pred[:3, :3].T + T_pred[:3, 3]
+    brute = np.concatenate([np.sqrt(((g[:, None] - pred[None]) ** 2).sum(-1)).min(1)
+                            for g in np.array_split(gt, 20)]).mean()
+    assert add_s(pts, T_gt, T_pred) == pytest.approx(brute, rel=1e-9)
+
+
 def test_proj_2d_of_a_lateral_shift():
     K = np.array([[1000.0, 0, 480], [0, 1000.0, 371], [0, 0, 1]])
     pts = np.zeros((5, 3))
