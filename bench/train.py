@@ -262,9 +262,18 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         out["first_minutes"] = None
         out["first"] = str(best.resolve())
     else:
-        res = train(TrainConfig(img=a.img, epochs=epochs, name="budget", crop=a.crop, **common),
-                    on_epoch=_epoch_row(t, "whole", epochs, curve, last))
-        best = res.run_dir / "best.pt"
+        # The probe times validation on an untrained net, which detects nothing; once it detects, each frame's
+        # pose and errors cost more (on 12-24 epochs of 33-50 s where 25 were planned). The stage stops at its
+        # share then, as the second does at the budget, unless --epochs fixes its count.
+        whole_dir = next_run_dir(work / "runs", "budget", False)
+        try:
+            train(TrainConfig(img=a.img, epochs=epochs, name=whole_dir.name, exist_ok=True, crop=a.crop, **common),
+                  on_epoch=_epoch_row(t, "whole", epochs, curve, last,
+                                      None if a.epochs else t + a.budget_min * 60 * share))
+        except BudgetSpent as stop:
+            print(stop, file=sys.stderr, flush=True)
+            out["first_stopped"] = str(stop)
+        best = whole_dir / "best.pt"
         out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
     zoom_epochs = 0
     if a.zoom and second == "points":
