@@ -46,7 +46,7 @@ SOURCES = {  # one noise source at a time, on top of all-zero knobs
 }
 
 
-def _plans(folder: Path, knobs: dict | None, seed: int) -> dict[str, Path]:
+def _plans(folder: Path, knobs: dict | None, seed: int, dome_plan: Path | None = None) -> dict[str, Path]:
     folder.mkdir(parents=True, exist_ok=True)
     lab = yaml.safe_load((FIXTURES / "lab" / "default.yaml").read_text())
     lab["carm"] = str(FIXTURES / "carm" / "generic_ceiling.yaml")
@@ -59,17 +59,18 @@ def _plans(folder: Path, knobs: dict | None, seed: int) -> dict[str, Path]:
     (folder / "lab.yaml").write_text(yaml.safe_dump(lab))
     out = {}
     for name in ("calib_camera", "calib_dome"):
-        plan = yaml.safe_load((FIXTURES / "plans" / f"{name}.yaml").read_text())
+        src = dome_plan if name == "calib_dome" and dome_plan is not None else FIXTURES / "plans" / f"{name}.yaml"
+        plan = yaml.safe_load(src.read_text())
         plan["lab"] = str(folder / "lab.yaml")
-        plan["object"] = str((FIXTURES / "plans" / plan["object"]).resolve())
+        plan["object"] = str((src.resolve().parent / plan["object"]).resolve())
         plan["seed"] = int(plan["seed"]) + 1000 * seed
         (folder / f"{name}.yaml").write_text(yaml.safe_dump(plan))
         out[name] = folder / f"{name}.yaml"
     return out
 
 
-def run_once(folder: Path, knobs: dict | None, seed: int = 0) -> dict:
-    plans = _plans(folder, knobs, seed)
+def run_once(folder: Path, knobs: dict | None, seed: int = 0, dome_plan: Path | None = None) -> dict:
+    plans = _plans(folder, knobs, seed, dome_plan)
     cam_s, dome_s = acquire(plans["calib_camera"], folder / "cam"), acquire(plans["calib_dome"], folder / "dome")
     runner = CliRunner()
     t0 = time.perf_counter()
@@ -101,16 +102,19 @@ def main() -> None:
     ap.add_argument("--budget", action="store_true", help="zero noise, then one noise source at a time")
     ap.add_argument("--seeds", type=int, default=2, help="runs per budget line")
     ap.add_argument("--default-seeds", type=int, default=1, help="runs of the default lab, seeded apart")
+    ap.add_argument("--dome-plan", type=Path, default=None,
+                    help="a dome plan to acquire instead of the bundled calib_dome.yaml (its object path relative to it)")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        result = run_once(tmp / "default", None)
+        result = run_once(tmp / "default", None, 0, args.dome_plan)
         result["machine"] = cpu
         print(json.dumps({"default": result}), flush=True)
         if args.default_seeds > 1:
-            runs = [result] + [run_once(tmp / f"default-{s}", None, s) for s in range(1, args.default_seeds)]
+            runs = [result] + [run_once(tmp / f"default-{s}", None, s, args.dome_plan)
+                               for s in range(1, args.default_seeds)]
             for s, r in enumerate(runs):
                 print(json.dumps({f"default seed {s}": {k: round(r[k], 6) for k in ("focal_rel_err", "pp_err_px",
                                                                                    "dome_mm", "dome_deg")}}),
@@ -128,7 +132,7 @@ def main() -> None:
                 knobs = json.loads(json.dumps(zero))
                 for group, vals in change.items():
                     knobs[group].update(vals)
-                runs = [run_once(tmp / f"{name}-{s}", knobs, s) for s in range(args.seeds)]
+                runs = [run_once(tmp / f"{name}-{s}", knobs, s, args.dome_plan) for s in range(args.seeds)]
                 budget[name] = {k: float(np.mean([r[k] for r in runs])) for k in
                                 ("focal_rel_err", "pp_err_px", "rms_px", "dome_mm", "dome_deg")}
                 print(json.dumps({name: budget[name]}), flush=True)

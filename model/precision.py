@@ -1,8 +1,9 @@
 """Which arithmetic the model runs in on this machine: bf16 where the CPU multiplies bf16 natively, else fp32.
 
 On Xeons with AMX (``amx_bf16``) or AVX512-BF16 (``avx512_bf16``), oneDNN runs bf16 convolutions about twice as
-fast as fp32 (issue 13: train step 1.9-2.4x, inference 2.4x measured on such a CPU). Elsewhere (AVX2, this
-project's AMD machines) bf16 is emulated and slower than fp32, so ``auto`` keeps fp32 there. CUDA keeps its fp16
+fast as fp32 (issue 13: train step 1.9-2.4x, inference 2.4x measured on such a CPU); AMD EPYCs with AVX-512
+have AVX512-BF16 too. Elsewhere (AVX2 only, as the project's first EPYC) bf16 is emulated and slower than fp32, so
+``auto`` keeps fp32 there. CUDA keeps its fp16
 AMP. Master weights, the loss and PnP stay fp32 in every case.
 """
 
