@@ -3,8 +3,7 @@
 On Xeons with AMX (``amx_bf16``) or AVX512-BF16 (``avx512_bf16``), oneDNN runs bf16 convolutions about twice as
 fast as fp32 (issue 13: train step 1.9-2.4x, inference 2.4x measured on such a CPU); AMD EPYCs with AVX-512
 have AVX512-BF16 too. Elsewhere (AVX2 only, as the project's first EPYC) bf16 is emulated and slower than fp32, so
-``auto`` keeps fp32 there. CUDA keeps its fp16
-AMP. Master weights, the loss and PnP stay fp32 in every case.
+``auto`` keeps fp32 there. CUDA keeps its fp16 AMP. Master weights, the loss and PnP stay fp32 in every case.
 """
 
 from __future__ import annotations
