@@ -22,8 +22,9 @@ greatest lies across the ray there.
 The pose follows by geometry (:func:`solve_axis`): the head's width gives the depth of its section, the tip's ray
 crosses the sphere of the axis' length around it twice, and those two roots are the X-ray's depth mirror (the tip
 nearer the source than the head, or farther). Each root is fitted to all six points by least squares, and the
-shaft's width, whose scale differs between them by the axis' depth extent over the distance (~4 %), chooses. The
-turn about the axis is the first stage's, which ADD-S does not see.
+shaft's width, whose scale differs between them by the axis' depth extent over the distance (~4 %), chooses. Where
+the image's edge cuts the head off, the shaft's width gives the depth instead. The turn about the axis is the first
+stage's, which ADD-S does not see.
 
 Units: ``obj`` mm, the source frame ``src`` (source at the origin), ``K`` (3, 3) pixels of the image the points are in.
 """
@@ -184,6 +185,8 @@ class AxisFit:
     other_px: float
     T_other: np.ndarray | None = None
     agreeing: int = 1
+    #: whose width gave the depth: 2 the head's section, 3 the shaft's (the head cut by the image's edge)
+    section: int = 2
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -280,7 +283,11 @@ def _pairs(points: np.ndarray, scores: np.ndarray, radius: float, length: float,
 def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np.ndarray]],
                T_start: np.ndarray | None = None) -> AxisFit | None:
     """The pose from the point stage's peaks ``maps`` (per kind of :data:`KINDS`: points (N, 2) px in the image of
-    ``K``, strongest first, and their scores), or None where the head's pair, or both axis ends, are missing.
+    ``K``, strongest first, and their scores), or None where both pairs, or both axis ends, are missing. The depth
+    is the head's pair's; where the image's edge cuts the head off, the shaft's pair gives it (:attr:`AxisFit.section`
+    3), from the seen end farther along the axis. On the out-of-geometry screw run's val set (the network alone, 12
+    views) it took two screws cut at the head from 145 and 486 mm of ADD-S to 4.5 and 175 mm; no frame crossed
+    0.1d either way (bench/RESULTS.md).
 
     ``T_start`` (4, 4): the first stages' pose, whose turn about the axis the result keeps (ADD-S does not see it).
     """
@@ -294,28 +301,34 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
     for kind, radius in ((2, prof.rim_r), (3, prof.shaft_r)):
         if len(maps) > kind:
             obs[kind] = _pairs(maps[kind][0], maps[kind][1], radius, length, obs)
-    if obs[2] is None or (obs[0] is None and obs[1] is None):
+    # The depth comes from a section's width: the head's, else (the head cut by the image's edge) the shaft's.
+    sec = 2 if obs[2] is not None else 3 if obs[3] is not None else None
+    if sec is None or (obs[0] is None and obs[1] is None):
         return None
+    radius, sec_s = (prof.rim_r, prof.rim_s) if sec == 2 else (prof.shaft_r, prof.shaft_s)
 
     def ray(p):
         return Kinv @ np.array([p[0], p[1], 1.0])
 
-    u1, u2 = ray(obs[2][0]), ray(obs[2][1])
+    u1, u2 = ray(obs[sec][0]), ray(obs[sec][1])
     # The pair lies across the ray at the section's centre: its two rays' angle is the width over the distance.
     cos = float(u1 @ u2 / (np.linalg.norm(u1) * np.linalg.norm(u2)))
-    dist = prof.rim_r / max(np.sin(0.5 * np.arccos(np.clip(cos, -1.0, 1.0))), 1e-9)
+    dist = radius / max(np.sin(0.5 * np.arccos(np.clip(cos, -1.0, 1.0))), 1e-9)
     centre = dist * _unit(_unit(u1) + _unit(u2))
-    # The other end on its ray at the axis' length from the section: the sphere cuts the ray twice (the mirror).
-    kind, station = (1, prof.tip_s) if obs[1] is not None else (0, prof.head_s)
+    # The seen end farthest along the axis from the section, on its ray at that length from the section's centre:
+    # the sphere cuts the ray twice (the mirror). From the head's section that is the tip where it is seen.
+    kind, station = max(((k, st) for k, st in ((1, prof.tip_s), (0, prof.head_s)) if obs[k] is not None),
+                        key=lambda e: abs(e[1] - sec_s))
     u = _unit(ray(obs[kind][0]))
-    length = abs(station - prof.rim_s)
+    length = abs(station - sec_s)
     b = float(u @ centre)
     disc = b * b - (float(centre @ centre) - length ** 2)
     roots = [b - np.sqrt(max(disc, 0.0)), b + np.sqrt(max(disc, 0.0))]
     fits = []
     for z in roots:
         end = z * u
-        v0 = _unit(centre - end) if kind == 1 else _unit(end - centre)
+        # the axis points to the head: from the end to the section where the end is below it (the tip)
+        v0 = _unit(centre - end) if station < sec_s else _unit(end - centre)
         b1, b2 = _basis(v0)
 
         def unpack(x, v0=v0, b1=b1, b2=b2):
@@ -334,7 +347,8 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
             f = _residuals(prof, K, obs, *unpack(np.vstack([x, x + np.diag(h)])))
             return ((f[1:] - f[0]) / h[:, None]).T
 
-        x0 = np.concatenate([centre, [0.0, 0.0]])
+        # the fit's centre is the head's section's, on the axis at its station
+        x0 = np.concatenate([centre + (prof.rim_s - sec_s) * v0, [0.0, 0.0]])
         try:
             sol = least_squares(fun, x0, jac=jac, method="lm", x_scale=np.array([1.0, 1.0, 10.0, 0.01, 0.01]))
         except ValueError:
@@ -352,8 +366,8 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
     matched = sum(0 if o is None else len(o) for o in obs)
     if len(fits) > 1:
         _, c2, v2, other = fits[order[1]]
-        return AxisFit(prof.pose(c, v, R0), rms, matched, root, other, prof.pose(c2, v2, R0))
-    return AxisFit(prof.pose(c, v, R0), rms, matched, root, float("nan"))
+        return AxisFit(prof.pose(c, v, R0), rms, matched, root, other, prof.pose(c2, v2, R0), section=sec)
+    return AxisFit(prof.pose(c, v, R0), rms, matched, root, float("nan"), section=sec)
 
 
 def _turn_onto(R0: np.ndarray, axis: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -387,9 +401,17 @@ def _agreement(fits: list[AxisFit], prof: AxisProfile) -> tuple[np.ndarray, np.n
     return centres, dirs, agree
 
 
+def headed(fits: list[AxisFit]) -> list[AxisFit]:
+    """The ``fits`` whose depth is the head's width, or all of them where none is: a shaft's fit is a fallback for
+    a head the image's edge cuts off. Its width is half the head's, and a window whose head pair failed would
+    pull the other windows' consensus off (two whole-in-view val screws lost of the 60-minute out-of-geometry run)."""
+    return [f for f in fits if f.section == 2] or list(fits)
+
+
 def distinct(fits: list[AxisFit], prof: AxisProfile) -> list[AxisFit]:
     """``fits`` of one object, lowest residual first, less each that agrees (:func:`consensus`' test) with one
-    kept before it: the poses they tell apart."""
+    kept before it: the poses they tell apart. Shaft fits only where no fit has the head (:func:`headed`)."""
+    fits = headed(fits)
     if not fits:
         return []
     order = sorted(range(len(fits)), key=lambda i: fits[i].residual_px)
@@ -412,6 +434,7 @@ def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None
     depth is 0.5 % of its head's width."""
     if not fits:
         return None
+    fits = headed(fits)
     centres, dirs, agree = _agreement(fits, prof)
     rms = np.array([f.residual_px for f in fits])
     lead = min(range(len(fits)), key=lambda i: (-int(agree[i].sum()), float(rms[agree[i]].sum())))
@@ -421,4 +444,4 @@ def consensus(fits: list[AxisFit], prof: AxisProfile, T_start: np.ndarray | None
     v = _unit(dirs[group].mean(axis=0))
     T = prof.pose(c, v, (T_start if T_start is not None else best.T_src_from_obj)[:3, :3])
     return AxisFit(T, best.residual_px, int(sum(fits[i].matched for i in group)), best.root, best.other_px,
-                   best.T_other, len(group))
+                   best.T_other, len(group), best.section)

@@ -312,6 +312,8 @@ class PointStage:
         """``class_id``'s maps (per map: points (N, 2) source px, scores (N,)) in each of ``windows`` (A (3, 3) each,
         source image -> window) of the source ``image``, the windows run as one batch."""
         first, n = self.layout[class_id]
+        if not windows:  # every view was a probe (views 4 with two probe turns)
+            return []
         x = np.stack([to_chw(resample(image, A, (self.img, self.img))) for A in windows])
         out = []
         for A, dec in zip(windows, decode_points(self.forward(x))):

@@ -160,8 +160,12 @@ def test_two_peaks_on_one_edge_are_not_taken_for_a_width(screw_class, seed):
     fit = solve_axis(K, prof, maps, T)
     assert fit is not None and fit.residual_px < 1e-3
     np.testing.assert_allclose(prof.pose_points(fit.T_src_from_obj), prof.pose_points(T), atol=1e-6)
-    # with no peak on the other edge there is no width, and no pose
+    # with no peak on the head's other edge its width is gone, and the shaft's gives the pose; without either, none
     maps[2] = (maps[2][0][:2], maps[2][1][:2])
+    shaft = solve_axis(K, prof, maps, T)
+    assert shaft is not None and shaft.section == 3
+    np.testing.assert_allclose(prof.pose_points(shaft.T_src_from_obj), prof.pose_points(T), atol=1e-5)
+    maps[3] = (maps[3][0][:2], maps[3][1][:2])
     assert solve_axis(K, prof, maps, T) is None
 
 
@@ -234,17 +238,57 @@ def test_the_view_windows_turn_and_scale_about_the_box_centre(screw_class):
         stage.view_windows(kp, 3)
 
 
-def test_without_the_heads_width_or_either_end_there_is_no_pose(screw_class):
+def test_without_a_width_or_either_end_there_is_no_pose(screw_class):
     prof = axis_profile(screw_class)
     rng = np.random.default_rng(3)
     K, T = _K(rng), _pose(rng)
     maps = _maps(prof.view_points(K, T), rng)
     empty = (np.zeros((0, 2)), np.zeros(0))
-    assert solve_axis(K, prof, [maps[0], maps[1], empty, maps[3]], T) is None
-    assert solve_axis(K, prof, [maps[0], maps[1], (maps[2][0][:1], maps[2][1][:1]), maps[3]], T) is None
+    assert solve_axis(K, prof, [maps[0], maps[1], empty, empty], T) is None
+    assert solve_axis(K, prof, [maps[0], maps[1], (maps[2][0][:1], maps[2][1][:1]), empty], T) is None
     assert solve_axis(K, prof, [empty, empty, maps[2], maps[3]], T) is None
     one_end = solve_axis(K, prof, [empty, maps[1], maps[2], maps[3]], T)
-    assert one_end is not None and add_s(screw_class.points_mm, T, one_end.T_src_from_obj) < 0.1
+    assert one_end is not None and one_end.section == 2
+    assert add_s(screw_class.points_mm, T, one_end.T_src_from_obj) < 0.1
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1), head_far=st.booleans())
+def test_a_head_cut_off_by_the_edge_leaves_the_shafts_width_to_give_the_depth(screw_class, seed, head_far):
+    """No head pair (the image's edge cuts the head's section): the shaft's pair gives the depth. With the head's
+    end and the tip the pose is exact; with the tip alone the mirror is open, and one of the two roots is it."""
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(seed)
+    K, T = _K(rng), _pose(rng, head_far=head_far)
+    maps = _maps(prof.view_points(K, T), rng)
+    empty = (np.zeros((0, 2)), np.zeros(0))
+    both_ends = solve_axis(K, prof, [maps[0], maps[1], empty, maps[3]], T)
+    assert both_ends is not None and both_ends.section == 3 and both_ends.residual_px < 1e-3
+    np.testing.assert_allclose(prof.pose_points(both_ends.T_src_from_obj), prof.pose_points(T), atol=1e-5)
+    tip = solve_axis(K, prof, [empty, maps[1], empty, maps[3]], T)
+    assert tip is not None and tip.section == 3
+    roots = [tip.T_src_from_obj] + ([tip.T_other] if tip.T_other is not None else [])
+    assert min(add_s(screw_class.points_mm, T, P) for P in roots) < 0.1
+
+
+def test_the_views_consensus_takes_the_heads_fits_over_the_shafts(screw_class):
+    """A window whose head pair failed gives a shaft fit, half as precise in depth: where other windows have the
+    head's, the consensus and the starts are theirs alone."""
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(11)
+    K, T = _K(rng), _pose(rng)
+    pts = prof.view_points(K, T)
+    empty = (np.zeros((0, 2)), np.zeros(0))
+    head = [solve_axis(K, prof, _maps(pts + rng.normal(0, 0.05, pts.shape), rng), T) for _ in range(3)]
+    far = pts.copy()
+    far[4:] = pts[4] + 0.98 * (pts[4:] - pts[4])  # a shaft pair 2 % narrow: the shaft's fit 2 % farther
+    shaft = solve_axis(K, prof, [_maps(far, rng)[0], _maps(far, rng)[1], empty, _maps(far, rng)[3]], T)
+    assert shaft is not None and shaft.section == 3
+    both = consensus(head + [shaft], prof, T)
+    assert both.section == 2 and both.agreeing == 3
+    np.testing.assert_allclose(both.T_src_from_obj, consensus(head, prof, T).T_src_from_obj)
+    assert all(f.section == 2 for f in distinct(head + [shaft], prof))
+    assert consensus([shaft], prof, T).section == 3
 
 
 class _TrueScrewPoints(PointStage):
@@ -310,6 +354,10 @@ def test_a_window_that_cuts_the_screw_loses_to_the_views_that_agree(screw_class)
         fit = stage.axis(None, squashed, 0, K, screw_class.keypoints_mm, T)
         assert add_s(screw_class.points_mm, T, fit.T_src_from_obj) < 0.1 * d
         assert fit.agreeing > VIEWS // 2  # the whole windows, not the cut ones
+        # with four views the probes are all of a start's windows, and none is left to read after them
+        stage.calls = 1
+        four = stage.axis(None, squashed, 0, K, screw_class.keypoints_mm, T, views=4)
+        assert add_s(screw_class.points_mm, T, four.T_src_from_obj) < 0.1 * d
 
 
 def test_detections_take_the_screws_pose_on_its_points(screw_class):

@@ -233,3 +233,12 @@ def test_a_point_run_says_what_it_needs(tiny_data, tmp_path):
         train(TrainConfig(**base, points=64, zoom=64, first="x.pt"))
     with pytest.raises(ValueError, match="multiple of 32"):
         TrainConfig(**base, points=70)
+
+
+def test_a_point_stage_reads_no_windows_as_no_maps():
+    """PointStage.axis asks for the views left after its probes, none where the probes were all of them."""
+    stage = PointStage(PointNet(PointConfig(1, 4, width=8)).eval(), 64, layout=[(0, 4)])
+    image = np.random.default_rng(0).random((120, 160), dtype=np.float32)
+    assert stage.maps_in(image, [], 0) == []
+    (maps,) = stage.maps_in(image, [np.eye(3)], 0)
+    assert len(maps) == 4 and all(p.shape[1] == 2 and len(p) == len(sc) for p, sc in maps)
