@@ -31,6 +31,7 @@ Units: ``obj`` mm, the source frame ``src`` (source at the origin), ``K`` (3, 3)
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,7 +201,7 @@ def _basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cross product of (B, 3) arrays (either may be (3,)): np.cross' axis handling costs more than the
-    product at the sizes of :func:`_residuals`."""
+    product for the few rows of :meth:`AxisProfile.points_on`."""
     a, b = np.broadcast_arrays(a, b)
     return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
@@ -215,28 +216,53 @@ def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centres: np.ndarray,
                ) -> np.ndarray:
     """Pixel residuals (B, n) of the observed points ``obs`` (per kind: (n, 2) or None) against each of B fits'
     (``centres`` (B, 3) mm in ``src``, unit ``directions`` (B, 3)): the axis' points in x and y, each pair matched
-    to the fit's either way round, across the axis' image in full and along it by :data:`ALONG_WEIGHT`. Batched
-    so that a Jacobian's columns cost one call (:func:`solve_axis`)."""
-    x = prof.points_on(np.atleast_2d(centres), np.atleast_2d(directions)) @ np.asarray(K, dtype=np.float64).T
-    q = x[..., :2] / x[..., 2:3]
-    res = []
-    for kind in (0, 1):
-        if obs[kind] is not None:
-            res.append(obs[kind][0] - q[:, kind])
-    axis_img = q[:, 0] - q[:, 1]
-    n = _norm(axis_img)
-    along = np.where(n > 1e-9, axis_img / np.maximum(n, 1e-300), np.array([1.0, 0.0]))
-    perp = np.stack([-along[:, 1], along[:, 0]], axis=1)
-    for kind, i in ((2, 2), (3, 4)):
-        if obs[kind] is None:
-            continue
-        p = obs[kind]
-        a, b = q[:, i], q[:, i + 1]
-        swap = _norm(p[0] - a) + _norm(p[1] - b) > _norm(p[0] - b) + _norm(p[1] - a)
-        a, b = np.where(swap, b, a), np.where(swap, a, b)
-        for d in (p[0] - a, p[1] - b):
-            res.append(np.stack([(d * perp).sum(axis=1), ALONG_WEIGHT * (d * along).sum(axis=1)], axis=1))
-    return np.concatenate(res, axis=1)
+    to the fit's either way round, across the axis' image in full and along it by :data:`ALONG_WEIGHT`. B is 1 for
+    a residual, 6 for a Jacobian's forward differences (:func:`solve_axis`).
+
+    Row by row in Python floats, :meth:`AxisProfile.points_on`'s arithmetic written out: a fit calls this ~16
+    times per depth root and window (12 windows a frame) on 1-6 rows, where numpy's per-call overhead was the
+    whole cost (100 us a call, 2.9 ms a solve_axis; 1.5 ms now)."""
+    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = np.asarray(K, dtype=np.float64).tolist()
+    ends = [None if obs[kind] is None else obs[kind][0].tolist() for kind in (0, 1)]
+    pairs = [None if obs[kind] is None else obs[kind].tolist() for kind in (2, 3)]
+    h, t, k = prof.head_s - prof.rim_s, prof.tip_s - prof.rim_s, prof.shaft_s - prof.rim_s
+    rows = []
+    for (cx, cy, cz), (vx, vy, vz) in zip(np.atleast_2d(centres).tolist(), np.atleast_2d(directions).tolist()):
+        # the head's section's centre c, the shaft's s, and the unit vectors across the axis and the ray to each
+        sx, sy, sz = cx + k * vx, cy + k * vy, cz + k * vz
+        across_pts = []
+        for qx, qy, qz, r in ((cx, cy, cz, prof.rim_r), (sx, sy, sz, prof.shaft_r)):
+            ex, ey, ez = vy * qz - vz * qy, vz * qx - vx * qz, vx * qy - vy * qx
+            n = math.sqrt(ex * ex + ey * ey + ez * ez)
+            if n < 1e-9 * max(math.sqrt(qx * qx + qy * qy + qz * qz), 1.0):  # seen along the axis
+                ex, ey, ez = across(np.array([vx, vy, vz]), np.array([qx, qy, qz])).tolist()
+            else:
+                ex, ey, ez = ex / n, ey / n, ez / n
+            across_pts += [(qx + r * ex, qy + r * ey, qz + r * ez), (qx - r * ex, qy - r * ey, qz - r * ez)]
+        u, w = [], []
+        for x, y, z in [(cx + h * vx, cy + h * vy, cz + h * vz), (cx + t * vx, cy + t * vy, cz + t * vz)] + across_pts:
+            d = k20 * x + k21 * y + k22 * z
+            u.append((k00 * x + k01 * y + k02 * z) / d)
+            w.append((k10 * x + k11 * y + k12 * z) / d)
+        row = []
+        for kind in (0, 1):
+            if ends[kind] is not None:
+                row += [ends[kind][0] - u[kind], ends[kind][1] - w[kind]]
+        lx, ly = u[0] - u[1], w[0] - w[1]
+        n = math.sqrt(lx * lx + ly * ly)
+        lx, ly = (lx / n, ly / n) if n > 1e-9 else (1.0, 0.0)
+        for pair, i in zip(pairs, (2, 4)):
+            if pair is None:
+                continue
+            (p0x, p0y), (p1x, p1y) = pair
+            a, b = (u[i], w[i]), (u[i + 1], w[i + 1])
+            if math.dist((p0x, p0y), a) + math.dist((p1x, p1y), b) > math.dist((p0x, p0y), b) + \
+                    math.dist((p1x, p1y), a):
+                a, b = b, a
+            for dx, dy in ((p0x - a[0], p0y - a[1]), (p1x - b[0], p1y - b[1])):
+                row += [dy * lx - dx * ly, ALONG_WEIGHT * (dx * lx + dy * ly)]
+        rows.append(row)
+    return np.array(rows)
 
 
 #: A pair's candidates: its map's strongest peaks.
@@ -330,13 +356,15 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
         # the axis points to the head: from the end to the section where the end is below it (the tip)
         v0 = _unit(centre - end) if station < sec_s else _unit(end - centre)
         b1, b2 = _basis(v0)
+        c1, c2 = np.cross(b1, v0), np.cross(b2, v0)
 
-        def unpack(x, v0=v0, b1=b1, b2=b2):
-            # v0 turned by the rotation vector w = x3 b1 + x4 b2, across v0 (Rodrigues with k . v0 = 0), per row
+        def unpack(x, v0=v0, c1=c1, c2=c2):
+            # v0 turned by the rotation vector w = x3 b1 + x4 b2, across v0 (Rodrigues with k . v0 = 0), per row;
+            # b1, b2 are orthonormal, so |w| and w x v0 are the rotation vector's components' own
             x = np.atleast_2d(x)
-            w = x[:, 3:4] * b1 + x[:, 4:5] * b2
-            theta = _norm(w)
-            return x[:, :3], np.cos(theta) * v0 + np.sinc(theta / np.pi) * _cross(w, v0)
+            a, b = x[:, 3:4], x[:, 4:5]
+            theta = np.sqrt(a * a + b * b)
+            return x[:, :3], np.cos(theta) * v0 + np.sinc(theta / np.pi) * (a * c1 + b * c2)
 
         def fun(x, unpack=unpack):
             return _residuals(prof, K, obs, *unpack(x))[0]
