@@ -226,7 +226,7 @@ def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan
             "std_deg": [round(v, 6) for v in res.std_deg],
             "cov": [[float(f"{v:.6g}") for v in row] for row in res.cov],
             "d_intrinsics": [[float(f"{v:.6g}") for v in row] for row in res.d_intrinsics], "cylinders": res.cylinders,
-            "session": str(session),
+            "ct_fit": cyl.fit, "session": str(session),
             "camera": str(camera_file), "views_used": used,
             "per_view": res.per_view + [{"view": m.name, "status": m.status, "detections": m.detections}
                                         for m in res.views if m.status != "used"] + unreadable}
@@ -355,7 +355,7 @@ class _DomeSession:
 def _dome_session(session: Path, plan: dict) -> _DomeSession:
     """:class:`_DomeSession` of ``session``; exit 2 where its object is no dome or it has no CBCT."""
     from xray6d.calibration.ct import read_ct_series
-    from xray6d.calibration.dome import segment_cylinders
+    from xray6d.calibration.dome import fit_dome_ct, segment_cylinders
     from xray6d.calibration.lab import load_lab
     from xray6d.calibration.targets import Dome, load_target
 
@@ -372,7 +372,8 @@ def _dome_session(session: Path, plan: dict) -> _DomeSession:
     if table is None:
         rb = scan["readback"]
         table = (rb["tx"], rb["ty"], rb["tz"])
-    return _DomeSession(target, carm, vol, segment_cylinders(vol, target.spec), tuple(table),
+    cylinders = fit_dome_ct(vol, target.spec, segment_cylinders(vol, target.spec))
+    return _DomeSession(target, carm, vol, cylinders, tuple(table),
                         [scan.get("commanded", {}).get(a) for a in ("tx", "ty", "tz")])
 
 

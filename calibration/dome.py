@@ -6,7 +6,9 @@ The paper's method, correspondence-free:
    components, centroid and principal axis per cylinder), orient each axis away from the point nearest all axes
    (the sphere's centre: the outer end is the one that faces the camera), and place the outer end where the CT
    profile along the axis crosses half-way between plastic and air -- a half-maximum edge, so the length bias of a
-   plain threshold (partial volume and blur make a thresholded cylinder ~0.5 mm long) does not enter;
+   plain threshold (partial volume and blur make a thresholded cylinder ~0.5 mm long) does not enter; then the
+   dome file's geometry is fitted to the voxels around the cylinders as one rigid body (:func:`fit_dome_ct`), which
+   takes the ends' error from ~0.015 mm RMS to ~0.002 mm;
 2. find the white cylinder ends in each optical view and undistort them with ``camera.yaml``;
 3. match ends to cylinders without being told the order: P3P hypotheses over triples of detections and ordered
    triples of cylinders, each verified by how many visible cylinders project onto a detection (hypothesise and
@@ -26,6 +28,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.optimize import least_squares
+from scipy.special import ndtr
 
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.carm import CarmModel
@@ -33,7 +36,7 @@ from xray6d.calibration.ct import CtVolume
 from xray6d.calibration.frames import invert_transform, make_transform, transform_from_rvec, transform_points
 from xray6d.calibration.intrinsics import CalibrationError, disk_bias
 from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix, rotation_angle_between
-from xray6d.calibration.targets import DomeSpec
+from xray6d.calibration.targets import DomeGeometry, DomeSpec
 
 
 @dataclass(frozen=True)
@@ -45,6 +48,9 @@ class Cylinders:
     axes: np.ndarray
     lengths_mm: np.ndarray
     centroids: np.ndarray
+    #: how :func:`fit_dome_ct` fitted the dome to the voxels (``voxels``, ``blur_mm``, ``rms_hu``, ``moved_mm``:
+    #: the median distance its ends moved from the segmented ones); None for the segmented cylinders alone
+    fit: dict | None = None
 
 
 def _nearest_point_to_lines(points: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -123,6 +129,128 @@ def segment_cylinders(vol: CtVolume, dome: DomeSpec, min_cylinders: int = 4) -> 
         ends.append(c + s_out * a)
         lengths.append(s_out - s_in)
     return Cylinders(np.array(ends), axes, np.array(lengths), cents)
+
+
+#: The voxels :func:`fit_dome_ct` fits: those whose centre lies within this of a cylinder's surface (mm), at the
+#: segmented pose; twice the CBCT's usual blur and more than a voxel, so that every edge's whole profile is in.
+FIT_BAND_MM = 2.0
+#: The fitted ends may move this far (median, mm) from the segmented ones before the fit is called a mismatch of
+#: the dome file and the CT (another dome, or cylinders not where the file puts them).
+FIT_MOVE_MM = 0.25
+
+
+def _kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3, 3), t (3,)) of the least-squares rigid motion taking points ``A`` (n, 3) onto ``B`` (n, 3)."""
+    ca, cb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    R = Vt.T @ np.diag([1.0, 1.0, np.linalg.det(Vt.T @ U.T)]) @ U.T
+    return R, cb - R @ ca
+
+
+def _dome_match(cyl: Cylinders, geo: DomeGeometry) -> np.ndarray:
+    """Which of the dome file's cylinders (index into ``geo``) each segmented one is, from their axes alone: the
+    rotation that takes two file axes onto two found ones at the same angle, the one that puts most axes on each
+    other (within 2 deg). The layout's pair angles differ, so one pair fixes it."""
+    A, G = cyl.axes, geo.axes
+    i, j = 0, int(np.argmin(np.abs(A @ A[0])))  # the found pair nearest a right angle
+    best, match = -1, None
+    for a, b in itertools.permutations(range(len(G)), 2):
+        if abs(G[a] @ G[b] - A[i] @ A[j]) > 0.02:
+            continue
+        R, _ = _kabsch(np.array([G[a], G[b], np.cross(G[a], G[b])]), np.array([A[i], A[j], np.cross(A[i], A[j])]))
+        d = (G @ R.T) @ A.T
+        m = np.argmax(d, axis=0)
+        score = int(np.sum(d[m, np.arange(len(A))] > np.cos(np.radians(2.0))))
+        if score > best:
+            best, match = score, m
+    if match is None or best < len(A) or len(set(match.tolist())) < len(A):
+        raise CalibrationError(f"the {len(A)} cylinders found in the CT do not match the dome file's layout "
+                               f"({best if best > 0 else 0} of them do): is the CT of this dome?")
+    return match
+
+
+def _dome_distances(spec: DomeSpec, geo: DomeGeometry, p: np.ndarray, cyl: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distances (mm, negative inside) at points ``p`` (n, 3) of the dome frame of the foam cap and of the
+    cylinder ``cyl`` (n,) index of each point (the nearest: the cylinders are far apart beside the band)."""
+    q = p - geo.centre
+    rq = np.linalg.norm(q, axis=1)
+    outside = rq - spec.sphere_radius_mm
+    foam = np.maximum(outside, -p[:, 2])
+    along = np.einsum("ij,ij->i", q, geo.axes[cyl])
+    rad = np.sqrt(np.maximum(rq ** 2 - along ** 2, 0.0))
+    plastic = np.maximum(np.maximum(rad - geo.radius_mm, spec.sphere_radius_mm - geo.length_mm - along), outside)
+    return foam, plastic
+
+
+def fit_dome_ct(vol: CtVolume, dome: DomeSpec, cyl: Cylinders) -> Cylinders:
+    """The cylinders ``cyl`` (:func:`segment_cylinders`) refined by fitting the dome file's geometry, as one rigid
+    body, to the CT's voxels around them; the same cylinders in the same order, their ends and axes the fitted
+    pose's, ``lengths_mm`` and ``centroids`` the segmented ones, and :attr:`Cylinders.fit` its record.
+
+    The model of the volume: the foam cap's and the plastic's fractions per voxel (partial volume: a linear ramp of
+    the signed distance across one voxel), each blurred by a Gaussian whose width is fitted with the pose, and
+    ``a + b F + c P`` of them (air, foam and plastic levels, solved for at every step), compared with the voxels
+    within :data:`FIT_BAND_MM` of a cylinder's surface. Nothing of the scanner is assumed but a Gaussian blur.
+    Why: a cylinder's end located on its own profile is off by its partial volume (where the edge falls between
+    voxel centres) and by the noise of the few voxels it crosses, ~0.015 mm RMS at 0.5 mm voxels and 20 HU (0.010
+    mm with no noise); the ten cylinders' ~48 000 voxels fitted together put them within a few micrometres
+    (bench/RESULTS.md). Raises :class:`CalibrationError` where the found cylinders do not match the file's layout,
+    or the fit moves them more than :data:`FIT_MOVE_MM`."""
+    geo = DomeGeometry.from_spec(dome)
+    match = _dome_match(cyl, geo)
+    R0, t0 = _kabsch(geo.ends[match], cyl.ends)
+    voxel = float(np.mean(vol.voxel_mm))
+    shape = np.array(vol.hu.shape[::-1])  # (cols, rows, slices)
+    # per cylinder, the box of voxels around it that the blur of its band reaches, and the band's voxels in it
+    reach = FIT_BAND_MM + 4 * 0.5 + geo.radius_mm + voxel
+    boxes = []
+    for k, m in enumerate(match):
+        mid = cyl.ends[k] - 0.5 * geo.length_mm * cyl.axes[k]
+        span = 0.5 * geo.length_mm + reach
+        lo = np.clip(np.floor(vol.patient_to_index(mid - span)[0]).astype(int), 0, shape - 1)
+        hi = np.clip(np.ceil(vol.patient_to_index(mid + span)[0]).astype(int), 0, shape - 1)
+        lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
+        ijk = np.stack(np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi)), indexing="ij"), -1)
+        P = vol.index_to_patient(ijk.reshape(-1, 3))
+        _, plastic = _dome_distances(dome, geo, (P - t0) @ R0, np.full(len(P), m))
+        band = (np.abs(plastic) < FIT_BAND_MM).reshape(ijk.shape[:3])
+        boxes.append((m, P, ijk.shape[:3], band, vol.hu[lo[2]:hi[2] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+                      .transpose(2, 1, 0)[band].astype(np.float64)))
+    obs = np.concatenate([b[4] for b in boxes])
+
+    def pose(x):
+        return rodrigues_to_matrix(x[:3]) @ R0, t0 + x[3:6]
+
+    def design(x):
+        R, t = pose(x)
+        s = np.exp(x[6]) / voxel  # the blur in voxels (a voxel's ramp is in the fractions already)
+        cols = []
+        for m, P, box_shape, band, _ in boxes:
+            foam, plastic = _dome_distances(dome, geo, (P - t) @ R, np.full(len(P), m))
+            F = np.clip(0.5 - foam / voxel, 0.0, 1.0).reshape(box_shape)
+            Pl = np.clip(0.5 - plastic / voxel, 0.0, 1.0).reshape(box_shape)
+            cols.append(np.stack([ndimage.gaussian_filter(F, s, mode="nearest")[band],
+                                  ndimage.gaussian_filter(Pl, s, mode="nearest")[band]], axis=1))
+        c = np.concatenate(cols)
+        return np.c_[np.ones(len(c)), c]
+
+    def resid(x):
+        B = design(x)
+        return B @ np.linalg.lstsq(B, obs, rcond=None)[0] - obs
+
+    x0 = np.r_[np.zeros(6), np.log(voxel)]
+    sol = least_squares(resid, x0, method="lm", x_scale=np.r_[1e-3, 1e-3, 1e-3, 0.01, 0.01, 0.01, 0.1])
+    R, t = pose(sol.x)
+    ends = geo.ends[match] @ R.T + t
+    moved = float(np.median(np.linalg.norm(ends - cyl.ends, axis=1)))
+    if moved > FIT_MOVE_MM:
+        raise CalibrationError(f"{vol.folder}: the dome file's geometry fitted to the CT moves the cylinders' ends by "
+                               f"{moved:.2f} mm (median) from where the CT shows them (at most {FIT_MOVE_MM} mm): "
+                               "is the CT of this dome, and its file's layout the one built?")
+    fit = {"voxels": int(len(obs)), "blur_mm": round(float(np.exp(sol.x[6])), 4),
+           "rms_hu": round(float(np.sqrt(np.mean(sol.fun ** 2))), 2), "moved_mm": round(moved, 4)}
+    return Cylinders(ends, geo.axes[match] @ R.T, cyl.lengths_mm, cyl.centroids, fit)
 
 
 @dataclass

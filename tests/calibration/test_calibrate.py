@@ -105,7 +105,7 @@ def test_ct_series_passes_dciodvfy(sessions):
 
 def test_cylinders_are_found_at_their_true_ends(sessions):
     from xray6d.calibration.ct import read_ct_series
-    from xray6d.calibration.dome import segment_cylinders
+    from xray6d.calibration.dome import fit_dome_ct, segment_cylinders
     from xray6d.calibration.frames import transform_points
     from xray6d.calibration.targets import load_target
 
@@ -120,6 +120,31 @@ def test_cylinders_are_found_at_their_true_ends(sessions):
     d = np.linalg.norm(found[:, None] - true_ends[None], axis=2).min(1)
     assert len(found) == 10 and np.all(d < 0.1), d
     assert np.allclose(cyl.lengths_mm, dome.spec.cylinder_length_mm, atol=0.15)
+    # the dome file's geometry fitted to the voxels: the ends within a few micrometres, several times nearer
+    fit = fit_dome_ct(vol, dome.spec, cyl)
+    d_fit = np.linalg.norm(transform_points(vol.T_iso_from_patient, fit.ends)[:, None] - true_ends[None], axis=2).min(1)
+    assert np.sqrt(np.mean(d_fit ** 2)) < 0.01 and np.sqrt(np.mean(d_fit ** 2)) < 0.5 * np.sqrt(np.mean(d ** 2)), \
+        (d_fit, d)
+    assert np.allclose(fit.lengths_mm, cyl.lengths_mm) and fit.fit["moved_mm"] < 0.05
+    # the CT's own noise is what is left (the default lab's CBCT: 20 HU)
+    assert 15 < fit.fit["rms_hu"] < 30 and 0.2 < fit.fit["blur_mm"] < 0.8
+
+
+def test_a_dome_file_that_is_not_the_scanned_dome_is_refused(sessions):
+    from xray6d.calibration.ct import read_ct_series
+    from xray6d.calibration.dome import fit_dome_ct, segment_cylinders
+    from xray6d.calibration.intrinsics import CalibrationError
+    from xray6d.calibration.targets import load_target
+
+    _, s = sessions
+    vol = read_ct_series(s["default", "calib_dome"] / "ct")
+    dome = load_target(FIXTURES / "targets" / "dome.yaml")
+    cyl = segment_cylinders(vol, dome.spec)
+    layout = [list(c) for c in dome.spec.cylinders]
+    layout[3][1] += 40.0  # one cylinder elsewhere: no rotation puts all ten axes on the file's
+    other = dome.spec.model_copy(update={"cylinders": [tuple(c) for c in layout]})
+    with pytest.raises(CalibrationError, match="do not match the dome file's layout"):
+        fit_dome_ct(vol, other, cyl)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
