@@ -46,6 +46,8 @@ class DomeFile(Strict):
     #: (6, 4 + n) derivative of that rotation vector and translation by the camera's fx, fy, cx, cy and coefficients
     d_intrinsics: list[list[float]] | None = None
     cylinders: int | None = None
+    #: how the dome file's geometry was fitted to the CT (voxels, blur_mm, rms_hu, moved_mm; calibration.dome.fit_dome_ct)
+    ct_fit: dict | None = None
     session: str | None = None
     camera: str | None = None
     views_used: list[str] = []
