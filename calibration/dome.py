@@ -203,6 +203,7 @@ def fit_dome_ct(vol: CtVolume, dome: DomeSpec, cyl: Cylinders) -> Cylinders:
     voxel = float(np.mean(vol.voxel_mm))
     shape = np.array(vol.hu.shape[::-1])  # (cols, rows, slices)
     # per cylinder, the box of voxels around it that the blur of its band reaches, and the band's voxels in it
+    # (4 sigma of a blur up to 0.5 mm beyond the band: a wider one, fitted, meets the box's edge a little sooner)
     reach = FIT_BAND_MM + 4 * 0.5 + geo.radius_mm + voxel
     boxes = []
     for k, m in enumerate(match):
@@ -224,7 +225,7 @@ def fit_dome_ct(vol: CtVolume, dome: DomeSpec, cyl: Cylinders) -> Cylinders:
 
     def design(x):
         R, t = pose(x)
-        s = np.exp(x[6]) / voxel  # the blur in voxels (a voxel's ramp is in the fractions already)
+        s = np.exp(x[6]) / np.abs(np.asarray(vol.voxel_mm, dtype=np.float64))  # the blur in voxels, per axis
         cols = []
         for m, P, box_shape, band, _ in boxes:
             foam, plastic = _dome_distances(dome, geo, (P - t) @ R, np.full(len(P), m))
