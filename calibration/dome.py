@@ -169,20 +169,6 @@ def _dome_match(cyl: Cylinders, geo: DomeGeometry) -> np.ndarray:
     return match
 
 
-def _dome_distances(spec: DomeSpec, geo: DomeGeometry, p: np.ndarray, cyl: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Signed distances (mm, negative inside) at points ``p`` (n, 3) of the dome frame of the foam cap and of the
-    cylinder ``cyl`` (n,) index of each point (the nearest: the cylinders are far apart beside the band)."""
-    q = p - geo.centre
-    rq = np.linalg.norm(q, axis=1)
-    outside = rq - spec.sphere_radius_mm
-    foam = np.maximum(outside, -p[:, 2])
-    along = np.einsum("ij,ij->i", q, geo.axes[cyl])
-    rad = np.sqrt(np.maximum(rq ** 2 - along ** 2, 0.0))
-    plastic = np.maximum(np.maximum(rad - geo.radius_mm, spec.sphere_radius_mm - geo.length_mm - along), outside)
-    return foam, plastic
-
-
 def fit_dome_ct(vol: CtVolume, dome: DomeSpec, cyl: Cylinders) -> Cylinders:
     """The cylinders ``cyl`` (:func:`segment_cylinders`) refined by fitting the dome file's geometry, as one rigid
     body, to the CT's voxels around them; the same cylinders in the same order, their ends and axes the fitted
@@ -214,7 +200,7 @@ def fit_dome_ct(vol: CtVolume, dome: DomeSpec, cyl: Cylinders) -> Cylinders:
         lo, hi = np.minimum(lo, hi), np.maximum(lo, hi)
         ijk = np.stack(np.meshgrid(*(np.arange(a, b + 1) for a, b in zip(lo, hi)), indexing="ij"), -1)
         P = vol.index_to_patient(ijk.reshape(-1, 3))
-        _, plastic = _dome_distances(dome, geo, (P - t0) @ R0, np.full(len(P), m))
+        _, plastic = geo.signed_distances((P - t0) @ R0, np.full(len(P), m))
         band = (np.abs(plastic) < FIT_BAND_MM).reshape(ijk.shape[:3])
         boxes.append((m, P, ijk.shape[:3], band, vol.hu[lo[2]:hi[2] + 1, lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
                       .transpose(2, 1, 0)[band].astype(np.float64)))
@@ -228,7 +214,7 @@ def fit_dome_ct(vol: CtVolume, dome: DomeSpec, cyl: Cylinders) -> Cylinders:
         s = np.exp(x[6]) / np.abs(np.asarray(vol.voxel_mm, dtype=np.float64))  # the blur in voxels, per axis
         cols = []
         for m, P, box_shape, band, _ in boxes:
-            foam, plastic = _dome_distances(dome, geo, (P - t) @ R, np.full(len(P), m))
+            foam, plastic = geo.signed_distances((P - t) @ R, np.full(len(P), m))
             F = np.clip(0.5 - foam / voxel, 0.0, 1.0).reshape(box_shape)
             Pl = np.clip(0.5 - plastic / voxel, 0.0, 1.0).reshape(box_shape)
             cols.append(np.stack([ndimage.gaussian_filter(F, s, mode="nearest")[band],

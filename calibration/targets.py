@@ -103,6 +103,7 @@ class DomeGeometry:
     ends: np.ndarray
     radius_mm: float
     length_mm: float
+    sphere_radius_mm: float
 
     @classmethod
     def from_spec(cls, spec: DomeSpec) -> "DomeGeometry":
@@ -110,7 +111,31 @@ class DomeGeometry:
         centre = np.array([0.0, 0.0, spec.height_mm - R])
         a = np.radians(np.asarray(spec.cylinders, dtype=np.float64))
         axes = np.stack([np.sin(a[:, 0]) * np.cos(a[:, 1]), np.sin(a[:, 0]) * np.sin(a[:, 1]), np.cos(a[:, 0])], 1)
-        return cls(centre, axes, centre + R * axes, spec.cylinder_diameter_mm / 2, spec.cylinder_length_mm)
+        return cls(centre, axes, centre + R * axes, spec.cylinder_diameter_mm / 2, spec.cylinder_length_mm, R)
+
+    def signed_distances(self, p: np.ndarray, cylinder: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distances (mm, negative inside) at points ``p`` (..., 3) of the dome frame: of the foam cap (the
+        sphere cut by the base plane) and of the plastic, the cylinders each cut by the sphere. ``cylinder``
+        (...,) the index of the one cylinder each point is measured against; None: the nearest of them all (the
+        union of the cylinders). The simulator's CBCT and :func:`xray6d.calibration.dome.fit_dome_ct` share this
+        one geometry, so that the fit models the same solid the volume was drawn from."""
+        q = p - self.centre
+        rq = np.linalg.norm(q, axis=-1)
+        outside = rq - self.sphere_radius_mm
+        foam = np.maximum(outside, -p[..., 2])
+        inner = self.sphere_radius_mm - self.length_mm
+
+        def plastic_of(along: np.ndarray) -> np.ndarray:  # along: the points' distance along the axis
+            rad = np.sqrt(np.maximum(rq ** 2 - along ** 2, 0.0))
+            return np.maximum(np.maximum(rad - self.radius_mm, inner - along), outside)
+
+        if cylinder is not None:
+            return foam, plastic_of(np.einsum("...j,...j->...", q, self.axes[cylinder]))
+        plastic = plastic_of(q @ self.axes[0])
+        for axis in self.axes[1:]:
+            plastic = np.minimum(plastic, plastic_of(q @ axis))
+        return foam, plastic
 
     def pair_distances(self) -> np.ndarray:
         i, j = np.triu_indices(len(self.ends), 1)

@@ -32,17 +32,10 @@ def _ramp(signed_distance: np.ndarray, voxel: float) -> np.ndarray:
 
 def dome_hu(dome: Dome, p_dome: np.ndarray, voxel_mm: float) -> np.ndarray:
     """HU at points (..., 3) of the dome frame with partial volume over a voxel of ``voxel_mm``."""
-    g, s = dome.geometry, dome.spec
-    q = p_dome - g.centre
-    rq = np.linalg.norm(q, axis=-1)
-    foam = _ramp(np.maximum(rq - s.sphere_radius_mm, -p_dome[..., 2]), voxel_mm)
-    plastic = np.zeros_like(foam)
-    inner = s.sphere_radius_mm - g.length_mm
-    for axis in g.axes:
-        along = q @ axis
-        rad = np.sqrt(np.maximum(rq ** 2 - along ** 2, 0.0))
-        sd = np.maximum(np.maximum(rad - g.radius_mm, inner - along), rq - s.sphere_radius_mm)
-        plastic = np.maximum(plastic, _ramp(sd, voxel_mm))
+    s = dome.spec
+    foam_mm, plastic_mm = dome.geometry.signed_distances(p_dome)
+    # The ramp is monotone, so the union's nearest distance gives each voxel its largest cylinder fraction.
+    foam, plastic = _ramp(foam_mm, voxel_mm), _ramp(plastic_mm, voxel_mm)
     return AIR_HU + (s.foam_hu - AIR_HU) * foam + (s.plastic_hu - s.foam_hu) * plastic
 
 
