@@ -56,6 +56,7 @@ bench: bootstrap
 	$(PY) bench/train.py
 	$(PY) bench/calibrate.py --budget
 	$(PY) bench/label.py --frames 300 --screw-frames 120 --budget
+	$(PY) bench/bulge.py --seeds 1-9
 	$(PY) bench/kill_resume.py --kills 50
 
 clean:

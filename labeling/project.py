@@ -233,6 +233,15 @@ def _optical(job: FrameJob, rec: dict) -> tuple[np.ndarray | None, str | None]:
     return gray, None
 
 
+#: The first pass fits a flat board to a board that may bulge, so its gates allow the bulge's misfit: on 0.8 mm
+#: bulges, 19 of a session's 44 views fit a flat board 0.5-0.9 px RMS, over the labeling gate, and those are the
+#: steep views, which see the heights best. With them (and the shape's own outliers left out,
+#: :func:`xray6d.labeling.shape.estimate_shape`) the label rotation on three such labs went from 0.021-0.036 deg
+#: off to 0.006-0.017 (median; bench/RESULTS.md). Every frame is then labeled under the full gates.
+SHAPE_PASS_RMS_PX = 2.0
+SHAPE_PASS_RANSAC_PX = 4.0
+
+
 def observe_frame(job: FrameJob, rec: dict) -> dict:
     """The first pass over a frame: ChArUco corners and the board pose on a flat board, for the board-shape
     estimate (:mod:`xray6d.labeling.shape`). Returns ``frame``, ``detected`` (ids, px) and, where the pose passed the gates,
@@ -243,7 +252,9 @@ def observe_frame(job: FrameJob, rec: dict) -> dict:
         return out
     prep = _prepared(job)
     T_board_from_obj = job.geo.T_board_from_obj[int(rec["placement"])]
-    bp = board_pose(gray, prep.detector, [(prep.hull, T_board_from_obj)], job.gates)
+    g = job.gates
+    gates = replace(g, max_rms_px=max(g.max_rms_px, SHAPE_PASS_RMS_PX), ransac_px=max(g.ransac_px, SHAPE_PASS_RANSAC_PX))
+    bp = board_pose(gray, prep.detector, [(prep.hull, T_board_from_obj)], gates)
     out["detected"] = bp.detected
     if bp.status == "ok":
         out["used"], out["T"] = bp.used, bp.T_cam_from_board

@@ -30,7 +30,8 @@ SMOOTH_MM = 30.0
 #: Degree of that local fit. A quadratic's slope at the instrument, fitted to the ring of corners around it, is biased
 #: by the surface's odd higher-order terms, and the labels overstated the tilt under the instrument: on 0.8 mm bulges
 #: of 300 mm wavelength, 0.12-0.19 deg of label rotation (median over a session). A quintic brings that to
-#: 0.018-0.053 deg (issue 31 §2, bench/RESULTS.md). Even terms do not move the slope at the centre of a symmetric ring.
+#: 0.018-0.053 deg, and the heights measured better (:func:`estimate_shape`) to 0.006-0.017 (issue 31 §2,
+#: bench/RESULTS.md). Even terms do not move the slope at the centre of a symmetric ring.
 DEGREE = 5
 _TERMS = [(i, n - i) for n in range(DEGREE + 1) for i in range(n, -1, -1)]
 
@@ -152,29 +153,50 @@ def _project(T: np.ndarray, P: np.ndarray, camera: CameraModel) -> np.ndarray:
     return cv2.projectPoints(P, matrix_to_rodrigues(T[:3, :3]), T[:3, 3], K, dist)[0].reshape(-1, 2)
 
 
+#: Under the surface found so far, an observation more than OUTLIER_SIGMAS of its view's own robust sigma (at least
+#: OUTLIER_FLOOR_PX) from where the surface puts it is left out of the next round. In the steep views that see the
+#: heights best, a few foreshortened corners are refined 0.3-1.3 px off (1 % of the observations); least squares
+#: over every observation alike spread them over their neighbours' heights: on 0.8 mm bulges the heights came out
+#: 6-11 um RMS off instead of 3, and the slope under the instrument 0.014-0.029 deg from what exact heights give
+#: instead of 0.007-0.011 (bench/RESULTS.md, issue 31 §2).
+OUTLIER_SIGMAS = 5.0
+OUTLIER_FLOOR_PX = 0.15
+
+
+def _view_sigma(r: np.ndarray) -> float:
+    """Robust 1-sigma per coordinate (px) of residuals ``r`` (n, 2): the median of their lengths, which for a
+    round Gaussian is sigma sqrt(2 ln 2)."""
+    return float(np.median(np.linalg.norm(r, axis=1)) / np.sqrt(2 * np.log(2)))
+
+
 def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board: BoardSpec, camera: CameraModel,
-                   iterations: int = 6) -> BoardShape:
+                   iterations: int = 8) -> BoardShape:
     """The board's shape from views (corner ids (n,), distorted px (n, 2), first ``T_cam_from_board`` (4, 4)) of
-    one session, each already cleared of corners near the instrument."""
+    one session, each already cleared of corners near the instrument.
+
+    Heights and poses alternate: each corner's height is solved from its views with the poses held, then each pose
+    refitted to the corners at their heights. Each view is weighted by its own noise (a steep view's foreshortened
+    corners are found less exactly, and sees the heights best), and from the second round on the observations that
+    the surface leaves :data:`OUTLIER_SIGMAS` robust sigmas off are left out."""
     P = board.corners_board.copy()
     N = len(P)
     Ts = [np.asarray(T, np.float64).copy() for _, _, T in views]
     views = [(ids, camera.pnp_points(uv), T) for ids, uv, T in views]
     K, dist = camera.pnp_K_dist
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
+    keep = [np.ones(len(ids), bool) for ids, _, _ in views]
+    sigma = np.ones(len(views))  # each view's robust 1-sigma per coordinate, px (1 until the first round measures it)
     info = np.zeros(N)
-    for _ in range(iterations):
+    for it in range(iterations):
         num, info = np.zeros(N), np.zeros(N)
-        sq, n_obs = 0.0, 0
-        for (ids, uv, _), T in zip(views, Ts):
-            X = P[ids]
+        for k, ((ids, uv, _), T) in enumerate(zip(views, Ts)):
+            m = keep[k]
+            X = P[ids[m]]
             u0 = _project(T, X, camera)
             J = (_project(T, X + [0.0, 0.0, 0.01], camera) - u0) / 0.01  # d(uv)/dz per corner
-            r = uv - u0
-            sq += float(np.sum(r ** 2))
-            n_obs += r.size
-            np.add.at(num, ids, (J * r).sum(1))
-            np.add.at(info, ids, (J * J).sum(1))
+            r = uv[m] - u0
+            np.add.at(num, ids[m], (J * r).sum(1) / sigma[k] ** 2)
+            np.add.at(info, ids[m], (J * J).sum(1) / sigma[k] ** 2)
         seen = info > 0
         P[seen, 2] += num[seen] / info[seen]
         # Gauge: the best-fit plane of the heights is a change of board frame; take it out, refit the poses.
@@ -183,15 +205,29 @@ def estimate_shape(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board
         plane = np.linalg.lstsq(A * w[:, None], P[seen, 2] * w, rcond=None)[0]
         P[:, 2] -= np.c_[np.ones(N), P[:, 0], P[:, 1]] @ plane
         for k, ((ids, uv, _), T) in enumerate(zip(views, Ts)):
+            m = keep[k]
             rvec = matrix_to_rodrigues(T[:3, :3]).reshape(3, 1)
-            rvec, tvec = cv2.solvePnPRefineLM(P[ids], uv, K, dist, rvec, T[:3, 3].reshape(3, 1).copy(), crit)
+            rvec, tvec = cv2.solvePnPRefineLM(P[ids[m]], uv[m], K, dist, rvec, T[:3, 3].reshape(3, 1).copy(), crit)
             Ts[k] = transform_from_rvec(rvec, tvec)
+        if it < iterations - 1:
+            # Each view's noise under the surface found so far, and from the second round on (once the poses
+            # have followed the heights away from the flat start) its outliers.
+            for k, ((ids, uv, _), T) in enumerate(zip(views, Ts)):
+                r = uv - _project(T, P[ids], camera)
+                s = max(_view_sigma(r[keep[k]]), 0.01)
+                if it >= 1:
+                    keep[k] = np.linalg.norm(r, axis=1) < max(OUTLIER_SIGMAS * s, OUTLIER_FLOOR_PX)
+                    if keep[k].sum() < 6:  # a view the surface does not explain: it keeps its weight, not its say
+                        keep[k][:] = True
+                sigma[k] = s
     w = info / info.max()
     shape = BoardShape(tuple(map(tuple, P[:, :2])), tuple(map(float, P[:, 2])), tuple(map(float, w)), len(views))
     seen = info > 0
     resid = P[seen, 2] - shape.z(P[seen, 0], P[seen, 1])
-    # Each height's 1-sigma from its information and the corners' residual noise (px^2 per coordinate).
-    s2 = sq / max(n_obs - N - 6 * len(views), 1)
-    sd = np.where(seen, np.sqrt(s2 / np.where(seen, info, 1.0)), 0.0)
+    # Each height's 1-sigma from its information, the views weighted by their measured noise (px per coordinate),
+    # which the fit's own parameters (heights and poses) have taken a little out of the residuals.
+    n_obs = 2 * sum(int(m.sum()) for m in keep)
+    dof = np.sqrt(n_obs / max(n_obs - int(seen.sum()) - 6 * len(views), 1))
+    sd = np.where(seen, dof / np.sqrt(np.where(seen, info, 1.0)), 0.0)
     return BoardShape(shape.corner_xy, shape.corner_z, shape.corner_w, len(views), float(np.sqrt(np.mean(resid ** 2))),
                       tuple(map(float, sd)))

@@ -121,6 +121,24 @@ def test_the_print_scale_and_the_board_shape_are_absorbed(cube_session, tmp_path
     assert rep["truth_error"]["add_mm_median"] < 0.5 * e_flat["add_mm_median"], (rep["truth_error"], e_flat)
 
 
+def test_a_bulged_board_keeps_its_steep_views_and_its_tilt(tmp_path):
+    """A board bulging 0.8 mm over ~300 mm (issue 31 §2): a flat board fits its steep views 0.5-0.9 px off, and
+    the shape's first pass, which fits a flat board, must still take them (they see the heights best); the
+    label's rotation then comes out within 0.02 deg of truth (median; 0.014 measured on this lab, 0.036 when those
+    views were left out and the shape fitted by least squares over every corner alike)."""
+    from xray6d.hardware.sim.knobs import load_knobs, plan_with_knobs
+
+    knobs = load_knobs(FIXTURES / "sim" / "default.yaml")
+    knobs = knobs.model_copy(update={"board": knobs.board.model_copy(update={
+        "flatness_mm": 0.8, "flatness_wavelength_mm": 300.0, "flatness_seed": 3})})
+    session = acquire(plan_with_knobs("demo_cube", tmp_path / "lab", knobs), tmp_path / "session")
+    res = label_session(session, truth_calibration(session, tmp_path / "calib"), tmp_path / "ds", jobs=2)
+    rep = json.loads((res.out / "report.json").read_text())
+    # every frame that is labeled has had its say in the shape (25 of 43 before)
+    assert rep["board_shape"][str(session.resolve())]["views"] >= rep["counts"]["labeled"] >= 40, rep["counts"]
+    assert rep["truth_error"]["rot_deg_median"] < 0.02, rep["truth_error"]
+
+
 def test_labels_from_calibrate_output(cube_session, calibrated, sessions, tmp_path):
     """The whole chain as a lab runs it: calibration from `calibrate`, never from truth."""
     root, _ = sessions
