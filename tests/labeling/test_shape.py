@@ -27,15 +27,15 @@ def _height(xy: np.ndarray) -> np.ndarray:
     return -0.8 * np.cos(2 * np.pi * (xy[..., 0] / 290 + 0.15)) * np.cos(2 * np.pi * (xy[..., 1] / 330 - 0.2))
 
 
-def _views(seed: int, outliers: bool):
+def _views(seed: int):
     """Views (ids, distorted px, flat-board PnP pose) of the bent board from 40 poses 0-70 deg from its normal,
-    the corners within 30 mm of the board's centre hidden (the instrument). Noise 0.03 px per coordinate over
-    cos(tilt), and with ``outliers`` 1.5 % of the corners of views steeper than 55 deg found 0.4-1.3 px off."""
+    the corners within 30 mm of the board's centre hidden (the instrument), with noise 0.03 px per coordinate over
+    cos(tilt); and each view's tilt (rad)."""
     rng = np.random.default_rng(seed)
     P = BOARD.corners_board.copy()
     P[:, 2] = _height(P[:, :2])
     hidden = np.hypot(*(P[:, :2] - CENTRE).T) < 30
-    views = []
+    views, tilts = [], []
     while len(views) < 40:
         tilt = np.radians(rng.uniform(0, 70))
         R = rodrigues_to_matrix([tilt, 0.0, 0.0]) @ rodrigues_to_matrix([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
@@ -45,14 +45,29 @@ def _views(seed: int, outliers: bool):
         ids = np.flatnonzero(inside)
         if len(ids) < 30:
             continue
-        uv = uv[ids] + rng.normal(0, 0.03 / np.cos(tilt), (len(ids), 2))
-        if outliers and tilt > np.radians(55):
-            bad = rng.random(len(ids)) < 0.015 * 40 / 7  # ~1.5 % of all observations, in the steep views
-            ang = rng.uniform(0, 2 * np.pi, bad.sum())
-            uv[bad] += rng.uniform(0.4, 1.3, bad.sum())[:, None] * np.c_[np.cos(ang), np.sin(ang)]
-        ok, rvec, tvec = cv2.solvePnP(BOARD.corners_board[ids], uv, K_CAM, DIST, flags=cv2.SOLVEPNP_SQPNP)
-        views.append((ids, uv, transform_from_rvec(rvec, tvec)))
-    return views, P, hidden
+        views.append(_view(ids, uv[ids] + rng.normal(0, 0.03 / np.cos(tilt), (len(ids), 2))))
+        tilts.append(tilt)
+    return views, np.array(tilts), P
+
+
+def _view(ids: np.ndarray, uv: np.ndarray):
+    ok, rvec, tvec = cv2.solvePnP(BOARD.corners_board[ids], uv, K_CAM, DIST, flags=cv2.SOLVEPNP_SQPNP)
+    return ids, uv, transform_from_rvec(rvec, tvec)
+
+
+def _with_outliers(views, tilts: np.ndarray, seed: int):
+    """The same views with 1.5 % of all observations, drawn among those of the views steeper than 55 deg, moved
+    0.4-1.3 px in a random direction (each such view's flat-board pose found again)."""
+    rng = np.random.default_rng(seed + 1000)
+    steep = [k for k, t in enumerate(tilts) if t > np.radians(55)]
+    obs = [(k, j) for k in steep for j in range(len(views[k][0]))]
+    n_bad = int(round(0.015 * sum(len(v[0]) for v in views)))
+    out = [(ids, uv.copy(), T) for ids, uv, T in views]
+    for i in rng.choice(len(obs), min(n_bad, len(obs)), replace=False):
+        k, j = obs[i]
+        ang = rng.uniform(0, 2 * np.pi)
+        out[k][1][j] += rng.uniform(0.4, 1.3) * np.array([np.cos(ang), np.sin(ang)])
+    return [_view(ids, uv) if k in steep else (ids, uv, T) for k, (ids, uv, T) in enumerate(out)]
 
 
 def _errors(shape, P):
@@ -72,13 +87,13 @@ def _errors(shape, P):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_a_few_corners_found_off_in_steep_views_do_not_bend_the_shape(seed):
-    """With 1.5 % of the steep views' corners a pixel off, the heights are as good as without them (RMS within
-    1.3x, and under 8 um; 4.7-6.1 um measured), the slope at the centre within 0.012 deg of what exact heights
-    give, and each height's predicted 1-sigma is its error's size (RMS ratio 0.6-1.5). Least squares over all
-    observations alike, as before 2026-12-24, gave 1.8-3.4x the heights' error here and slopes 0.015-0.034 deg
-    off."""
-    clean, P, _ = _views(seed, outliers=False)
-    dirty, _, _ = _views(seed, outliers=True)
+    """With 1.5 % of the observations, in the steep views, a pixel off, the heights are as good as from the same
+    views without them (RMS within 1.3x, and under 8 um; 0.99-1.02x and 4.9-6.0 um measured), the slope at the
+    centre within 0.012 deg of what exact heights give, and each height's predicted 1-sigma is its error's size
+    (RMS ratio 0.6-1.5). Least squares over all observations alike, as before 2026-12-24, gave 1.9-2.9x the heights'
+    error here."""
+    clean, tilts, P = _views(seed)
+    dirty = _with_outliers(clean, tilts, seed)
     e_clean, _, _ = _errors(estimate_shape(clean, BOARD, CAMERA), P)
     e, sd, slope = _errors(estimate_shape(dirty, BOARD, CAMERA), P)
     rms, rms_clean = np.sqrt(np.mean(e ** 2)), np.sqrt(np.mean(e_clean ** 2))
