@@ -30,8 +30,8 @@ SMOOTH_MM = 30.0
 #: Degree of that local fit. A quadratic's slope at the instrument, fitted to the ring of corners around it, is biased
 #: by the surface's odd higher-order terms, and the labels overstated the tilt under the instrument: on 0.8 mm bulges
 #: of 300 mm wavelength, 0.12-0.19 deg of label rotation (median over a session). A quintic brings that to
-#: 0.018-0.053 deg, and the heights measured better (:func:`estimate_shape`) to 0.006-0.017 (issue 31 §2,
-#: bench/RESULTS.md). Even terms do not move the slope at the centre of a symmetric ring.
+#: 0.018-0.053 deg, and the heights measured better (:func:`estimate_shape`) to 0.004-0.017 over nine bulges
+#: (issue 31 §2, bench/RESULTS.md). Even terms do not move the slope at the centre of a symmetric ring.
 DEGREE = 5
 _TERMS = [(i, n - i) for n in range(DEGREE + 1) for i in range(n, -1, -1)]
 
