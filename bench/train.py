@@ -117,54 +117,51 @@ def images_per_s(data: Path, variant: str, img: int, batch: int, steps: int = 6,
     return n / (time.perf_counter() - t0)
 
 
-class BudgetSpent(Exception):
-    """Raised after an epoch when another would end past the budget; the epoch's checkpoints are already written."""
-
-
-def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict, deadline: float | None = None):
+def _epoch_row(t0: float, stage: str, epochs: int, curve: list, last: dict):
     """on_epoch for train(): the learning curve [stage, epoch, wall s, val ADD 0.1d %, rot modulo view (median)]
-    and a line on stderr. With ``deadline`` (a ``time.perf_counter()`` value), :class:`BudgetSpent` once the next
-    epoch, as long as the last one, would end after it: the probe's epoch count can overrun (a 60-minute run planned
-    60 zoom-in epochs that would have taken 70 minutes)."""
-    previous = [time.perf_counter()]
+    and a line on stderr."""
 
     def on_epoch(row):
-        now = time.perf_counter()
-        took, previous[0] = now - previous[0], now
         last.update(row)
         curve.append([stage, row["epoch"] + 1, round(time.perf_counter() - t0), round(row["add_0.1d"], 2),
                       round(row["rot_view_deg_median"], 2)])
         print(f"{stage} epoch {row['epoch'] + 1}/{epochs}  kp {row['loss_kp']:.4f}  "
               f"ADD 0.1d {row['add_0.1d']:.1f} % (modulo the view {row['add_0.1d_view']:.1f} %)  "
               f"kp {row['kp_px_mean']:.2f} px  centre {row['centre_px_mean']:.2f} px  t {row['trans_mm_mean']:.2f} mm  "
-              f"R {row['rot_view_deg_median']:.2f} deg median modulo the view  {time.perf_counter() - t0:.0f} s",
-              file=sys.stderr, flush=True)
-        if deadline is not None and row["epoch"] + 1 < epochs and now + took > deadline:
-            raise BudgetSpent(f"{stage} stage stopped after epoch {row['epoch'] + 1} of {epochs}: the next would "
-                              f"end {now + took - deadline:.0f} s past the budget")
+              f"R {row['rot_view_deg_median']:.2f} deg median modulo the view  lr {row['lr']:.2e}  "
+              f"{time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
 
     return on_epoch
 
 
-def _point_row(t0: float, epochs: int, curve: list, last: dict, deadline: float | None = None):
+def _point_row(t0: float, epochs: int, curve: list, last: dict):
     """on_epoch for a point-stage run: as :func:`_epoch_row`, with the points' own figures on the line."""
-    previous = [time.perf_counter()]
 
     def on_epoch(row):
         now = time.perf_counter()
-        took, previous[0] = now - previous[0], now
         last.update(row)
         curve.append(["points", row["epoch"] + 1, round(now - t0), round(row["add_0.1d"], 2),
                       round(row["rot_view_deg_median"], 3)])
         print(f"points epoch {row['epoch'] + 1}/{epochs}  focal {row['loss_focal']:.4f}  offset "
               f"{row['loss_offset']:.4f}  found {row['points_found_1px']:.1f} % within 1 px, "
               f"{row['points_px_median']:.3f} px median  ADD 0.1d {row['add_0.1d']:.1f} %  1 mm {row['add_1mm']:.1f} %"
-              f"  R {row['rot_view_deg_median']:.3f} deg median  {now - t0:.0f} s", file=sys.stderr, flush=True)
-        if deadline is not None and row["epoch"] + 1 < epochs and now + took > deadline:
-            raise BudgetSpent(f"point stage stopped after epoch {row['epoch'] + 1} of {epochs}: the next would "
-                              f"end {now + took - deadline:.0f} s past the budget")
+              f"  R {row['rot_view_deg_median']:.3f} deg median  lr {row['lr']:.2e}  {now - t0:.0f} s",
+              file=sys.stderr, flush=True)
 
     return on_epoch
+
+
+def _stage_budget(fixed, deadline: float) -> float | None:
+    """A stage's ``budget_min`` (:class:`xray6d.model.config.TrainConfig`): what is left until ``deadline`` (a
+    ``time.perf_counter()`` value), or None where its epoch count is ``fixed``. The trainer's cosine then ends at the
+    budget whatever the epochs' speed, and the probe's epoch count is only their most."""
+    return None if fixed else max(deadline - time.perf_counter(), 1.0) / 60.0
+
+
+def _stopped(res, out: dict, key: str) -> None:
+    if res.stopped:
+        print(res.stopped, file=sys.stderr, flush=True)
+        out[key] = res.stopped
 
 
 def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> float:
@@ -263,16 +260,14 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         out["first"] = str(best.resolve())
     else:
         # The probe times validation on an untrained net, which detects nothing; once it detects, each frame's
-        # pose and errors cost more (on 12-24 epochs of 33-50 s where 25 were planned). The stage stops at its
-        # share then, as the second does at the budget, unless --epochs fixes its count.
+        # pose and errors cost more (on 12-24 epochs of 33-50 s where 25 were planned). The stage's schedule is
+        # then its share of the budget (its learning rate at the floor by the share's end) and it stops there, as
+        # the second does at the budget, unless --epochs fixes its count.
         whole_dir = next_run_dir(work / "runs", "budget", False)
-        try:
-            train(TrainConfig(img=a.img, epochs=epochs, name=whole_dir.name, exist_ok=True, crop=a.crop, **common),
-                  on_epoch=_epoch_row(t, "whole", epochs, curve, last,
-                                      None if a.epochs else t + a.budget_min * 60 * share))
-        except BudgetSpent as stop:
-            print(stop, file=sys.stderr, flush=True)
-            out["first_stopped"] = str(stop)
+        res = train(TrainConfig(img=a.img, epochs=epochs, name=whole_dir.name, exist_ok=True, crop=a.crop,
+                                budget_min=_stage_budget(a.epochs, t + a.budget_min * 60 * share), **common),
+                    on_epoch=_epoch_row(t, "whole", epochs, curve, last))
+        _stopped(res, out, "first_stopped")
         best = whole_dir / "best.pt"
         out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
     zoom_epochs = 0
@@ -284,13 +279,11 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         # the truth; about half the whole frame's (measured: 9 s for 180 frames).
         zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + 0.5 * val_s)), 1)
         points_dir = next_run_dir(work / "runs", "budget-points", False)
-        try:
-            train(TrainConfig(img=a.img, epochs=zoom_epochs, name=points_dir.name, exist_ok=True, points=a.zoom,
-                              first=str(best), **common),
-                  on_epoch=_point_row(t, zoom_epochs, curve, last, None if a.zoom_epochs else t + a.budget_min * 60))
-        except BudgetSpent as stop:
-            print(stop, file=sys.stderr, flush=True)
-            out["budget_stopped"] = str(stop)
+        res = train(TrainConfig(img=a.img, epochs=zoom_epochs, name=points_dir.name, exist_ok=True, points=a.zoom,
+                                first=str(best), budget_min=_stage_budget(a.zoom_epochs, t + a.budget_min * 60),
+                                **common),
+                    on_epoch=_point_row(t, zoom_epochs, curve, last))
+        _stopped(res, out, "budget_stopped")
         best = points_dir / "best.pt"
     elif a.zoom:
         out.update(first_stage_errors(best, ds0, ds0.split("val"), 1.5))
@@ -302,16 +295,12 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         # long as the whole frame's: a third of it, as first assumed, planned 79 epochs of 35 s for 34 minutes.
         zoom_val_s = val_s
         zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + zoom_val_s)), 1)
-        # Named here, so that a run stopped at the budget (no TrainResult) still says where its checkpoints are.
         zoom_dir = next_run_dir(work / "runs", "budget-zoom", False)
-        try:
-            train(TrainConfig(img=a.img, epochs=zoom_epochs, name=zoom_dir.name, exist_ok=True, zoom=a.zoom,
-                              first=str(best), **common),
-                  on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last,
-                                      None if a.zoom_epochs else t + a.budget_min * 60))
-        except BudgetSpent as stop:
-            print(stop, file=sys.stderr, flush=True)
-            out["budget_stopped"] = str(stop)
+        res = train(TrainConfig(img=a.img, epochs=zoom_epochs, name=zoom_dir.name, exist_ok=True, zoom=a.zoom,
+                                first=str(best), budget_min=_stage_budget(a.zoom_epochs, t + a.budget_min * 60),
+                                **common),
+                    on_epoch=_epoch_row(t, "zoom", zoom_epochs, curve, last))
+        _stopped(res, out, "budget_stopped")
         best = zoom_dir / "best.pt"
     wall = time.perf_counter() - t
     ds = read_dataset(data)

@@ -49,6 +49,8 @@ def train_pose(
     cfg: Optional[str] = typer.Option(None, "--cfg", help=_h("cfg", " (n, s, m, l, x)")),
     img: Optional[int] = typer.Option(None, "--img", help=_h("img", "; training letterboxes are square")),
     epochs: Optional[int] = typer.Option(None, "--epochs", help=_h("epochs")),
+    budget_min: Optional[float] = typer.Option(None, "--budget-min", help=_h(
+        "budget_min", "; give --epochs too, as many as could fit: the run ends at whichever comes first")),
     batch: Optional[int] = typer.Option(None, "--batch", help=_h("batch")),
     device: Optional[str] = typer.Option(None, "--device", help=_h("device", " (AMP is used on cuda)")),
     name: Optional[str] = typer.Option(None, "--name", help=_h("name")),
@@ -105,7 +107,7 @@ def train_pose(
         typer.echo(f"{write_config}: every train-pose option with its default; edit it and pass --config")
         return
     opts = build_config(config, hyp, data=None if data is None else str(data), cfg=cfg, img=img, epochs=epochs,
-                        batch=batch, device=device, name=name, project=None if project is None else str(project),
+                        budget_min=budget_min, batch=batch, device=device, name=name, project=None if project is None else str(project),
                         workers=workers, seed=seed, augment=augment,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
                         crop=crop, precision=precision, zoom=zoom, points=points,
@@ -143,6 +145,8 @@ def train_pose(
         typer.echo(f"  {r['imgs_per_s']:.1f} img/s{val}", err=True)
 
     res = train(opts, on_batch, on_epoch, resume=resume)
+    if res.stopped:
+        typer.echo(res.stopped, err=True)
     typer.echo(f"{res.run_dir}: best.pt, last.pt, results.csv, results.png")
 
 

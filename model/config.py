@@ -116,6 +116,10 @@ class TrainConfig(Strict):
     cfg: Literal[VARIANTS] = Field("s", description="variant: depth and width multipliers")
     img: int = Field(640, ge=32, le=4096, description="input size, pixels, a multiple of 32")
     epochs: int = Field(100, ge=1, description="epochs")
+    budget_min: Optional[float] = Field(None, gt=0, description="wall-clock minutes for the run: the learning rate's "
+                                        "cosine follows the elapsed share of them where that is ahead of the "
+                                        "epochs', and the run ends after the epoch past which another would "
+                                        "overrun them; none: the epochs alone")
     batch: int = Field(16, ge=1, description="global batch size (split over torchrun processes)")
     device: str = Field("cpu", description="cpu or cuda")
     name: str = Field("exp", min_length=1, description="run name under project (exp2, exp3, ... if taken)")

@@ -31,8 +31,9 @@ from xray6d.model.precision import autocast, cpu_isa, resolve as resolve_precisi
 from xray6d.model.loss import PoseLoss, dataset_anchors
 from xray6d.model.network import NetConfig, YoloPose
 # Used here and re-exported: callers import these from model.train.
-from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, append_result,  # noqa: F401
-                                   fiducial_count, lr_factor, next_run_dir, plot_curves, truncate_results)
+from xray6d.model.trainkit import (Budget, ModelEMA, TrainResult, _cpu_state, _plain,  # noqa: F401
+                                   append_result, fiducial_count, lr_factor, next_run_dir, plot_curves,
+                                   truncate_results)
 
 def anchors_for(frames, img: int, seed: int = 0, zoom: tuple[int, float] | None = None) -> tuple:
     """:func:`xray6d.model.loss.dataset_anchors` from the frames' keypoint extents at the training input size
@@ -133,6 +134,12 @@ class Trainer:
                                            "project": str(Path(opts.project).resolve())})
         if opts.crop and not 64 <= opts.crop <= opts.img:
             raise ConfigError(None, "--crop", f"is {opts.crop}; a multiple of 32 from 64 to --img ({opts.img})")
+        if opts.budget_min and self.world > 1:
+            # Each rank's clock would set its own learning rate and its own last epoch: the ranks would part.
+            raise ConfigError(None, "--budget-min", f"runs in one process; under torchrun ({self.world} ranks) give "
+                              "--epochs alone")
+        self.budget = Budget(opts.epochs, opts.budget_min,
+                             float(ckpt["train"].get("spent_s", 0.0)) if ckpt is not None else 0.0)
         self.first = None
         if opts.zoom:
             if opts.zoom < 64:
@@ -312,7 +319,7 @@ class Trainer:
 
     def _set_lr(self, it: int, epoch_float: float) -> None:
         hyp = self.hyp
-        lf = lr_factor(epoch_float, self.opts.epochs, hyp["lrf"])
+        lf = lr_factor(self.budget.share(epoch_float), hyp["lrf"])
         for j, g in enumerate(self.optimizer.param_groups):
             if it < self.n_warm:
                 # Biases start high and fall, weights rise from zero (YOLOv5's warm-up).
@@ -362,12 +369,13 @@ class Trainer:
         append_result(self.csv_path, CSV_FIELDS, row)
         return row
 
-    def save(self, epoch: int, summary: dict, fit: float) -> None:
-        """best.pt when the fitness improved; last.pt (with the training state) once a period and at the end."""
+    def save(self, epoch: int, summary: dict, fit: float, final: bool = False) -> None:
+        """best.pt when the fitness improved; last.pt (with the training state) once a period and at the end
+        (the last epoch, or ``final``: the budget's)."""
         improved = not self.val_frames or (np.isfinite(fit) and fit > self.best)
         if improved:
             self.best = fit if np.isfinite(fit) else self.best
-        final = epoch == self.opts.epochs - 1
+        final = final or epoch == self.opts.epochs - 1
         # By default after every epoch: a run killed in its first minute still resumes. Epochs of a few batches,
         # which would spend most of their time writing, may set a period; a resume then loses at most that.
         due = final or time.monotonic() - self.last_save >= self.opts.save_period_s
@@ -387,7 +395,8 @@ class Trainer:
         if due:
             save_checkpoint(self.run_dir / "last.pt", {**state, "train": {
                 "model": _cpu_state(self.model), "optimizer": self.optimizer.state_dict(),
-                "ema_updates": self.ema.updates, "scaler": self.scaler.state_dict() if self.amp else {}}})
+                "ema_updates": self.ema.updates, "scaler": self.scaler.state_dict() if self.amp else {},
+                "spent_s": self.budget.spent_s()}})
             plot_results(self.csv_path, self.run_dir / "results.png")
             self.last_save = time.monotonic()
         if write_best:
@@ -396,15 +405,20 @@ class Trainer:
     # -- the loop -----------------------------------------------------------------------------------------------
     def run(self) -> TrainResult:
         summary: dict = {}
+        stopped = None
         self.last_save = time.monotonic()
         for epoch in range(self.start_epoch, self.opts.epochs):
+            t0 = time.monotonic()
             mloss, imgs_per_s = self.train_epoch(epoch)
             if self.rank == 0:
                 summary, fit = self.validate(epoch)
+                stopped = self.budget.stop_after(epoch, time.monotonic() - t0)
                 row = self.log(epoch, mloss, imgs_per_s, summary, fit)
-                self.save(epoch, summary, fit)
+                self.save(epoch, summary, fit, final=bool(stopped))
                 if self.on_epoch:
                     self.on_epoch(row)
+                if stopped:
+                    break
             if self.world > 1:
                 import torch.distributed as dist
 
@@ -413,7 +427,7 @@ class Trainer:
             import torch.distributed as dist
 
             dist.destroy_process_group()
-        return TrainResult(self.run_dir, self.best, summary)
+        return TrainResult(self.run_dir, self.best, summary, stopped)
 
 
 def train(opts: TrainConfig, on_batch=None, on_epoch=None, resume: str | Path | None = None) -> TrainResult:

@@ -35,7 +35,7 @@ from xray6d.model.axis import axis_profile
 from xray6d.model.points import (PointConfig, PointNet, PointStage, decode_points, point_layout, point_loss,
                                   point_slots, point_targets, slot_maps)
 from xray6d.model.precision import cpu_isa
-from xray6d.model.trainkit import (ModelEMA, TrainResult, _cpu_state, _plain, lr_factor, next_run_dir,
+from xray6d.model.trainkit import (Budget, ModelEMA, TrainResult, _cpu_state, _plain, lr_factor, next_run_dir,
                                    plot_curves, truncate_results, append_result)
 
 #: the first checkpoint's stages a point run carries over
@@ -108,6 +108,7 @@ class PointTrainer:
             self.start_epoch, self.best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
         else:
             self.run_dir = next_run_dir(Path(opts.project), opts.name, opts.exist_ok)
+        self.budget = Budget(opts.epochs, opts.budget_min, float(ckpt["train"].get("spent_s", 0.0)) if ckpt else 0.0)
         backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
         self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment, opts.hyp.aug.model_dump(),
                                    backgrounds, opts.seed, cache=opts.cache, objects=ds.objects, stage="zoom",
@@ -140,7 +141,7 @@ class PointTrainer:
         nb = len(self.loader)
         mloss, seen, t0 = torch.zeros(2), 0, time.perf_counter()
         for i, (imgs, t, _, _) in enumerate(self.loader):
-            lr = self.hyp["points_lr0"] * lr_factor(epoch + i / nb, self.opts.epochs, self.hyp["lrf"])
+            lr = self.hyp["points_lr0"] * lr_factor(self.budget.share(epoch + i / nb), self.hyp["lrf"])
             for grp in self.optimizer.param_groups:
                 grp["lr"] = lr
             heat, off, mask = (x.to(self.device) for x in self.targets(t, len(imgs), imgs.shape[-1]))
@@ -234,21 +235,26 @@ class PointTrainer:
                  "opts": self.opts.model_dump(), "hyp": self.hyp, "summary": _plain(summary)}
         save_checkpoint(self.run_dir / "last.pt", {**state, "train": {
             "model": _cpu_state(self.model), "optimizer": self.optimizer.state_dict(),
-            "ema_updates": self.ema.updates}})
+            "ema_updates": self.ema.updates, "spent_s": self.budget.spent_s()}})
         if improved:
             save_checkpoint(self.run_dir / "best.pt", state)
         plot(self.csv_path, self.run_dir / "results.png")
 
     def run(self) -> TrainResult:
         summary: dict = {}
+        stopped = None
         for epoch in range(self.start_epoch, self.opts.epochs):
+            t0 = time.monotonic()
             mloss, ips = self.train_epoch(epoch)
             summary, pts, fit = self.validate()
             row = self.log(epoch, mloss, ips, summary, pts, fit)
             self.save(epoch, summary, fit)
             if self.on_epoch:
                 self.on_epoch(row)
-        return TrainResult(self.run_dir, self.best, summary)
+            stopped = self.budget.stop_after(epoch, time.monotonic() - t0)
+            if stopped:
+                break
+        return TrainResult(self.run_dir, self.best, summary, stopped)
 
 
 def plot(csv_path: Path, out: Path) -> None:

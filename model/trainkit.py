@@ -1,6 +1,7 @@
 """What the trainers of the bundled networks share (:mod:`xray6d.model.train`'s YOLOv5-6D stages and
 :mod:`xray6d.model.train_points`' point stage): the result of a run, EMA weights, the run folder's name, the
-learning-rate schedule, the checkpoint's plain state, and results.csv's truncation and plot."""
+learning-rate schedule and its wall-clock budget, the checkpoint's plain state, and results.csv's truncation and
+plot."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import csv
 import io
 import math
 import os
+import time
 from copy import deepcopy
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +26,8 @@ class TrainResult:
     run_dir: Path
     best_fitness: float
     last_summary: dict
+    #: why the run ended before its epochs (:meth:`Budget.stop_after`), else None
+    stopped: str | None = None
 
 
 class ModelEMA:
@@ -62,9 +66,48 @@ def next_run_dir(project: Path, name: str, exist_ok: bool) -> Path:
     return project / f"{name}{k}"
 
 
-def lr_factor(epoch_float: float, epochs: int, lrf: float) -> float:
-    """Cosine from 1 to ``lrf`` over the run."""
-    return ((1 - math.cos(epoch_float * math.pi / epochs)) / 2) * (lrf - 1) + 1
+def lr_factor(share: float, lrf: float) -> float:
+    """Cosine from 1 to ``lrf`` as the run's ``share`` of its schedule (:meth:`Budget.share`) goes from 0 to 1."""
+    return ((1 - math.cos(min(max(share, 0.0), 1.0) * math.pi)) / 2) * (lrf - 1) + 1
+
+
+class Budget:
+    """A run's schedule: its ``epochs`` and, with ``minutes``, a wall-clock budget (``spent_s`` of it already
+    spent, by the run a ``--resume`` continues).
+
+    Why the clock drives the schedule: a budget's epoch count is planned from a probe's speed, and epochs that
+    come out slower (validation of a trained stage costs more than an untrained one's; a shared machine slows)
+    would end the run at the budget with the learning rate still high. Two 60-minute screw runs stopped their
+    point stage at 22 of 43 and 30 of 68 planned epochs, at 60 % of the initial rate, their validation swinging
+    between 41 and 77 % ADD-S 0.1d from one epoch to the next (bench/RESULTS.md)."""
+
+    def __init__(self, epochs: int, minutes: float | None = None, spent_s: float = 0.0):
+        self.epochs = int(epochs)
+        self.limit_s = float(minutes) * 60.0 if minutes else None
+        self._t0 = time.monotonic() - float(spent_s)
+
+    def spent_s(self) -> float:
+        """Wall seconds of the run so far, resumed runs' included."""
+        return time.monotonic() - self._t0
+
+    def share(self, epoch_float: float) -> float:
+        """How far the run is through its schedule, 0 to 1: the epochs' share, or the budget's where that is
+        ahead, so that the learning rate reaches its floor by the budget's end whatever the epochs' speed."""
+        share = epoch_float / self.epochs
+        if self.limit_s:
+            share = max(share, self.spent_s() / self.limit_s)
+        return min(share, 1.0)
+
+    def stop_after(self, epoch: int, took_s: float) -> str | None:
+        """Why the run ends after ``epoch`` (0-based), which took ``took_s`` s: another as long would end past the
+        budget; None while it fits or the epochs are done."""
+        if not self.limit_s or epoch + 1 >= self.epochs:
+            return None
+        over = self.spent_s() + took_s - self.limit_s
+        if over <= 0:
+            return None
+        return (f"stopped after epoch {epoch + 1} of {self.epochs}: the next would end {over:.0f} s past the "
+                f"{self.limit_s / 60:.3g}-minute budget")
 
 
 def _cpu_state(model: nn.Module) -> dict:

@@ -18,7 +18,7 @@ from xray6d.dataset.reader import read_dataset
 from xray6d.errors import ConfigError
 from xray6d.model.checkpoint import load_checkpoint, save_checkpoint
 from xray6d.model.cli import eval_app, predict_app
-from xray6d.model.config import TrainConfig
+from xray6d.model.config import HYP, TrainConfig
 from xray6d.model.fiducials import resolve
 from xray6d.model.geometry import view_poses
 from xray6d.model.infer import PoseEstimator, detections
@@ -215,6 +215,13 @@ def test_a_point_run_trains_after_the_first_stage_into_one_checkpoint_that_both_
 
     resumed = train(TrainConfig(), resume=run)  # both epochs are done: it ends where it was
     assert resumed.run_dir == run and len(list(csv.DictReader(open(run / "results.csv")))) == 2
+
+    # A budget the first epoch spends (6 ms) ends the run there, its rate at the floor (unbudgeted: ~points_lr0).
+    short = train(opts(name="pts-budget", epochs=3, points=64, first=str(first), budget_min=1e-4))
+    assert short.stopped and "after epoch 1 of 3" in short.stopped
+    rows = list(csv.DictReader(open(short.run_dir / "results.csv")))
+    assert len(rows) == 1 and float(rows[0]["lr"]) == pytest.approx(HYP["points_lr0"] * HYP["lrf"])
+    assert load_checkpoint(short.run_dir / "last.pt")["train"]["spent_s"] > 0
 
     damaged = dict(ck)
     damaged["points"] = {**ck["points"], "model": {k: v for k, v in ck["points"]["model"].items()

@@ -19,8 +19,10 @@ from xray6d.dataset.reader import read_dataset
 from xray6d.model.cli import eval_app, predict_app, train_app
 from xray6d.model.checkpoint import load_checkpoint
 from xray6d.model.metrics import add
-from xray6d.model.config import TrainConfig
+from xray6d.model.config import HYP, TrainConfig
+from xray6d.model.checkpoint import save_checkpoint
 from xray6d.model.train import train
+from xray6d.model.trainkit import Budget, lr_factor
 from tests.browser import local_references, needs_chromium, render, share, tinted
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -169,6 +171,42 @@ def test_resume_repeats_an_uninterrupted_run(tiny_data, tmp_path):
         torch.testing.assert_close(wa[k], wb[k], rtol=0, atol=1e-6, msg=k)
 
 
+def test_the_schedule_reaches_its_floor_at_the_budget_whatever_the_epochs_speed():
+    lrf = 0.01
+    f = [lr_factor(s, lrf) for s in np.linspace(0, 1, 11)]
+    assert f[0] == 1.0 and f[-1] == pytest.approx(lrf) and all(a > b for a, b in zip(f, f[1:]))
+    assert Budget(10).share(5.0) == 0.5 and Budget(10).stop_after(3, 1e9) is None  # the epochs alone
+    # half of a one-minute budget spent by epoch 2 of 10: epochs slower than planned, the clock sets the share
+    b = Budget(10, 1.0, spent_s=30.0)
+    assert b.share(2.0) == pytest.approx(0.5, abs=0.01)
+    assert b.share(8.0) == 0.8  # epochs ahead of the clock set it
+    assert b.stop_after(3, 20.0) is None  # the next epoch fits the ~30 s left
+    assert "after epoch 4 of 10" in b.stop_after(3, 40.0) and "1-minute budget" in b.stop_after(3, 40.0)
+    assert b.stop_after(9, 40.0) is None  # the epochs are done, not stopped
+    assert Budget(10, 1.0, spent_s=90.0).share(1.0) == 1.0
+
+
+def test_a_budget_ends_the_run_with_its_rate_at_the_floor_and_a_resume_keeps_its_clock(tiny_data, tmp_path):
+    # 6 ms: the first epoch spends it. Unbudgeted, epoch 1 of 4 would end at a rate near lr0 (warm-up aside).
+    res = train(_small_opts(tiny_data, tmp_path, name="b", budget_min=1e-4))
+    assert res.stopped and "after epoch 1 of 4" in res.stopped
+    rows = list(csv.DictReader(open(res.run_dir / "results.csv")))
+    assert [r["epoch"] for r in rows] == ["0"] and float(rows[0]["lr"]) <= HYP["lr0"] * HYP["lrf"] * (1 + 1e-9)
+    ck = load_checkpoint(res.run_dir / "last.pt")
+    assert ck["epoch"] == 0 and ck["train"]["spent_s"] > 0
+    # a resume counts the time spent before it: a run that had spent a day stops after its next epoch
+    ck["train"]["spent_s"] = 86400.0
+    ck["opts"]["budget_min"] = 600.0
+    save_checkpoint(res.run_dir / "last.pt", ck)
+    again = train(TrainConfig(), resume=res.run_dir)
+    assert again.stopped and "after epoch 2 of 4" in again.stopped
+    assert load_checkpoint(res.run_dir / "last.pt")["train"]["spent_s"] > 86400.0
+    r = runner.invoke(train_app, ["--data", str(tiny_data / "dataset.yaml"), "--cfg", "n", "--img", "64", "--epochs",
+                                  "3", "--batch", "2", "--workers", "0", "--project", str(tmp_path), "--name", "cli",
+                                  "--budget-min", "0.0001"])
+    assert r.exit_code == 0 and "stopped after epoch 1 of 3" in r.output, r.output
+
+
 def test_ddp_two_processes_gloo(tiny_data, tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
@@ -218,6 +256,7 @@ def test_augmented_training_runs_and_backgrounds_are_used(tiny_data, tmp_path, m
 @pytest.mark.parametrize("app, args, words", [
     (train_app, ["--data", "{data}", "--cfg", "q"], "--cfg"),
     (train_app, ["--data", "{data}", "--img", "100"], "multiple of 32"),
+    (train_app, ["--data", "{data}", "--budget-min", "0"], "--budget-min"),
     (train_app, ["--data", "/nonexistent/dataset.yaml"], "not found"),
     (train_app, ["--data", "{data}", "--hyp", "{hyp_bad_key}"], "allowed: lr0"),
     (train_app, ["--data", "{data}", "--hyp", "{hyp_bad_value}"], "aug.degrees"),
