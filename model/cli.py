@@ -163,6 +163,8 @@ def _print_table(summary: dict, refine: str = "", conf: float | None = None) -> 
                                ("add_1mm", "1.0 mm")):
                 typer.echo(f"  {m} {label:<9} {n[key]:7.2f}% {s[key]:7.2f}%")
             typer.echo(f"  angle err. med {n['rot_view_deg_median']:7.2f}° {s['rot_view_deg_median']:7.2f}°")
+            typer.echo(f"  depth err. med {n['depth_pct_median']:+7.2f}% {s['depth_pct_median']:+7.2f}%  (signed; "
+                       f"|err| {n['depth_abs_pct_median']:.2f}% and {s['depth_abs_pct_median']:.2f}%)")
             continue
         for key, label in (("add_0.1d", "0.1d"), ("add_0.05d", "0.05d"), ("add_1mm", "1.0 mm"),
                            ("add_0.02d", "0.02d")):
@@ -170,6 +172,8 @@ def _print_table(summary: dict, refine: str = "", conf: float | None = None) -> 
         typer.echo(f"  2D proj 5 px {s['proj_5px']:6.2f} %")
         typer.echo(f"  3D transl. err. {s['trans_mm_mean']:.2f} ± {s['trans_mm_std']:.2f} mm")
         typer.echo(f"  3D angle err.   {s['rot_deg_mean']:.2f} ± {s['rot_deg_std']:.2f} deg")
+        typer.echo(f"  depth err.      {s['depth_pct_median']:+.2f} % median, signed (|err| "
+                   f"{s['depth_abs_pct_median']:.2f} %): near the |err|, a bias the frames share")
         typer.echo(f"  2D keypoint err. {s['kp_px_mean']:.2f} ± {s['kp_px_std']:.2f} px "
                    f"(centroid {s['centre_px_mean']:.2f} px)")
         typer.echo(f"  modulo what the view cannot tell apart: {m} 0.1d {s['add_0.1d_view']:.2f} %, "
@@ -314,7 +318,8 @@ def eval_pose(
     (out / "metrics.json").write_text(json.dumps(meta, indent=1, default=float) + "\n")
     with open(out / "frames.csv", "w", newline="") as fh:
         w = csv.writer(fh)
-        cols = ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px", "mssd_mm", "mspd_px640")
+        cols = ("add_mm", "proj_px", "trans_mm", "rot_deg", "kp_px", "centre_px", "mssd_mm", "mspd_px640",
+                "depth_pct")
         w.writerow(["frame", "class", "confidence", "detected", *cols])
         for r in rows:
             w.writerow([r["frame"], r["class"], f"{r['confidence']:.6f}", int(r["detected"])]

@@ -64,7 +64,8 @@ def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np
     vertices ``extreme`` (default :func:`extreme_points`)."""
     if T_pred is None:
         inf = float("inf")
-        out = {"detected": False, "add_mm": inf, "proj_px": inf, "trans_mm": inf, "rot_deg": inf}
+        out = {"detected": False, "add_mm": inf, "proj_px": inf, "trans_mm": inf, "rot_deg": inf,
+               "depth_pct": float("nan")}
         if image_width is not None:
             out.update(mssd_mm=inf, mspd_px640=inf)
         return out
@@ -72,12 +73,21 @@ def frame_errors(points: np.ndarray, K: np.ndarray, T_gt: np.ndarray, T_pred: np
     dist = add_s(points, T_gt, T_pred) if symmetry.symmetric else add(points, T_gt, T_pred)
     out = {"detected": True, "add_mm": dist, "proj_px": proj_2d(points, K, T_gt, T_pred),
            "trans_mm": float(np.linalg.norm(T_gt[:3, 3] - T_pred[:3, 3])),
-           "rot_deg": rotation_error_deg(T_gt[:3, :3], T_pred[:3, :3], axis)}
+           "rot_deg": rotation_error_deg(T_gt[:3, :3], T_pred[:3, :3], axis),
+           "depth_pct": depth_error_pct(T_gt, T_pred)}
     if image_width is not None:
         syms = symmetry.rotations() if syms is None else syms
         s, p = mssd_mspd(extreme_points(points) if extreme is None else extreme, K, T_gt, T_pred, syms)
         out.update(mssd_mm=s, mspd_px640=p * 640.0 / image_width)
     return out
+
+
+def depth_error_pct(T_gt: np.ndarray, T_pred: np.ndarray) -> float:
+    """The predicted object's distance from the source (the frame's origin) against the true one, signed, % of the
+    true: what a single X-ray reads least well, from the object's size alone. A median of it well away from zero
+    over a split is a bias shared by its frames, which no averaging of views removes."""
+    true = float(np.linalg.norm(T_gt[:3, 3]))
+    return 100.0 * (float(np.linalg.norm(T_pred[:3, 3])) - true) / true
 
 
 def summarise(rows: list[dict], diameter_mm: float, symmetric: bool, bop_diameter_mm: float | None = None) -> dict:
@@ -106,6 +116,11 @@ def summarise(rows: list[dict], diameter_mm: float, symmetric: bool, bop_diamete
         v = np.array([r[key] for r in det if key in r], dtype=float)
         out[f"{key}_mean"] = float(v.mean()) if len(v) else float("nan")
         out[f"{key}_std"] = float(v.std()) if len(v) else float("nan")
+    # Medians: a pose metres off (a wrong start) would set a mean.
+    z = np.array([r["depth_pct"] for r in det if "depth_pct" in r], dtype=float)
+    z = z[np.isfinite(z)]
+    out["depth_pct_median"] = float(np.median(z)) if len(z) else float("nan")
+    out["depth_abs_pct_median"] = float(np.median(np.abs(z))) if len(z) else float("nan")
     return out
 
 

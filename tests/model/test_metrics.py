@@ -157,3 +157,26 @@ def test_bop_mssd_and_mspd_against_hand_computed_cases(cube, screw):
     R[:3, :3] = Symmetry("continuous", [1.0, 0.3, 0.2]).rotations(3.0)[1]
     full = max(np.linalg.norm(pts @ (T @ R)[:3, :3].T + (T @ R)[:3, 3] - (pts + T[:3, 3]), axis=1))
     assert np.isclose(mssd_mspd(extreme_points(pts), K, T, T @ R, Symmetry().rotations())[0], full)
+
+
+@pytest.mark.parametrize("scale", [0.985, 0.999, 1.0, 1.012])
+def test_depth_error_is_signed_along_the_ray_and_its_median_shows_a_shared_bias(scale):
+    # The object slid along its ray by `scale` of its distance from the source: that much depth error, signed; a
+    # lateral shift of the same size is almost none (second order).
+    pts = np.random.default_rng(3).normal(size=(50, 3)) * 10
+    t = np.array([40.0, -25.0, 760.0])
+    e = frame_errors(pts, np.eye(3), _T(t=t), _T(t=scale * t), Symmetry())
+    assert e["depth_pct"] == pytest.approx(100 * (scale - 1), abs=1e-9)
+    side = np.cross(t, [0, 1, 0])
+    side *= abs(scale - 1) * np.linalg.norm(t) / np.linalg.norm(side)
+    lateral = frame_errors(pts, np.eye(3), _T(t=t), _T(t=t + side), Symmetry())["depth_pct"]
+    assert lateral == pytest.approx(100 * (np.hypot(1, scale - 1) - 1), abs=1e-9)
+    # a split whose frames share the bias, with their own errors about it: the signed median finds it, and a miss
+    # (no depth) and a pose metres off do not move it
+    own = np.random.default_rng(4).normal(scale=0.2, size=41)
+    rows = [frame_errors(pts, np.eye(3), _T(t=t), _T(t=(scale + o / 100) * t), Symmetry()) for o in own]
+    rows += [frame_errors(pts, np.eye(3), _T(t=t), None, Symmetry()),
+             frame_errors(pts, np.eye(3), _T(t=t), _T(t=3 * t), Symmetry())]
+    s = summarise(rows, 30.0, False)
+    assert s["depth_pct_median"] == pytest.approx(100 * (scale - 1) + np.median(own), abs=0.02)
+    assert s["depth_abs_pct_median"] >= abs(s["depth_pct_median"]) - 1e-9
