@@ -103,7 +103,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2, help="runs per budget line")
     ap.add_argument("--default-seeds", type=int, default=1, help="runs of the default lab, seeded apart")
     ap.add_argument("--dome-plan", type=Path, default=None,
-                    help="a dome plan to acquire instead of the bundled calib_dome.yaml (its object path relative to it)")
+                    help="a dome plan to acquire instead of the bundled calib_dome.yaml (50 views), e.g. "
+                         "fixtures/plans/calib_dome_quick.yaml (18); its object path relative to it")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown")

@@ -191,7 +191,7 @@ def camera(session: Path = typer.Argument(..., help="Session folder of a plate p
 @app.command(short_help="The camera on the detector, from the dome.")
 @exits_2_on_bad_input
 def dome(session: Path = typer.Argument(..., help="Session folder of a dome plan (the bundled "
-                                              "calib_dome plan)."),
+                                              "calib_dome plan: 50 views; calib_dome_quick: 18)."),
          camera_file: Path = typer.Option(..., "--camera", help="camera.yaml from calibrate camera."),
          out: Path = typer.Option(..., "--out", help="dome.yaml to write."),
          gate_mm: float = typer.Option(0.3, help="Refuse a result whose RMS ray residual exceeds this (mm)."),

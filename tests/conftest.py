@@ -49,8 +49,11 @@ def sessions(tmp_path_factory):
     root = tmp_path_factory.mktemp("calib")
     out = {}
     for noise in ("default", "zero"):
-        for name in ("calib_camera", "calib_dome"):
-            plan = FIXTURES / "plans" / f"{name}.yaml" if noise == "default" else noiseless_plan(name, root / "nl")
+        # The dome's quick plan (18 views; the bundled calib_dome.yaml takes 50, 2.8 times as long): the tests judge
+        # the chain against truth at the quick plan's precision.
+        for name, plan_name in (("calib_camera", "calib_camera"), ("calib_dome", "calib_dome_quick")):
+            plan = (FIXTURES / "plans" / f"{plan_name}.yaml" if noise == "default"
+                    else noiseless_plan(plan_name, root / "nl"))
             out[noise, name] = acquire(plan, root / f"{noise}-{name}")
     out["default", "calib_board"] = acquire(FIXTURES / "plans" / "calib_board.yaml", root / "default-calib_board")
     return root, out
