@@ -107,7 +107,8 @@ def train_pose(
         typer.echo(f"{write_config}: every train-pose option with its default; edit it and pass --config")
         return
     opts = build_config(config, hyp, data=None if data is None else str(data), cfg=cfg, img=img, epochs=epochs,
-                        budget_min=budget_min, batch=batch, device=device, name=name, project=None if project is None else str(project),
+                        budget_min=budget_min, batch=batch, device=device, name=name,
+                        project=None if project is None else str(project),
                         workers=workers, seed=seed, augment=augment,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
                         crop=crop, precision=precision, zoom=zoom, points=points,
