@@ -78,8 +78,7 @@ class Budget:
     Why the clock drives the schedule: a budget's epoch count is planned from a probe's speed, and epochs that
     come out slower (validation of a trained stage costs more than an untrained one's; a shared machine slows)
     would end the run at the budget with the learning rate still high. Two 60-minute screw runs stopped their
-    point stage at 22 of 43 and 30 of 68 planned epochs, at 60 % of the initial rate, their validation swinging
-    between 41 and 77 % ADD-S 0.1d from one epoch to the next (bench/RESULTS.md)."""
+    point stage at 22 of 43 and 30 of 68 planned epochs, at 60 % of the initial rate (bench/RESULTS.md)."""
 
     def __init__(self, epochs: int, minutes: float | None = None, spent_s: float = 0.0):
         self.epochs = int(epochs)
