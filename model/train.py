@@ -138,8 +138,7 @@ class Trainer:
             # Each rank's clock would set its own learning rate and its own last epoch: the ranks would part.
             raise ConfigError(None, "--budget-min", f"runs in one process; under torchrun ({self.world} ranks) give "
                               "--epochs alone")
-        self.budget = Budget(opts.epochs, opts.budget_min,
-                             float(ckpt["train"].get("spent_s", 0.0)) if ckpt is not None else 0.0)
+        self.budget = Budget.of_run(opts, ckpt)
         self.first = None
         if opts.zoom:
             if opts.zoom < 64:

@@ -108,7 +108,7 @@ class PointTrainer:
             self.start_epoch, self.best = int(ckpt["epoch"]) + 1, float(ckpt["best_fitness"])
         else:
             self.run_dir = next_run_dir(Path(opts.project), opts.name, opts.exist_ok)
-        self.budget = Budget(opts.epochs, opts.budget_min, float(ckpt["train"].get("spent_s", 0.0)) if ckpt else 0.0)
+        self.budget = Budget.of_run(opts, ckpt)
         backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
         self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment, opts.hyp.aug.model_dump(),
                                    backgrounds, opts.seed, cache=opts.cache, objects=ds.objects, stage="zoom",

@@ -85,6 +85,12 @@ class Budget:
         self.limit_s = float(minutes) * 60.0 if minutes else None
         self._t0 = time.monotonic() - float(spent_s)
 
+    @classmethod
+    def of_run(cls, opts, ckpt: dict | None) -> "Budget":
+        """The schedule of a run of ``opts`` (:class:`xray6d.model.config.TrainConfig`), resumed from the
+        checkpoint ``ckpt`` (its training state's ``spent_s``) or new (None)."""
+        return cls(opts.epochs, opts.budget_min, float(ckpt["train"].get("spent_s", 0.0)) if ckpt else 0.0)
+
     def spent_s(self) -> float:
         """Wall seconds of the run so far, resumed runs' included."""
         return time.monotonic() - self._t0
