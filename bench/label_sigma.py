@@ -17,6 +17,12 @@ and ``unlike`` (another camera and mounting, a 9x7 board printed 0.3 %
 small in x and 0.4 % large in y bulging 1 mm, more optical noise and blur, less repeatable C-arm angles, a finer
 CBCT). Prints one line per seed and one JSON object last: per lab, the share within 1 and 2 sigma per component,
 the median ratio of the true ADD to the predicted one, and the predicted ADD per source (median).
+
+``--by-source`` also tells which bar is too wide or too narrow: each seed's session is labeled again with one group
+of calibrations replaced by the simulator's truth (the camera and the dome together, since the dome was solved
+through that camera; the print; all three), and the change of the label is that group's true error, divided by
+that group's predicted 1-sigma per component (``camera`` and ``dome``; ``board``; the rest, ``view`` and
+``shape``). Its RMS over the frames is 1 where the group's bar is right (``by_source_rms_z``).
 """
 
 from __future__ import annotations
@@ -124,8 +130,62 @@ def _calibrate(*args) -> None:
         raise RuntimeError(r.output)
 
 
-def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camera_plan: str = "generated") -> dict:
-    """One lab and seed: calibrate, label, and each labeled frame's error in units of its predicted 1-sigma."""
+#: ``--by-source``'s groups: which calibrations are replaced by truth, and the sources whose 1-sigma is that change's
+GROUPS = {"camera+dome": (("camera", "dome"), ("camera", "dome")), "board": (("board",), ("board",)),
+          "view+shape": (("camera", "dome", "board"), ("view", "shape"))}
+
+
+def _errors(out: Path) -> dict[str, np.ndarray]:
+    """Each labeled frame's error (6,) against truth, deg and mm in the source frame, from ``report.json``."""
+    rep = json.loads((out / "report.json").read_text())
+    return {f["frame"]: np.array(f["truth"]["z"]) * np.array(f["sigma"]["r_deg"] + f["sigma"]["t_mm"])
+            for f in rep["frames"] if "truth" in f and "sigma" in f}
+
+
+def _true_calib(calib: Path, out: Path, rig: dict, which: tuple[str, ...]) -> Path:
+    """A copy of the calibration folder with the camera's K and distortion, the dome's T_det_from_cam and/or the
+    print's scales (``which``) replaced by the simulator's truth; every covariance is kept."""
+    import shutil
+
+    shutil.copytree(calib, out)
+    edits = {"camera": ("camera.yaml", lambda d: d.update(K=rig["camera"]["K"], dist=rig["camera"]["dist"])),
+             "dome": ("dome.yaml", lambda d: d.update(T_det_from_cam=rig["T_det_from_cam"])),
+             "board": ("board.yaml", lambda d: d.update(scale_x=float(rig["board_print_scale"][0]),
+                                                        scale_y=float(rig["board_print_scale"][1])))}
+    for name in which:
+        file, edit = edits[name]
+        data = yaml.safe_load((out / file).read_text())
+        edit(data)
+        (out / file).write_text(yaml.safe_dump(data))
+    return out
+
+
+def by_source_z(work: Path, cube: Path, calib: Path, res, jobs: int) -> dict[str, np.ndarray]:
+    """Per group of :data:`GROUPS`, each frame's true error from it over its predicted 1-sigma, (frames, 6)."""
+    rig = json.loads((cube / "truth" / "rig.json").read_text())
+    full = _errors(res.out)
+    std = {r["frame"]: {k: np.array(v) for k, v in r["sigma"]["std_by_source"].items()}
+           for r in res.records if "sigma" in r}
+    out = {}
+    for group, (truth, sources) in GROUPS.items():
+        tag = group.replace("+", "-")
+        other = _errors(label_session(cube, _true_calib(calib, work / f"calib-{tag}", rig, truth), work / f"ds-{tag}",
+                                      jobs=jobs).out)
+        rows = []
+        for f, e in full.items():
+            if f not in other:
+                continue
+            part = other[f] if group == "view+shape" else e - other[f]
+            sd = np.sqrt(sum(std[f].get(k, np.zeros(6)) ** 2 for k in sources))
+            rows.append(part / np.maximum(sd, 1e-12))
+        out[group] = np.array(rows).reshape(-1, 6)
+    return out
+
+
+def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camera_plan: str = "generated",
+             by_source: bool = False) -> dict:
+    """One lab and seed: calibrate, label, and each labeled frame's error in units of its predicted 1-sigma; with
+    ``by_source``, also each group's part of it (:func:`by_source_z`)."""
     lab = _lab(work / "lab", lab_name, seed)
     sessions = {n: acquire(_plan(n, work, lab, seed, camera_plan), work / n)
                 for n in ("calib_camera", "calib_dome", "calib_board")}
@@ -158,6 +218,7 @@ def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camer
     dd = np.r_[matrix_to_rodrigues(T[:3, :3]) - matrix_to_rodrigues(Tt[:3, :3]), T[:3, 3] - Tt[:3, 3]]
     dome_z = dd / np.sqrt(np.diag(np.array(dome["cov"])))
     return {"z": z, "err": err, "add_true": add_true, "add_pred": add_pred,
+            "by_source_z": by_source_z(work, cube, calib, res, jobs) if by_source else {},
             "by_source": {k: float(np.median(v)) for k, v in by_source.items()},
             "rejected": len(res.records) - len(z), "dome_z": dome_z,
             "std_by_source": {k: np.median(v, axis=0) for k, v in std_src.items()}}
@@ -171,18 +232,20 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--camera-plan", choices=("generated", "hand"), default="generated",
                     help="the plate plan: made for each lab's camera, or the hand-laid one bundled before")
+    ap.add_argument("--by-source", action="store_true", help="also label each seed again with groups of "
+                    "calibrations replaced by truth: each group's true error over its predicted 1-sigma")
     a = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown")
     out = {"machine": cpu, "cores": os.cpu_count(), "seeds": a.seeds, "frames_per_seed": a.frames}
     for lab in a.labs.split(","):
-        zs, ratio, sources, refused = [], [], [], []
+        zs, ratio, sources, refused, parts = [], [], [], [], []
         seed = -1
         while len(zs) < a.seeds and seed < 2 * a.seeds:
             seed += 1
             with tempfile.TemporaryDirectory() as d:
                 try:
-                    r = run_seed(Path(d), lab, seed, a.frames, a.jobs, a.camera_plan)
+                    r = run_seed(Path(d), lab, seed, a.frames, a.jobs, a.camera_plan, a.by_source)
                 except (ConfigError, CalibrationRefused) as exc:
                     # A draw that puts a calibration target out of view, or a calibration the toolkit refuses
                     # (a lens fit that folds before the corners): the next seed.
@@ -192,6 +255,7 @@ def main() -> None:
             zs.append(r["z"])
             ratio.append(r["add_true"] / r["add_pred"])
             sources.append(r["by_source"])
+            parts.append(r["by_source_z"])
             print(json.dumps({"lab": lab, "seed": seed, "frames": len(r["z"]), "rejected": r["rejected"],
                               "z_mean": np.round(r["z"].mean(0), 2).tolist(),
                               "within_1": np.round((abs(r["z"]) <= 1).mean(0), 2).tolist(),
@@ -202,7 +266,10 @@ def main() -> None:
                               "dome_z": np.round(r["dome_z"], 2).tolist(),
                               "std_by_source": {k: np.round(v, 4).tolist() for k, v in r["std_by_source"].items()},
                               "err_sd": np.round(np.std(r["err"], 0), 4).tolist(),
-                              "err_mean": np.round(np.mean(r["err"], 0), 4).tolist()}), flush=True)
+                              "err_mean": np.round(np.mean(r["err"], 0), 4).tolist(),
+                              **({"by_source_z_mean": {g: np.round(v.mean(0), 2).tolist()
+                                                       for g, v in r["by_source_z"].items()}} if a.by_source else {})}),
+                  flush=True)
         Z = np.vstack(zs)
         out[lab] = {"frames": len(Z), "seeds": len(zs), "seeds_refused": refused,
                     "within_1_sigma": {c: round(float((abs(Z[:, k]) <= 1).mean()), 3) for k, c in enumerate(COMPONENTS)},
@@ -210,6 +277,9 @@ def main() -> None:
                     "add_true_over_predicted_median": round(float(np.median(np.concatenate(ratio))), 3),
                     "predicted_add_mm_by_source": {k: round(float(np.median([s[k] for s in sources if k in s])), 4)
                                                    for k in sources[0]}}
+        if a.by_source:
+            rms_z = {g: np.sqrt(np.mean(np.vstack([p[g] for p in parts]) ** 2, 0)) for g in GROUPS}
+            out[lab]["by_source_rms_z"] = {g: dict(zip(COMPONENTS, np.round(v, 3).tolist())) for g, v in rms_z.items()}
         print(json.dumps({lab: out[lab]}), flush=True)
     print(json.dumps(out))
 

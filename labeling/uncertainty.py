@@ -1,11 +1,11 @@
 """The predicted error of a label: every measured input's uncertainty carried, to first order, into the pose of the
-instrument in the X-ray source frame (docs/labels.md, "Error bars").
+instrument in the X-ray source frame (docs/formats.md, "Error bars").
 
 A label is the chain ``T_src_from_obj = T_src_from_det · T_det_from_cam · T_cam_from_board · T_board_from_obj``
 (:mod:`xray6d.labeling.project`). Its inputs and their uncertainty, taken as independent of each other:
 
-- ``view``: the ChArUco corners of this frame, as noisy as the final PnP's residual says, through the Gauss-Newton
-  covariance of the board pose;
+- ``view``: the ChArUco corners of this frame, as noisy per coordinate as the final PnP's residuals say, through the
+  Gauss-Newton covariance of the board pose;
 - ``camera``: ``camera.yaml``'s intrinsics covariance (4 + n, 4 + n), through the board pose that the same corners give
   with other intrinsics (the implicit-function derivative of the PnP's minimum) and through the dome's result,
   which was solved through the same camera (``dome.yaml``'s ``d_intrinsics``);
@@ -140,8 +140,10 @@ def _pnp_sensitivities(obj: np.ndarray, img: np.ndarray, camera: CameraModel, T_
     # 4-coefficient model gets k3 = 0).
     _, Jp, Jc = project_with_jacobian(obj, rvec, tvec, camera.K, camera.dist_full, camera.lens)
     N = np.linalg.pinv(Jp.T @ Jp)
+    # rms_px is over the corners' distances, so its square sums both coordinates: a coordinate's variance is the
+    # residuals' sum of squares, N rms², over the 2N - 6 degrees of freedom.
     dof = max(Jp.shape[0] - 6, 1)
-    cov_view = N * max(rms_px, 1e-3) ** 2 * Jp.shape[0] / dof
+    cov_view = N * max(rms_px, 1e-3) ** 2 * (Jp.shape[0] / 2) / dof
 
     def moved(o: np.ndarray) -> np.ndarray:
         return project_points(o, rvec, tvec, camera.K, camera.dist, camera.lens).reshape(-1)
@@ -168,7 +170,8 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
     """The predicted error of one label (module docstring).
 
     ``corners_obj`` (N, 3) mm in ``board`` and ``corners_px`` (N, 2) distorted px: the corners the final PnP used;
-    ``rms_px``: its residual RMS; ``scale``: the print scale (x, y) the board model was built with; ``K_xray`` (3, 3);
+    ``rms_px``: its residual RMS over the corners' reprojection distances (px), as
+    :func:`xray6d.labeling.board.board_pose` reports it; ``scale``: the print scale (x, y) the board model was built with; ``K_xray`` (3, 3);
     ``points_obj`` (M, 3) mm: the mesh's points, for ADD; ``keypoints_obj`` (K, 3) mm; ``rest``: how the
     instrument rests on the estimated board surface (None: a flat board, taken as exact); ``corner_sd`` (N,) mm:
     the 1-sigma of the used corners' estimated heights.

@@ -15,6 +15,7 @@ from xray6d.calibration.charuco import load_board
 from xray6d.calibration.frames import make_transform, transform_from_rvec, transform_points
 from xray6d.calibration.intrinsics import intrinsics_covariance
 from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
+from xray6d.labeling.board import BoardDetector, Gates, board_pose
 from xray6d.labeling.shape import BoardShape
 from xray6d.labeling.uncertainty import InputCovariance, label_sigma, pose_delta
 from tests.calibration.calib_sessions import FIXTURES
@@ -40,13 +41,6 @@ def _scene(seed: int):
     T_sd = make_transform(np.eye(3), [0, 0, sid])
     T_bo = make_transform(np.eye(3), centre + [0, 0, -12.5])
     return T_cb, T_dc, T_sd, T_bo, np.array([[f, 0, 479.5], [0, f, 370.5], [0, 0, 1]])
-
-
-def _pnp(obj, img, K, dist, T0):
-    ok, rvec, tvec = cv2.solvePnP(obj, img, K, dist, matrix_to_rodrigues(T0[:3, :3]).copy(), T0[:3, 3].copy(),
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    assert ok
-    return transform_from_rvec(rvec, tvec)
 
 
 K_FISH = np.array([[700.0, 0, 641.3], [0, 700.0, 509.2], [0, 0, 1]])
@@ -79,10 +73,11 @@ def test_first_order_error_bars_match_monte_carlo(seed, lens):
     sd_s = (1e-4, 2e-4)
     inputs = InputCovariance(cov_c, cov_d, sd_s, False, D)
     img0 = cam.project_from(T_cb, obj)
-    pred = label_sigma(T_sd, T_dc, T_cb, T_bo, obj, img0, cam, sigma_px * np.sqrt((2 * len(obj) - 6) / (2 * len(obj))),
-                       inputs, (1.0, 1.0), Kx, CUBE, KEYPOINTS)
+    # The board poses and their residual RMS come from labeling's own solver, as label project has them.
+    detector = BoardDetector(BOARD, cam)
+    ids = np.arange(len(obj))
     r_dc = matrix_to_rodrigues(T_dc[:3, :3])
-    deltas, disp, kp = [], [], []
+    deltas, disp, kp, rms = [], [], [], []
     for _ in range(400):
         e_c = rng.multivariate_normal(np.zeros(n), cov_c)
         e_d = rng.multivariate_normal(np.zeros(6), cov_d)
@@ -94,7 +89,10 @@ def test_first_order_error_bars_match_monte_carlo(seed, lens):
         T_bo_true = T_bo.copy()
         T_bo_true[:2, 3] *= 1 + e_s
         img = true_cam.project_from(T_cb, true_obj) + rng.normal(0, sigma_px, img0.shape)
-        T_label_cb = _pnp(obj, cam.pnp_points(img), *cam.pnp_K_dist, T_cb)
+        bp = board_pose(None, detector, [], Gates(), detected=(ids, img))
+        assert bp.status == "ok" and bp.corners_used == len(obj), bp.status
+        T_label_cb = bp.T_cam_from_board
+        rms.append(bp.rms_px)
         x_dc = np.r_[r_dc, T_dc[:3, 3]] + e_d - D @ e_c  # the dome calibrated through the same wrong camera
         T_label_dc = make_transform(rodrigues_to_matrix(x_dc[:3]), x_dc[3:])
         T_label = T_sd @ T_label_dc @ T_label_cb @ T_bo
@@ -102,6 +100,8 @@ def test_first_order_error_bars_match_monte_carlo(seed, lens):
         deltas.append(pose_delta(T_label, T_true))
         disp.append(np.mean(np.sum((transform_points(T_label, CUBE) - transform_points(T_true, CUBE)) ** 2, 1)))
         kp.append(np.mean(np.sum((_px(Kx, T_label) - _px(Kx, T_true)) ** 2, 1)))
+    pred = label_sigma(T_sd, T_dc, T_cb, T_bo, obj, img0, cam, float(np.sqrt(np.mean(np.square(rms)))), inputs,
+                       (1.0, 1.0), Kx, CUBE, KEYPOINTS)
     emp = np.std(deltas, axis=0)
     predicted = np.sqrt(np.diag(pred.cov))
     np.testing.assert_allclose(emp / predicted, 1.0, atol=0.15, err_msg=f"empirical {emp}, predicted {predicted}")
