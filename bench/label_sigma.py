@@ -22,7 +22,8 @@ the median ratio of the true ADD to the predicted one, and the predicted ADD per
 of calibrations replaced by the simulator's truth (the camera and the dome together, since the dome was solved
 through that camera; the print; all three), and the change of the label is that group's true error, divided by
 that group's predicted 1-sigma per component (``camera`` and ``dome``; ``board``; the rest, ``view`` and
-``shape``). Its RMS over the frames is 1 where the group's bar is right (``by_source_rms_z``).
+``shape``): the RMS of those errors over the RMS of the 1-sigma is 1 where the group's bar is right
+(``by_source_true_over_predicted``).
 """
 
 from __future__ import annotations
@@ -160,8 +161,9 @@ def _true_calib(calib: Path, out: Path, rig: dict, which: tuple[str, ...]) -> Pa
     return out
 
 
-def by_source_z(work: Path, cube: Path, calib: Path, res, jobs: int) -> dict[str, np.ndarray]:
-    """Per group of :data:`GROUPS`, each frame's true error from it over its predicted 1-sigma, (frames, 6)."""
+def by_source_parts(work: Path, cube: Path, calib: Path, res, jobs: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per group of :data:`GROUPS`, each frame's true error from it and its predicted 1-sigma, both (frames, 6), deg
+    and mm."""
     rig = json.loads((cube / "truth" / "rig.json").read_text())
     full = _errors(res.out)
     std = {r["frame"]: {k: np.array(v) for k, v in r["sigma"]["std_by_source"].items()}
@@ -171,21 +173,25 @@ def by_source_z(work: Path, cube: Path, calib: Path, res, jobs: int) -> dict[str
         tag = group.replace("+", "-")
         other = _errors(label_session(cube, _true_calib(calib, work / f"calib-{tag}", rig, truth), work / f"ds-{tag}",
                                       jobs=jobs).out)
-        rows = []
+        parts, sds = [], []
         for f, e in full.items():
-            if f not in other:
-                continue
-            part = other[f] if group == "view+shape" else e - other[f]
-            sd = np.sqrt(sum(std[f].get(k, np.zeros(6)) ** 2 for k in sources))
-            rows.append(part / np.maximum(sd, 1e-12))
-        out[group] = np.array(rows).reshape(-1, 6)
+            if f in other:
+                parts.append(other[f] if group == "view+shape" else e - other[f])
+                sds.append(np.sqrt(sum(std[f].get(k, np.zeros(6)) ** 2 for k in sources)))
+        out[group] = (np.array(parts).reshape(-1, 6), np.array(sds).reshape(-1, 6))
     return out
+
+
+def _ratio(parts: np.ndarray, sds: np.ndarray) -> np.ndarray:
+    """(6,) RMS of the true errors over the RMS of their predicted 1-sigma: a ratio of the two, since a group's
+    predicted 1-sigma of a component can be ~0 (an isotropic print error turns nothing)."""
+    return np.sqrt(np.mean(parts ** 2, 0)) / np.maximum(np.sqrt(np.mean(sds ** 2, 0)), 1e-12)
 
 
 def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camera_plan: str = "generated",
              by_source: bool = False) -> dict:
     """One lab and seed: calibrate, label, and each labeled frame's error in units of its predicted 1-sigma; with
-    ``by_source``, also each group's part of it (:func:`by_source_z`)."""
+    ``by_source``, also each group's part of it (:func:`by_source_parts`)."""
     lab = _lab(work / "lab", lab_name, seed)
     sessions = {n: acquire(_plan(n, work, lab, seed, camera_plan), work / n)
                 for n in ("calib_camera", "calib_dome", "calib_board")}
@@ -218,7 +224,7 @@ def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camer
     dd = np.r_[matrix_to_rodrigues(T[:3, :3]) - matrix_to_rodrigues(Tt[:3, :3]), T[:3, 3] - Tt[:3, 3]]
     dome_z = dd / np.sqrt(np.diag(np.array(dome["cov"])))
     return {"z": z, "err": err, "add_true": add_true, "add_pred": add_pred,
-            "by_source_z": by_source_z(work, cube, calib, res, jobs) if by_source else {},
+            "source_parts": by_source_parts(work, cube, calib, res, jobs) if by_source else {},
             "by_source": {k: float(np.median(v)) for k, v in by_source.items()},
             "rejected": len(res.records) - len(z), "dome_z": dome_z,
             "std_by_source": {k: np.median(v, axis=0) for k, v in std_src.items()}}
@@ -255,7 +261,7 @@ def main() -> None:
             zs.append(r["z"])
             ratio.append(r["add_true"] / r["add_pred"])
             sources.append(r["by_source"])
-            parts.append(r["by_source_z"])
+            parts.append(r["source_parts"])
             print(json.dumps({"lab": lab, "seed": seed, "frames": len(r["z"]), "rejected": r["rejected"],
                               "z_mean": np.round(r["z"].mean(0), 2).tolist(),
                               "within_1": np.round((abs(r["z"]) <= 1).mean(0), 2).tolist(),
@@ -267,8 +273,9 @@ def main() -> None:
                               "std_by_source": {k: np.round(v, 4).tolist() for k, v in r["std_by_source"].items()},
                               "err_sd": np.round(np.std(r["err"], 0), 4).tolist(),
                               "err_mean": np.round(np.mean(r["err"], 0), 4).tolist(),
-                              **({"by_source_z_mean": {g: np.round(v.mean(0), 2).tolist()
-                                                       for g, v in r["by_source_z"].items()}} if a.by_source else {})}),
+                              **({"by_source_true_over_predicted": {g: np.round(_ratio(*v), 2).tolist()
+                                                                    for g, v in r["source_parts"].items()}}
+                                 if a.by_source else {})}),
                   flush=True)
         Z = np.vstack(zs)
         out[lab] = {"frames": len(Z), "seeds": len(zs), "seeds_refused": refused,
@@ -278,8 +285,10 @@ def main() -> None:
                     "predicted_add_mm_by_source": {k: round(float(np.median([s[k] for s in sources if k in s])), 4)
                                                    for k in sources[0]}}
         if a.by_source:
-            rms_z = {g: np.sqrt(np.mean(np.vstack([p[g] for p in parts]) ** 2, 0)) for g in GROUPS}
-            out[lab]["by_source_rms_z"] = {g: dict(zip(COMPONENTS, np.round(v, 3).tolist())) for g, v in rms_z.items()}
+            ratio_g = {g: _ratio(np.vstack([p[g][0] for p in parts]), np.vstack([p[g][1] for p in parts]))
+                       for g in GROUPS}
+            out[lab]["by_source_true_over_predicted"] = {g: dict(zip(COMPONENTS, np.round(v, 3).tolist()))
+                                                         for g, v in ratio_g.items()}
         print(json.dumps({lab: out[lab]}), flush=True)
     print(json.dumps(out))
 
