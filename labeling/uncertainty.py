@@ -171,10 +171,10 @@ def label_sigma(T_src_from_det: np.ndarray, T_det_from_cam: np.ndarray, T_cam_fr
 
     ``corners_obj`` (N, 3) mm in ``board`` and ``corners_px`` (N, 2) distorted px: the corners the final PnP used;
     ``rms_px``: its residual RMS over the corners' reprojection distances (px), as
-    :func:`xray6d.labeling.board.board_pose` reports it; ``scale``: the print scale (x, y) the board model was built with; ``K_xray`` (3, 3);
-    ``points_obj`` (M, 3) mm: the mesh's points, for ADD; ``keypoints_obj`` (K, 3) mm; ``rest``: how the
-    instrument rests on the estimated board surface (None: a flat board, taken as exact); ``corner_sd`` (N,) mm:
-    the 1-sigma of the used corners' estimated heights.
+    :func:`xray6d.labeling.board.board_pose` reports it; ``scale``: the print scale (x, y) the board model was built
+    with; ``K_xray`` (3, 3); ``points_obj`` (M, 3) mm: the mesh's points, for ADD; ``keypoints_obj`` (K, 3) mm;
+    ``rest``: how the instrument rests on the estimated board surface (None: a flat board, taken as exact);
+    ``corner_sd`` (N,) mm: the 1-sigma of the used corners' estimated heights.
     """
     corners_obj = np.asarray(corners_obj, np.float64).reshape(-1, 3)
     corners_px = np.asarray(corners_px, np.float64).reshape(-1, 2)

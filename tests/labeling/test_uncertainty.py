@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from xray6d.calibration.camera import CameraModel
 from xray6d.calibration.charuco import load_board
-from xray6d.calibration.frames import make_transform, transform_from_rvec, transform_points
+from xray6d.calibration.frames import make_transform, transform_points
 from xray6d.calibration.intrinsics import intrinsics_covariance
 from xray6d.calibration.rotations import matrix_to_rodrigues, rodrigues_to_matrix
 from xray6d.labeling.board import BoardDetector, Gates, board_pose
