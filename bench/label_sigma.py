@@ -131,9 +131,10 @@ def _calibrate(*args) -> None:
         raise RuntimeError(r.output)
 
 
-#: ``--by-source``'s groups: which calibrations are replaced by truth, and the sources whose 1-sigma is that change's
-GROUPS = {"camera+dome": (("camera", "dome"), ("camera", "dome")), "board": (("board",), ("board",)),
-          "view+shape": (("camera", "dome", "board"), ("view", "shape"))}
+#: ``--by-source``'s groups: which calibrations are replaced by truth, the sources whose 1-sigma bounds the group's
+#: error, and whether that error is the label's change (False) or what is left with those calibrations true (True)
+GROUPS = {"camera+dome": (("camera", "dome"), ("camera", "dome"), False), "board": (("board",), ("board",), False),
+          "view+shape": (("camera", "dome", "board"), ("view", "shape"), True)}
 
 
 def _errors(out: Path) -> dict[str, np.ndarray]:
@@ -161,22 +162,22 @@ def _true_calib(calib: Path, out: Path, rig: dict, which: tuple[str, ...]) -> Pa
     return out
 
 
-def by_source_parts(work: Path, cube: Path, calib: Path, res, jobs: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def by_source_parts(work: Path, cube: Path, calib: Path, res, full: dict[str, np.ndarray],
+                    jobs: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per group of :data:`GROUPS`, each frame's true error from it and its predicted 1-sigma, both (frames, 6), deg
-    and mm."""
+    and mm; ``full``: each frame's error with the lab's own calibrations (:func:`_errors`)."""
     rig = json.loads((cube / "truth" / "rig.json").read_text())
-    full = _errors(res.out)
     std = {r["frame"]: {k: np.array(v) for k, v in r["sigma"]["std_by_source"].items()}
            for r in res.records if "sigma" in r}
     out = {}
-    for group, (truth, sources) in GROUPS.items():
+    for group, (truth, sources, left) in GROUPS.items():
         tag = group.replace("+", "-")
         other = _errors(label_session(cube, _true_calib(calib, work / f"calib-{tag}", rig, truth), work / f"ds-{tag}",
                                       jobs=jobs).out)
         parts, sds = [], []
         for f, e in full.items():
             if f in other:
-                parts.append(other[f] if group == "view+shape" else e - other[f])
+                parts.append(other[f] if left else e - other[f])
                 sds.append(np.sqrt(sum(std[f].get(k, np.zeros(6)) ** 2 for k in sources)))
         out[group] = (np.array(parts).reshape(-1, 6), np.array(sds).reshape(-1, 6))
     return out
@@ -224,7 +225,8 @@ def run_seed(work: Path, lab_name: str, seed: int, frames: int, jobs: int, camer
     dd = np.r_[matrix_to_rodrigues(T[:3, :3]) - matrix_to_rodrigues(Tt[:3, :3]), T[:3, 3] - Tt[:3, 3]]
     dome_z = dd / np.sqrt(np.diag(np.array(dome["cov"])))
     return {"z": z, "err": err, "add_true": add_true, "add_pred": add_pred,
-            "source_parts": by_source_parts(work, cube, calib, res, jobs) if by_source else {},
+            "source_parts": by_source_parts(work, cube, calib, res, dict(zip([f["frame"] for f in frames], err)),
+                                            jobs) if by_source else {},
             "by_source": {k: float(np.median(v)) for k, v in by_source.items()},
             "rejected": len(res.records) - len(z), "dome_z": dome_z,
             "std_by_source": {k: np.median(v, axis=0) for k, v in std_src.items()}}
