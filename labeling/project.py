@@ -339,13 +339,31 @@ def label_frame(job: FrameJob, rec: dict, detected: tuple[np.ndarray, np.ndarray
                   "kp_px": np.round(kp, 4).tolist(), "mask_px": int(mask.sum())}
 
 
-def _worker_observe(args):
-    return observe_frame(*args)
+def _observe_chunk(items: list) -> list[dict]:
+    """:func:`observe_frame` over a few frames ([job, rec] each)."""
+    return [observe_frame(job, rec) for job, rec in items]
 
 
-def _chunk_size(frames: int, jobs: int) -> int:
-    """Frames a worker takes at a time: up to 8 (a chunk carries one pickled job), at least 4 chunks a worker."""
-    return max(1, min(8, frames // (4 * jobs)))
+#: The most frames a worker takes at a time (a chunk carries one pickled job: 1.3 MB for the screw's mesh).
+MAX_CHUNK = 8
+
+
+def _chunks(items: list, jobs: int) -> list[list]:
+    """``items`` cut into the chunks that workers take one at a time, shrinking towards the end ("guided"
+    scheduling): each is 1/(4 jobs) of what is left, 1 to :data:`MAX_CHUNK` frames. Equal chunks of 8 left one
+    worker idle for up to a chunk (0.1-0.2 s) at the end of each pass; the last chunks here are of one frame."""
+    out, i = [], 0
+    while i < len(items):
+        size = max(1, min(MAX_CHUNK, -(-(len(items) - i) // (4 * jobs))))
+        out.append(items[i:i + size])
+        i += size
+    return out
+
+
+def _write_index(args: tuple) -> None:
+    """:func:`xray6d.dataset.writer.write_index` from one picklable tuple, for a pool worker."""
+    root, instruments, splits, channels, extra, final_root, gt_info = args
+    write_index(root, instruments, splits, channels, extra, final_root=final_root, gt_info=gt_info)
 
 
 def _label_chunk(items: list) -> list[dict]:
@@ -447,7 +465,13 @@ def changed_inputs(before: dict, now: dict) -> list[str]:
 def die_with_parent(parent: int) -> None:
     """Pool-worker initializer: the kernel kills the worker when the process that started it dies, so that a
     SIGKILLed ``label project`` leaves no worker behind (reparented, asleep, ~140 MB each). Linux only
-    (prctl PR_SET_PDEATHSIG); elsewhere the pool's own shutdown is all there is."""
+    (prctl PR_SET_PDEATHSIG); elsewhere the pool's own shutdown is all there is.
+
+    Each worker also runs OpenCV on one thread: the workers already fill the cores, and OpenCV's own pool in each
+    of them (a thread per core) made twice as many busy threads as cores."""
+    import cv2
+
+    cv2.setNumThreads(1)
     if sys.platform.startswith("linux"):
         import ctypes
         import signal
@@ -529,10 +553,8 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         if jobs > 1 and len(todo) > 1 else None
 
     def run(fn, items):
-        if pool is None:
-            yield from map(fn, items)
-        else:
-            yield from pool.map(fn, items, chunksize=_chunk_size(len(items), jobs))
+        """``fn`` over the chunks of ``items``, in order, chunk by chunk as they finish."""
+        yield from (pool.map if pool is not None else map)(fn, _chunks(items, jobs))
 
     try:
         # First pass, once per session: the board's shape from all its views, kept with the inputs.
@@ -565,48 +587,54 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         total, new = len(done) + len(todo), []
         if progress:
             progress(len(done), total, new, "label")
-        size = _chunk_size(len(todo), jobs)
-        chunks = [todo[i:i + size] for i in range(0, len(todo), size)]
-        for chunk in (pool.map if pool is not None else map)(_label_chunk, chunks):
+        for chunk in run(_label_chunk, todo):
             for rec in chunk:
                 _journal_append(root / JOURNAL, rec)
                 done[rec["frame"]] = rec
                 new.append(rec)
                 if progress:
                     progress(len(done), total, new, "label")
+        records = [done[f] for f in sorted(done)]
+        ok = [r["frame"] for r in records if r["status"] == "ok"]
+        if not ok:
+            reasons = sorted({r.get("reason", "") for r in records})[:3]
+            if fresh:
+                shutil.rmtree(root, ignore_errors=True)
+            raise LabelingError(f"{session}: no frame passed the gates; nothing is written ({'; '.join(reasons)})")
+        train_ids = [f for f in ok if not f.startswith("test-")] if test_session else ok
+        splits = split_frames(train_ids, seed, val_fraction)
+        if test_session:
+            test_ids = [f for f in ok if f.startswith("test-")]
+            if test_ids:
+                splits["test"] = test_ids
+        extra = {"source": {"sessions": [str(g.folder.resolve()) for g in geos]},
+                 "labeling": {"calibration": calib.files, "command": "label project"}}
+        # BOP's scene_gt_info gets each label's error bar: 1-sigma ADD (mm) and keypoints (px), and the covariance of
+        # (rotation vector rad, translation mm) in the camera (X-ray source) frame, row-major.
+        gt_info = {r["frame"]: [{"pose_sigma": {"add_mm": r["sigma"]["add_mm"], "kp_px": r["sigma"]["kp_px"],
+                                                "cov_r_rad_t_mm": [v for row in r["sigma"]["cov"] for v in row]}}]
+                   for r in records if r["status"] == "ok" and "sigma" in r}
+        # The index (split lists, meshes, BOP's export) and the report write disjoint files from the same records:
+        # with a pool, a worker writes the index while this process writes the report (0.3 s each on 100 frames,
+        # which no frame count spreads).
+        index_args = (root, [geos[0].instrument], splits, 1, extra, out, gt_info)
+        index = pool.submit(_write_index, index_args) if pool is not None else None
+        if index is None:
+            _write_index(index_args)
+        b = geos[0].board
+        board_info = {**board_info, "scale": [b.scale_x, b.scale_y], "square_mm": b.square_mm,
+                      **({"measured": b.measured} if b.measured else {})}
+        xray_info = {"source": "measured", "file": calib.files["xray"], "range_deg": calib.xray.range_deg} \
+            if calib.xray is not None else {"source": "header"}
+        result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes, board_info, xray_info)
+        from xray6d.labeling.report import write_report
+
+        write_report(root, result, readers, geos, splits, calib.files)
+        if index is not None:
+            index.result()
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    records = [done[f] for f in sorted(done)]
-    ok = [r["frame"] for r in records if r["status"] == "ok"]
-    if not ok:
-        reasons = sorted({r.get("reason", "") for r in records})[:3]
-        if fresh:
-            shutil.rmtree(root, ignore_errors=True)
-        raise LabelingError(f"{session}: no frame passed the gates; nothing is written ({'; '.join(reasons)})")
-    train_ids = [f for f in ok if not f.startswith("test-")] if test_session else ok
-    splits = split_frames(train_ids, seed, val_fraction)
-    if test_session:
-        test_ids = [f for f in ok if f.startswith("test-")]
-        if test_ids:
-            splits["test"] = test_ids
-    extra = {"source": {"sessions": [str(g.folder.resolve()) for g in geos]},
-             "labeling": {"calibration": calib.files, "command": "label project"}}
-    # BOP's scene_gt_info gets each label's error bar: 1-sigma ADD (mm) and keypoints (px), and the covariance of
-    # (rotation vector rad, translation mm) in the camera (X-ray source) frame, row-major.
-    gt_info = {r["frame"]: [{"pose_sigma": {"add_mm": r["sigma"]["add_mm"], "kp_px": r["sigma"]["kp_px"],
-                                            "cov_r_rad_t_mm": [v for row in r["sigma"]["cov"] for v in row]}}]
-               for r in records if r["status"] == "ok" and "sigma" in r}
-    write_index(root, [geos[0].instrument], splits, 1, extra, final_root=out, gt_info=gt_info)
-    b = geos[0].board
-    board_info = {**board_info, "scale": [b.scale_x, b.scale_y], "square_mm": b.square_mm,
-                  **({"measured": b.measured} if b.measured else {})}
-    xray_info = {"source": "measured", "file": calib.files["xray"], "range_deg": calib.xray.range_deg} \
-        if calib.xray is not None else {"source": "header"}
-    result = LabelResult(out, records, skipped, len(new), time.monotonic() - t0, shapes, board_info, xray_info)
-    from xray6d.labeling.report import write_report
-
-    write_report(root, result, readers, geos, splits, calib.files)
     if root != out:
         # The key of the UID replacement would let whoever holds the original UIDs confirm a match: it stays with
         # an unfinished build only. Frames added to a finished dataset later get UIDs under a new key.
@@ -639,13 +667,16 @@ def _estimate_shape(reader: SessionReader, job: FrameJob, run, progress) -> tupl
     """(shape record for ``labeling.json``, {frame id: detected corners}) from a first pass over the session."""
     recs = [r for r in reader.frames if r["status"] == "ok"]
     views, detected = [], {}
-    for n, obs in enumerate(run(_worker_observe, [(job, r) for r in recs]), 1):
-        if obs.get("detected") is not None:
-            detected[obs["frame"]] = obs["detected"]
-        if "used" in obs:
-            views.append((obs["used"][0], obs["used"][1], obs["T"]))
-        if progress:
-            progress(n, len(recs), [], "shape")
+    n = 0
+    for chunk in run(_observe_chunk, [(job, r) for r in recs]):
+        for obs in chunk:
+            n += 1
+            if obs.get("detected") is not None:
+                detected[obs["frame"]] = obs["detected"]
+            if "used" in obs:
+                views.append((obs["used"][0], obs["used"][1], obs["T"]))
+            if progress:
+                progress(n, len(recs), [], "shape")
     if len(views) < MIN_SHAPE_VIEWS:
         return {"corner_z": None, "views": len(views), "why": f"{len(views)} usable views of the board; the shape "
                 f"needs {MIN_SHAPE_VIEWS}, so the board is taken as flat"}, detected

@@ -15,11 +15,13 @@ import numpy as np
 import pydicom
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from xray6d.calibration.raster import silhouette
 from xray6d.labeling.cli import app
-from xray6d.labeling.project import label_session
+from xray6d.labeling.project import MAX_CHUNK, _chunks, label_session
 from xray6d.dataset.reader import read_dataset
 from xray6d.dataset.writer import outer_meshes
 from tests.browser import local_references, needs_chromium, render, share, tinted
@@ -497,3 +499,15 @@ def test_report_html_loads_in_a_browser_with_its_table_plots_and_overlays(cube_d
     bad.write_text(text.replace("</body>", "<script>undefinedFunction();</script></body>"))
     console, _ = render(bad, tmp_path)
     assert any("undefinedFunction" in c for c in console)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.integers(0, 2000), st.integers(1, 16))
+def test_chunks_cover_every_frame_once_in_order_and_shrink_towards_the_end(n, jobs):
+    chunks = _chunks(list(range(n)), jobs)
+    assert [i for c in chunks for i in c] == list(range(n))
+    sizes = [len(c) for c in chunks]
+    assert all(1 <= s <= MAX_CHUNK for s in sizes)
+    assert sizes == sorted(sizes, reverse=True)
+    # the last chunk a worker takes is of one frame, so no worker waits on another's long chunk at the end
+    assert not sizes or sizes[-1] == 1
