@@ -467,11 +467,9 @@ def die_with_parent(parent: int) -> None:
     SIGKILLed ``label project`` leaves no worker behind (reparented, asleep, ~140 MB each). Linux only
     (prctl PR_SET_PDEATHSIG); elsewhere the pool's own shutdown is all there is.
 
-    Each worker also runs OpenCV on one thread: the workers already fill the cores, and OpenCV's own pool in each
-    of them (a thread per core) made twice as many busy threads as cores."""
-    import cv2
-
-    cv2.setNumThreads(1)
+    OpenCV's thread count is left as it is: ``cv2.setNumThreads`` here, in a child forked while the parent's OpenCV
+    pool was busy, waited forever on that pool's lock (a hung ``bench/label.py``), and one thread a worker had
+    not measured faster."""
     if sys.platform.startswith("linux"):
         import ctypes
         import signal
