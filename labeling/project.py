@@ -551,7 +551,7 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         if jobs > 1 and len(todo) > 1 else None
 
     def run(fn, items):
-        """``fn`` over the chunks of ``items``, in order, chunk by chunk as they finish."""
+        """``fn`` over the chunks of ``items`` (:func:`_chunks`); each chunk's results, in the chunks' order."""
         yield from (pool.map if pool is not None else map)(fn, _chunks(items, jobs))
 
     try:

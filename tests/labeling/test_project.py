@@ -296,6 +296,29 @@ def test_rerun_rewrites_nothing_and_an_interrupted_run_resumes(cube_session, cub
     assert r.exit_code == 2 and "other sessions, calibration or options" in r.output and "--calib: " in r.output
 
 
+def test_a_failed_index_in_a_worker_is_raised_and_the_rerun_finishes(cube_session, cube_dataset, tmp_path,
+                                                                      monkeypatch):
+    # With a pool, a worker writes the index while this process writes the report: its error must reach the
+    # caller, the dataset must not appear, and the journal must keep every labeled frame for the rerun.
+    calib = cube_dataset.parent / "calib"
+    out = tmp_path / "ds"
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device (in the index's worker)")
+
+    monkeypatch.setattr("xray6d.labeling.project.write_index", full_disk)
+    with pytest.raises(OSError, match="in the index's worker"):
+        label_session(cube_session, calib, out, jobs=2)
+    assert not out.exists()
+    journal = (tmp_path / "ds.partial" / "labeling.jsonl").read_text().splitlines()
+    assert len(journal) == len((cube_session / "frames.jsonl").read_text().splitlines())
+    monkeypatch.undo()
+    res = label_session(cube_session, calib, out, jobs=2)
+    assert res.new == 0 and not (tmp_path / "ds.partial").exists()
+    for name in ("dataset.yaml", "train.txt", "val.txt", "bop/train/000000/scene_gt.json"):
+        assert (out / name).read_text() == (cube_dataset / name).read_text().replace(str(cube_dataset), str(out))
+
+
 def test_a_board_partly_covered_labels_or_is_gated(cube_session, tmp_path):
     session = tmp_path / "s"
     shutil.copytree(cube_session, session)
