@@ -360,12 +360,6 @@ def _chunks(items: list, jobs: int) -> list[list]:
     return out
 
 
-def _write_index(args: tuple) -> None:
-    """:func:`xray6d.dataset.writer.write_index` from one picklable tuple, for a pool worker."""
-    root, instruments, splits, channels, extra, final_root, gt_info = args
-    write_index(root, instruments, splits, channels, extra, final_root=final_root, gt_info=gt_info)
-
-
 def _label_chunk(items: list) -> list[dict]:
     """Label a few frames ([job, rec, detected] each); their records come back once all their files are durable.
     The files are written by a thread while the next frame is labeled, so that waiting on the disk costs no CPU."""
@@ -615,10 +609,13 @@ def label_session(session: str | Path, calib_dir: str | Path, out: str | Path, *
         # The index (split lists, meshes, BOP's export) and the report write disjoint files from the same records:
         # with a pool, a worker writes the index while this process writes the report (0.3 s each on 100 frames,
         # which no frame count spreads).
-        index_args = (root, [geos[0].instrument], splits, 1, extra, out, gt_info)
-        index = pool.submit(_write_index, index_args) if pool is not None else None
-        if index is None:
-            _write_index(index_args)
+        index_args = (root, [geos[0].instrument], splits, 1, extra)
+        index_kw = {"final_root": out, "gt_info": gt_info}
+        index = None
+        if pool is not None:
+            index = pool.submit(write_index, *index_args, **index_kw)
+        else:
+            write_index(*index_args, **index_kw)
         b = geos[0].board
         board_info = {**board_info, "scale": [b.scale_x, b.scale_y], "square_mm": b.square_mm,
                       **({"measured": b.measured} if b.measured else {})}

@@ -306,7 +306,7 @@ def test_a_failed_index_in_a_worker_is_raised_and_the_rerun_finishes(cube_sessio
     def full_disk(*args, **kwargs):
         raise OSError(28, "No space left on device (in the index's worker)")
 
-    monkeypatch.setattr("xray6d.labeling.project.write_index", full_disk)
+    monkeypatch.setattr("xray6d.dataset.writer.write_bop", full_disk)  # the worker, forked after this, has it too
     with pytest.raises(OSError, match="in the index's worker"):
         label_session(cube_session, calib, out, jobs=2)
     assert not out.exists()
