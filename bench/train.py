@@ -174,8 +174,8 @@ def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> f
     e, layout = point_slots(ds.objects), point_layout(ds.objects)
     maps = sum(n for _, n in layout)
     data_ = PoseDataset(frames, ds.channels, window, True, objects=ds.objects, stage="zoom", zoom=(window, 1.5),
-                        hyp=HYP, fiducials=e, axis=True)
-    model = PointNet(PointConfig(ds.channels, maps))
+                        hyp=HYP, fiducials=e, axis=True, relevel=ds.channels == 1)
+    model = PointNet(PointConfig(ds.channels, maps, relevel=ds.channels == 1))
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     loader = torch.utils.data.DataLoader(data_, batch_size=batch, shuffle=True, collate_fn=collate)
     t, n, step = time.perf_counter(), 0, 0

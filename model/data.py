@@ -251,6 +251,20 @@ def resample(img: np.ndarray, A: np.ndarray, size: tuple[int, int]) -> np.ndarra
     return warp(img, A, size, border=fill)
 
 
+def relevel(window: np.ndarray) -> np.ndarray:
+    """An X-ray window (h, w) with its median taken out: what a uniform attenuator behind the instrument adds to
+    every pixel of a log image, the point stage no longer sees. Trained on windows as they come, its screw read a
+    median of 0.6 % farther behind a flat 70 mm soft-tissue slab (0.26 of full scale) than over air, and 0.1d is
+    0.45 % of the distance: the levels its clutter had shown it in training did not make it blind to the level
+    (RESULTS, the point stage re-levelled).
+
+    The median is that of every other pixel in each direction, the upper of the two middle values: 0.03 ms a
+    256 px window, where ``np.median`` of all its pixels took 1.4 ms (a screw frame reads 15 windows)."""
+    sample = window[::2, ::2].ravel()
+    k = sample.size // 2
+    return (window - np.partition(sample, k)[k]).astype(np.float32, copy=False)
+
+
 def to_chw(img: np.ndarray) -> np.ndarray:
     """(h, w) or (h, w, 3) to a contiguous (C, h, w) float32 array."""
     return np.ascontiguousarray(img[None] if img.ndim == 2 else img.transpose(2, 0, 1), np.float32)
@@ -291,7 +305,7 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
             image: np.ndarray | None = None, crop_from: int | None = None,
             objects: tuple | None = None, stage: str = "whole", groups: int = 1,
             zoom: tuple[int, float] | None = None, hyp: dict | None = None, fiducials: int = 0,
-            axis: bool = False) -> Sample:
+            axis: bool = False, relevel_window: bool = False) -> Sample:
     """Read, augment (when ``aug`` is given) and letterbox one frame into ``size`` (w, h).
 
     ``objects``: the dataset's classes (:class:`xray6d.calibration.instrument.ObjectModel`) for targets over the
@@ -304,6 +318,9 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
     ``fiducials`` E: also the true projections of each object's fiducials (``objects`` needed), E a row; with
     ``axis``, for a class with a symmetry axis and no fiducials, the six points of its view that the point stage
     finds instead (:meth:`xray6d.model.axis.AxisProfile.view_points`).
+
+    ``relevel_window``: an X-ray's window returned with its median taken out (:func:`relevel`), after every
+    augmentation, as the point stage sees it at inference.
 
     ``crop_from``: instead of the whole frame, a ``size`` window around an object of the frame letterboxed to
     ``crop_from`` (its long side): the pixel scale inference uses at input size ``crop_from``, on a fraction of the
@@ -367,6 +384,8 @@ def prepare(frame: FrameLabel, channels: int, size: tuple[int, int], aug: dict |
                 fid[j, :AXIS_POINTS] = apply_affine_2d(A, prof.view_points(frame.K, o.T_src_from_obj))
     if aug is not None and rng.random() < aug["occlusion"]:
         out = occlude(out, tg[:, 0], xray, rng)
+    if relevel_window and xray:
+        out = relevel(out)
     # A target whose centroid left the image cannot be assigned to a cell; drop it.
     inside = np.all((tg[:, 0, 0] >= 0) & (tg[:, 0, 0] <= np.array(size) - 1), axis=1) if len(tg) else []
     tg, cls, fid = tg[inside], cls[inside], fid[inside]
@@ -381,15 +400,17 @@ class PoseDataset(torch.utils.data.Dataset):
     (:func:`prepare`); with ``zoom`` (size, context), the zoom-in stage's windows. ``objects``: targets over the
     poses the view of ``stage`` cannot tell apart (:func:`prepare`); each row of targets then holds G of them, and
     with ``fiducials`` E the projections of E fiducials after them (:class:`xray6d.model.loss.PoseLoss`); ``axis``:
-    those of the point stage's six points for a class of revolution (:func:`prepare`).
+    those of the point stage's six points for a class of revolution (:func:`prepare`); ``relevel``: X-ray inputs
+    with their median taken out (:func:`relevel`), as a re-levelling point stage sees them.
     """
 
     def __init__(self, frames: list[FrameLabel], channels: int, img: int, augment: bool = False,
                  aug: dict | None = None, backgrounds: list[np.ndarray] | None = None, seed: int = 0,
                  cache: bool = False, size: tuple[int, int] | None = None, crop: int = 0,
                  objects: tuple | None = None, stage: str = "whole", zoom: tuple[int, float] | None = None,
-                 hyp: dict | None = None, fiducials: int = 0, axis: bool = False):
+                 hyp: dict | None = None, fiducials: int = 0, axis: bool = False, relevel: bool = False):
         self.frames = frames
+        self.relevel = bool(relevel)
         self.fiducials, self.axis = int(fiducials), bool(axis)
         self.objects, self.stage, self.zoom, self.hyp = objects, stage, zoom, hyp
         self.groups = 1 if objects is None else target_count(objects, stage)
@@ -415,7 +436,7 @@ class PoseDataset(torch.utils.data.Dataset):
             image = self._cache[i]
         s = prepare(self.frames[i], self.channels, self.size, self.aug, rng, self.backgrounds, image,
                     self.crop_from, self.objects, self.stage, self.groups, self.zoom, self.hyp, self.fiducials,
-                    self.axis)
+                    self.axis, self.relevel)
         n, g = len(s.classes), 18 * self.groups
         t = np.zeros((n, 2 + g + 2 * self.fiducials), np.float32)
         t[:, 1] = s.classes

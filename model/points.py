@@ -38,7 +38,7 @@ from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as 
     axis_profile, consensus, distinct, solve_axis
 from xray6d.model.geometry import apply_affine_2d, zoom_matrix
 from xray6d.model.config import VIEWS, check_views
-from xray6d.model.data import resample, to_chw
+from xray6d.model.data import relevel, resample, to_chw
 from xray6d.model.network import Conv, module_forward
 
 #: The default window: 256 px, 1.5 times the first stage's box keypoints' extent (as the zoom-in's).
@@ -102,23 +102,26 @@ def slot_maps(layout: list[tuple[int, int]], classes: np.ndarray, slots: int) ->
 @dataclass(frozen=True)
 class PointConfig:
     """What defines a :class:`PointNet`: input ``channels``, ``maps`` (:func:`point_layout`: one for a class with
-    fiducials, four for a screw) and ``width`` (channels of the first level; the others 2, 4 and 8 times it)."""
+    fiducials, four for a screw), ``width`` (channels of the first level; the others 2, 4 and 8 times it) and
+    ``relevel``: whether its X-ray windows have their median taken out (:func:`xray6d.model.data.relevel`), in
+    training and at inference alike. Checkpoints from before it were trained on windows as they come."""
 
     channels: int
     maps: int
     width: int = 16
+    relevel: bool = False
 
     def to_dict(self) -> dict:
-        return {"channels": self.channels, "maps": self.maps, "width": self.width}
+        return {"channels": self.channels, "maps": self.maps, "width": self.width, "relevel": self.relevel}
 
     @classmethod
     def from_dict(cls, d: dict) -> "PointConfig":
-        return cls(int(d["channels"]), int(d["maps"]), int(d.get("width", 16)))
+        return cls(int(d["channels"]), int(d["maps"]), int(d.get("width", 16)), bool(d.get("relevel", False)))
 
 
 class PointNet(nn.Module):
-    """(B, C, H, W) float in [0, 1], H and W multiples of 16 -> (B, 3 M, H / 2, W / 2): per map a peak logit, then
-    the offset (dx, dy) in output pixels."""
+    """(B, C, H, W) float in [0, 1] (about [-1, 1] where ``cfg.relevel``), H and W multiples of 16 ->
+    (B, 3 M, H / 2, W / 2): per map a peak logit, then the offset (dx, dy) in output pixels."""
 
     def __init__(self, cfg: PointConfig):
         super().__init__()
@@ -314,7 +317,9 @@ class PointStage:
         first, n = self.layout[class_id]
         if not windows:  # every view was a probe (views 4 with two probe turns)
             return []
-        x = np.stack([to_chw(resample(image, A, (self.img, self.img))) for A in windows])
+        relevel_x = self.model.cfg.relevel and image.ndim == 2
+        x = np.stack([to_chw(relevel(w) if relevel_x else w)
+                      for w in (resample(image, A, (self.img, self.img)) for A in windows)])
         out = []
         for A, dec in zip(windows, decode_points(self.forward(x))):
             A_inv = np.linalg.inv(A)

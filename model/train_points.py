@@ -92,8 +92,9 @@ class PointTrainer:
         self.axes = {c: axis_profile(o) for c, o in enumerate(ds.objects) if axis_profile(o) is not None}
         self.window = (opts.points, opts.zoom_context)
         self.train_frames, self.val_frames = ds.split("train"), ds.splits.get("val") or []
+        # An X-ray's windows re-levelled: a uniform attenuator behind the instrument must not move its points.
         self.cfg = PointConfig.from_dict(ckpt["points"]["net"]) if ckpt else PointConfig(
-            ds.channels, sum(n for _, n in self.layout))
+            ds.channels, sum(n for _, n in self.layout), relevel=ds.channels == 1)
         model = PointNet(self.cfg).to(self.device)
         if ckpt is not None:
             model.load_state_dict(ckpt["train"]["model"])
@@ -112,10 +113,12 @@ class PointTrainer:
         backgrounds = read_backgrounds(opts.backgrounds, ds.channels) if opts.backgrounds else None
         self.dataset = PoseDataset(self.train_frames, ds.channels, opts.img, opts.augment, opts.hyp.aug.model_dump(),
                                    backgrounds, opts.seed, cache=opts.cache, objects=ds.objects, stage="zoom",
-                                   zoom=self.window, hyp=self.hyp, fiducials=self.slots, axis=True)
+                                   zoom=self.window, hyp=self.hyp, fiducials=self.slots, axis=True,
+                                   relevel=self.cfg.relevel)
         self.val_windows = PoseDataset(self.val_frames, ds.channels, opts.img, cache=opts.cache,
                                        objects=ds.objects, stage="zoom", zoom=self.window, hyp=self.hyp,
-                                       fiducials=self.slots, axis=True) if self.val_frames else None
+                                       fiducials=self.slots, axis=True, relevel=self.cfg.relevel
+                                       ) if self.val_frames else None
         self.shuffle = torch.Generator()
         self.loader = torch.utils.data.DataLoader(self.dataset, batch_size=opts.batch, shuffle=True,
                                                   num_workers=opts.workers, collate_fn=collate, generator=self.shuffle)

@@ -7,7 +7,8 @@ import pytest
 
 from xray6d.errors import ConfigError
 from xray6d.dataset.reader import read_dataset
-from xray6d.model.data import DEFAULT_AUG, PoseDataset, clutter, occlude, photometric, read_image, replace_background
+from xray6d.model.data import (DEFAULT_AUG, PoseDataset, clutter, occlude, photometric, read_image, relevel,
+                               replace_background)
 
 
 def test_png_8_and_16_bit_and_dicom_read_to_the_same_scale(tiny_data, tmp_path):
@@ -98,6 +99,33 @@ def test_no_clutter_leaves_the_augmentation_draws_alone(tiny_data):
     on = PoseDataset(ds.split("train"), 1, 64, augment=True, seed=5, aug={"clutter": 1.0})
     assert torch_equal(plain[0][0], off[0][0])
     assert not torch_equal(plain[0][0], on[0][0])
+
+
+def test_a_relevelled_window_is_the_augmented_one_less_its_median(tiny_data):
+    """Training's re-levelled windows are its plain ones, every augmentation drawn alike, less their median: the
+    input a re-levelling point stage gets at inference (model.points.PointStage.maps_in)."""
+    ds = read_dataset(tiny_data)
+    kw = dict(augment=True, seed=3, aug={"clutter": 1.0}, objects=ds.objects, stage="zoom", zoom=(64, 1.5))
+    plain = PoseDataset(ds.split("train"), 1, 64, **kw)
+    level = PoseDataset(ds.split("train"), 1, 64, relevel=True, **kw)
+    for i in range(len(plain)):
+        x, t, K, _ = plain[i]
+        y, u, L, _ = level[i]
+        assert torch_equal(t, u) and torch_equal(K, L)
+        np.testing.assert_allclose(y.numpy()[0], relevel(x.numpy()[0]), atol=1e-6)
+        sample = y.numpy()[0, ::2, ::2]
+        # The middle value of every other pixel is 0: as many below it as the order statistic allows, ties aside.
+        assert int((sample < 0).sum()) <= sample.size // 2 < int((sample <= 0).sum()) and float(y.max()) > 0
+
+
+def test_a_uniform_attenuator_leaves_a_relevelled_window_as_it_was():
+    """A slab of even thickness behind the instrument lowers every pixel of a log image by one amount: re-levelled,
+    the window is the same whatever the amount, bit for bit but for float rounding."""
+    rng = np.random.default_rng(2)
+    win = rng.uniform(0.3, 0.9, (40, 56)).astype(np.float32)
+    for slab in (0.05, 0.26, 0.29):
+        np.testing.assert_allclose(relevel(win - np.float32(slab)), relevel(win), atol=2e-7)
+    assert relevel(win).dtype == np.float32
 
 
 def test_photometric_stays_in_range_and_changes_the_image():

@@ -188,7 +188,8 @@ def test_a_point_run_trains_after_the_first_stage_into_one_checkpoint_that_both_
     first = train(opts(name="whole")).run_dir / "best.pt"
     run = train(opts(name="pts", epochs=2, points=64, first=str(first))).run_dir
     ck, one = load_checkpoint(run / "last.pt"), load_checkpoint(first)
-    assert ck["points"]["img"] == 64 and ck["points"]["net"] == {"channels": 1, "maps": 1, "width": 16}
+    assert ck["points"]["img"] == 64 and ck["points"]["net"] == {"channels": 1, "maps": 1, "width": 16,
+                                                                "relevel": True}
     assert all(torch.equal(ck["model"][k], one["model"][k]) for k in one["model"]) and "zoom" not in ck
     rows = list(csv.DictReader(open(run / "results.csv")))
     assert [r["epoch"] for r in rows] == ["0", "1"] and all(r["points_found_1px"] != "" for r in rows)
@@ -249,3 +250,28 @@ def test_a_point_stage_reads_no_windows_as_no_maps():
     assert stage.maps_in(image, [], 0) == []
     (maps,) = stage.maps_in(image, [np.eye(3)], 0)
     assert len(maps) == 4 and all(p.shape[1] == 2 and len(p) == len(sc) for p, sc in maps)
+
+
+@pytest.mark.parametrize("level", [False, True])
+def test_a_relevelling_point_stage_sees_the_same_window_behind_a_uniform_slab(level):
+    """Behind a slab of even thickness, a re-levelling point network gets the very windows it gets over air, so
+    its points cannot move; one from before re-levelling (its checkpoint without the key) gets them lowered."""
+    cfg = PointConfig.from_dict({"channels": 1, "maps": 4, "width": 8, **({"relevel": True} if level else {})})
+    assert cfg.relevel is level and PointConfig.from_dict(cfg.to_dict()) == cfg
+    stage = PointStage(PointNet(cfg).eval(), 64, layout=[(0, 4)])
+    seen = []
+    forward = stage.forward
+    stage.forward = lambda x: seen.append(x.copy()) or forward(x)
+    rng = np.random.default_rng(4)
+    air = rng.uniform(0.5, 0.9, (120, 160)).astype(np.float32)
+    A = [np.array([[1, 0, -30.0], [0, 1, -20.0], [0, 0, 1]]), np.array([[0.9, 0.2, -10.0], [-0.2, 0.9, 5.0], [0, 0, 1]])]
+    over_air = stage.maps_in(air, A, 0)
+    behind = stage.maps_in(air - np.float32(0.26), A, 0)
+    if level:
+        np.testing.assert_allclose(seen[1], seen[0], atol=1e-6)
+        for a, b in zip(over_air, behind):
+            for (pa, sa), (pb, sb) in zip(a, b):
+                np.testing.assert_allclose(pb, pa, atol=1e-4)
+                np.testing.assert_allclose(sb, sa, atol=1e-5)
+    else:
+        np.testing.assert_allclose(seen[1], seen[0] - 0.26, atol=1e-6)
