@@ -264,7 +264,8 @@ def test_a_relevelling_point_stage_sees_the_same_window_behind_a_uniform_slab(le
     stage.forward = lambda x: seen.append(x.copy()) or forward(x)
     rng = np.random.default_rng(4)
     air = rng.uniform(0.5, 0.9, (120, 160)).astype(np.float32)
-    A = [np.array([[1, 0, -30.0], [0, 1, -20.0], [0, 0, 1]]), np.array([[0.9, 0.2, -10.0], [-0.2, 0.9, 5.0], [0, 0, 1]])]
+    A = [np.array([[1, 0, -30.0], [0, 1, -20.0], [0, 0, 1]]),
+         np.array([[0.9, 0.2, -10.0], [-0.2, 0.9, 5.0], [0, 0, 1]])]
     over_air = stage.maps_in(air, A, 0)
     behind = stage.maps_in(air - np.float32(0.26), A, 0)
     if level:
