@@ -31,11 +31,9 @@ Units: ``obj`` mm, the source frame ``src`` (source at the origin), ``K`` (3, 3)
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from xray6d.calibration.rotations import rodrigues_to_matrix
 from xray6d.calibration.xray import project
@@ -149,7 +147,7 @@ class AxisProfile:
 def across(v: np.ndarray, q: np.ndarray) -> np.ndarray:
     """The unit vector across the axis direction ``v`` and the ray to ``q`` (both (3,)); along the view the
     section's contour is undefined, and any vector across ``v`` serves."""
-    e = np.cross(v, q)
+    e = _cross(v, q)
     n = np.linalg.norm(e)
     if n < 1e-9 * max(np.linalg.norm(q), 1.0):
         e = np.cross(v, [1.0, 0.0, 0.0] if abs(v[0]) < 0.9 else [0.0, 1.0, 0.0])
@@ -196,7 +194,7 @@ def _unit(x: np.ndarray) -> np.ndarray:
 
 def _basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     b1 = across(v, np.array([0.0, 0.0, 1.0]) if abs(v[2]) < 0.99 else np.array([1.0, 0.0, 0.0]))
-    return b1, np.cross(v, b1)
+    return b1, _cross(v, b1)
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -212,57 +210,133 @@ def _norm(x: np.ndarray) -> np.ndarray:
     return np.sqrt(np.sum(x * x, axis=1, keepdims=True))
 
 
-def _residuals(prof: AxisProfile, K: np.ndarray, obs: list, centres: np.ndarray, directions: np.ndarray
+def _residuals(prof: AxisProfile, K: np.ndarray, obs: np.ndarray, centres: np.ndarray, directions: np.ndarray
                ) -> np.ndarray:
-    """Pixel residuals (B, n) of the observed points ``obs`` (per kind: (n, 2) or None) against each of B fits'
-    (``centres`` (B, 3) mm in ``src``, unit ``directions`` (B, 3)): the axis' points in x and y, each pair matched
-    to the fit's either way round, across the axis' image in full and along it by :data:`ALONG_WEIGHT`. B is 1 for
-    a residual, 6 for a Jacobian's forward differences (:func:`solve_axis`).
+    """Pixel residuals (B, 12) of B fits (``centres`` (B, 3) mm in ``src`` of the head's section, unit
+    ``directions`` (B, 3)) against their observed points ``obs`` (B, 6, 2) px in :data:`KINDS`' order, NaN where a
+    kind is not seen: the axis' ends in x and y, then each pair's points, matched to the fit's either way round,
+    across the axis' image in full and along it by :data:`ALONG_WEIGHT`. A residual whose point is not seen is 0.
 
-    Row by row in Python floats, :meth:`AxisProfile.points_on`'s arithmetic written out: a fit calls this ~16
-    times per depth root and window (12 windows a frame) on 1-6 rows, where numpy's per-call overhead was the
-    whole cost (100 us a call, 2.9 ms a solve_axis; 1.5 ms now)."""
-    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = np.asarray(K, dtype=np.float64).tolist()
-    ends = [None if obs[kind] is None else obs[kind][0].tolist() for kind in (0, 1)]
-    pairs = [None if obs[kind] is None else obs[kind].tolist() for kind in (2, 3)]
-    h, t, k = prof.head_s - prof.rim_s, prof.tip_s - prof.rim_s, prof.shaft_s - prof.rim_s
-    rows = []
-    for (cx, cy, cz), (vx, vy, vz) in zip(np.atleast_2d(centres).tolist(), np.atleast_2d(directions).tolist()):
-        # the head's section's centre c, the shaft's s, and the unit vectors across the axis and the ray to each
-        sx, sy, sz = cx + k * vx, cy + k * vy, cz + k * vz
-        across_pts = []
-        for qx, qy, qz, r in ((cx, cy, cz, prof.rim_r), (sx, sy, sz, prof.shaft_r)):
-            ex, ey, ez = vy * qz - vz * qy, vz * qx - vx * qz, vx * qy - vy * qx
-            n = math.sqrt(ex * ex + ey * ey + ez * ez)
-            if n < 1e-9 * max(math.sqrt(qx * qx + qy * qy + qz * qz), 1.0):  # seen along the axis
-                ex, ey, ez = across(np.array([vx, vy, vz]), np.array([qx, qy, qz])).tolist()
-            else:
-                ex, ey, ez = ex / n, ey / n, ez / n
-            across_pts += [(qx + r * ex, qy + r * ey, qz + r * ez), (qx - r * ex, qy - r * ey, qz - r * ez)]
-        u, w = [], []
-        for x, y, z in [(cx + h * vx, cy + h * vy, cz + h * vz), (cx + t * vx, cy + t * vy, cz + t * vz)] + across_pts:
-            d = k20 * x + k21 * y + k22 * z
-            u.append((k00 * x + k01 * y + k02 * z) / d)
-            w.append((k10 * x + k11 * y + k12 * z) / d)
-        row = []
-        for kind in (0, 1):
-            if ends[kind] is not None:
-                row += [ends[kind][0] - u[kind], ends[kind][1] - w[kind]]
-        lx, ly = u[0] - u[1], w[0] - w[1]
-        n = math.sqrt(lx * lx + ly * ly)
-        lx, ly = (lx / n, ly / n) if n > 1e-9 else (1.0, 0.0)
-        for pair, i in zip(pairs, (2, 4)):
-            if pair is None:
-                continue
-            (p0x, p0y), (p1x, p1y) = pair
-            a, b = (u[i], w[i]), (u[i + 1], w[i + 1])
-            if math.dist((p0x, p0y), a) + math.dist((p1x, p1y), b) > math.dist((p0x, p0y), b) + \
-                    math.dist((p1x, p1y), a):
-                a, b = b, a
-            for dx, dy in ((p0x - a[0], p0y - a[1]), (p1x - b[0], p1y - b[1])):
-                row += [dy * lx - dx * ly, ALONG_WEIGHT * (dx * lx + dy * ly)]
-        rows.append(row)
-    return np.array(rows)
+    All the fits of a frame's windows, both depth roots each, and a Jacobian's forward differences go through one
+    call (:func:`_levenberg_marquardt`): the arithmetic of a row is a few dozen flops, so a call per row cost its
+    numpy overhead many times over (1.5 ms a window in Python floats; one batch of 24 rows costs what one row did)."""
+    K = np.asarray(K, dtype=np.float64)
+    c, v = np.asarray(centres, dtype=np.float64), np.asarray(directions, dtype=np.float64)
+    s = c + (prof.shaft_s - prof.rim_s) * v
+    pts = [c + (prof.head_s - prof.rim_s) * v, c + (prof.tip_s - prof.rim_s) * v]
+    for q, r in ((c, prof.rim_r), (s, prof.shaft_r)):
+        e = _cross(v, q)
+        n = _norm(e)
+        along = n[:, 0] < 1e-9 * np.maximum(_norm(q)[:, 0], 1.0)
+        if np.any(along):  # seen along the axis (rare): any vector across it serves, as across() chooses
+            e[along] = np.stack([across(vi, qi) for vi, qi in zip(v[along], q[along])])
+            n[along] = 1.0
+        e = e / n
+        pts += [q + r * e, q - r * e]
+    P = np.stack(pts, axis=1) @ K.T  # (B, 6, 3)
+    uv = P[..., :2] / P[..., 2:]
+    ends = (obs[:, :2] - uv[:, :2]).reshape(len(uv), 4)
+    axis_img = uv[:, 0] - uv[:, 1]
+    n = np.sqrt(np.sum(axis_img * axis_img, axis=1, keepdims=True))
+    line = np.where(n > 1e-9, axis_img / np.where(n > 1e-9, n, 1.0), [1.0, 0.0])
+    out = [ends]
+    for i in (2, 4):
+        p0, p1, a, b = obs[:, i], obs[:, i + 1], uv[:, i], uv[:, i + 1]
+        swap = (_dist(p0, a) + _dist(p1, b) > _dist(p0, b) + _dist(p1, a))[:, None]
+        a, b = np.where(swap, b, a), np.where(swap, a, b)
+        for d in (p0 - a, p1 - b):
+            out.append(np.stack([d[:, 1] * line[:, 0] - d[:, 0] * line[:, 1],
+                                 ALONG_WEIGHT * (d[:, 0] * line[:, 0] + d[:, 1] * line[:, 1])], axis=1))
+    r = np.concatenate(out, axis=1)
+    # a point not seen leaves its residuals at 0 (they come out NaN); a fit that is NaN itself stays so
+    seen = np.isfinite(obs[:, :, 0])[:, [0, 0, 1, 1, 2, 2, 3, 3, 4, 4, 5, 5]]
+    return np.where(seen, r, 0.0)
+
+
+def _dist(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise distances (B,) of (B, 2) points."""
+    d = a - b
+    return np.sqrt(np.sum(d * d, axis=1))
+
+
+#: The fits' Levenberg-Marquardt (:func:`_levenberg_marquardt`): the iterations allowed, the relative change of the
+#: cost or the parameters below which a fit has converged (MINPACK's defaults, which least_squares "lm" used), and
+#: the first damping, relative to the largest curvature (near Gauss-Newton, as MINPACK's first trust region is).
+LM_ITERATIONS = 100
+LM_FTOL = 1e-8
+LM_XTOL = 1e-8
+LM_LAMBDA0 = 1e-6
+#: the fit's parameters' sizes (:func:`solve_axes`): the centre in mm, the axis' turn in radians
+X_SCALE = np.array([1.0, 1.0, 10.0, 0.01, 0.01])
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(B, n): ``A`` (B, n, n) x = ``b`` (B, n), NaN rows where a matrix is singular (numpy's batched solve
+    fails the whole batch for one)."""
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.full(b.shape, np.nan)
+        for i in range(len(b)):
+            try:
+                out[i] = np.linalg.solve(A[i], b[i])
+            except np.linalg.LinAlgError:
+                pass
+        return out
+
+
+def _levenberg_marquardt(fun, x0: np.ndarray, x_scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares for B independent problems at once: ``fun(x, rows)`` gives the residuals (N, m) of parameters
+    ``x`` (N, n) of the problems ``rows`` (N,); ``x0`` (B, n). Returns the parameters (B, n) and their residuals
+    (B, m); a problem whose residuals at ``x0`` are not finite keeps ``x0`` and NaN residuals.
+
+    Levenberg-Marquardt damped in the units of ``x_scale`` (n,), the parameters' characteristic sizes, as MINPACK's
+    fixed scaling (least_squares' ``x_scale``) is, with forward-difference Jacobians stepped as least_squares'
+    "2-point" steps them. Every problem's Jacobian and trial step go through one call of ``fun``, which is what
+    makes it fast: the problems are a frame's windows and depth roots, each a few dozen flops. On 1,900 windows of
+    the screw's val and phantom frames it ended within 1e-4 px of least_squares' residual on all but 13, 7 of
+    them higher (by at most 0.2 px) and 6 lower, all fits of four or five points. Damped by the diagonal of JᵀJ
+    instead (Marquardt's), 37 ended higher, by up to 1.6 px."""
+    x = np.array(x0, dtype=np.float64)
+    B, n = x.shape
+    w = 1.0 / np.asarray(x_scale, dtype=np.float64) ** 2
+    idx = np.arange(B)
+    r = fun(x, idx)
+    cost = np.sum(r * r, axis=1)
+    active = np.isfinite(cost)
+    r[~active] = np.nan
+    lam = np.full(B, LM_LAMBDA0)
+    for _ in range(LM_ITERATIONS):
+        rows = np.flatnonzero(active)
+        if not len(rows):
+            break
+        xa = x[rows]
+        h = STEP * np.maximum(1.0, np.abs(xa))  # (A, n)
+        stepped = (xa[:, None, :] + h[:, :, None] * np.eye(n)).reshape(-1, n)
+        f = fun(stepped, np.repeat(rows, n)).reshape(len(rows), n, -1)
+        J = np.transpose((f - r[rows][:, None, :]) / h[:, :, None], (0, 2, 1))  # (A, m, n)
+        A = np.transpose(J, (0, 2, 1)) @ J
+        g = np.einsum("amn,am->an", J, r[rows])
+        # the damping in the parameters' scaled units, relative to the largest curvature there
+        D = w * np.maximum(np.max(np.diagonal(A, axis1=1, axis2=2) / w, axis=1), 1e-30)[:, None]
+        step = _solve(A + lam[rows, None, None] * D[:, :, None] * np.eye(n), -g)
+        trial = xa + step
+        rt = fun(trial, rows)
+        ct = np.sum(rt * rt, axis=1)
+        better = np.isfinite(ct) & (ct < cost[rows])
+        done = ~np.isfinite(step).all(1)
+        acc = rows[better]
+        drop = cost[acc] - ct[better]
+        converged = (drop <= LM_FTOL * cost[acc]) | (np.linalg.norm(step[better], axis=1)
+                                                     <= LM_XTOL * (np.linalg.norm(xa[better], axis=1) + LM_XTOL))
+        x[acc], r[acc], cost[acc] = trial[better], rt[better], ct[better]
+        lam[acc] = np.maximum(lam[acc] / 3.0, 1e-12)
+        worse = rows[~better]
+        lam[worse] *= 4.0
+        # a damping this large moves nothing: the cost is at its floor (exact points) or the fit is stuck
+        done_rows = np.concatenate([acc[converged], rows[done], worse[lam[worse] > 1e12]])
+        active[done_rows] = False
+    return x, r
 
 
 #: A pair's candidates: its map's strongest peaks.
@@ -317,85 +391,100 @@ def solve_axis(K: np.ndarray, prof: AxisProfile, maps: list[tuple[np.ndarray, np
 
     ``T_start`` (4, 4): the first stages' pose, whose turn about the axis the result keeps (ADD-S does not see it).
     """
+    return solve_axes(K, prof, [maps], T_start)[0]
+
+
+def solve_axes(K: np.ndarray, prof: AxisProfile, windows: list[list[tuple[np.ndarray, np.ndarray]]],
+               T_start: np.ndarray | None = None) -> list[AxisFit | None]:
+    """:func:`solve_axis` for each of several ``windows``' maps of one object (all in the image of ``K``), their
+    least squares solved together (:func:`_levenberg_marquardt`)."""
     K = np.asarray(K, dtype=np.float64)
     Kinv = np.linalg.inv(K)
-    obs: list = [None] * MAPS
-    for kind in (0, 1):
-        if len(maps) > kind and len(maps[kind][0]):
-            obs[kind] = np.asarray(maps[kind][0][:1], dtype=np.float64)
     length = prof.head_s - prof.tip_s
-    for kind, radius in ((2, prof.rim_r), (3, prof.shaft_r)):
-        if len(maps) > kind:
-            obs[kind] = _pairs(maps[kind][0], maps[kind][1], radius, length, obs)
-    # The depth comes from a section's width: the head's, else (the head cut by the image's edge) the shaft's.
-    sec = 2 if obs[2] is not None else 3 if obs[3] is not None else None
-    if sec is None or (obs[0] is None and obs[1] is None):
-        return None
-    radius, sec_s = (prof.rim_r, prof.rim_s) if sec == 2 else (prof.shaft_r, prof.shaft_s)
+    problems = []  # (window, observed points (6, 2), v0, c1, c2, x0 (5,), residuals counted)
+    sections: list[int | None] = []
+    observed: dict[int, np.ndarray] = {}  # per window solved: its points (6, 2), NaN where not seen
+    for w, maps in enumerate(windows):
+        obs: list = [None] * MAPS
+        for kind in (0, 1):
+            if len(maps) > kind and len(maps[kind][0]):
+                obs[kind] = np.asarray(maps[kind][0][:1], dtype=np.float64)
+        for kind, radius in ((2, prof.rim_r), (3, prof.shaft_r)):
+            if len(maps) > kind:
+                obs[kind] = _pairs(maps[kind][0], maps[kind][1], radius, length, obs)
+        # The depth comes from a section's width: the head's, else (the head cut by the image's edge) the shaft's.
+        sec = 2 if obs[2] is not None else 3 if obs[3] is not None else None
+        if sec is None or (obs[0] is None and obs[1] is None):
+            sections.append(None)
+            continue
+        sections.append(sec)
+        radius, sec_s = (prof.rim_r, prof.rim_s) if sec == 2 else (prof.shaft_r, prof.shaft_s)
 
-    def ray(p):
-        return Kinv @ np.array([p[0], p[1], 1.0])
+        def ray(p):
+            return Kinv @ np.array([p[0], p[1], 1.0])
 
-    u1, u2 = ray(obs[sec][0]), ray(obs[sec][1])
-    # The pair lies across the ray at the section's centre: its two rays' angle is the width over the distance.
-    cos = float(u1 @ u2 / (np.linalg.norm(u1) * np.linalg.norm(u2)))
-    dist = radius / max(np.sin(0.5 * np.arccos(np.clip(cos, -1.0, 1.0))), 1e-9)
-    centre = dist * _unit(_unit(u1) + _unit(u2))
-    # The seen end farthest along the axis from the section, on its ray at that length from the section's centre:
-    # the sphere cuts the ray twice (the mirror). From the head's section that is the tip where it is seen.
-    kind, station = max(((k, st) for k, st in ((1, prof.tip_s), (0, prof.head_s)) if obs[k] is not None),
-                        key=lambda e: abs(e[1] - sec_s))
-    u = _unit(ray(obs[kind][0]))
-    length = abs(station - sec_s)
-    b = float(u @ centre)
-    disc = b * b - (float(centre @ centre) - length ** 2)
-    roots = [b - np.sqrt(max(disc, 0.0)), b + np.sqrt(max(disc, 0.0))]
-    fits = []
-    for z in roots:
-        end = z * u
-        # the axis points to the head: from the end to the section where the end is below it (the tip)
-        v0 = _unit(centre - end) if station < sec_s else _unit(end - centre)
-        b1, b2 = _basis(v0)
-        c1, c2 = np.cross(b1, v0), np.cross(b2, v0)
+        u1, u2 = ray(obs[sec][0]), ray(obs[sec][1])
+        # The pair lies across the ray at the section's centre: its two rays' angle is the width over the distance.
+        cos = float(u1 @ u2 / (np.linalg.norm(u1) * np.linalg.norm(u2)))
+        dist = radius / max(np.sin(0.5 * np.arccos(np.clip(cos, -1.0, 1.0))), 1e-9)
+        centre = dist * _unit(_unit(u1) + _unit(u2))
+        # The seen end farthest along the axis from the section, on its ray at that length from the section's
+        # centre: the sphere cuts the ray twice (the mirror). From the head's section that is the tip where seen.
+        kind, station = max(((k, st) for k, st in ((1, prof.tip_s), (0, prof.head_s)) if obs[k] is not None),
+                            key=lambda e: abs(e[1] - sec_s))
+        u = _unit(ray(obs[kind][0]))
+        span = abs(station - sec_s)
+        b = float(u @ centre)
+        disc = b * b - (float(centre @ centre) - span ** 2)
+        seen = np.full((6, 2), np.nan)
+        for k, rows in ((0, [0]), (1, [1]), (2, [2, 3]), (3, [4, 5])):
+            if obs[k] is not None:
+                seen[rows] = obs[k]
+        observed[w] = seen
+        counted = 2 * sum(obs[k] is not None for k in (0, 1)) + 4 * sum(obs[k] is not None for k in (2, 3))
+        for z in (b - np.sqrt(max(disc, 0.0)), b + np.sqrt(max(disc, 0.0))):
+            end = z * u
+            # the axis points to the head: from the end to the section where the end is below it (the tip)
+            v0 = _unit(centre - end) if station < sec_s else _unit(end - centre)
+            b1, b2 = _basis(v0)
+            # the fit's centre is the head's section's, on the axis at its station
+            problems.append((w, seen, v0, _cross(b1, v0), _cross(b2, v0),
+                             np.concatenate([centre + (prof.rim_s - sec_s) * v0, [0.0, 0.0]]), counted))
+    fits: list[list] = [[] for _ in windows]
+    if problems:
+        owner, seen, V0, C1, C2, X0, counted = (np.array(a) for a in zip(*problems))
 
-        def unpack(x, v0=v0, c1=c1, c2=c2):
+        def unpack(x, rows):
             # v0 turned by the rotation vector w = x3 b1 + x4 b2, across v0 (Rodrigues with k . v0 = 0), per row;
             # b1, b2 are orthonormal, so |w| and w x v0 are the rotation vector's components' own
-            x = np.atleast_2d(x)
             a, b = x[:, 3:4], x[:, 4:5]
             theta = np.sqrt(a * a + b * b)
-            return x[:, :3], np.cos(theta) * v0 + np.sinc(theta / np.pi) * (a * c1 + b * c2)
+            return x[:, :3], np.cos(theta) * V0[rows] + np.sinc(theta / np.pi) * (a * C1[rows] + b * C2[rows])
 
-        def fun(x, unpack=unpack):
-            return _residuals(prof, K, obs, *unpack(x))[0]
-
-        def jac(x, unpack=unpack):
-            # forward differences, as least_squares' own "2-point" steps them, all columns in one call
-            h = STEP * np.maximum(1.0, np.abs(x))
-            f = _residuals(prof, K, obs, *unpack(np.vstack([x, x + np.diag(h)])))
-            return ((f[1:] - f[0]) / h[:, None]).T
-
-        # the fit's centre is the head's section's, on the axis at its station
-        x0 = np.concatenate([centre + (prof.rim_s - sec_s) * v0, [0.0, 0.0]])
-        try:
-            sol = least_squares(fun, x0, jac=jac, method="lm", x_scale=np.array([1.0, 1.0, 10.0, 0.01, 0.01]))
-        except ValueError:
-            continue
-        c, v = (a[0] for a in unpack(sol.x))
-        fits.append((float(np.sum(sol.fun ** 2)), c, v, float(np.sqrt(np.mean(sol.fun ** 2)))))
-    if not fits:
-        return None
-    order = sorted(range(len(fits)), key=lambda i: fits[i][0])
-    _, c, v, rms = fits[order[0]]
-    # which end is nearer the source in the chosen fit: its tip's depth against its head's
-    pts = prof.points_on(c, v)
-    root = int(np.linalg.norm(pts[1]) > np.linalg.norm(pts[0]))
+        X, R = _levenberg_marquardt(lambda x, rows: _residuals(prof, K, seen[rows], *unpack(x, rows)), X0,
+                                    X_SCALE)
+        C, V = unpack(X, np.arange(len(X)))
+        ss = np.sum(R * R, axis=1)
+        for i in np.flatnonzero(np.isfinite(ss)):
+            fits[owner[i]].append((float(ss[i]), C[i], V[i], float(np.sqrt(ss[i] / counted[i]))))
     R0 = T_start[:3, :3] if T_start is not None else np.eye(3)
-    matched = sum(0 if o is None else len(o) for o in obs)
-    if len(fits) > 1:
-        _, c2, v2, other = fits[order[1]]
-        return AxisFit(prof.pose(c, v, R0), rms, matched, root, other, prof.pose(c2, v2, R0), section=sec)
-    return AxisFit(prof.pose(c, v, R0), rms, matched, root, float("nan"), section=sec)
+    out: list[AxisFit | None] = []
+    for w, sec in enumerate(sections):
+        if not fits[w]:
+            out.append(None)
+            continue
+        order = sorted(range(len(fits[w])), key=lambda i: fits[w][i][0])
+        _, c, v, rms = fits[w][order[0]]
+        # which end is nearer the source in the chosen fit: its tip's depth against its head's
+        pts = prof.points_on(c, v)
+        root = int(np.linalg.norm(pts[1]) > np.linalg.norm(pts[0]))
+        matched = int(np.isfinite(observed[w][:, 0]).sum())
+        if len(fits[w]) > 1:
+            _, c2, v2, other = fits[w][order[1]]
+            out.append(AxisFit(prof.pose(c, v, R0), rms, matched, root, other, prof.pose(c2, v2, R0), section=sec))
+        else:
+            out.append(AxisFit(prof.pose(c, v, R0), rms, matched, root, float("nan"), section=sec))
+    return out
 
 
 def _turn_onto(R0: np.ndarray, axis: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ from xray6d.calibration.xray import project
 from xray6d.dataset.reader import read_dataset
 from xray6d.errors import ConfigError
 from xray6d.hardware.sim.oracle import make_sim_dataset
-from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, consensus, distinct, solve_axis
+from xray6d.model.axis import KINDS, MAPS, AxisProfile, axis_profile, consensus, distinct, solve_axes, solve_axis
 from xray6d.model.checkpoint import load_checkpoint, save_checkpoint
 from xray6d.model.config import TrainConfig
 from xray6d.model.infer import PoseEstimator, detections
@@ -252,6 +252,33 @@ def test_without_a_width_or_either_end_there_is_no_pose(screw_class):
     assert add_s(screw_class.points_mm, T, one_end.T_src_from_obj) < 0.1
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_windows_solved_together_are_each_solved_as_alone(screw_class, seed):
+    """One batch of a frame's windows (solve_axes) mixes fits that converge in a few steps with ones that take
+    many, windows without a pose and a head cut off; each window's fit is the one it gets alone, and the exact
+    windows' poses are the truth."""
+    prof = axis_profile(screw_class)
+    rng = np.random.default_rng(60 + seed)
+    K, T = _K(rng), _pose(rng)
+    pts = prof.view_points(K, T)
+    empty = (np.zeros((0, 2)), np.zeros(0))
+    exact = _maps(pts, rng)
+    windows = [exact, _maps(pts + rng.normal(0, 0.3, (6, 2)), rng), [exact[0], exact[1], empty, empty],
+               [exact[0], exact[1], empty, exact[3]], _maps(pts + rng.normal(0, 2.0, (6, 2)), rng), exact]
+    together = solve_axes(K, prof, windows, T)
+    assert together[2] is None and together[3].section == 3
+    for fit, maps in zip(together, windows):
+        alone = solve_axis(K, prof, maps, T)
+        assert (fit is None) == (alone is None)
+        if fit is not None:
+            np.testing.assert_allclose(fit.T_src_from_obj, alone.T_src_from_obj, atol=1e-9)
+            assert (fit.root, fit.matched, fit.section) == (alone.root, alone.matched, alone.section)
+            assert fit.residual_px == pytest.approx(alone.residual_px, abs=1e-9)
+    for fit in (together[0], together[5]):
+        np.testing.assert_allclose(prof.pose_points(fit.T_src_from_obj), prof.pose_points(T), atol=1e-6)
+    assert solve_axes(K, prof, [], T) == []
+
+
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2 ** 31 - 1), head_far=st.booleans())
 def test_a_head_cut_off_by_the_edge_leaves_the_shafts_width_to_give_the_depth(screw_class, seed, head_far):
@@ -387,8 +414,9 @@ def test_a_point_run_on_screw_frames_keeps_the_maps_layout_and_axis_in_its_check
                               "workers": 0, "project": str(tmp_path), **kw})
 
     first = train(opts(name="whole")).run_dir / "best.pt"
-    run = train(opts(name="pts", points=64, first=str(first))).run_dir
+    run = train(opts(name="pts", points=64, first=str(first), val_views=2)).run_dir
     ck = load_checkpoint(run / "last.pt")
+    assert ck["opts"]["val_views"] == 2
     prof = axis_profile(read_dataset(data).objects[0])
     assert ck["points"]["net"]["maps"] == MAPS and ck["points"]["layout"] == [[0, MAPS]]
     assert AxisProfile.from_record(ck["points"]["axes"]["0"]) == prof
