@@ -35,7 +35,7 @@ from torch import nn
 
 from xray6d.calibration.xray import project
 from xray6d.model.axis import KINDS as AXIS_KINDS, MAPS as AXIS_MAPS, POINTS as AXIS_POINTS, AxisFit, AxisProfile, \
-    axis_profile, consensus, distinct, solve_axis
+    axis_profile, consensus, distinct, solve_axes
 from xray6d.model.geometry import apply_affine_2d, zoom_matrix
 from xray6d.model.config import VIEWS, check_views
 from xray6d.model.data import relevel, resample, to_chw
@@ -248,20 +248,37 @@ def decode_points(out: torch.Tensor, stride: int = STRIDE, threshold: float = TH
     probability over 3 x 3 above ``threshold``, at most ``top``, each moved by its offset."""
     B, _, h, w = out.shape
     o = out.detach().float().cpu().view(B, -1, 3, h, w)
+    M = o.shape[1]
     p = torch.sigmoid(o[:, :, 0])
-    peak = (p == F.max_pool2d(p, 3, 1, 1)) & (p > threshold)
+    peak = (p == _max3(p)) & (p > threshold)
+    # every window's and map's peaks gathered at once, then split: a loop of small tensor operations per window and
+    # map cost more than the network's output is large (15 windows of 4 maps a screw's frame)
+    b, m, ys, xs = torch.nonzero(peak, as_tuple=True)
+    s = p[b, m, ys, xs].numpy()
+    g = torch.stack((xs + o[b, m, 1, ys, xs], ys + o[b, m, 2, ys, xs]), 1).double().numpy()
+    g = (g + 0.5) * stride - 0.5
+    group = (b * M + m).numpy()
+    order = np.lexsort((-s, group))
+    group, s, g = group[order], s[order], g[order]
+    starts = np.searchsorted(group, np.arange(B * M + 1))
     res = []
-    for b in range(B):
+    for bi in range(B):
         per = []
-        for m in range(o.shape[1]):
-            ys, xs = torch.nonzero(peak[b, m], as_tuple=True)
-            s = p[b, m, ys, xs]
-            order = torch.argsort(-s)[:top]
-            ys, xs, s = ys[order], xs[order], s[order]
-            g = torch.stack((xs + o[b, m, 1, ys, xs], ys + o[b, m, 2, ys, xs]), 1).double()
-            per.append((((g + 0.5) * stride - 0.5).numpy().reshape(-1, 2), s.numpy()))
+        for mi in range(M):
+            lo, hi = starts[bi * M + mi], starts[bi * M + mi + 1]
+            hi = min(hi, lo + top)
+            per.append((g[lo:hi].reshape(-1, 2), s[lo:hi]))
         res.append(per)
     return res
+
+
+def _max3(p: torch.Tensor) -> torch.Tensor:
+    """The maximum over each pixel's 3 x 3 neighbourhood of ``p`` (..., h, w), as ``F.max_pool2d(p, 3, 1, 1)``
+    gives it, bit for bit: as two 3-tap maxima, one along each axis. PyTorch's CPU pooling took 33 ms on a frame's
+    screw windows' maps (17 x 4 x 128 x 128, 2 threads), this 1.7 ms."""
+    q = F.pad(p, (1, 1, 1, 1), value=float("-inf"))
+    h = torch.maximum(torch.maximum(q[..., :, :-2], q[..., :, 1:-1]), q[..., :, 2:])
+    return torch.maximum(torch.maximum(h[..., :-2, :], h[..., 1:-1, :]), h[..., 2:, :])
 
 
 @dataclass
@@ -365,8 +382,7 @@ class PointStage:
         check_views(views)
 
         def solved(windows):
-            return [f for f in (solve_axis(K, prof, maps, T_start) for maps in self.maps_in(image, windows, class_id))
-                    if f is not None]
+            return [f for f in solve_axes(K, prof, self.maps_in(image, windows, class_id), T_start) if f is not None]
 
         kp = np.asarray(kp_src, dtype=np.float64)
         starts = distinct(solved([zoom_matrix(kp[0] + grow * (kp - kp[0]), self.img, self.context)

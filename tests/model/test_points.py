@@ -23,7 +23,7 @@ from xray6d.model.fiducials import resolve
 from xray6d.model.geometry import view_poses
 from xray6d.model.infer import PoseEstimator, detections
 from xray6d.model.metrics import add
-from xray6d.model.points import (PointConfig, PointNet, PointResult, PointStage, decode_points, point_loss,
+from xray6d.model.points import (PointConfig, PointNet, PointResult, PointStage, _max3, decode_points, point_loss,
                                  point_targets)
 from xray6d.model.train import train
 
@@ -61,6 +61,20 @@ def test_targets_decode_back_to_their_points_to_a_fraction_of_a_pixel(seed, n, m
     assert len(got) == n and np.all(scores > 0.99)
     d = np.linalg.norm(pts[:, None] - got[None], axis=2)
     assert d.min(1).max() < 1e-4
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 9), st.integers(1, 9), st.booleans())
+def test_the_peaks_neighbourhood_maximum_is_max_poolings_bit_for_bit(seed, h, w, ties):
+    """decode_points' 3 x 3 maximum (two 3-tap passes, 20 times faster on CPU) against PyTorch's pooling, on maps
+    of any size down to one pixel, with ties (a plateau's pixels are all peaks in both) and infinities."""
+    g = torch.Generator().manual_seed(seed)
+    p = torch.randn(2, 3, h, w, generator=g)
+    if ties:
+        p = torch.round(p)
+        p[0, 0, 0, 0] = float("inf")
+        p[1, 2, -1, -1] = float("-inf")
+    assert torch.equal(_max3(p), torch.nn.functional.max_pool2d(p, 3, 1, 1))
 
 
 def test_the_loss_is_least_at_the_true_points():
