@@ -164,8 +164,8 @@ def _stopped(res, out: dict, key: str) -> None:
         out[key] = res.stopped
 
 
-def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> float:
-    """Training images/s of the point stage (forward, targets, backward) on augmented windows."""
+def point_images_per_s(data: Path, window: int, batch: int, width: int = 16, steps: int = 6) -> float:
+    """Training images/s of the point stage of ``width`` (forward, targets, backward) on augmented windows."""
     from xray6d.model.points import (PointConfig, PointNet, point_layout, point_loss, point_slots, point_targets,
                                      slot_maps)
 
@@ -175,7 +175,7 @@ def point_images_per_s(data: Path, window: int, batch: int, steps: int = 6) -> f
     maps = sum(n for _, n in layout)
     data_ = PoseDataset(frames, ds.channels, window, True, objects=ds.objects, stage="zoom", zoom=(window, 1.5),
                         hyp=HYP, fiducials=e, axis=True, relevel=ds.channels == 1)
-    model = PointNet(PointConfig(ds.channels, maps, relevel=ds.channels == 1))
+    model = PointNet(PointConfig(ds.channels, maps, width, relevel=ds.channels == 1))
     opt = torch.optim.Adam(model.parameters(), 1e-3)
     loader = torch.utils.data.DataLoader(data_, batch_size=batch, shuffle=True, collate_fn=collate)
     t, n, step = time.perf_counter(), 0, 0
@@ -272,7 +272,7 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         out["first_minutes"] = round((time.perf_counter() - t) / 60, 1)
     zoom_epochs = 0
     if a.zoom and second == "points":
-        zips = point_images_per_s(data / "dataset.yaml", a.zoom, a.batch)
+        zips = point_images_per_s(data / "dataset.yaml", a.zoom, a.batch, a.points_width)
         out[f"train_imgs_per_s_points{a.zoom}"] = round(zips, 2)
         left = a.budget_min * 60 - (time.perf_counter() - t)
         # Its validation: the cached first stage, a window and the pose per frame, and the points in windows on
@@ -280,7 +280,8 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
         zoom_epochs = a.zoom_epochs or max(int(left / (n_train / zips + 0.5 * val_s)), 1)
         points_dir = next_run_dir(work / "runs", "budget-points", False)
         res = train(TrainConfig(img=a.img, epochs=zoom_epochs, name=points_dir.name, exist_ok=True, points=a.zoom,
-                                first=str(best), budget_min=_stage_budget(a.zoom_epochs, t + a.budget_min * 60),
+                                points_width=a.points_width, val_views=a.val_views, first=str(best),
+                                budget_min=_stage_budget(a.zoom_epochs, t + a.budget_min * 60),
                                 **common),
                     on_epoch=_point_row(t, zoom_epochs, curve, last))
         _stopped(res, out, "budget_stopped")
@@ -379,6 +380,10 @@ def main(argv=None) -> int:
                     "count, e.g. the count an idle machine's probe gave when this one is shared")
     ap.add_argument("--zoom", type=int, default=256, help="window size of the second stage (--second); 0: the "
                     "whole-frame stage alone")
+    ap.add_argument("--points-width", type=int, default=16, help="channels of the point network's first level "
+                    "(train-pose --points-width)")
+    ap.add_argument("--val-views", type=int, default=1, help="views of a screw's pose in the point stage's "
+                    "validation, which chooses best.pt (train-pose --val-views)")
     ap.add_argument("--second", choices=("auto", "zoom", "points"), default="auto",
                     help="the stage after the whole frame, on --zoom windows: the point network (model.points) "
                     "or the zoom-in (model.zoom); auto: points for a class with fiducials or a screw's axis, else "

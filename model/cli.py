@@ -70,6 +70,8 @@ def train_pose(
                                                            "over --config."),
     zoom: Optional[int] = typer.Option(None, "--zoom", help=_h("zoom", " (e.g. 256)")),
     points: Optional[int] = typer.Option(None, "--points", help=_h("points", " (e.g. 256)")),
+    points_width: Optional[int] = typer.Option(None, "--points-width", help=_h("points_width")),
+    val_views: Optional[int] = typer.Option(None, "--val-views", help=_h("val_views")),
     first: Optional[Path] = typer.Option(None, "--first", help="With --zoom or --points: best.pt of the run it "
                                                                "follows; this run's best.pt then holds every "
                                                                "stage."),
@@ -111,7 +113,8 @@ def train_pose(
                         project=None if project is None else str(project),
                         workers=workers, seed=seed, augment=augment,
                         backgrounds=None if backgrounds is None else str(backgrounds), cache=cache,
-                        crop=crop, precision=precision, zoom=zoom, points=points,
+                        crop=crop, precision=precision, zoom=zoom, points=points, points_width=points_width,
+                        val_views=val_views,
                         first=None if first is None else str(first))
     t0 = time.monotonic()
 

@@ -145,6 +145,11 @@ class TrainConfig(Strict):
                                              "class's fiducials in windows of points x points pixels around the "
                                              "objects; needs first (a whole-frame or zoom-in run's best.pt); 0: "
                                              "not this stage")
+    points_width: int = Field(16, ge=4, le=64, description="with points: channels of the point network's first "
+                              "level (the others 2, 4 and 8 times it); its cost per window goes as the square")
+    val_views: int = Field(1, ge=1, description="with points: the windows a screw's pose is solved in by each "
+                           "epoch's validation, which chooses best.pt (as eval-pose --views: 1, or an even count); "
+                           "12 scores what eval-pose reports, at several times one view's cost")
     zoom_fiducials: bool = Field(True, description="with zoom: the stage also predicts where a class's fiducials "
                                  "are (its balls), and the pose is chosen among those its body allows by them")
     first: Optional[str] = Field(None, description="with zoom: best.pt of the whole-frame stage, which the zoom-in "
@@ -160,6 +165,13 @@ class TrainConfig(Strict):
     def _stride(cls, v: int) -> int:
         if v % 32:
             raise ValueError("must be a multiple of 32 (the largest stride)")
+        return v
+
+    @field_validator("val_views")
+    @classmethod
+    def _views(cls, v: int) -> int:
+        if v != 1 and v % 2:
+            raise ValueError("must be 1 or an even count (turns x 2 scales)")
         return v
 
 

@@ -94,7 +94,7 @@ class PointTrainer:
         self.train_frames, self.val_frames = ds.split("train"), ds.splits.get("val") or []
         # An X-ray's windows re-levelled: a uniform attenuator behind the instrument must not move its points.
         self.cfg = PointConfig.from_dict(ckpt["points"]["net"]) if ckpt else PointConfig(
-            ds.channels, sum(n for _, n in self.layout), relevel=ds.channels == 1)
+            ds.channels, sum(n for _, n in self.layout), opts.points_width, relevel=ds.channels == 1)
         model = PointNet(self.cfg).to(self.device)
         if ckpt is not None:
             model.load_state_dict(ckpt["train"]["model"])
@@ -211,8 +211,8 @@ class PointTrainer:
         if not hasattr(self, "_first_model"):
             self._first_model, self._first_cache = build_model(self.first).to(self.device), {}
             self._zoom = ZoomStage.from_checkpoint({**self.first, "hyp": self.hyp}, self.device)
-        # One view a frame: a screw's twelve would take longer than the epoch's training (eval-pose uses them).
-        stage = PointStage(self.ema.ema, *self.window, self.device, layout=self.layout, axes=self.axes, views=1)
+        stage = PointStage(self.ema.ema, *self.window, self.device, layout=self.layout, axes=self.axes,
+                           views=self.opts.val_views)
         _, summary = evaluate(self._first_model, self.ds, self.val_frames, int(self.first["img"]), self.opts.batch,
                               self.device, bop=False, zoom=self._zoom, first_cache=self._first_cache, points=stage)
         return summary, self.point_errors(), overall_fitness(summary)

@@ -231,12 +231,15 @@ def test_a_point_run_trains_after_the_first_stage_into_one_checkpoint_that_both_
     resumed = train(TrainConfig(), resume=run)  # both epochs are done: it ends where it was
     assert resumed.run_dir == run and len(list(csv.DictReader(open(run / "results.csv")))) == 2
 
-    # A budget the first epoch spends (6 ms) ends the run there, its rate at the floor (unbudgeted: ~points_lr0).
-    short = train(opts(name="pts-budget", epochs=3, points=64, first=str(first), budget_min=1e-4))
+    # A budget the first epoch spends (6 ms) ends the run there, its rate at the floor (unbudgeted: ~points_lr0);
+    # a narrower network is what its checkpoint holds and what predict-pose builds from it.
+    short = train(opts(name="pts-budget", epochs=3, points=64, points_width=8, first=str(first), budget_min=1e-4))
     assert short.stopped and "after epoch 1 of 3" in short.stopped
     rows = list(csv.DictReader(open(short.run_dir / "results.csv")))
     assert len(rows) == 1 and float(rows[0]["lr"]) == pytest.approx(HYP["points_lr0"] * HYP["lrf"])
-    assert load_checkpoint(short.run_dir / "last.pt")["train"]["spent_s"] > 0
+    narrow = load_checkpoint(short.run_dir / "last.pt")
+    assert narrow["train"]["spent_s"] > 0 and narrow["points"]["net"]["width"] == 8
+    assert PoseEstimator(narrow, "torch").points.model.e0[0].conv.out_channels == 8
 
     damaged = dict(ck)
     damaged["points"] = {**ck["points"], "model": {k: v for k, v in ck["points"]["model"].items()
@@ -255,6 +258,8 @@ def test_a_point_run_says_what_it_needs(tiny_data, tmp_path):
         train(TrainConfig(**base, points=64, zoom=64, first="x.pt"))
     with pytest.raises(ValueError, match="multiple of 32"):
         TrainConfig(**base, points=70)
+    with pytest.raises(ValueError, match="1 or an even count"):
+        TrainConfig(**base, points=64, val_views=3)
 
 
 def test_a_point_stage_reads_no_windows_as_no_maps():

@@ -43,8 +43,10 @@ def overfit_run(overfit_data, tmp_path_factory):
 
 def test_overfit_reaches_add_100_percent(overfit_run, overfit_data, tmp_path):
     out = tmp_path / "eval"
+    # Eager fp32 named, as for predict below: on a CPU with AVX512-BF16 auto runs bf16, whose 0.1 px more keypoint
+    # noise moved one memorised frame from 2.4 to 3.3 mm (0.1d is 3 mm); bf16's agreement is tested on its own.
     r = runner.invoke(eval_app, ["--weights", str(overfit_run / "best.pt"), "--data", str(overfit_data),
-                                 "--split", "train", "--out", str(out)])
+                                 "--split", "train", "--out", str(out), "--engine", "torch"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "metrics.json").read_text())["summary"]["cube"]
     assert s["frames"] == 8 and s["detected"] == 8
