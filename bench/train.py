@@ -240,6 +240,7 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
 
     second = a.second if a.second != "auto" else ("points" if point_slots(ds0.objects[:1]) else "zoom")
     out["second_stage"] = second if a.zoom else None
+    out["seed"] = a.seed
     share = a.first_share if a.zoom else 1.0
     epochs = a.epochs or max(int(a.budget_min * 60 * share / (n_train / ips + val_s)), 1)
     out["budget_val_s_per_epoch_estimate"] = round(val_s, 1)
@@ -248,7 +249,7 @@ def budget_run(a, data: Path, work: Path, ips: float, geo) -> dict:
     if a.clutter:
         hyp["aug"] = {"clutter": a.clutter}
     common = dict(data=str(data / "dataset.yaml"), cfg="n", batch=a.batch, workers=0, project=str(work / "runs"),
-                  backgrounds=bg and str(bg), cache=True, augment=not a.no_augment, hyp=hyp)
+                  backgrounds=bg and str(bg), cache=True, augment=not a.no_augment, hyp=hyp, seed=a.seed)
     t = time.perf_counter()
     curve: list = []
     last: dict = {}
@@ -394,6 +395,8 @@ def main(argv=None) -> int:
     ap.add_argument("--first-share", type=float, default=0.35, help="share of the budget for the whole-frame stage")
     ap.add_argument("--zoom-epochs", type=int, default=None, help="epochs of the second stage instead of the "
                     "probe's count")
+    ap.add_argument("--seed", type=int, default=0, help="seeds both stages' weights, data order and augmentation "
+                    "(train-pose --seed); the datasets keep their own seeds, so runs of two seeds share their frames")
     a = ap.parse_args(argv)
     torch.set_num_threads(2)
     torch.set_flush_denormal(True)
