@@ -401,7 +401,7 @@ def solve_axes(K: np.ndarray, prof: AxisProfile, windows: list[list[tuple[np.nda
     K = np.asarray(K, dtype=np.float64)
     Kinv = np.linalg.inv(K)
     length = prof.head_s - prof.tip_s
-    problems = []  # (window, observed points (6, 2), v0, c1, c2, x0 (5,), residuals counted)
+    problems = []  # (window, observed points (6, 2), v0, c1, c2, x0 (5,))
     sections: list[int | None] = []
     observed: dict[int, np.ndarray] = {}  # per window solved: its points (6, 2), NaN where not seen
     for w, maps in enumerate(windows):
@@ -441,7 +441,6 @@ def solve_axes(K: np.ndarray, prof: AxisProfile, windows: list[list[tuple[np.nda
             if obs[k] is not None:
                 seen[rows] = obs[k]
         observed[w] = seen
-        counted = 2 * sum(obs[k] is not None for k in (0, 1)) + 4 * sum(obs[k] is not None for k in (2, 3))
         for z in (b - np.sqrt(max(disc, 0.0)), b + np.sqrt(max(disc, 0.0))):
             end = z * u
             # the axis points to the head: from the end to the section where the end is below it (the tip)
@@ -449,10 +448,11 @@ def solve_axes(K: np.ndarray, prof: AxisProfile, windows: list[list[tuple[np.nda
             b1, b2 = _basis(v0)
             # the fit's centre is the head's section's, on the axis at its station
             problems.append((w, seen, v0, _cross(b1, v0), _cross(b2, v0),
-                             np.concatenate([centre + (prof.rim_s - sec_s) * v0, [0.0, 0.0]]), counted))
+                             np.concatenate([centre + (prof.rim_s - sec_s) * v0, [0.0, 0.0]])))
     fits: list[list] = [[] for _ in windows]
     if problems:
-        owner, seen, V0, C1, C2, X0, counted = (np.array(a) for a in zip(*problems))
+        owner, seen, V0, C1, C2, X0 = (np.array(a) for a in zip(*problems))
+        counted = 2 * np.isfinite(seen[:, :, 0]).sum(1)  # the residuals a fit's seen points give, two each
 
         def unpack(x, rows):
             # v0 turned by the rotation vector w = x3 b1 + x4 b2, across v0 (Rodrigues with k . v0 = 0), per row;

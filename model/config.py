@@ -32,9 +32,15 @@ REGISTER_MODES = ("on", "off")
 VIEWS = 12
 
 
+def views_allowed(views: int) -> bool:
+    """Whether a count of views is one :meth:`xray6d.model.points.PointStage.view_windows` takes: 1, or an even
+    count (turns x 2 scales)."""
+    return views == 1 or (views >= 2 and views % 2 == 0)
+
+
 def check_views(views: int) -> None:
     """``--views`` as :meth:`xray6d.model.points.PointStage.view_windows` takes it, else a ConfigError."""
-    if views != 1 and (views < 2 or views % 2):
+    if not views_allowed(views):
         raise ConfigError(None, "--views", f"is {views}; allowed: 1 or an even count (default {VIEWS})")
 
 
@@ -170,7 +176,7 @@ class TrainConfig(Strict):
     @field_validator("val_views")
     @classmethod
     def _views(cls, v: int) -> int:
-        if v != 1 and v % 2:
+        if not views_allowed(v):
             raise ValueError("must be 1 or an even count (turns x 2 scales)")
         return v
 
